@@ -1,0 +1,24 @@
+"""gym_nntrack: NN tracking controllers with certified stability (Pauli et al., L4DC 2021).
+
+Importing this package registers the Gymnasium environments and does not import torch or
+Stable-Baselines3.
+"""
+
+from gym_nntrack._version import __version__
+from gym_nntrack.activations import Activation, get_activation
+from gym_nntrack.loop import SteadyState, TrackingLoop, input_maps
+from gym_nntrack.network import Network, NetworkFormatError
+from gym_nntrack.plant import Plant, pendulum
+
+__all__ = [
+    "__version__",
+    "Activation",
+    "get_activation",
+    "Network",
+    "NetworkFormatError",
+    "Plant",
+    "pendulum",
+    "SteadyState",
+    "TrackingLoop",
+    "input_maps",
+]

@@ -1,0 +1,60 @@
+"""The ``nntrack`` command line.
+
+Each subcommand lives in its own module with a ``register(subparsers)`` function that adds
+its parser and sets ``func``; ``func(args)`` returns the exit code. Heavy imports (cvxpy,
+torch, SB3) happen inside the subcommands, never at start-up.
+
+Exit codes: 0 success/certified, 1 ran but not certified / failed check, 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from gym_nntrack._version import __version__
+
+__all__ = ["main", "UsageError"]
+
+#: modules contributing subcommands, in help order
+SUBCOMMAND_MODULES = ("gym_nntrack.cli.info",)
+
+
+class UsageError(ValueError):
+    """Bad input from the command line: printed as one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="nntrack",
+        description="Certified NN tracking controllers: environments, certificates, governor.",
+    )
+    parser.add_argument("--version", action="version", version=f"nntrack {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``nntrack`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args))
+    except (UsageError, ValueError, FileNotFoundError, OSError) as exc:
+        print(f"nntrack {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

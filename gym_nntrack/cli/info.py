@@ -1,0 +1,45 @@
+"""``nntrack info``: the pendulum plant and its tracking-loop matrices."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``info`` subcommand."""
+    p = sub.add_parser("info", help="print the pendulum plant and tracking-loop matrices")
+    p.add_argument("--k-xi", type=float, default=1.0, help="integrator gain (default 1)")
+    p.add_argument(
+        "--input-gain",
+        choices=("physical", "printed"),
+        default="physical",
+        help="pendulum input gain: physical 1/(m L^2) (default) or the paper's printed g/L",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print A, B, C, At, Bt, Br, A_a, M, M_u."""
+    from gym_nntrack.loop import TrackingLoop
+    from gym_nntrack.plant import pendulum
+
+    plant = pendulum(input_gain=args.input_gain)
+    loop = TrackingLoop(plant, k_xi=args.k_xi)
+    with np.printoptions(precision=6, suppress=True):
+        print(f"linearised inverted pendulum (ZOH, Ts = {plant.Ts} s, B input gain: {args.input_gain})")
+        for name, mat in (
+            ("A", plant.A),
+            ("B", plant.B),
+            ("C", plant.C),
+            ("At", loop.At),
+            ("Bt", loop.Bt),
+            ("Br", loop.Br),
+            ("A_a", loop.Aa),
+            ("M", loop.M),
+            ("M_u", loop.M_u),
+        ):
+            print(f"{name} =\n{mat}")
+        print(f"eig(A) = {np.linalg.eigvals(plant.A)}")
+    return 0

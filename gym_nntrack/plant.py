@@ -1,0 +1,208 @@
+"""Discrete-time LTI plants ``x+ = A x + B u, y = C x`` (the paper's system G).
+
+Includes the linearised inverted pendulum of the paper's numerical example with the
+errata of DESIGN.md section 1 applied (``C = [1 0]``, ``B_c = [0; 1/(m L^2)]``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["Plant", "pendulum", "as_matrix"]
+
+FloatArray = NDArray[np.float64]
+
+
+def as_matrix(value: ArrayLike, name: str, ndim: int = 2) -> FloatArray:
+    """Return ``value`` as a finite float64 array with ``ndim`` dimensions.
+
+    Raises
+    ------
+    ValueError
+        Naming ``name`` when the value is not numeric, has the wrong rank or is not finite.
+    """
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be numeric, got {value!r}") from exc
+    if ndim == 2 and arr.ndim < 2:
+        arr = np.atleast_2d(arr)
+    if arr.ndim != ndim:
+        raise ValueError(f"{name} must be {ndim}-D, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Plant:
+    """Discrete-time plant ``x_{k+1} = A x_k + B u_k``, ``y_k = C x_k`` (paper, system G).
+
+    Parameters
+    ----------
+    A : (n_x, n_x) array
+    B : (n_x, n_u) array
+    C : (n_r, n_x) array
+        The tracked output; tracking needs as many outputs as inputs (``n_u = n_r``).
+    Ts : float
+        Sampling time in seconds (> 0).
+
+    Raises
+    ------
+    ValueError
+        On inconsistent shapes, non-finite entries, ``n_u != n_r`` or ``Ts <= 0``.
+    """
+
+    A: FloatArray
+    B: FloatArray
+    C: FloatArray
+    Ts: float = 1.0
+
+    def __post_init__(self) -> None:
+        A = as_matrix(self.A, "A")
+        B = as_matrix(self.B, "B")
+        C = as_matrix(self.C, "C")
+        if A.shape[0] != A.shape[1]:
+            raise ValueError(f"A must be square, got shape {A.shape}")
+        n_x = A.shape[0]
+        if B.ndim == 2 and B.shape[0] != n_x and B.shape[1] == n_x and B.shape[0] == 1:
+            B = B.T  # a 1-D input vector given as a row
+        if B.shape[0] != n_x:
+            raise ValueError(f"B must have {n_x} rows (n_x), got shape {B.shape}")
+        if C.shape[1] != n_x:
+            raise ValueError(f"C must have {n_x} columns (n_x), got shape {C.shape}")
+        if B.shape[1] != C.shape[0]:
+            raise ValueError(
+                f"tracking needs n_u = n_r: B has {B.shape[1]} inputs, C has {C.shape[0]} outputs"
+            )
+        ts = float(self.Ts)
+        if not np.isfinite(ts) or ts <= 0:
+            raise ValueError(f"Ts must be a positive finite sampling time, got {self.Ts!r}")
+        for name, arr in (("A", A), ("B", B), ("C", C)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        object.__setattr__(self, "Ts", ts)
+
+    @property
+    def n_x(self) -> int:
+        """Number of states."""
+        return self.A.shape[0]
+
+    @property
+    def n_u(self) -> int:
+        """Number of inputs (= number of tracked outputs ``n_r``)."""
+        return self.B.shape[1]
+
+    @property
+    def n_r(self) -> int:
+        """Number of tracked outputs / reference components."""
+        return self.C.shape[0]
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Plant):
+            return NotImplemented
+        return (
+            self.Ts == other.Ts
+            and self.A.shape == other.A.shape
+            and self.B.shape == other.B.shape
+            and self.C.shape == other.C.shape
+            and np.array_equal(self.A, other.A)
+            and np.array_equal(self.B, other.B)
+            and np.array_equal(self.C, other.C)
+        )
+
+    def allclose(self, other: Plant, rtol: float = 1e-9, atol: float = 1e-12) -> bool:
+        """True when both plants have the same shapes and numerically equal matrices."""
+        return (
+            self.A.shape == other.A.shape
+            and self.B.shape == other.B.shape
+            and self.C.shape == other.C.shape
+            and np.isclose(self.Ts, other.Ts, rtol=rtol, atol=atol)
+            and all(
+                np.allclose(a, b, rtol=rtol, atol=atol)
+                for a, b in ((self.A, other.A), (self.B, other.B), (self.C, other.C))
+            )
+        )
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready ``{"A", "B", "C", "Ts"}`` with nested lists."""
+        return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist(), "Ts": self.Ts}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, object]) -> Plant:
+        """Inverse of :meth:`to_dict` (also accepts the arrays of an ``.npz`` file)."""
+        missing = [k for k in ("A", "B", "C") if k not in data]
+        if missing:
+            raise ValueError(f"plant data lacks {', '.join(missing)}")
+        ts = data.get("Ts", 1.0)
+        return cls(data["A"], data["B"], data["C"], float(np.asarray(ts).reshape(-1)[0]))
+
+    @classmethod
+    def load(cls, path: str) -> Plant:
+        """Load a plant from an ``.npz`` file with arrays ``A``, ``B``, ``C`` and ``Ts``."""
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                return cls.from_dict({k: data[k] for k in data.files})
+        except (OSError, EOFError) as exc:
+            raise ValueError(f"cannot read plant file {path!r}: {exc}") from exc
+
+    def save(self, path: str) -> None:
+        """Write ``A``, ``B``, ``C``, ``Ts`` to an ``.npz`` file."""
+        np.savez(path, A=self.A, B=self.B, C=self.C, Ts=np.array(self.Ts))
+
+    def __repr__(self) -> str:
+        return f"Plant(n_x={self.n_x}, n_u={self.n_u}, Ts={self.Ts})"
+
+
+def pendulum(
+    m: float = 0.15,
+    L: float = 0.5,
+    mu: float = 0.5,
+    g: float = 9.81,
+    Ts: float = 0.02,
+    input_gain: Literal["physical", "printed"] = "physical",
+    output: Literal["angle", "printed"] = "angle",
+) -> Plant:
+    """Linearised inverted pendulum of the paper's example, sampled with a zero-order hold.
+
+    ``theta_ddot = (g/L) theta - mu/(m L^2) theta_dot + u/(m L^2)``, state
+    ``x = [theta, theta_dot]``, output the angle (DESIGN.md section 1).
+
+    Parameters
+    ----------
+    m, L, mu, g : float
+        Mass [kg], length [m], friction [Nm/rad], gravity [m/s^2].
+    Ts : float
+        Sampling time [s] of the zero-order hold (``control.c2d(..., method="zoh")``).
+    input_gain : {"physical", "printed"}
+        ``"physical"`` (default) uses ``B_c = [0; 1/(m L^2)]``; ``"printed"`` the paper's
+        printed ``B_c = [0; g/L]`` (an erratum, kept for reproduction).
+    output : {"angle", "printed"}
+        ``"angle"`` (default) uses ``C = [1 0]``. ``"printed"`` gives the paper's printed
+        ``C = [0 1]``; it makes the steady-state matrix singular, so every tracking loop
+        built on it is rejected. It exists to demonstrate the erratum.
+
+    Returns
+    -------
+    Plant
+        For the defaults ``A = [[1.003600, 0.017578], [0.344887, 0.769222]]`` and
+        ``B = [[0.004892], [0.468755]]``.
+    """
+    import control
+
+    for name, val in (("m", m), ("L", L), ("mu", mu), ("g", g), ("Ts", Ts)):
+        if not np.isfinite(val) or (name != "g" and name != "mu" and val <= 0):
+            raise ValueError(f"pendulum: {name} must be a positive finite number, got {val!r}")
+    if input_gain not in ("physical", "printed"):
+        raise ValueError(f"input_gain must be 'physical' or 'printed', got {input_gain!r}")
+    if output not in ("angle", "printed"):
+        raise ValueError(f"output must be 'angle' or 'printed', got {output!r}")
+    Ac = np.array([[0.0, 1.0], [g / L, -mu / (m * L**2)]])
+    Bc = np.array([[0.0], [1.0 / (m * L**2) if input_gain == "physical" else g / L]])
+    C = np.array([[1.0, 0.0]]) if output == "angle" else np.array([[0.0, 1.0]])
+    sysd = control.c2d(control.ss(Ac, Bc, C, np.zeros((1, 1))), Ts, method="zoh")
+    return Plant(np.asarray(sysd.A), np.asarray(sysd.B), np.asarray(sysd.C), Ts)
