@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from gym_nntrack.activations import Activation, get_activation
 from gym_nntrack.plant import as_matrix
 
-__all__ = ["Network", "NetworkFormatError"]
+__all__ = ["Network", "NetworkFormatError", "default_network", "default_network_path"]
 
 FloatArray = NDArray[np.float64]
 
@@ -393,3 +393,24 @@ def _torch_activation_spec(m: Any) -> str:
     raise NetworkFormatError(
         f"unsupported module {type(m).__name__} (Linear and slope-restricted activations only)"
     )
+
+
+def default_network_path() -> str:
+    """Path of the shipped default network ``gym_nntrack/data/default_network.npz``.
+
+    Raises
+    ------
+    FileNotFoundError
+        When the package was built without it.
+    """
+    from importlib.resources import files
+
+    path = files("gym_nntrack") / "data" / "default_network.npz"
+    if not path.is_file():
+        raise FileNotFoundError("the default network is not shipped in this installation")
+    return str(path)
+
+
+def default_network() -> Network:
+    """The shipped default network (recipe: ``python -m agents.default_network``)."""
+    return Network.load(default_network_path())
