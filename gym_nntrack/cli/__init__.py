@@ -19,7 +19,11 @@ from gym_nntrack._version import __version__
 __all__ = ["main", "UsageError"]
 
 #: modules contributing subcommands, in help order
-SUBCOMMAND_MODULES = ("gym_nntrack.cli.info",)
+SUBCOMMAND_MODULES = (
+    "gym_nntrack.cli.info",
+    "gym_nntrack.cli.reproduce",
+    "gym_nntrack.cli.simulate",
+)
 
 
 class UsageError(ValueError):

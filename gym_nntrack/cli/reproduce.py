@@ -1,0 +1,76 @@
+"""``nntrack reproduce``: the paper's example end to end (figure + table + results.json)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``reproduce`` subcommand."""
+    p = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's example on the shipped network (figure, table, results.json)",
+    )
+    p.add_argument("--out", default="out", help="output directory (default: ./out)")
+    p.add_argument(
+        "--retrain",
+        action="store_true",
+        help="retrain the default network with its recipe first (needs the [rl] extra; minutes)",
+    )
+    p.add_argument("--network", help="a .npz network to use instead of the shipped default")
+    p.add_argument("--steps", type=int, default=750, help="steps of the governor scenario (default 750)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenario's initial state")
+    p.add_argument("--json", action="store_true", help="print results.json to stdout instead of the table")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run :func:`gym_nntrack.reproduce.reproduce` and print the table."""
+    from pathlib import Path
+
+    from gym_nntrack.cli import UsageError
+    from gym_nntrack.network import Network
+    from gym_nntrack.reproduce import format_table, reproduce
+
+    if args.steps < 1:
+        raise UsageError("--steps must be positive")
+    if args.retrain and args.network:
+        raise UsageError("give --retrain or --network, not both")
+    network = None
+    if args.network:
+        network = Network.load(args.network)
+    elif args.retrain:
+        from agents.default_network import train_default_network
+
+        path = Path(args.out) / "retrained_network.npz"
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        network = train_default_network(path, progress=not args.no_progress)
+    results = reproduce(
+        args.out, network=network, steps=args.steps, seed=args.seed, progress=not args.no_progress
+    )
+    if args.json:
+        print(json.dumps({k: v for k, v in results.items() if k != "table"}, indent=2))
+    else:
+        print(format_table(results["table"]))
+        gov, free = results["governor"], results["no_governor"]
+        if "skipped" in gov:
+            print(f"governor scenario skipped: {gov['skipped']}")
+        else:
+            print(
+                f"governor, request r = -1: final r_hat = {gov['final_reference']:+.4f}, "
+                f"offset = {gov['final_offset']:.2e}, max level = {gov['max_level']:.4f}, "
+                f"interventions = {gov['interventions']}"
+            )
+            state = "diverged" if free["diverged"] else "did not diverge"
+            print(
+                f"no governor, same start: {state} (terminated={free['terminated']}, "
+                f"steps={free['steps']}, final offset = {free['final_offset']:.3g})"
+            )
+        print(
+            f"wrote {Path(args.out) / 'results.json'}"
+            + (f" and {results['figure']}" if "figure" in results else "")
+        )
+    th = results["theorem3"]
+    return 0 if th["certified"] else 1

@@ -1,0 +1,297 @@
+"""The paper's numerical example end to end (Pauli et al., section 4): the main job.
+
+On the shipped default network (or a given one) it runs Thm 1; Thm 2 with ``d = 0.345`` at
+``r = 0`` and with optimised ``d``; Thm 3 at ``r_nom = 0`` with the paper's sectors and with
+the sound default; and the reference-governor scenario (request ``r = -1`` from a state in
+the certified set) with and without the governor. It returns the results as a dict (the
+content of ``results.json``) and draws the paper's figure.
+
+Every number comes from the run itself: the certificates are solved and verified here,
+the trajectories simulated through the Gymnasium environment.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gym_nntrack.certificate import Certificate
+from gym_nntrack.certify import certify
+from gym_nntrack.network import Network
+
+__all__ = ["reproduce", "governor_scenario", "format_table", "PAPER_D"]
+
+#: the paper's first-layer box half-width (section 4)
+PAPER_D = 0.345
+
+
+def _row(name: str, sectors: str, cert: Certificate, wall: float) -> dict[str, Any]:
+    lo, hi = cert.reference_range
+    volume = None
+    if cert.certified and cert.theorem != "global":
+        # volume of {xt: (xt - c)' P (xt - c) <= 1} = unit-ball volume / sqrt(det P)
+        from math import gamma, pi
+
+        n = cert.P.shape[0]
+        volume = float(pi ** (n / 2) / gamma(n / 2 + 1) / np.sqrt(np.linalg.det(cert.P)))
+    d = None if cert.d is None else np.atleast_1d(cert.d).tolist()
+    return {
+        "theorem": name,
+        "sectors": sectors,
+        "status": cert.status,
+        "certified": bool(cert.certified),
+        "reason": cert.reason,
+        "d": d,
+        "trace_P": float(np.trace(cert.P)) if cert.P is not None else None,
+        "volume": volume,
+        "reference_range": [lo.tolist(), hi.tolist()],
+        "solve_time_s": float(cert.solver.get("solve_time_s", float("nan"))),
+        "wall_time_s": wall,
+    }
+
+
+def governor_scenario(
+    cert: Certificate,
+    network: Network,
+    request: float = -1.0,
+    steps: int = 750,
+    seed: int = 0,
+    governed: bool = True,
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """The paper's governor scenario through ``gym_nntrack/PendulumTracking-v0``.
+
+    The initial state is drawn (seeded) inside the Thm 3 set at a random admissible
+    reference; the requested reference is ``request``. With ``governed=True`` the env is
+    wrapped in :class:`gym_nntrack.governor.ReferenceGovernorWrapper`.
+
+    Returns
+    -------
+    dict
+        ``xts`` (trajectory), ``y``, ``requested``, ``applied``, ``u``, ``levels`` (the
+        certificate's level of (xt_k, applied r_k)), ``final_reference``, ``final_offset``
+        (|y - applied r| at the end), ``max_level``, ``diverged``, ``terminated``,
+        ``interventions``.
+    """
+    import gymnasium as gym
+
+    from gym_nntrack.governor import ReferenceGovernorWrapper
+
+    rng = np.random.default_rng(seed)
+    lo, hi = cert.reference_range
+    r0 = np.array([rng.uniform(0.5 * lo[0], 0.5 * hi[0])])
+    rho = 1.0 - float((r0 - cert.r_nom) @ cert.Q @ (r0 - cert.r_nom))
+    direction = rng.standard_normal(cert.P.shape[0])
+    direction /= np.sqrt(direction @ cert.P @ direction)
+    xt0 = cert.xt_star(r0) + np.sqrt(0.9 * rho) * direction
+    n_x = cert.plant.n_x
+    env = gym.make("gym_nntrack/PendulumTracking-v0", max_episode_steps=steps)
+    if governed:
+        env = ReferenceGovernorWrapper(env, cert)
+    obs, info = env.reset(
+        seed=seed, options={"x0": xt0[:n_x], "xi0": xt0[n_x:], "reference": np.array([request])}
+    )
+    base = env.unwrapped
+    xts, ys, req, app, us, levels = [base.xt], [], [], [], [], []
+    terminated = truncated = False
+    interventions = 0
+    for _ in range(steps):
+        r_app = np.array(base.reference_applied)
+        levels.append(float(cert.level(base.xt, r_app)))
+        action = network.forward(np.asarray(obs, dtype=np.float64)).astype(np.float32)
+        obs, _, terminated, truncated, info = env.step(action)
+        xts.append(base.xt)
+        ys.append(float(np.ravel(info["y"])[0]))
+        req.append(float(np.ravel(info["reference_requested"])[0]))
+        app.append(float(r_app[0]))
+        us.append(float(np.ravel(info["u"])[0]))
+        if governed and info.get("governor", {}).get("intervened"):
+            interventions += 1
+        if progress is not None:
+            progress(1)
+        if terminated or truncated:
+            break
+    env.close()
+    xts_arr = np.array(xts)
+    final_ref = float(np.ravel(base.reference_applied)[0])
+    y_end = float(np.ravel(cert.plant.C @ xts_arr[-1, :n_x])[0])
+    finite = bool(np.all(np.isfinite(xts_arr)))
+    offset = abs(y_end - final_ref) if finite else float("inf")
+    diverged = bool(terminated or not finite or offset > 1e-3)
+    return {
+        "xts": xts_arr,
+        "y": np.array(ys),
+        "requested": np.array(req),
+        "applied": np.array(app),
+        "u": np.array(us),
+        "levels": np.array(levels),
+        "initial_state": xt0.tolist(),
+        "final_reference": final_ref,
+        "final_offset": offset,
+        "max_level": float(np.max(levels)) if levels else float("nan"),
+        "diverged": diverged,
+        "terminated": bool(terminated),
+        "steps": len(ys),
+        "interventions": interventions,
+    }
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """The results table as fixed-width text."""
+    head = f"{'theorem':<22}{'sectors':<8}{'d':>8}  {'status':<14}{'trace P':>11}{'volume':>11}"
+    head += f"  {'reference range':<20}{'solve [s]':>10}"
+    lines = [head, "-" * len(head)]
+    for row in rows:
+        d = row["d"]
+        d_txt = "-" if d is None else (f"{d[0]:.3f}" if len(set(np.round(d, 6))) == 1 else "per-neuron")
+        tr = "-" if row["trace_P"] is None or not row["certified"] else f"{row['trace_P']:.4g}"
+        vol = "-" if row["volume"] is None else f"{row['volume']:.3g}"
+        lo, hi = row["reference_range"]
+        if not row["certified"]:
+            rr = "-"
+        elif np.isinf(lo[0]):
+            rr = "all r"
+        else:
+            rr = f"[{lo[0]:+.3f}, {hi[0]:+.3f}]"
+        lines.append(
+            f"{row['theorem']:<22}{row['sectors']:<8}{d_txt:>8}  {row['status']:<14}{tr:>11}{vol:>11}"
+            f"  {rr:<20}{row['solve_time_s']:>10.4f}"
+        )
+    return "\n".join(lines)
+
+
+def reproduce(
+    out_dir: str | Path,
+    network: Network | None = None,
+    steps: int = 750,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the paper's example and write ``results.json`` and ``figure.png`` to ``out_dir``.
+
+    Parameters
+    ----------
+    out_dir : path
+    network : Network, optional
+        Default: the shipped default network (:func:`gym_nntrack.network.default_network`).
+    steps : int
+        Length of the governor scenario (Ts = 0.02 s per step).
+    seed : int
+        Seed of the scenario's initial state.
+    progress : bool
+        Show a progress bar.
+    """
+    from tqdm.auto import tqdm
+
+    from gym_nntrack.network import default_network
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    net = default_network() if network is None else network
+    jobs: list[tuple[str, str, dict[str, Any]]] = [
+        ("Thm 1 (global)", "global", {"theorem": "global"}),
+        ("Thm 2 (r = 0)", "sound", {"theorem": "local", "d": PAPER_D, "reference": 0.0}),
+        ("Thm 2 (r = 0, opt. d)", "sound", {"theorem": "local", "optimize_d": True, "reference": 0.0}),
+        ("Thm 3 (r_nom = 0)", "paper", {"theorem": "reference-set", "d": PAPER_D, "sectors": "paper"}),
+        ("Thm 3 (r_nom = 0)", "sound", {"theorem": "reference-set", "d": PAPER_D, "sectors": "sound"}),
+    ]
+    bar = tqdm(total=len(jobs) + 2 * steps, desc="reproduce", disable=not progress, unit="step")
+    rows, certs = [], {}
+    for name, sectors, kwargs in jobs:
+        bar.set_postfix_str(f"{name} {sectors}")
+        t0 = time.perf_counter()
+        cert = certify(net, **kwargs)
+        rows.append(_row(name, sectors, cert, time.perf_counter() - t0))
+        certs[(name, sectors)] = cert
+        bar.update(1)
+    thm2 = certs[("Thm 2 (r = 0)", "sound")]
+    thm3 = certs[("Thm 3 (r_nom = 0)", "sound")]
+    results: dict[str, Any] = {
+        "network_sha256": net.sha256(),
+        "table": rows,
+        "theorem1": rows[0],
+        "theorem2": rows[1],
+        "theorem2_optimized_d": rows[2],
+        "theorem3_paper_sectors": rows[3],
+        "theorem3": rows[4],
+    }
+    if not thm3.certified:
+        bar.close()
+        results["governor"] = {"skipped": f"Thm 3 not certified: {thm3.reason}"}
+        results["no_governor"] = {"skipped": "no Thm 3 certificate"}
+        _write(out, results)
+        return results
+    bar.set_postfix_str("governor")
+    gov = governor_scenario(thm3, net, steps=steps, seed=seed, governed=True, progress=bar.update)
+    bar.set_postfix_str("no governor")
+    free = governor_scenario(thm3, net, steps=steps, seed=seed, governed=False, progress=bar.update)
+    bar.close()
+    scalars = ("final_reference", "final_offset", "max_level", "diverged", "terminated", "steps")
+    results["governor"] = {k: gov[k] for k in (*scalars, "interventions", "initial_state")}
+    results["no_governor"] = {k: free[k] for k in scalars}
+    results["figure"] = str(out / "figure.png")
+    _figure(out / "figure.png", thm2, thm3, gov, free)
+    _write(out, results)
+    return results
+
+
+def _write(out: Path, results: dict[str, Any]) -> None:
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from gym_nntrack import plotting
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
+    for ax, dims in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
+        plotting.plot_ellipse_union(thm3, dims=dims, ax=ax, label=r"$\mathcal{E}_{P,Q}(0)$ slices at r")
+        if thm2.certified:
+            plotting.plot_certified_ellipse(
+                thm2, dims=dims, ax=ax, color="tab:blue", lw=1.8, label=r"$\mathcal{E}_P(\tilde x_*(0))$"
+            )
+        plotting.plot_manifold(thm3, dims=dims, ax=ax)
+        plotting.plot_trajectory(
+            gov["xts"], dims=dims, ax=ax, color="tab:green", label=r"$x_{RG}$ (governor)"
+        )
+        keep = np.all(np.abs(free["xts"]) < 5, axis=1)
+        plotting.plot_trajectory(
+            free["xts"][keep], dims=dims, ax=ax, color="tab:gray", ls=":", label="no governor"
+        )
+        ax.set_xlabel(plotting.STATE_LABELS[dims[0]])
+        ax.set_ylabel(plotting.STATE_LABELS[dims[1]])
+        ax.set_title("projection onto " + ", ".join(plotting.STATE_LABELS[i].split(" ")[0] for i in dims))
+        lim = np.abs(np.concatenate([gov["xts"][:, list(dims)].ravel(), [0.5]])).max() * 1.3
+        ax.set_xlim(-lim, lim)
+    axes[0].legend(loc="best", fontsize=7)
+    t = np.arange(len(gov["y"])) * thm3.plant.Ts
+    ax = axes[2]
+    ax.plot(t, gov["y"], color="tab:green", label="y (governor)")
+    ax.plot(t, gov["applied"], color="tab:red", lw=1, label=r"applied $\hat r$")
+    ax.plot(t, gov["requested"], "k--", lw=1, label="requested r")
+    tf = np.arange(len(free["y"])) * thm3.plant.Ts
+    ax.plot(tf, np.clip(free["y"], -3, 3), color="tab:gray", ls=":", label="y (no governor)")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("angle [rad]")
+    ax.set_title("reference governor, request r = -1")
+    ax.legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
