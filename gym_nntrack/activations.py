@@ -144,7 +144,18 @@ class Activation:
         m = np.clip(self.mode, lo, hi)
         dmax = np.maximum(self._derivative(m, -1), self._derivative(m, +1))
         dmax = np.maximum(dmax, np.maximum(self._derivative(lo, +1), self._derivative(hi, -1)))
-        return _round_down(dmin), _round_up(dmax)
+        err = self._derivative_error
+        return _round_down(dmin - err), _round_up(dmax + err)
+
+    @property
+    def _derivative_error(self) -> float:
+        """Bound on the absolute floating-point error of :meth:`_derivative`.
+
+        ``1 - tanh(v)^2`` and ``s (1 - s)`` are computed with an absolute error of a few
+        ulps of 1 (not of the result: for large ``|v|`` the relative error is unbounded), so
+        one ``nextafter`` step is not enough; the piecewise-linear derivatives are exact.
+        """
+        return 8.0 * _EPS if self.kind in ("tanh", "sigmoid") else 0.0
 
     def chord_range(self, vstar: ArrayLike, lo: ArrayLike, hi: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Incremental sector ``[alpha, beta]`` about ``vstar`` over ``[lo, hi]`` (Thm 2).
@@ -175,7 +186,8 @@ class Activation:
             cand = np.where(ok, np.maximum(chord - err - 4 * _EPS * np.abs(chord), dmin_side), np.inf)
             alpha = np.minimum(alpha, cand)
         # limit v -> v* on both sides (one-sided derivatives)
-        alpha = np.minimum(alpha, np.minimum(self._derivative(vs, -1), self._derivative(vs, +1)))
+        limit = np.minimum(self._derivative(vs, -1), self._derivative(vs, +1)) - self._derivative_error
+        alpha = np.minimum(alpha, limit)
         alpha = np.maximum(alpha, dmin_all)
         return _round_down(alpha), dmax_all
 

@@ -1,0 +1,197 @@
+"""Interval bounds and sector bounds for the neurons of a network (paper section 2.2, Thm 2, Thm 3).
+
+All boxes are for the stacked pre-activations ``v = [v^1; ...; v^l]`` (``n`` neurons). Sectors
+are per-neuron ``alpha_j <= (phi(v_j) - phi(v*_j)) / (v_j - v*_j) <= beta_j``, the incremental
+quadratic constraint of paper eq. ``QC_NN``. Three rules:
+
+* ``"global"`` -- the activation's global slope restriction (Thm 1, eq. ``sector_bounds``);
+* ``"sound"`` about a steady state -- chords about ``v*`` over boxes
+  ``v^1 in [v^1* - d, v^1* + d]`` propagated by interval arithmetic (Thm 2, the paper's local
+  sectors); for a *set* of references (Thm 3) the sound rule is the slope range of ``phi`` over
+  each box, valid for every chord between two points of the box, hence about every steady state
+  ``v*(r)`` of the certified set (DESIGN.md section 3);
+* ``"paper"`` (Thm 3 only) -- chords about ``v*(r_nom)`` only, as printed; reproduction only.
+
+Every bound comes from the activation's shape (:meth:`Activation.slope_range`,
+:meth:`Activation.chord_range`) and outward-rounded interval arithmetic, never from sampling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gym_nntrack.network import Network
+
+__all__ = [
+    "Sectors",
+    "SectorRule",
+    "propagate_boxes",
+    "input_boxes",
+    "first_layer_box",
+    "global_sectors",
+    "chord_sectors",
+    "box_sectors",
+    "split_layers",
+]
+
+FloatArray = NDArray[np.float64]
+SectorRule = Literal["global", "sound", "paper"]
+_EPS = float(np.finfo(np.float64).eps)
+
+
+@dataclass(frozen=True)
+class Sectors:
+    """Per-neuron sector bounds and the boxes they hold on (stacked over all hidden layers).
+
+    Attributes
+    ----------
+    alpha, beta : (n,) arrays
+        Sector bounds, ``alpha <= beta``.
+    v_lo, v_hi : (n,) arrays
+        Boxes of the pre-activations (``-inf``/``+inf`` for global sectors).
+    rule : {"global", "sound", "paper"}
+        Which rule produced them (see module docstring).
+    """
+
+    alpha: FloatArray
+    beta: FloatArray
+    v_lo: FloatArray
+    v_hi: FloatArray
+    rule: SectorRule
+
+
+def split_layers(network: Network, stacked: ArrayLike) -> list[FloatArray]:
+    """Split a stacked ``(n,)`` vector into per-hidden-layer pieces."""
+    arr = np.asarray(stacked, dtype=np.float64)
+    if arr.shape != (network.n_neurons,):
+        raise ValueError(f"expected {network.n_neurons} stacked neuron values, got shape {arr.shape}")
+    return list(np.split(arr, np.cumsum(network.layer_sizes)[:-1]))
+
+
+def _affine_box(
+    W: FloatArray, b: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Outward-rounded box of ``W w + b`` for ``w in [lo, hi]`` (centre/radius form)."""
+    c = 0.5 * (lo + hi)
+    rad = 0.5 * (hi - lo)
+    Wa = np.abs(W)
+    mid = W @ c + b
+    spread = Wa @ rad
+    # floating-point error of the two products, the sums and the centre/radius split
+    err = 4.0 * (W.shape[1] + 2) * _EPS * (Wa @ (np.abs(c) + rad) + np.abs(b) + np.abs(mid))
+    return mid - spread - err, mid + spread + err
+
+
+def propagate_boxes(
+    network: Network, v1_lo: ArrayLike, v1_hi: ArrayLike
+) -> tuple[list[FloatArray], list[FloatArray]]:
+    """Interval bound propagation from a box of first-layer pre-activations ``v^1``.
+
+    ``w^i in [phi(lo^i), phi(hi^i)]`` (every activation here is non-decreasing) and
+    ``v^{i+1} in W^i c + b^i +- |W^i| rad`` with outward rounding (DESIGN.md section 3).
+
+    Returns
+    -------
+    v_lo, v_hi : lists of per-layer arrays ``[v^1 .. v^l]``.
+    """
+    lo = np.asarray(v1_lo, dtype=np.float64).copy()
+    hi = np.asarray(v1_hi, dtype=np.float64).copy()
+    n1 = network.layer_sizes[0] if network.n_hidden_layers else 0
+    if lo.shape != (n1,) or hi.shape != (n1,):
+        raise ValueError(f"first-layer box must have {n1} entries, got {lo.shape} and {hi.shape}")
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
+        raise ValueError("first-layer box must satisfy lo <= hi without NaN")
+    los, his = [lo], [hi]
+    for i in range(1, network.n_hidden_layers):
+        act = network.activations[i - 1]
+        wlo, whi = act(los[-1]), act(his[-1])
+        nlo, nhi = _affine_box(network.weights[i], network.biases[i], wlo, whi)
+        los.append(nlo)
+        his.append(nhi)
+    return los, his
+
+
+def input_boxes(
+    network: Network, w0_lo: ArrayLike, w0_hi: ArrayLike
+) -> tuple[list[FloatArray], list[FloatArray]]:
+    """Interval bound propagation from a box of network inputs ``w0`` (all layers)."""
+    lo = np.asarray(w0_lo, dtype=np.float64)
+    hi = np.asarray(w0_hi, dtype=np.float64)
+    if lo.shape != (network.n_in,) or hi.shape != (network.n_in,) or np.any(lo > hi):
+        raise ValueError(f"input box must have {network.n_in} entries with lo <= hi")
+    v1_lo, v1_hi = _affine_box(network.weights[0], network.biases[0], lo, hi)
+    return propagate_boxes(network, v1_lo, v1_hi)
+
+
+def first_layer_box(vstar1: ArrayLike, d: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """The box ``[v^1* - d, v^1* + d]`` of Thm 2 (``d`` scalar or one entry per neuron)."""
+    vs = np.asarray(vstar1, dtype=np.float64)
+    dd = np.broadcast_to(np.asarray(d, dtype=np.float64), vs.shape)
+    if not np.all(np.isfinite(dd)) or np.any(dd <= 0):
+        raise ValueError("d must be positive and finite (one value or one per first-layer neuron)")
+    # outward rounding so that the real box contains v* +- d
+    return np.nextafter(vs - dd, -np.inf), np.nextafter(vs + dd, np.inf)
+
+
+def _stack(parts: list[FloatArray]) -> FloatArray:
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def global_sectors(network: Network) -> Sectors:
+    """Global slope restriction of every neuron (Thm 1)."""
+    al, be = [], []
+    for act, n_i in zip(network.activations, network.layer_sizes, strict=True):
+        a, b = act.global_slope
+        al.append(np.full(n_i, a))
+        be.append(np.full(n_i, b))
+    n = network.n_neurons
+    return Sectors(_stack(al), _stack(be), np.full(n, -np.inf), np.full(n, np.inf), "global")
+
+
+def chord_sectors(network: Network, vstar: ArrayLike, d: ArrayLike, rule: SectorRule = "sound") -> Sectors:
+    """Local incremental sectors about ``v*`` over the Thm 2 boxes (paper Thm 2, eq. LMI_local).
+
+    Parameters
+    ----------
+    network : Network
+    vstar : (n,) array
+        Stacked steady-state pre-activations ``v*`` (e.g. ``TrackingLoop.steady_state(r).v``).
+    d : float or (n_1,) array
+        Half-widths of the first-layer box.
+    rule : {"sound", "paper"}
+        Only the label: chords about ``v*`` are sound for the single reference whose steady
+        state ``v*`` is; used about ``v*(r_nom)`` for a reference set they are the paper's rule.
+    """
+    vs = split_layers(network, vstar)
+    lo1, hi1 = first_layer_box(vs[0], d)
+    los, his = propagate_boxes(network, lo1, hi1)
+    al, be = [], []
+    for act, v_i, lo, hi in zip(network.activations, vs, los, his, strict=True):
+        if np.any(v_i < lo) or np.any(v_i > hi):
+            raise ValueError("steady state outside its interval box (inconsistent steady state)")
+        a, b = act.chord_range(v_i, lo, hi)
+        al.append(a)
+        be.append(b)
+    return Sectors(_stack(al), _stack(be), _stack(los), _stack(his), rule)
+
+
+def box_sectors(network: Network, vstar1: ArrayLike, d: ArrayLike) -> Sectors:
+    """Sectors valid for every chord between two points of each box (sound Thm 3 default).
+
+    The boxes are those of :func:`chord_sectors` around the nominal first-layer steady state
+    ``v^1*(r_nom)``; the bound is the slope range of ``phi`` over each box
+    (:meth:`Activation.slope_range`), so it holds about every steady state ``v*(r)`` that lies
+    in the boxes -- which every reference of the certified set does (DESIGN.md section 3).
+    """
+    lo1, hi1 = first_layer_box(vstar1, d)
+    los, his = propagate_boxes(network, lo1, hi1)
+    al, be = [], []
+    for act, lo, hi in zip(network.activations, los, his, strict=True):
+        a, b = act.slope_range(lo, hi)
+        al.append(a)
+        be.append(b)
+    return Sectors(_stack(al), _stack(be), _stack(los), _stack(his), "sound")

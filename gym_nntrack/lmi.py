@@ -1,0 +1,360 @@
+"""The LMIs of Thm 1, 2 and 3 (paper eqs. LMI, LMI_local, LMI_RoA, LMI_local_2, LMI_RoA_2).
+
+Notation of DESIGN.md section 3. Stacked neurons ``v = [v^1; ...; v^l]``, ``n`` in total;
+``N0`` (n x n_xt) has the rows ``[W^0 Hx, 0]`` for layer 1 and zeros below, ``N_mid`` (n x n)
+is block sub-diagonal with ``W^1 ... W^{l-1}``, ``N_l = [0 ... 0, W^l]``. With
+``R_V = [[I, 0], [0, N_l]]`` and ``R_phi = [[N0, N_mid], [0, I]]`` the main LMI is::
+
+    R_V' [[At'P At - P, At'P Bt], [Bt'P At, Bt'P Bt]] R_V
+      + R_phi' [[-2 diag(alpha beta) Lam, diag(alpha + beta) Lam],
+                [diag(alpha + beta) Lam, -2 Lam]] R_phi  < 0.
+
+Region rows (one per first-layer neuron ``j``) against ``P`` (Thm 2) or ``blkdiag(P, Q)``
+(Thm 3, with the corrected row ``[W^0 Hx, 0 | W^0 (Hx M + Hr)]``)::
+
+    [[d_j^2, h_j], [h_j', Z]] >= 0.
+
+Two assemblers share :class:`LMIStructure`: :func:`main_lmi` / :func:`region_slack` evaluate the
+conditions in numpy for given matrices (used by :meth:`Certificate.verify`, independent of any
+solver), and :class:`LMIProblem` is the cvxpy problem, compiled once per network and loop with
+the sectors, ``d^2``, the margin and the objective weights as :class:`cvxpy.Parameter` s, so a
+search over ``d`` re-solves it without rebuilding (DPP).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gym_nntrack.bounds import Sectors
+from gym_nntrack.loop import TrackingLoop
+from gym_nntrack.network import Network
+
+__all__ = [
+    "Theorem",
+    "Objective",
+    "THEOREMS",
+    "OBJECTIVES",
+    "LMIStructure",
+    "lmi_structure",
+    "main_lmi",
+    "region_slack",
+    "region_block",
+    "LMIProblem",
+    "LMISolution",
+]
+
+FloatArray = NDArray[np.float64]
+Theorem = Literal["global", "local", "reference-set"]
+Objective = Literal["trace", "logdet", "range"]
+THEOREMS: tuple[str, ...] = ("global", "local", "reference-set")
+OBJECTIVES: tuple[str, ...] = ("trace", "logdet", "range")
+
+#: default margin of the main LMI (``<= -eps I``) and of ``P >= p_min I``
+DEFAULT_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class LMIStructure:
+    """The constant matrices of the LMIs for one network and loop.
+
+    Attributes
+    ----------
+    theorem : str
+    G : (n_xt, n_xt + n) array
+        ``[At, Bt N_l]`` -- the closed-loop increment ``xt+ - xt*+ = G [xt - xt*; w - w*]``.
+    E : (n_xt, n_xt + n) array
+        ``[I, 0]``.
+    Rv, Rw : (n, n_xt + n) arrays
+        The two block rows of ``R_phi``: ``v - v* = Rv z``, ``w - w* = Rw z``.
+    H : (n_1, n_z) array or None
+        Region rows (``n_z = n_xt`` for Thm 2, ``n_xt + n_r`` for Thm 3), None for Thm 1.
+    n_xt, n_r, n, n1 : int
+    """
+
+    theorem: str
+    G: FloatArray
+    E: FloatArray
+    Rv: FloatArray
+    Rw: FloatArray
+    H: FloatArray | None
+    n_xt: int
+    n_r: int
+    n: int
+    n1: int
+
+    @property
+    def size(self) -> int:
+        """Side of the main LMI (``n_xt + n``)."""
+        return self.n_xt + self.n
+
+
+def lmi_structure(network: Network, loop: TrackingLoop, theorem: str) -> LMIStructure:
+    """Assemble ``R_V``, ``R_phi``, ``N0`` and the region rows (paper eq. basis_transformations).
+
+    Raises
+    ------
+    ValueError
+        Unknown theorem, a network without hidden layers or input maps, sizes that do not fit
+        the loop, or Thm 3 without integrator (it needs the steady-state map ``x* = M r``).
+    """
+    if theorem not in THEOREMS:
+        raise ValueError(f"unknown theorem {theorem!r}; use one of {', '.join(THEOREMS)}")
+    if not network.has_input_maps:
+        raise ValueError("the network needs input maps Hx, Hr")
+    if network.n_hidden_layers < 1:
+        raise ValueError("the network has no hidden layer: there is nothing to certify with sectors")
+    n_x, n_r, n_xt = loop.n_x, loop.n_r, loop.n_xt
+    assert network.Hx is not None and network.Hr is not None
+    if network.Hx.shape[1] != n_x or network.Hr.shape[1] != n_r:
+        raise ValueError(
+            f"input maps Hx {network.Hx.shape}, Hr {network.Hr.shape} do not fit the plant "
+            f"(n_x = {n_x}, n_r = {n_r})"
+        )
+    if network.n_out != loop.plant.n_u:
+        raise ValueError(f"the network has {network.n_out} outputs, the plant {loop.plant.n_u} inputs")
+    sizes = network.layer_sizes
+    n, n1 = int(sum(sizes)), sizes[0]
+    offs = np.concatenate([[0], np.cumsum(sizes)])
+    W0Hx = network.weights[0] @ network.Hx
+    N0 = np.zeros((n, n_xt))
+    N0[:n1, :n_x] = W0Hx
+    Nmid = np.zeros((n, n))
+    for i in range(1, network.n_hidden_layers):
+        Nmid[offs[i] : offs[i + 1], offs[i - 1] : offs[i]] = network.weights[i]
+    Nl = np.zeros((network.n_out, n))
+    Nl[:, offs[-2] : offs[-1]] = network.weights[-1]
+    G = np.hstack([loop.At, loop.Bt @ Nl])
+    E = np.hstack([np.eye(n_xt), np.zeros((n_xt, n))])
+    Rv = np.hstack([N0, Nmid])
+    Rw = np.hstack([np.zeros((n, n_xt)), np.eye(n)])
+    H: FloatArray | None = None
+    if theorem == "local":
+        H = N0[:n1].copy()
+    elif theorem == "reference-set":
+        if not loop.integrator or loop.M is None:
+            raise ValueError("Thm 3 (reference-set) needs the integrator (tracking mode)")
+        Hr_row = network.weights[0] @ (network.Hx @ loop.M + network.Hr)
+        H = np.hstack([N0[:n1], Hr_row])
+    for arr in (G, E, Rv, Rw) + ((H,) if H is not None else ()):
+        arr.setflags(write=False)
+    return LMIStructure(theorem, G, E, Rv, Rw, H, n_xt, n_r, n, n1)
+
+
+# ----------------------------------------------------------------------------- numeric assembly
+def main_lmi(s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, beta: ArrayLike) -> FloatArray:
+    """The main LMI matrix (paper eq. LMI / LMI_local) for given ``P``, ``Lambda``, sectors.
+
+    Returns the symmetric ``(n_xt + n)`` square matrix that must be negative definite.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    a = np.asarray(alpha, dtype=np.float64)
+    b = np.asarray(beta, dtype=np.float64)
+    F = s.G.T @ P @ s.G - s.E.T @ P @ s.E
+    F += s.Rv.T @ ((-2.0 * a * b * lam)[:, None] * s.Rv)
+    cross = s.Rv.T @ (((a + b) * lam)[:, None] * s.Rw)
+    F += cross + cross.T
+    F += s.Rw.T @ ((-2.0 * lam)[:, None] * s.Rw)
+    return 0.5 * (F + F.T)
+
+
+def main_lmi_error_bound(
+    s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, beta: ArrayLike
+) -> float:
+    """A bound on the floating-point error (spectral norm) of :func:`main_lmi`'s result."""
+    P = np.abs(np.asarray(P, dtype=np.float64))
+    lam = np.abs(np.asarray(lam, dtype=np.float64))
+    a = np.abs(np.asarray(alpha, dtype=np.float64))
+    b = np.abs(np.asarray(beta, dtype=np.float64))
+    G, Rv = np.abs(s.G), np.abs(s.Rv)
+    mag = (
+        G.T @ P @ G
+        + P.sum()
+        + Rv.T @ ((2 * a * b * lam)[:, None] * Rv)
+        + 2 * Rv.sum() * np.max((a + b) * lam, initial=0.0)
+    )
+    mag_norm = float(np.linalg.norm(mag)) + 2.0 * float(np.max(lam, initial=0.0))
+    eps = float(np.finfo(np.float64).eps)
+    return 8.0 * (s.size + 4) * eps * mag_norm
+
+
+def region_block(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None, d: ArrayLike, j: int) -> FloatArray:
+    """The region block ``[[d_j^2, h_j], [h_j', Z]]`` of neuron ``j`` (eq. LMI_RoA / LMI_RoA_2)."""
+    if s.H is None:
+        raise ValueError("Thm 1 has no region blocks")
+    Z = _region_matrix(s, P, Q)
+    dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
+    h = s.H[j]
+    return np.block([[np.array([[dd[j] ** 2]]), h[None, :]], [h[:, None], Z]])
+
+
+def _region_matrix(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None) -> FloatArray:
+    P = np.asarray(P, dtype=np.float64)
+    if s.theorem != "reference-set":
+        return P
+    if Q is None:
+        raise ValueError("Thm 3 needs Q")
+    Q = np.asarray(Q, dtype=np.float64)
+    return np.block([[P, np.zeros((s.n_xt, s.n_r))], [np.zeros((s.n_r, s.n_xt)), Q]])
+
+
+def region_slack(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None, d: ArrayLike) -> FloatArray:
+    """``h_j Z^{-1} h_j' / d_j^2`` per first-layer neuron (the region LMI holds iff ``<= 1``).
+
+    For ``Z > 0`` the block ``[[d_j^2, h_j], [h_j', Z]]`` is PSD exactly when this ratio is at
+    most one (Schur complement; paper eq. Schur). Raises ``numpy.linalg.LinAlgError`` when
+    ``Z`` is not positive definite.
+    """
+    if s.H is None:
+        raise ValueError("Thm 1 has no region blocks")
+    Z = _region_matrix(s, P, Q)
+    L = np.linalg.cholesky(0.5 * (Z + Z.T))
+    y = np.linalg.solve(L, s.H.T)
+    dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
+    return np.sum(y * y, axis=0) / dd**2
+
+
+# ----------------------------------------------------------------------------- cvxpy problem
+@dataclass
+class LMISolution:
+    """What a solve returned (not yet a certificate: see :meth:`Certificate.verify`)."""
+
+    status: str
+    P: FloatArray | None
+    Q: FloatArray | None
+    lam: FloatArray | None
+    value: float
+    solver: dict[str, Any] = field(default_factory=dict)
+
+
+class LMIProblem:
+    """The SDP of Thm 1/2/3 for one network and loop, compiled once and re-solved.
+
+    Parameters
+    ----------
+    structure : LMIStructure
+    objective : {"trace", "logdet", "range"}
+        ``trace``: minimise ``trace P`` (+ ``q_weight trace Q`` for Thm 3; the paper's);
+        ``logdet``: maximise the ellipsoid volume, ``-log det P`` (``- log det Q`` too for
+        Thm 3); ``range`` (Thm 3): minimise ``trace Q + p_weight trace P``, i.e. favour the
+        reference range over the ellipse (DESIGN.md section 5). Thm 1 is a feasibility problem
+        normalised by ``P >= I``; its objective is always ``trace P``.
+
+    Notes
+    -----
+    Parameters (changed without recompiling): ``ab = alpha * beta``, ``apb = alpha + beta``
+    per neuron, ``d2 = d^2`` per first-layer neuron, ``eps`` (the margin, main LMI
+    ``<= -eps I`` and ``P >= eps I``), ``q_weight``, ``p_weight``.
+    """
+
+    def __init__(self, structure: LMIStructure, objective: str = "trace") -> None:
+        import cvxpy as cp
+
+        if objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective {objective!r}; use one of {', '.join(OBJECTIVES)}")
+        s = structure
+        if objective == "range" and s.theorem != "reference-set":
+            raise ValueError("objective 'range' is for the reference-set theorem (Thm 3)")
+        self.structure = s
+        self.objective = objective
+        t0 = time.perf_counter()
+        self.P = cp.Variable((s.n_xt, s.n_xt), symmetric=True, name="P")
+        self.lam = cp.Variable(s.n, nonneg=True, name="lam")
+        self.ab = cp.Parameter(s.n, name="alpha_beta")
+        self.apb = cp.Parameter(s.n, name="alpha_plus_beta")
+        self.eps = cp.Parameter(nonneg=True, name="eps", value=DEFAULT_EPS)
+        self.q_weight = cp.Parameter(nonneg=True, name="q_weight", value=1.0)
+        self.p_weight = cp.Parameter(nonneg=True, name="p_weight", value=1e-4)
+        P, lam = self.P, self.lam
+        N = s.size
+        F = s.G.T @ P @ s.G - s.E.T @ P @ s.E
+        F = F + s.Rv.T @ cp.diag(-2.0 * cp.multiply(self.ab, lam)) @ s.Rv
+        cross = s.Rv.T @ cp.diag(cp.multiply(self.apb, lam)) @ s.Rw
+        F = F + cross + cross.T + s.Rw.T @ cp.diag(-2.0 * lam) @ s.Rw
+        F = 0.5 * (F + F.T)
+        cons = [F << -self.eps * np.eye(N)]
+        self.Q = None
+        self.d2 = None
+        if s.theorem == "global":
+            cons.append(P >> np.eye(s.n_xt))
+            obj = cp.trace(P)
+        else:
+            cons.append(P >> self.eps * np.eye(s.n_xt))
+            assert s.H is not None
+            self.d2 = cp.Parameter(s.n1, pos=True, name="d_squared")
+            if s.theorem == "reference-set":
+                self.Q = cp.Variable((s.n_r, s.n_r), symmetric=True, name="Q")
+                cons.append(self.Q >> self.eps * np.eye(s.n_r))
+                Z = cp.bmat([[P, np.zeros((s.n_xt, s.n_r))], [np.zeros((s.n_r, s.n_xt)), self.Q]])
+            else:
+                Z = P
+            for j in range(s.n1):
+                h = s.H[j : j + 1]
+                cons.append(cp.bmat([[cp.reshape(self.d2[j], (1, 1), order="C"), h], [h.T, Z]]) >> 0)
+            if objective == "trace":
+                obj = cp.trace(P) + (self.q_weight * cp.trace(self.Q) if self.Q is not None else 0)
+            elif objective == "logdet":
+                obj = -cp.log_det(P) - (cp.log_det(self.Q) if self.Q is not None else 0)
+            else:
+                assert self.Q is not None
+                obj = cp.trace(self.Q) + self.p_weight * cp.trace(P)
+        self.problem = cp.Problem(cp.Minimize(obj), cons)
+        self.build_time_s = time.perf_counter() - t0
+        self.n_solves = 0
+
+    def solve(
+        self,
+        sectors: Sectors,
+        d: ArrayLike | None = None,
+        *,
+        eps: float = DEFAULT_EPS,
+        q_weight: float = 1.0,
+        p_weight: float = 1e-4,
+        solver: str = "CLARABEL",
+        **solver_options: Any,
+    ) -> LMISolution:
+        """Set the parameters and solve; never raises on solver failure (status says it)."""
+        import cvxpy as cp
+
+        s = self.structure
+        a, b = np.asarray(sectors.alpha, dtype=np.float64), np.asarray(sectors.beta, dtype=np.float64)
+        if a.shape != (s.n,) or b.shape != (s.n,):
+            raise ValueError(f"sectors must have {s.n} entries")
+        self.ab.value = a * b
+        self.apb.value = a + b
+        self.eps.value = float(eps)
+        self.q_weight.value = float(q_weight)
+        self.p_weight.value = float(p_weight)
+        if self.d2 is not None:
+            if d is None:
+                raise ValueError("local theorems need d")
+            dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
+            self.d2.value = dd**2
+        t0 = time.perf_counter()
+        info: dict[str, Any] = {"name": solver}
+        try:
+            self.problem.solve(solver=solver, **solver_options)
+            status = str(self.problem.status)
+        except cp.error.SolverError as exc:
+            status = "solver_error"
+            info["error"] = str(exc)
+        wall = time.perf_counter() - t0
+        self.n_solves += 1
+        stats = self.problem.solver_stats if status != "solver_error" else None
+        info.update(
+            status=status,
+            solve_time_s=float(stats.solve_time) if stats and stats.solve_time is not None else None,
+            iterations=int(stats.num_iters) if stats and stats.num_iters is not None else None,
+            wall_time_s=wall,
+        )
+        ok = status in ("optimal", "optimal_inaccurate") and self.P.value is not None
+        P = np.array(self.P.value) if ok else None
+        Q = np.array(self.Q.value) if ok and self.Q is not None else None
+        lam = np.array(self.lam.value) if ok else None
+        value = float(self.problem.value) if ok and self.problem.value is not None else float("nan")
+        return LMISolution(status, P, Q, lam, value, info)
