@@ -6,6 +6,7 @@ Stable-Baselines3.
 
 from gym_nntrack._version import __version__
 from gym_nntrack.activations import Activation, get_activation
+from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
 from gym_nntrack.loop import SteadyState, TrackingLoop, input_maps
 from gym_nntrack.network import Network, NetworkFormatError
 from gym_nntrack.plant import Plant, pendulum
@@ -14,6 +15,8 @@ __all__ = [
     "__version__",
     "Activation",
     "get_activation",
+    "LinearTrackingEnv",
+    "LinearTrackingVectorEnv",
     "Network",
     "NetworkFormatError",
     "Plant",

@@ -1,0 +1,296 @@
+"""The tracking task shared by the single and the vector env: configuration and step math.
+
+One :class:`TrackingTask` holds the validated configuration of a tracking environment (plant,
+integrator gain, action clip, reference distribution, reward weights, termination bound) and
+the arithmetic of one step written for any leading batch shape, so that
+:class:`~gym_nntrack.envs.tracking.LinearTrackingEnv` (shape ``(n,)``) and
+:class:`~gym_nntrack.envs.vector.LinearTrackingVectorEnv` (shape ``(num_envs, n)``) share one
+implementation of the paper's loop ``xt+ = At xt + Bt u~ + Br r`` (eq. G_tilde).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import ArrayLike, NDArray
+
+from gym_nntrack.loop import TrackingLoop, input_maps
+from gym_nntrack.plant import Plant, pendulum
+
+__all__ = ["TrackingTask", "ObservationMode", "SETPOINT_CHUNK"]
+
+FloatArray = NDArray[np.float64]
+ObservationMode = Literal["state", "output_error"]
+
+#: Number of setpoint-change draws taken from a sub-env's generator at once (reset and refill).
+SETPOINT_CHUNK = 128
+
+_OPTION_KEYS = ("x0", "xi0", "reference")
+
+
+def _vector(
+    value: ArrayLike, n: int, name: str, *, positive: bool = False, nonneg: bool = False
+) -> FloatArray:
+    """``value`` (scalar or ``(n,)``) as a finite read-only float64 vector of length ``n``."""
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be numeric, got {value!r}") from exc
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must be a scalar or have shape ({n},), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    if positive and np.any(arr <= 0):
+        raise ValueError(f"{name} must be positive, got {arr.tolist()}")
+    if nonneg and np.any(arr < 0):
+        raise ValueError(f"{name} must be nonnegative, got {arr.tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _weight(value: float, name: str) -> float:
+    w = float(value)
+    if not np.isfinite(w) or w < 0:
+        raise ValueError(f"reward weight {name} must be a finite number >= 0, got {value!r}")
+    return w
+
+
+class TrackingTask:
+    """Validated configuration and batched step arithmetic of a tracking environment.
+
+    Parameters are those of :class:`~gym_nntrack.envs.tracking.LinearTrackingEnv` (see its
+    docstring for their meaning).
+
+    Raises
+    ------
+    gym_nntrack.loop.SingularSteadyStateError
+        When the plant's steady-state matrix ``A_a`` is singular.
+    ValueError
+        On any malformed argument (shape, non-finite, sign, unknown observation mode).
+    """
+
+    def __init__(
+        self,
+        plant: Plant | None = None,
+        k_xi: ArrayLike = 1.0,
+        observation: ObservationMode = "state",
+        a_max: ArrayLike = 1.0,
+        reference_range: tuple[ArrayLike, ArrayLike] = (-0.2, 0.2),
+        x0_range: ArrayLike = 0.5,
+        xi0: ArrayLike = 0.0,
+        setpoint_change_prob: float = 0.0,
+        u_max: ArrayLike | None = None,
+        state_bound: float = 10.0,
+        q_y: float = 1.0,
+        q_x: float = 0.1,
+        rho: float = 0.001,
+        termination_penalty: float = 0.0,
+    ) -> None:
+        if plant is None:
+            plant = pendulum()
+        if not isinstance(plant, Plant):
+            raise ValueError(f"plant must be a gym_nntrack.Plant, got {type(plant).__name__}")
+        if observation not in ("state", "output_error"):
+            raise ValueError(f"observation must be 'state' or 'output_error', got {observation!r}")
+        self.plant = plant
+        self.loop = TrackingLoop(plant, k_xi, integrator=True)  # raises on singular A_a, bad k_xi
+        self.observation_mode: ObservationMode = observation
+        n_x, n_r = plant.n_x, plant.n_r
+        self.n_x, self.n_r, self.n_u, self.n_xt = n_x, n_r, plant.n_u, n_x + n_r
+        self.Hx, self.Hr = input_maps(plant, "state_reference" if observation == "state" else "output_error")
+        for arr in (self.Hx, self.Hr):
+            arr.setflags(write=False)
+        self.n_obs = self.Hx.shape[0]
+        self.a_max = _vector(a_max, self.n_u, "a_max", positive=True)
+        self.u_max = None if u_max is None else _vector(u_max, self.n_u, "u_max", positive=True)
+        try:
+            low, high = reference_range  # type: ignore[misc]
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"reference_range must be a pair (low, high), got {reference_range!r}") from exc
+        self.reference_low = _vector(low, n_r, "reference_range low")
+        self.reference_high = _vector(high, n_r, "reference_range high")
+        if np.any(self.reference_low > self.reference_high):
+            raise ValueError(
+                f"reference_range needs low <= high, got {self.reference_low.tolist()} > "
+                f"{self.reference_high.tolist()}"
+            )
+        self.x0_range = _vector(x0_range, n_x, "x0_range", nonneg=True)
+        self.xi0 = _vector(xi0, n_r, "xi0")
+        p = float(setpoint_change_prob)
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"setpoint_change_prob must lie in [0, 1], got {setpoint_change_prob!r}")
+        self.setpoint_change_prob = p
+        bound = float(state_bound)
+        if not bound > 0:  # also rejects NaN; inf means "only non-finite states terminate"
+            raise ValueError(f"state_bound must be > 0, got {state_bound!r}")
+        self.state_bound = bound
+        self.q_y, self.q_x, self.rho = _weight(q_y, "q_y"), _weight(q_x, "q_x"), _weight(rho, "rho")
+        self.termination_penalty = _weight(termination_penalty, "termination_penalty")
+
+        # Precomputed views used every step (the transposes are the views loop.step uses).
+        loop = self.loop
+        self._AtT, self._BtT, self._BrT = loop.At.T, loop.Bt.T, loop.Br.T
+        self._CT = plant.C.T
+        self._KT = loop.k_xi.T
+        assert loop.M is not None
+        self._MT = loop.M.T
+        self._wy = np.full(n_r, self.q_y)
+        self._wx = np.full(n_x, self.q_x)
+        self._wa = np.full(self.n_u, self.rho)
+        self._neg_a_max = -self.a_max
+        self._start_low = np.concatenate((-self.x0_range, self.reference_low))
+        self._start_high = np.concatenate((self.x0_range, self.reference_high))
+        self._neg_u_max = None if self.u_max is None else -self.u_max
+
+    # ------------------------------------------------------------------ spaces
+    def action_space(self) -> spaces.Box:
+        """``Box(-a_max, a_max, (n_u,), float32)``: the NN part ``u~`` in plant-input units."""
+        return spaces.Box(
+            low=(-self.a_max).astype(np.float32), high=self.a_max.astype(np.float32), dtype=np.float32
+        )
+
+    def observation_space(self) -> spaces.Box:
+        """Unbounded float32 Box of the controller input ``Hx x + Hr r``."""
+        return spaces.Box(low=-np.inf, high=np.inf, shape=(self.n_obs,), dtype=np.float32)
+
+    # ------------------------------------------------------------ step pieces
+    def observe(self, xt: FloatArray, r_applied: FloatArray) -> NDArray[np.float32]:
+        """Controller input ``w0 = Hx x + Hr r_applied`` as float32 (``[x, r]`` or ``r - y``)."""
+        x = xt[..., : self.n_x]
+        if self.observation_mode == "state":
+            return np.concatenate((x, r_applied), axis=-1).astype(np.float32)
+        return (r_applied - x @ self._CT).astype(np.float32)
+
+    def x_star(self, r: FloatArray) -> FloatArray:
+        """Steady plant state ``x*(r) = M r`` (paper eq. steady_state), the reward's target."""
+        return r @ self._MT
+
+    def clip_action(self, a: FloatArray) -> FloatArray:
+        """``clip(a, -a_max, a_max)`` in float64 (the clip a certificate models as hardtanh)."""
+        return np.minimum(np.maximum(a, self._neg_a_max), self.a_max)
+
+    def transition(
+        self, xt: FloatArray, a: FloatArray, r_applied: FloatArray, r_requested: FloatArray, x_req: FloatArray
+    ) -> tuple[FloatArray, FloatArray, Any, Any]:
+        """One step of the loop for clipped actions ``a`` (any leading batch shape).
+
+        Returns ``(xt_next, u, saturated, cost)``: ``xt_next = At xt + Bt a + Br r_applied``
+        computed exactly as :meth:`TrackingLoop.step`; ``u = k_xi xi + a`` the total plant input
+        (after the optional saturation ``|u| <= u_max``, which then enters the plant as
+        ``a_eff = u_sat - k_xi xi``); ``cost = q_y |r_req - y|^2 + q_x |x - x*(r_req)|^2 +
+        rho |a|^2`` of the current state and action.
+        """
+        n_x = self.n_x
+        x = xt[..., :n_x]
+        e = r_requested - x @ self._CT
+        d = x - x_req
+        cost = (e * e) @ self._wy + (d * d) @ self._wx + (a * a) @ self._wa
+        kxi = xt[..., n_x:] @ self._KT
+        u = kxi + a
+        saturated: Any = False
+        if self.u_max is not None:
+            u_sat = np.minimum(np.maximum(u, self._neg_u_max), self.u_max)
+            saturated = (u_sat != u).any(axis=-1)
+            if np.any(saturated):
+                a = u_sat - kxi
+            u = u_sat
+        xt_next = xt @ self._AtT + a @ self._BtT + r_applied @ self._BrT
+        return xt_next, u, saturated, cost
+
+    def terminated(self, xt: FloatArray) -> Any:
+        """True where the state is non-finite or ``max_i |x_i| > state_bound``."""
+        x = xt[..., : self.n_x]
+        return ~np.isfinite(xt).all(axis=-1) | (np.abs(x).max(axis=-1) > self.state_bound)
+
+    def info(
+        self,
+        xt: FloatArray,
+        r_requested: FloatArray,
+        r_applied: FloatArray,
+        u: FloatArray,
+        saturated: Any,
+    ) -> dict[str, Any]:
+        """The ``info`` dict of a step or reset (batched arrays for the vector env)."""
+        x = xt[..., : self.n_x]
+        y = x @ self._CT
+        return {
+            "x": x,
+            "xi": xt[..., self.n_x :],
+            "y": y,
+            "u": u,
+            "reference_requested": r_requested,
+            "reference_applied": r_applied,
+            "tracking_error": r_requested - y,
+            "applied_tracking_error": r_applied - y,
+            "input_saturated": saturated,
+        }
+
+    # --------------------------------------------------------------- sampling
+    def sample_start(self, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
+        """Draw ``(xt0, r0)``: ``x0 ~ U(-x0_range, x0_range)``, ``xi0`` fixed, ``r0 ~ U(range)``."""
+        z = rng.uniform(self._start_low, self._start_high)  # one draw of [x0; r0]
+        return np.concatenate((z[: self.n_x], self.xi0)), z[self.n_x :]
+
+    def sample_setpoints(self, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
+        """Draw the next :data:`SETPOINT_CHUNK` setpoint-change coins and candidate references."""
+        coins = rng.random(SETPOINT_CHUNK)
+        refs = rng.uniform(self.reference_low, self.reference_high, size=(SETPOINT_CHUNK, self.n_r))
+        return coins, refs
+
+    def apply_options(
+        self, xt0: FloatArray, r0: FloatArray, options: dict[str, Any] | None, batch: int | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """Override a drawn start with ``options`` keys ``x0``, ``xi0``, ``reference`` (validated).
+
+        With ``batch`` set (vector env), each value may have the single-env shape (broadcast to
+        all sub-envs) or a leading ``batch`` dimension.
+        """
+        if not options:
+            return xt0, r0
+        if not isinstance(options, dict):
+            raise ValueError(f"options must be a dict, got {type(options).__name__}")
+        unknown = sorted(set(options) - set(_OPTION_KEYS))
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; known: {list(_OPTION_KEYS)}")
+        xt0 = xt0.copy()
+        n_x = self.n_x
+        if "x0" in options:
+            xt0[..., :n_x] = self._option(options["x0"], n_x, "x0", batch)
+        if "xi0" in options:
+            xt0[..., n_x:] = self._option(options["xi0"], self.n_r, "xi0", batch)
+        if "reference" in options:
+            r0 = np.broadcast_to(self._option(options["reference"], self.n_r, "reference", batch), r0.shape)
+            r0 = r0.copy()
+        return xt0, r0
+
+    @staticmethod
+    def _option(value: Any, n: int, name: str, batch: int | None) -> FloatArray:
+        try:
+            arr = np.array(value, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"reset option {name!r} must be numeric, got {value!r}") from exc
+        if arr.ndim == 0 and n == 1:
+            arr = arr.reshape(1)
+        ok = arr.shape == (n,) or (batch is not None and arr.shape == (batch, n))
+        if not ok:
+            want = f"({n},)" if batch is None else f"({n},) or ({batch}, {n})"
+            raise ValueError(f"reset option {name!r} must have shape {want}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"reset option {name!r} contains NaN or inf")
+        return arr
+
+    def spec_summary(self) -> dict[str, Any]:
+        """Plain-Python description (for reprs, logs and certificates)."""
+        return {
+            "observation": self.observation_mode,
+            "a_max": self.a_max.tolist(),
+            "u_max": None if self.u_max is None else self.u_max.tolist(),
+            "input_saturation": self.u_max is not None,
+            "state_bound": self.state_bound,
+            "reward_weights": {"q_y": self.q_y, "q_x": self.q_x, "rho": self.rho},
+            "termination_penalty": self.termination_penalty,
+        }
