@@ -6,6 +6,8 @@ Stable-Baselines3.
 
 from gym_nntrack._version import __version__
 from gym_nntrack.activations import Activation, get_activation
+from gym_nntrack.certificate import Certificate, CertificateError
+from gym_nntrack.certify import certify
 from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
 from gym_nntrack.loop import SteadyState, TrackingLoop, input_maps
 from gym_nntrack.network import Network, NetworkFormatError
@@ -14,6 +16,9 @@ from gym_nntrack.plant import Plant, pendulum
 __all__ = [
     "__version__",
     "Activation",
+    "certify",
+    "Certificate",
+    "CertificateError",
     "get_activation",
     "LinearTrackingEnv",
     "LinearTrackingVectorEnv",

@@ -21,6 +21,7 @@ __all__ = ["main", "UsageError"]
 #: modules contributing subcommands, in help order
 SUBCOMMAND_MODULES = (
     "gym_nntrack.cli.info",
+    "gym_nntrack.cli.certify",
     "gym_nntrack.cli.reproduce",
     "gym_nntrack.cli.simulate",
 )

@@ -1,0 +1,643 @@
+"""Stability certificates of Thm 1/2/3: the result of :func:`gym_nntrack.certify`.
+
+A :class:`Certificate` holds everything needed to check it again without any solver: the
+plant, the integrator gain, the network (with its input maps and hash), ``d``, the sectors
+and boxes with the rule that produced them, ``P`` (and ``Q`` for Thm 3) and ``Lambda``.
+:meth:`Certificate.verify` rebuilds the steady state, the boxes, the sectors and the LMIs in
+numpy from the stored network and plant and checks them (DESIGN.md section 3, "Strictness").
+
+Certified sets (paper section 3):
+
+* Thm 1 (``"global"``): every ``xt`` and ``r``; ``V = (xt - xt*(r))' P (xt - xt*(r))``.
+* Thm 2 (``"local"``): ``E_P = {(xt - xt*)' P (xt - xt*) <= 1}`` for the one reference ``r``.
+* Thm 3 (``"reference-set"``): ``E_PQ = {(xt, r): (xt - xt*(r))' P (xt - xt*(r))
+  + (r - r_nom)' Q (r - r_nom) <= 1}``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gym_nntrack.bounds import Sectors, box_sectors, chord_sectors, global_sectors
+from gym_nntrack.lmi import (
+    THEOREMS,
+    lmi_structure,
+    main_lmi,
+    main_lmi_error_bound,
+    region_slack,
+)
+from gym_nntrack.loop import TrackingLoop
+from gym_nntrack.network import Network, NetworkFormatError
+from gym_nntrack.plant import Plant
+
+__all__ = ["Certificate", "CertificateError", "CertificateFormatError", "STATUSES", "FORMAT_VERSION"]
+
+FloatArray = NDArray[np.float64]
+STATUSES = ("certified", "infeasible", "not_certified")
+SECTOR_RULES = ("global", "sound", "paper")
+FORMAT_VERSION = 1
+#: the verified region ratio ``h Z^-1 h' / d^2`` must not exceed this (float-error head-room)
+REGION_TOL = 1.0 - 1e-12
+_EQ_TOL = 1e-9
+
+
+class CertificateError(ValueError):
+    """A certificate that does not check out: tampered, mismatched or not a certificate."""
+
+
+class CertificateFormatError(CertificateError):
+    """A certificate file that cannot be read: not JSON, not an object, missing/invalid keys."""
+
+
+def _arr(x: ArrayLike | None) -> FloatArray | None:
+    return None if x is None else np.array(x, dtype=np.float64)
+
+
+@dataclass(eq=False)
+class Certificate:
+    """A stability certificate (or an honest record of why there is none).
+
+    Attributes
+    ----------
+    theorem : {"global", "local", "reference-set"}
+    status : {"certified", "infeasible", "not_certified"}
+    reason : str
+        Human-readable explanation of the status.
+    plant : Plant
+    network : Network
+        With input maps ``Hx``, ``Hr``.
+    k_xi : (n_r, n_r) array
+    integrator : bool
+        False for the regulation loop (no integrator; Thm 1 and Thm 2 only).
+    P, Q : arrays or None
+        Lyapunov matrix; ``Q`` only for Thm 3.
+    lam : (n,) array or None
+        Diagonal of ``Lambda``.
+    d : (n_1,) array or None
+        First-layer box half-widths (Thm 2/3).
+    reference : (n_r,) array or None
+        Thm 2 reference ``r`` (also the regulation reference).
+    r_nom : (n_r,) array or None
+        Thm 3 nominal reference.
+    x_star : (n_x,) array or None
+        The plant steady state the sectors are about (Thm 2: at ``reference``; Thm 3: at
+        ``r_nom``; regulation: the equilibrium found numerically).
+    sectors : {"global", "sound", "paper"}
+        Rule of the sectors (see :mod:`gym_nntrack.bounds`).
+    alpha, beta, v_lo, v_hi : (n,) arrays
+        Sectors and the boxes of the pre-activations.
+    objective : str
+    q_weight : float
+        Weight of ``trace Q`` (Thm 3, objective ``trace``).
+    eps : float
+        Margin the LMI was solved with.
+    solver : dict
+        ``name``, ``status``, ``solve_time_s``, ``iterations``, ``wall_time_s``, ...
+    margins : dict
+        Verification margins (filled by :meth:`verify`).
+    """
+
+    theorem: str
+    status: str
+    reason: str
+    plant: Plant
+    network: Network
+    k_xi: FloatArray
+    integrator: bool = True
+    P: FloatArray | None = None
+    Q: FloatArray | None = None
+    lam: FloatArray | None = None
+    d: FloatArray | None = None
+    reference: FloatArray | None = None
+    r_nom: FloatArray | None = None
+    x_star: FloatArray | None = None
+    sectors: str = "global"
+    alpha: FloatArray | None = None
+    beta: FloatArray | None = None
+    v_lo: FloatArray | None = None
+    v_hi: FloatArray | None = None
+    objective: str = "trace"
+    q_weight: float = 1.0
+    eps: float = 0.0
+    solver: dict[str, Any] = field(default_factory=dict)
+    margins: dict[str, float] = field(default_factory=dict)
+    time_s: float = float("nan")
+    fingerprint: str = ""
+
+    def __post_init__(self) -> None:
+        if self.theorem not in THEOREMS:
+            raise ValueError(f"unknown theorem {self.theorem!r}")
+        if self.status not in STATUSES:
+            raise ValueError(f"unknown status {self.status!r}")
+        if self.sectors not in SECTOR_RULES:
+            raise ValueError(f"unknown sector rule {self.sectors!r}")
+        for name in ("P", "Q", "lam", "d", "reference", "r_nom", "x_star", "alpha", "beta", "v_lo", "v_hi"):
+            setattr(self, name, _arr(getattr(self, name)))
+        self.k_xi = np.array(self.k_xi, dtype=np.float64)
+        if not self.network.has_input_maps:
+            raise ValueError("a certificate's network must carry its input maps Hx, Hr")
+        if not self.fingerprint:
+            self.fingerprint = self._compute_fingerprint()
+
+    # ----------------------------------------------------------- properties
+    @property
+    def certified(self) -> bool:
+        """True only for a verified certificate (status ``"certified"``)."""
+        return self.status == "certified"
+
+    @cached_property
+    def loop(self) -> TrackingLoop:
+        """The tracking (or regulation) loop of this certificate."""
+        return TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
+
+    @property
+    def network_sha256(self) -> str:
+        """Content hash of the certified network (:meth:`Network.sha256`)."""
+        return self.network.sha256()
+
+    @property
+    def boxes(self) -> tuple[FloatArray | None, FloatArray | None]:
+        """Pre-activation boxes ``(v_lo, v_hi)`` the sectors hold on."""
+        return self.v_lo, self.v_hi
+
+    @property
+    def trace_P(self) -> float | None:
+        """``trace P`` (the paper's objective) or None."""
+        return None if self.P is None else float(np.trace(self.P))
+
+    @property
+    def log_det_P(self) -> float | None:
+        """``log det P`` (the ellipsoid volume is proportional to ``exp(-log det P / 2)``)."""
+        if self.P is None:
+            return None
+        sign, val = np.linalg.slogdet(self.P)
+        return float(val) if sign > 0 else float("nan")
+
+    @property
+    def reference_range(self) -> tuple[FloatArray, FloatArray]:
+        """Per-component range of certified references ``(lo, hi)``, each ``(n_r,)``.
+
+        Thm 3: ``r_nom -+ sqrt(diag(Q^-1))`` (the r-extent of ``E_PQ``); Thm 2: ``(r, r)``;
+        Thm 1: ``(-inf, inf)``. NaN when nothing is certified.
+        """
+        n_r = self.plant.n_r
+        if not self.certified:
+            return np.full(n_r, np.nan), np.full(n_r, np.nan)
+        if self.theorem == "global":
+            return np.full(n_r, -np.inf), np.full(n_r, np.inf)
+        if self.theorem == "local":
+            assert self.reference is not None
+            return self.reference.copy(), self.reference.copy()
+        assert self.Q is not None and self.r_nom is not None
+        half = np.sqrt(np.diag(np.linalg.inv(self.Q)))
+        return self.r_nom - half, self.r_nom + half
+
+    # ---------------------------------------------------------- set queries
+    def _ref(self, r: ArrayLike | None) -> FloatArray:
+        if r is None:
+            base = self.reference if self.reference is not None else self.r_nom
+            return np.zeros(self.plant.n_r) if base is None else base.copy()
+        arr = np.asarray(r, dtype=np.float64)
+        if arr.ndim == 0:
+            arr = arr.reshape(1)
+        if arr.shape[-1] != self.plant.n_r:
+            if self.plant.n_r == 1:
+                arr = arr[..., None]
+            else:
+                raise ValueError(f"reference must have last dimension {self.plant.n_r}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("reference contains NaN or inf")
+        return arr
+
+    def xt_star(self, r: ArrayLike | None = None) -> FloatArray:
+        """Steady state ``xt*(r)`` (batched over leading dimensions of ``r``).
+
+        With the integrator ``x* = M r``, ``xi* = k_xi^{-1} (M_u r - kappa(x*, r))`` (nonlinear
+        in ``r``). Regulation: the stored equilibrium for the certificate's reference, else the
+        equilibrium found numerically for each ``r``.
+        """
+        r = self._ref(r)
+        loop = self.loop
+        if self.integrator:
+            assert loop.M is not None and loop.M_u is not None
+            x = r @ loop.M.T
+            u = r @ loop.M_u.T
+            k = self.network.controller(x, r)
+            xi = np.linalg.solve(loop.k_xi, np.moveaxis(u - k, -1, 0))
+            return np.concatenate([x, np.moveaxis(np.atleast_1d(xi), 0, -1)], axis=-1)
+        flat = r.reshape(-1, self.plant.n_r)
+        out = np.empty((flat.shape[0], self.plant.n_x))
+        base = self.reference if self.reference is not None else np.zeros(self.plant.n_r)
+        for i, ri in enumerate(flat):
+            if self.x_star is not None and np.array_equal(ri, base):
+                out[i] = self.x_star
+            else:
+                out[i] = loop.steady_state(ri, self.network).x
+        return out.reshape(*r.shape[:-1], self.plant.n_x)
+
+    def level(self, xt: ArrayLike, r: ArrayLike | None = None) -> FloatArray:
+        """Certified level (``<= 1`` is inside the certified set), batched.
+
+        Thm 3: ``(xt - xt*(r))' P (xt - xt*(r)) + (r - r_nom)' Q (r - r_nom)``; Thm 2:
+        ``(xt - xt*)' P (xt - xt*)`` for the certificate's reference and ``+inf`` for any other
+        ``r``; Thm 1: the Lyapunov value ``(xt - xt*(r))' P (xt - xt*(r))``.
+        """
+        if self.P is None:
+            raise CertificateError(f"no certified set: status {self.status} ({self.reason})")
+        xt = np.asarray(xt, dtype=np.float64)
+        if xt.shape[-1:] != (self.loop.n_xt,):
+            raise ValueError(f"xt must have last dimension {self.loop.n_xt}, got {xt.shape}")
+        r = self._ref(r)
+        shape = np.broadcast_shapes(xt.shape[:-1], r.shape[:-1])
+        r_b = np.broadcast_to(r, (*shape, self.plant.n_r))
+        dx = xt - self.xt_star(r_b)
+        V = np.einsum("...i,ij,...j->...", dx, self.P, dx)
+        if self.theorem == "reference-set":
+            assert self.Q is not None and self.r_nom is not None
+            dr = r_b - self.r_nom
+            V = V + np.einsum("...i,ij,...j->...", dr, self.Q, dr)
+        elif self.theorem == "local":
+            assert self.reference is not None
+            V = np.where(np.all(r_b == self.reference, axis=-1), V, np.inf)
+        return V
+
+    def contains(self, xt: ArrayLike, r: ArrayLike | None = None) -> NDArray[np.bool_]:
+        """Whether ``(xt, r)`` is in the certified set (Thm 1: everywhere once certified)."""
+        if not self.certified:
+            xt = np.asarray(xt, dtype=np.float64)
+            return np.zeros(xt.shape[:-1], dtype=bool)
+        lev = self.level(xt, r)
+        if self.theorem == "global":
+            return np.ones(np.shape(lev), dtype=bool)
+        return lev <= 1.0
+
+    def ellipse_slice(
+        self, r: ArrayLike | None = None, dims: tuple[int, int] = (0, 1), n_points: int = 200
+    ) -> FloatArray:
+        """Boundary points ``(n_points, 2)`` of a 2-D slice of the certified set.
+
+        The slice goes through ``xt*(r)`` in the coordinates ``dims`` (others fixed at their
+        steady-state values): Thm 2 ``{V <= 1}``; Thm 3 ``{V <= 1 - (r - r_nom)' Q (r - r_nom)}``
+        (empty when that is negative); Thm 1 the level set ``V = 1``.
+        """
+        if self.P is None:
+            raise CertificateError(f"no certified set: status {self.status} ({self.reason})")
+        r = self._ref(r)
+        if r.ndim != 1:
+            raise ValueError("ellipse_slice takes one reference")
+        i, j = dims
+        if i == j or not (0 <= i < self.loop.n_xt and 0 <= j < self.loop.n_xt):
+            raise ValueError(f"dims must be two different coordinates in 0..{self.loop.n_xt - 1}")
+        rho = 1.0
+        if self.theorem == "reference-set":
+            assert self.Q is not None and self.r_nom is not None
+            rho -= float((r - self.r_nom) @ self.Q @ (r - self.r_nom))
+        elif self.theorem == "local" and not np.array_equal(r, self.reference):
+            rho = -1.0
+        if rho <= 0:
+            return np.zeros((0, 2))
+        c = self.xt_star(r)[[i, j]]
+        Ps = self.P[np.ix_([i, j], [i, j])]
+        L = np.linalg.cholesky(Ps)
+        t = np.linspace(0.0, 2.0 * np.pi, n_points)
+        circle = np.stack([np.cos(t), np.sin(t)])
+        pts = np.linalg.solve(L.T, circle) * np.sqrt(rho)
+        return (c[:, None] + pts).T
+
+    # --------------------------------------------------------- verification
+    def _compute_fingerprint(self) -> str:
+        h = hashlib.sha256()
+        meta = {
+            "theorem": self.theorem,
+            "status": self.status,
+            "sectors": self.sectors,
+            "integrator": bool(self.integrator),
+            "network": self.network.sha256(),
+        }
+        h.update(json.dumps(meta, sort_keys=True).encode())
+        arrays: list[Any] = [self.plant.A, self.plant.B, self.plant.C, [self.plant.Ts], self.k_xi]
+        for name in ("P", "Q", "lam", "d", "reference", "r_nom", "x_star", "alpha", "beta", "v_lo", "v_hi"):
+            val = getattr(self, name)
+            arrays.append([] if val is None else val)
+            h.update(name.encode())
+        for arr in arrays:
+            h.update(np.ascontiguousarray(np.asarray(arr, dtype="<f8")).tobytes())
+            h.update(b"|")
+        return h.hexdigest()
+
+    def recompute_sectors(self) -> Sectors:
+        """Sectors and boxes from the stored network, plant, ``d`` and reference(s)."""
+        net, loop = self.network, TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
+        if self.theorem == "global":
+            return global_sectors(net)
+        if self.d is None:
+            raise CertificateError("a local certificate needs d")
+        if self.theorem == "local":
+            assert self.reference is not None
+            if self.integrator:
+                v = loop.steady_state(self.reference, net).v
+            else:
+                if self.x_star is None:
+                    raise CertificateError("a regulation certificate needs its equilibrium x_star")
+                res = (self.plant.A - np.eye(self.plant.n_x)) @ self.x_star + self.plant.B @ net.controller(
+                    self.x_star, self.reference
+                )
+                if np.max(np.abs(res)) > 1e-9 * (1.0 + np.max(np.abs(self.x_star))):
+                    worst = float(np.max(np.abs(res)))
+                    raise CertificateError(
+                        f"x_star is not an equilibrium of the regulation loop (residual {worst:.3g})"
+                    )
+                vs, _ = net.forward_layers(net.input(self.x_star, self.reference))
+                v = np.concatenate(vs)
+            return chord_sectors(net, v, self.d, "sound")
+        assert self.r_nom is not None
+        ss = loop.steady_state(self.r_nom, net)
+        if self.sectors == "paper":
+            return chord_sectors(net, ss.v, self.d, "paper")
+        return box_sectors(net, ss.v[: net.layer_sizes[0]], self.d)
+
+    def _check(self) -> dict[str, float]:
+        """The solver-independent checks (any status); raises :class:`CertificateError`."""
+        if self.P is None or self.lam is None:
+            raise CertificateError(f"the certificate holds no matrices (status {self.status})")
+        if self.fingerprint != self._compute_fingerprint():
+            raise CertificateError("the certificate was modified after it was issued (fingerprint mismatch)")
+        try:
+            loop = TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
+            s = lmi_structure(self.network, loop, self.theorem)
+        except ValueError as exc:
+            raise CertificateError(f"cannot rebuild the LMI: {exc}") from exc
+        P, lam = self.P, self.lam
+        if P.shape != (s.n_xt, s.n_xt) or lam.shape != (s.n,):
+            raise CertificateError(
+                f"P {P.shape} / lambda {lam.shape} do not fit the loop and network ({s.n_xt}, {s.n})"
+            )
+        if not (np.all(np.isfinite(P)) and np.all(np.isfinite(lam))):
+            raise CertificateError("P or lambda contains NaN or inf")
+        if np.max(np.abs(P - P.T)) > 1e-12 * max(1.0, float(np.max(np.abs(P)))):
+            raise CertificateError("P is not symmetric")
+        try:
+            sec = self.recompute_sectors()
+        except ValueError as exc:
+            raise CertificateError(f"cannot recompute the sectors: {exc}") from exc
+        for name in ("alpha", "beta", "v_lo", "v_hi"):
+            stored, fresh = getattr(self, name), getattr(sec, name)
+            if (
+                stored is None
+                or stored.shape != fresh.shape
+                or not np.allclose(stored, fresh, rtol=_EQ_TOL, atol=1e-12)
+            ):
+                raise CertificateError(
+                    f"stored {name} do not match the sectors recomputed from the network, plant, d and "
+                    f"reference ({self.sectors} rule)"
+                )
+        if np.any(sec.alpha > sec.beta):
+            raise CertificateError("recomputed sectors have alpha > beta")
+        margins: dict[str, float] = {}
+        p_min = float(np.linalg.eigvalsh(P).min())
+        margins["P_min_eig"] = p_min
+        if not p_min > 1e-12 * max(1.0, float(np.max(np.abs(P)))):
+            raise CertificateError(f"P is not positive definite (smallest eigenvalue {p_min:.3g})")
+        margins["lambda_min"] = float(lam.min()) if lam.size else 0.0
+        if np.any(lam < 0):
+            raise CertificateError(f"Lambda has a negative entry ({lam.min():.3g})")
+        F = main_lmi(s, P, lam, sec.alpha, sec.beta)
+        f_max = float(np.linalg.eigvalsh(F).max())
+        err = main_lmi_error_bound(s, P, lam, sec.alpha, sec.beta)
+        margins["main_lmi_max_eig"] = f_max
+        margins["main_lmi_error_bound"] = err
+        if not f_max + err < 0:
+            raise CertificateError(
+                f"the main LMI is not negative definite (largest eigenvalue {f_max:.3g}, "
+                f"float error bound {err:.2g})"
+            )
+        if s.H is not None:
+            if self.theorem == "reference-set":
+                if self.Q is None or self.Q.shape != (s.n_r, s.n_r) or not np.all(np.isfinite(self.Q)):
+                    raise CertificateError("Thm 3 certificate without a valid Q")
+                q_min = float(np.linalg.eigvalsh(0.5 * (self.Q + self.Q.T)).min())
+                margins["Q_min_eig"] = q_min
+                if not q_min > 0 or np.max(np.abs(self.Q - self.Q.T)) > 1e-12 * np.max(np.abs(self.Q)):
+                    raise CertificateError(
+                        f"Q is not symmetric positive definite (smallest eigenvalue {q_min:.3g})"
+                    )
+            try:
+                ratio = region_slack(s, P, self.Q, self.d)
+            except np.linalg.LinAlgError as exc:
+                raise CertificateError("region matrix is not positive definite") from exc
+            margins["region_max_ratio"] = float(ratio.max())
+            if not np.all(ratio <= REGION_TOL):
+                j = int(np.argmax(ratio))
+                raise CertificateError(
+                    f"region LMI of first-layer neuron {j} fails: the ellipsoid leaves the box "
+                    f"(h P^-1 h' / d^2 = {ratio[j]:.12g} > 1)"
+                )
+        return margins
+
+    def verify(self) -> dict[str, float]:
+        """Check the certificate independently of any solver; return the margins.
+
+        Rebuilds the loop from the stored plant and ``k_xi``, the steady state, boxes and
+        sectors from the stored network and ``d`` (they must equal the stored ones), then
+        checks ``P > 0``, ``Lambda >= 0``, the main LMI negative definite (largest eigenvalue
+        plus a floating-point error bound below zero) and every region block PSD (Schur
+        complement ``h_j Z^-1 h_j' <= d_j^2``).
+
+        Raises
+        ------
+        CertificateError
+            If the status is not ``"certified"`` or any check fails, naming the check.
+        """
+        if not self.certified:
+            raise CertificateError(f"not a certificate: status {self.status} ({self.reason})")
+        margins = self._check()
+        self.margins = margins
+        return margins
+
+    # ------------------------------------------------------------------ JSON
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (non-finite numbers as the strings ``"inf"``, ``"-inf"``, ``"nan"``)."""
+        lo, hi = self.reference_range
+        data: dict[str, Any] = {
+            "format_version": FORMAT_VERSION,
+            "status": self.status,
+            "certified": self.certified,
+            "theorem": self.theorem,
+            "reason": self.reason,
+            "P": self.P,
+            "Q": self.Q,
+            "lambda": self.lam,
+            "d": self.d,
+            "r_nom": self.r_nom,
+            "reference": self.reference,
+            "reference_range": [lo, hi],
+            "k_xi": self.k_xi,
+            "integrator": bool(self.integrator),
+            "x_star": self.x_star,
+            "plant": {"A": self.plant.A, "B": self.plant.B, "C": self.plant.C, "Ts": float(self.plant.Ts)},
+            "network": self.network.to_dict(),
+            "network_sha256": self.network_sha256,
+            "sectors": self.sectors,
+            "alpha": self.alpha,
+            "beta": self.beta,
+            "boxes": {"v_lo": self.v_lo, "v_hi": self.v_hi},
+            "objective": self.objective,
+            "q_weight": self.q_weight,
+            "eps": self.eps,
+            "trace_P": self.trace_P,
+            "log_det_P": self.log_det_P,
+            "solver": dict(self.solver),
+            "solve_time_s": self.solver.get("solve_time_s"),
+            "time_s": self.time_s,
+            "margins": dict(self.margins),
+            "fingerprint_sha256": self.fingerprint,
+        }
+        return _jsonable(data)
+
+    def to_json(self, indent: int | None = 1) -> str:
+        """The JSON text of :meth:`to_dict` (strict JSON: no NaN/Infinity literals)."""
+        return json.dumps(self.to_dict(), indent=indent, allow_nan=False)
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the certificate as JSON."""
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(self.to_json())
+            fh.write("\n")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Certificate:
+        """Inverse of :meth:`to_dict`; checks the network hash and the fingerprint.
+
+        Raises
+        ------
+        CertificateError
+            Missing keys, a network that does not match ``network_sha256``, or matrices that
+            do not match the recorded fingerprint.
+        """
+        if not isinstance(data, dict):
+            raise CertificateFormatError("a certificate file holds one JSON object")
+        if "network" not in data:
+            raise CertificateFormatError("certificate lacks the key 'network'")
+        try:
+            net = Network.from_dict(data["network"])
+        except (KeyError, TypeError, NetworkFormatError) as exc:
+            raise CertificateFormatError(f"certificate network is invalid: {exc}") from exc
+        if data.get("network_sha256") != net.sha256():
+            raise CertificateError(
+                "network_sha256 does not match the stored network (the weights were changed or the "
+                "hash is wrong)"
+            )
+        try:
+            pl = data["plant"]
+            plant = Plant(_dec(pl["A"]), _dec(pl["B"]), _dec(pl["C"]), float(pl["Ts"]))
+            boxes = data.get("boxes") or {}
+            cert = cls(
+                theorem=data["theorem"],
+                status=data["status"],
+                reason=str(data.get("reason", "")),
+                plant=plant,
+                network=net,
+                k_xi=_dec(data["k_xi"]),
+                integrator=bool(data.get("integrator", True)),
+                P=_dec(data.get("P")),
+                Q=_dec(data.get("Q")),
+                lam=_dec(data.get("lambda")),
+                d=_dec(data.get("d")),
+                reference=_dec(data.get("reference")),
+                r_nom=_dec(data.get("r_nom")),
+                x_star=_dec(data.get("x_star")),
+                sectors=data.get("sectors", "global"),
+                alpha=_dec(data.get("alpha")),
+                beta=_dec(data.get("beta")),
+                v_lo=_dec(boxes.get("v_lo")),
+                v_hi=_dec(boxes.get("v_hi")),
+                objective=data.get("objective", "trace"),
+                q_weight=float(data.get("q_weight", 1.0)),
+                eps=float(_dec(data.get("eps", 0.0))),
+                solver=dict(data.get("solver") or {}),
+                margins={k: float(_dec(v)) for k, v in (data.get("margins") or {}).items()},
+                time_s=float(_dec(data.get("time_s", float("nan")))),
+                fingerprint=str(data.get("fingerprint_sha256", "")),
+            )
+        except KeyError as exc:
+            raise CertificateFormatError(f"certificate lacks the key {exc.args[0]!r}") from exc
+        except (TypeError, ValueError, AttributeError) as exc:
+            if isinstance(exc, CertificateError):
+                raise
+            raise CertificateFormatError(f"certificate data is invalid: {exc}") from exc
+        if cert.fingerprint != cert._compute_fingerprint():
+            raise CertificateError(
+                "the certificate's matrices, sectors or plant do not match its fingerprint (tampered?)"
+            )
+        return cert
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Certificate:
+        """Read a certificate JSON file (see :meth:`from_dict` for the checks).
+
+        Raises
+        ------
+        CertificateError
+            Unreadable or invalid file, hash or fingerprint mismatch.
+        """
+        try:
+            with open(path, encoding="utf-8") as fh:
+                data = json.load(fh)
+        except FileNotFoundError as exc:
+            raise CertificateFormatError(f"certificate file not found: {os.fspath(path)!r}") from exc
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise CertificateFormatError(f"cannot read certificate {os.fspath(path)!r}: {exc}") from exc
+        return cls.from_dict(data)
+
+    def __repr__(self) -> str:
+        extra = ""
+        if self.P is not None:
+            extra = f", trace P = {np.trace(self.P):.6g}"
+        if self.certified and self.theorem == "reference-set":
+            lo, hi = self.reference_range
+            extra += f", r in [{lo}, {hi}]"
+        return f"Certificate({self.theorem}, {self.status}{extra}, sectors={self.sectors})"
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float):
+        if math.isnan(obj):
+            return "nan"
+        if math.isinf(obj):
+            return "inf" if obj > 0 else "-inf"
+        return obj
+    return obj
+
+
+def _dec(obj: Any) -> Any:
+    """Inverse of the non-finite encoding of :func:`_jsonable`, as float arrays."""
+    if obj is None:
+        return None
+
+    def conv(v: Any) -> Any:
+        if isinstance(v, list):
+            return [conv(u) for u in v]
+        if isinstance(v, str):
+            if v in ("inf", "-inf", "nan"):
+                return float(v)
+            raise ValueError(f"unexpected string {v!r} in numeric data")
+        return v
+
+    return np.array(conv(obj), dtype=np.float64)

@@ -1,0 +1,490 @@
+"""``certify``: solve the LMIs of Thm 1/2/3 and return a verified :class:`Certificate`.
+
+The flow (DESIGN.md section 3): steady state -> boxes and sectors -> the parametrised SDP of
+:class:`gym_nntrack.lmi.LMIProblem` (compiled once per network and loop, cached) solved with
+Clarabel with a margin (``<= -eps I``) -> the solver-independent checks of
+:meth:`Certificate.verify`. Only a solve with status ``optimal`` whose matrices pass every
+check is ``"certified"``.
+
+Region-of-attraction optimisation (the paper's future work, issue item 5): with
+``optimize_d=True`` a search over ``d`` -- a common scale first, then per first-layer neuron --
+re-solves the same compiled problem and keeps the ``d`` with the largest certified set: the
+volume of ``E_P`` (Thm 2, score ``-log det P / 2``) or the reference range (Thm 3, score
+``sum log`` of the half-widths). The gain over the starting ``d`` is recorded in
+``certificate.solver["d_search"]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from gym_nntrack.bounds import Sectors, box_sectors, chord_sectors, global_sectors
+from gym_nntrack.certificate import Certificate, CertificateError
+from gym_nntrack.lmi import (
+    DEFAULT_EPS,
+    OBJECTIVES,
+    THEOREMS,
+    LMIProblem,
+    LMISolution,
+    lmi_structure,
+    region_slack,
+)
+from gym_nntrack.loop import NoEquilibriumError, TrackingLoop, input_maps
+from gym_nntrack.network import Network
+from gym_nntrack.plant import Plant, pendulum
+
+__all__ = ["certify", "infer_input_maps", "DEFAULT_D", "SECTOR_CHOICES", "optimize_d_search"]
+
+#: default first-layer half-width (the paper's example, section 4: d_i = 0.345)
+DEFAULT_D = 0.345
+SECTOR_CHOICES = ("sound", "paper")
+_CACHE: OrderedDict[tuple[Any, ...], LMIProblem] = OrderedDict()
+_CACHE_SIZE = 16
+_MAX_ATTEMPTS = 3
+_THEOREM_NAMES = {"global": "Thm 1", "local": "Thm 2", "reference-set": "Thm 3"}
+
+
+def infer_input_maps(network: Network, plant: Plant) -> Network:
+    """Give ``network`` input maps from its input size when it has none.
+
+    ``n_in == n_x``: state feedback ``w0 = x``; ``n_in == n_x + n_r``: ``w0 = [x; r]``;
+    ``n_in == n_r``: output error ``w0 = r - y`` (:func:`gym_nntrack.loop.input_maps`).
+
+    Raises
+    ------
+    ValueError
+        When the size matches none of them, or more than one (set ``Hx``, ``Hr`` explicitly).
+    """
+    if network.has_input_maps:
+        return network
+    n_x, n_r = plant.n_x, plant.n_r
+    modes = [
+        m
+        for m, k in (("state", n_x), ("state_reference", n_x + n_r), ("output_error", n_r))
+        if k == network.n_in
+    ]
+    if not modes:
+        raise ValueError(
+            f"the network takes {network.n_in} inputs; the plant has n_x = {n_x}, n_r = {n_r}, so it is "
+            f"neither state ({n_x}), state+reference ({n_x + n_r}) nor output-error ({n_r}) feedback; "
+            "give it input maps Hx, Hr"
+        )
+    if len(modes) > 1:
+        raise ValueError(
+            f"the network input size {network.n_in} is ambiguous ({' or '.join(modes)}); "
+            "set Hx, Hr with Network.with_input_maps"
+        )
+    return network.with_input_maps(*input_maps(plant, modes[0]))  # type: ignore[arg-type]
+
+
+def _problem(network: Network, loop: TrackingLoop, theorem: str, objective: str) -> LMIProblem:
+    key = (
+        network.sha256(),
+        loop.plant.A.tobytes(),
+        loop.plant.B.tobytes(),
+        loop.plant.C.tobytes(),
+        loop.k_xi.tobytes(),
+        loop.integrator,
+        theorem,
+        objective,
+    )
+    prob = _CACHE.get(key)
+    if prob is None:
+        prob = LMIProblem(lmi_structure(network, loop, theorem), objective)
+        _CACHE[key] = prob
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    else:
+        _CACHE.move_to_end(key)
+    return prob
+
+
+def _vec(value: ArrayLike | None, n: int, name: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{name} must be a scalar or have {n} entries, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def certify(
+    network: Network,
+    theorem: str = "local",
+    d: ArrayLike | None = None,
+    reference: ArrayLike | None = None,
+    r_nom: ArrayLike | None = None,
+    integrator: bool = True,
+    sectors: str = "sound",
+    objective: str = "trace",
+    plant: Plant | None = None,
+    k_xi: ArrayLike = 1.0,
+    optimize_d: bool = False,
+    *,
+    q_weight: float = 1.0,
+    eps: float = DEFAULT_EPS,
+    solver: str = "CLARABEL",
+    solver_options: dict[str, Any] | None = None,
+) -> Certificate:
+    """Certify a network controller with Thm 1, 2 or 3 of the paper.
+
+    Parameters
+    ----------
+    network : Network
+        Without input maps they are inferred from its input size (:func:`infer_input_maps`).
+    theorem : {"global", "local", "reference-set"}
+        Thm 1 (global sectors, every reference), Thm 2 (local sectors, one reference ``r``),
+        Thm 3 (a set of references around ``r_nom``; needs the integrator).
+    d : float or (n_1,) array, optional
+        First-layer half-widths; default :data:`DEFAULT_D` (0.345, the paper's). With
+        ``optimize_d`` it is the start of the search. Ignored by Thm 1.
+    reference : float or (n_r,) array, optional
+        Thm 2 reference (default 0); in regulation mode the reference input of the network.
+    r_nom : float or (n_r,) array, optional
+        Thm 3 nominal reference (default 0).
+    integrator : bool
+        False: regulation loop ``x+ = A x + B kappa(x, r)`` about its numerically found
+        equilibrium (Yin et al.'s setting; Thm 1 and Thm 2 only).
+    sectors : {"sound", "paper"}
+        Thm 3 only: ``"sound"`` (default) uses the slope range over each box, valid about every
+        steady state of the certified set; ``"paper"`` the chords about ``v*(r_nom)`` as printed
+        (not sound for ``r != r_nom``; labelled ``"paper"`` in the certificate). Thm 2 chords
+        about its own steady state are sound either way (labelled ``"sound"``).
+    objective : {"trace", "logdet", "range"}
+        ``trace`` P (+ ``q_weight`` trace Q): the paper's; ``logdet``: maximum volume;
+        ``range`` (Thm 3): favour the reference range (DESIGN.md section 5).
+    plant : Plant, optional
+        Default :func:`gym_nntrack.pendulum`.
+    k_xi : float or (n_r, n_r) array
+        Integrator gain.
+    optimize_d : bool
+        Search ``d`` for the largest certified set (module docstring).
+    q_weight : float
+        Weight of ``trace Q`` in the Thm 3 ``trace`` objective (1 = the paper's).
+    eps : float
+        Margin of the strict LMIs (increased automatically when the solver's accuracy does not
+        reach it).
+    solver : str
+        cvxpy solver name (default Clarabel).
+
+    Returns
+    -------
+    Certificate
+        Status ``"certified"`` (verified), ``"infeasible"`` or ``"not_certified"`` with the
+        reason.
+
+    Raises
+    ------
+    ValueError
+        Bad arguments, a plant without offset-free steady state, no regulation equilibrium,
+        a network that does not fit the plant.
+    """
+    t_start = time.perf_counter()
+    if theorem not in THEOREMS:
+        raise ValueError(f"unknown theorem {theorem!r}; use one of {', '.join(THEOREMS)}")
+    if sectors not in SECTOR_CHOICES:
+        raise ValueError(f"unknown sectors {sectors!r}; use 'sound' or 'paper'")
+    if objective not in OBJECTIVES:
+        raise ValueError(f"unknown objective {objective!r}; use one of {', '.join(OBJECTIVES)}")
+    if objective == "range" and theorem != "reference-set":
+        raise ValueError("objective 'range' needs theorem='reference-set'")
+    if not isinstance(network, Network):
+        raise TypeError(f"network must be a gym_nntrack.Network, got {type(network).__name__}")
+    if not (np.isfinite(eps) and eps > 0) or not (np.isfinite(q_weight) and q_weight >= 0):
+        raise ValueError("eps must be positive and q_weight non-negative")
+    plant = pendulum() if plant is None else plant
+    if not isinstance(plant, Plant):
+        raise TypeError(f"plant must be a gym_nntrack.Plant, got {type(plant).__name__}")
+    if not integrator and theorem == "reference-set":
+        raise ValueError(
+            "Thm 3 (reference-set) needs the integrator; regulation mode supports global and local"
+        )
+    net = infer_input_maps(network, plant)
+    loop = TrackingLoop(plant, k_xi, integrator=integrator)
+    structure_problem = _problem(net, loop, theorem, objective)
+    n_r = plant.n_r
+    n1 = net.layer_sizes[0]
+
+    ref = rnom = x_star = None
+    d_vec = None
+    if theorem != "global":
+        d_vec = _vec(DEFAULT_D if d is None else d, n1, "d")
+        assert d_vec is not None
+        if np.any(d_vec <= 0):
+            raise ValueError("d must be positive")
+    if theorem == "local":
+        ref = loop.reference(0.0 if reference is None else reference)
+        if ref.ndim != 1:
+            raise ValueError(f"reference must have shape ({n_r},)")
+        try:
+            ss = loop.steady_state(ref, net)
+        except NoEquilibriumError as exc:
+            raise ValueError(f"regulation mode: {exc}") from exc
+        x_star = ss.x
+        v_star = ss.v
+
+        def make_sectors(dd: np.ndarray) -> Sectors:
+            return chord_sectors(net, v_star, dd, "sound")
+
+        rule = "sound"
+    elif theorem == "reference-set":
+        rnom = loop.reference(0.0 if r_nom is None else r_nom)
+        if rnom.ndim != 1:
+            raise ValueError(f"r_nom must have shape ({n_r},)")
+        ss = loop.steady_state(rnom, net)
+        x_star = ss.x
+        v_star = ss.v
+        if sectors == "paper":
+
+            def make_sectors(dd: np.ndarray) -> Sectors:
+                return chord_sectors(net, v_star, dd, "paper")
+
+        else:
+
+            def make_sectors(dd: np.ndarray) -> Sectors:
+                return box_sectors(net, v_star[:n1], dd)
+
+        rule = sectors
+    else:
+        gs = global_sectors(net)
+
+        def make_sectors(dd: np.ndarray) -> Sectors:
+            return gs
+
+        rule = "global"
+
+    base = dict(
+        theorem=theorem,
+        plant=plant,
+        network=net,
+        k_xi=loop.k_xi,
+        integrator=bool(integrator),
+        reference=ref,
+        r_nom=rnom,
+        x_star=x_star,
+        sectors=rule,
+        objective=objective,
+        q_weight=float(q_weight),
+    )
+    opts = dict(solver_options or {})
+    search_report = None
+    if optimize_d and theorem != "global":
+        assert d_vec is not None
+        d_vec, search_report = optimize_d_search(
+            lambda dd: _solve_once(structure_problem, make_sectors, dd, base, eps, solver, opts),
+            d_vec,
+            theorem,
+        )
+    cert = _solve_once(structure_problem, make_sectors, d_vec, base, eps, solver, opts)
+    if search_report is not None:
+        cert.solver["d_search"] = search_report
+    cert.time_s = time.perf_counter() - t_start
+    return cert
+
+
+def _solve_once(
+    prob: LMIProblem,
+    make_sectors: Callable[[np.ndarray], Sectors],
+    d: np.ndarray | None,
+    base: dict[str, Any],
+    eps: float,
+    solver: str,
+    opts: dict[str, Any],
+) -> Certificate:
+    """One certificate for one ``d``: solve (raising the margin if needed), repair, verify."""
+    name = _THEOREM_NAMES[base["theorem"]]
+    sec = make_sectors(d) if d is not None else make_sectors(np.zeros(0))
+    sec_fields = dict(alpha=sec.alpha, beta=sec.beta, v_lo=sec.v_lo, v_hi=sec.v_hi, d=d)
+    cur_eps = float(eps)
+    last_error = ""
+    sol: LMISolution | None = None
+    for _attempt in range(_MAX_ATTEMPTS):
+        sol = prob.solve(sec, d, eps=cur_eps, q_weight=base["q_weight"], solver=solver, **opts)
+        info = dict(sol.solver, eps=cur_eps, build_time_s=prob.build_time_s)
+        if sol.status in ("infeasible", "infeasible_inaccurate"):
+            return Certificate(
+                status="infeasible",
+                reason=f"the LMIs of {name} are infeasible with margin eps = {cur_eps:g} for these "
+                f"sectors (solver {solver}: {sol.status})",
+                solver=info,
+                eps=cur_eps,
+                **sec_fields,
+                **base,
+            )
+        if sol.P is None or sol.lam is None:
+            return Certificate(
+                status="not_certified",
+                reason=f"solver {solver} returned {sol.status} without a solution",
+                solver=info,
+                eps=cur_eps,
+                **sec_fields,
+                **base,
+            )
+        P, Q, lam = _repair(prob, sol, d)
+        draft = Certificate(
+            status="not_certified",
+            reason="",
+            P=P,
+            Q=Q,
+            lam=lam,
+            solver=info,
+            eps=cur_eps,
+            **sec_fields,
+            **base,
+        )
+        try:
+            margins = draft._check()
+        except CertificateError as exc:
+            last_error = str(exc)
+            if sol.status == "optimal" and "main LMI" in last_error:
+                cur_eps *= 30.0  # solver accuracy below the margin: ask for more head-room
+                continue
+            break
+        if sol.status != "optimal":
+            return dataclasses.replace(
+                draft,
+                reason=f"solver status {sol.status} (not optimal); the returned matrices pass the "
+                "independent checks but an inexact solve is not labelled certified",
+                margins=margins,
+                fingerprint="",
+            )
+        return dataclasses.replace(
+            draft,
+            status="certified",
+            reason=f"{name} LMIs solved ({solver}: optimal) and verified independently",
+            margins=margins,
+            fingerprint="",
+        )
+    assert sol is not None
+    return Certificate(
+        status="not_certified",
+        reason=f"solver status {sol.status}, but verification failed: {last_error}",
+        P=draft.P,
+        Q=draft.Q,
+        lam=draft.lam,
+        solver=draft.solver,
+        eps=cur_eps,
+        **sec_fields,
+        **base,
+    )
+
+
+def _repair(prob: LMIProblem, sol: LMISolution, d: np.ndarray | None) -> tuple[Any, Any, Any]:
+    """Clip tiny negative multipliers and rescale ``(P, Q, Lambda)`` into the region constraints.
+
+    The main LMI is homogeneous in ``(P, Lambda)``, so ``c (P, Q, Lambda)`` with ``c >= 1``
+    keeps it negative definite and shrinks the ellipsoid; used only to absorb the solver's
+    solver's small relative infeasibility of the region blocks (``c <= 1.01``; any ``c >= 1`` is
+    sound, it only gives away up to 1 % of the ellipse).
+    """
+    assert sol.P is not None and sol.lam is not None
+    P = 0.5 * (sol.P + sol.P.T)
+    Q = None if sol.Q is None else 0.5 * (sol.Q + sol.Q.T)
+    lam = np.maximum(sol.lam, 0.0)
+    s = prob.structure
+    if s.H is None or d is None:
+        return P, Q, lam
+    try:
+        ratio = float(region_slack(s, P, Q, d).max())
+    except np.linalg.LinAlgError:
+        return P, Q, lam
+    target = 1.0 - 1e-9
+    if target < ratio <= 1.01:
+        c = ratio / target
+        P, lam = P * c, lam * c
+        Q = None if Q is None else Q * c
+    return P, Q, lam
+
+
+def _score(cert: Certificate) -> float:
+    """Size of the certified set: log volume of E_P (Thm 2) or log reference range (Thm 3)."""
+    if not cert.certified or cert.P is None:
+        return -np.inf
+    if cert.theorem == "reference-set":
+        lo, hi = cert.reference_range
+        return float(np.sum(np.log(0.5 * (hi - lo))))
+    sign, logdet = np.linalg.slogdet(cert.P)
+    return -0.5 * float(logdet) if sign > 0 else -np.inf
+
+
+def optimize_d_search(
+    attempt: Callable[[np.ndarray], Certificate], d0: np.ndarray, theorem: str
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Search ``d``: common scale on a log grid, golden refinement, then per-neuron steps.
+
+    Returns the best ``d`` and a report with the score at ``d0`` and at the best ``d``, the
+    gain factor (volume ratio for Thm 2, reference-range ratio for Thm 3) and the number of
+    solves. Every candidate is a full solve + verification of the one compiled problem.
+    """
+    t0 = time.perf_counter()
+    evals: dict[bytes, float] = {}
+
+    def f(dd: np.ndarray) -> float:
+        key = np.round(dd, 12).tobytes()
+        if key not in evals:
+            try:
+                evals[key] = _score(attempt(dd))
+            except ValueError:
+                evals[key] = -np.inf
+        return evals[key]
+
+    s0 = f(d0)
+    scales = np.geomspace(0.05, 4.0, 15)
+    vals = [f(d0 * s) for s in scales]
+    best_i = int(np.argmax(vals))
+    best_d, best = d0.copy(), s0
+    if np.isfinite(vals[best_i]) and vals[best_i] > best:
+        best_d, best = d0 * scales[best_i], vals[best_i]
+    if np.isfinite(vals[best_i]):
+        lo = np.log(scales[max(best_i - 1, 0)])
+        hi = np.log(scales[min(best_i + 1, len(scales) - 1)])
+        g = (np.sqrt(5) - 1) / 2
+        a, b = hi - g * (hi - lo), lo + g * (hi - lo)
+        fa, fb = f(d0 * np.exp(a)), f(d0 * np.exp(b))
+        for _ in range(8):
+            if fa >= fb:
+                hi, b, fb = b, a, fa
+                a = hi - g * (hi - lo)
+                fa = f(d0 * np.exp(a))
+            else:
+                lo, a, fa = a, b, fb
+                b = lo + g * (hi - lo)
+                fb = f(d0 * np.exp(b))
+        for cand, val in ((d0 * np.exp(a), fa), (d0 * np.exp(b), fb)):
+            if val > best:
+                best_d, best = cand, val
+        # per-neuron coordinate steps
+        for step in (1.3, 1.1):
+            improved = True
+            sweeps = 0
+            while improved and sweeps < 2:
+                improved, sweeps = False, sweeps + 1
+                for j in range(best_d.size):
+                    for fac in (step, 1.0 / step):
+                        cand = best_d.copy()
+                        cand[j] *= fac
+                        val = f(cand)
+                        if val > best + 1e-9:
+                            best_d, best, improved = cand, val, True
+    report = {
+        "score": "log_volume" if theorem == "local" else "log_reference_half_width",
+        "d_start": d0.tolist(),
+        "score_start": s0 if np.isfinite(s0) else None,
+        "d_best": best_d.tolist(),
+        "score_best": best if np.isfinite(best) else None,
+        "gain": float(np.exp(best - s0)) if np.isfinite(best) and np.isfinite(s0) else None,
+        "n_solves": len(evals),
+        "time_s": time.perf_counter() - t0,
+    }
+    return best_d, report

@@ -1,0 +1,170 @@
+"""``nntrack certify`` and ``nntrack verify``: certificates from the command line.
+
+Exit codes: ``certify`` 0 certified, 1 not certified (infeasible / failed), 2 bad input;
+``verify`` 0 verified, 1 verification failed, 2 unreadable file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+import numpy as np
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the ``certify`` and ``verify`` subcommands."""
+    p = sub.add_parser(
+        "certify",
+        help="certify a network controller with Thm 1/2/3 (LMIs, Clarabel, verified)",
+        description="Certify NETWORK (a .npz network file or 'default') on the plant (default: pendulum).",
+    )
+    p.add_argument(
+        "network", metavar="NETWORK", help="network .npz file, or 'default' for the shipped network"
+    )
+    p.add_argument("--theorem", choices=("global", "local", "reference-set"), default="local")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--d", type=float, default=None, help="first-layer box half-width (default 0.345)")
+    g.add_argument("--optimize-d", action="store_true", help="search d for the largest certified set")
+    p.add_argument("--reference", type=float, nargs="+", default=None, help="Thm 2 reference r (default 0)")
+    p.add_argument("--r-nom", type=float, nargs="+", default=None, help="Thm 3 nominal reference (default 0)")
+    p.add_argument("--k-xi", type=float, default=1.0, help="integrator gain (default 1)")
+    p.add_argument("--no-integrator", action="store_true", help="regulation loop without integrator")
+    p.add_argument("--sectors", choices=("sound", "paper"), default="sound", help="Thm 3 sector rule")
+    p.add_argument("--objective", choices=("trace", "logdet"), default="trace")
+    p.add_argument("--plant", metavar="FILE.npz", default=None, help="plant arrays A, B, C, Ts")
+    p.add_argument("-o", "--output", metavar="CERT.json", default=None, help="write the certificate")
+    p.add_argument("--json", action="store_true", help="print the certificate as one JSON object")
+    p.set_defaults(func=run_certify)
+
+    v = sub.add_parser("verify", help="check a certificate JSON file independently of any solver")
+    v.add_argument("certificate", metavar="CERT.json")
+    v.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    v.set_defaults(func=run_verify)
+
+
+def _load_network(spec: str) -> Any:
+    from gym_nntrack.network import Network
+
+    if spec == "default":
+        from importlib.resources import files
+
+        path = files("gym_nntrack") / "data" / "default_network.npz"
+        if not path.is_file():
+            raise ValueError(
+                "the default network is not shipped yet (gym_nntrack/data/default_network.npz); "
+                "pass a .npz network file"
+            )
+        return Network.load(str(path))
+    return Network.load(spec)
+
+
+def _load_plant(path: str | None) -> Any:
+    from gym_nntrack.plant import Plant, pendulum
+
+    if path is None:
+        return pendulum()
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except FileNotFoundError as exc:
+        raise ValueError(f"plant file not found: {path!r}") from exc
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"cannot read plant file {path!r}: {exc}") from exc
+    missing = [k for k in ("A", "B", "C", "Ts") if k not in arrays]
+    if missing:
+        raise ValueError(f"plant file {path!r} lacks {', '.join(missing)} (needs A, B, C, Ts)")
+    ts = np.asarray(arrays["Ts"], dtype=np.float64)
+    if ts.size != 1:
+        raise ValueError(f"plant file {path!r}: Ts must be a scalar")
+    return Plant(arrays["A"], arrays["B"], arrays["C"], float(ts.reshape(())))
+
+
+def run_certify(args: argparse.Namespace) -> int:
+    """Certify; print a summary (or the JSON) and return the exit code."""
+    from gym_nntrack.certify import certify
+
+    if args.d is not None and not (np.isfinite(args.d) and args.d > 0):
+        raise ValueError("--d must be a positive number")
+    if args.no_integrator and args.theorem == "reference-set":
+        raise ValueError("--theorem reference-set needs the integrator (drop --no-integrator)")
+    network = _load_network(args.network)
+    plant = _load_plant(args.plant)
+    cert = certify(
+        network,
+        theorem=args.theorem,
+        d=args.d,
+        reference=None if args.reference is None else np.array(args.reference),
+        r_nom=None if args.r_nom is None else np.array(args.r_nom),
+        integrator=not args.no_integrator,
+        sectors=args.sectors,
+        objective=args.objective,
+        plant=plant,
+        k_xi=args.k_xi,
+        optimize_d=args.optimize_d,
+    )
+    if args.output:
+        cert.save(args.output)
+    if args.json:
+        sys.stdout.write(cert.to_json(indent=None) + "\n")
+    else:
+        print(f"{cert.theorem}: {cert.status} -- {cert.reason}")
+        if cert.P is not None:
+            print(f"trace P = {cert.trace_P:.6g}, log det P = {cert.log_det_P:.6g}")
+        if cert.d is not None:
+            print(f"d = {np.array2string(cert.d, precision=4)}  (sectors: {cert.sectors})")
+        if cert.certified and cert.theorem == "reference-set":
+            lo, hi = cert.reference_range
+            print(f"certified reference range: [{lo}, {hi}]")
+        search = cert.solver.get("d_search")
+        if search:
+            print(f"d search: gain {search['gain']} over the start d in {search['n_solves']} solves")
+        st = cert.solver.get("solve_time_s")
+        print(
+            f"solver {cert.solver.get('name')} ({cert.solver.get('status')}), "
+            f"solve {st} s, total {cert.time_s:.3g} s"
+        )
+        if args.output:
+            print(f"written {args.output}")
+    return 0 if cert.certified else 1
+
+
+def run_verify(args: argparse.Namespace) -> int:
+    """Verify a certificate file; 0 verified, 1 failed, 2 unreadable."""
+    from gym_nntrack.certificate import Certificate, CertificateError, CertificateFormatError
+
+    try:
+        with open(args.certificate, encoding="utf-8") as fh:
+            json.load(fh)
+    except FileNotFoundError as exc:
+        raise ValueError(f"certificate file not found: {args.certificate!r}") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"cannot read certificate {args.certificate!r}: {exc}") from exc
+    try:
+        cert = Certificate.load(args.certificate)
+    except CertificateFormatError as exc:
+        raise ValueError(str(exc)) from exc
+    except CertificateError as exc:
+        if args.json:
+            sys.stdout.write(json.dumps({"verified": False, "error": str(exc)}) + "\n")
+        else:
+            print(f"NOT VERIFIED: {exc}")
+        return 1
+    try:
+        margins = cert.verify()
+    except CertificateError as exc:
+        if args.json:
+            sys.stdout.write(json.dumps({"verified": False, "error": str(exc)}) + "\n")
+        else:
+            print(f"NOT VERIFIED: {exc}")
+        return 1
+    if args.json:
+        out = {"verified": True, "theorem": cert.theorem, "margins": margins}
+        sys.stdout.write(json.dumps(out) + "\n")
+    else:
+        print(f"verified: {cert.theorem} certificate of network {cert.network_sha256[:12]}")
+        for k, val in margins.items():
+            print(f"  {k} = {val:.6g}")
+    return 0
