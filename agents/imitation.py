@@ -42,6 +42,7 @@ __all__ = [
     "dagger",
     "policy_network",
     "hidden_weights",
+    "reference_direction",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -154,6 +155,12 @@ def hidden_weights(policy: Any) -> list[Any]:
     return [m.weight for m in lins[1:]]
 
 
+def reference_direction(plant: Plant, mode: InputMode) -> FloatArray:
+    """``Hx M + Hr``: how the observation at the steady state ``x*(r) = M r`` moves with ``r``."""
+    Hx, Hr = input_maps(plant, mode)
+    return Hx @ TrackingLoop(plant).M + Hr
+
+
 def observations(plant: Plant, mode: InputMode, x: FloatArray, r: FloatArray) -> FloatArray:
     """Env observations ``w0 = Hx x + Hr r`` (batched)."""
     Hx, Hr = input_maps(plant, mode)
@@ -206,14 +213,34 @@ def behaviour_cloning(
     batch_size: int = 256,
     lr: float = 1e-2,
     hidden_l2: float = 1e-3,
+    reference_l2: float = 0.0,
+    reference_direction: FloatArray | None = None,
     seed: int = 0,
     progress: bool = True,
     result: BCResult | None = None,
 ) -> BCResult:
-    """Fit the policy's deterministic mean to the expert actions (MSE + ``hidden_l2`` penalty).
+    """Fit the policy's deterministic mean to the expert actions (MSE + penalties).
 
-    Adam with a cosine-decayed learning rate; minibatches drawn with a seeded generator.
-    Returns (or extends) a :class:`BCResult` with the full-data MSE per epoch.
+    Parameters
+    ----------
+    policy : ActorCriticPolicy
+    data : Dataset
+    epochs, batch_size, lr : Adam with a cosine-decayed learning rate; minibatches drawn with
+        a seeded generator
+    hidden_l2 : weight of ``sum_i ||W^i||_F^2`` over the hidden-to-hidden weights (keeps Thm 2
+        feasible, DESIGN.md section 5)
+    reference_l2, reference_direction : weight of ``||W^0 D||_F^2`` with
+        ``D = Hx M + Hr`` (``reference_direction``, shape ``(n_obs, n_r)``): how far the
+        first-layer steady state ``v^1*(r)`` moves with ``r``, which the Thm 3 region row
+        ``[W^0 Hx, 0 | W^0 (Hx M + Hr)]`` charges against ``d`` (larger reference range)
+    seed : minibatch order
+    progress : tqdm bar over epochs
+    result : extend this result (DAgger rounds)
+
+    Returns
+    -------
+    BCResult
+        With the full-data MSE (without penalties) before training and after every epoch.
     """
     import torch
     from tqdm.auto import tqdm
@@ -229,6 +256,10 @@ def behaviour_cloning(
     opt = torch.optim.Adam(params, lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
     gen = torch.Generator().manual_seed(seed)
+    if reference_l2 > 0 and reference_direction is None:
+        raise ValueError("reference_l2 needs reference_direction (Hx M + Hr)")
+    D = None if reference_direction is None else torch.as_tensor(reference_direction, dtype=torch.float32)
+    W0 = [m for m in policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)][0].weight
     res = result if result is not None else BCResult(policy)
     res.dataset_sizes.append(len(data))
 
@@ -246,6 +277,8 @@ def behaviour_cloning(
             loss = torch.mean((_mean_action(policy, obs[idx]) - act[idx]) ** 2)
             if hidden_l2 > 0:
                 loss = loss + hidden_l2 * sum(torch.sum(W**2) for W in hidden_weights(policy))
+            if reference_l2 > 0 and D is not None:
+                loss = loss + reference_l2 * torch.sum((W0 @ D) ** 2)
             opt.zero_grad()
             loss.backward()
             opt.step()
