@@ -84,7 +84,7 @@ def infer_input_maps(network: Network, plant: Plant) -> Network:
     return network.with_input_maps(*input_maps(plant, modes[0]))  # type: ignore[arg-type]
 
 
-def _problem(network: Network, loop: TrackingLoop, theorem: str, objective: str) -> LMIProblem:
+def _problem(network: Network, loop: TrackingLoop, theorem: str) -> LMIProblem:
     key = (
         network.sha256(),
         loop.plant.A.tobytes(),
@@ -93,11 +93,10 @@ def _problem(network: Network, loop: TrackingLoop, theorem: str, objective: str)
         loop.k_xi.tobytes(),
         loop.integrator,
         theorem,
-        objective,
     )
     prob = _CACHE.get(key)
     if prob is None:
-        prob = LMIProblem(lmi_structure(network, loop, theorem), objective)
+        prob = LMIProblem(lmi_structure(network, loop, theorem))
         _CACHE[key] = prob
         while len(_CACHE) > _CACHE_SIZE:
             _CACHE.popitem(last=False)
@@ -212,7 +211,7 @@ def certify(
         )
     net = infer_input_maps(network, plant)
     loop = TrackingLoop(plant, k_xi, integrator=integrator)
-    structure_problem = _problem(net, loop, theorem, objective)
+    structure_problem = _problem(net, loop, theorem)
     n_r = plant.n_r
     n1 = net.layer_sizes[0]
 
@@ -310,7 +309,9 @@ def _solve_once(
     last_error = ""
     sol: LMISolution | None = None
     for _attempt in range(_MAX_ATTEMPTS):
-        sol = prob.solve(sec, d, eps=cur_eps, q_weight=base["q_weight"], solver=solver, **opts)
+        sol = prob.solve(
+            sec, d, objective=base["objective"], eps=cur_eps, q_weight=base["q_weight"], solver=solver, **opts
+        )
         info = dict(sol.solver, eps=cur_eps, build_time_s=prob.build_time_s)
         if sol.status in ("infeasible", "infeasible_inaccurate"):
             return Certificate(

@@ -235,41 +235,43 @@ class LMISolution:
 class LMIProblem:
     """The SDP of Thm 1/2/3 for one network and loop, compiled once and re-solved.
 
+    Every objective is a weighted trace ``trace(W_P P) + trace(W_Q Q)`` with the weights as
+    parameters, so one compiled problem serves them all:
+
+    * ``"trace"``: ``W_P = I``, ``W_Q = q_weight I`` -- the paper's ``min trace P``
+      (``+ trace Q`` for Thm 3 with ``q_weight = 1``);
+    * ``"logdet"``: maximum volume of the certified ellipsoid, i.e. ``min log det P``
+      (``log det blkdiag(P, Q)`` for Thm 3). That objective is concave, so it is minimised by
+      majorisation-minimisation: each step minimises its linearisation
+      ``trace(P_k^-1 P)`` (``W_P = P_k^-1``), which never increases ``log det P``;
+    * ``"range"`` (Thm 3): ``W_Q = I``, ``W_P = p_weight I`` -- favour the reference range
+      over the ellipse (DESIGN.md section 5: ``trace P + trace Q`` is dominated by ``P``).
+
+    Thm 1 is a feasibility problem normalised by ``P >= I``; its objective is ``trace P``.
+
     Parameters
     ----------
     structure : LMIStructure
-    objective : {"trace", "logdet", "range"}
-        ``trace``: minimise ``trace P`` (+ ``q_weight trace Q`` for Thm 3; the paper's);
-        ``logdet``: maximise the ellipsoid volume, ``-log det P`` (``- log det Q`` too for
-        Thm 3); ``range`` (Thm 3): minimise ``trace Q + p_weight trace P``, i.e. favour the
-        reference range over the ellipse (DESIGN.md section 5). Thm 1 is a feasibility problem
-        normalised by ``P >= I``; its objective is always ``trace P``.
 
     Notes
     -----
-    Parameters (changed without recompiling): ``ab = alpha * beta``, ``apb = alpha + beta``
-    per neuron, ``d2 = d^2`` per first-layer neuron, ``eps`` (the margin, main LMI
-    ``<= -eps I`` and ``P >= eps I``), ``q_weight``, ``p_weight``.
+    Parameters (changed without recompiling, cvxpy DPP): ``ab = alpha * beta`` and
+    ``apb = alpha + beta`` per neuron, ``d2 = d^2`` per first-layer neuron, ``eps`` (the margin:
+    main LMI ``<= -eps I``, ``P >= eps I``), ``W_P``, ``W_Q``.
     """
 
-    def __init__(self, structure: LMIStructure, objective: str = "trace") -> None:
+    def __init__(self, structure: LMIStructure) -> None:
         import cvxpy as cp
 
-        if objective not in OBJECTIVES:
-            raise ValueError(f"unknown objective {objective!r}; use one of {', '.join(OBJECTIVES)}")
         s = structure
-        if objective == "range" and s.theorem != "reference-set":
-            raise ValueError("objective 'range' is for the reference-set theorem (Thm 3)")
         self.structure = s
-        self.objective = objective
         t0 = time.perf_counter()
         self.P = cp.Variable((s.n_xt, s.n_xt), symmetric=True, name="P")
         self.lam = cp.Variable(s.n, nonneg=True, name="lam")
         self.ab = cp.Parameter(s.n, name="alpha_beta")
         self.apb = cp.Parameter(s.n, name="alpha_plus_beta")
         self.eps = cp.Parameter(nonneg=True, name="eps", value=DEFAULT_EPS)
-        self.q_weight = cp.Parameter(nonneg=True, name="q_weight", value=1.0)
-        self.p_weight = cp.Parameter(nonneg=True, name="p_weight", value=1e-4)
+        self.W_P = cp.Parameter((s.n_xt, s.n_xt), name="W_P", value=np.eye(s.n_xt))
         P, lam = self.P, self.lam
         N = s.size
         F = s.G.T @ P @ s.G - s.E.T @ P @ s.E
@@ -279,6 +281,7 @@ class LMIProblem:
         F = 0.5 * (F + F.T)
         cons = [F << -self.eps * np.eye(N)]
         self.Q = None
+        self.W_Q = None
         self.d2 = None
         if s.theorem == "global":
             cons.append(P >> np.eye(s.n_xt))
@@ -287,74 +290,133 @@ class LMIProblem:
             cons.append(P >> self.eps * np.eye(s.n_xt))
             assert s.H is not None
             self.d2 = cp.Parameter(s.n1, pos=True, name="d_squared")
+            obj = cp.sum(cp.multiply(self.W_P, P))
             if s.theorem == "reference-set":
                 self.Q = cp.Variable((s.n_r, s.n_r), symmetric=True, name="Q")
+                self.W_Q = cp.Parameter((s.n_r, s.n_r), name="W_Q", value=np.eye(s.n_r))
                 cons.append(self.Q >> self.eps * np.eye(s.n_r))
                 Z = cp.bmat([[P, np.zeros((s.n_xt, s.n_r))], [np.zeros((s.n_r, s.n_xt)), self.Q]])
+                obj = obj + cp.sum(cp.multiply(self.W_Q, self.Q))
             else:
                 Z = P
             for j in range(s.n1):
                 h = s.H[j : j + 1]
                 cons.append(cp.bmat([[cp.reshape(self.d2[j], (1, 1), order="C"), h], [h.T, Z]]) >> 0)
-            if objective == "trace":
-                obj = cp.trace(P) + (self.q_weight * cp.trace(self.Q) if self.Q is not None else 0)
-            elif objective == "logdet":
-                obj = -cp.log_det(P) - (cp.log_det(self.Q) if self.Q is not None else 0)
-            else:
-                assert self.Q is not None
-                obj = cp.trace(self.Q) + self.p_weight * cp.trace(P)
         self.problem = cp.Problem(cp.Minimize(obj), cons)
         self.build_time_s = time.perf_counter() - t0
         self.n_solves = 0
 
-    def solve(
-        self,
-        sectors: Sectors,
-        d: ArrayLike | None = None,
-        *,
-        eps: float = DEFAULT_EPS,
-        q_weight: float = 1.0,
-        p_weight: float = 1e-4,
-        solver: str = "CLARABEL",
-        **solver_options: Any,
-    ) -> LMISolution:
-        """Set the parameters and solve; never raises on solver failure (status says it)."""
+    def _solve_raw(self, solver: str, options: dict[str, Any]) -> tuple[str, dict[str, Any]]:
         import cvxpy as cp
 
-        s = self.structure
-        a, b = np.asarray(sectors.alpha, dtype=np.float64), np.asarray(sectors.beta, dtype=np.float64)
-        if a.shape != (s.n,) or b.shape != (s.n,):
-            raise ValueError(f"sectors must have {s.n} entries")
-        self.ab.value = a * b
-        self.apb.value = a + b
-        self.eps.value = float(eps)
-        self.q_weight.value = float(q_weight)
-        self.p_weight.value = float(p_weight)
-        if self.d2 is not None:
-            if d is None:
-                raise ValueError("local theorems need d")
-            dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
-            self.d2.value = dd**2
         t0 = time.perf_counter()
-        info: dict[str, Any] = {"name": solver}
+        info: dict[str, Any] = {}
         try:
-            self.problem.solve(solver=solver, **solver_options)
+            self.problem.solve(solver=solver, **options)
             status = str(self.problem.status)
         except cp.error.SolverError as exc:
             status = "solver_error"
             info["error"] = str(exc)
-        wall = time.perf_counter() - t0
         self.n_solves += 1
         stats = self.problem.solver_stats if status != "solver_error" else None
         info.update(
             status=status,
-            solve_time_s=float(stats.solve_time) if stats and stats.solve_time is not None else None,
-            iterations=int(stats.num_iters) if stats and stats.num_iters is not None else None,
-            wall_time_s=wall,
+            solve_time_s=float(stats.solve_time) if stats and stats.solve_time is not None else 0.0,
+            iterations=int(stats.num_iters) if stats and stats.num_iters is not None else 0,
+            wall_time_s=time.perf_counter() - t0,
         )
+        return status, info
+
+    def _result(self, status: str, info: dict[str, Any]) -> LMISolution:
         ok = status in ("optimal", "optimal_inaccurate") and self.P.value is not None
         P = np.array(self.P.value) if ok else None
         Q = np.array(self.Q.value) if ok and self.Q is not None else None
         lam = np.array(self.lam.value) if ok else None
         value = float(self.problem.value) if ok and self.problem.value is not None else float("nan")
         return LMISolution(status, P, Q, lam, value, info)
+
+    def solve(
+        self,
+        sectors: Sectors,
+        d: ArrayLike | None = None,
+        *,
+        objective: str = "trace",
+        eps: float = DEFAULT_EPS,
+        q_weight: float = 1.0,
+        p_weight: float = 1e-4,
+        logdet_steps: int = 8,
+        solver: str = "CLARABEL",
+        **solver_options: Any,
+    ) -> LMISolution:
+        """Set the parameters and solve; never raises on solver failure (the status says it).
+
+        For ``objective="logdet"`` up to ``logdet_steps`` majorisation steps are taken (stops
+        when ``log det`` improves by less than 1e-4); the solver info sums their times and
+        iterations and records ``mm_steps``.
+        """
+        s = self.structure
+        if objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective {objective!r}; use one of {', '.join(OBJECTIVES)}")
+        if objective == "range" and s.theorem != "reference-set":
+            raise ValueError("objective 'range' is for the reference-set theorem (Thm 3)")
+        a, b = np.asarray(sectors.alpha, dtype=np.float64), np.asarray(sectors.beta, dtype=np.float64)
+        if a.shape != (s.n,) or b.shape != (s.n,):
+            raise ValueError(f"sectors must have {s.n} entries")
+        self.ab.value = a * b
+        self.apb.value = a + b
+        self.eps.value = float(eps)
+        if self.d2 is not None:
+            if d is None:
+                raise ValueError("local theorems need d")
+            dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
+            self.d2.value = dd**2
+        eye_p, eye_q = np.eye(s.n_xt), np.eye(s.n_r)
+        if objective == "range":
+            self.W_P.value = p_weight * eye_p
+        else:
+            self.W_P.value = eye_p
+        if self.W_Q is not None:
+            self.W_Q.value = eye_q * (1.0 if objective in ("range", "logdet") else q_weight)
+        status, info = self._solve_raw(solver, solver_options)
+        info["name"] = solver
+        sol = self._result(status, info)
+        if objective != "logdet" or s.theorem == "global" or status != "optimal":
+            return sol
+        best = sol
+        best_ld = _logdet(sol.P, sol.Q)
+        steps = 1
+        for _ in range(logdet_steps - 1):
+            assert best.P is not None
+            self.W_P.value = _sym_inv(best.P)
+            if self.W_Q is not None and best.Q is not None:
+                self.W_Q.value = _sym_inv(best.Q)
+            status, step_info = self._solve_raw(solver, solver_options)
+            steps += 1
+            info["solve_time_s"] += step_info["solve_time_s"]
+            info["iterations"] += step_info["iterations"]
+            info["wall_time_s"] += step_info["wall_time_s"]
+            if status != "optimal":
+                break
+            cand = self._result(status, dict(info))
+            ld = _logdet(cand.P, cand.Q)
+            improved = best_ld - ld
+            if ld < best_ld:
+                best, best_ld = cand, ld
+            if improved < 1e-4:
+                break
+        best.solver = dict(info, status=best.status, mm_steps=steps)
+        return best
+
+
+def _sym_inv(M: FloatArray) -> FloatArray:
+    inv = np.linalg.inv(0.5 * (M + M.T))
+    return 0.5 * (inv + inv.T)
+
+
+def _logdet(P: FloatArray | None, Q: FloatArray | None) -> float:
+    total = 0.0
+    for M in (P, Q):
+        if M is not None:
+            sign, val = np.linalg.slogdet(M)
+            total += val if sign > 0 else np.inf
+    return float(total)
