@@ -1,0 +1,985 @@
+"""A small LMI description and two fast solvers for it, independent of cvxpy.
+
+Problem form (one sign convention throughout: every block is **positive semidefinite**)::
+
+    minimize    c'y  [ - log det F_L(y) ]
+    subject to  F_k(y) = F_k0 + sum_i y_i F_ki  >= 0      (k = 1..K)
+                y_i >= 0                                   (i in ``nonneg``)
+
+A strict LMI such as the main LMI of Thm 1/2/3 (``M(P, Lam) < 0``) is posed with a margin,
+``-M(P, Lam) - eps I >= 0``; ``P > 0`` becomes ``P - eps I >= 0`` (DESIGN.md section 3,
+"Strictness").
+
+Every block stores its coefficients in a factored, shared-basis form: a basis ``U_k``
+(``m_k x r_k``) and, for each variable, a small sparse symmetric matrix ``D_ki`` with
+``F_ki = U_k D_ki U_k'``. For the layered LMI of the paper this is the natural form: each
+multiplier term ``lambda_j R_phi' [[-2ab, a+b], [a+b, -2]]_j R_phi`` has rank 2 and each
+entry of ``P`` enters through ``[At, Bt N_l]' E_ab [At, Bt N_l] - [I, 0]' E_ab [I, 0]`` (rank
+<= 4), so ``D_ki`` has at most 3 non-zeros in the basis ``U = [I | [At, Bt N_l]' | [N0, N]']``.
+Small blocks use ``U = I`` (dense coefficients).
+
+Backends
+--------
+:func:`solve_clarabel`
+    Assembles the conic form ``A y + s = b`` with scipy.sparse and calls the Clarabel
+    Python API directly (no cvxpy compilation). Clarabel's ``PSDTriangleConeT(m)`` takes
+    the upper triangle in column-major order with off-diagonal entries scaled by
+    ``sqrt(2)``. Fast for small blocks; Clarabel forms a dense ``(m(m+1)/2)^2`` scaling
+    block per PSD cone, which is what makes large LMIs slow (DESIGN.md section 6).
+:func:`solve_lowrank`
+    A primal barrier (interior-point) method that exploits the factored data: Newton
+    steps on ``t c'y - sum_k log det F_k(y) - sum log y_i`` with the Hessian
+    ``H_ij = tr(S^-1 F_i S^-1 F_j)`` formed from ``W = U' S^-1 U`` (one Cholesky of each
+    block per evaluation), a phase 1 (maximise ``s`` with ``F_k(y) - s I >= 0``), and
+    honest statuses.
+
+Both return an :class:`SDPResult`. **A solver status is not a certificate**: every caller
+verifies the returned ``y`` independently (:meth:`LMIProblem.min_eigenvalues`, i.e. the
+eigenvalues of the assembled blocks), which is what makes a fast or alternative solver safe
+to use.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "LMIBlock",
+    "LMIProblem",
+    "SDPResult",
+    "solve_clarabel",
+    "solve_lowrank",
+    "lmi_problem_thm2",
+    "svec_upper_colmajor",
+    "unpack_symmetric",
+    "lmi_problem_from_structure",
+]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+_SQRT2 = float(np.sqrt(2.0))
+
+
+# --------------------------------------------------------------------------- data
+@dataclass(frozen=True)
+class LMIBlock:
+    """One block ``F(y) = F0 + sum_i y_i U D_i U' >= 0``.
+
+    The coefficient of variable ``i`` is given by entries ``(var[e], p[e], q[e], val[e])``:
+    ``D_i = sum_{e: var[e] = i} val[e] * (e_p e_q' + e_q e_p') / 2``, i.e. each entry adds
+    ``val * sym(u_p u_q')`` to ``F_i`` (``val * u_p u_p'`` when ``p == q``).
+
+    Parameters
+    ----------
+    F0 : (m, m) symmetric array
+    U : (m, r) array
+        Shared basis of the block (``np.eye(m)`` for a dense block).
+    var, p, q : (E,) int arrays
+    val : (E,) float array
+    name : str
+        Label used in messages.
+    """
+
+    F0: FloatArray
+    U: FloatArray
+    var: IntArray
+    p: IntArray
+    q: IntArray
+    val: FloatArray
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        F0 = np.asarray(self.F0, dtype=np.float64)
+        U = np.asarray(self.U, dtype=np.float64)
+        if F0.ndim != 2 or F0.shape[0] != F0.shape[1]:
+            raise ValueError(f"block {self.name!r}: F0 must be square, got shape {F0.shape}")
+        if U.ndim != 2 or U.shape[0] != F0.shape[0]:
+            raise ValueError(f"block {self.name!r}: U must have {F0.shape[0]} rows, got shape {U.shape}")
+        if not (np.all(np.isfinite(F0)) and np.all(np.isfinite(U))):
+            raise ValueError(f"block {self.name!r}: F0 and U must be finite")
+        arrs = [np.asarray(a).ravel() for a in (self.var, self.p, self.q, self.val)]
+        if len({a.shape for a in arrs}) != 1:
+            raise ValueError(f"block {self.name!r}: var, p, q, val must have equal lengths")
+        var, p, q = (a.astype(np.int64) for a in arrs[:3])
+        val = arrs[3].astype(np.float64)
+        r = U.shape[1]
+        if var.size and (p.min() < 0 or q.min() < 0 or p.max() >= r or q.max() >= r or var.min() < 0):
+            raise ValueError(f"block {self.name!r}: basis index out of range (basis has {r} columns)")
+        if not np.all(np.isfinite(val)):
+            raise ValueError(f"block {self.name!r}: coefficient values must be finite")
+        object.__setattr__(self, "F0", 0.5 * (F0 + F0.T))
+        object.__setattr__(self, "U", U)
+        for k, a in zip(("var", "p", "q", "val"), (var, p, q, val), strict=True):
+            object.__setattr__(self, k, a)
+
+    @property
+    def size(self) -> int:
+        """Dimension ``m`` of the block."""
+        return self.F0.shape[0]
+
+    @classmethod
+    def dense(cls, F0: ArrayLike, coeffs: dict[int, ArrayLike], name: str = "") -> LMIBlock:
+        """A block with dense coefficients ``{i: F_i}`` (basis ``U = I``)."""
+        F0 = np.asarray(F0, dtype=np.float64)
+        m = F0.shape[0]
+        rows, cols = np.triu_indices(m)
+        var, p, q, val = [], [], [], []
+        for i, Fi in coeffs.items():
+            Fi = np.asarray(Fi, dtype=np.float64)
+            if Fi.shape != (m, m):
+                raise ValueError(f"block {name!r}: coefficient {i} has shape {Fi.shape}, expected {(m, m)}")
+            Fs = 0.5 * (Fi + Fi.T)
+            v = Fs[rows, cols] * np.where(rows == cols, 1.0, 2.0)
+            nz = v != 0
+            var.append(np.full(int(nz.sum()), i))
+            p.append(rows[nz])
+            q.append(cols[nz])
+            val.append(v[nz])
+        cat = lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)  # noqa: E731
+        return cls(
+            F0, np.eye(m), cat(var, np.int64), cat(p, np.int64), cat(q, np.int64), cat(val, float), name
+        )
+
+    def coefficient_core(self, y: ArrayLike) -> FloatArray:
+        """``D(y) = sum_i y_i D_i`` (``r x r``), so that ``F(y) = F0 + U D(y) U'``."""
+        y = np.asarray(y, dtype=np.float64)
+        r = self.U.shape[1]
+        w = y[self.var] * self.val * 0.5
+        D = np.zeros((r, r))
+        np.add.at(D, (self.p, self.q), w)
+        np.add.at(D, (self.q, self.p), w)
+        return D
+
+    def value(self, y: ArrayLike) -> FloatArray:
+        """Dense ``F(y)`` (for verification)."""
+        D = self.coefficient_core(y)
+        F = self.F0 + self.U @ D @ self.U.T
+        return 0.5 * (F + F.T)
+
+    def coefficient(self, i: int) -> FloatArray:
+        """Dense coefficient matrix ``F_i``."""
+        sel = self.var == i
+        r = self.U.shape[1]
+        D = np.zeros((r, r))
+        np.add.at(D, (self.p[sel], self.q[sel]), 0.5 * self.val[sel])
+        np.add.at(D, (self.q[sel], self.p[sel]), 0.5 * self.val[sel])
+        return self.U @ D @ self.U.T
+
+
+@dataclass
+class LMIProblem:
+    """``minimize c'y [- sum_L log det F_L(y)]`` s.t. ``F_k(y) >= 0`` and ``y_i >= 0`` for ``i in nonneg``.
+
+    Parameters
+    ----------
+    c : (n,) array
+        Linear objective (zero for a feasibility problem).
+    blocks : list of LMIBlock
+    nonneg : int array
+        Indices of variables constrained ``y_i >= 0``.
+    logdet_blocks : tuple of int
+        Indices of blocks whose ``-log det`` is added to the objective (e.g. a block that
+        is just ``P``, for ``minimise -log det P``).
+    slices : dict of name -> slice
+        Where named unknowns live in ``y`` (e.g. ``"P"``, ``"lambda"``), for unpacking.
+    meta : dict
+        Free-form data of the builder (e.g. how to unpack ``P``).
+    """
+
+    c: FloatArray
+    blocks: list[LMIBlock]
+    nonneg: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
+    logdet_blocks: tuple[int, ...] = ()
+    slices: dict[str, slice] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.c = np.asarray(self.c, dtype=np.float64).ravel()
+        self.nonneg = np.asarray(self.nonneg, dtype=np.int64).ravel()
+        n = self.c.size
+        if not np.all(np.isfinite(self.c)):
+            raise ValueError("objective c must be finite")
+        for b in self.blocks:
+            if b.var.size and b.var.max() >= n:
+                raise ValueError(f"block {b.name!r} refers to variable {b.var.max()} but c has {n} entries")
+        if self.nonneg.size and (self.nonneg.min() < 0 or self.nonneg.max() >= n):
+            raise ValueError("nonneg index out of range")
+        self.logdet_blocks = tuple(int(k) for k in self.logdet_blocks)
+        if any(not 0 <= k < len(self.blocks) for k in self.logdet_blocks):
+            raise ValueError(f"logdet_blocks {self.logdet_blocks} out of range")
+
+    @property
+    def n_vars(self) -> int:
+        """Number of scalar unknowns."""
+        return self.c.size
+
+    def evaluate(self, y: ArrayLike) -> list[FloatArray]:
+        """Dense ``F_k(y)`` for every block (independent of any solver)."""
+        return [b.value(y) for b in self.blocks]
+
+    def min_eigenvalues(self, y: ArrayLike) -> FloatArray:
+        """Smallest eigenvalue of each assembled block ``F_k(y)`` (all ``>= 0`` when feasible)."""
+        return np.array([np.linalg.eigvalsh(F)[0] for F in self.evaluate(y)])
+
+    def objective(self, y: ArrayLike) -> float:
+        """``c'y [- log det F_L(y)]`` (``inf`` when the log-det block is not positive definite)."""
+        y = np.asarray(y, dtype=np.float64)
+        val = float(self.c @ y)
+        for k in self.logdet_blocks:
+            sign, ld = np.linalg.slogdet(self.blocks[k].value(y))
+            val = val - ld if sign > 0 else np.inf
+        return val
+
+
+@dataclass
+class SDPResult:
+    """Outcome of a solve.
+
+    Attributes
+    ----------
+    y : unknowns (``None`` when the solver returned nothing usable); status : ``"optimal"``,
+    ``"optimal_inaccurate"``, ``"infeasible"``, ``"max_iterations"``, ``"numerical_error"``
+    or a backend-specific string; iterations : Newton / interior-point iterations;
+    solve_time : seconds inside the solver proper; setup_time : seconds assembling its
+    input; objective : ``c'y [- log det]``; backend : name; info : extra data.
+    """
+
+    y: FloatArray | None
+    status: str
+    iterations: int
+    solve_time: float
+    setup_time: float
+    objective: float
+    backend: str
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------- Clarabel
+def svec_upper_colmajor(m: int) -> tuple[IntArray, IntArray, FloatArray]:
+    """Row/column indices and scaling of Clarabel's ``PSDTriangleConeT(m)`` vectorisation.
+
+    Upper triangle, column by column: ``(0,0), (0,1), (1,1), (0,2), ...``; off-diagonal
+    entries scaled by ``sqrt(2)`` so that the inner product is the trace inner product.
+    """
+    lc, lr = np.tril_indices(m)  # row-major lower = column-major upper (transposed)
+    rows, cols = lr.astype(np.int64), lc.astype(np.int64)
+    scale = np.where(rows == cols, 1.0, _SQRT2)
+    return rows, cols, scale
+
+
+def _block_svec_columns(block: LMIBlock, n: int) -> tuple[sp.csc_matrix, FloatArray]:
+    """``(A_k, b_k)`` with ``svec(F_k(y)) = b_k + A_k y`` (Clarabel's svec)."""
+    rows, cols, scale = svec_upper_colmajor(block.size)
+    b = scale * block.F0[rows, cols]
+    if block.var.size == 0:
+        return sp.csc_matrix((rows.size, n)), b
+    U = block.U
+    Ur, Uc = U[rows], U[cols]  # (T, r)
+    # entry e contributes val_e * (u_p[r] u_q[c] + u_q[r] u_p[c]) / 2 at svec row (r, c)
+    X = 0.5 * (Ur[:, block.p] * Uc[:, block.q] + Ur[:, block.q] * Uc[:, block.p])
+    X *= block.val[None, :] * scale[:, None]
+    sel = sp.csc_matrix(
+        (np.ones(block.var.size), (np.arange(block.var.size), block.var)), shape=(block.var.size, n)
+    )
+    A = sp.csc_matrix(X) @ sel
+    A.eliminate_zeros()
+    return sp.csc_matrix(A), b
+
+
+_CLARABEL_STATUS = {
+    "Solved": "optimal",
+    "AlmostSolved": "optimal_inaccurate",
+    "PrimalInfeasible": "infeasible",
+    "AlmostPrimalInfeasible": "infeasible_inaccurate",
+    "DualInfeasible": "unbounded",
+    "AlmostDualInfeasible": "unbounded_inaccurate",
+    "MaxIterations": "max_iterations",
+    "MaxTime": "max_time",
+    "NumericalError": "numerical_error",
+    "InsufficientProgress": "insufficient_progress",
+}
+
+
+def solve_clarabel(problem: LMIProblem, settings: dict[str, Any] | None = None) -> SDPResult:
+    """Solve with Clarabel's Python API, assembling ``A y + s = b, s in K`` directly.
+
+    Each block becomes a ``PSDTriangleConeT`` (``s = svec(F_k(y))``, so ``b = svec(F_k0)``,
+    ``A = -[svec(F_k1) ...]``), the sign constraints one ``NonnegativeConeT``. A log-det
+    objective uses the standard exact reformulation ``[[X, Z], [Z', diag(Z)]] >= 0``, ``Z``
+    lower triangular, ``t_i <= log Z_ii`` (exponential cones), ``maximise sum t_i``.
+
+    Parameters
+    ----------
+    problem : LMIProblem
+    settings : dict, optional
+        Clarabel settings to override (e.g. ``{"max_iter": 100}``); ``verbose`` is off.
+
+    Returns
+    -------
+    SDPResult
+        ``solve_time`` is Clarabel's own timer; ``setup_time`` covers the assembly here.
+        The caller must still verify ``y`` (eigenvalues of :meth:`LMIProblem.evaluate`).
+    """
+    import clarabel
+
+    t0 = time.perf_counter()
+    n = problem.n_vars
+    A_parts: list[sp.csc_matrix] = []
+    b_parts: list[FloatArray] = []
+    cones: list[Any] = []
+    q = problem.c.copy()
+    # log-det blocks: extra variables Z (lower triangle) and t per block, after y
+    ld_sizes = [problem.blocks[k].size for k in problem.logdet_blocks]
+    n_extra = sum(m * (m + 1) // 2 + m for m in ld_sizes)
+    ntot = n + n_extra
+    for block in problem.blocks:
+        A_k, b_k = _block_svec_columns(block, n)
+        A_parts.append(sp.hstack([-A_k, sp.csc_matrix((A_k.shape[0], n_extra))], format="csc"))
+        b_parts.append(b_k)
+        cones.append(clarabel.PSDTriangleConeT(block.size))
+    if problem.nonneg.size:
+        k = problem.nonneg.size
+        A_parts.append(sp.csc_matrix((-np.ones(k), (np.arange(k), problem.nonneg)), shape=(k, ntot)))
+        b_parts.append(np.zeros(k))
+        cones.append(clarabel.NonnegativeConeT(k))
+    offset = n
+    q_extra = np.zeros(n_extra)
+    for k in problem.logdet_blocks:
+        A_ld, b_ld, q_ld, cones_ld = _logdet_rows(problem.blocks[k], n, offset, ntot, clarabel)
+        A_parts.extend(A_ld)
+        b_parts.extend(b_ld)
+        cones.extend(cones_ld)
+        q_extra[offset - n : offset - n + q_ld.size] = q_ld
+        offset += q_ld.size
+    q = np.concatenate([q, q_extra])
+    A = sp.vstack(A_parts, format="csc")
+    b = np.concatenate(b_parts)
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    for key, value in (settings or {}).items():
+        setattr(s, key, value)
+    Pq = sp.csc_matrix((ntot, ntot))
+    solver = clarabel.DefaultSolver(Pq, q, A, b, cones, s)
+    setup = time.perf_counter() - t0
+    sol = solver.solve()
+    status = _CLARABEL_STATUS.get(str(sol.status).split(".")[-1], str(sol.status))
+    x = np.asarray(sol.x, dtype=np.float64)
+    y = x[:n] if x.size >= n and np.all(np.isfinite(x[:n])) else None
+    obj = problem.objective(y) if y is not None else np.nan
+    return SDPResult(
+        y=y,
+        status=status,
+        iterations=int(sol.iterations),
+        solve_time=float(sol.solve_time),
+        setup_time=setup,
+        objective=obj,
+        backend="clarabel",
+        info={"clarabel_status": str(sol.status), "cone_sizes": [b.size for b in problem.blocks]},
+    )
+
+
+def _logdet_rows(
+    block: LMIBlock, n: int, offset: int, ntot: int, clarabel: Any
+) -> tuple[list[sp.csc_matrix], list[FloatArray], FloatArray, list[Any]]:
+    """Cone rows for ``maximise log det F(y)`` (exact reformulation with exp cones).
+
+    ``[[F(y), Z], [Z', diag(Z)]] >= 0`` with ``Z`` lower triangular (``Z`` stored at
+    ``x[offset:]``, column by column) and ``(t_i, 1, Z_ii)`` in the exponential cone
+    (``t_i <= log Z_ii``); the objective gets ``- sum t_i``. At the optimum
+    ``sum log Z_ii = log det F(y)``.
+    """
+    m = block.size
+    nZ = m * (m + 1) // 2
+    zj, zi = np.triu_indices(m)  # column-major lower triangle: column j, rows i >= j
+    zidx = {(int(i), int(j)): offset + k for k, (i, j) in enumerate(zip(zi, zj, strict=True))}
+    rows, cols, _ = svec_upper_colmajor(2 * m)
+    T = rows.size
+    pos = {(int(r), int(c)): k for k, (r, c) in enumerate(zip(rows, cols, strict=True))}
+    A_y, b_y = _block_svec_columns(block, n)
+    rows_m, cols_m, _ = svec_upper_colmajor(m)
+    map_rows = np.array([pos[(int(r), int(c))] for r, c in zip(rows_m, cols_m, strict=True)])
+    b = np.zeros(T)
+    b[map_rows] = b_y
+    coo = A_y.tocoo()
+    A_top = sp.csc_matrix((coo.data, (map_rows[coo.row], coo.col)), shape=(T, ntot))
+    r_list, c_list, v_list = [], [], []
+    for (i, j), col in zidx.items():
+        r_list.append(pos[(i, m + j)])  # top-right block (i, m + j) holds Z[i, j]
+        c_list.append(col)
+        v_list.append(_SQRT2)
+        if i == j:  # bottom-right diagonal holds Z[i, i]
+            r_list.append(pos[(m + i, m + i)])
+            c_list.append(col)
+            v_list.append(1.0)
+    A_z = sp.csc_matrix((v_list, (r_list, c_list)), shape=(T, ntot))
+    parts_A: list[sp.csc_matrix] = [sp.csc_matrix(-(A_top + A_z))]
+    parts_b: list[FloatArray] = [b]
+    cones: list[Any] = [clarabel.PSDTriangleConeT(2 * m)]
+    for i in range(m):  # s = b - A x = (t_i, 1, Z_ii)
+        cc = [offset + nZ + i, zidx[(i, i)]]
+        parts_A.append(sp.csc_matrix(([-1.0, -1.0], ([0, 2], cc)), shape=(3, ntot)))
+        parts_b.append(np.array([0.0, 1.0, 0.0]))
+        cones.append(clarabel.ExponentialConeT())
+    q_ld = np.concatenate([np.zeros(nZ), -np.ones(m)])
+    return parts_A, parts_b, q_ld, cones
+
+
+# ---------------------------------------------------------- low-rank barrier
+@dataclass
+class _BlockEval:
+    L: FloatArray  # Cholesky factor (lower) of S = F(y) [- s I]
+    logdet: float
+
+
+def _eval_block(block: LMIBlock, y: FloatArray, s: float | None) -> _BlockEval | None:
+    """Factor ``S = F(y) - s I``; ``None`` when ``S`` is not positive definite."""
+    S = block.value(y)
+    if s is not None:
+        S = S - s * np.eye(block.size)
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(L)):
+        return None
+    return _BlockEval(L, 2.0 * float(np.sum(np.log(np.diag(L)))))
+
+
+def _block_derivative_data(
+    block: LMIBlock, e: _BlockEval, phase1: bool
+) -> tuple[FloatArray, FloatArray | None, float, float]:
+    """``W = U' S^-1 U`` and, in phase 1, ``V = U' S^-2 U``, ``tr S^-1``, ``tr S^-2``."""
+    Z = sla.solve_triangular(e.L, block.U, lower=True, check_finite=False)
+    W = Z.T @ Z
+    if not phase1:
+        return W, None, 0.0, 0.0
+    Li = sla.solve_triangular(e.L, np.eye(block.size), lower=True, check_finite=False)
+    Sinv = Li.T @ Li
+    SU = Li.T @ Z
+    return W, SU.T @ SU, float(np.sum(Li * Li)), float(np.sum(Sinv * Sinv))
+
+
+class _Barrier:
+    """``f(x) = t * obj(x) - sum_k w_k log det S_k(x) - sum log(y_i - s)`` and its derivatives.
+
+    ``x = y`` (phase 2) or ``x = [y; s]`` (phase 1, ``obj = -s``, ``S_k = F_k(y) - s I``).
+    """
+
+    def __init__(self, problem: LMIProblem, phase1: bool) -> None:
+        self.pb = problem
+        self.phase1 = phase1
+        self.n = problem.n_vars
+        self.sel = [
+            sp.csr_matrix((np.ones(b.var.size), (np.arange(b.var.size), b.var)), shape=(b.var.size, self.n))
+            for b in problem.blocks
+        ]
+
+    def split(self, x: FloatArray) -> tuple[FloatArray, float | None]:
+        return (x[:-1], float(x[-1])) if self.phase1 else (x, None)
+
+    def evaluate(self, x: FloatArray) -> list[_BlockEval] | None:
+        y, s = self.split(x)
+        nn = self.pb.nonneg
+        if nn.size and np.any(y[nn] - (s or 0.0) <= 0):
+            return None
+        out = []
+        for b in self.pb.blocks:
+            e = _eval_block(b, y, s)
+            if e is None:
+                return None
+            out.append(e)
+        return out
+
+    def weights(self, t: float) -> list[float]:
+        ld = () if self.phase1 else self.pb.logdet_blocks
+        return [1.0 + (t if k in ld else 0.0) for k in range(len(self.pb.blocks))]
+
+    def value(self, x: FloatArray, t: float, ev: list[_BlockEval]) -> float:
+        y, s = self.split(x)
+        obj = -s if self.phase1 else float(self.pb.c @ y)
+        f = t * obj
+        for w, e in zip(self.weights(t), ev, strict=True):
+            f -= w * e.logdet
+        nn = self.pb.nonneg
+        if nn.size:
+            f -= float(np.sum(np.log(y[nn] - (s or 0.0))))
+        return f
+
+    def derivatives(self, x: FloatArray, t: float, ev: list[_BlockEval]) -> tuple[FloatArray, FloatArray]:
+        y, s = self.split(x)
+        n = self.n
+        dim = n + (1 if self.phase1 else 0)
+        g = np.zeros(dim)
+        H = np.zeros((dim, dim))
+        if self.phase1:
+            g[-1] = -t
+        else:
+            g[:n] = t * self.pb.c
+        for w, b, e, S in zip(self.weights(t), self.pb.blocks, ev, self.sel, strict=True):
+            if b.var.size == 0 and not self.phase1:
+                continue
+            W, V, tr_inv, tr_inv2 = _block_derivative_data(b, e, self.phase1)
+            if b.var.size == 0:
+                g[-1] += w * tr_inv
+                H[-1, -1] += w * tr_inv2
+                continue
+            # gradient: -tr(S^-1 F_i) = -sum_e val_e W[p_e, q_e]
+            g[:n] -= w * np.bincount(b.var, weights=b.val * W[b.p, b.q], minlength=n)
+            # Hessian: tr(S^-1 sym(u_p u_q') S^-1 sym(u_r u_s')) = (W_pr W_qs + W_ps W_qr) / 2
+            Wpp = W[np.ix_(b.p, b.p)]
+            Wqq = W[np.ix_(b.q, b.q)]
+            Wpq = W[np.ix_(b.p, b.q)]
+            h = 0.5 * (Wpp * Wqq + Wpq * Wpq.T) * np.outer(b.val, b.val)
+            H[:n, :n] += w * (S.T @ (S.T @ h).T)
+            if self.phase1:
+                assert V is not None
+                g[-1] += w * tr_inv
+                hs = -np.bincount(b.var, weights=b.val * V[b.p, b.q], minlength=n)
+                H[:n, -1] += w * hs
+                H[-1, :n] += w * hs
+                H[-1, -1] += w * tr_inv2
+        nn = self.pb.nonneg
+        if nn.size:
+            z = y[nn] - (s or 0.0)
+            g[nn] -= 1.0 / z
+            H[nn, nn] += 1.0 / z**2
+            if self.phase1:
+                g[-1] += float(np.sum(1.0 / z))
+                H[nn, -1] -= 1.0 / z**2
+                H[-1, nn] -= 1.0 / z**2
+                H[-1, -1] += float(np.sum(1.0 / z**2))
+        return g, 0.5 * (H + H.T)
+
+
+def _newton_direction(g: FloatArray, H: FloatArray) -> FloatArray:
+    """Solve ``H dx = -g`` (Cholesky; tiny diagonal shift, then least squares, as fallbacks)."""
+    scale = max(float(np.max(np.abs(np.diag(H)))), 1e-300)
+    for shift in (0.0, 1e-14, 1e-11):
+        try:
+            c = sla.cho_factor(H + shift * scale * np.eye(H.shape[0]), check_finite=False)
+            return -sla.cho_solve(c, g, check_finite=False)
+        except (np.linalg.LinAlgError, ValueError):
+            continue
+    return -np.linalg.lstsq(H, g, rcond=None)[0]
+
+
+def _center(
+    bar: _Barrier,
+    x: FloatArray,
+    t: float,
+    max_steps: int,
+    tol: float,
+    stop_when_positive_s: bool = False,
+    s_cap: float | None = None,
+    max_norm: float = np.inf,
+) -> tuple[FloatArray, int, str]:
+    """Newton's method with backtracking on the barrier at ``t``.
+
+    Returns ``(x, steps, outcome)`` with outcome ``"centred"`` (Newton decrement below
+    ``tol``), ``"positive_s"`` (phase 1 reached ``s > 0`` and ``stop_when_positive_s`` asked
+    to stop there), ``"stalled"`` (line search found no decrease), ``"max_steps"`` or
+    ``"diverged"`` (``|x| > max_norm``). ``s_cap`` limits phase-1 steps so that ``s`` does
+    not overshoot far beyond ``0`` (homogeneous LMIs have unbounded ``max s``, and a point
+    far out makes phase 2 slow).
+    """
+    ev = bar.evaluate(x)
+    assert ev is not None
+    f = bar.value(x, t, ev)
+    for k in range(1, max_steps + 1):
+        g, H = bar.derivatives(x, t, ev)
+        dx = _newton_direction(g, H)
+        dec2 = float(-g @ dx)
+        if not np.isfinite(dec2):
+            return x, k, "stalled"
+        if dec2 / 2.0 <= tol:
+            return x, k, "centred"
+        a = 1.0
+        if s_cap is not None and dx[-1] > 0 and x[-1] + dx[-1] > s_cap:
+            # phase 1 of a problem with unbounded s: land at a moderate margin s = s_cap
+            a = (s_cap - x[-1]) / dx[-1]
+        for _ in range(60):
+            xn = x + a * dx
+            evn = bar.evaluate(xn)
+            if evn is not None:
+                fn = bar.value(xn, t, evn)
+                if fn <= f - 0.25 * a * dec2:
+                    break
+            a *= 0.5
+        else:
+            return x, k, "stalled"
+        x, ev, f = xn, evn, fn
+        if stop_when_positive_s and bar.phase1 and x[-1] > 0:
+            return x, k, "positive_s"
+        if float(np.linalg.norm(x)) > max_norm:
+            return x, k, "diverged"
+    return x, max_steps, "max_steps"
+
+
+def _barrier_dimension(problem: LMIProblem) -> int:
+    """Barrier parameter ``nu = sum_k m_k + |nonneg|`` (bounds the duality gap by ``nu / t``)."""
+    return int(sum(b.size for b in problem.blocks) + problem.nonneg.size)
+
+
+def solve_lowrank(
+    problem: LMIProblem,
+    y0: ArrayLike | None = None,
+    tol_gap_abs: float = 1e-8,
+    tol_gap_rel: float = 1e-8,
+    tol_infeas: float = 1e-9,
+    mu: float = 20.0,
+    max_iter: int = 500,
+) -> SDPResult:
+    """Barrier interior-point method exploiting factored coefficients ``F_ki = U_k D_ki U_k'``.
+
+    Phase 1 maximises ``s`` subject to ``F_k(y) - s I >= 0`` and ``y_i - s >= 0``; it stops
+    as soon as ``s > 0`` (a strictly feasible point). When it converges with
+    ``s + nu / t < -tol_infeas`` (the barrier duality bound on ``max s``), the problem is
+    reported ``"infeasible"``. Phase 2 follows the central path of
+    ``t (c'y [- log det F_L]) - sum_k log det F_k - sum log y_i`` and stops when the bound
+    ``nu / t`` on the duality gap is below ``tol_gap_abs + tol_gap_rel |objective|``.
+    A feasibility-only problem (``c = 0``, no log-det) returns after phase 1.
+
+    Each Newton step factors every block once (Cholesky, ``O(m^3)``), forms
+    ``W = U' S^-1 U`` (``O(m^2 r)``) and the Hessian from the entries of ``W`` (``O(E^2)``,
+    ``E`` = stored non-zeros, about ``3 n`` for the paper's LMI).
+
+    Parameters
+    ----------
+    problem : LMIProblem
+    y0 : array, optional
+        Starting guess (need not be feasible).
+    tol_gap_abs, tol_gap_rel : float
+        Duality-gap tolerances of phase 2.
+    tol_infeas : float
+        Margin below 0 that the bound on ``max s`` must reach to report infeasibility.
+    mu : float
+        Factor by which ``t`` grows between centering steps.
+    max_iter : int
+        Total Newton steps (both phases).
+
+    Returns
+    -------
+    SDPResult
+        Statuses: ``"optimal"``, ``"infeasible"``, ``"max_iterations"``,
+        ``"numerical_error"`` (line search stalled before the gap tolerance),
+        ``"not_strictly_feasible"`` (phase 1 converged to ``max s`` within tolerance of 0),
+        ``"unbounded"`` (heuristic: the iterate grew by a factor ``1e10`` in phase 2).
+        The caller must verify ``y`` independently.
+    """
+    t_start = time.perf_counter()
+    n = problem.n_vars
+    y = np.zeros(n) if y0 is None else np.asarray(y0, dtype=np.float64).copy()
+    if y.shape != (n,) or not np.all(np.isfinite(y)):
+        raise ValueError(f"y0 must be a finite vector of length {n}")
+    nu = _barrier_dimension(problem)
+    iters = 0
+    info: dict[str, Any] = {"nu": nu}
+
+    def result(status: str, yy: FloatArray | None) -> SDPResult:
+        obj = problem.objective(yy) if yy is not None else np.nan
+        elapsed = time.perf_counter() - t_start
+        return SDPResult(yy, status, iters, elapsed, 0.0, obj, "lowrank", info)
+
+    # ---------------------------------------------------------------- phase 1
+    mins = [float(np.linalg.eigvalsh(b.value(y))[0]) for b in problem.blocks]
+    if problem.nonneg.size:
+        mins.append(float(np.min(y[problem.nonneg])))
+    smin = min(mins) if mins else 1.0
+    feasibility_only = not np.any(problem.c) and not problem.logdet_blocks
+    if smin <= 0:
+        bar1 = _Barrier(problem, phase1=True)
+        s0 = smin - max(1.0, abs(smin))
+        x = np.concatenate([y, [s0]])
+        t = 1.0
+        while True:
+            x, k, outcome = _center(bar1, x, t, max_iter - iters, 1e-9, True, s_cap=abs(s0))
+            iters += k
+            info["phase1_s"] = float(x[-1])
+            if outcome == "positive_s" or x[-1] > 0:
+                break
+            if outcome == "centred" and x[-1] + nu / t < -tol_infeas:
+                info["phase1_max_s_bound"] = float(x[-1] + nu / t)
+                return result("infeasible", x[:-1])
+            if outcome == "centred" and nu / t < tol_infeas:
+                return result("not_strictly_feasible", x[:-1])
+            if outcome == "max_steps" or iters >= max_iter:
+                return result("max_iterations", x[:-1])
+            if outcome != "centred":
+                return result("numerical_error", x[:-1])
+            t *= mu
+        y = x[:-1]
+    info["phase1_iterations"] = iters
+    if feasibility_only:
+        return result("optimal", y)
+
+    # ---------------------------------------------------------------- phase 2
+    bar2 = _Barrier(problem, phase1=False)
+    ev = bar2.evaluate(y)
+    assert ev is not None
+    g, _ = bar2.derivatives(y, 0.0, ev)
+    # initial t: balance the objective gradient against the barrier gradient
+    gobj = problem.c.copy()
+    t = 1.0
+    if np.linalg.norm(gobj) > 0:
+        t = float(np.clip(np.linalg.norm(g) / np.linalg.norm(gobj), 1e-6, 1e6))
+    max_norm = 1e10 * (1.0 + float(np.linalg.norm(y)))
+    while True:
+        y, k, outcome = _center(bar2, y, t, max_iter - iters, 1e-10, max_norm=max_norm)
+        iters += k
+        obj = problem.objective(y)
+        gap = nu / t
+        info["gap_bound"] = gap
+        if outcome == "diverged":
+            return result("unbounded", y)
+        if outcome == "max_steps" or (outcome == "centred" and iters >= max_iter):
+            return result("max_iterations", y)
+        if outcome == "stalled":
+            # Newton stalled (numerical limit); y is strictly feasible but the gap is only nu / t
+            ok = gap <= 1e3 * (tol_gap_abs + tol_gap_rel * abs(obj))
+            return result("optimal_inaccurate" if ok else "numerical_error", y)
+        if gap <= tol_gap_abs + tol_gap_rel * abs(obj):
+            return result("optimal", y)
+        t *= mu
+
+
+# ------------------------------------------------------- the paper's LMI (Thm 1/2/3)
+def _sym_index(m: int) -> tuple[IntArray, IntArray]:
+    """Upper-triangle index pairs ``(a, b)``, ``a <= b``, of an ``m x m`` symmetric unknown."""
+    a, b = np.triu_indices(m)
+    return a.astype(np.int64), b.astype(np.int64)
+
+
+def unpack_symmetric(y: ArrayLike, sl: slice, m: int) -> FloatArray:
+    """The symmetric ``m x m`` matrix stored (upper triangle, row-major) in ``y[sl]``."""
+    a, b = _sym_index(m)
+    X = np.zeros((m, m))
+    X[a, b] = np.asarray(y, dtype=np.float64)[sl]
+    X[b, a] = X[a, b]
+    return X
+
+
+def _check(name: str, arr: ArrayLike, shape: tuple[int, ...]) -> FloatArray:
+    out = np.asarray(arr, dtype=np.float64)
+    if out.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {out.shape}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return out
+
+
+def lmi_problem_thm2(
+    At: ArrayLike,
+    Bt: ArrayLike,
+    N0: ArrayLike,
+    N: ArrayLike,
+    N_l: ArrayLike,
+    alpha: ArrayLike,
+    beta: ArrayLike,
+    region_rows: ArrayLike | None = None,
+    d: ArrayLike | None = None,
+    eps: float = 1e-6,
+    p_min: float | None = None,
+    p_weight: float = 1.0,
+    q_weight: float = 1.0,
+) -> LMIProblem:
+    """The LMIs of Thm 1/2 (and Thm 3) in factored form, objective ``min trace P [+ w trace Q]``.
+
+    Main LMI (paper eq. LMI / LMI_local, DESIGN.md section 3), posed as
+    ``-M(P, Lam) - eps I >= 0`` with::
+
+        M = G' P G - E' P E + R_phi' [[-2 diag(ab) Lam, diag(a+b) Lam], [., -2 Lam]] R_phi
+        G = [At, Bt N_l],  E = [I, 0],  R_phi = [[N0, N], [0, I]]
+
+    in the basis ``U = [I | G' | [N0, N]']``: the coefficient of ``P_ab`` is
+    ``-sym(g_a g_b') + sym(e_a e_b')`` (times 2 off the diagonal) and that of ``lambda_j`` is
+    ``2 a_j b_j p_j p_j' - 2 (a_j + b_j) sym(p_j e_j') + 2 e_j e_j'`` with ``p_j`` row ``j`` of
+    ``[N0, N]`` and ``e_j`` the unit vector of neuron ``j``. Further blocks: ``P - p_min I >= 0``
+    and, for each region row ``h_j``, ``[[d_j^2, h_j], [h_j', blkdiag(P, Q)]] >= 0``
+    (eq. LMI_RoA; with rows wider than ``n_xt`` the extra columns belong to ``Q``, Thm 3's
+    eq. LMI_RoA_2 with the corrected row of DESIGN.md section 3, and ``Q - eps I >= 0`` is
+    added). Without ``region_rows`` this is Thm 1 (use global sectors and ``p_min = 1``,
+    the normalisation of the homogeneous problem).
+
+    Parameters
+    ----------
+    At, Bt : (n_xt, n_xt), (n_xt, n_u) arrays
+        Augmented loop matrices.
+    N0 : (n, n_xt) array
+        ``[W^0 Hx, 0]`` in the rows of layer 1, zero below.
+    N : (n, n) array
+        ``N_{1:l-1}`` (block sub-diagonal ``W^1 .. W^{l-1}``).
+    N_l : (n_u, n) array
+        ``[0 .. 0, W^l]``.
+    alpha, beta : (n,) arrays
+        Sector bounds per neuron.
+    region_rows : (n_1, n_xt [+ n_q]) array, optional
+        Rows ``h_j`` of the region LMIs.
+    d : (n_1,) array or float, optional
+        Box half-widths (``d_j > 0``), required with ``region_rows``.
+    eps : float
+        Strictness margin of the main LMI (and of ``Q``).
+    p_min : float, optional
+        Lower bound ``P >= p_min I`` (default ``eps``).
+    p_weight, q_weight : float
+        Objective ``p_weight trace P + q_weight trace Q`` (``q_weight`` for Thm 3 only).
+
+    Returns
+    -------
+    LMIProblem
+        Variables ``y = [svec P, lambda (, svec Q)]`` with slices ``"P"``, ``"lambda"``
+        (``"Q"``); unpack with :func:`unpack_symmetric`. Block 0 is the main LMI, block 1
+        ``P - p_min I``, then ``Q - eps I`` (Thm 3) and the region blocks
+        (``meta["region_blocks"]``).
+    """
+    At = np.asarray(At, dtype=np.float64)
+    nxt = At.shape[0] if At.ndim == 2 else -1
+    At = _check("At", At, (nxt, nxt))
+    Bt = np.asarray(Bt, dtype=np.float64)
+    nu = Bt.shape[1] if Bt.ndim == 2 else -1
+    Bt = _check("Bt", Bt, (nxt, nu))
+    N0 = np.asarray(N0, dtype=np.float64)
+    n = N0.shape[0] if N0.ndim == 2 else -1
+    N0 = _check("N0", N0, (n, nxt))
+    N = _check("N", N, (n, n))
+    N_l = _check("N_l", N_l, (nu, n))
+    G = np.hstack([At, Bt @ N_l])
+    Rv = np.hstack([N0, N])
+    return _factored_problem(G, Rv, alpha, beta, region_rows, d, eps, p_min, p_weight, q_weight)
+
+
+def lmi_problem_from_structure(
+    structure: Any,
+    alpha: ArrayLike,
+    beta: ArrayLike,
+    d: ArrayLike | None = None,
+    eps: float = 1e-6,
+    p_min: float | None = None,
+    p_weight: float = 1.0,
+    q_weight: float = 1.0,
+) -> LMIProblem:
+    """:func:`lmi_problem_thm2` for a :class:`gym_nntrack.lmi.LMIStructure` (Thm 1/2/3).
+
+    Uses its ``G = [At, Bt N_l]``, ``Rv = [N0, N_{1:l-1}]`` and region rows ``H``; requires
+    ``E = [I, 0]`` and ``Rw = [0, I]`` (as :func:`gym_nntrack.lmi.lmi_structure` builds them).
+    """
+    s = structure
+    nxt, n = int(s.n_xt), int(s.n)
+    E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
+    Rw = np.hstack([np.zeros((n, nxt)), np.eye(n)])
+    if not (np.array_equal(s.E, E) and np.array_equal(s.Rw, Rw)):
+        raise ValueError("structure must have E = [I, 0] and Rw = [0, I]")
+    return _factored_problem(s.G, s.Rv, alpha, beta, s.H, d, eps, p_min, p_weight, q_weight)
+
+
+def _factored_problem(
+    G: FloatArray,
+    Rv: FloatArray,
+    alpha: ArrayLike,
+    beta: ArrayLike,
+    region_rows: ArrayLike | None,
+    d: ArrayLike | None,
+    eps: float,
+    p_min: float | None,
+    p_weight: float,
+    q_weight: float,
+) -> LMIProblem:
+    G = np.asarray(G, dtype=np.float64)
+    Rv = np.asarray(Rv, dtype=np.float64)
+    nxt, Nm = G.shape
+    n = Nm - nxt
+    if Rv.shape != (n, Nm):
+        raise ValueError(f"Rv must have shape {(n, Nm)}, got {Rv.shape}")
+    alpha = _check("alpha", np.ravel(alpha), (n,))
+    beta = _check("beta", np.ravel(beta), (n,))
+    if np.any(alpha > beta):
+        raise ValueError("sector bounds need alpha <= beta for every neuron")
+    if not eps > 0:
+        raise ValueError("eps must be positive")
+    p_min = eps if p_min is None else float(p_min)
+    if not p_min > 0:
+        raise ValueError("p_min must be positive")
+    nP = nxt * (nxt + 1) // 2
+    a_idx, b_idx = _sym_index(nxt)
+    offdiag = np.where(a_idx == b_idx, 1.0, 2.0)
+    U = np.hstack([np.eye(Nm), G.T, Rv.T])
+    colG, colR = Nm, Nm + nxt
+    jP = np.arange(nP)
+    jL = nP + np.arange(n)
+    ej = nxt + np.arange(n)
+    pj = colR + np.arange(n)
+    # P_ab: -val sym(g_a g_b') + val sym(e_a e_b');  lambda_j: 2ab p p' - 2(a+b) sym(p e') + 2 e e'
+    var = np.concatenate([jP, jP, jL, jL, jL])
+    p = np.concatenate([colG + a_idx, a_idx, pj, pj, ej])
+    q = np.concatenate([colG + b_idx, b_idx, pj, ej, ej])
+    val = np.concatenate([-offdiag, offdiag, 2.0 * alpha * beta, -2.0 * (alpha + beta), 2.0 * np.ones(n)])
+    main = LMIBlock(-eps * np.eye(Nm), U, var, p, q, val, "main")
+    nvars = nP + n
+    n_q = 0
+    rows: FloatArray | None = None
+    dd = np.zeros(0)
+    if region_rows is not None:
+        rows = np.asarray(region_rows, dtype=np.float64)
+        if rows.ndim != 2 or rows.shape[1] < nxt:
+            raise ValueError(f"region_rows must have at least {nxt} columns, got shape {rows.shape}")
+        rows = _check("region_rows", rows, rows.shape)
+        n_q = rows.shape[1] - nxt
+        if d is None:
+            raise ValueError("region_rows need the box half-widths d")
+        dd = _check("d", np.broadcast_to(np.asarray(d, dtype=np.float64), (rows.shape[0],)), (rows.shape[0],))
+        if np.any(dd <= 0):
+            raise ValueError("box half-widths d must be positive")
+    elif d is not None:
+        raise ValueError("d given without region_rows")
+    nQ = n_q * (n_q + 1) // 2
+    jQ = nvars + np.arange(nQ)
+    nvars += nQ
+    c = np.zeros(nvars)
+    c[jP[a_idx == b_idx]] = p_weight
+    blocks = [main, _sym_block(nxt, jP, 0, -p_min * np.eye(nxt), "P > 0")]
+    slices = {"P": slice(0, nP), "lambda": slice(nP, nP + n)}
+    aq, bq = _sym_index(n_q)
+    if n_q:
+        c[jQ[aq == bq]] = q_weight
+        blocks.append(_sym_block(n_q, jQ, 0, -eps * np.eye(n_q), "Q > 0"))
+        slices["Q"] = slice(nP + n, nvars)
+    region_blocks = []
+    if rows is not None:
+        m = 1 + rows.shape[1]
+        oq = np.where(aq == bq, 1.0, 2.0)
+        for j, (h, dj) in enumerate(zip(rows, dd, strict=True)):
+            F0 = np.zeros((m, m))
+            F0[0, 0] = dj**2
+            F0[0, 1:] = F0[1:, 0] = h
+            region_blocks.append(len(blocks))
+            blocks.append(
+                LMIBlock(
+                    F0,
+                    np.eye(m),
+                    np.concatenate([jP, jQ]),
+                    np.concatenate([1 + a_idx, 1 + nxt + aq]),
+                    np.concatenate([1 + b_idx, 1 + nxt + bq]),
+                    np.concatenate([offdiag, oq]),
+                    f"region {j}",
+                )
+            )
+    return LMIProblem(
+        c=c,
+        blocks=blocks,
+        nonneg=jL,
+        slices=slices,
+        meta={"n_xt": nxt, "n": n, "n_q": n_q, "eps": eps, "p_min": p_min, "region_blocks": region_blocks},
+    )
+
+
+def _sym_block(m: int, jvars: IntArray, offset: int, F0: FloatArray, name: str) -> LMIBlock:
+    """Dense block ``F0 + [0 at offset; X]`` where ``X`` is the symmetric unknown ``jvars``."""
+    a, b = _sym_index(m)
+    val = np.where(a == b, 1.0, 2.0)
+    return LMIBlock(F0, np.eye(F0.shape[0]), jvars, offset + a, offset + b, val, name)
