@@ -242,15 +242,22 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             When ``r`` does not have shape ``(n_r,)`` or is not finite (nothing changes).
         """
         xt = self._require_state()
-        self._set_references(self._r_req, self.task.loop.reference(r).copy())
+        self._set_references(self._r_req, self._reference(r))
         return self._observe(xt)[0]
 
     def set_requested_reference(self, r: ArrayLike) -> NDArray[np.float32]:
         """Set the requested reference (and the applied one to it); return the observation."""
         xt = self._require_state()
-        r_req = self.task.loop.reference(r).copy()
+        r_req = self._reference(r)
         self._set_references(r_req, r_req)
         return self._observe(xt)[0]
+
+    def _reference(self, r: ArrayLike) -> FloatArray:
+        """A validated copy of one reference ``(n_r,)`` (``TrackingLoop.reference`` plus no batch)."""
+        arr = self.task.loop.reference(r)
+        if arr.ndim != 1:
+            raise ValueError(f"reference must have shape ({self.task.n_r},), got {arr.shape}")
+        return arr.copy()
 
     def _set_references(self, r_req: FloatArray, r_app: FloatArray) -> None:
         task = self.task
