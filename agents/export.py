@@ -32,7 +32,14 @@ from gym_nntrack.loop import InputMode, input_maps
 from gym_nntrack.network import Network
 from gym_nntrack.plant import Plant, pendulum
 
-__all__ = ["export_policy", "export_model", "detect_algorithm", "load_model", "ALGORITHMS"]
+__all__ = [
+    "export_policy",
+    "export_model",
+    "detect_algorithm",
+    "load_model",
+    "load_vecnormalize",
+    "ALGORITHMS",
+]
 
 #: algorithms whose policies can be exported
 ALGORITHMS = ("ppo", "a2c", "sac", "td3")
@@ -214,18 +221,30 @@ def export_model(
 ) -> Network:
     """Export a saved SB3 model ``.zip`` (and optional saved VecNormalize) to a Network."""
     model = load_model(path)
-    vn = None
-    if vecnormalize is not None:
-        import pickle
-
-        vpath = os.fspath(vecnormalize)
-        if not os.path.exists(vpath):
-            raise FileNotFoundError(f"VecNormalize file not found: {vpath!r}")
-        with open(vpath, "rb") as fh:
-            try:
-                vn = pickle.load(fh)  # VecNormalize.save pickles the wrapper (without its venv)
-            except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file
-                raise ValueError(f"cannot read VecNormalize file {vpath!r}: {exc}") from exc
-        if not hasattr(vn, "obs_rms"):
-            raise ValueError(f"{vpath!r} is not a saved VecNormalize")
+    vn = None if vecnormalize is None else load_vecnormalize(vecnormalize)
     return export_policy(model.policy, mode=mode, plant=plant, vecnormalize=vn)
+
+
+def load_vecnormalize(path: str | os.PathLike[str]) -> Any:
+    """Read a file written by ``VecNormalize.save`` (a pickle of the wrapper without its env).
+
+    Only load files you trust: unpickling runs code.
+
+    Raises
+    ------
+    FileNotFoundError, ValueError
+        Missing file; a file that is not a saved VecNormalize.
+    """
+    import pickle
+
+    vpath = os.fspath(path)
+    if not os.path.exists(vpath):
+        raise FileNotFoundError(f"VecNormalize file not found: {vpath!r}")
+    with open(vpath, "rb") as fh:
+        try:
+            vn = pickle.load(fh)
+        except Exception as exc:  # noqa: BLE001 - any unpickling failure is a bad file
+            raise ValueError(f"cannot read VecNormalize file {vpath!r}: {exc}") from exc
+    if not hasattr(vn, "obs_rms"):
+        raise ValueError(f"{vpath!r} is not a saved VecNormalize")
+    return vn

@@ -24,6 +24,7 @@ SUBCOMMAND_MODULES = (
     "gym_nntrack.cli.certify",
     "gym_nntrack.cli.reproduce",
     "gym_nntrack.cli.simulate",
+    "gym_nntrack.cli.agents",
 )
 
 
