@@ -232,16 +232,18 @@ class Certificate:
             x = r @ loop.M.T
             u = r @ loop.M_u.T
             k = self.network.controller(x, r)
-            xi = np.linalg.solve(loop.k_xi, np.moveaxis(u - k, -1, 0))
-            return np.concatenate([x, np.moveaxis(np.atleast_1d(xi), 0, -1)], axis=-1)
+            rhs = (u - k).reshape(-1, self.plant.n_r).T
+            xi = np.linalg.solve(loop.k_xi, rhs).T.reshape(u.shape)
+            return np.concatenate([x, xi], axis=-1)
         flat = r.reshape(-1, self.plant.n_r)
-        out = np.empty((flat.shape[0], self.plant.n_x))
         base = self.reference if self.reference is not None else np.zeros(self.plant.n_r)
-        for i, ri in enumerate(flat):
-            if self.x_star is not None and np.array_equal(ri, base):
-                out[i] = self.x_star
-            else:
-                out[i] = loop.steady_state(ri, self.network).x
+        out = np.empty((flat.shape[0], self.plant.n_x))
+        known = np.all(flat == base, axis=1) if self.x_star is not None else np.zeros(len(flat), bool)
+        out[known] = self.x_star
+        if not known.all():
+            uniq, inverse = np.unique(flat[~known], axis=0, return_inverse=True)
+            eq = np.array([loop.steady_state(ri, self.network).x for ri in uniq])
+            out[~known] = eq[np.ravel(inverse)]
         return out.reshape(*r.shape[:-1], self.plant.n_x)
 
     def level(self, xt: ArrayLike, r: ArrayLike | None = None) -> FloatArray:

@@ -223,7 +223,7 @@ def certify(
         if np.any(d_vec <= 0):
             raise ValueError("d must be positive")
     if theorem == "local":
-        ref = loop.reference(0.0 if reference is None else reference)
+        ref = loop.reference(_vec(0.0 if reference is None else reference, n_r, "reference"))
         if ref.ndim != 1:
             raise ValueError(f"reference must have shape ({n_r},)")
         try:
@@ -238,7 +238,7 @@ def certify(
 
         rule = "sound"
     elif theorem == "reference-set":
-        rnom = loop.reference(0.0 if r_nom is None else r_nom)
+        rnom = loop.reference(_vec(0.0 if r_nom is None else r_nom, n_r, "r_nom"))
         if rnom.ndim != 1:
             raise ValueError(f"r_nom must have shape ({n_r},)")
         ss = loop.steady_state(rnom, net)

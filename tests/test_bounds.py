@@ -1,0 +1,200 @@
+"""Soundness of the sector primitives and interval bounds (hypothesis; exact chords via mpmath)."""
+
+from __future__ import annotations
+
+import mpmath
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gym_nntrack import Network, get_activation
+from gym_nntrack.bounds import (
+    box_sectors,
+    chord_sectors,
+    first_layer_box,
+    global_sectors,
+    input_boxes,
+    propagate_boxes,
+)
+
+mpmath.mp.dps = 50
+
+SPECS = [
+    "tanh",
+    "sigmoid",
+    "relu",
+    "leaky_relu(0.1)",
+    "leaky_relu(2.0)",
+    "hardtanh(-1,1)",
+    "hardtanh(-0.3,2.5)",
+    "identity",
+]
+
+
+def exact(spec: str, v: float) -> mpmath.mpf:
+    """The activation at the float ``v``, in 50-digit arithmetic."""
+    act = get_activation(spec)
+    x = mpmath.mpf(float(v))
+    if act.kind == "tanh":
+        return mpmath.tanh(x)
+    if act.kind == "sigmoid":
+        return 1 / (1 + mpmath.exp(-x))
+    if act.kind == "relu":
+        return max(x, mpmath.mpf(0))
+    if act.kind == "leaky_relu":
+        return x if x >= 0 else mpmath.mpf(act.params[0]) * x
+    if act.kind == "hardtanh":
+        return min(max(x, mpmath.mpf(act.params[0])), mpmath.mpf(act.params[1]))
+    return x
+
+
+def chord(spec: str, a: float, b: float) -> mpmath.mpf:
+    """Exact-enough chord slope: precision grows with the closeness of the two points."""
+    gap = abs(b - a)
+    digits = 40 + int(max(0.0, -np.log10(gap))) + int(np.log10(1.0 + max(abs(a), abs(b))))
+    with mpmath.workdps(digits):
+        return +((exact(spec, b) - exact(spec, a)) / (mpmath.mpf(b) - mpmath.mpf(a)))
+
+
+finite = st.floats(-8.0, 8.0, allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(SPECS), finite, finite, st.floats(0, 1), st.floats(0, 1))
+def test_slope_range_bounds_every_chord(spec: str, x: float, y: float, s: float, t: float) -> None:
+    lo, hi = min(x, y), max(x, y)
+    a, b = lo + s * (hi - lo), lo + t * (hi - lo)
+    a, b = min(max(a, lo), hi), min(max(b, lo), hi)
+    dmin, dmax = get_activation(spec).slope_range(lo, hi)
+    if a == b:
+        return
+    c = chord(spec, a, b)
+    assert mpmath.mpf(float(dmin)) <= c <= mpmath.mpf(float(dmax)), (spec, lo, hi, a, b, float(c))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(SPECS), finite, finite, st.floats(0, 1), st.floats(0, 1))
+def test_chord_range_bounds_chords_about_vstar(spec: str, x: float, y: float, s: float, t: float) -> None:
+    lo, hi = min(x, y), max(x, y)
+    vs = min(max(lo + s * (hi - lo), lo), hi)
+    v = min(max(lo + t * (hi - lo), lo), hi)
+    alpha, beta = get_activation(spec).chord_range(vs, lo, hi)
+    assert alpha <= beta
+    if v == vs:
+        return
+    c = chord(spec, vs, v)
+    assert mpmath.mpf(float(alpha)) <= c <= mpmath.mpf(float(beta)), (spec, lo, hi, vs, v, float(c))
+
+
+@pytest.mark.parametrize("spec", SPECS)
+def test_chord_range_end_chords_are_tight(spec: str) -> None:
+    """The lower sector is the smaller end chord (not a loose global value) for smooth kinds."""
+    act = get_activation(spec)
+    vs, lo, hi = 0.3, -0.9, 1.7
+    alpha, _ = act.chord_range(vs, lo, hi)
+    ends = min(float(chord(spec, vs, lo)), float(chord(spec, vs, hi)), float(act.derivative(vs)))
+    assert alpha <= ends
+    assert alpha >= ends - 1e-12
+
+
+def test_tanh_known_values() -> None:
+    """Derived facts (not sampled): chords about 0 of tanh over [-d, d] are in [tanh(d)/d, 1]."""
+    act = get_activation("tanh")
+    alpha, beta = act.chord_range(0.0, -0.5, 0.5)
+    assert alpha == pytest.approx(np.tanh(0.5) / 0.5, abs=1e-14) and alpha <= np.tanh(0.5) / 0.5
+    assert beta >= 1.0
+    dmin, _ = act.slope_range(-0.5, 0.5)
+    assert dmin <= 1 - np.tanh(0.5) ** 2 <= dmin + 1e-14
+
+
+def test_slope_range_rejects_reversed_box() -> None:
+    with pytest.raises(ValueError, match="lower bound above upper"):
+        get_activation("tanh").slope_range(1.0, 0.0)
+    with pytest.raises(ValueError, match="outside its box"):
+        get_activation("tanh").chord_range(2.0, 0.0, 1.0)
+
+
+def random_network(
+    seed: int, acts: tuple[str, ...], sizes: tuple[int, ...] = (4, 3), n_in: int = 3
+) -> Network:
+    rng = np.random.default_rng(seed)
+    dims = (n_in, *sizes, 2)
+    Ws = tuple(rng.standard_normal((dims[i + 1], dims[i])) for i in range(len(dims) - 1))
+    bs = tuple(0.5 * rng.standard_normal(dims[i + 1]) for i in range(len(dims) - 1))
+    return Network(Ws, bs, acts)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.integers(0, 10_000),
+    st.sampled_from(SPECS),
+    st.sampled_from(SPECS),
+    st.floats(0.01, 3.0),
+)
+def test_input_boxes_contain_forward_passes(seed: int, a1: str, a2: str, width: float) -> None:
+    net = random_network(seed, (a1, a2))
+    rng = np.random.default_rng(seed + 1)
+    c = rng.standard_normal(net.n_in)
+    lo, hi = c - width, c + width
+    v_lo, v_hi = input_boxes(net, lo, hi)
+    w0 = rng.uniform(lo, hi, size=(2000, net.n_in))
+    w0[:8] = np.array([lo, hi, c, c, lo, hi, lo, hi])  # corners/centre too
+    vs, _ = net.forward_layers(w0)
+    for v, l_, h_ in zip(vs, v_lo, v_hi, strict=True):
+        assert np.all(v >= l_) and np.all(v <= h_)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from(SPECS), st.sampled_from(SPECS), st.floats(0.01, 2.0))
+def test_chord_and_box_sectors_hold_on_sampled_pairs(seed: int, a1: str, a2: str, d: float) -> None:
+    """Sampled points whose first layer lies in the box satisfy every returned sector."""
+    net = random_network(seed, (a1, a2), n_in=2)
+    rng = np.random.default_rng(seed + 7)
+    w_star = rng.standard_normal(net.n_in)
+    vs_layers, _ = net.forward_layers(w_star)
+    vstar = np.concatenate(vs_layers)
+    loc = chord_sectors(net, vstar, d)
+    box = box_sectors(net, vs_layers[0], d)
+    assert np.array_equal(loc.v_lo, box.v_lo) and np.array_equal(loc.v_hi, box.v_hi)
+    # inputs w0 whose first-layer pre-activation is in the box: sample and keep those inside
+    W0 = net.weights[0]
+    w0 = w_star + rng.uniform(-1, 1, size=(20000, net.n_in)) * d / np.abs(W0).sum(1).max()
+    vs, ws = net.forward_layers(w0)
+    v = np.concatenate(vs, axis=1)
+    w = np.concatenate(ws[:-1], axis=1)
+    assert np.all(v >= loc.v_lo) and np.all(v <= loc.v_hi)
+    w_star_all = np.concatenate([act(x) for act, x in zip(net.activations, vs_layers, strict=True)])
+    dv, dw = v - vstar, w - w_star_all
+    big = np.abs(dv) > 1e-6  # chord slopes of tiny gaps are dominated by rounding
+    slope = np.where(big, dw / np.where(big, dv, 1.0), 0.0)
+    tol = 1e-9
+    assert np.all(~big | (slope >= loc.alpha - tol)) and np.all(~big | (slope <= loc.beta + tol))
+    # box sectors: chords between any two sampled points
+    i, j = rng.integers(0, len(v), size=(2, 5000))
+    dv2, dw2 = v[i] - v[j], w[i] - w[j]
+    big2 = np.abs(dv2) > 1e-6
+    s2 = np.where(big2, dw2 / np.where(big2, dv2, 1.0), 0.0)
+    assert np.all(~big2 | (s2 >= box.alpha - tol)) and np.all(~big2 | (s2 <= box.beta + tol))
+    # the box rule is never tighter than the chord rule
+    assert np.all(box.alpha <= loc.alpha + 1e-15) and np.all(box.beta >= loc.beta - 1e-15)
+
+
+def test_global_sectors_per_activation() -> None:
+    net = random_network(0, ("sigmoid", "leaky_relu(0.2)"))
+    g = global_sectors(net)
+    assert np.all(g.alpha[:4] == 0.0) and np.all(g.beta[:4] == 0.25)
+    assert np.all(g.alpha[4:] == 0.2) and np.all(g.beta[4:] == 1.0)
+    assert np.all(np.isinf(g.v_lo)) and g.rule == "global"
+
+
+def test_box_errors() -> None:
+    net = random_network(1, ("tanh", "tanh"))
+    with pytest.raises(ValueError, match="positive"):
+        first_layer_box(np.zeros(4), 0.0)
+    with pytest.raises(ValueError, match="4 entries"):
+        propagate_boxes(net, np.zeros(3), np.ones(3))
+    with pytest.raises(ValueError, match="lo <= hi"):
+        propagate_boxes(net, np.ones(4), np.zeros(4))
+    with pytest.raises(ValueError, match="stacked"):
+        chord_sectors(net, np.zeros(5), 0.3)

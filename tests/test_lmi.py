@@ -1,0 +1,138 @@
+"""The LMI assembly against the closed loop it is meant to describe, and the compiled problem."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _certify_nets import lqr_gains, saturated_net
+
+from gym_nntrack import TrackingLoop, pendulum
+from gym_nntrack.bounds import chord_sectors, global_sectors
+from gym_nntrack.lmi import LMIProblem, lmi_structure, main_lmi, region_block, region_slack
+
+
+def _random_spd(n: int, rng: np.random.Generator) -> np.ndarray:
+    X = rng.standard_normal((n, n))
+    return X @ X.T + n * np.eye(n)
+
+
+@pytest.mark.parametrize("integrator", [True, False])
+@pytest.mark.parametrize("clip", [False, True])
+def test_main_lmi_is_the_lyapunov_difference_plus_multiplier_terms(integrator: bool, clip: bool) -> None:
+    """z' F z = V(xt+) - V(xt) + sum_j lam_j QC_j for z = [xt - xt*; w - w*] (paper proof of Thm 1)."""
+    rng = np.random.default_rng(3)
+    _, kxi = lqr_gains()
+    net = saturated_net(gamma=0.7)
+    if clip:
+        net = net.with_output_clip(-0.8, 0.8)  # the env's action clip as a hardtanh layer
+    loop = TrackingLoop(pendulum(), kxi, integrator=integrator)
+    r = np.array([0.1])
+    ss = loop.steady_state(r, net)
+    s = lmi_structure(net, loop, "local")
+    P = _random_spd(loop.n_xt, rng)
+    lam = rng.uniform(0.1, 2.0, s.n)
+    alpha, beta = rng.uniform(0, 0.5, s.n), rng.uniform(0.5, 1.0, s.n)
+    F = main_lmi(s, P, lam, alpha, beta)
+    for _ in range(20):
+        xt = ss.xt + 0.3 * rng.standard_normal(loop.n_xt)
+        x = xt[: loop.n_x]
+        vs, ws = net.forward_layers(net.input(x, r))
+        v, w = np.concatenate(vs), np.concatenate(ws[:-1])
+        xt_next = loop.step(xt, ws[-1], r)
+        xs_next = loop.step(ss.xt, ss.kappa, r)
+        np.testing.assert_allclose(xs_next, ss.xt, atol=1e-12)  # steady state is a fixed point
+        dV = (xt_next - ss.xt) @ P @ (xt_next - ss.xt) - (xt - ss.xt) @ P @ (xt - ss.xt)
+        dv, dw = v - ss.v, w - ss.w
+        qc = np.sum(lam * (-2 * alpha * beta * dv**2 + 2 * (alpha + beta) * dv * dw - 2 * dw**2))
+        z = np.concatenate([xt - ss.xt, dw])
+        assert z @ F @ z == pytest.approx(dV + qc, rel=1e-9, abs=1e-9)
+        # R_phi maps z to [v - v*; w - w*]
+        np.testing.assert_allclose(s.Rv @ z, dv, atol=1e-10)
+
+
+def test_corrected_thm3_region_row() -> None:
+    """v1 - v1*(r_nom) = [W0 Hx, 0 | W0 (Hx M + Hr)] [xt - xt*(r); r - r_nom] (DESIGN.md 3)."""
+    rng = np.random.default_rng(5)
+    _, kxi = lqr_gains()
+    net = saturated_net(gamma=0.7)
+    loop = TrackingLoop(pendulum(), kxi)
+    s = lmi_structure(net, loop, "reference-set")
+    r_nom = np.array([0.05])
+    v1_nom = loop.steady_state(r_nom, net).v[: s.n1]
+    n_x = loop.n_x
+    printed = np.hstack([s.H[:, : loop.n_xt], s.H[:, :n_x] @ loop.M])  # the paper's [N0^1, N0^1 M]
+    worst_printed = 0.0
+    for _ in range(10):
+        r = r_nom + 0.2 * rng.standard_normal(1)
+        xt = loop.steady_state(r, net).xt + 0.2 * rng.standard_normal(loop.n_xt)
+        v1 = net.forward_layers(net.input(xt[:n_x], r))[0][0]
+        z = np.concatenate([xt - loop.steady_state(r, net).xt, r - r_nom])
+        np.testing.assert_allclose(s.H @ z, v1 - v1_nom, atol=1e-10)
+        worst_printed = max(worst_printed, float(np.max(np.abs(printed @ z - (v1 - v1_nom)))))
+    assert worst_printed > 1e-3  # the printed row is wrong when the network sees r
+
+
+def test_region_slack_is_the_schur_complement_of_the_block() -> None:
+    rng = np.random.default_rng(2)
+    net = saturated_net()
+    loop = TrackingLoop(pendulum(), 1.0)
+    s = lmi_structure(net, loop, "local")
+    P = _random_spd(loop.n_xt, rng)
+    d = np.full(s.n1, 0.4)
+    ratio = region_slack(s, P, None, d)
+    for j in range(s.n1):
+        eig_min = np.linalg.eigvalsh(region_block(s, P, None, d, j)).min()
+        assert (ratio[j] <= 1.0) == (eig_min >= -1e-12)
+    # scaling P by the worst ratio puts the ellipsoid exactly on the box edge
+    ratio2 = region_slack(s, P * ratio.max(), None, d)
+    assert ratio2.max() == pytest.approx(1.0)
+
+
+def test_structure_errors() -> None:
+    net = saturated_net()
+    with pytest.raises(ValueError, match="unknown theorem"):
+        lmi_structure(net, TrackingLoop(pendulum(), 1.0), "thm4")
+    with pytest.raises(ValueError, match="integrator"):
+        lmi_structure(net, TrackingLoop(pendulum(), 1.0, integrator=False), "reference-set")
+    with pytest.raises(ValueError, match="input maps"):
+        lmi_structure(
+            net.with_input_maps(np.eye(3), np.zeros((3, 2))), TrackingLoop(pendulum(), 1.0), "local"
+        )
+
+
+def test_compiled_problem_resolves_like_a_fresh_one() -> None:
+    """Changing parameters (sectors, d) of one compiled problem = building it anew."""
+    _, kxi = lqr_gains()
+    net = saturated_net()
+    loop = TrackingLoop(pendulum(), kxi)
+    ss = loop.steady_state(np.zeros(1), net)
+    s = lmi_structure(net, loop, "local")
+    shared = LMIProblem(s)
+    compiled = shared.problem
+    for d in (0.3, 0.6, 1.0):
+        sec = chord_sectors(net, ss.v, d)
+        a = shared.solve(sec, d)
+        b = LMIProblem(s).solve(sec, d)
+        assert a.status == b.status == "optimal"
+        assert np.trace(a.P) == pytest.approx(np.trace(b.P), rel=1e-5)
+        F = main_lmi(s, a.P, np.maximum(a.lam, 0), sec.alpha, sec.beta)
+        assert np.linalg.eigvalsh(F).max() < 0
+    assert shared.problem is compiled and shared.n_solves == 3
+    # global sectors: Thm 1 fails for this saturating controller of an unstable plant
+    g = LMIProblem(lmi_structure(net, loop, "global")).solve(global_sectors(net))
+    assert g.status == "infeasible"
+
+
+def test_logdet_majorisation_never_worse_than_trace() -> None:
+    _, kxi = lqr_gains()
+    net = saturated_net()
+    loop = TrackingLoop(pendulum(), kxi)
+    ss = loop.steady_state(np.zeros(1), net)
+    prob = LMIProblem(lmi_structure(net, loop, "local"))
+    sec = chord_sectors(net, ss.v, 0.5)
+    tr = prob.solve(sec, 0.5, objective="trace")
+    ld = prob.solve(sec, 0.5, objective="logdet")
+    assert ld.status == "optimal" and ld.solver["mm_steps"] >= 2
+    assert np.linalg.slogdet(ld.P)[1] <= np.linalg.slogdet(tr.P)[1] + 1e-6
+    with pytest.raises(ValueError, match="range"):
+        prob.solve(sec, 0.5, objective="range")
