@@ -24,6 +24,7 @@ search over ``d`` re-solves it without rebuilding (DPP).
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -312,7 +313,9 @@ class LMIProblem:
         t0 = time.perf_counter()
         info: dict[str, Any] = {}
         try:
-            self.problem.solve(solver=solver, **options)
+            with warnings.catch_warnings():  # inaccuracy is reported by the status, not a warning
+                warnings.filterwarnings("ignore", message="Solution may be inaccurate")
+                self.problem.solve(solver=solver, **options)
             status = str(self.problem.status)
         except cp.error.SolverError as exc:
             status = "solver_error"

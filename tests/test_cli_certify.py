@@ -1,0 +1,114 @@
+"""``nntrack certify`` / ``nntrack verify``: exit codes, JSON output, clear one-line errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _certify_nets import saturated_net
+
+from gym_nntrack.cli import main
+from gym_nntrack.plant import pendulum
+
+AUTHORS = str(Path(__file__).parent / "data" / "authors_2x5_tanh_biasfree.npz")
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_certify_and_verify_round_trip(tmp_path, capsys) -> None:
+    cert = tmp_path / "c.json"
+    code, out, err = run(capsys, "certify", AUTHORS, "--no-integrator", "--d", "0.345", "-o", str(cert))
+    assert code == 0, err
+    assert "certified" in out and cert.exists()
+    code, out, _ = run(capsys, "verify", str(cert))
+    assert code == 0 and "verified" in out
+    data = json.loads(cert.read_text())
+    data["P"][0][1] *= 1.01
+    data["P"][1][0] *= 1.01
+    tampered = tmp_path / "t.json"
+    tampered.write_text(json.dumps(data))
+    code, out, _ = run(capsys, "verify", str(tampered))
+    assert code == 1 and "NOT VERIFIED" in out
+
+
+def test_json_output_is_one_object(tmp_path, capsys) -> None:
+    net = tmp_path / "net.npz"
+    saturated_net().save(net)
+    code, out, _ = run(capsys, "certify", str(net), "--theorem", "reference-set", "--k-xi", "0.768", "--json")
+    obj = json.loads(out)  # exactly one JSON object and nothing else
+    assert isinstance(obj, dict) and out.count("\n") == 1
+    assert code == (0 if obj["status"] == "certified" else 1)
+    for key in ("status", "theorem", "P", "Q", "lambda", "d", "r_nom", "reference_range", "network_sha256"):
+        assert key in obj
+    assert obj["theorem"] == "reference-set" and obj["sectors"] == "sound"
+
+
+def test_not_certified_exit_1(capsys) -> None:
+    code, out, _ = run(capsys, "certify", AUTHORS, "--theorem", "global")
+    assert code == 1 and "infeasible" in out
+
+
+def test_optimize_d_and_plant_file(tmp_path, capsys) -> None:
+    p = pendulum()
+    plant = tmp_path / "plant.npz"
+    np.savez(plant, A=p.A, B=p.B, C=p.C, Ts=p.Ts)
+    code, out, err = run(capsys, "certify", AUTHORS, "--no-integrator", "--optimize-d", "--plant", str(plant))
+    assert code == 0, err
+    assert "d search: gain" in out
+
+
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["certify", "/nonexistent/net.npz"], "not found"),
+        (["certify", "default"], "not shipped yet"),
+        (["certify", AUTHORS, "--d", "-0.1"], "--d must be"),
+        (["certify", AUTHORS, "--theorem", "reference-set", "--no-integrator"], "needs the integrator"),
+        (["certify", AUTHORS, "--plant", "/nonexistent/plant.npz"], "plant file not found"),
+        (["certify", AUTHORS, "--reference", "0.1", "0.2"], "reference"),
+        (["verify", "/nonexistent/cert.json"], "not found"),
+    ],
+)
+def test_bad_input_exit_2_one_line(capsys, argv, match: str) -> None:
+    if argv[1] == "default":
+        from importlib.resources import files
+
+        if (files("gym_nntrack") / "data" / "default_network.npz").is_file():
+            pytest.skip("the default network is shipped in this checkout")
+    code, out, err = run(capsys, *argv)
+    assert code == 2
+    assert match in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_bad_files_exit_2(tmp_path, capsys) -> None:
+    bad_net = tmp_path / "bad.npz"
+    np.savez(bad_net, W0=np.ones((3, 2)), b0=np.zeros(2))
+    code, _, err = run(capsys, "certify", str(bad_net))
+    assert code == 2 and "b0" in err
+    bad_plant = tmp_path / "p.npz"
+    np.savez(bad_plant, A=np.eye(2))
+    code, _, err = run(capsys, "certify", AUTHORS, "--plant", str(bad_plant))
+    assert code == 2 and "lacks" in err
+    junk = tmp_path / "junk.json"
+    junk.write_text("{not json")
+    code, _, err = run(capsys, "verify", str(junk))
+    assert code == 2 and "cannot read" in err
+    empty = tmp_path / "empty.json"
+    empty.write_text("{}")
+    code, _, err = run(capsys, "verify", str(empty))
+    assert code == 2
+
+
+def test_bad_flags_are_argparse_errors(capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["certify", AUTHORS, "--theorem", "thm9"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["certify", AUTHORS, "--d", "0.3", "--optimize-d"])
+    assert exc.value.code == 2
