@@ -17,6 +17,7 @@ volume of ``E_P`` (Thm 2, score ``-log det P / 2``) or the reference range (Thm 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -49,6 +50,12 @@ _CACHE: OrderedDict[tuple[Any, ...], LMIProblem] = OrderedDict()
 _CACHE_SIZE = 16
 _MAX_ATTEMPTS = 3
 _THEOREM_NAMES = {"global": "Thm 1", "local": "Thm 2", "reference-set": "Thm 3"}
+
+
+@functools.cache
+def _default_plant() -> Plant:
+    """The pendulum, discretised once (``c2d`` costs more than a 2x5 solve)."""
+    return pendulum()
 
 
 def infer_input_maps(network: Network, plant: Plant) -> Network:
@@ -202,7 +209,7 @@ def certify(
         raise TypeError(f"network must be a gym_nntrack.Network, got {type(network).__name__}")
     if not (np.isfinite(eps) and eps > 0) or not (np.isfinite(q_weight) and q_weight >= 0):
         raise ValueError("eps must be positive and q_weight non-negative")
-    plant = pendulum() if plant is None else plant
+    plant = _default_plant() if plant is None else plant
     if not isinstance(plant, Plant):
         raise TypeError(f"plant must be a gym_nntrack.Plant, got {type(plant).__name__}")
     if not integrator and theorem == "reference-set":
