@@ -143,7 +143,9 @@ class TrackingTask:
         self._wa = np.full(self.n_u, self.rho)
         self._neg_a_max = -self.a_max
         self._start_low = np.concatenate((-self.x0_range, self.reference_low))
-        self._start_high = np.concatenate((self.x0_range, self.reference_high))
+        self._start_width = np.concatenate((self.x0_range, self.reference_high)) - self._start_low
+        self._start_dim = n_x + n_r
+        self._ones_xt = np.ones(n_x + n_r)
         self._neg_u_max = None if self.u_max is None else -self.u_max
 
     # ------------------------------------------------------------------ spaces
@@ -203,8 +205,11 @@ class TrackingTask:
 
     def terminated(self, xt: FloatArray) -> Any:
         """True where the state is non-finite or ``max_i |x_i| > state_bound``."""
-        x = xt[..., : self.n_x]
-        return ~np.isfinite(xt).all(axis=-1) | (np.abs(x).max(axis=-1) > self.state_bound)
+        out = ~np.isfinite(xt @ self._ones_xt)  # a NaN/inf anywhere makes the sum non-finite
+        bound = self.state_bound
+        for j in range(self.n_x):  # column by column: faster than a reduction over a short axis
+            out |= np.abs(xt[..., j]) > bound
+        return out
 
     def info(
         self,
@@ -230,10 +235,23 @@ class TrackingTask:
         }
 
     # --------------------------------------------------------------- sampling
-    def sample_start(self, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
-        """Draw ``(xt0, r0)``: ``x0 ~ U(-x0_range, x0_range)``, ``xi0`` fixed, ``r0 ~ U(range)``."""
-        z = rng.uniform(self._start_low, self._start_high)  # one draw of [x0; r0]
-        return np.concatenate((z[: self.n_x], self.xi0)), z[self.n_x :]
+    def draw_start(self, rng: np.random.Generator) -> FloatArray:
+        """The generator draws of one reset: ``n_x + n_r`` standard uniforms (see :meth:`start`)."""
+        return rng.random(self._start_dim)
+
+    def start(self, uniforms: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Map reset draws (any leading batch shape) to ``(xt0, r0)``.
+
+        ``x0 ~ U(-x0_range, x0_range)``, ``xi0`` fixed, ``r0 ~ U(reference_range)``: each entry is
+        ``low + (high - low) * U`` with ``U ~ U[0, 1)``, computed elementwise, so a batch of draws
+        gives bit for bit the starts of the single envs.
+        """
+        z = self._start_low + self._start_width * uniforms
+        n_x = self.n_x
+        xt0 = np.empty((*z.shape[:-1], self.n_xt))
+        xt0[..., :n_x] = z[..., :n_x]
+        xt0[..., n_x:] = self.xi0
+        return xt0, z[..., n_x:]
 
     def sample_setpoints(self, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
         """Draw the next :data:`SETPOINT_CHUNK` setpoint-change coins and candidate references."""

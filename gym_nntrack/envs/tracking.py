@@ -274,7 +274,7 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """Draw (or take from ``options``) the initial state and reference; see class docstring."""
         super().reset(seed=seed)
         task = self.task
-        xt0, r0 = task.sample_start(self.np_random)
+        xt0, r0 = task.start(task.draw_start(self.np_random))
         coins = cands = None
         if task.setpoint_change_prob > 0:
             coins, cands = task.sample_setpoints(self.np_random)

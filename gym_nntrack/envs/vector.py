@@ -224,15 +224,19 @@ class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32]
                 rng if s is None else np_random(s)[0] for rng, s in zip(self._rngs, seeds, strict=True)
             ]
 
-    def _draw_start(self, i: int) -> tuple[FloatArray, FloatArray]:
-        """Reset draws of sub-env ``i`` in the single env's order: start, then setpoint chunk."""
+    def _draw_starts(self, idx: list[int]) -> tuple[FloatArray, FloatArray]:
+        """Reset draws of sub-envs ``idx``, each in the single env's order (start, setpoint chunk)."""
         assert self._rngs is not None
-        rng = self._rngs[i]
-        xt0, r0 = self.task.sample_start(rng)
-        if self._coins is not None and self._cands is not None:
-            self._coins[i], self._cands[i] = self.task.sample_setpoints(rng)
-            self._ptr[i] = 0
-        return xt0, r0
+        task, rngs = self.task, self._rngs
+        chunks = self._coins is not None and self._cands is not None
+        draws = []
+        for i in idx:
+            draws.append(task.draw_start(rngs[i]))
+            if chunks:
+                self._coins[i], self._cands[i] = task.sample_setpoints(rngs[i])  # type: ignore[index]
+        if chunks:
+            self._ptr[idx] = 0
+        return task.start(np.array(draws))
 
     def reset(
         self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
@@ -246,9 +250,7 @@ class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32]
         if task.setpoint_change_prob > 0:
             self._coins = np.empty((N, SETPOINT_CHUNK))
             self._cands = np.empty((N, SETPOINT_CHUNK, task.n_r))
-        starts = [self._draw_start(i) for i in range(N)]
-        xt0 = np.array([s[0] for s in starts])
-        r0 = np.array([s[1] for s in starts])
+        xt0, r0 = self._draw_starts(list(range(N)))
         xt0, r0 = task.apply_options(xt0, r0, options, batch=N)
         self._xt = xt0
         self._r_req, self._r_app = r0, r0.copy()
@@ -296,12 +298,13 @@ class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32]
             self._change_setpoints(~prev_done)
         if any_reset:
             idx = np.flatnonzero(prev_done)
-            for i in idx.tolist():
-                xt0, r0 = self._draw_start(i)
-                xt_next[i] = xt0
-                self._r_req[i] = r0
-                self._r_app[i] = r0
-                self._x_req[i] = task.x_star(r0)
+            xt0, r0 = self._draw_starts(idx.tolist())
+            xt_next[idx] = xt0
+            r_req, r_app, x_req = self._r_req.copy(), self._r_app.copy(), self._x_req.copy()
+            r_req[idx] = r0
+            r_app[idx] = r0
+            x_req[idx] = task.x_star(r0)
+            self._r_req, self._r_app, self._x_req = r_req, r_app, x_req
             u[idx] = 0.0
             saturated[idx] = False
             rewards[idx] = 0.0
