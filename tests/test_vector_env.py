@@ -64,7 +64,7 @@ def test_native_sync_and_single_envs_agree_step_by_step(kwargs: dict) -> None:
     _assert_infos_agree(i1, i2)
     rng = np.random.default_rng(0)
     done = np.zeros(N, dtype=bool)
-    n_resets = n_term = 0
+    n_resets = n_term = n_sat = 0
     loop = native.unwrapped.loop
     for _ in range(steps):
         a = rng.uniform(-1.5, 1.5, native.action_space.shape).astype(np.float32)
@@ -73,9 +73,10 @@ def test_native_sync_and_single_envs_agree_step_by_step(kwargs: dict) -> None:
         o2, r2, te2, tr2, i2 = sync.step(a)
         o3, r3, te3, tr3, i3 = _singles_step(singles, done, a)
         active = ~done
-        if "u_max" not in kw:  # exactly the paper's loop on the batch
-            a_c = np.clip(a.astype(np.float64), -1.0, 1.0)
-            assert np.array_equal(native.unwrapped.xt[active], loop.step(xt, a_c, r_app)[active])
+        exact = active & ~i1["input_saturated"]  # exactly the paper's loop on the batch
+        a_c = np.clip(a.astype(np.float64), -1.0, 1.0)
+        assert np.array_equal(native.unwrapped.xt[exact], loop.step(xt, a_c, r_app)[exact])
+        n_sat += int(i1["input_saturated"].sum())
         np.testing.assert_allclose(o1, o2, rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(o1, o3, rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(r1, r2, rtol=1e-12, atol=1e-13)
@@ -89,6 +90,7 @@ def test_native_sync_and_single_envs_agree_step_by_step(kwargs: dict) -> None:
         n_term += int(te1.sum())
         done = te1 | tr1
     assert n_resets > 20 and n_term > 0  # autoreset was exercised by terminations and truncations
+    assert (n_sat > 0) == ("u_max" in kw)
 
 
 def test_make_vec_1024_and_shapes() -> None:

@@ -197,8 +197,8 @@ class TrackingTask:
         if self.u_max is not None:
             u_sat = np.minimum(np.maximum(u, self._neg_u_max), self.u_max)
             saturated = (u_sat != u).any(axis=-1)
-            if np.any(saturated):
-                a = u_sat - kxi
+            if np.any(saturated):  # a_eff = u_sat - k_xi xi only where the saturation acted
+                a = np.where(np.expand_dims(saturated, -1), u_sat - kxi, a)
             u = u_sat
         xt_next = xt @ self._AtT + a @ self._BtT + r_applied @ self._BrT
         return xt_next, u, saturated, cost
