@@ -10,7 +10,10 @@ quadratic constraint of paper eq. ``QC_NN``. Three rules:
   sectors); for a *set* of references (Thm 3) the sound rule is the slope range of ``phi`` over
   each box, valid for every chord between two points of the box, hence about every steady state
   ``v*(r)`` of the certified set (DESIGN.md section 3);
-* ``"paper"`` (Thm 3 only) -- chords about ``v*(r_nom)`` only, as printed; reproduction only.
+* ``"paper"`` (Thm 3 only) -- chords about ``v*(r_nom)`` only, as printed; reproduction only;
+* ``"sound-tight"`` (Thm 3) -- chords between any point of the box and any steady state
+  ``v*(r)`` of a given reference ball ``|r - r_nom| <= rho`` (the tighter sound variant of
+  DESIGN.md section 3; the certificate must then keep its references inside that ball).
 
 Every bound comes from the activation's shape (:meth:`Activation.slope_range`,
 :meth:`Activation.chord_range`) and outward-rounded interval arithmetic, never from sampling.
@@ -36,10 +39,12 @@ __all__ = [
     "chord_sectors",
     "box_sectors",
     "split_layers",
+    "steady_state_set",
+    "set_chord_sectors",
 ]
 
 FloatArray = NDArray[np.float64]
-SectorRule = Literal["global", "sound", "paper"]
+SectorRule = Literal["global", "sound", "paper", "sound-tight"]
 _EPS = float(np.finfo(np.float64).eps)
 
 
@@ -195,3 +200,51 @@ def box_sectors(network: Network, vstar1: ArrayLike, d: ArrayLike) -> Sectors:
         al.append(a)
         be.append(b)
     return Sectors(_stack(al), _stack(be), _stack(los), _stack(his), "sound")
+
+
+def steady_state_set(
+    network: Network, v1_nom: ArrayLike, G_r: ArrayLike, rho: float
+) -> tuple[FloatArray, FloatArray]:
+    """Boxes containing ``v*(r)`` for every ``|r - r_nom|_2 <= rho`` (stacked, all layers).
+
+    The first layer is affine in the reference, ``v^1*(r) = v^1*(r_nom) + G_r (r - r_nom)`` with
+    ``G_r = W^0 (Hx M + Hr)`` (the corrected Thm 3 region row), so its exact range over the
+    ball is ``v^1*(r_nom) +- rho |G_r|_row``; deeper layers by interval propagation.
+    """
+    G = np.atleast_2d(np.asarray(G_r, dtype=np.float64))
+    c = np.asarray(v1_nom, dtype=np.float64)
+    if not (np.isfinite(rho) and rho >= 0):
+        raise ValueError("rho must be a non-negative number")
+    half = rho * np.linalg.norm(G, axis=1)
+    half = half + 4 * _EPS * (np.abs(c) + half)
+    los, his = propagate_boxes(network, c - half, c + half)
+    return _stack(los), _stack(his)
+
+
+def set_chord_sectors(network: Network, box: Sectors, s_lo: ArrayLike, s_hi: ArrayLike) -> Sectors:
+    """Sectors for chords between any ``v`` in the boxes and any steady state in ``[s_lo, s_hi]``.
+
+    For a unimodal derivative the lower chord bound about ``v*`` (the smaller end chord or the
+    limit ``phi'(v*)``) is quasi-concave in ``v*`` as well, so its minimum over the set of
+    steady states is at one of the set's ends: ``alpha = min(chord_range(s_lo), chord_range(s_hi))``.
+    The set is intersected with the box first (every certified steady state lies in the box).
+    The upper bound is the slope range's ``sup phi'`` over the box.
+    """
+    lo_all = np.maximum(np.asarray(s_lo, dtype=np.float64), box.v_lo)
+    hi_all = np.minimum(np.asarray(s_hi, dtype=np.float64), box.v_hi)
+    if np.any(lo_all > hi_all):
+        raise ValueError("the steady-state set misses the boxes (reference ball too large)")
+    al, be = [], []
+    for act, lo, hi, sl, sh in zip(
+        network.activations,
+        split_layers(network, box.v_lo),
+        split_layers(network, box.v_hi),
+        split_layers(network, lo_all),
+        split_layers(network, hi_all),
+        strict=True,
+    ):
+        a1, b1 = act.chord_range(sl, lo, hi)
+        a2, _ = act.chord_range(sh, lo, hi)
+        al.append(np.minimum(a1, a2))
+        be.append(b1)
+    return Sectors(_stack(al), _stack(be), box.v_lo.copy(), box.v_hi.copy(), "sound-tight")

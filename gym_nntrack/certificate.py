@@ -27,7 +27,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.bounds import Sectors, box_sectors, chord_sectors, global_sectors
+from gym_nntrack.bounds import (
+    Sectors,
+    box_sectors,
+    chord_sectors,
+    global_sectors,
+    set_chord_sectors,
+    steady_state_set,
+)
 from gym_nntrack.lmi import (
     THEOREMS,
     lmi_structure,
@@ -43,7 +50,7 @@ __all__ = ["Certificate", "CertificateError", "CertificateFormatError", "STATUSE
 
 FloatArray = NDArray[np.float64]
 STATUSES = ("certified", "infeasible", "not_certified")
-SECTOR_RULES = ("global", "sound", "paper")
+SECTOR_RULES = ("global", "sound", "paper", "sound-tight")
 FORMAT_VERSION = 1
 #: the verified region ratio ``h Z^-1 h' / d^2`` must not exceed this (float-error head-room)
 REGION_TOL = 1.0 - 1e-12
@@ -91,7 +98,10 @@ class Certificate:
     x_star : (n_x,) array or None
         The plant steady state the sectors are about (Thm 2: at ``reference``; Thm 3: at
         ``r_nom``; regulation: the equilibrium found numerically).
-    sectors : {"global", "sound", "paper"}
+    rho : float or None
+        ``"sound-tight"`` Thm 3 only: radius of the reference ball the sectors were computed
+        for; the certificate then has ``Q >= I / rho^2``.
+    sectors : {"global", "sound", "paper", "sound-tight"}
         Rule of the sectors (see :mod:`gym_nntrack.bounds`).
     alpha, beta, v_lo, v_hi : (n,) arrays
         Sectors and the boxes of the pre-activations.
@@ -120,6 +130,7 @@ class Certificate:
     reference: FloatArray | None = None
     r_nom: FloatArray | None = None
     x_star: FloatArray | None = None
+    rho: float | None = None
     sectors: str = "global"
     alpha: FloatArray | None = None
     beta: FloatArray | None = None
@@ -324,6 +335,7 @@ class Certificate:
             "sectors": self.sectors,
             "integrator": bool(self.integrator),
             "network": self.network.sha256(),
+            "rho": self.rho,
         }
         h.update(json.dumps(meta, sort_keys=True).encode())
         arrays: list[Any] = [self.plant.A, self.plant.B, self.plant.C, [self.plant.Ts], self.k_xi]
@@ -363,9 +375,18 @@ class Certificate:
             return chord_sectors(net, v, self.d, "sound")
         assert self.r_nom is not None
         ss = loop.steady_state(self.r_nom, net)
+        n1 = net.layer_sizes[0]
         if self.sectors == "paper":
             return chord_sectors(net, ss.v, self.d, "paper")
-        return box_sectors(net, ss.v[: net.layer_sizes[0]], self.d)
+        box = box_sectors(net, ss.v[:n1], self.d)
+        if self.sectors == "sound-tight":
+            if self.rho is None or not self.rho > 0:
+                raise CertificateError("a sound-tight certificate needs its reference radius rho")
+            assert loop.M is not None and net.Hx is not None and net.Hr is not None
+            G_r = net.weights[0] @ (net.Hx @ loop.M + net.Hr)
+            s_lo, s_hi = steady_state_set(net, ss.v[:n1], G_r, self.rho)
+            return set_chord_sectors(net, box, s_lo, s_hi)
+        return box
 
     def _check(self) -> dict[str, float]:
         """The solver-independent checks (any status); raises :class:`CertificateError`."""
@@ -432,6 +453,14 @@ class Certificate:
                     raise CertificateError(
                         f"Q is not symmetric positive definite (smallest eigenvalue {q_min:.3g})"
                     )
+                if self.sectors == "sound-tight":
+                    assert self.rho is not None
+                    margins["Q_ball_ratio"] = q_min * self.rho**2
+                    if not q_min * self.rho**2 >= 1.0:
+                        raise CertificateError(
+                            f"the certified references leave the ball |r - r_nom| <= rho = {self.rho:.6g} "
+                            "the sound-tight sectors were computed for"
+                        )
             try:
                 ratio = region_slack(s, P, self.Q, self.d)
             except np.linalg.LinAlgError as exc:
@@ -485,6 +514,7 @@ class Certificate:
             "k_xi": self.k_xi,
             "integrator": bool(self.integrator),
             "x_star": self.x_star,
+            "rho": self.rho,
             "plant": {"A": self.plant.A, "B": self.plant.B, "C": self.plant.C, "Ts": float(self.plant.Ts)},
             "network": self.network.to_dict(),
             "network_sha256": self.network_sha256,
@@ -557,6 +587,7 @@ class Certificate:
                 reference=_dec(data.get("reference")),
                 r_nom=_dec(data.get("r_nom")),
                 x_star=_dec(data.get("x_star")),
+                rho=None if data.get("rho") is None else float(data["rho"]),
                 sectors=data.get("sectors", "global"),
                 alpha=_dec(data.get("alpha")),
                 beta=_dec(data.get("beta")),

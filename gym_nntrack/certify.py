@@ -26,7 +26,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from gym_nntrack.bounds import Sectors, box_sectors, chord_sectors, global_sectors
+from gym_nntrack.bounds import (
+    Sectors,
+    box_sectors,
+    chord_sectors,
+    global_sectors,
+    set_chord_sectors,
+    steady_state_set,
+)
 from gym_nntrack.certificate import Certificate, CertificateError
 from gym_nntrack.lmi import (
     DEFAULT_EPS,
@@ -45,7 +52,7 @@ __all__ = ["certify", "infer_input_maps", "DEFAULT_D", "SECTOR_CHOICES", "optimi
 
 #: default first-layer half-width (the paper's example, section 4: d_i = 0.345)
 DEFAULT_D = 0.345
-SECTOR_CHOICES = ("sound", "paper")
+SECTOR_CHOICES = ("sound", "paper", "sound-tight")
 _CACHE: OrderedDict[tuple[Any, ...], LMIProblem] = OrderedDict()
 _CACHE_SIZE = 16
 _MAX_ATTEMPTS = 3
@@ -162,11 +169,14 @@ def certify(
     integrator : bool
         False: regulation loop ``x+ = A x + B kappa(x, r)`` about its numerically found
         equilibrium (Yin et al.'s setting; Thm 1 and Thm 2 only).
-    sectors : {"sound", "paper"}
+    sectors : {"sound", "paper", "sound-tight"}
         Thm 3 only: ``"sound"`` (default) uses the slope range over each box, valid about every
         steady state of the certified set; ``"paper"`` the chords about ``v*(r_nom)`` as printed
-        (not sound for ``r != r_nom``; labelled ``"paper"`` in the certificate). Thm 2 chords
-        about its own steady state are sound either way (labelled ``"sound"``).
+        (not sound for ``r != r_nom``; labelled ``"paper"`` in the certificate);
+        ``"sound-tight"`` chords between the box and the steady states of a reference ball
+        ``|r - r_nom| <= rho`` with ``Q >= I / rho^2`` imposed and ``rho`` searched (sound and
+        tighter; several solves). Thm 2 chords about its own steady state are sound either way
+        (labelled ``"sound"``).
     objective : {"trace", "logdet", "range"}
         ``trace`` P (+ ``q_weight`` trace Q): the paper's; ``logdet``: maximum volume;
         ``range`` (Thm 3): favour the reference range (DESIGN.md section 5).
@@ -200,7 +210,9 @@ def certify(
     if theorem not in THEOREMS:
         raise ValueError(f"unknown theorem {theorem!r}; use one of {', '.join(THEOREMS)}")
     if sectors not in SECTOR_CHOICES:
-        raise ValueError(f"unknown sectors {sectors!r}; use 'sound' or 'paper'")
+        raise ValueError(f"unknown sectors {sectors!r}; use 'sound', 'paper' or 'sound-tight'")
+    if sectors == "sound-tight" and theorem != "reference-set":
+        raise ValueError("sectors 'sound-tight' are for theorem='reference-set' (Thm 3)")
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}; use one of {', '.join(OBJECTIVES)}")
     if objective == "range" and theorem != "reference-set":
@@ -256,6 +268,15 @@ def certify(
             def make_sectors(dd: np.ndarray) -> Sectors:
                 return chord_sectors(net, v_star, dd, "paper")
 
+        elif sectors == "sound-tight":
+            assert structure_problem.structure.H is not None
+            G_r = structure_problem.structure.H[:, loop.n_xt :]
+
+            def make_sectors(dd: np.ndarray, rho: float = 0.0) -> Sectors:
+                box = box_sectors(net, v_star[:n1], dd)
+                s_lo, s_hi = steady_state_set(net, v_star[:n1], G_r, rho)
+                return set_chord_sectors(net, box, s_lo, s_hi)
+
         else:
 
             def make_sectors(dd: np.ndarray) -> Sectors:
@@ -287,12 +308,33 @@ def certify(
     search_report = None
     if optimize_d and theorem != "global":
         assert d_vec is not None
+        search_sectors = make_sectors
+        search_base = base
+        if rule == "sound-tight":  # search d with the box rule, then the reference ball at the best d
+
+            def search_sectors(dd: np.ndarray) -> Sectors:
+                return box_sectors(net, v_star[:n1], dd)
+
+            search_base = dict(base, sectors="sound")
         d_vec, search_report = optimize_d_search(
-            lambda dd: _solve_once(structure_problem, make_sectors, dd, base, eps, solver, opts),
+            lambda dd: _solve_once(structure_problem, search_sectors, dd, search_base, eps, solver, opts),
             d_vec,
             theorem,
         )
-    cert = _solve_once(structure_problem, make_sectors, d_vec, base, eps, solver, opts)
+    if rule == "sound-tight":
+        assert d_vec is not None
+        cert = _rho_search(
+            structure_problem,
+            make_sectors,
+            box_sectors(net, v_star[:n1], d_vec),
+            d_vec,
+            base,
+            eps,
+            solver,
+            opts,
+        )
+    else:
+        cert = _solve_once(structure_problem, make_sectors, d_vec, base, eps, solver, opts)
     if search_report is not None:
         cert.solver["d_search"] = search_report
     cert.time_s = time.perf_counter() - t_start
@@ -307,17 +349,35 @@ def _solve_once(
     eps: float,
     solver: str,
     opts: dict[str, Any],
+    rho: float | None = None,
 ) -> Certificate:
-    """One certificate for one ``d``: solve (raising the margin if needed), repair, verify."""
+    """One certificate for one ``d``: solve (raising the margin if needed), repair, verify.
+
+    ``rho`` (sound-tight Thm 3 only): radius of the reference ball the sectors assume; the
+    solve then imposes ``Q >= (1 + 1e-6) / rho^2 I``.
+    """
     name = _THEOREM_NAMES[base["theorem"]]
-    sec = make_sectors(d) if d is not None else make_sectors(np.zeros(0))
+    if rho is not None:
+        sec = make_sectors(d, rho)  # type: ignore[call-arg]
+        base = dict(base, rho=float(rho))
+        q_min = (1.0 + 1e-6) / rho**2
+    else:
+        sec = make_sectors(d) if d is not None else make_sectors(np.zeros(0))
+        q_min = None
     sec_fields = dict(alpha=sec.alpha, beta=sec.beta, v_lo=sec.v_lo, v_hi=sec.v_hi, d=d)
     cur_eps = float(eps)
     last_error = ""
     sol: LMISolution | None = None
     for _attempt in range(_MAX_ATTEMPTS):
         sol = prob.solve(
-            sec, d, objective=base["objective"], eps=cur_eps, q_weight=base["q_weight"], solver=solver, **opts
+            sec,
+            d,
+            objective=base["objective"],
+            eps=cur_eps,
+            q_weight=base["q_weight"],
+            q_min=q_min,
+            solver=solver,
+            **opts,
         )
         info = dict(sol.solver, eps=cur_eps, build_time_s=prob.build_time_s)
         if sol.status in ("infeasible", "infeasible_inaccurate"):
@@ -386,6 +446,88 @@ def _solve_once(
         **sec_fields,
         **base,
     )
+
+
+def _rho_search(
+    prob: LMIProblem,
+    make_sectors: Callable[..., Sectors],
+    box: Sectors,
+    d: np.ndarray,
+    base: dict[str, Any],
+    eps: float,
+    solver: str,
+    opts: dict[str, Any],
+) -> Certificate:
+    """Sound-tight Thm 3: the largest reference ball ``rho`` whose tighter sectors certify.
+
+    Starts from the box-rule certificate's radius (feasible for the tighter sectors too),
+    grows ``rho`` by 1.3x while certified, then bisects 6 times; returns the certificate with
+    the widest certified reference range. The search is recorded in ``solver["rho_search"]``.
+    """
+    t0 = time.perf_counter()
+    start = _solve_once(prob, lambda dd: box, d, dict(base, sectors="sound"), eps, solver, opts)
+    trials: list[tuple[float, Certificate]] = []
+
+    def attempt(rho: float) -> Certificate:
+        try:
+            cert = _solve_once(prob, make_sectors, d, base, eps, solver, opts, rho=rho)
+        except ValueError as exc:  # the ball misses the boxes
+            cert = dataclasses.replace(start, status="not_certified", reason=str(exc), fingerprint="")
+        trials.append((rho, cert))
+        return cert
+
+    def width(c: Certificate) -> float:
+        return float(np.min(c.reference_range[1] - c.reference_range[0])) if c.certified else -np.inf
+
+    if start.certified:
+        assert start.Q is not None
+        rho = 1.0 / np.sqrt(np.linalg.eigvalsh(start.Q).min())
+    else:
+        rho = 1e-3
+
+    def binding(c: Certificate, r: float) -> bool:
+        # the ball constraint is active: a larger ball may certify a wider range
+        return c.certified and width(c) / 2 >= r * (1 - 1e-3)
+
+    good, bad = None, None
+    cert = attempt(rho)
+    if not binding(cert, rho):
+        rho *= 1.05
+        cert = attempt(rho)
+    while binding(cert, rho) and len(trials) < 20:
+        good = rho
+        rho *= 1.3
+        cert = attempt(rho)
+    if binding(cert, rho):
+        good = rho
+    else:
+        bad = rho
+    if good is not None and bad is not None:
+        for _ in range(5):
+            mid = np.sqrt(good * bad)
+            if binding(attempt(mid), mid):
+                good = mid
+            else:
+                bad = mid
+    best = max(trials, key=lambda t: width(t[1]))[1]
+    note = ""
+    if start.certified and width(start) >= width(best):
+        best = dataclasses.replace(
+            start,
+            reason=start.reason + "; the sound-tight search found no wider range, so this is the box-rule "
+            "(sound) certificate",
+            fingerprint="",
+        )
+        note = "box rule kept"
+    best.solver["rho_search"] = {
+        "rho_best": best.rho,
+        "n_solves": len(trials) + 1,
+        "box_rule_status": start.status,
+        "box_rule_range": None if not start.certified else [a.tolist() for a in start.reference_range],
+        "note": note,
+        "time_s": time.perf_counter() - t0,
+    }
+    return best
 
 
 def _repair(prob: LMIProblem, sol: LMISolution, d: np.ndarray | None) -> tuple[Any, Any, Any]:

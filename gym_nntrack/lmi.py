@@ -258,7 +258,7 @@ class LMIProblem:
     -----
     Parameters (changed without recompiling, cvxpy DPP): ``ab = alpha * beta`` and
     ``apb = alpha + beta`` per neuron, ``d2 = d^2`` per first-layer neuron, ``eps`` (the margin:
-    main LMI ``<= -eps I``, ``P >= eps I``), ``W_P``, ``W_Q``.
+    main LMI ``<= -eps I``, ``P >= eps I``), ``W_P``, ``W_Q``, ``q_min`` (``Q >= q_min I``).
     """
 
     def __init__(self, structure: LMIStructure) -> None:
@@ -283,6 +283,7 @@ class LMIProblem:
         cons = [F << -self.eps * np.eye(N)]
         self.Q = None
         self.W_Q = None
+        self.q_min = None
         self.d2 = None
         if s.theorem == "global":
             cons.append(P >> np.eye(s.n_xt))
@@ -295,7 +296,8 @@ class LMIProblem:
             if s.theorem == "reference-set":
                 self.Q = cp.Variable((s.n_r, s.n_r), symmetric=True, name="Q")
                 self.W_Q = cp.Parameter((s.n_r, s.n_r), name="W_Q", value=np.eye(s.n_r))
-                cons.append(self.Q >> self.eps * np.eye(s.n_r))
+                self.q_min = cp.Parameter(nonneg=True, name="q_min", value=DEFAULT_EPS)
+                cons.append(self.Q >> self.q_min * np.eye(s.n_r))
                 Z = cp.bmat([[P, np.zeros((s.n_xt, s.n_r))], [np.zeros((s.n_r, s.n_xt)), self.Q]])
                 obj = obj + cp.sum(cp.multiply(self.W_Q, self.Q))
             else:
@@ -348,6 +350,7 @@ class LMIProblem:
         q_weight: float = 1.0,
         p_weight: float = 1e-4,
         logdet_steps: int = 8,
+        q_min: float | None = None,
         solver: str = "CLARABEL",
         **solver_options: Any,
     ) -> LMISolution:
@@ -355,7 +358,8 @@ class LMIProblem:
 
         For ``objective="logdet"`` up to ``logdet_steps`` majorisation steps are taken (stops
         when ``log det`` improves by less than 1e-4); the solver info sums their times and
-        iterations and records ``mm_steps``.
+        iterations and records ``mm_steps``. ``q_min`` (Thm 3) imposes ``Q >= q_min I``, i.e.
+        the certified references within a ball of radius ``q_min^-1/2`` about ``r_nom``.
         """
         s = self.structure
         if objective not in OBJECTIVES:
@@ -378,6 +382,8 @@ class LMIProblem:
             self.W_P.value = p_weight * eye_p
         else:
             self.W_P.value = eye_p
+        if self.q_min is not None:
+            self.q_min.value = float(eps if q_min is None else max(q_min, eps))
         if self.W_Q is not None:
             self.W_Q.value = eye_q * (1.0 if objective in ("range", "logdet") else q_weight)
         status, info = self._solve_raw(solver, solver_options)

@@ -16,6 +16,8 @@ from gym_nntrack.bounds import (
     global_sectors,
     input_boxes,
     propagate_boxes,
+    set_chord_sectors,
+    steady_state_set,
 )
 
 mpmath.mp.dps = 50
@@ -198,3 +200,33 @@ def test_box_errors() -> None:
         propagate_boxes(net, np.ones(4), np.zeros(4))
     with pytest.raises(ValueError, match="stacked"):
         chord_sectors(net, np.zeros(5), 0.3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from(SPECS), st.floats(0.05, 1.5), st.floats(0.0, 1.0))
+def test_set_chord_sectors_hold_between_box_and_steady_state_set(
+    seed: int, a1: str, d: float, rho: float
+) -> None:
+    """Chords from any box point to any steady state of the reference ball satisfy the sectors."""
+    net = random_network(seed, (a1, "tanh"), n_in=2)
+    rng = np.random.default_rng(seed + 3)
+    v1_nom = rng.standard_normal(4)
+    G_r = 0.3 * rng.standard_normal((4, 1))
+    box = box_sectors(net, v1_nom, d)
+    try:
+        s_lo, s_hi = steady_state_set(net, v1_nom, G_r, rho)
+        sec = set_chord_sectors(net, box, s_lo, s_hi)
+    except ValueError:
+        return  # the ball's steady states miss the boxes: nothing is certified then
+    assert np.all(sec.alpha >= box.alpha - 1e-15) and np.all(sec.beta <= box.beta + 1e-15)
+    lo = np.maximum(s_lo, box.v_lo)
+    hi = np.minimum(s_hi, box.v_hi)
+    v = rng.uniform(box.v_lo, box.v_hi, size=(4000, box.v_lo.size))
+    vs = rng.uniform(lo, hi, size=(4000, box.v_lo.size))
+    acts = [net.activations[0]] * 4 + [net.activations[1]] * 3
+    fv = np.column_stack([acts[j](v[:, j]) for j in range(7)])
+    fs = np.column_stack([acts[j](vs[:, j]) for j in range(7)])
+    dv = v - vs
+    big = np.abs(dv) > 1e-6
+    slope = np.where(big, (fv - fs) / np.where(big, dv, 1.0), 0.0)
+    assert np.all(~big | (slope >= sec.alpha - 1e-9)) and np.all(~big | (slope <= sec.beta + 1e-9))

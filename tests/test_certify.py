@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from pathlib import Path
 
@@ -257,3 +258,22 @@ def test_failing_solves_are_never_certified(monkeypatch, status: str, corrupt: b
     assert cert.status == "not_certified" and not cert.certified
     assert expect in cert.reason
     assert not cert.contains(np.zeros((1, 3))).any()
+
+
+def test_sound_tight_thm3_is_sound_and_never_narrower() -> None:
+    _, kxi = lqr_gains()
+    net = saturated_net(layer2=(0.8, 1.2), gamma=0.7)
+    box = certify(net, theorem="reference-set", d=0.345, k_xi=kxi, objective="range")
+    tight = certify(net, theorem="reference-set", d=0.345, k_xi=kxi, objective="range", sectors="sound-tight")
+    assert tight.certified, tight.reason
+    assert tight.reference_range[1][0] >= box.reference_range[1][0] * (1 - 1e-9)
+    if tight.sectors == "sound-tight":
+        assert tight.rho > 0 and np.linalg.eigvalsh(tight.Q).min() * tight.rho**2 >= 1.0
+        assert np.all(tight.alpha >= box.alpha - 1e-15)
+        margins = tight.verify()
+        assert margins["Q_ball_ratio"] >= 1.0
+        with pytest.raises(Exception, match="leave the ball|do not match"):
+            dataclasses.replace(tight, rho=tight.rho * 0.5, fingerprint="").verify()
+    _monte_carlo(tight, n=1000, seed=7)
+    with pytest.raises(ValueError, match="reference-set"):
+        certify(net, theorem="local", sectors="sound-tight")
