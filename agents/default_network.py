@@ -8,9 +8,10 @@ Recipe (the paper's section 5: an NN that imitates an MPC, |u| <= 1, k_xi = 1):
 1. Expert: :class:`agents.mpc.TrackingMPC` on the pendulum, horizon 20, ``Q = diag(10, 1)``,
    ``R = 0.1``, DARE terminal cost, ``|u| <= 1``.
 2. Data: 60 closed-loop MPC trajectories of 100 steps, reference ``r ~ U(-0.5, 0.5)`` per
-   trajectory, ``x0 = x*(r) + U(-0.5, 0.5)^2`` (numpy seed 0): 6000 pairs
+   trajectory, ``x0 = x*(r) + U(-0.5, 0.5)^2`` (numpy seed ``data_seed = 0``): 6000 pairs
    ``([x, r], u_mpc(x, r))`` - the state-feedback env's observation ``[x, r]``.
-3. Network: SB3 ``ActorCriticPolicy``, actor ``net_arch`` [5, 5], tanh (torch seed 0).
+3. Network: SB3 ``ActorCriticPolicy``, actor ``net_arch`` [5, 5], tanh (torch seed
+   ``seed = 5``, also the minibatch order).
 4. Behaviour cloning: MSE on the deterministic mean, 200 epochs of Adam (lr 1e-2, cosine
    decay, batch 256) with two penalties that make the certificates hold (DESIGN.md
    section 5): ``1e-3 ||W^1||_F^2`` (hidden-to-hidden weights; Thm 2) and
@@ -40,7 +41,8 @@ __all__ = ["RECIPE", "MEASURED", "build", "certificates", "half_range", "main"]
 
 #: the recipe's settings (see module docstring)
 RECIPE: dict[str, Any] = {
-    "seed": 0,
+    "data_seed": 0,
+    "seed": 5,
     "mode": "state_reference",
     "horizon": 20,
     "n_trajectories": 60,
@@ -84,7 +86,7 @@ def build(progress: bool = False, **overrides: Any) -> tuple[Network, dict[str, 
         cfg["steps"],
         tuple(cfg["r_range"]),
         tuple(cfg["x0_range"]),
-        seed=cfg["seed"],
+        seed=cfg["data_seed"],
         progress=progress,
     )
     t_data = time.perf_counter() - t0
