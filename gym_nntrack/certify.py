@@ -368,7 +368,7 @@ def _solve_once(
     cur_eps = float(eps)
     last_error = ""
     sol: LMISolution | None = None
-    for _attempt in range(_MAX_ATTEMPTS):
+    for attempt in range(_MAX_ATTEMPTS):
         sol = prob.solve(
             sec,
             d,
@@ -380,6 +380,16 @@ def _solve_once(
             **opts,
         )
         info = dict(sol.solver, eps=cur_eps, build_time_s=prob.build_time_s)
+        if sol.status in ("infeasible", "infeasible_inaccurate") and attempt > 0:
+            return Certificate(
+                status="not_certified",
+                reason=f"with margin eps = {eps:g} the solver returned matrices that failed verification "
+                f"({last_error}); with the larger margin {cur_eps:g} the LMIs are {sol.status}",
+                solver=info,
+                eps=cur_eps,
+                **sec_fields,
+                **base,
+            )
         if sol.status in ("infeasible", "infeasible_inaccurate"):
             return Certificate(
                 status="infeasible",
@@ -415,7 +425,7 @@ def _solve_once(
             margins = draft._check()
         except CertificateError as exc:
             last_error = str(exc)
-            if sol.status == "optimal" and "main LMI" in last_error:
+            if sol.status in ("optimal", "optimal_inaccurate") and "main LMI" in last_error:
                 cur_eps *= 30.0  # solver accuracy below the margin: ask for more head-room
                 continue
             break

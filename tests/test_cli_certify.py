@@ -112,3 +112,23 @@ def test_bad_flags_are_argparse_errors(capsys) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["certify", AUTHORS, "--d", "0.3", "--optimize-d"])
     assert exc.value.code == 2
+
+
+def test_default_network_when_shipped(capsys) -> None:
+    from importlib.resources import files
+
+    if not (files("gym_nntrack") / "data" / "default_network.npz").is_file():
+        code, _, err = run(capsys, "certify", "default")
+        assert code == 2 and "not shipped yet" in err
+        return
+    code, out, _ = run(capsys, "certify", "default", "--theorem", "local", "--json")
+    obj = json.loads(out)
+    assert obj["status"] in ("certified", "infeasible", "not_certified")
+    assert code == (0 if obj["status"] == "certified" else 1)
+
+
+def test_extra_rules_need_thm3(capsys) -> None:
+    code, _, err = run(capsys, "certify", AUTHORS, "--sectors", "sound-tight")
+    assert code == 2 and "reference-set" in err
+    code, _, err = run(capsys, "certify", AUTHORS, "--objective", "range")
+    assert code == 2 and "reference-set" in err

@@ -32,8 +32,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--r-nom", type=float, nargs="+", default=None, help="Thm 3 nominal reference (default 0)")
     p.add_argument("--k-xi", type=float, default=1.0, help="integrator gain (default 1)")
     p.add_argument("--no-integrator", action="store_true", help="regulation loop without integrator")
-    p.add_argument("--sectors", choices=("sound", "paper"), default="sound", help="Thm 3 sector rule")
-    p.add_argument("--objective", choices=("trace", "logdet"), default="trace")
+    p.add_argument(
+        "--sectors",
+        choices=("sound", "paper", "sound-tight"),
+        default="sound",
+        help="Thm 3 sector rule: sound (slope range over the boxes, default), paper (chords about "
+        "v*(r_nom), as printed; not sound for r != r_nom), sound-tight (chords to the steady states "
+        "of a searched reference ball)",
+    )
+    p.add_argument(
+        "--objective",
+        choices=("trace", "logdet", "range"),
+        default="trace",
+        help="trace P (+ trace Q; the paper's), logdet (maximum volume), range (Thm 3: widest references)",
+    )
     p.add_argument("--plant", metavar="FILE.npz", default=None, help="plant arrays A, B, C, Ts")
     p.add_argument("-o", "--output", metavar="CERT.json", default=None, help="write the certificate")
     p.add_argument("--json", action="store_true", help="print the certificate as one JSON object")
@@ -88,6 +100,10 @@ def run_certify(args: argparse.Namespace) -> int:
 
     if args.d is not None and not (np.isfinite(args.d) and args.d > 0):
         raise ValueError("--d must be a positive number")
+    if args.sectors == "sound-tight" and args.theorem != "reference-set":
+        raise ValueError("--sectors sound-tight applies to --theorem reference-set only")
+    if args.objective == "range" and args.theorem != "reference-set":
+        raise ValueError("--objective range applies to --theorem reference-set only")
     if args.no_integrator and args.theorem == "reference-set":
         raise ValueError("--theorem reference-set needs the integrator (drop --no-integrator)")
     network = _load_network(args.network)
@@ -117,7 +133,7 @@ def run_certify(args: argparse.Namespace) -> int:
             print(f"d = {np.array2string(cert.d, precision=4)}  (sectors: {cert.sectors})")
         if cert.certified and cert.theorem == "reference-set":
             lo, hi = cert.reference_range
-            print(f"certified reference range: [{lo}, {hi}]")
+            print(f"certified reference range: {np.round(lo, 6).tolist()} .. {np.round(hi, 6).tolist()}")
         search = cert.solver.get("d_search")
         if search:
             print(f"d search: gain {search['gain']} over the start d in {search['n_solves']} solves")
