@@ -21,8 +21,24 @@ Recipe (the paper's section 5: an NN that imitates an MPC, |u| <= 1, k_xi = 1):
    ``[x, r]`` and the env's action clip as a final ``hardtanh(-1, 1)`` layer, so what is
    certified is what the env applies.
 
-Certificate figures measured for the shipped file (sound sectors, Clarabel, k_xi = 1) are
-recorded in :data:`MEASURED` and printed by ``--check`` (which re-certifies).
+Certificate figures measured for the shipped file (``gym_nntrack.certify``, sound sectors,
+Clarabel, k_xi = 1, d = 0.345 unless said; ``--check`` re-certifies):
+
+- Thm 1 (global sectors): infeasible - not certified (as the paper's network).
+- Thm 2 (d = 0.345, r = 0): certified, trace P = 285.8.
+- Thm 3 (d = 0.345, r_nom = 0, sound sectors): certified for every reference in
+  [-0.206, 0.206] with the paper's trace objective (trace P = 327.2), [-0.344, 0.344] with
+  logdet, [-0.743, 0.743] with the ``range`` objective (trace P = 2518; the largest region at
+  the paper's d) and [-0.866, 0.866] with ``range`` and ``optimize_d`` (per-neuron d from
+  0.24 to 0.40). With the paper's (unsound) chord sectors the trace objective was
+  not certified.
+- Training: 6000 samples, MSE 0.0973 -> 0.000562; about 25-40 s on 2 shared cores (MPC data
+  about 20-30 s of it).
+
+Other seeds of the same recipe (1-5, measured): Thm 2 certified for 1, 2, 3, 5 and not for
+0, 4 (the solver ended ``optimal_inaccurate``, which is not a certificate); with the
+``range`` objective the certified Thm 3 ranges were 0.65-0.74. Seed 5 is the one whose Thm 3
+certificate with the paper's trace objective also contains [-0.2, 0.2].
 """
 
 from __future__ import annotations
@@ -37,7 +53,7 @@ import numpy as np
 
 from gym_nntrack.network import Network
 
-__all__ = ["RECIPE", "MEASURED", "build", "certificates", "half_range", "main"]
+__all__ = ["RECIPE", "MEASURED", "SHIPPED_SHA256", "build", "certificates", "half_range", "main"]
 
 #: the recipe's settings (see module docstring)
 RECIPE: dict[str, Any] = {
@@ -57,8 +73,15 @@ RECIPE: dict[str, Any] = {
     "reference_l2": 1e-3,
 }
 
-#: certificate figures measured on the shipped network (filled in from ``--check``)
-MEASURED: dict[str, Any] = {}
+#: ``Network.sha256()`` of the shipped ``default_network.npz``
+SHIPPED_SHA256 = "9bd8f85d6d79f5276d4254990b8fd7b169f8b605b0bc4f05d0dc363d5108d134"
+
+#: certificate figures measured on the shipped network (see module docstring)
+MEASURED: dict[str, Any] = {
+    "thm1": "infeasible",
+    "thm2_d0.345_r0_trace_P": 285.8,
+    "thm3_half_range": {"trace": 0.206, "logdet": 0.344, "range": 0.743, "range+optimize_d": 0.866},
+}
 
 
 def build(progress: bool = False, **overrides: Any) -> tuple[Network, dict[str, Any]]:
