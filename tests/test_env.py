@@ -202,6 +202,8 @@ def test_requested_and_applied_reference() -> None:
     assert np.array_equal(env.xt, env.loop.step(xt, np.zeros(1), np.array([0.05])))
     assert info["reference_applied"][0] == 0.05 and info["reference_requested"][0] == 0.1
     assert info["tracking_error"][0] == pytest.approx(0.1 - info["y"][0])
+    with pytest.raises(ValueError, match="read-only"):
+        info["x"][0] = 1.0  # info views cannot corrupt the env's state
     obs = env.set_requested_reference(-0.1)
     assert env.reference_applied[0] == -0.1 and obs[-1] == np.float32(-0.1)
     # output-error observation is r_applied - y

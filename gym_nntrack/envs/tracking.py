@@ -279,6 +279,7 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if task.setpoint_change_prob > 0:
             coins, cands = task.sample_setpoints(self.np_random)
         xt0, r0 = task.apply_options(xt0, r0, options)  # validates before any state changes
+        xt0.flags.writeable = False
         self._coins, self._cands, self._ptr = coins, cands, 0
         self._xt = xt0
         self._set_references(r0, r0)
@@ -330,6 +331,7 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             xt_next = xt @ task._AtT + al[0] * self._bt_col + self._rBr
         else:
             xt_next = xt @ task._AtT + np.array(al) @ task._BtT + self._rBr
+        xt_next.flags.writeable = False  # info["x"], info["xi"] are views of it
         self._xt = xt_next
         self._u = u = np.array(ul)
         xl = xt_next.tolist()
@@ -360,9 +362,9 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._state_cost = task.q_y * sum(map(mul, e_req, e_req)) + task.q_x * sum(map(mul, d, d))
         self._kxi_l = [sum(map(mul, row, xl[n_x:])) for row in self._K_rows]
         obs = np.array(x_l + r_app if self._state_obs else e_app, dtype=np.float32)
-        buf = np.array(y + e_req + e_app + r_req + r_app)  # one allocation, read through views
+        buf = np.array(y + e_req + e_app + r_req + r_app)  # one fresh allocation per call, read via views
         info = {
-            "x": xt[:n_x],
+            "x": xt[:n_x],  # read-only views of the (read-only) state
             "xi": xt[n_x:],
             "y": buf[:n_r],
             "u": self._u,

@@ -252,6 +252,7 @@ class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32]
             self._cands = np.empty((N, SETPOINT_CHUNK, task.n_r))
         xt0, r0 = self._draw_starts(list(range(N)))
         xt0, r0 = task.apply_options(xt0, r0, options, batch=N)
+        xt0.flags.writeable = False
         self._xt = xt0
         self._r_req, self._r_app = r0, r0.copy()
         self._x_req = task.x_star(r0)
@@ -311,6 +312,7 @@ class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32]
             terminated[idx] = False
             truncated[idx] = False
             steps[idx] = 0
+        xt_next.flags.writeable = False  # info["x"], info["xi"] are views of it
         self._xt = xt_next
         self._u = u
         self._steps = steps
