@@ -138,12 +138,25 @@ class Activation:
         hi = np.asarray(hi, dtype=np.float64)
         if np.any(lo > hi):
             raise ValueError("slope_range: lower bound above upper bound")
-        # inf of a unimodal derivative: at an end point (inner one-sided values).
-        dmin = np.minimum(self._derivative(lo, +1), self._derivative(hi, -1))
-        dmin = np.minimum(dmin, np.minimum(self._derivative(lo, -1), self._derivative(hi, +1)))
+        # A chord slope is a mean of phi' over a sub-interval, so only phi' *inside* the box
+        # matters: the inner one-sided derivatives at the ends (a kink just outside, e.g. a
+        # ReLU box [lo, 0] or a saturated hardtanh box, does not loosen the bound).
+        inner_lo = self._derivative(lo, +1)
+        inner_hi = self._derivative(hi, -1)
+        point = lo == hi
+        both_lo = (self._derivative(lo, -1), self._derivative(lo, +1))
+        # inf of a unimodal derivative: at an end point
+        dmin = np.where(point, np.minimum(*both_lo), np.minimum(inner_lo, inner_hi))
+        # sup: at clip(mode, lo, hi), one-sided towards the inside when that is an end point
         m = np.clip(self.mode, lo, hi)
-        dmax = np.maximum(self._derivative(m, -1), self._derivative(m, +1))
-        dmax = np.maximum(dmax, np.maximum(self._derivative(lo, +1), self._derivative(hi, -1)))
+        g_m = np.where(
+            m == lo,
+            self._derivative(m, +1),
+            np.where(
+                m == hi, self._derivative(m, -1), np.maximum(self._derivative(m, -1), self._derivative(m, +1))
+            ),
+        )
+        dmax = np.where(point, np.maximum(*both_lo), np.maximum(g_m, np.maximum(inner_lo, inner_hi)))
         err = self._derivative_error
         return _round_down(dmin - err), _round_up(dmax + err)
 

@@ -230,3 +230,12 @@ def test_set_chord_sectors_hold_between_box_and_steady_state_set(
     big = np.abs(dv) > 1e-6
     slope = np.where(big, (fv - fs) / np.where(big, dv, 1.0), 0.0)
     assert np.all(~big | (slope >= sec.alpha - 1e-9)) and np.all(~big | (slope <= sec.beta + 1e-9))
+
+
+def test_kinks_outside_the_box_do_not_loosen_it() -> None:
+    """Only phi' inside the box counts: an inactive ReLU or saturated clip has slope range ~[0, 0]."""
+    for spec, lo, hi in (("relu", -1.0, 0.0), ("hardtanh(-1,1)", 1.0, 3.0), ("hardtanh(-1,1)", -4.0, -1.0)):
+        dmin, dmax = get_activation(spec).slope_range(lo, hi)
+        assert abs(dmin) < 1e-300 and abs(dmax) < 1e-300
+    dmin, dmax = get_activation("leaky_relu(2.0)").slope_range(0.0, 1.0)
+    assert dmin <= 1.0 <= dmax < 1.0 + 1e-15
