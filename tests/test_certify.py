@@ -277,3 +277,20 @@ def test_sound_tight_thm3_is_sound_and_never_narrower() -> None:
     _monte_carlo(tight, n=1000, seed=7)
     with pytest.raises(ValueError, match="reference-set"):
         certify(net, theorem="local", sectors="sound-tight")
+
+
+def test_paper_sectors_can_be_unsound_the_default_is_not() -> None:
+    """DESIGN.md 3: the printed Thm 3 sectors (about v*(r_nom) only) can certify a set in which
+    the Lyapunov level increases; the sound rule's certificate never does (authors' network)."""
+    net = Network.load(AUTHORS)
+    d = [0.2196, 0.2196, 0.1819, 0.1653, 0.1653]
+    paper = certify(net, theorem="reference-set", d=d, sectors="paper", objective="range")
+    assert paper.certified and paper.sectors == "paper"
+    assert certify(net, theorem="reference-set", d=d, objective="range").status != "certified"
+    xt0, r = boundary_points(paper, 3000, 0)
+    xts, _ = paper.loop.simulate(paper.network, xt0, r, 400)
+    lev = paper.level(xts, np.broadcast_to(r, (401, *r.shape)))
+    assert np.diff(lev, axis=0).max() > 1e-4  # the "certificate" is violated
+    sound = certify(net, theorem="reference-set", d=0.1, objective="range")
+    assert sound.certified
+    _monte_carlo(sound, n=1000, steps=1500, seed=8)
