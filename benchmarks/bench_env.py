@@ -64,9 +64,16 @@ def main() -> None:
     print(
         "single env, gym.make (TimeLimit, OrderEnforcing, PassiveEnvChecker), random actions, resets included"
     )
-    print(f"  {ID}: {a * 1e6:7.2f} us/step")
-    print(f"  Pendulum-v1:                    {b * 1e6:7.2f} us/step")
+    print(f"  {ID}: {a * 1e6:7.2f} us/step (episodes end by termination, ~40 steps)")
+    print(f"  Pendulum-v1:                    {b * 1e6:7.2f} us/step (200-step episodes)")
     print(f"  ratio (target <= 1.0):          {a / b:7.3f}")
+    # the same episode length for both: no termination (state_bound=inf), truncation at 200 steps
+    same = gym.make(ID, state_bound=np.inf, max_episode_steps=200)
+    t_same = [time_single(same, actions) for _ in range(args.repeats)]
+    print(
+        f"  equal 200-step episodes (state_bound=inf): {min(t_same) * 1e6:.2f} us/step,"
+        f" ratio {min(t_same) / b:.3f}"
+    )
     # the unwrapped envs, to separate the env's own cost from the wrappers'
     ua, ub = [], []
     for _ in range(args.repeats):

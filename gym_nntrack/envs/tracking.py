@@ -7,7 +7,7 @@ part: ``u = k_xi xi + u~`` (paper eq. G_tilde, ``xt+ = At xt + Bt u~ + Br r``).
 from __future__ import annotations
 
 from math import isfinite
-from operator import mul, sub
+from operator import add, mul, sub
 from typing import Any
 
 import gymnasium as gym
@@ -311,21 +311,15 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         if not all(map(isfinite, al)):
             raise ValueError(f"action contains NaN or inf: {al}")
         task = self.task
-        al = [
-            lo if v < lo else hi if v > hi else v
-            for v, lo, hi in zip(al, self._a_lo, self._a_hi, strict=True)
-        ]
+        al = list(map(min, map(max, al, self._a_lo), self._a_hi))  # clip (no NaN here)
         reward = -(self._state_cost + task.rho * sum(map(mul, al, al)))
-        ul = [k + v for k, v in zip(self._kxi_l, al, strict=True)]
+        ul = list(map(add, self._kxi_l, al))
         saturated = False
         if self._u_lo is not None:
-            u_sat = [
-                lo if v < lo else hi if v > hi else v
-                for v, lo, hi in zip(ul, self._u_lo, self._u_hi, strict=True)
-            ]
+            u_sat = list(map(min, map(max, ul, self._u_lo), self._u_hi))
             if u_sat != ul:
                 saturated = True
-                al = [us - k for us, k in zip(u_sat, self._kxi_l, strict=True)]  # a_eff = u_sat - k_xi xi
+                al = list(map(sub, u_sat, self._kxi_l))  # a_eff = u_sat - k_xi xi
                 ul = u_sat
         if self._bt_col is not None:  # n_u = 1: a @ Bt.T is the single product a_0 * Bt[:, 0]
             xt_next = xt @ task._AtT + al[0] * self._bt_col + self._rBr
