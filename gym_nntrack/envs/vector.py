@@ -246,6 +246,8 @@ class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32]
         N = self.num_envs
         if options:  # validate before anything changes
             task.apply_options(np.zeros((N, task.n_xt)), np.zeros((N, task.n_r)), options, batch=N)
+        if isinstance(seed, int | np.integer):
+            super().reset(seed=int(seed))  # VectorEnv.np_random / np_random_seed, like other vector envs
         self._seed(seed)
         if task.setpoint_change_prob > 0:
             self._coins = np.empty((N, SETPOINT_CHUNK))
