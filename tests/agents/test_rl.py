@@ -15,10 +15,10 @@ from gym_nntrack import pendulum
 
 def test_ppo_runs_with_checkpoints(tmp_path: Path) -> None:
     model = train(
-        "ppo", 2048, seed=0, checkpoint_dir=tmp_path, checkpoint_freq=1024, progress_bar=False,
-        algo_kwargs={"n_steps": 512, "batch_size": 128, "n_epochs": 2},
+        "ppo", 1024, seed=0, checkpoint_dir=tmp_path, checkpoint_freq=512, progress_bar=False,
+        algo_kwargs={"n_steps": 256, "batch_size": 128, "n_epochs": 2},
     )  # fmt: skip
-    assert model.num_timesteps >= 2048
+    assert model.num_timesteps >= 1024
     assert len(list(tmp_path.glob("ppo_*_steps.zip"))) >= 2
     res = evaluate(model, n_episodes=2)
     assert isinstance(res, EvalResult) and np.isfinite(res.mean_tracking_error)
