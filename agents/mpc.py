@@ -11,9 +11,11 @@ with the finite-horizon problem
 
 where ``P`` solves the DARE of ``(A, B, Q, R)`` (``control.dare``), so the MPC equals the
 LQR wherever its constraint is inactive. The problem is built once with cvxpy
-``Parameter`` s ``x0`` and ``r`` (DPP: cvxpy caches the canonicalisation) and re-solved with
-Clarabel. A solve that does not return ``optimal`` raises :class:`MPCSolveError`; batch
-rollouts record it in a status array instead of replacing the input.
+``Parameter`` s ``x0`` and ``r`` (DPP); its compiled QP data, affine in ``(x0, r)``, is
+handed once to a Clarabel solver that every solve updates and re-solves (cvxpy's per-solve
+overhead was several times the solve itself). A solve that Clarabel does not report as
+``Solved`` raises :class:`MPCSolveError`; batch rollouts record it in a status array
+instead of replacing the input.
 """
 
 from __future__ import annotations
@@ -156,6 +158,53 @@ class TrackingMPC:
         self._problem = cp.Problem(cp.Minimize(cost), cons)
         if not self._problem.is_dpp():  # pragma: no cover - construction above is DPP
             raise RuntimeError("MPC problem is not DPP; parameters would be re-canonicalised every solve")
+        self._compile_direct()
+
+    def _compile_direct(self) -> None:
+        """Extract the QP ``min x'Px/2 + q(theta)'x s.t. A x + s = b(theta), s in K`` once.
+
+        The problem is DPP with ``theta = (x0, r)`` entering only ``q`` and ``b``, affinely; the
+        affine maps are read off cvxpy's own compiled data at ``theta = 0`` and the unit vectors
+        (exact for affine maps, checked: ``P`` and ``A`` must not change), and a Clarabel solver
+        is built once and re-solved with ``update(q=..., b=...)``. This skips cvxpy's per-solve
+        parameter application and result unpacking, which cost several times the solve itself.
+        """
+        import clarabel
+        import cvxpy as cp
+        import scipy.sparse as sp
+
+        n_th = self.plant.n_x + self.plant.n_r
+
+        def data_at(theta: FloatArray) -> dict:
+            self._x0.value = theta[: self.plant.n_x]
+            self._r.value = theta[self.plant.n_x :]
+            return self._problem.get_problem_data(cp.CLARABEL)[0]
+
+        d0 = data_at(np.zeros(n_th))
+        dims = d0["dims"]
+        if dims.soc or dims.psd or dims.exp or dims.p3d or d0.get("lower_bounds") is not None:
+            raise RuntimeError(f"unexpected cones in the MPC QP: {dims}")  # pragma: no cover
+        qs, bs = [], []
+        for i in range(n_th):
+            di = data_at(np.eye(n_th)[i])
+            if (di["P"] != d0["P"]).nnz or (di["A"] != d0["A"]).nnz:  # pragma: no cover
+                raise RuntimeError("MPC parameters enter P or A; the direct Clarabel path needs q, b only")
+            qs.append(di["c"] - d0["c"])
+            bs.append(di["b"] - d0["b"])
+        self._q0, self._Q = np.asarray(d0["c"], dtype=np.float64), np.array(qs).T
+        self._b0, self._B = np.asarray(d0["b"], dtype=np.float64), np.array(bs).T
+        col = d0[cp.settings.PARAM_PROB].var_id_to_col[self._U.id]
+        # U is (N, n_u), stored column-major: U[0, j] is at col + j N
+        self._u0_idx = col + self.horizon * np.arange(self.plant.n_r)
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        cones = [clarabel.ZeroConeT(dims.zero), clarabel.NonnegativeConeT(dims.nonneg)]
+        self._solver = clarabel.DefaultSolver(
+            sp.triu(d0["P"]).tocsc(), self._q0, d0["A"].tocsc(), self._b0, cones, settings
+        )
+        self._solved_ok = clarabel.SolverStatus.Solved
+        #: Clarabel's own time of the last solve (s)
+        self.last_solve_time = float("nan")
 
     def __repr__(self) -> str:
         return f"TrackingMPC(N={self.horizon}, u_max={self.u_max})"
@@ -173,7 +222,7 @@ class TrackingMPC:
         ValueError
             For wrongly shaped or non-finite ``x`` or ``r``.
         MPCSolveError
-            When Clarabel does not return ``optimal``.
+            When Clarabel does not report ``Solved``.
         """
         u, status = self._solve(x, r)
         if status != "optimal":
@@ -181,8 +230,6 @@ class TrackingMPC:
         return u
 
     def _solve(self, x: ArrayLike, r: ArrayLike) -> tuple[FloatArray, str]:
-        import cvxpy as cp
-
         x = np.asarray(x, dtype=np.float64).reshape(-1)
         r = np.atleast_1d(np.asarray(r, dtype=np.float64)).reshape(-1)
         if x.shape != (self.plant.n_x,) or r.shape != (self.plant.n_r,):
@@ -192,16 +239,29 @@ class TrackingMPC:
             )
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(r))):
             raise ValueError("MPC state or reference contains NaN or inf")
-        self._x0.value = x
-        self._r.value = r
+        theta = np.concatenate([x, r])
+        self._solver.update(q=self._q0 + self._Q @ theta, b=self._b0 + self._B @ theta)
+        sol = self._solver.solve()
+        self.last_solve_time = float(sol.solve_time)
+        if sol.status != self._solved_ok:
+            return np.full(self.plant.n_r, np.nan), f"clarabel: {sol.status}"
+        u = np.asarray(sol.x, dtype=np.float64)[self._u0_idx]
+        return np.clip(u, -self.u_max, self.u_max), "optimal"
+
+    def solve_cvxpy(self, x: ArrayLike, r: ArrayLike) -> tuple[FloatArray, str]:
+        """The same problem solved through cvxpy (reference for the direct path; slower)."""
+        import cvxpy as cp
+
+        self._x0.value = np.asarray(x, dtype=np.float64).reshape(-1)
+        self._r.value = np.atleast_1d(np.asarray(r, dtype=np.float64)).reshape(-1)
         try:
-            self._problem.solve(solver=cp.CLARABEL, warm_start=True)
+            self._problem.solve(solver=cp.CLARABEL)
         except cp.SolverError as exc:
             return np.full(self.plant.n_r, np.nan), f"solver_error: {exc}"
         status = str(self._problem.status)
         if status != "optimal" or self._U.value is None:
             return np.full(self.plant.n_r, np.nan), status
-        return np.clip(np.asarray(self._U.value[0], dtype=np.float64), -self.u_max, self.u_max), status
+        return np.asarray(self._U.value[0], dtype=np.float64), status
 
     __call__ = solve
 

@@ -71,3 +71,13 @@ def test_rollout_records_failure(mpc: TrackingMPC, monkeypatch: pytest.MonkeyPat
     with pytest.raises(MPCSolveError, match="infeasible"):
         monkeypatch.setattr(mpc, "_solve", lambda x, r: (np.full(1, np.nan), "infeasible"))
         mpc.solve([0.0, 0.0], [0.0])
+
+
+def test_direct_clarabel_path_equals_cvxpy(mpc: TrackingMPC) -> None:
+    """The once-extracted QP data (affine in x0, r) solves the same problem as cvxpy."""
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        x, r = rng.uniform(-0.8, 0.8, size=2), rng.uniform(-0.5, 0.5, size=1)
+        u_cvx, status = mpc.solve_cvxpy(x, r)
+        assert status == "optimal"
+        np.testing.assert_allclose(mpc.solve(x, r), u_cvx, atol=1e-7)
