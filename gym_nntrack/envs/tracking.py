@@ -158,6 +158,8 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._u_lo = None if task.u_max is None else (-task.u_max).tolist()
         self._u_hi = None if task.u_max is None else task.u_max.tolist()
         self._bt_col = task.loop.Bt[:, 0].copy() if task.n_u == 1 else None
+        self._AtT = task._AtT  # the view loop.step multiplies with
+        self._q_y, self._q_x, self._rho, self._bound = task.q_y, task.q_x, task.rho, task.state_bound
         self._xt: FloatArray | None = None
         self._u = np.zeros(task.n_u)
         self._state_cost = 0.0
@@ -312,7 +314,7 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             raise ValueError(f"action contains NaN or inf: {al}")
         task = self.task
         al = list(map(min, map(max, al, self._a_lo), self._a_hi))  # clip (no NaN here)
-        reward = -(self._state_cost + task.rho * sum(map(mul, al, al)))
+        reward = -(self._state_cost + self._rho * sum(map(mul, al, al)))
         ul = list(map(add, self._kxi_l, al))
         saturated = False
         if self._u_lo is not None:
@@ -322,14 +324,14 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
                 al = list(map(sub, u_sat, self._kxi_l))  # a_eff = u_sat - k_xi xi
                 ul = u_sat
         if self._bt_col is not None:  # n_u = 1: a @ Bt.T is the single product a_0 * Bt[:, 0]
-            xt_next = xt @ task._AtT + al[0] * self._bt_col + self._rBr
+            xt_next = xt @ self._AtT + al[0] * self._bt_col + self._rBr
         else:
-            xt_next = xt @ task._AtT + np.array(al) @ task._BtT + self._rBr
+            xt_next = xt @ self._AtT + np.array(al) @ task._BtT + self._rBr
         xt_next.flags.writeable = False  # info["x"], info["xi"] are views of it
         self._xt = xt_next
         self._u = u = np.array(ul)
         xl = xt_next.tolist()
-        terminated = not all(map(isfinite, xl)) or max(map(abs, xl[: self._n_x])) > task.state_bound
+        terminated = not all(map(isfinite, xl)) or max(map(abs, xl[: self._n_x])) > self._bound
         if terminated:
             reward -= task.termination_penalty
         if self._coins is not None:
@@ -352,8 +354,7 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         e_req = list(map(sub, r_req, y))
         e_app = e_req if r_app is r_req else list(map(sub, r_app, y))
         d = list(map(sub, x_l, self._xs_l))
-        task = self.task
-        self._state_cost = task.q_y * sum(map(mul, e_req, e_req)) + task.q_x * sum(map(mul, d, d))
+        self._state_cost = self._q_y * sum(map(mul, e_req, e_req)) + self._q_x * sum(map(mul, d, d))
         self._kxi_l = [sum(map(mul, row, xl[n_x:])) for row in self._K_rows]
         obs = np.array(x_l + r_app if self._state_obs else e_app, dtype=np.float32)
         buf = np.array(y + e_req + e_app + r_req + r_app)  # one fresh allocation per call, read via views
