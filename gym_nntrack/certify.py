@@ -55,7 +55,16 @@ DEFAULT_D = 0.345
 SECTOR_CHOICES = ("sound", "paper", "sound-tight")
 _CACHE: OrderedDict[tuple[Any, ...], LMIProblem] = OrderedDict()
 _CACHE_SIZE = 16
-_MAX_ATTEMPTS = 3
+#: solve attempts (scaled variables?, margin factor, re-centring slack): numerically hard
+#: instances get a re-centred point (objective within 0.1 % of the optimum, largest extra
+#: margin), the other scaling and more head-room; every attempt is verified independently
+_LADDER = (
+    (True, 1.0, None),
+    (False, 1.0, None),
+    (True, 1.0, 1e-3),
+    (False, 1.0, 1e-3),
+    (True, 30.0, 1e-3),
+)
 _THEOREM_NAMES = {"global": "Thm 1", "local": "Thm 2", "reference-set": "Thm 3"}
 
 
@@ -365,10 +374,11 @@ def _solve_once(
         sec = make_sectors(d) if d is not None else make_sectors(np.zeros(0))
         q_min = None
     sec_fields = dict(alpha=sec.alpha, beta=sec.beta, v_lo=sec.v_lo, v_hi=sec.v_hi, d=d)
-    cur_eps = float(eps)
-    last_error = ""
-    sol: LMISolution | None = None
-    for attempt in range(_MAX_ATTEMPTS):
+    failures: list[str] = []
+    fallback: Certificate | None = None
+    last: Certificate | None = None
+    for attempt, (scaled, mult, recenter) in enumerate(_LADDER):
+        cur_eps = float(eps) * mult
         sol = prob.solve(
             sec,
             d,
@@ -376,39 +386,33 @@ def _solve_once(
             eps=cur_eps,
             q_weight=base["q_weight"],
             q_min=q_min,
+            scale=scaled,
+            recenter=recenter,
             solver=solver,
             **opts,
         )
-        info = dict(sol.solver, eps=cur_eps, build_time_s=prob.build_time_s)
-        if sol.status in ("infeasible", "infeasible_inaccurate") and attempt > 0:
-            return Certificate(
-                status="not_certified",
-                reason=f"with margin eps = {eps:g} the solver returned matrices that failed verification "
-                f"({last_error}); with the larger margin {cur_eps:g} the LMIs are {sol.status}",
-                solver=info,
-                eps=cur_eps,
-                **sec_fields,
-                **base,
-            )
+        info = dict(sol.solver, eps=cur_eps, build_time_s=prob.build_time_s, attempt=attempt + 1)
+        how = f"{'scaled' if scaled else 'unscaled'} eps={cur_eps:g}{' re-centred' if recenter else ''}"
+        label = f"{how}: {sol.status}"
         if sol.status in ("infeasible", "infeasible_inaccurate"):
-            return Certificate(
-                status="infeasible",
-                reason=f"the LMIs of {name} are infeasible with margin eps = {cur_eps:g} for these "
-                f"sectors (solver {solver}: {sol.status})",
-                solver=info,
-                eps=cur_eps,
-                **sec_fields,
-                **base,
-            )
+            if attempt == 0:
+                return Certificate(
+                    status="infeasible",
+                    reason=f"the LMIs of {name} are infeasible with margin eps = {cur_eps:g} for these "
+                    f"sectors (solver {solver}: {sol.status})",
+                    solver=info,
+                    eps=cur_eps,
+                    **sec_fields,
+                    **base,
+                )
+            failures.append(label)
+            continue
         if sol.P is None or sol.lam is None:
-            return Certificate(
-                status="not_certified",
-                reason=f"solver {solver} returned {sol.status} without a solution",
-                solver=info,
-                eps=cur_eps,
-                **sec_fields,
-                **base,
+            failures.append(f"{label} without a solution")
+            last = last or Certificate(
+                status="not_certified", reason="", solver=info, eps=cur_eps, **sec_fields, **base
             )
+            continue
         P, Q, lam = _repair(prob, sol, d)
         draft = Certificate(
             status="not_certified",
@@ -421,41 +425,34 @@ def _solve_once(
             **sec_fields,
             **base,
         )
+        last = draft
         try:
             margins = draft._check()
         except CertificateError as exc:
-            last_error = str(exc)
-            if sol.status in ("optimal", "optimal_inaccurate") and "main LMI" in last_error:
-                cur_eps *= 30.0  # solver accuracy below the margin: ask for more head-room
-                continue
-            break
+            failures.append(f"{label}, verification failed: {exc}")
+            continue
         if sol.status != "optimal":
-            return dataclasses.replace(
-                draft,
-                reason=f"solver status {sol.status} (not optimal); the returned matrices pass the "
-                "independent checks but an inexact solve is not labelled certified",
-                margins=margins,
-                fingerprint="",
-            )
+            failures.append(f"{label} (passes the independent checks)")
+            fallback = fallback or dataclasses.replace(draft, margins=margins, fingerprint="")
+            continue
         return dataclasses.replace(
             draft,
             status="certified",
-            reason=f"{name} LMIs solved ({solver}: optimal) and verified independently",
+            reason=f"{name} LMIs solved ({solver}: optimal) and verified independently"
+            + (f" (attempt {attempt + 1}; earlier: {'; '.join(failures)})" if failures else ""),
             margins=margins,
             fingerprint="",
         )
-    assert sol is not None
-    return Certificate(
-        status="not_certified",
-        reason=f"solver status {sol.status}, but verification failed: {last_error}",
-        P=draft.P,
-        Q=draft.Q,
-        lam=draft.lam,
-        solver=draft.solver,
-        eps=cur_eps,
-        **sec_fields,
-        **base,
-    )
+    summary = "; ".join(failures)
+    if fallback is not None:
+        return dataclasses.replace(
+            fallback,
+            reason="no solve was optimal; the inexact solution passes the independent checks but an "
+            f"inexact solve is not labelled certified (not optimal) [{summary}]",
+            fingerprint="",
+        )
+    assert last is not None
+    return dataclasses.replace(last, reason=f"not certified: {summary}", fingerprint="")
 
 
 def _rho_search(

@@ -136,3 +136,27 @@ def test_logdet_majorisation_never_worse_than_trace() -> None:
     assert np.linalg.slogdet(ld.P)[1] <= np.linalg.slogdet(tr.P)[1] + 1e-6
     with pytest.raises(ValueError, match="range"):
         prob.solve(sec, 0.5, objective="range")
+
+
+def test_recentring_and_scaling_and_history_independence() -> None:
+    _, kxi = lqr_gains()
+    net = saturated_net()
+    loop = TrackingLoop(pendulum(), kxi)
+    ss = loop.steady_state(np.zeros(1), net)
+    s = lmi_structure(net, loop, "local")
+    prob = LMIProblem(s)
+    sec = chord_sectors(net, ss.v, 0.4)
+    first = prob.solve(sec, 0.4)
+    prob.solve(chord_sectors(net, ss.v, 0.8), 0.8)  # another solve in between
+    again = prob.solve(sec, 0.4)
+    np.testing.assert_array_equal(first.P, again.P)  # no hidden warm start
+    unscaled = prob.solve(sec, 0.4, scale=False)
+    assert np.trace(unscaled.P) == pytest.approx(np.trace(first.P), rel=1e-5)
+    rec = prob.solve(sec, 0.4, recenter=1e-3)
+    assert rec.solver["recentred"] and rec.status == "optimal"
+    assert np.trace(rec.P) <= np.trace(first.P) * (1 + 1e-3) + 1e-9
+
+    def margin(sol):
+        return np.linalg.eigvalsh(main_lmi(s, sol.P, np.maximum(sol.lam, 0), sec.alpha, sec.beta)).max()  # noqa: E731
+
+    assert margin(rec) < margin(first) < 0  # the re-centred point is further inside
