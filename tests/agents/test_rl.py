@@ -66,3 +66,21 @@ def test_evaluate_default_like_network_converges() -> None:
     res = evaluate(net, n_episodes=4, env_kwargs={"x0_range": 0.05})
     assert res.converged_fraction == 1.0
     assert res.steady_state_offset < 1e-3
+
+
+def test_governed_env_and_training() -> None:
+    """The governor option: the default network, certified by Thm 3, runs inside the wrapper."""
+    from gym_nntrack import certify
+    from gym_nntrack.network import default_network
+
+    net = default_network()
+    cert = certify(net, theorem="reference-set", d=0.345, objective="range")
+    assert cert.certified
+    env = make_env("state", certificate=cert, network=net, env_kwargs={"reference_range": (-1.0, 1.0)})
+    assert type(env).__name__ == "ReferenceGovernorWrapper"
+    res = evaluate(net, n_episodes=2, env=env)
+    assert np.isfinite(res.mean_tracking_error)
+    model = train(
+        "ppo", 128, certificate=cert, progress_bar=False, algo_kwargs={"n_steps": 64, "batch_size": 64}
+    )
+    assert model.num_timesteps >= 128
