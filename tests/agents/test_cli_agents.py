@@ -41,3 +41,17 @@ def test_bad_input_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     (tmp_path / "m.zip").write_text("x")
     assert main(["export", str(tmp_path / "m.zip"), "-o", str(tmp_path / "n.txt")]) == 2
     assert ".npz" in capsys.readouterr().err
+
+
+def test_no_torch_at_import() -> None:
+    """gym_nntrack, its CLI parser and the agents modules import without torch / SB3."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, gym_nntrack, gym_nntrack.cli as c; c.build_parser()\n"
+        "import agents, agents.mpc, agents.export, agents.imitation, agents.rl, agents.default_network, agents.cli\n"
+        "bad = [m for m in ('torch', 'stable_baselines3') if m in sys.modules]\n"
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
