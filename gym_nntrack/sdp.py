@@ -466,53 +466,140 @@ def _block_derivative_data(
     return W, SU.T @ SU, float(np.sum(Li * Li)), float(np.sum(Sinv * Sinv))
 
 
+def _pair_traces(b: LMIBlock, W: FloatArray, pair_index: IntArray, n: int) -> FloatArray:
+    """``T_ij = tr(X F_i X F_j)`` for the block's coefficients, given ``W = U' X U`` (``X`` symmetric).
+
+    ``tr(X sym(u_p u_q') X sym(u_r u_s')) = (W_pr W_qs + W_ps W_qr) / 2``; with ``X = S^-1``
+    this is the barrier Hessian, with ``X = I`` the Gram matrix of the coefficients.
+    ``pair_index`` is ``(var[:, None] * n + var[None, :]).ravel()``.
+    """
+    Wpp = W[np.ix_(b.p, b.p)]
+    Wqq = W[np.ix_(b.q, b.q)]
+    Wpq = W[np.ix_(b.p, b.q)]
+    h = 0.5 * (Wpp * Wqq + Wpq * Wpq.T) * np.outer(b.val, b.val)
+    return np.bincount(pair_index, weights=h.ravel(), minlength=n * n).reshape(n, n)
+
+
+_DENSE_GROUP_MAX = 16  # blocks with U = I up to this size are evaluated in batches
+
+
+@dataclass
+class _DenseGroup:
+    """Blocks of one size ``m`` with ``U = I``, evaluated together (batched Cholesky)."""
+
+    index: list[int]  # block indices
+    F0: FloatArray  # (B, m, m)
+    act: IntArray  # variables appearing in the group
+    A: FloatArray  # (B, m, m, len(act)) dense coefficients
+
+
+def _dense_groups(problem: LMIProblem) -> tuple[list[int], list[_DenseGroup]]:
+    """Split the blocks into factored ones (returned by index) and batched dense groups."""
+    by_size: dict[int, list[int]] = {}
+    factored: list[int] = []
+    for k, b in enumerate(problem.blocks):
+        if (
+            b.size <= _DENSE_GROUP_MAX
+            and b.U.shape == (b.size, b.size)
+            and np.array_equal(b.U, np.eye(b.size))
+        ):
+            by_size.setdefault(b.size, []).append(k)
+        else:
+            factored.append(k)
+    groups = []
+    for m, idx in by_size.items():
+        blocks = [problem.blocks[k] for k in idx]
+        act = np.unique(np.concatenate([b.var for b in blocks] + [np.zeros(0, np.int64)])).astype(np.int64)
+        pos = {int(v): j for j, v in enumerate(act)}
+        A = np.zeros((len(idx), m, m, act.size))
+        for bi, b in enumerate(blocks):
+            cols = np.array([pos[int(v)] for v in b.var], dtype=np.int64)
+            np.add.at(A, (bi, b.p, b.q, cols), 0.5 * b.val)
+            np.add.at(A, (bi, b.q, b.p, cols), 0.5 * b.val)
+        groups.append(_DenseGroup(idx, np.stack([b.F0 for b in blocks]), act, A))
+    return factored, groups
+
+
+@dataclass
+class _Eval:
+    """Factorisations at one point: factored blocks and dense groups."""
+
+    fact: list[_BlockEval]
+    groups: list[tuple[FloatArray, FloatArray]]  # (L (B, m, m), logdet (B,)) per group
+
+
 class _Barrier:
     """``f(x) = t * obj(x) - sum_k w_k log det S_k(x) - sum log(y_i - s)`` and its derivatives.
 
-    ``x = y`` (phase 2) or ``x = [y; s]`` (phase 1, ``obj = -s``, ``S_k = F_k(y) - s I``).
+    ``x = y`` (phase 2) or ``x = [y; s]`` (phase 1, ``obj = -s``, ``S_k = F_k(y) - s I``),
+    both with the ball barrier ``-log(R^2 - |y|^2)`` when ``radius`` is finite: the LMIs of
+    the paper are homogeneous in ``(P, Lam)`` up to the margins, so without a bound the
+    phase-1 barrier decreases without limit along a feasible ray, and multipliers of nearly
+    linear neurons (``alpha ~ beta``) have barrier centres at huge values in phase 2.
+    Small dense blocks (the region LMIs, ``P > 0``) are evaluated in batches.
     """
 
-    def __init__(self, problem: LMIProblem, phase1: bool) -> None:
+    def __init__(self, problem: LMIProblem, phase1: bool, radius: float = np.inf) -> None:
         self.pb = problem
         self.phase1 = phase1
-        self.n = problem.n_vars
-        self.sel = [
-            sp.csr_matrix((np.ones(b.var.size), (np.arange(b.var.size), b.var)), shape=(b.var.size, self.n))
-            for b in problem.blocks
+        self.radius = radius
+        self.n = n = problem.n_vars
+        self.factored, self.groups = _dense_groups(problem)
+        self.pairs = [
+            (problem.blocks[k].var[:, None] * n + problem.blocks[k].var[None, :]).ravel()
+            for k in self.factored
         ]
 
     def split(self, x: FloatArray) -> tuple[FloatArray, float | None]:
         return (x[:-1], float(x[-1])) if self.phase1 else (x, None)
 
-    def evaluate(self, x: FloatArray) -> list[_BlockEval] | None:
+    def evaluate(self, x: FloatArray) -> _Eval | None:
         y, s = self.split(x)
         nn = self.pb.nonneg
         if nn.size and np.any(y[nn] - (s or 0.0) <= 0):
             return None
-        out = []
-        for b in self.pb.blocks:
-            e = _eval_block(b, y, s)
+        if float(y @ y) >= self.radius**2:
+            return None
+        fact = []
+        for k in self.factored:
+            e = _eval_block(self.pb.blocks[k], y, s)
             if e is None:
                 return None
-            out.append(e)
-        return out
+            fact.append(e)
+        groups = []
+        for gr in self.groups:
+            S = gr.F0 + gr.A @ y[gr.act]
+            if s is not None:
+                S = S - s * np.eye(S.shape[1])
+            try:
+                L = np.linalg.cholesky(S)
+            except np.linalg.LinAlgError:
+                return None
+            if not np.all(np.isfinite(L)):
+                return None
+            groups.append((L, 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)))
+        return _Eval(fact, groups)
 
-    def weights(self, t: float) -> list[float]:
+    def _weights(self, t: float, index: list[int]) -> FloatArray:
         ld = () if self.phase1 else self.pb.logdet_blocks
-        return [1.0 + (t if k in ld else 0.0) for k in range(len(self.pb.blocks))]
+        return np.array([1.0 + (t if k in ld else 0.0) for k in index])
 
-    def value(self, x: FloatArray, t: float, ev: list[_BlockEval]) -> float:
+    def value(self, x: FloatArray, t: float, ev: _Eval) -> float:
         y, s = self.split(x)
         obj = -s if self.phase1 else float(self.pb.c @ y)
         f = t * obj
-        for w, e in zip(self.weights(t), ev, strict=True):
-            f -= w * e.logdet
+        wf = self._weights(t, self.factored)
+        f -= float(sum(w * e.logdet for w, e in zip(wf, ev.fact, strict=True)))
+        for gr, (_, ld) in zip(self.groups, ev.groups, strict=True):
+            f -= float(self._weights(t, gr.index) @ ld)
         nn = self.pb.nonneg
         if nn.size:
             f -= float(np.sum(np.log(y[nn] - (s or 0.0))))
+        if np.isfinite(self.radius):
+            f -= float(np.log(self.radius**2 - y @ y))
         return f
 
-    def derivatives(self, x: FloatArray, t: float, ev: list[_BlockEval]) -> tuple[FloatArray, FloatArray]:
+    def derivatives(self, x: FloatArray, t: float, ev: _Eval) -> tuple[FloatArray, FloatArray]:
         y, s = self.split(x)
         n = self.n
         dim = n + (1 if self.phase1 else 0)
@@ -522,29 +609,40 @@ class _Barrier:
             g[-1] = -t
         else:
             g[:n] = t * self.pb.c
-        for w, b, e, S in zip(self.weights(t), self.pb.blocks, ev, self.sel, strict=True):
+        wf = self._weights(t, self.factored)
+        for w, k, e, pairs in zip(wf, self.factored, ev.fact, self.pairs, strict=True):
+            b = self.pb.blocks[k]
             if b.var.size == 0 and not self.phase1:
                 continue
             W, V, tr_inv, tr_inv2 = _block_derivative_data(b, e, self.phase1)
-            if b.var.size == 0:
+            if self.phase1:
                 g[-1] += w * tr_inv
                 H[-1, -1] += w * tr_inv2
+            if b.var.size == 0:
                 continue
             # gradient: -tr(S^-1 F_i) = -sum_e val_e W[p_e, q_e]
             g[:n] -= w * np.bincount(b.var, weights=b.val * W[b.p, b.q], minlength=n)
-            # Hessian: tr(S^-1 sym(u_p u_q') S^-1 sym(u_r u_s')) = (W_pr W_qs + W_ps W_qr) / 2
-            Wpp = W[np.ix_(b.p, b.p)]
-            Wqq = W[np.ix_(b.q, b.q)]
-            Wpq = W[np.ix_(b.p, b.q)]
-            h = 0.5 * (Wpp * Wqq + Wpq * Wpq.T) * np.outer(b.val, b.val)
-            H[:n, :n] += w * (S.T @ (S.T @ h).T)
+            H[:n, :n] += w * _pair_traces(b, W, pairs, n)
             if self.phase1:
                 assert V is not None
-                g[-1] += w * tr_inv
                 hs = -np.bincount(b.var, weights=b.val * V[b.p, b.q], minlength=n)
                 H[:n, -1] += w * hs
                 H[-1, :n] += w * hs
-                H[-1, -1] += w * tr_inv2
+        for gr, (L, _) in zip(self.groups, ev.groups, strict=True):
+            w = self._weights(t, gr.index)
+            Li = np.linalg.inv(L)
+            Sinv = np.swapaxes(Li, 1, 2) @ Li
+            act = gr.act
+            g[act] -= np.einsum("b,bkl,bkli->i", w, Sinv, gr.A)
+            T = np.einsum("bkl,blmj,bmn->bknj", Sinv, gr.A, Sinv)
+            H[np.ix_(act, act)] += np.einsum("b,bkli,bklj->ij", w, gr.A, T)
+            if self.phase1:
+                Sinv2 = Sinv @ Sinv
+                g[-1] += float(w @ np.einsum("bkk->b", Sinv))
+                H[-1, -1] += float(w @ np.einsum("bkl,bkl->b", Sinv, Sinv))
+                hs = -np.einsum("b,bkl,bkli->i", w, Sinv2, gr.A)
+                H[act, -1] += hs
+                H[-1, act] += hs
         nn = self.pb.nonneg
         if nn.size:
             z = y[nn] - (s or 0.0)
@@ -555,19 +653,27 @@ class _Barrier:
                 H[nn, -1] -= 1.0 / z**2
                 H[-1, nn] -= 1.0 / z**2
                 H[-1, -1] += float(np.sum(1.0 / z**2))
+        if np.isfinite(self.radius):
+            gap = self.radius**2 - float(y @ y)
+            g[:n] += 2.0 * y / gap
+            H[:n, :n] += 2.0 * np.eye(n) / gap + 4.0 * np.outer(y, y) / gap**2
         return g, 0.5 * (H + H.T)
 
 
 def _newton_direction(g: FloatArray, H: FloatArray) -> FloatArray:
-    """Solve ``H dx = -g`` (Cholesky; tiny diagonal shift, then least squares, as fallbacks)."""
-    scale = max(float(np.max(np.abs(np.diag(H)))), 1e-300)
-    for shift in (0.0, 1e-14, 1e-11):
+    """Solve ``H dx = -g`` with Jacobi scaling (variables differ in scale by many orders:
+    entries of ``P`` and multipliers of nearly linear neurons), Cholesky, then a tiny
+    diagonal shift and least squares as fallbacks."""
+    dg = np.sqrt(np.maximum(np.diag(H), 1e-300))
+    Hs = H / dg[:, None] / dg[None, :]
+    gs = g / dg
+    for shift in (0.0, 1e-13, 1e-10):
         try:
-            c = sla.cho_factor(H + shift * scale * np.eye(H.shape[0]), check_finite=False)
-            return -sla.cho_solve(c, g, check_finite=False)
+            c = sla.cho_factor(Hs + shift * np.eye(H.shape[0]), check_finite=False)
+            return -sla.cho_solve(c, gs, check_finite=False) / dg
         except (np.linalg.LinAlgError, ValueError):
             continue
-    return -np.linalg.lstsq(H, g, rcond=None)[0]
+    return -np.linalg.lstsq(Hs, gs, rcond=None)[0] / dg
 
 
 def _center(
@@ -596,9 +702,9 @@ def _center(
         g, H = bar.derivatives(x, t, ev)
         dx = _newton_direction(g, H)
         dec2 = float(-g @ dx)
-        if not np.isfinite(dec2):
+        if not np.isfinite(dec2) or dec2 < 0:  # Hessian numerically indefinite
             return x, k, "stalled"
-        if dec2 / 2.0 <= tol:
+        if dec2 / 2.0 <= max(tol, 1e-12 * abs(f)):  # below that, f's rounding dominates
             return x, k, "centred"
         a = 1.0
         if s_cap is not None and dx[-1] > 0 and x[-1] + dx[-1] > s_cap:
@@ -622,6 +728,56 @@ def _center(
     return x, max_steps, "max_steps"
 
 
+def _phase1_dual_bound(problem: LMIProblem, x: FloatArray, rho: float) -> float:
+    """Upper bound on ``s`` over all ``(y, s)`` with ``F_k(y) - s I >= 0``, ``y_i >= s``, ``|y| <= rho``.
+
+    Weak duality: any ``Z_k >= 0``, ``z >= 0`` give, for such ``(y, s)``,
+    ``0 <= sum_k tr((F_k(y) - s I) Z_k) + sum_i z_i (y_i - s) = c0 + y'r - s zeta`` with
+    ``c0 = sum_k tr(F_k0 Z_k)``, ``r_i = sum_k tr(F_ki Z_k) + z_i``,
+    ``zeta = sum_k tr Z_k + sum z``, hence ``s <= (c0 + rho |r|) / zeta``. The weights start
+    from the phase-1 point ``x = [y; s]`` (``Z_k = (F_k(y) - s I)^-1``, ``z_i = 1/(y_i - s)``)
+    and are corrected by ``Z_k += sum_i mu_i F_ki`` (least squares on the Gram matrix of the
+    coefficients) so that ``r`` vanishes up to rounding; the correction is kept only if every
+    ``Z_k`` stays PSD (checked by eigenvalues). Returns ``inf`` when no bound is obtained.
+    """
+    y, s = x[:-1], float(x[-1])
+    n = problem.n_vars
+    blocks = problem.blocks
+    Zs = []
+    for b in blocks:
+        try:
+            Z = np.linalg.inv(b.value(y) - s * np.eye(b.size))
+        except np.linalg.LinAlgError:
+            return np.inf
+        Zs.append(0.5 * (Z + Z.T))
+    nn = problem.nonneg
+    z = 1.0 / (y[nn] - s) if nn.size else np.zeros(0)
+
+    def residual(Zl: list[FloatArray]) -> FloatArray:
+        r = np.zeros(n)
+        for b, Z in zip(blocks, Zl, strict=True):
+            if b.var.size:
+                W = b.U.T @ Z @ b.U
+                r += np.bincount(b.var, weights=b.val * W[b.p, b.q], minlength=n)
+        if nn.size:
+            r[nn] += z
+        return r
+
+    r = residual(Zs)
+    gram = np.zeros((n, n))
+    for b in blocks:
+        if b.var.size:
+            gram += _pair_traces(b, b.U.T @ b.U, (b.var[:, None] * n + b.var[None, :]).ravel(), n)
+    mu = np.linalg.lstsq(gram, -r, rcond=None)[0]
+    Zc = [Z + b.U @ b.coefficient_core(mu) @ b.U.T for b, Z in zip(blocks, Zs, strict=True)]
+    if all(np.linalg.eigvalsh(0.5 * (Z + Z.T))[0] >= 0 for Z in Zc):
+        Zs = [0.5 * (Z + Z.T) for Z in Zc]
+        r = residual(Zs)
+    c0 = sum(float(np.sum(b.F0 * Z)) for b, Z in zip(blocks, Zs, strict=True))
+    zeta = sum(float(np.trace(Z)) for Z in Zs) + float(np.sum(z))
+    return (c0 + rho * float(np.linalg.norm(r))) / zeta
+
+
 def _barrier_dimension(problem: LMIProblem) -> int:
     """Barrier parameter ``nu = sum_k m_k + |nonneg|`` (bounds the duality gap by ``nu / t``)."""
     return int(sum(b.size for b in problem.blocks) + problem.nonneg.size)
@@ -635,13 +791,22 @@ def solve_lowrank(
     tol_infeas: float = 1e-9,
     mu: float = 20.0,
     max_iter: int = 500,
+    proof_radius: float = 1e8,
 ) -> SDPResult:
     """Barrier interior-point method exploiting factored coefficients ``F_ki = U_k D_ki U_k'``.
 
-    Phase 1 maximises ``s`` subject to ``F_k(y) - s I >= 0`` and ``y_i - s >= 0``; it stops
-    as soon as ``s > 0`` (a strictly feasible point). When it converges with
-    ``s + nu / t < -tol_infeas`` (the barrier duality bound on ``max s``), the problem is
-    reported ``"infeasible"``. Phase 2 follows the central path of
+    Phase 1 maximises ``s`` subject to ``F_k(y) - s I >= 0``, ``y_i - s >= 0`` and
+    ``|y| < R`` (a ball, enlarged 100-fold whenever it limits ``s``, up to ``proof_radius``);
+    it stops as soon as ``s > 0`` (a strictly feasible point). ``"infeasible"`` is reported
+    when the dual point of a centred phase-1 iterate proves ``max s < -tol_infeas`` for every
+    ``y`` in the ball, after enlarging it to ``proof_radius (1 + |y0|)`` (or for every ``y``
+    when the ball is inactive); weak duality, see :func:`_phase1_dual_bound`,
+    ``info["phase1_max_s_bound"]`` and ``info["phase1_bound_radius"]``.
+    ``"infeasible_inaccurate"``: phase 1 converged to a negative ``max s`` without that proof.
+    Phase 2 keeps a ball ``|y| < R`` too (``R = 100 (1 + |y_1|)``, enlarged 100-fold while that
+    lowers the objective, then kept: an optimal face that is unbounded in some multipliers
+    has no analytic centre otherwise; ``info["phase2_ball_active"]``).
+    Phase 2 follows the central path of
     ``t (c'y [- log det F_L]) - sum_k log det F_k - sum log y_i`` and stops when the bound
     ``nu / t`` on the duality gap is below ``tol_gap_abs + tol_gap_rel |objective|``.
     A feasibility-only problem (``c = 0``, no log-det) returns after phase 1.
@@ -663,6 +828,8 @@ def solve_lowrank(
         Factor by which ``t`` grows between centering steps.
     max_iter : int
         Total Newton steps (both phases).
+    proof_radius : float
+        Radius (times ``1 + |y0|``) within which ``"infeasible"`` is proved.
 
     Returns
     -------
@@ -670,7 +837,8 @@ def solve_lowrank(
         Statuses: ``"optimal"``, ``"infeasible"``, ``"max_iterations"``,
         ``"numerical_error"`` (line search stalled before the gap tolerance),
         ``"not_strictly_feasible"`` (phase 1 converged to ``max s`` within tolerance of 0),
-        ``"unbounded"`` (heuristic: the iterate grew by a factor ``1e10`` in phase 2).
+        ``"unbounded"`` (heuristic: the phase-2 ball, enlarged up to ``1e4 proof_radius``, stays
+        active, or the objective fell a million-fold below its phase-2 start).
         The caller must verify ``y`` independently.
     """
     t_start = time.perf_counter()
@@ -694,7 +862,10 @@ def solve_lowrank(
     smin = min(mins) if mins else 1.0
     feasibility_only = not np.any(problem.c) and not problem.logdet_blocks
     if smin <= 0:
-        bar1 = _Barrier(problem, phase1=True)
+        scale = 1.0 + float(np.linalg.norm(y))
+        proof_radius = proof_radius * scale
+        bar1 = _Barrier(problem, phase1=True, radius=1e3 * scale)
+        nu1 = nu + 1
         s0 = smin - max(1.0, abs(smin))
         x = np.concatenate([y, [s0]])
         t = 1.0
@@ -702,17 +873,29 @@ def solve_lowrank(
             x, k, outcome = _center(bar1, x, t, max_iter - iters, 1e-9, True, s_cap=abs(s0))
             iters += k
             info["phase1_s"] = float(x[-1])
+            info["phase1_radius"] = bar1.radius
             if outcome == "positive_s" or x[-1] > 0:
                 break
-            if outcome == "centred" and x[-1] + nu / t < -tol_infeas:
-                info["phase1_max_s_bound"] = float(x[-1] + nu / t)
-                return result("infeasible", x[:-1])
-            if outcome == "centred" and nu / t < tol_infeas:
-                return result("not_strictly_feasible", x[:-1])
             if outcome == "max_steps" or iters >= max_iter:
                 return result("max_iterations", x[:-1])
             if outcome != "centred":
                 return result("numerical_error", x[:-1])
+            # centred: a dual point bounds max s for every y in the current ball
+            bound = _phase1_dual_bound(problem, x, bar1.radius)
+            info["phase1_max_s_bound"] = bound
+            info["phase1_bound_radius"] = bar1.radius
+            ball_active = float(np.linalg.norm(x[:-1])) > 0.5 * bar1.radius
+            near_optimum = nu1 / t < 1e-7 * (1.0 + abs(x[-1]))
+            if bound < -tol_infeas and (bar1.radius >= proof_radius or not ball_active):
+                # proved: no strictly feasible y with |y| <= radius (all y if the ball is inactive)
+                return result("infeasible", x[:-1])
+            if (bound < -tol_infeas or near_optimum) and ball_active and bar1.radius < proof_radius:
+                bar1.radius = min(100.0 * bar1.radius, proof_radius)  # enlarge the ball
+                t = max(1.0, t / mu**2)  # and re-centre from a moderate t
+                continue
+            if near_optimum:
+                status = "not_strictly_feasible" if abs(x[-1]) <= tol_infeas else "infeasible_inaccurate"
+                return result(status, x[:-1])
             t *= mu
         y = x[:-1]
     info["phase1_iterations"] = iters
@@ -720,28 +903,47 @@ def solve_lowrank(
         return result("optimal", y)
 
     # ---------------------------------------------------------------- phase 2
-    bar2 = _Barrier(problem, phase1=False)
+    bar2 = _Barrier(problem, phase1=False, radius=100.0 * (1.0 + float(np.linalg.norm(y))))
+    nu2 = nu + 1
     ev = bar2.evaluate(y)
     assert ev is not None
-    g, _ = bar2.derivatives(y, 0.0, ev)
-    # initial t: balance the objective gradient against the barrier gradient
-    gobj = problem.c.copy()
+    g, H = bar2.derivatives(y, 0.0, ev)
+    # initial t: the point closest to centrality, argmin_t |t c + g|_{H^-1}
+    gobj = bar2.derivatives(y, 1.0, ev)[0] - g
     t = 1.0
     if np.linalg.norm(gobj) > 0:
-        t = float(np.clip(np.linalg.norm(g) / np.linalg.norm(gobj), 1e-6, 1e6))
-    max_norm = 1e10 * (1.0 + float(np.linalg.norm(y)))
+        Hc = _newton_direction(gobj, H)
+        Hg = _newton_direction(g, H)
+        denom = float(gobj @ Hc)
+        t = float(np.clip(-(gobj @ Hg) / denom if denom != 0 else 1.0, 1.0 / nu2, 1e6))
+    obj0 = problem.objective(y)
+    obj_at_enlarge: float | None = None
+    ball_frozen = False
     while True:
-        y, k, outcome = _center(bar2, y, t, max_iter - iters, 1e-10, max_norm=max_norm)
+        y, k, outcome = _center(bar2, y, t, min(max_iter - iters, 60), 1e-9)
         iters += k
         obj = problem.objective(y)
-        gap = nu / t
+        gap = nu2 / t
         info["gap_bound"] = gap
-        if outcome == "diverged":
-            return result("unbounded", y)
-        if outcome == "max_steps" or (outcome == "centred" and iters >= max_iter):
+        info["phase2_radius"] = bar2.radius
+        if float(np.linalg.norm(y)) > 0.5 * bar2.radius and not ball_frozen:
+            if obj_at_enlarge is not None and obj > obj_at_enlarge - 1e-3 * (1.0 + abs(obj_at_enlarge)):
+                # enlarging did not lower the objective: the ball only bounds an unbounded
+                # optimal face (e.g. multipliers of neurons with p_j ~ 0); keep it
+                ball_frozen = True
+            elif bar2.radius >= 1e4 * proof_radius:
+                return result("unbounded", y)  # heuristic: the optimum lies beyond the largest ball
+            else:
+                obj_at_enlarge = obj
+                bar2.radius *= 100.0  # the ball, not the LMIs, may limit the objective: enlarge it
+                continue
+        info["phase2_ball_active"] = float(np.linalg.norm(y)) > 0.5 * bar2.radius
+        if iters >= max_iter and outcome != "centred":
             return result("max_iterations", y)
-        if outcome == "stalled":
+        if outcome in ("stalled", "max_steps"):
             # Newton stalled (numerical limit); y is strictly feasible but the gap is only nu / t
+            if obj < obj0 - 1e6 * (1.0 + abs(obj0)):
+                return result("unbounded", y)  # heuristic: the objective fell by orders of magnitude
             ok = gap <= 1e3 * (tol_gap_abs + tol_gap_rel * abs(obj))
             return result("optimal_inaccurate" if ok else "numerical_error", y)
         if gap <= tol_gap_abs + tol_gap_rel * abs(obj):
@@ -797,10 +999,13 @@ def lmi_problem_thm2(
         M = G' P G - E' P E + R_phi' [[-2 diag(ab) Lam, diag(a+b) Lam], [., -2 Lam]] R_phi
         G = [At, Bt N_l],  E = [I, 0],  R_phi = [[N0, N], [0, I]]
 
-    in the basis ``U = [I | G' | [N0, N]']``: the coefficient of ``P_ab`` is
-    ``-sym(g_a g_b') + sym(e_a e_b')`` (times 2 off the diagonal) and that of ``lambda_j`` is
-    ``2 a_j b_j p_j p_j' - 2 (a_j + b_j) sym(p_j e_j') + 2 e_j e_j'`` with ``p_j`` row ``j`` of
-    ``[N0, N]`` and ``e_j`` the unit vector of neuron ``j``. Further blocks: ``P - p_min I >= 0``
+    in the basis ``U = [(G - E)' | (G + E)' | e_j - a_j p_j | e_j - b_j p_j]``: the coefficient
+    of ``P_ab`` is ``-sym(g_a g_b' - e_a e_b') = -(sym(d_a s_b') + sym(s_a d_b')) / 2`` (times
+    2 off the diagonal; ``d = g - e``, ``s = g + e``) and that of ``lambda_j`` is
+    ``2 a_j b_j p_j p_j' - 2 (a_j + b_j) sym(p_j e_j') + 2 e_j e_j'
+    = 2 sym((e_j - a_j p_j)(e_j - b_j p_j)')`` with ``p_j`` row ``j`` of ``[N0, N]`` and
+    ``e_j`` the unit vector of neuron ``j`` (one rank-2 term each, and no cancellation for
+    nearly linear neurons, ``a_j ~ b_j``). Further blocks: ``P - p_min I >= 0``
     and, for each region row ``h_j``, ``[[d_j^2, h_j], [h_j', blkdiag(P, Q)]] >= 0``
     (eq. LMI_RoA; with rows wider than ``n_xt`` the extra columns belong to ``Q``, Thm 3's
     eq. LMI_RoA_2 with the corrected row of DESIGN.md section 3, and ``Q - eps I >= 0`` is
@@ -908,17 +1113,21 @@ def _factored_problem(
     nP = nxt * (nxt + 1) // 2
     a_idx, b_idx = _sym_index(nxt)
     offdiag = np.where(a_idx == b_idx, 1.0, 2.0)
-    U = np.hstack([np.eye(Nm), G.T, Rv.T])
-    colG, colR = Nm, Nm + nxt
+    # Basis chosen so that no coefficient is a difference of nearly equal terms:
+    #   g_a g_b' - e_a e_b' = (d_a s_b' + s_a d_b') / 2,  d = g - e, s = g + e
+    #   lambda_j: 2ab p p' - 2(a+b) sym(p e') + 2 e e' = 2 sym((e - a p)(e - b p)')
+    # (the at-integrator row of At is close to e, and nearly linear neurons have a ~ b).
+    E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
+    Ew = np.vstack([np.zeros((nxt, n)), np.eye(n)])
+    U = np.hstack([(G - E).T, (G + E).T, Ew - Rv.T * alpha[None, :], Ew - Rv.T * beta[None, :]])
+    colS, colU, colV = nxt, 2 * nxt, 2 * nxt + n
     jP = np.arange(nP)
     jL = nP + np.arange(n)
-    ej = nxt + np.arange(n)
-    pj = colR + np.arange(n)
-    # P_ab: -val sym(g_a g_b') + val sym(e_a e_b');  lambda_j: 2ab p p' - 2(a+b) sym(p e') + 2 e e'
-    var = np.concatenate([jP, jP, jL, jL, jL])
-    p = np.concatenate([colG + a_idx, a_idx, pj, pj, ej])
-    q = np.concatenate([colG + b_idx, b_idx, pj, ej, ej])
-    val = np.concatenate([-offdiag, offdiag, 2.0 * alpha * beta, -2.0 * (alpha + beta), 2.0 * np.ones(n)])
+    # P_ab enters -M with -(g_a g_b' - e_a e_b') (times 2 off the diagonal)
+    var = np.concatenate([jP, jP, jL])
+    p = np.concatenate([a_idx, colS + a_idx, colU + np.arange(n)])
+    q = np.concatenate([colS + b_idx, b_idx, colV + np.arange(n)])
+    val = np.concatenate([-0.5 * offdiag, -0.5 * offdiag, 2.0 * np.ones(n)])
     main = LMIBlock(-eps * np.eye(Nm), U, var, p, q, val, "main")
     nvars = nP + n
     n_q = 0

@@ -1,0 +1,230 @@
+"""Tests of gym_nntrack.sdp: the factored LMI form, the direct Clarabel and the low-rank backends."""
+
+from __future__ import annotations
+
+import control
+import numpy as np
+import pytest
+import scipy.linalg as sla
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
+from gym_nntrack.bounds import chord_sectors
+from gym_nntrack.lmi import LMIProblem as CvxpyLMIProblem
+from gym_nntrack.lmi import lmi_structure, main_lmi, region_slack
+from gym_nntrack.sdp import (
+    LMIBlock,
+    LMIProblem,
+    lmi_problem_from_structure,
+    lmi_problem_thm2,
+    solve_clarabel,
+    solve_lowrank,
+    svec_upper_colmajor,
+    unpack_symmetric,
+)
+
+BACKENDS = [solve_clarabel, solve_lowrank]
+
+
+def _sym_basis(m: int) -> list[np.ndarray]:
+    out = []
+    for a, b in zip(*np.triu_indices(m), strict=True):
+        E = np.zeros((m, m))
+        E[a, b] = E[b, a] = 1.0
+        out.append(E)
+    return out
+
+
+def _lyapunov_problem(A: np.ndarray, p_min: float = 0.0) -> LMIProblem:
+    """min trace P  s.t.  -(A'PA - P) - I >= 0,  P - p_min I >= 0."""
+    m = A.shape[0]
+    basis = _sym_basis(m)
+    main = LMIBlock.dense(-np.eye(m), {i: -(A.T @ E @ A - E) for i, E in enumerate(basis)}, "lyap")
+    pos = LMIBlock.dense(-p_min * np.eye(m), dict(enumerate(basis)), "P")
+    c = np.array([np.trace(E) for E in basis])
+    return LMIProblem(c, [main, pos])
+
+
+# ------------------------------------------------------------------------- data layer
+def test_svec_order_is_clarabel_upper_triangle_by_columns() -> None:
+    rows, cols, scale = svec_upper_colmajor(3)
+    pairs = list(zip(rows.tolist(), cols.tolist(), strict=True))
+    assert pairs == [(0, 0), (0, 1), (1, 1), (0, 2), (1, 2), (2, 2)]
+    np.testing.assert_allclose(scale, [1, np.sqrt(2), 1, np.sqrt(2), np.sqrt(2), 1])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 5), st.integers(1, 4), st.integers(0, 2**31 - 1))
+def test_dense_block_reproduces_its_coefficients(m: int, k: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    F0 = rng.standard_normal((m, m))
+    coeffs = {i: rng.standard_normal((m, m)) for i in range(k)}
+    blk = LMIBlock.dense(F0, coeffs)
+    y = rng.standard_normal(k)
+    expect = 0.5 * (F0 + F0.T) + sum(y[i] * 0.5 * (C + C.T) for i, C in coeffs.items())
+    np.testing.assert_allclose(blk.value(y), expect, atol=1e-12)
+    for i, C in coeffs.items():
+        np.testing.assert_allclose(blk.coefficient(i), 0.5 * (C + C.T), atol=1e-12)
+
+
+def test_block_rejects_bad_shapes_and_indices() -> None:
+    with pytest.raises(ValueError, match="square"):
+        LMIBlock(np.zeros((2, 3)), np.eye(2), [0], [0], [0], [1.0])
+    with pytest.raises(ValueError, match="out of range"):
+        LMIBlock(np.zeros((2, 2)), np.eye(2), [0], [0], [5], [1.0])
+    with pytest.raises(ValueError, match="refers to variable"):
+        LMIProblem(np.zeros(1), [LMIBlock(np.zeros((2, 2)), np.eye(2), [3], [0], [0], [1.0])])
+
+
+# ------------------------------------------------------------------- known answers
+@pytest.mark.parametrize("solve", BACKENDS)
+def test_max_eigenvalue_as_an_lmi(solve) -> None:
+    """min t  s.t.  t I - A >= 0  has the optimum lambda_max(A) (checks the svec scaling)."""
+    rng = np.random.default_rng(1)
+    A = rng.standard_normal((5, 5))
+    A = A + A.T
+    pb = LMIProblem(np.array([1.0]), [LMIBlock.dense(-A, {0: np.eye(5)})])
+    res = solve(pb)
+    assert res.status == "optimal"
+    assert res.y[0] == pytest.approx(np.linalg.eigvalsh(A)[-1], rel=1e-6, abs=1e-7)
+
+
+@pytest.mark.parametrize("solve", BACKENDS)
+def test_lyapunov_lmi_matches_scipy(solve) -> None:
+    """The smallest-trace P with A'PA - P <= -I is the Lyapunov solution of A'PA - P = -I."""
+    rng = np.random.default_rng(2)
+    A = rng.standard_normal((4, 4))
+    A *= 0.9 / np.max(np.abs(np.linalg.eigvals(A)))
+    P0 = sla.solve_discrete_lyapunov(A.T, np.eye(4))
+    pb = _lyapunov_problem(A)
+    res = solve(pb)
+    assert res.status == "optimal"
+    P = unpack_symmetric(res.y, slice(0, 10), 4)
+    np.testing.assert_allclose(P, P0, rtol=1e-5, atol=1e-6 * np.abs(P0).max())
+    assert pb.min_eigenvalues(res.y).min() > -1e-7
+
+
+@pytest.mark.parametrize("solve", BACKENDS)
+def test_unstable_system_is_infeasible(solve) -> None:
+    A = np.array([[1.05, 0.3], [0.0, 0.5]])
+    res = solve(_lyapunov_problem(A))
+    assert res.status == "infeasible"
+
+
+def test_lowrank_infeasibility_bound_is_reported() -> None:
+    A = np.array([[1.2, 0.0], [0.0, 0.5]])
+    res = solve_lowrank(_lyapunov_problem(A))
+    assert res.status == "infeasible"
+    assert res.info["phase1_max_s_bound"] < 0
+
+
+@pytest.mark.parametrize("solve", BACKENDS)
+def test_logdet_objective(solve) -> None:
+    """min tr(C X) - log det X over X > 0 has the optimum X = C^-1."""
+    rng = np.random.default_rng(3)
+    C = rng.standard_normal((3, 3))
+    C = C @ C.T + np.eye(3)
+    basis = _sym_basis(3)
+    pb = LMIProblem(
+        np.array([np.sum(C * E) for E in basis]),
+        [LMIBlock.dense(np.zeros((3, 3)), dict(enumerate(basis)))],
+        logdet_blocks=(0,),
+    )
+    res = solve(pb)
+    assert res.status == "optimal"
+    # optimum value 3 + log det C; the minimiser is only determined to about sqrt(gap)
+    assert res.objective == pytest.approx(3.0 + np.linalg.slogdet(C)[1], rel=1e-6, abs=1e-6)
+    np.testing.assert_allclose(unpack_symmetric(res.y, slice(0, 6), 3), np.linalg.inv(C), atol=1e-3)
+
+
+def test_lowrank_feasibility_problem_stops_at_a_strictly_feasible_point() -> None:
+    A = np.array([[0.9, 0.5], [0.0, 0.8]])
+    pb = _lyapunov_problem(A)
+    pb.c = np.zeros_like(pb.c)
+    res = solve_lowrank(pb)
+    assert res.status == "optimal"
+    assert pb.min_eigenvalues(res.y).min() > 0
+
+
+# --------------------------------------------------------------- the paper's Thm 2
+def _saturated_lqr_net() -> tuple[Network, TrackingLoop]:
+    """A hand-built 2x5 tanh controller ~ saturated LQR (state feedback), its loop with k_xi."""
+    p = pendulum()
+    A = np.block([[p.A, np.zeros((2, 1))], [-p.C, np.eye(1)]])
+    B = np.vstack([p.B, [[0.0]]])
+    K, _, _ = control.dlqr(A, B, np.diag([10.0, 1.0, 1.0]), np.eye(1))
+    Kx, k_xi = K[:, :2], -K[0, 2]
+    s1 = np.array([0.5, 0.8, 1.0, 1.3, 1.6])
+    s2 = np.array([0.7, 0.9, 1.1, 1.3, 1.5])
+    W0 = -Kx / s1[:, None]
+    W1 = np.outer(1.0 / s2, s1 / 5.0)
+    W2 = (s2 / 5.0)[None, :]
+    Hx, Hr = input_maps(p, "state")
+    net = Network((W0, W1, W2), (np.zeros(5), np.zeros(5), np.zeros(1)), ("tanh", "tanh"), Hx, Hr)
+    return net, TrackingLoop(p, k_xi)
+
+
+def _thm2(d: float = 0.3):
+    net, loop = _saturated_lqr_net()
+    ss = loop.steady_state(np.zeros(1), net)
+    sec = chord_sectors(net, ss.v, d)
+    s = lmi_structure(net, loop, "local")
+    return net, loop, s, sec, lmi_problem_from_structure(s, sec.alpha, sec.beta, d=d, eps=1e-6)
+
+
+def test_factored_main_lmi_equals_dense_assembly() -> None:
+    _, _, s, sec, pb = _thm2()
+    rng = np.random.default_rng(4)
+    y = rng.standard_normal(pb.n_vars)
+    P = unpack_symmetric(y, pb.slices["P"], s.n_xt)
+    lam = y[pb.slices["lambda"]]
+    dense = -main_lmi(s, P, lam, sec.alpha, sec.beta) - 1e-6 * np.eye(s.size)
+    np.testing.assert_allclose(pb.blocks[0].value(y), dense, atol=1e-10 * np.abs(dense).max())
+    # the region blocks are [[d^2, h], [h', P]]
+    for k, j in zip(pb.meta["region_blocks"], range(s.n1), strict=True):
+        expect = np.block([[np.array([[0.09]]), s.H[j][None, :]], [s.H[j][:, None], P]])
+        np.testing.assert_allclose(pb.blocks[k].value(y), expect, atol=1e-12)
+
+
+def test_builder_from_matrices_equals_builder_from_structure() -> None:
+    net, loop, s, sec, pb = _thm2()
+    n, nxt = s.n, s.n_xt
+    N0 = s.Rv[:, :nxt]
+    N = s.Rv[:, nxt:]
+    N_l = np.linalg.lstsq(loop.Bt, s.G[:, nxt:], rcond=None)[0]
+    pb2 = lmi_problem_thm2(loop.At, loop.Bt, N0, N, N_l, sec.alpha, sec.beta, s.H, 0.3)
+    y = np.random.default_rng(5).standard_normal(pb.n_vars)
+    for b1, b2 in zip(pb.blocks, pb2.blocks, strict=True):
+        np.testing.assert_allclose(b1.value(y), b2.value(y), atol=1e-9)
+    assert n == pb.meta["n"]
+
+
+def test_thm2_backends_agree_with_cvxpy() -> None:
+    """Both backends reach the cvxpy + Clarabel optimum of Thm 2 and pass the dense checks."""
+    net, loop, s, sec, pb = _thm2()
+    ref = CvxpyLMIProblem(s).solve(sec, 0.3, eps=1e-6)
+    assert ref.status == "optimal"
+    for solve in BACKENDS:
+        res = solve(pb)
+        assert res.status == "optimal", solve.__name__
+        P = unpack_symmetric(res.y, pb.slices["P"], s.n_xt)
+        lam = res.y[pb.slices["lambda"]]
+        assert np.trace(P) == pytest.approx(np.trace(ref.P), rel=1e-5), solve.__name__
+        np.testing.assert_allclose(P, ref.P, rtol=1e-3, atol=1e-3 * np.abs(ref.P).max())
+        assert np.linalg.eigvalsh(main_lmi(s, P, lam, sec.alpha, sec.beta))[-1] < 0
+        assert np.linalg.eigvalsh(P)[0] > 0
+        assert np.max(region_slack(s, P, None, 0.3)) <= 1.0 + 1e-6
+
+
+def test_thm2_builder_validates_input() -> None:
+    _, loop, s, sec, _ = _thm2()
+    with pytest.raises(ValueError, match="alpha <= beta"):
+        lmi_problem_from_structure(s, sec.beta, sec.alpha, d=0.3)
+    with pytest.raises(ValueError, match="positive"):
+        lmi_problem_from_structure(s, sec.alpha, sec.beta, d=-0.3)
+    with pytest.raises(ValueError, match="need the box"):
+        lmi_problem_from_structure(s, sec.alpha, sec.beta)
+    with pytest.raises(ValueError, match="shape"):
+        z = np.zeros
+        lmi_problem_thm2(loop.At, loop.Bt, z((3, 3)), z((10, 10)), z((1, 10)), [0] * 10, [1] * 10)
