@@ -259,6 +259,15 @@ def test_termination_bound_and_penalty() -> None:
             break
     assert terminated and np.max(np.abs(info["x"])) > 0.6
     assert reward < -5.0
+    env = LinearTrackingEnv(state_bound=np.inf)  # only a non-finite state terminates
+    with np.errstate(over="ignore", invalid="ignore"):
+        env.reset(seed=0, options={"x0": [1e308, 1e308]})
+        steps, terminated = 0, False
+        while not terminated and steps < 200:
+            _, _, terminated, _, info = env.step(np.zeros(1, np.float32))
+            assert terminated == (not np.all(np.isfinite(env.xt)))
+            steps += 1
+    assert terminated and steps > 1
 
 
 def test_pickle_round_trip_mid_episode() -> None:

@@ -126,6 +126,21 @@ def test_truncation_and_autoreset_values() -> None:
     assert np.array_equal(obs[0], single.reset()[0])  # the sub-env's generator continues
 
 
+def test_non_finite_state_terminates_and_resets() -> None:
+    env = LinearTrackingVectorEnv(num_envs=2, state_bound=np.inf)
+    with np.errstate(over="ignore"):
+        env.reset(seed=0, options={"x0": [[1e308, 1e308], [0.0, 0.0]]})
+    for _ in range(200):
+        with np.errstate(over="ignore", invalid="ignore"):  # the float32 cast of the observation
+            _, _, term, _, info = env.step(np.zeros((2, 1)))
+        if term.any():
+            break
+    assert np.array_equal(term, [True, False])
+    assert not np.isfinite(np.concatenate([info["x"][0], info["xi"][0]])).all()  # xi overflows first
+    obs, rew, term, _, _ = env.step(np.zeros((2, 1)))  # autoreset of sub-env 0
+    assert np.isfinite(obs).all() and rew[0] == 0.0 and not term.any()
+
+
 def test_set_applied_reference_batch() -> None:
     env = LinearTrackingVectorEnv(num_envs=4)
     env.reset(seed=0)

@@ -204,8 +204,10 @@ class TrackingTask:
         return xt_next, u, saturated, cost
 
     def terminated(self, xt: FloatArray) -> Any:
-        """True where the state is non-finite or ``max_i |x_i| > state_bound``."""
-        out = ~np.isfinite(xt @ self._ones_xt)  # a NaN/inf anywhere makes the sum non-finite
+        """True where the state is non-finite or ``max_i |x_i| > state_bound`` (batched)."""
+        # 0 * entry is NaN exactly for inf/NaN entries, so the row sum is NaN iff the row is
+        # non-finite (no overflow, unlike summing the entries; call under np.errstate(invalid=...)).
+        out = np.isnan((xt * 0.0) @ self._ones_xt)
         bound = self.state_bound
         for j in range(self.n_x):  # column by column: faster than a reduction over a short axis
             out |= np.abs(xt[..., j]) > bound

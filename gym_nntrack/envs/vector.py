@@ -285,8 +285,9 @@ class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32]
                 raise ValueError(f"actions contain NaN or inf in sub-env(s) {np.flatnonzero(bad).tolist()}")
             a = np.where(finite[:, None], a, 0.0)
         a = task.clip_action(a)
-        xt_next, u, saturated, cost = task.transition(xt, a, self._r_app, self._r_req, self._x_req)
-        terminated = task.terminated(xt_next)
+        with np.errstate(over="ignore", invalid="ignore"):  # rows about to reset may hold inf/NaN
+            xt_next, u, saturated, cost = task.transition(xt, a, self._r_app, self._r_req, self._x_req)
+            terminated = task.terminated(xt_next)
         rewards = -cost
         if task.termination_penalty:
             rewards -= np.where(terminated, task.termination_penalty, 0.0)
