@@ -203,8 +203,6 @@ class TrackingMPC:
             sp.triu(d0["P"]).tocsc(), self._q0, d0["A"].tocsc(), self._b0, cones, settings
         )
         self._solved_ok = clarabel.SolverStatus.Solved
-        #: Clarabel's own time of the last solve (s)
-        self.last_solve_time = float("nan")
 
     def __repr__(self) -> str:
         return f"TrackingMPC(N={self.horizon}, u_max={self.u_max})"
@@ -242,7 +240,6 @@ class TrackingMPC:
         theta = np.concatenate([x, r])
         self._solver.update(q=self._q0 + self._Q @ theta, b=self._b0 + self._B @ theta)
         sol = self._solver.solve()
-        self.last_solve_time = float(sol.solve_time)
         if sol.status != self._solved_ok:
             return np.full(self.plant.n_r, np.nan), f"clarabel: {sol.status}"
         u = np.asarray(sol.x, dtype=np.float64)[self._u0_idx]

@@ -5,9 +5,9 @@ Thm 2 (d = 0.345) and Thm 3 (range containing [-0.2, 0.2]) in <= 60 s on 2 cores
 
 Baselines measured in the same run:
 
-* MPC per-solve wall time (direct Clarabel re-solve) vs Clarabel's own solve time, vs the
-  same problem solved through cvxpy's ``problem.solve`` (DPP, cached canonicalisation) and
-  vs a cold build + first solve;
+* MPC per-solve wall time (direct Clarabel re-solve) vs the same problem solved through
+  cvxpy's ``problem.solve`` (DPP, cached canonicalisation) and vs a cold build + first solve
+  (Clarabel's own ``solve_time`` is not used: it measured longer than the wall time around it);
 * MPC rollout throughput (steps/s) vs the unconstrained LQR closed loop in numpy (the law the
   MPC equals where |u| < 1);
 * BC: the recipe of :mod:`agents.default_network`, split into MPC data and training, then
@@ -37,24 +37,20 @@ def bench_mpc(n_solves: int) -> None:
     rng = np.random.default_rng(0)
     xs = rng.uniform(-0.5, 0.5, size=(n_solves, 2))
     rs = rng.uniform(-0.5, 0.5, size=(n_solves, 1))
-    walls, inner, cvx = [], [], []
+    walls, cvx = [], []
     for x, r in zip(xs, rs, strict=True):
         t = time.perf_counter()
         mpc.solve(x, r)
         walls.append(time.perf_counter() - t)
-        inner.append(mpc.last_solve_time)
     for x, r in zip(xs[:100], rs[:100], strict=True):
         t = time.perf_counter()
         mpc.solve_cvxpy(x, r)
         cvx.append(time.perf_counter() - t)
-    w_med, i_med, c_med = statistics.median(walls), statistics.median(inner), statistics.median(cvx)
+    w_med, c_med = statistics.median(walls), statistics.median(cvx)
     print(f"MPC (N = {mpc.horizon}) solve, {n_solves} random (x, r):")
     print(
         f"  wall per solve   median {1e3 * w_med:.3f} ms, "
         f"p90 {1e3 * np.quantile(walls, 0.9):.3f} ms (target <= 2 ms)"
-    )
-    print(
-        f"  Clarabel inside  median {1e3 * i_med:.3f} ms  -> overhead ratio wall/solver {w_med / i_med:.2f}"
     )
     print(f"  baseline: the same problem through cvxpy's problem.solve (DPP, cached) median "
           f"{1e3 * c_med:.3f} ms -> speed-up {c_med / w_med:.1f}x")  # fmt: skip

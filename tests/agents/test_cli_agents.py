@@ -50,7 +50,8 @@ def test_no_torch_at_import() -> None:
 
     code = (
         "import sys, gym_nntrack, gym_nntrack.cli as c; c.build_parser()\n"
-        "import agents, agents.mpc, agents.export, agents.imitation, agents.rl, agents.default_network, agents.cli\n"
+        "import agents, agents.mpc, agents.export, agents.imitation, agents.rl\n"
+        "import agents.default_network, agents.cli\n"
         "bad = [m for m in ('torch', 'stable_baselines3') if m in sys.modules]\n"
         "assert not bad, bad"
     )
