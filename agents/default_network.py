@@ -32,8 +32,8 @@ Clarabel, k_xi = 1, d = 0.345 unless said; ``--check`` re-certifies):
   the paper's d) and [-0.866, 0.866] with ``range`` and ``optimize_d`` (per-neuron d from
   0.24 to 0.40). With the paper's (unsound) chord sectors the trace objective was
   not certified.
-- Training: 6000 samples, MSE 0.0973 -> 0.000562; about 25-40 s on 2 shared cores (MPC data
-  about 20-30 s of it).
+- Training: 6000 samples, MSE 0.0973 -> 0.000562; 18 s on 2 shared cores (MPC data 3 s,
+  BC 15 s; ``benchmarks/bench_agents.py``), certification of Thm 1-3 about 0.5 s each.
 
 Other seeds of the same recipe (1-5, measured): Thm 2 certified for 1, 2, 3, 5 and not for
 0, 4 (the solver ended ``optimal_inaccurate``, which is not a certificate); with the
