@@ -345,7 +345,7 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self, xt: FloatArray, xl: list[float] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         """Observation and info of state ``xt``; caches the state's cost and ``k_xi xi``."""
-        n_x, n_r = self._n_x, self._n_r
+        n_x = self._n_x
         if xl is None:
             xl = xt.tolist()
         x_l = xl[:n_x]
@@ -357,16 +357,16 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._state_cost = self._q_y * sum(map(mul, e_req, e_req)) + self._q_x * sum(map(mul, d, d))
         self._kxi_l = [sum(map(mul, row, xl[n_x:])) for row in self._K_rows]
         obs = np.array(x_l + r_app if self._state_obs else e_app, dtype=np.float32)
-        buf = np.array(y + e_req + e_app + r_req + r_app)  # one fresh allocation per call, read via views
+        array = np.array  # fresh arrays on every call (no object shared between calls)
         info = {
             "x": xt[:n_x],  # read-only views of the (read-only) state
             "xi": xt[n_x:],
-            "y": buf[:n_r],
+            "y": array(y),
             "u": self._u,
-            "reference_requested": buf[3 * n_r : 4 * n_r],
-            "reference_applied": buf[4 * n_r :],
-            "tracking_error": buf[n_r : 2 * n_r],
-            "applied_tracking_error": buf[2 * n_r : 3 * n_r],
+            "reference_requested": array(r_req),
+            "reference_applied": array(r_app),
+            "tracking_error": array(e_req),
+            "applied_tracking_error": array(e_app),
             "input_saturated": False,
         }
         return obs, info
