@@ -47,6 +47,14 @@ def _check_out(path: str | None, suffix: str) -> str:
     return path
 
 
+def _threads(n: int) -> None:
+    import torch
+
+    if n < 1:
+        raise UsageError("--torch-threads must be positive")
+    torch.set_num_threads(n)
+
+
 def train_imitation(args: argparse.Namespace) -> int:
     """Clone the MPC into an ActorCriticPolicy and save it inside a PPO model."""
     import stable_baselines3 as sb3
@@ -57,6 +65,7 @@ def train_imitation(args: argparse.Namespace) -> int:
     from gym_nntrack.plant import pendulum
 
     out = _check_out(args.output, ".zip")
+    _threads(args.torch_threads)
     if args.epochs < 1 or args.trajectories < 1 or args.steps < 1:
         raise UsageError("--epochs, --trajectories and --steps must be positive")
     plant = pendulum()
@@ -112,6 +121,7 @@ def train_rl(args: argparse.Namespace) -> int:
     from agents.rl import train
 
     out = _check_out(args.output, ".zip")
+    _threads(args.torch_threads)
     bc_policy = None
     if args.bc:
         from agents.export import load_model

@@ -50,6 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     im.add_argument("--reference-l2", type=float, default=1e-3, help="penalty on W0 (Hx M + Hr)")
     im.add_argument("--dagger-rounds", type=int, default=1, help="DAgger rounds (1 = plain BC)")
     im.add_argument("--no-progress", action="store_true", help="no progress bars")
+    im.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: tiny networks)")
     im.set_defaults(func=_lazy("train_imitation"))
 
     rl = tsub.add_parser("rl", help="reinforcement learning with Stable-Baselines3")
@@ -65,6 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     rl.add_argument("--checkpoint-dir", metavar="DIR", help="save checkpoints here")
     rl.add_argument("--checkpoint-freq", type=int, default=10_000)
     rl.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rl.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: tiny networks)")
     rl.set_defaults(func=_lazy("train_rl"))
 
     ex = sub.add_parser("export", help="export an SB3 model .zip exactly to a network .npz")
