@@ -1,0 +1,962 @@
+"""Certified reference governor (paper section 3.4, eq. RG) and its Gymnasium wrappers.
+
+Given a Theorem 3 certificate ``(P, Q, r_nom)`` of the tracking loop, the governor replaces a
+requested reference ``r`` by
+
+    r_hat_k = argmin ||r - r_hat||^2  s.t.  level(xt_k, r_hat) <= 1,
+    level(xt, r) = (xt - xt*(r))' P (xt - xt*(r)) + (r - r_nom)' Q (r - r_nom)     (eq. RG)
+
+so that ``(xt_k, r_hat_k)`` always lies in the certified set ``E_{P,Q}(r_nom)``. Because
+``E_{P,Q}`` is positively invariant for a constant reference (Thm 3: ``V`` does not increase),
+``r_hat_{k-1}`` is admissible again at step ``k`` (recursive feasibility, DESIGN.md section 4),
+so once the loop is certified it stays certified and ``y`` converges with zero offset to the
+last ``r_hat``.
+
+``xt*(r)`` is cheap: ``x* = M r``, ``u* = M_u r`` and ``xi* = k_xi^{-1} (u* - kappa(x*, r))``,
+one network forward per candidate reference, batched over all candidates.
+
+Classes
+-------
+ReferenceGovernor
+    The projection, for one state (``__call__``) or a batch of states (``batch``).
+ReferenceGovernorWrapper
+    ``gymnasium.Wrapper`` applying it to a :class:`~gym_nntrack.envs.LinearTrackingEnv`.
+VectorReferenceGovernorWrapper
+    ``gymnasium.vector.VectorWrapper`` for the native
+    :class:`~gym_nntrack.envs.LinearTrackingVectorEnv` (one batched projection per step).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "GovernorResult",
+    "ReferenceGovernor",
+    "ReferenceGovernorWrapper",
+    "VectorReferenceGovernorWrapper",
+    "CertificateMismatchError",
+]
+
+FloatArray = NDArray[np.float64]
+_EPS = float(np.finfo(np.float64).eps)
+#: fast-path screen: a level computed by the governor's own arithmetic at most this value is
+#: accepted without calling the certificate's level(); above it (the boundary layer, and every
+#: projected answer) the certificate's level() decides. The two evaluations of the same formula
+#: differ by rounding only (~1e-15 relative; tested), 10^6 times below the screen's margin.
+_SCREEN = 1.0 - 1e-9
+#: Lipschitz-guard budget: cells subdivided per refinement round (closest to r first), pieces each
+_REFINE_CELLS = 32
+_REFINE_PIECES = 8
+
+
+def _raw_activation(act: Any) -> Any:
+    """The activation as a bare numpy function (no validation; per-step speed)."""
+    k, p = act.kind, act.params
+    if k == "tanh":
+        return np.tanh
+    if k == "relu":
+        return lambda v: np.maximum(v, 0.0)
+    if k == "hardtanh":
+        lo, hi = p
+        return lambda v: np.minimum(np.maximum(v, lo), hi)
+    if k == "identity":
+        return lambda v: v
+    return act  # sigmoid, leaky_relu: the Activation itself
+
+
+class CertificateMismatchError(ValueError):
+    """The certificate does not describe the loop it is asked to govern."""
+
+
+@dataclass(frozen=True)
+class GovernorResult:
+    """Outcome of one governor evaluation (single state, or a batch along axis 0).
+
+    Attributes
+    ----------
+    requested : (n_r,) or (N, n_r)
+        The reference asked for.
+    applied : (n_r,) or (N, n_r)
+        ``r_hat``, the reference to apply.
+    intervened : bool or (N,) bool
+        ``applied != requested``.
+    level : float or (N,)
+        ``level(xt, r_hat)`` (``<= 1`` when certified): the certificate's own :meth:`level`,
+        or, on the fast path clear of the boundary (``<= 1 - 1e-9``), the governor's evaluation
+        of the same formula. Thm 1: the Lyapunov value.
+    margin : float or (N,)
+        ``1 - level`` (``inf`` for a Thm 1 certificate: every reference is admissible).
+    certified : bool or (N,) bool
+        ``True`` when ``(xt, r_hat)`` lies in the certified set. ``False`` means no admissible
+        reference was found (the state is outside every certified ellipse): ``applied`` then
+        holds the previous applied reference (or the request when there is none) and nothing is
+        guaranteed.
+    """
+
+    requested: FloatArray
+    applied: FloatArray
+    intervened: Any
+    level: Any
+    margin: Any
+    certified: Any
+
+    def info(self) -> dict[str, Any]:
+        """The ``info["governor"]`` dictionary of the wrappers."""
+        return {
+            "requested": self.requested,
+            "applied": self.applied,
+            "intervened": self.intervened,
+            "level": self.level,
+            "margin": self.margin,
+            "certified": self.certified,
+        }
+
+
+class ReferenceGovernor:
+    """Reference governor of the paper's eq. (RG) for a certificate.
+
+    Parameters
+    ----------
+    certificate : gym_nntrack.Certificate
+        A *certified* certificate. Theorem 3 (``"reference-set"``): the projection (RG).
+        Theorem 2 (``"local"``): its single reference is the only admissible one.
+        Theorem 1 (``"global"``): every reference is admissible (``r_hat = r``).
+    grid : int
+        Grid points over the certificate's reference range for scalar references (>= 3).
+    max_refine : int
+        Refinement rounds of the Lipschitz guard (see Notes).
+
+    Raises
+    ------
+    ValueError
+        If the certificate is not certified or has no integrator.
+
+    Notes
+    -----
+    **Fast path.** When ``level(xt, r) <= 1`` the answer is ``r`` after one level evaluation
+    (one network forward, a few small products). Values ``<= 1 - 1e-9`` from the governor's
+    own evaluation are accepted directly; values in the boundary layer above that are decided
+    by the certificate's :meth:`level` (the two evaluations differ by rounding, ~1e-15).
+
+    **Scalar references (``n_r = 1``), exact.** The admissible set
+    ``S(xt) = {rho : level(xt, rho) <= 1}`` lies inside the certificate's reference range
+    ``[lo, hi]`` (the ``Q`` term alone must be ``<= 1``) but need not be an interval, because
+    ``xt*(rho)`` is nonlinear in ``rho``. The governor evaluates ``level`` on a grid over
+    ``[lo, hi]`` plus the candidates ``clip(r, lo, hi)``, the previous ``r_hat`` and ``r_nom``
+    (all in one batched call). The closest admissible point is the end of an admissible run
+    facing ``r``: on each side of ``r`` the nearest admissible candidate and its inadmissible
+    neighbour towards ``r`` bracket a boundary, which a safeguarded regula falsi (Illinois
+    steps with forced bisection) refines until the bracket is two adjacent floats, always
+    keeping the admissible end. The answer is the closer of the two refined ends.
+
+    *What a grid can miss* is an admissible island narrower than the spacing between two
+    inadmissible candidates that lie between ``r`` and the bracket. The guard: with the
+    Lipschitz bound ``||P^{1/2} (xt*(a) - xt*(b))|| <= L |a - b|`` (``L`` from the spectral
+    norms of ``P^{1/2}[M; k_xi^{-1} M_u]``, ``P^{1/2}[0; k_xi^{-1}]``, the weights, the global
+    activation slopes and ``Hx M + Hr``), an admissible ``rho`` needs
+    ``||xt - xt*(rho)||_P <= 1``, so a cell ``[a, b]`` with both ends inadmissible contains no
+    admissible point when ``(e_a + e_b - L (b - a)) / 2 > 1`` (``e`` the P-norm error at the
+    ends). Cells closer to ``r`` than the best bracket that this test cannot clear are
+    subdivided (``max_refine`` rounds of 16 points); if some still cannot be cleared, an
+    island narrower than that resolution is not excluded (counted in
+    :attr:`unresolved_cells`). Inside one bracket (a width of one grid cell) the refinement
+    finds *a* boundary point; a second crossing inside that same cell is not excluded.
+
+    **Vector references (``n_r > 1``).** When ``xt*(r)`` is affine in ``r`` (output-error
+    feedback, where ``Hx M + Hr = 0``, or a network of identity layers) ``S(xt)`` is an
+    ellipsoid ``(rho - c)' H (rho - c) <= gamma``; the governor projects onto it exactly
+    through its secular equation (eigendecomposition of ``H``, Newton on the Lagrange
+    multiplier) and, if rounding puts the point outside, bisects the multiplier towards the
+    admissible side with the certificate's level. Otherwise (nonlinear ``xt*``) it runs a
+    projected search: bisection along the segments from the admissible anchors (previous
+    ``r_hat``, ``r_nom``) towards ``r``, then a local SLSQP polish that is accepted only if
+    admissible and closer. It returns an admissible point at least as close as those segment
+    points, *locally* optimal; global optimality is not guaranteed in this case.
+
+    **Numerical safety.** Every projected ``r_hat`` (``intervened=True``, ``certified=True``)
+    has been checked with the certificate's own ``level(xt, r_hat) <= 1`` (no tolerance); a
+    request passed through unchanged was either checked the same way or has a level at least
+    ``1e-9`` below 1. If that check fails for the
+    refined point (rounding differences), the closest admissible grid candidate that passes it
+    is returned instead.
+
+    **Outside every certified ellipse.** When no admissible reference exists, the result has
+    ``certified=False`` and ``applied`` holds the previous ``r_hat`` (or the request when there
+    is none); nothing is guaranteed and nothing pretends otherwise.
+    """
+
+    def __init__(self, certificate: Any, grid: int = 129, max_refine: int = 3) -> None:
+        if not bool(getattr(certificate, "certified", False)):
+            raise ValueError(
+                f"the certificate is not certified (status {getattr(certificate, 'status', '?')!r}); "
+                "a governor needs a verified certificate"
+            )
+        theorem = str(certificate.theorem)
+        if theorem not in ("global", "local", "reference-set"):
+            raise ValueError(f"unknown certificate theorem {theorem!r}")
+        loop = certificate.loop
+        if not loop.integrator:
+            raise ValueError("the governor needs the tracking loop with integrator (offset-free tracking)")
+        if int(grid) < 3:
+            raise ValueError(f"grid must be >= 3, got {grid}")
+        self.certificate = certificate
+        self.theorem = theorem
+        self.loop = loop
+        self.network = certificate.network
+        self.n_r = loop.n_r
+        self.n_xt = loop.n_xt
+        self.grid = int(grid)
+        self.max_refine = int(max_refine)
+        #: cells the Lipschitz guard could not clear at the finest refinement (cumulative)
+        self.unresolved_cells = 0
+        if theorem == "reference-set":
+            self._setup_reference_set()
+        elif theorem == "local":
+            self._ref = loop.reference(certificate.reference).copy()
+
+    # ------------------------------------------------------------------ setup
+    def _setup_reference_set(self) -> None:
+        cert, loop, net = self.certificate, self.loop, self.network
+        n_x, n_r = loop.n_x, loop.n_r
+        self._P = np.array(cert.P, dtype=np.float64)
+        self._Q = np.array(cert.Q, dtype=np.float64)
+        self._r_nom = loop.reference(cert.r_nom).astype(np.float64)
+        kinv = np.linalg.inv(loop.k_xi)
+        # xt*(rho) = rho S0' + kappa(rho) T'  with kappa(rho) = net(rho Hs')
+        self._S0 = np.vstack([loop.M, kinv @ loop.M_u])  # (n_xt, n_r)
+        self._T = np.vstack([np.zeros((n_x, n_r)), -kinv])  # (n_xt, n_r)
+        self._Hs = net.Hx @ loop.M + net.Hr  # (n_in, n_r)
+        lo, hi = cert.reference_range
+        self._lo = np.asarray(lo, dtype=np.float64).reshape(n_r)
+        self._hi = np.asarray(hi, dtype=np.float64).reshape(n_r)
+        # Lipschitz bound of rho -> P^{1/2} xt*(rho)
+        w, V = np.linalg.eigh(self._P)
+        Ph = V @ np.diag(np.sqrt(np.maximum(w, 0.0))) @ V.T
+        l_net = 1.0
+        for W in net.weights:
+            l_net *= np.linalg.norm(W, 2)
+        for act in net.activations:
+            a, b = act.global_slope
+            l_net *= max(abs(a), abs(b))
+        self._lip = float(
+            np.linalg.norm(Ph @ self._S0, 2)
+            + np.linalg.norm(Ph @ self._T, 2) * l_net * np.linalg.norm(self._Hs, 2)
+        )
+        self._affine = bool(
+            np.max(np.abs(self._Hs), initial=0.0) <= 1e-12 * max(1.0, np.max(np.abs(net.Hr), initial=1.0))
+            or all(a.kind == "identity" for a in net.activations)
+        )
+        if n_r == 1:
+            self._grid = np.linspace(self._lo[0], self._hi[0], self.grid)
+        self._layers = [
+            (W, b, _raw_activation(a))
+            for W, b, a in zip(net.weights[:-1], net.biases[:-1], net.activations, strict=True)
+        ]
+        self._out = (net.weights[-1], net.biases[-1])
+
+    def _level1(self, xt: FloatArray, r: FloatArray) -> float:
+        """Level of one ``(xt, r)`` with as few numpy calls as possible (the per-step fast path)."""
+        w = self._Hs @ r
+        for W, b, act in self._layers:
+            w = act(W @ w + b)
+        e = xt - self._S0 @ r - self._T @ (self._out[0] @ w + self._out[1])
+        d = r - self._r_nom
+        return float(e @ self._P @ e + d @ self._Q @ d)
+
+    # ------------------------------------------------------------- internals
+    def _xt_star(self, rho: FloatArray) -> FloatArray:
+        """``xt*(rho)`` for ``rho`` of shape ``(..., n_r)``."""
+        kappa = self.network.forward(rho @ self._Hs.T)
+        return rho @ self._S0.T + kappa @ self._T.T
+
+    def _terms(self, xt: FloatArray, rho: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """P-norm squared of ``xt - xt*(rho)`` and the Q term; ``xt`` (m, n_xt), ``rho`` (m, K, n_r)."""
+        e = xt[:, None, :] - self._xt_star(rho)
+        d = rho - self._r_nom
+        return ((e @ self._P) * e).sum(-1), ((d @ self._Q) * d).sum(-1)
+
+    def _fast_level(self, xt: FloatArray, rho: FloatArray) -> FloatArray:
+        ep, qq = self._terms(xt, rho)
+        return ep + qq
+
+    def _cert_level(self, xt: FloatArray, r: FloatArray) -> FloatArray:
+        """The certificate's own level for rows ``xt`` (m, n_xt), ``r`` (m, n_r) -> (m,)."""
+        lev = np.asarray(self.certificate.level(xt, r), dtype=np.float64)
+        return np.broadcast_to(lev, xt.shape[:1]).copy() if lev.ndim == 0 else lev.reshape(xt.shape[0])
+
+    # ------------------------------------------------------------ validation
+    def _check_xt(self, xt: ArrayLike, batch: bool) -> FloatArray:
+        arr = np.asarray(xt, dtype=np.float64)
+        want = f"(N, {self.n_xt})" if batch else f"({self.n_xt},)"
+        if (batch and (arr.ndim != 2 or arr.shape[1] != self.n_xt)) or (
+            not batch and arr.shape != (self.n_xt,)
+        ):
+            raise ValueError(f"augmented state xt must have shape {want}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("augmented state xt contains NaN or inf")
+        return arr
+
+    def _check_r(self, r: ArrayLike, name: str, batch: bool, n: int = 0) -> FloatArray:
+        arr = np.asarray(r, dtype=np.float64)
+        if not batch and arr.ndim == 0 and self.n_r == 1:
+            arr = arr.reshape(1)
+        if batch and arr.ndim == 1 and self.n_r == 1 and arr.shape[0] == n:
+            arr = arr.reshape(n, 1)
+        want = (n, self.n_r) if batch else (self.n_r,)
+        if arr.shape != want:
+            raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} contains NaN or inf")
+        return arr
+
+    # ------------------------------------------------------------------- API
+    def level(self, xt: ArrayLike, r: ArrayLike) -> FloatArray:
+        """The certificate's ``level(xt, r)`` (eq. RG's constraint function), batched."""
+        return np.asarray(self.certificate.level(np.asarray(xt, float), np.asarray(r, float)))
+
+    def __call__(self, xt: ArrayLike, r: ArrayLike, previous: ArrayLike | None = None) -> GovernorResult:
+        """``r_hat`` for one augmented state.
+
+        Parameters
+        ----------
+        xt : (n_xt,) array
+            Current augmented state ``[x; xi]``.
+        r : (n_r,) array (or a scalar when ``n_r = 1``)
+            Requested reference.
+        previous : (n_r,) array, optional
+            Previous ``r_hat`` (a candidate, and the hold value when nothing is admissible).
+
+        Raises
+        ------
+        ValueError
+            On wrong shapes or NaN/inf in ``xt``, ``r`` or ``previous``.
+        """
+        xt_a = self._check_xt(xt, batch=False)
+        r_a = self._check_r(r, "reference r", batch=False)
+        prev = None if previous is None else self._check_r(previous, "previous reference", batch=False)
+        if self.theorem == "global":
+            lev = float(self._cert_level(xt_a[None], r_a[None])[0])
+            return GovernorResult(r_a, r_a.copy(), False, lev, np.inf, True)
+        if self.theorem == "reference-set":
+            lev = self._level1(xt_a, r_a)
+            if lev <= _SCREEN:  # fast path: one level evaluation, clear of the boundary
+                return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
+        lev = float(self._cert_level(xt_a[None], r_a[None])[0])
+        if lev <= 1.0:  # near the boundary: the certificate's own level decides
+            return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
+        res = self._slow(xt_a[None], r_a[None], None if prev is None else prev[None])
+        return GovernorResult(
+            r_a.copy(),
+            res.applied[0],
+            bool(res.intervened[0]),
+            float(res.level[0]),
+            float(res.margin[0]),
+            bool(res.certified[0]),
+        )
+
+    def batch(self, xt: ArrayLike, r: ArrayLike, previous: ArrayLike | None = None) -> GovernorResult:
+        """``r_hat`` for a batch of states (rows); all fields are arrays along axis 0.
+
+        ``previous`` may hold NaN rows for "no previous reference" (e.g. right after a reset).
+        """
+        xt_a = self._check_xt(xt, batch=True)
+        n = xt_a.shape[0]
+        r_a = self._check_r(r, "reference r", batch=True, n=n)
+        prev = None
+        if previous is not None:
+            prev = np.asarray(previous, dtype=np.float64)
+            if prev.ndim == 1 and self.n_r == 1:
+                prev = prev.reshape(-1, 1)
+            if prev.shape != (n, self.n_r):
+                raise ValueError(f"previous reference must have shape {(n, self.n_r)}, got {prev.shape}")
+            if np.any(np.isinf(prev)):
+                raise ValueError("previous reference contains inf")
+        if self.theorem == "global":
+            lev = self._cert_level(xt_a, r_a)
+            return GovernorResult(
+                r_a, r_a.copy(), np.zeros(n, bool), lev, np.full(n, np.inf), np.ones(n, bool)
+            )
+        if self.theorem == "reference-set":
+            lev = self._fast_level(xt_a, r_a[:, None, :])[:, 0]
+            near = (lev > _SCREEN) & (lev <= 1.0 + 1e-9)
+            if np.any(near):
+                lev[near] = self._cert_level(xt_a[near], r_a[near])
+        else:
+            lev = self._cert_level(xt_a, r_a)
+        ok = lev <= 1.0
+        applied = r_a.copy()
+        certified = ok.copy()
+        level = lev.copy()
+        bad = np.flatnonzero(~ok)
+        if bad.size:
+            res = self._slow(xt_a[bad], r_a[bad], None if prev is None else prev[bad])
+            applied[bad] = res.applied
+            certified[bad] = res.certified
+            level[bad] = res.level
+        intervened = np.any(applied != r_a, axis=1)
+        return GovernorResult(r_a, applied, intervened, level, 1.0 - level, certified)
+
+    # -------------------------------------------------------------- slow path
+    def _slow(self, xt: FloatArray, r: FloatArray, prev: FloatArray | None) -> GovernorResult:
+        """Rows whose request is not admissible."""
+        m = xt.shape[0]
+        if prev is None:
+            prev = np.full_like(r, np.nan)
+        if self.theorem == "local":
+            cand = np.broadcast_to(self._ref, r.shape).copy()
+            lev = self._cert_level(xt, cand)
+            found = lev <= 1.0
+        elif self.n_r == 1:
+            cand, found = self._project_scalar(xt, r[:, 0], prev[:, 0])
+            cand = cand[:, None]
+        else:
+            cand = np.empty_like(r)
+            found = np.zeros(m, bool)
+            for i in range(m):
+                c = self._project_vector(xt[i], r[i], prev[i])
+                if c is not None:
+                    cand[i], found[i] = c, True
+        applied = np.where(found[:, None], cand, np.where(np.isnan(prev), r, prev))
+        level = self._cert_level(xt, applied)
+        certified = found & (level <= 1.0)
+        intervened = np.any(applied != r, axis=1)
+        return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)
+
+    # ----------------------------------------------------- scalar projection
+    def _project_scalar(
+        self, xt: FloatArray, r: FloatArray, prev: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """Exact scalar projection for rows ``xt`` (m, n_xt), ``r`` (m,), ``prev`` (m,) (NaN = none).
+
+        Returns ``(r_hat, found)``; ``r_hat`` has passed the certificate's level check where found.
+        """
+        m = xt.shape[0]
+        lo, hi = self._lo[0], self._hi[0]
+        rc = np.clip(r, lo, hi)
+        prev_c = np.where(np.isnan(prev), rc, prev)
+        extras = np.stack([rc, prev_c, np.full(m, self._r_nom[0])], axis=1)
+        cands = np.sort(np.concatenate([np.broadcast_to(self._grid, (m, self.grid)), extras], axis=1), axis=1)
+        ep, qq = self._terms(xt, cands[..., None])
+        out = np.full(m, np.nan)
+        found = np.zeros(m, bool)
+        brackets: list[tuple[int, float, float]] = []  # (row, admissible end, inadmissible end)
+        fallback: list[FloatArray] = []
+        for i in range(m):
+            c, e2, q = cands[i], ep[i], qq[i]
+            for rnd in range(self.max_refine + 1):
+                sel = self._select(c, e2, q, r[i], rc[i])
+                if sel["refine"] is None or rnd == self.max_refine:
+                    break
+                c, e2, q = self._refine(xt[i], c, e2, q, sel["refine"])
+            self.unresolved_cells += int(sel["n_uncleared"])
+            feas = (e2 + q) <= 1.0
+            order = np.argsort(np.abs(c - r[i]))
+            fallback.append(c[order][feas[order]])
+            if sel["exact"] is not None:
+                out[i], found[i] = sel["exact"], True
+            for a, b in sel["brackets"]:
+                brackets.append((i, a, b))
+        if brackets:
+            rows = np.array([b[0] for b in brackets])
+            ends = self._root(
+                xt[rows], np.array([b[1] for b in brackets]), np.array([b[2] for b in brackets])
+            )
+            for row, end in zip(rows, ends, strict=True):
+                if not found[row] or abs(end - r[row]) < abs(out[row] - r[row]):
+                    out[row], found[row] = end, True
+        # final check with the certificate's own level; fall back on admissible grid candidates
+        if np.any(found):
+            idx = np.flatnonzero(found)
+            ok = self._cert_level(xt[idx], out[idx, None]) <= 1.0
+            for i in idx[~ok]:
+                found[i] = False
+                for c in fallback[i]:
+                    if self._cert_level(xt[i : i + 1], np.array([[c]]))[0] <= 1.0:
+                        out[i], found[i] = c, True
+                        break
+        return out, found
+
+    def _select(self, c: FloatArray, e2: FloatArray, q: FloatArray, r: float, rc: float) -> dict[str, Any]:
+        """Brackets facing ``r`` on a sorted candidate row, and the guard's uncleared cells."""
+        feas = (e2 + q) <= 1.0
+        k = c.shape[0]
+        j = int(np.searchsorted(c, rc))  # c[j] == rc (rc is a candidate)
+        res: dict[str, Any] = {"exact": None, "brackets": [], "refine": None, "n_uncleared": 0}
+        if feas[j]:
+            res["exact"] = float(c[j])
+            return res
+        left = np.flatnonzero(feas[:j])
+        right = np.flatnonzero(feas[j + 1 :]) + j + 1
+        i_l = int(left[-1]) if left.size else -1
+        i_r = int(right[0]) if right.size else k
+        best = np.inf
+        if i_l >= 0:
+            res["brackets"].append((float(c[i_l]), float(c[i_l + 1])))
+            best = min(best, r - c[i_l])
+        if i_r < k:
+            res["brackets"].append((float(c[i_r]), float(c[i_r - 1])))
+            best = min(best, c[i_r] - r)
+        # Lipschitz guard on inadmissible-inadmissible cells between the brackets and r; the
+        # cell touching a bracket's inadmissible end is left out (next to a boundary no
+        # Lipschitz bound can clear a cell, see the class notes)
+        lo_cell = i_l + 2 if i_l >= 0 else 0  # cells (t, t+1) for lo_cell <= t < hi_cell
+        hi_cell = i_r - 2 if i_r < k else k - 1
+        if hi_cell <= lo_cell:
+            return res
+        t = np.arange(lo_cell, hi_cell)
+        en = np.sqrt(np.maximum(e2, 0.0))
+        width = c[t + 1] - c[t]
+        # admissible needs ||xt - xt*(rho)||_P <= sqrt(1 - Q (rho - r_nom)^2) on the cell
+        rn = self._r_nom[0]
+        dq = np.maximum(0.0, np.maximum(c[t] - rn, rn - c[t + 1]))
+        thr = np.sqrt(np.clip(1.0 - self._Q[0, 0] * dq**2, 0.0, 1.0))
+        cleared = (en[t] + en[t + 1] - self._lip * width) > 2.0 * thr
+        dist = np.maximum(0.0, np.maximum(c[t] - r, r - c[t + 1]))
+        relevant = (~cleared) & (dist < best) & (width > 0)
+        if np.any(relevant):
+            cells = t[relevant]
+            res["n_uncleared"] = int(cells.size)
+            res["refine"] = cells[np.argsort(dist[relevant], kind="stable")[:_REFINE_CELLS]]
+        return res
+
+    def _refine(
+        self, xt: FloatArray, c: FloatArray, e2: FloatArray, q: FloatArray, cells: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        new = (
+            c[cells, None] + (c[cells + 1] - c[cells])[:, None] * np.linspace(0, 1, _REFINE_PIECES + 1)[1:-1]
+        ).ravel()
+        ep, qq = self._terms(xt[None], new[None, :, None])
+        c2 = np.concatenate([c, new])
+        order = np.argsort(c2, kind="stable")
+        return c2[order], np.concatenate([e2, ep[0]])[order], np.concatenate([q, qq[0]])[order]
+
+    def _root(self, xt: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+        """Boundary of ``level <= 1`` in brackets ``[a, b]`` (``a`` admissible, ``b`` not), batched.
+
+        Each round evaluates an Illinois regula-falsi point ``x`` (a bisection point every fourth
+        round) together with ``x -+ delta`` (``delta`` = 2 eps ``|x|``) and shrinks the bracket to
+        the sign change among them, until ``|b - a| <= 4 eps max(|a|, |b|)`` (a few ulps).
+        Returns the admissible end ``a`` (never an unchecked point).
+        """
+        a, b = a.astype(np.float64).copy(), b.astype(np.float64).copy()
+        n = a.shape[0]
+
+        def g(rho: FloatArray, rows: FloatArray) -> FloatArray:
+            return self._fast_level(xt[rows], rho[..., None]) - 1.0
+
+        rows_all = np.arange(n)
+        f = g(np.stack([a, b], axis=1), rows_all)
+        fa, fb = f[:, 0], f[:, 1]
+        side = np.zeros(n, int)
+        for it in range(200):
+            active = np.flatnonzero(np.abs(b - a) > 4 * _EPS * np.maximum(np.abs(a), np.abs(b)))
+            if active.size == 0:
+                break
+            aa, bb, ffa, ffb = a[active], b[active], fa[active], fb[active]
+            mid = 0.5 * (aa + bb)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                sec = bb - ffb * (bb - aa) / (ffb - ffa)
+            ok = np.isfinite(sec) & ((sec - aa) * (sec - bb) < 0)
+            x = mid if it % 4 == 3 else np.where(ok, sec, mid)
+            delta = 2 * _EPS * np.maximum(np.abs(x), 1e-300) * np.sign(bb - aa)
+            # points ordered from a towards b, all strictly inside the bracket or clipped to it
+            pts = np.stack([x - delta, x, x + delta], axis=1)
+            lo_e, hi_e = np.minimum(aa, bb)[:, None], np.maximum(aa, bb)[:, None]
+            pts = np.clip(pts, lo_e, hi_e)
+            fp = g(pts, active)
+            seq = np.concatenate([aa[:, None], pts, bb[:, None]], axis=1)
+            fseq = np.concatenate([ffa[:, None], fp, ffb[:, None]], axis=1)
+            first_bad = np.argmax(fseq > 0.0, axis=1)  # b is inadmissible: always found
+            ia = first_bad - 1
+            r_ = np.arange(active.size)
+            na, nb = seq[r_, ia], seq[r_, first_bad]
+            nfa, nfb = fseq[r_, ia], fseq[r_, first_bad]
+            # Illinois: halve the kept end's value when the same end survives twice
+            moved_a = na != aa
+            s_ = side[active]
+            nfb = np.where(moved_a & (nb == bb) & (s_ == 1), nfb * 0.5, nfb)
+            nfa = np.where(~moved_a & (s_ == -1), nfa * 0.5, nfa)
+            a[active], b[active], fa[active], fb[active] = na, nb, nfa, nfb
+            side[active] = np.where(moved_a, 1, -1)
+        return a
+
+    # ----------------------------------------------------- vector projection
+    def _project_vector(self, xt: FloatArray, r: FloatArray, prev: FloatArray) -> FloatArray | None:
+        """Projection for ``n_r > 1``: exact for affine ``xt*(r)``, else projected search."""
+        if self._affine:
+            return self._project_ellipsoid(xt, r)
+        return self._project_search(xt, r, prev)
+
+    def _ok(self, xt: FloatArray, rho: FloatArray) -> bool:
+        return bool(self._cert_level(xt[None], rho[None])[0] <= 1.0)
+
+    def _project_ellipsoid(self, xt: FloatArray, r: FloatArray) -> FloatArray | None:
+        """Exact projection onto ``{rho : (rho - c)' H (rho - c) <= gamma}`` (affine ``xt*``)."""
+        n_r = self.n_r
+        s0 = self._xt_star(np.zeros((1, n_r)))[0]
+        S = self._xt_star(np.eye(n_r)) - s0  # rows: columns of the affine map
+        S = S.T
+        P, Q = self._P, self._Q
+        H = S.T @ P @ S + Q
+        g = S.T @ P @ (xt - s0) + Q @ self._r_nom
+        c = np.linalg.solve(H, g)
+        gamma = 1.0 - float(self._fast_level(xt[None], c[None, None])[0, 0])
+        if gamma < 0.0:
+            return None
+        lam, V = np.linalg.eigh(H)
+        z = V.T @ (r - c)
+
+        def point(mu: float) -> FloatArray:
+            return c + V @ (z / (1.0 + mu * lam))
+
+        def phi(mu: float) -> float:
+            return float(np.sum(lam * z**2 / (1.0 + mu * lam) ** 2))
+
+        if phi(0.0) <= gamma and self._ok(xt, r):
+            return r.copy()
+        # Newton on psi(mu) = 1/sqrt(phi(mu)) - 1/sqrt(gamma) (increasing in mu), from mu = 0
+        mu = 0.0
+        if gamma > 0.0:
+            for _ in range(100):
+                ph = phi(mu)
+                dph = float(np.sum(-2.0 * lam**2 * z**2 / (1.0 + mu * lam) ** 3))
+                step = -(ph**-0.5 - gamma**-0.5) / (-0.5 * ph**-1.5 * dph)
+                if not np.isfinite(step):
+                    break
+                mu = max(mu + step, 0.0)
+                if abs(step) <= 4 * _EPS * max(mu, 1.0):
+                    break
+        # bracket [lo_mu inadmissible, hi_mu admissible] with the certificate's level, then bisect
+        hi_mu = None
+        for cand in (mu * (1 + 1e-12), mu * (1 + 1e-8), mu * (1 + 1e-4), 2 * mu + 1.0):
+            if self._ok(xt, point(cand)):
+                hi_mu = cand
+                break
+        if hi_mu is None:
+            hi_mu = 2 * mu + 1.0
+            for _ in range(200):
+                hi_mu *= 4.0
+                if self._ok(xt, point(hi_mu)):
+                    break
+            else:
+                return c.copy() if self._ok(xt, c) else None
+        lo_mu = 0.0
+        for cand in (mu * (1 - 1e-8), mu * (1 - 1e-4)):
+            if cand < hi_mu and not self._ok(xt, point(cand)):
+                lo_mu = cand
+                break
+        for _ in range(2000):
+            mid = 0.5 * (lo_mu + hi_mu)
+            if mid in (lo_mu, hi_mu):
+                break
+            if self._ok(xt, point(mid)):
+                hi_mu = mid
+            else:
+                lo_mu = mid
+        return point(hi_mu)
+
+    def _project_search(self, xt: FloatArray, r: FloatArray, prev: FloatArray) -> FloatArray | None:
+        """Projected search for nonlinear ``xt*`` with ``n_r > 1`` (locally optimal)."""
+        anchors = [a for a in (prev, self._r_nom) if np.all(np.isfinite(a)) and self._ok(xt, a)]
+        if not anchors:
+            return None
+        best = None
+        for a in anchors:
+            t_ok, t_bad = 0.0, 1.0  # bisection along a + t (r - a): keep the admissible end
+            for _ in range(60):
+                t = 0.5 * (t_ok + t_bad)
+                if self._ok(xt, a + t * (r - a)):
+                    t_ok = t
+                else:
+                    t_bad = t
+            p = a + t_ok * (r - a)
+            if best is None or np.linalg.norm(p - r) < np.linalg.norm(best - r):
+                best = p
+        assert best is not None
+        from scipy.optimize import minimize
+
+        sol = minimize(
+            lambda p: float(np.sum((p - r) ** 2)),
+            best,
+            jac=lambda p: 2.0 * (p - r),
+            constraints=[
+                {"type": "ineq", "fun": lambda p: 1.0 - self._fast_level(xt[None], p[None, None])[0, 0]}
+            ],
+            method="SLSQP",
+            options={"maxiter": 50, "ftol": 1e-14},
+        )
+        if sol.success and np.all(np.isfinite(sol.x)):
+            p = np.asarray(sol.x, dtype=np.float64)
+            # pull the polished point back onto the admissible side along the segment from best
+            for _ in range(60):
+                if self._ok(xt, p):
+                    break
+                p = 0.5 * (p + best)
+            if self._ok(xt, p) and np.linalg.norm(p - r) < np.linalg.norm(best - r):
+                best = p
+        return best
+
+
+# ---------------------------------------------------------------------------- certificate match
+def _close(a: ArrayLike, b: ArrayLike) -> bool:
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-12, atol=1e-15))
+
+
+def _network_clip(network: Any) -> tuple[FloatArray, FloatArray] | None:
+    """``(low, high)`` of a final clip layer added by ``Network.with_output_clip``, else None."""
+    if network.n_hidden_layers == 0 or network.activations[-1].kind != "hardtanh":
+        return None
+    W, b = network.weights[-1], network.biases[-1]
+    if W.shape[0] != W.shape[1] or np.any(W != np.diag(np.diag(W))) or np.any(np.diag(W) <= 0):
+        return None
+    lo_p, hi_p = network.activations[-1].params
+    d = np.diag(W)
+    return d * lo_p + b, d * hi_p + b
+
+
+def check_certificate(certificate: Any, env: Any, network: Any | None = None) -> None:
+    """Refuse a certificate that does not describe ``env``'s loop (and ``network``).
+
+    Compares plant ``(A, B, C, Ts)``, ``k_xi``, the observation maps ``Hx, Hr`` of the
+    certified network with the env's, and the env's action clip ``[-a_max, a_max]`` with the
+    certified network's final clip layer (``Network.with_output_clip``). With ``network``
+    (the policy the loop runs), its hash - or that of its clipped version - must equal the
+    certificate's ``network_sha256``.
+
+    Raises
+    ------
+    CertificateMismatchError
+        Naming the first mismatch.
+    """
+    base = env.unwrapped if hasattr(env, "unwrapped") else env
+    cplant, eplant = certificate.plant, base.plant
+    for name in ("A", "B", "C"):
+        if not _close(getattr(cplant, name), getattr(eplant, name)):
+            raise CertificateMismatchError(f"certificate plant {name} differs from the env's plant {name}")
+    if not np.isclose(float(cplant.Ts), float(eplant.Ts), rtol=1e-12, atol=0.0):
+        raise CertificateMismatchError(f"certificate sampling time {cplant.Ts} != env's {eplant.Ts}")
+    if not _close(certificate.loop.k_xi, base.k_xi):
+        raise CertificateMismatchError(
+            f"certificate k_xi {np.asarray(certificate.loop.k_xi).tolist()} "
+            f"!= env's {np.asarray(base.k_xi).tolist()}"
+        )
+    net = certificate.network
+    if not net.has_input_maps or not (_close(net.Hx, base.Hx) and _close(net.Hr, base.Hr)):
+        raise CertificateMismatchError(
+            "the certified network's input maps Hx, Hr differ from the env's observation maps "
+            f"(observation mode {getattr(base, 'observation_mode', '?')!r})"
+        )
+    a_max = getattr(base, "a_max", None)
+    clip = _network_clip(net)
+    if a_max is not None and np.all(np.isfinite(a_max)):
+        a = np.broadcast_to(np.asarray(a_max, dtype=np.float64), (net.n_out,))
+        if clip is None or not (_close(clip[0], -a) and _close(clip[1], a)):
+            raise CertificateMismatchError(
+                f"the env clips actions to [-a_max, a_max] with a_max = {a.tolist()} but the certified "
+                "network has no matching final clip layer (certify Network.with_output_clip(-a_max, a_max))"
+            )
+    elif clip is not None:
+        raise CertificateMismatchError(
+            "the certified network ends in a clip layer but the env clips no actions"
+        )
+    if network is not None:
+        ok = [network]
+        if not network.has_input_maps:
+            ok = [network.with_input_maps(base.Hx, base.Hr)]
+        if a_max is not None and np.all(np.isfinite(a_max)):
+            ok += [n.with_output_clip(-np.asarray(a_max), np.asarray(a_max)) for n in ok]
+        want = str(certificate.network_sha256)
+        if want not in {n.sha256() for n in ok}:
+            raise CertificateMismatchError(
+                f"network hash mismatch: the policy network ({ok[0].sha256()[:12]}...) is not the "
+                f"certified one ({want[:12]}...)"
+            )
+
+
+def _check_chain(env: gym.Env) -> None:
+    """The governed observation comes from the unwrapped env: no observation wrapper below."""
+    e: Any = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, gym.ObservationWrapper):
+            raise ValueError(
+                f"{type(e).__name__} transforms observations below the governor; put observation "
+                "wrappers above ReferenceGovernorWrapper"
+            )
+        e = e.env
+
+
+# ------------------------------------------------------------------------------------ wrappers
+class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Apply the certified reference governor to a :class:`~gym_nntrack.envs.LinearTrackingEnv`.
+
+    Right after ``reset`` and after every transition the governor computes
+    ``r_hat_k`` from ``xt_k`` and the env's requested reference (eq. RG) and sets it with
+    ``env.unwrapped.set_applied_reference``; the returned observation therefore already
+    contains the ``r_hat_k`` that the next step applies, so a policy equal to the certified
+    network computes ``kappa(x_k, r_hat_k)`` - the loop the certificate covers.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        A ``LinearTrackingEnv`` (e.g. ``gym.make("gym_nntrack/PendulumTracking-v0")``), with
+        no observation-transforming wrapper between it and this wrapper.
+    certificate : gym_nntrack.Certificate
+        A certified certificate of this env's loop.
+    network : gym_nntrack.Network, optional
+        The policy network the loop runs; its hash is checked against the certificate.
+    grid : int
+        Grid size of the scalar search (see :class:`ReferenceGovernor`).
+
+    Raises
+    ------
+    CertificateMismatchError
+        Plant, ``k_xi``, observation maps, action clip or network hash differ.
+
+    Notes
+    -----
+    ``info["reference_applied"]`` is ``r_hat_k``; ``info["governor"]`` holds ``requested``,
+    ``applied``, ``intervened``, ``level``, ``margin``, ``certified`` (see
+    :class:`GovernorResult`); on the last step of an episode (terminated or truncated) it also
+    holds ``episode_interventions``, ``episode_uncertified`` and ``episode_steps``.
+    The guarantee only holds when the actions are the certified network's outputs; with any
+    other policy the governor still projects, but a previous ``r_hat`` may stop being
+    admissible (then ``certified`` turns False and the previous reference is held).
+    """
+
+    def __init__(self, env: gym.Env, certificate: Any, network: Any | None = None, grid: int = 129) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, certificate=certificate, network=network, grid=grid)
+        gym.Wrapper.__init__(self, env)
+        base = env.unwrapped
+        if not hasattr(base, "set_applied_reference"):
+            raise TypeError(f"{type(base).__name__} has no set_applied_reference(); use a LinearTrackingEnv")
+        _check_chain(env)
+        check_certificate(certificate, base, network)
+        self.governor = ReferenceGovernor(certificate, grid=grid)
+        self._prev: FloatArray | None = None
+        self._n_int = self._n_unc = self._n_steps = 0
+        self.last_result: GovernorResult | None = None
+
+    def _govern(self, info: dict[str, Any]) -> NDArray[np.float32]:
+        base = self.env.unwrapped
+        res = self.governor(base.xt, base.reference_requested, self._prev)
+        obs = base.set_applied_reference(res.applied)
+        self._prev = res.applied
+        self.last_result = res
+        self._n_int += int(res.intervened)
+        self._n_unc += int(not res.certified)
+        info["reference_applied"] = res.applied.copy()
+        info["governor"] = res.info()
+        return obs
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset the env, then govern the initial reference."""
+        _, info = self.env.reset(seed=seed, options=options)
+        self._prev = None
+        self._n_int = self._n_unc = self._n_steps = 0
+        return self._govern(info), info
+
+    def step(
+        self, action: ArrayLike
+    ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step with the applied ``r_hat_k``, then govern ``r_hat_{k+1}`` from the new state."""
+        _, reward, terminated, truncated, info = self.env.step(action)
+        self._n_steps += 1
+        obs = self._govern(info)
+        if terminated or truncated:
+            info["governor"].update(
+                episode_interventions=self._n_int,
+                episode_uncertified=self._n_unc,
+                episode_steps=self._n_steps,
+            )
+        return obs, reward, terminated, truncated, info
+
+    def set_requested_reference(self, r: ArrayLike) -> NDArray[np.float32]:
+        """Change the requested reference now; returns the observation with the governed ``r_hat``."""
+        self.env.unwrapped.set_requested_reference(r)
+        return self._govern({})
+
+
+class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
+    """Batched reference governor for :class:`~gym_nntrack.envs.LinearTrackingVectorEnv`.
+
+    Same semantics as :class:`ReferenceGovernorWrapper` for each sub-env, with one batched
+    :meth:`ReferenceGovernor.batch` call per step (one level evaluation for all sub-envs, the
+    search only for the rows whose request is not admissible). Follows the env's
+    ``NEXT_STEP`` autoreset: a sub-env that is reset inside ``step`` starts without a previous
+    ``r_hat`` and with zero episode counters.
+
+    ``info["reference_applied"]`` is ``(num_envs, n_r)``; ``info["governor"]`` holds the
+    :class:`GovernorResult` arrays plus ``episode_interventions``, ``episode_uncertified``
+    and ``episode_steps`` (running totals per sub-env; on a sub-env's last step they are that
+    episode's totals). ``"_reference_applied"`` and ``"_governor"`` are the usual masks.
+    """
+
+    def __init__(
+        self, env: gym.vector.VectorEnv, certificate: Any, network: Any | None = None, grid: int = 129
+    ):
+        super().__init__(env)
+        base = env.unwrapped
+        if not hasattr(base, "set_applied_reference") or not hasattr(base, "xt"):
+            raise TypeError(
+                f"{type(base).__name__} is not a LinearTrackingVectorEnv (no set_applied_reference)"
+            )
+        check_certificate(certificate, base, network)
+        self.governor = ReferenceGovernor(certificate, grid=grid)
+        n = self.num_envs
+        self._prev = np.full((n, certificate.loop.n_r), np.nan)
+        self._done = np.zeros(n, bool)
+        self._n_int = np.zeros(n, np.int64)
+        self._n_unc = np.zeros(n, np.int64)
+        self._n_steps = np.zeros(n, np.int64)
+        self.last_result: GovernorResult | None = None
+
+    def _govern(self, info: dict[str, Any]) -> Any:
+        base = self.env.unwrapped
+        res = self.governor.batch(base.xt, base.reference_requested, self._prev)
+        obs = base.set_applied_reference(res.applied)
+        self._prev = res.applied.copy()
+        self.last_result = res
+        self._n_int += res.intervened
+        self._n_unc += ~res.certified
+        gi = res.info()
+        gi.update(
+            episode_interventions=self._n_int.copy(),
+            episode_uncertified=self._n_unc.copy(),
+            episode_steps=self._n_steps.copy(),
+        )
+        mask = np.ones(self.num_envs, bool)
+        info["reference_applied"], info["_reference_applied"] = res.applied.copy(), mask
+        info["governor"], info["_governor"] = gi, mask.copy()
+        return obs
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None) -> Any:
+        """Reset all sub-envs, then govern their initial references."""
+        _, info = self.env.reset(seed=seed, options=options)
+        self._prev[:] = np.nan
+        self._done[:] = False
+        self._n_int[:] = 0
+        self._n_unc[:] = 0
+        self._n_steps[:] = 0
+        return self._govern(info), info
+
+    def step(self, actions: Any) -> Any:
+        """Step all sub-envs, then govern from the new states (autoreset rows start afresh)."""
+        _, reward, terminated, truncated, info = self.env.step(actions)
+        reset_rows = self._done  # NEXT_STEP autoreset: these rows were reset inside this step
+        self._prev[reset_rows] = np.nan
+        self._n_int[reset_rows] = 0
+        self._n_unc[reset_rows] = 0
+        self._n_steps[reset_rows] = 0
+        self._n_steps[~reset_rows] += 1
+        obs = self._govern(info)
+        self._done = np.asarray(terminated, bool) | np.asarray(truncated, bool)
+        return obs, reward, terminated, truncated, info

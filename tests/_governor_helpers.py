@@ -1,0 +1,45 @@
+"""Shared fixtures of the governor tests: small tanh controllers and real certificates.
+
+The controllers are hand-constructed (a smooth saturation of a stabilising linear law plus a
+nonlinear reference feed-forward) so the tests need no training; the certificates come from an
+actual LMI solve (never hard-coded).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
+
+K_STATE = np.array([[7.0, 0.5]])  # u = xi - K x stabilises the pendulum loop (k_xi = 1)
+
+
+def pendulum_network(g: float = 0.4, scales: tuple[float, ...] = (0.8, 1.6), a_max: float | None = 1.0) -> Network:
+    """``kappa(x, r) = sum_j c_j/m tanh((-K (x - M r) + g r) / c_j)`` on ``w0 = [x; r]``, then the clip.
+
+    ``g != 0`` makes ``kappa(x*(r), r)`` and hence ``xt*(r)`` nonlinear in ``r``.
+    """
+    plant = pendulum()
+    loop = TrackingLoop(plant, 1.0)
+    Hx, Hr = input_maps(plant, "state_reference")
+    m = len(scales)
+    row = np.hstack([-K_STATE, K_STATE @ loop.M + g])  # acts on [x; r]
+    W0 = np.vstack([row / c for c in scales])
+    W1 = np.array([[c / m for c in scales]])
+    net = Network((W0, W1), (np.zeros(m), np.zeros(1)), ("tanh",), Hx, Hr)
+    return net if a_max is None else net.with_output_clip(-a_max, a_max)
+
+
+@lru_cache(maxsize=8)
+def pendulum_certificate(g: float = 0.4, d: float = 0.3, a_max: float | None = 1.0, q_weight: float = 100.0):
+    """A Thm 3 certificate (r_nom = 0) of :func:`pendulum_network` from ``gym_nntrack.certify``."""
+    from gym_nntrack import certify
+
+    net = pendulum_network(g=g, a_max=a_max)
+    cert = certify(
+        net, theorem="reference-set", d=d, r_nom=0.0, plant=pendulum(), k_xi=1.0, q_weight=q_weight
+    )
+    assert cert.certified, f"test certificate not certified: {cert.status}"
+    return cert
