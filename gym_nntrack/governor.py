@@ -444,6 +444,7 @@ class ReferenceGovernor:
         cands = np.sort(np.concatenate([np.broadcast_to(self._grid, (m, self.grid)), extras], axis=1), axis=1)
         ep, qq = self._terms(xt, cands[..., None])
         out = np.full(m, np.nan)
+        inner = np.full(m, np.nan)  # admissible bracket end behind each refined answer
         found = np.zeros(m, bool)
         brackets: list[tuple[int, float, float]] = []  # (row, admissible end, inadmissible end)
         fallback: list[FloatArray] = []
@@ -467,16 +468,19 @@ class ReferenceGovernor:
             ends = self._root(
                 xt[rows], np.array([b[1] for b in brackets]), np.array([b[2] for b in brackets])
             )
-            for row, end in zip(rows, ends, strict=True):
+            starts = np.array([b[1] for b in brackets])
+            for row, end, a0 in zip(rows, ends, starts, strict=True):
                 if not found[row] or abs(end - r[row]) < abs(out[row] - r[row]):
-                    out[row], found[row] = end, True
-        # final check with the certificate's own level; fall back on admissible grid candidates
+                    out[row], found[row], inner[row] = end, True, a0
+        # final check with the certificate's own level; where rounding differs at the boundary
+        # move inwards (towards the bracket's admissible end), then fall back on grid candidates
         if np.any(found):
             idx = np.flatnonzero(found)
             ok = self._cert_level(xt[idx], out[idx, None]) <= 1.0
             for i in idx[~ok]:
                 found[i] = False
-                for c in fallback[i]:
+                tries = [out[i] + t * (inner[i] - out[i]) for t in 10.0 ** np.arange(-14.0, 1.0)]
+                for c in [*(t for t in tries if np.isfinite(t)), *fallback[i]]:
                     if self._cert_level(xt[i : i + 1], np.array([[c]]))[0] <= 1.0:
                         out[i], found[i] = c, True
                         break

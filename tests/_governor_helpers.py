@@ -16,7 +16,9 @@ from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
 K_STATE = np.array([[7.0, 0.5]])  # u = xi - K x stabilises the pendulum loop (k_xi = 1)
 
 
-def pendulum_network(g: float = 0.4, scales: tuple[float, ...] = (0.8, 1.6), a_max: float | None = 1.0) -> Network:
+def pendulum_network(
+    g: float = 0.4, scales: tuple[float, ...] = (0.8, 1.6), a_max: float | None = 1.0
+) -> Network:
     """``kappa(x, r) = sum_j c_j/m tanh((-K (x - M r) + g r) / c_j)`` on ``w0 = [x; r]``, then the clip.
 
     ``g != 0`` makes ``kappa(x*(r), r)`` and hence ``xt*(r)`` nonlinear in ``r``.

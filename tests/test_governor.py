@@ -1,0 +1,189 @@
+"""Tests of gym_nntrack.governor.ReferenceGovernor (paper eq. RG) on real certificates."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from _governor_helpers import pendulum_certificate, pendulum_network
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from gym_nntrack import certify, pendulum
+from gym_nntrack.governor import ReferenceGovernor
+
+SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@pytest.fixture(scope="module")
+def cert():
+    return pendulum_certificate()
+
+
+@pytest.fixture(scope="module")
+def gov(cert):
+    return ReferenceGovernor(cert)
+
+
+def state_in_set(cert, rng: np.random.Generator, shrink: float = 0.98) -> tuple[np.ndarray, np.ndarray]:
+    """A random ``(xt, r0)`` with ``level(xt, r0) <= shrink``."""
+    lo, hi = cert.reference_range
+    r0 = rng.uniform(0.95 * lo, 0.95 * hi)
+    rho = 1.0 - float((r0 - cert.r_nom) @ cert.Q @ (r0 - cert.r_nom))
+    direction = rng.standard_normal(cert.P.shape[0])
+    direction /= np.sqrt(direction @ cert.P @ direction)
+    xt = cert.xt_star(r0) + np.sqrt(shrink * rho * rng.uniform()) * direction
+    assert cert.level(xt, r0) <= 1.0
+    return xt, r0
+
+
+def admissible_grid(cert, xt: np.ndarray, n: int = 40001) -> np.ndarray:
+    lo, hi = cert.reference_range
+    g = np.linspace(lo[0], hi[0], n)
+    lev = cert.level(np.broadcast_to(xt, (n, xt.size)), g[:, None])
+    return g[lev <= 1.0]
+
+
+def test_certificate_is_nonlinear_in_r(cert, gov):
+    """The test certificate exercises the non-convex case (xt*(r) nonlinear in r)."""
+    assert cert.certified and cert.theorem == "reference-set"
+    assert not gov._affine
+    r = np.array([[0.0], [0.15], [0.3]])
+    xs = cert.xt_star(r)
+    assert abs((xs[2, 2] - xs[1, 2]) - (xs[1, 2] - xs[0, 2])) > 1e-4
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), request=st.floats(-1.5, 1.5))
+def test_projection_is_admissible_and_closest(cert, gov, seed, request):
+    rng = np.random.default_rng(seed)
+    xt, r0 = state_in_set(cert, rng)
+    res = gov(xt, request, previous=r0)
+    assert res.certified
+    assert cert.level(xt, res.applied) <= 1.0  # the certificate's own level, no tolerance
+    r = np.array([request])
+    if cert.level(xt, r) <= 1.0:
+        assert res.applied[0] == request and not res.intervened
+    else:
+        assert res.intervened
+    adm = admissible_grid(cert, xt)
+    assert adm.size > 0
+    # no admissible reference (on a fine grid) is closer to the request than r_hat
+    assert np.min(np.abs(adm - request)) >= abs(res.applied[0] - request) - 1e-12
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), request=st.floats(-1.5, 1.5))
+def test_recursive_feasibility(cert, gov, seed, request):
+    """The previous r_hat is admissible after one closed-loop step with the certified network."""
+    rng = np.random.default_rng(seed)
+    xt, r0 = state_in_set(cert, rng)
+    res = gov(xt, request, previous=r0)
+    r_hat = res.applied
+    lev0 = float(cert.level(xt, r_hat))
+    loop, net = cert.loop, cert.network
+    xt1 = loop.step(xt, net.controller(xt[: loop.n_x], r_hat), r_hat)
+    lev1 = float(cert.level(xt1, r_hat))
+    assert lev1 <= 1.0
+    assert lev1 <= lev0 + 1e-12  # V does not increase (Thm 3)
+    nxt = gov(xt1, request, previous=r_hat)
+    assert nxt.certified
+    assert abs(nxt.applied[0] - request) <= abs(r_hat[0] - request) + 1e-12
+
+
+def test_fast_level_agrees_with_certificate(cert, gov):
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        xt, _ = state_in_set(cert, rng)
+        r = rng.uniform(-0.4, 0.4, 1)
+        a, b = gov._level1(xt, r), float(cert.level(xt, r))
+        assert abs(a - b) <= 1e-12 * max(1.0, abs(b))
+
+
+def test_long_random_episodes_stay_certified(cert, gov):
+    """10,000 steps with random setpoint jumps from random admissible starts never leave the set."""
+    rng = np.random.default_rng(7)
+    loop, net = cert.loop, cert.network
+    n_x = loop.n_x
+    xt, prev = state_in_set(cert, rng)
+    request = rng.uniform(-1.0, 1.0, 1)
+    interventions = 0
+    for k in range(10_000):
+        if k % 2500 == 0 and k:  # a new random admissible start
+            xt, prev = state_in_set(cert, rng)
+        if rng.uniform() < 0.02:
+            request = rng.uniform(-1.0, 1.0, 1)
+        res = gov(xt, request, previous=prev)
+        assert res.certified, f"step {k}"
+        assert cert.level(xt, res.applied) <= 1.0, f"step {k}"
+        interventions += int(res.intervened)
+        prev = res.applied
+        xt = loop.step(xt, net.controller(xt[:n_x], prev), prev)
+    assert interventions > 100  # the requests really were outside the certified range
+
+
+def test_batch_matches_single(cert, gov):
+    rng = np.random.default_rng(3)
+    states, prevs = zip(*(state_in_set(cert, rng) for _ in range(16)), strict=True)
+    xt, prev = np.array(states), np.array(prevs)
+    req = rng.uniform(-1.0, 1.0, (16, 1))
+    prev[::4] = np.nan  # no previous reference (after a reset)
+    res = gov.batch(xt, req, prev)
+    for i in range(16):
+        single = gov(xt[i], req[i], None if np.isnan(prev[i, 0]) else prev[i])
+        assert res.certified[i] == single.certified
+        assert res.applied[i, 0] == pytest.approx(single.applied[0], abs=1e-12)
+        assert cert.level(xt[i], res.applied[i]) <= 1.0
+
+
+def test_outside_every_ellipse_is_flagged(cert, gov):
+    xt = np.array([3.0, 0.0, 0.0])
+    assert np.all(admissible_grid(cert, xt, 2001).size == 0)
+    res = gov(xt, -1.0, previous=np.array([0.1]))
+    assert not res.certified and res.level > 1.0 and res.margin < 0
+    assert res.applied[0] == 0.1  # holds the previous reference
+    res = gov(xt, -1.0)
+    assert not res.certified and res.applied[0] == -1.0  # no previous: holds the request
+
+
+@pytest.mark.parametrize(
+    ("xt", "r", "prev", "match"),
+    [
+        ([0.0, 0.0, 0.0], np.nan, None, "NaN or inf"),
+        ([0.0, 0.0, 0.0], np.inf, None, "NaN or inf"),
+        ([0.0, 0.0, 0.0], [0.1, 0.2], None, "shape"),
+        ([0.0, 0.0], 0.1, None, "shape"),
+        ([0.0, np.nan, 0.0], 0.1, None, "NaN or inf"),
+        ([0.0, 0.0, 0.0], 0.1, [np.inf], "NaN or inf"),
+    ],
+)
+def test_bad_input_raises(gov, xt, r, prev, match):
+    with pytest.raises(ValueError, match=match):
+        gov(np.array(xt), r, prev)
+
+
+def test_batch_bad_input(gov):
+    with pytest.raises(ValueError, match="shape"):
+        gov.batch(np.zeros((2, 3)), np.zeros((3, 1)))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        gov.batch(np.zeros((2, 3)), np.array([[0.0], [np.nan]]))
+
+
+def test_uncertified_certificate_refused(cert):
+    with pytest.raises(ValueError, match="not certified"):
+        ReferenceGovernor(dataclasses.replace(cert, status="infeasible"))
+
+
+def test_local_certificate_admits_only_its_reference():
+    net = pendulum_network()
+    c2 = certify(net, theorem="local", d=0.3, reference=0.1, plant=pendulum())
+    assert c2.certified
+    gov2 = ReferenceGovernor(c2)
+    xt = c2.xt_star(np.array([0.1]))
+    res = gov2(xt, 0.25)
+    assert res.certified and res.applied[0] == 0.1 and res.intervened
+    res = gov2(xt, 0.1)
+    assert res.applied[0] == 0.1 and not res.intervened
+    far = gov2(np.array([3.0, 0.0, 0.0]), 0.1)
+    assert not far.certified
