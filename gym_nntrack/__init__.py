@@ -9,6 +9,7 @@ from gym_nntrack.activations import Activation, get_activation
 from gym_nntrack.certificate import Certificate, CertificateError
 from gym_nntrack.certify import certify
 from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
+from gym_nntrack.governor import ReferenceGovernor, ReferenceGovernorWrapper, VectorReferenceGovernorWrapper
 from gym_nntrack.loop import SteadyState, TrackingLoop, input_maps
 from gym_nntrack.network import Network, NetworkFormatError
 from gym_nntrack.plant import Plant, pendulum
@@ -29,4 +30,7 @@ __all__ = [
     "SteadyState",
     "TrackingLoop",
     "input_maps",
+    "ReferenceGovernor",
+    "ReferenceGovernorWrapper",
+    "VectorReferenceGovernorWrapper",
 ]
