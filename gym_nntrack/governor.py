@@ -28,6 +28,7 @@ VectorReferenceGovernorWrapper
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -55,18 +56,29 @@ _REFINE_CELLS = 32
 _REFINE_PIECES = 8
 
 
+def _relu(v: FloatArray) -> FloatArray:
+    return np.maximum(v, 0.0)
+
+
+def _hardtanh(v: FloatArray, lo: float, hi: float) -> FloatArray:
+    return np.minimum(np.maximum(v, lo), hi)
+
+
+def _identity(v: FloatArray) -> FloatArray:
+    return v
+
+
 def _raw_activation(act: Any) -> Any:
-    """The activation as a bare numpy function (no validation; per-step speed)."""
+    """The activation as a bare (picklable) numpy function, without validation (per-step speed)."""
     k, p = act.kind, act.params
     if k == "tanh":
         return np.tanh
     if k == "relu":
-        return lambda v: np.maximum(v, 0.0)
+        return _relu
     if k == "hardtanh":
-        lo, hi = p
-        return lambda v: np.minimum(np.maximum(v, lo), hi)
+        return functools.partial(_hardtanh, lo=p[0], hi=p[1])
     if k == "identity":
-        return lambda v: v
+        return _identity
     return act  # sigmoid, leaky_relu: the Activation itself
 
 
@@ -909,7 +921,7 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
     ):
         super().__init__(env)
         base = env.unwrapped
-        if not hasattr(base, "set_applied_reference") or not hasattr(base, "xt"):
+        if not hasattr(base, "set_applied_reference") or not hasattr(type(base), "xt"):
             raise TypeError(
                 f"{type(base).__name__} is not a LinearTrackingVectorEnv (no set_applied_reference)"
             )

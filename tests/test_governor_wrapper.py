@@ -1,0 +1,185 @@
+"""Tests of the governor wrappers (ReferenceGovernorWrapper, VectorReferenceGovernorWrapper)."""
+
+from __future__ import annotations
+
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from _governor_helpers import pendulum_certificate, pendulum_network
+
+import gym_nntrack
+from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
+from gym_nntrack.governor import CertificateMismatchError, ReferenceGovernor, VectorReferenceGovernorWrapper
+
+ENV_ID = "gym_nntrack/PendulumTracking-v0"
+
+
+@pytest.fixture(scope="module")
+def cert():
+    return pendulum_certificate()
+
+
+def start_in_set(cert, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    lo, hi = cert.reference_range
+    r0 = rng.uniform(0.5 * lo, 0.5 * hi)
+    rho = 1.0 - float((r0 - cert.r_nom) @ cert.Q @ (r0 - cert.r_nom))
+    direction = rng.standard_normal(cert.P.shape[0])
+    direction /= np.sqrt(direction @ cert.P @ direction)
+    return cert.xt_star(r0) + np.sqrt(0.9 * rho) * direction, r0
+
+
+def policy(cert):
+    net = cert.network
+    return lambda obs: net.forward(np.asarray(obs, dtype=np.float64)).astype(np.float32)
+
+
+def test_paper_scenario(cert):
+    """Request r = -1 from a state in the certified set: stays certified, zero offset to the closest."""
+    xt0, _ = start_in_set(cert)
+    n_x = cert.plant.n_x
+    env = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID, max_episode_steps=1500), cert)
+    opts = {"x0": xt0[:n_x], "xi0": xt0[n_x:], "reference": np.array([-1.0])}
+    obs, info = env.reset(seed=0, options=opts)
+    act = policy(cert)
+    base = env.unwrapped
+    levels = []
+    for _ in range(1500):
+        r_hat = info["reference_applied"]
+        assert np.float32(r_hat[0]) == obs[-1]  # the observation already contains r_hat_k
+        levels.append(float(cert.level(base.xt, r_hat)))
+        assert info["governor"]["certified"]
+        obs, _, term, trunc, info = env.step(act(obs))
+        if term or trunc:
+            break
+    assert max(levels) <= 1.0
+    lo, _ = cert.reference_range
+    r_final = info["reference_applied"][0]
+    assert abs(r_final - lo[0]) < 1e-6  # the admissible reference closest to -1 is the range end
+    assert abs(info["y"][0] - r_final) < 1e-6  # zero offset
+    assert trunc and info["governor"]["episode_interventions"] > 0
+    assert info["governor"]["episode_steps"] == 1500
+
+
+def test_observation_timing_and_info(cert):
+    env = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID), cert)
+    xt0, _ = start_in_set(cert, 1)
+    obs, info = env.reset(seed=1, options={"x0": xt0[:2], "xi0": xt0[2:], "reference": np.array([0.9])})
+    g = info["governor"]
+    assert set(g) >= {"requested", "applied", "intervened", "level", "margin", "certified"}
+    assert g["intervened"] and g["requested"][0] == 0.9 and g["applied"][0] < 0.9
+    assert np.array_equal(env.unwrapped.reference_applied, g["applied"])
+    assert obs[-1] == np.float32(g["applied"][0])
+    assert g["margin"] == pytest.approx(1.0 - g["level"])
+    # the next step applies exactly r_hat_k: the env's transition with that reference
+    base = env.unwrapped
+    xt, r_hat = base.xt, base.reference_applied
+    a = policy(cert)(obs)
+    expected = base.loop.step(xt, np.clip(a.astype(np.float64), -1, 1), r_hat)
+    env.step(a)
+    assert np.allclose(base.xt, expected, rtol=0, atol=1e-12)
+
+
+def test_set_requested_reference_is_governed(cert):
+    env = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID), cert)
+    env.reset(seed=0, options={"reference": np.array([0.0])})
+    obs = env.set_requested_reference(np.array([-1.0]))
+    assert env.last_result.requested[0] == -1.0
+    assert obs[-1] == np.float32(env.unwrapped.reference_applied[0])
+
+
+def test_mismatched_certificates_refused(cert):
+    with pytest.raises(CertificateMismatchError, match="k_xi"):
+        gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(k_xi=2.0), cert)
+    with pytest.raises(CertificateMismatchError, match="input maps"):
+        gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(observation="output_error"), cert)
+    with pytest.raises(CertificateMismatchError, match="a_max"):
+        gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(a_max=2.0), cert)
+    with pytest.raises(CertificateMismatchError, match="plant B"):
+        gym_nntrack.ReferenceGovernorWrapper(
+            LinearTrackingEnv(plant=gym_nntrack.pendulum(input_gain="printed")), cert
+        )
+    with pytest.raises(CertificateMismatchError, match="hash"):
+        gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(), cert, network=pendulum_network(g=0.1))
+    # the certified network itself, clipped or not, is accepted
+    gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(), cert, network=cert.network)
+    gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(), cert, network=pendulum_network(a_max=None))
+
+
+def test_observation_wrapper_below_refused(cert):
+    env = gym.wrappers.TransformObservation(gym.make(ENV_ID), lambda o: o, gym.make(ENV_ID).observation_space)
+    with pytest.raises(ValueError, match="below the governor"):
+        gym_nntrack.ReferenceGovernorWrapper(env, cert)
+
+
+def test_pickle_and_gymnasium_vector_envs(cert):
+    env = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID), cert)
+    env.reset(seed=0)
+    clone = pickle.loads(pickle.dumps(env))
+    assert np.array_equal(clone.unwrapped.xt, env.unwrapped.xt)
+
+    def make():
+        return gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID), cert)
+
+    for vec in (gym.vector.SyncVectorEnv([make, make]), gym.vector.AsyncVectorEnv([make, make])):
+        obs, info = vec.reset(seed=0)
+        assert obs.shape == (2, 3) and "governor" in info
+        for _ in range(3):
+            obs, _, _, _, info = vec.step(np.zeros((2, 1), np.float32))
+        assert np.all(info["governor"]["certified"] | ~info["governor"]["certified"])
+        assert np.allclose(obs[:, -1], info["reference_applied"][:, 0].astype(np.float32))
+        vec.close()
+
+
+def test_sb3_vec_envs(cert):
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    kwargs = {"certificate": cert}
+    for cls in (DummyVecEnv, SubprocVecEnv):
+        venv = make_vec_env(
+            ENV_ID, n_envs=2, seed=0, vec_env_cls=cls,
+            wrapper_class=gym_nntrack.ReferenceGovernorWrapper, wrapper_kwargs=kwargs,
+        )  # fmt: skip
+        obs = venv.reset()
+        assert obs.shape == (2, 3)
+        for _ in range(3):
+            obs, _, _, infos = venv.step(np.zeros((2, 1), np.float32))
+        assert all("governor" in i for i in infos)
+        assert all(np.float32(i["reference_applied"][0]) == o[-1] for i, o in zip(infos, obs, strict=True))
+        venv.close()
+
+
+def test_vector_wrapper_matches_single_governor(cert):
+    n = 6
+    venv = VectorReferenceGovernorWrapper(
+        LinearTrackingVectorEnv(num_envs=n, reference_range=(-1.0, 1.0), max_episode_steps=40), cert
+    )
+    gov = ReferenceGovernor(cert)
+    obs, info = venv.reset(seed=3)
+    base = venv.unwrapped
+    prev = np.full((n, 1), np.nan)
+    done = np.zeros(n, bool)
+    net = cert.network
+    ended = 0
+    for _ in range(100):
+        res = info["governor"]
+        xt, req = base.xt, base.reference_requested
+        assert np.allclose(obs[:, -1], res["applied"][:, 0].astype(np.float32))
+        for i in range(n):
+            p = None if (np.isnan(prev[i, 0])) else prev[i]
+            single = gov(xt[i], req[i], p)
+            assert single.certified == res["certified"][i]
+            assert single.applied[0] == pytest.approx(res["applied"][i, 0], abs=1e-12)
+        prev = res["applied"].copy()
+        actions = net.forward(obs.astype(np.float64)).astype(np.float32)
+        obs, _, term, trunc, info = venv.step(actions)
+        prev[done] = np.nan  # those rows were reset inside this step (NEXT_STEP autoreset)
+        done = term | trunc
+        ended += int(done.sum())
+        if trunc.any():
+            assert np.all(info["governor"]["episode_steps"][trunc] == 40)
+    assert ended > 0
