@@ -145,10 +145,13 @@ class Plant:
     def load(cls, path: str) -> Plant:
         """Load a plant from an ``.npz`` file with arrays ``A``, ``B``, ``C`` and ``Ts``."""
         try:
-            with np.load(path, allow_pickle=False) as data:
-                return cls.from_dict({k: data[k] for k in data.files})
-        except (OSError, EOFError) as exc:
-            raise ValueError(f"cannot read plant file {path!r}: {exc}") from exc
+            data = np.load(path, allow_pickle=False)
+        except (OSError, EOFError, ValueError) as exc:
+            raise ValueError(f"cannot read plant file {path!r} (expected an .npz with A, B, C, Ts)") from exc
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError(f"plant file {path!r} is a single array, expected an .npz with A, B, C, Ts")
+        with data:
+            return cls.from_dict({k: data[k] for k in data.files})
 
     def save(self, path: str) -> None:
         """Write ``A``, ``B``, ``C``, ``Ts`` to an ``.npz`` file."""

@@ -88,7 +88,10 @@ def test_plant_is_read_only_and_round_trips(tmp_path) -> None:
     with pytest.raises(ValueError, match="cannot read"):
         Plant.load(str(tmp_path / "missing.npz"))
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
-    with pytest.raises(ValueError):  # numpy's own message here ("pickled data"), still a ValueError
+    with pytest.raises(ValueError, match="cannot read plant file"):
         Plant.load(str(tmp_path / "bad.npz"))
+    np.save(tmp_path / "single.npy", np.eye(2))
+    with pytest.raises(ValueError, match="single array"):
+        Plant.load(str(tmp_path / "single.npy"))
     # a single-input B given as a row is accepted as the column it means
     assert Plant(np.eye(2), [[0.0, 1.0]], [[1.0, 0.0]]).B.shape == (2, 1)
