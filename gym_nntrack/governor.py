@@ -271,11 +271,14 @@ class ReferenceGovernor:
             for W, b, a in zip(net.weights[:-1], net.biases[:-1], net.activations, strict=True)
         ]
         self._out = (net.weights[-1], net.biases[-1])
+        W0, b0, act0 = self._layers[0]
+        self._first = (W0 @ self._Hs, b0, act0)
 
     def _level1(self, xt: FloatArray, r: FloatArray) -> float:
         """Level of one ``(xt, r)`` with as few numpy calls as possible (the per-step fast path)."""
-        w = self._Hs @ r
-        for W, b, act in self._layers:
+        (W0Hs, b0, act0), rest = self._first, self._layers[1:]
+        w = act0(W0Hs @ r + b0)  # first layer folded: W^0 (Hx M + Hr) r + b^0
+        for W, b, act in rest:
             w = act(W @ w + b)
         e = xt - self._S0 @ r - self._T @ (self._out[0] @ w + self._out[1])
         d = r - self._r_nom
@@ -284,7 +287,11 @@ class ReferenceGovernor:
     # ------------------------------------------------------------- internals
     def _xt_star(self, rho: FloatArray) -> FloatArray:
         """``xt*(rho)`` for ``rho`` of shape ``(..., n_r)``."""
-        kappa = self.network.forward(rho @ self._Hs.T)
+        (W0Hs, b0, act0), rest = self._first, self._layers[1:]
+        w = act0(rho @ W0Hs.T + b0)
+        for W, b, act in rest:
+            w = act(w @ W.T + b)
+        kappa = w @ self._out[0].T + self._out[1]
         return rho @ self._S0.T + kappa @ self._T.T
 
     def _terms(self, xt: FloatArray, rho: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -349,19 +356,28 @@ class ReferenceGovernor:
         ValueError
             On wrong shapes or NaN/inf in ``xt``, ``r`` or ``previous``.
         """
+        if self.theorem == "reference-set":
+            # fast path: shapes checked here, NaN/inf propagate into the level (never <= screen)
+            # and are rejected by the full validation below
+            xt_a = np.asarray(xt, dtype=np.float64)
+            r_a = np.asarray(r, dtype=np.float64)
+            if r_a.ndim == 0:
+                r_a = r_a.reshape(1)
+            if xt_a.shape == (self.n_xt,) and r_a.shape == (self.n_r,):
+                with np.errstate(invalid="ignore", over="ignore"):
+                    lev = self._level1(xt_a, r_a)
+                if lev <= _SCREEN:  # one level evaluation, clear of the boundary
+                    return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
         xt_a = self._check_xt(xt, batch=False)
         r_a = self._check_r(r, "reference r", batch=False)
         prev = None if previous is None else self._check_r(previous, "previous reference", batch=False)
         if self.theorem == "global":
             lev = float(self._cert_level(xt_a[None], r_a[None])[0])
             return GovernorResult(r_a, r_a.copy(), False, lev, np.inf, True)
-        if self.theorem == "reference-set":
-            lev = self._level1(xt_a, r_a)
-            if lev <= _SCREEN:  # fast path: one level evaluation, clear of the boundary
+        if self.theorem == "local" or lev <= 1.0 + 1e-9:  # boundary layer: the certificate decides
+            lev = float(self._cert_level(xt_a[None], r_a[None])[0])
+            if lev <= 1.0:
                 return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
-        lev = float(self._cert_level(xt_a[None], r_a[None])[0])
-        if lev <= 1.0:  # near the boundary: the certificate's own level decides
-            return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
         res = self._slow(xt_a[None], r_a[None], None if prev is None else prev[None])
         return GovernorResult(
             r_a.copy(),
@@ -435,7 +451,13 @@ class ReferenceGovernor:
                 if c is not None:
                     cand[i], found[i] = c, True
         applied = np.where(found[:, None], cand, np.where(np.isnan(prev), r, prev))
-        level = self._cert_level(xt, applied)
+        if self.theorem == "reference-set" and not np.all(found):
+            # unfound rows: the level is only reported (the candidates were already checked)
+            level = self._fast_level(xt, applied[:, None, :])[:, 0]
+            if np.any(found):
+                level[found] = self._cert_level(xt[found], applied[found])
+        else:
+            level = self._cert_level(xt, applied)
         certified = found & (level <= 1.0)
         intervened = np.any(applied != r, axis=1)
         return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)
