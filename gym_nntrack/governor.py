@@ -441,7 +441,7 @@ class ReferenceGovernor:
             lev = self._cert_level(xt, cand)
             found = lev <= 1.0
         elif self.n_r == 1:
-            cand, found = self._project_scalar(xt, r[:, 0], prev[:, 0])
+            cand, found, checked = self._project_scalar(xt, r[:, 0], prev[:, 0])
             cand = cand[:, None]
         else:
             cand = np.empty_like(r)
@@ -451,11 +451,11 @@ class ReferenceGovernor:
                 if c is not None:
                     cand[i], found[i] = c, True
         applied = np.where(found[:, None], cand, np.where(np.isnan(prev), r, prev))
-        if self.theorem == "reference-set" and not np.all(found):
-            # unfound rows: the level is only reported (the candidates were already checked)
+        if self.theorem == "reference-set" and self.n_r == 1:
+            # found rows: the certificate's level from the final check; unfound rows: the level
+            # is only reported (every candidate was already rejected)
             level = self._fast_level(xt, applied[:, None, :])[:, 0]
-            if np.any(found):
-                level[found] = self._cert_level(xt[found], applied[found])
+            level[found] = checked[found]
         else:
             level = self._cert_level(xt, applied)
         certified = found & (level <= 1.0)
@@ -465,10 +465,11 @@ class ReferenceGovernor:
     # ----------------------------------------------------- scalar projection
     def _project_scalar(
         self, xt: FloatArray, r: FloatArray, prev: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Exact scalar projection for rows ``xt`` (m, n_xt), ``r`` (m,), ``prev`` (m,) (NaN = none).
 
-        Returns ``(r_hat, found)``; ``r_hat`` has passed the certificate's level check where found.
+        Returns ``(r_hat, found, level)``; where found, ``r_hat`` has passed the certificate's
+        level check and ``level`` is that check's value.
         """
         m = xt.shape[0]
         lo, hi = self._lo[0], self._hi[0]
@@ -495,8 +496,10 @@ class ReferenceGovernor:
             fallback.append(c[order][feas[order]])
             if sel["exact"] is not None:
                 out[i], found[i] = sel["exact"], True
+            upper = min((abs(a - r[i]) for a, _ in sel["brackets"]), default=np.inf)
             for a, b in sel["brackets"]:
-                brackets.append((i, a, b))
+                if abs(b - r[i]) < upper or abs(a - r[i]) == upper:  # prune brackets that cannot win
+                    brackets.append((i, a, b))
         if brackets:
             rows = np.array([b[0] for b in brackets])
             ends = self._root(
@@ -508,17 +511,19 @@ class ReferenceGovernor:
                     out[row], found[row], inner[row] = end, True, a0
         # final check with the certificate's own level; where rounding differs at the boundary
         # move inwards (towards the bracket's admissible end), then fall back on grid candidates
+        levels = np.full(m, np.nan)
         if np.any(found):
             idx = np.flatnonzero(found)
-            ok = self._cert_level(xt[idx], out[idx, None]) <= 1.0
-            for i in idx[~ok]:
+            levels[idx] = self._cert_level(xt[idx], out[idx, None])
+            for i in idx[~(levels[idx] <= 1.0)]:
                 found[i] = False
                 tries = [out[i] + t * (inner[i] - out[i]) for t in 10.0 ** np.arange(-14.0, 1.0)]
                 for c in [*(t for t in tries if np.isfinite(t)), *fallback[i]]:
-                    if self._cert_level(xt[i : i + 1], np.array([[c]]))[0] <= 1.0:
-                        out[i], found[i] = c, True
+                    lev_c = self._cert_level(xt[i : i + 1], np.array([[c]]))[0]
+                    if lev_c <= 1.0:
+                        out[i], found[i], levels[i] = c, True, lev_c
                         break
-        return out, found
+        return out, found, levels
 
     def _select(self, c: FloatArray, e2: FloatArray, q: FloatArray, r: float, rc: float) -> dict[str, Any]:
         """Brackets facing ``r`` on a sorted candidate row, and the guard's uncleared cells."""
@@ -582,6 +587,8 @@ class ReferenceGovernor:
         the sign change among them, until ``|b - a| <= 4 eps max(|a|, |b|)`` (a few ulps).
         Returns the admissible end ``a`` (never an unchecked point).
         """
+        if a.shape[0] <= 4:  # few brackets: the same iteration on Python floats, one at a time
+            return np.array([self._root1(xt[i], float(a[i]), float(b[i])) for i in range(a.shape[0])])
         a, b = a.astype(np.float64).copy(), b.astype(np.float64).copy()
         n = a.shape[0]
 
@@ -622,6 +629,40 @@ class ReferenceGovernor:
             nfa = np.where(~moved_a & (s_ == -1), nfa * 0.5, nfa)
             a[active], b[active], fa[active], fb[active] = na, nb, nfa, nfb
             side[active] = np.where(moved_a, 1, -1)
+        return a
+
+    def _root1(self, xt: FloatArray, a: float, b: float) -> float:
+        """:meth:`_root` for one bracket (same steps, scalar bookkeeping)."""
+        xt1 = xt[None]
+
+        def g(pts: list[float]) -> FloatArray:
+            return self._fast_level(xt1, np.array(pts)[None, :, None])[0] - 1.0
+
+        fa, fb = (float(v) for v in g([a, b]))
+        side = 0
+        for it in range(200):
+            if abs(b - a) <= 4 * _EPS * max(abs(a), abs(b)):
+                break
+            mid = 0.5 * (a + b)
+            x = mid
+            if it % 4 != 3 and fb != fa:
+                sec = b - fb * (b - a) / (fb - fa)
+                if (sec - a) * (sec - b) < 0:
+                    x = sec
+            delta = 2 * _EPS * max(abs(x), 1e-300) * (1.0 if b > a else -1.0)
+            lo_e, hi_e = min(a, b), max(a, b)
+            pts = [min(max(p, lo_e), hi_e) for p in (x - delta, x, x + delta)]
+            fp = g(pts)
+            seq, fseq = [a, *pts, b], [fa, *(float(v) for v in fp), fb]
+            j = next(k for k, v in enumerate(fseq) if v > 0.0)  # b is inadmissible: always found
+            na, nb, nfa, nfb = seq[j - 1], seq[j], fseq[j - 1], fseq[j]
+            moved_a = na != a
+            if moved_a and nb == b and side == 1:
+                nfb *= 0.5
+            if not moved_a and side == -1:
+                nfa *= 0.5
+            a, b, fa, fb = na, nb, nfa, nfb
+            side = 1 if moved_a else -1
         return a
 
     # ----------------------------------------------------- vector projection
