@@ -45,3 +45,35 @@ def pendulum_certificate(g: float = 0.4, d: float = 0.3, a_max: float | None = 1
     )
     assert cert.certified, f"test certificate not certified: {cert.status}"
     return cert
+
+
+@lru_cache(maxsize=4)
+def coupled_pendulums_certificate(linear: bool):
+    """Thm 3 certificate of two coupled pendulums (n_r = 2) under LQR-like state feedback.
+
+    ``linear=True``: identity activations, so ``xt*(r)`` is affine in ``r`` (ellipsoid case);
+    ``linear=False``: tanh layers and an output clip (nonlinear ``xt*(r)``).
+    """
+    import control
+
+    from gym_nntrack import Plant, certify
+
+    p = pendulum()
+    A = np.block([[p.A, 0.01 * np.eye(2)], [0.01 * np.eye(2), p.A]])
+    B = np.block([[p.B, np.zeros((2, 1))], [np.zeros((2, 1)), p.B]])
+    C = np.block([[p.C, np.zeros((1, 2))], [np.zeros((1, 2)), p.C]])
+    plant = Plant(A, B, C, p.Ts)
+    Aa = np.block([[A, np.zeros((4, 2))], [-C, np.eye(2)]])
+    Ba = np.vstack([B, np.zeros((2, 2))])
+    K, _, _ = control.dlqr(Aa, Ba, np.diag([10, 1, 10, 1, 1, 1.0]), np.eye(2))
+    Kx, kxi = K[:, :4], -K[:, 4:]
+    s = 2.0
+    if linear:
+        net = Network((-Kx, np.eye(2)), (np.zeros(2), np.zeros(2)), ("identity",))
+    else:
+        net = Network((-Kx / s, s * np.eye(2)), (np.zeros(2), np.zeros(2)), ("tanh",)).with_output_clip(
+            -1.5, 1.5
+        )
+    cert = certify(net, theorem="reference-set", d=0.3, plant=plant, k_xi=kxi, objective="range")
+    assert cert.certified, cert.reason
+    return cert

@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from _governor_helpers import pendulum_certificate, pendulum_network
+from _governor_helpers import coupled_pendulums_certificate, pendulum_certificate, pendulum_network
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -187,3 +187,66 @@ def test_local_certificate_admits_only_its_reference():
     assert res.applied[0] == 0.1 and not res.intervened
     far = gov2(np.array([3.0, 0.0, 0.0]), 0.1)
     assert not far.certified
+
+
+def vector_state_in_set(cert, rng):
+    lo, hi = cert.reference_range
+    # a reference well inside the r-extent, then a state inside its (shrunken) ellipse
+    while True:
+        r0 = rng.uniform(0.7 * lo, 0.7 * hi)
+        rho = 1.0 - float((r0 - cert.r_nom) @ cert.Q @ (r0 - cert.r_nom))
+        if rho > 0.05:
+            break
+    direction = rng.standard_normal(cert.P.shape[0])
+    direction /= np.sqrt(direction @ cert.P @ direction)
+    return cert.xt_star(r0) + np.sqrt(0.9 * rho * rng.uniform()) * direction, r0
+
+
+def admissible_grid_2d(cert, xt, n=301):
+    lo, hi = cert.reference_range
+    g0, g1 = np.meshgrid(np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
+    pts = np.stack([g0.ravel(), g1.ravel()], axis=1)
+    lev = cert.level(np.broadcast_to(xt, (pts.shape[0], xt.size)), pts)
+    return pts[lev <= 1.0]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_vector_affine_case_is_exact_projection(seed):
+    """n_r = 2, linear controller: xt*(r) affine, the admissible set an ellipse; exact projection."""
+    cert = coupled_pendulums_certificate(linear=True)
+    gov = ReferenceGovernor(cert)
+    assert gov._affine
+    rng = np.random.default_rng(seed)
+    xt, r0 = vector_state_in_set(cert, rng)
+    request = rng.uniform(-0.2, 0.2, 2)
+    res = gov(xt, request, previous=r0)
+    assert res.certified and cert.level(xt, res.applied) <= 1.0
+    adm = admissible_grid_2d(cert, xt)
+    assert adm.size > 0
+    dist = np.linalg.norm(res.applied - request)
+    assert np.min(np.linalg.norm(adm - request, axis=1)) >= dist - 1e-9
+    assert cert.level(xt, res.applied) > 1.0 - 1e-9  # on the boundary (the request is outside)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_vector_nonlinear_case_is_admissible_and_no_worse_than_previous(seed):
+    """n_r = 2, tanh controller: projected search; admissible and at least as close as r_hat_{k-1}."""
+    cert = coupled_pendulums_certificate(linear=False)
+    gov = ReferenceGovernor(cert)
+    assert not gov._affine
+    rng = np.random.default_rng(seed)
+    xt, r0 = vector_state_in_set(cert, rng)
+    request = rng.uniform(-0.2, 0.2, 2)
+    res = gov(xt, request, previous=r0)
+    assert res.certified and cert.level(xt, res.applied) <= 1.0
+    assert np.linalg.norm(res.applied - request) <= np.linalg.norm(r0 - request) + 1e-12
+    # locally optimal: no admissible grid point much closer (the guarantee is local only; a
+    # coarse tolerance documents how close it is on this example)
+    adm = admissible_grid_2d(cert, xt, 201)
+    gap = np.linalg.norm(res.applied - request) - np.min(np.linalg.norm(adm - request, axis=1))
+    assert gap <= 1e-3
+    # recursive feasibility with a vector reference
+    loop, net = cert.loop, cert.network
+    xt1 = loop.step(xt, net.controller(xt[: loop.n_x], res.applied), res.applied)
+    assert cert.level(xt1, res.applied) <= 1.0
+    assert gov(xt1, request, previous=res.applied).certified
