@@ -922,10 +922,13 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._n_int = self._n_unc = self._n_steps = 0
         self.last_result: GovernorResult | None = None
 
-    def _govern(self, info: dict[str, Any]) -> NDArray[np.float32]:
+    def _govern(self, info: dict[str, Any], obs: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
+        """Govern from the env's current state; ``obs`` is the env's own observation, reused
+        when the env already applies exactly ``r_hat`` (no observation wrapper lies below)."""
         base = self.env.unwrapped
         res = self.governor(base.xt, base.reference_requested, self._prev)
-        obs = base.set_applied_reference(res.applied)
+        if obs is None or not np.array_equal(res.applied, base.reference_applied):
+            obs = base.set_applied_reference(res.applied)
         self._prev = res.applied
         self.last_result = res
         self._n_int += int(res.intervened)
@@ -938,18 +941,18 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         """Reset the env, then govern the initial reference."""
-        _, info = self.env.reset(seed=seed, options=options)
+        obs, info = self.env.reset(seed=seed, options=options)
         self._prev = None
         self._n_int = self._n_unc = self._n_steps = 0
-        return self._govern(info), info
+        return self._govern(info, obs), info
 
     def step(
         self, action: ArrayLike
     ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
         """Step with the applied ``r_hat_k``, then govern ``r_hat_{k+1}`` from the new state."""
-        _, reward, terminated, truncated, info = self.env.step(action)
+        obs, reward, terminated, truncated, info = self.env.step(action)
         self._n_steps += 1
-        obs = self._govern(info)
+        obs = self._govern(info, obs)
         if terminated or truncated:
             info["governor"].update(
                 episode_interventions=self._n_int,
