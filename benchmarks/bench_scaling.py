@@ -14,7 +14,9 @@ network's cached d) and each method, one fresh subprocess measures (best of ``--
 
 Methods: ``cvxpy+clarabel`` (gym_nntrack.lmi.LMIProblem, the straightforward formulation),
 ``cvxpy+cvxopt`` (same problem, CVXOPT, if installed), ``clarabel`` (gym_nntrack.sdp direct
-conic assembly) and ``lowrank`` (gym_nntrack.sdp barrier method on the factored data). Sizes
+conic assembly), ``lowrank`` (gym_nntrack.sdp barrier method on the factored data, default
+settings) and ``lowrank-feas`` (its phase 1 alone on the feasibility problem, up to 5000
+Newton steps: a certificate without the trace-P optimum). Sizes
 where a dense-PSD-cone solver needs minutes or GBs (DESIGN.md section 6) are skipped with the
 scaling-block size from the formula ``(N(N+1)/2)^2`` doubles, not timed.
 
@@ -26,6 +28,7 @@ multi-threaded OpenBLAS made small factorisations up to 20x slower.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -35,7 +38,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-METHODS = ("cvxpy+clarabel", "cvxpy+cvxopt", "clarabel", "lowrank")
+METHODS = ("cvxpy+clarabel", "cvxpy+cvxopt", "clarabel", "lowrank", "lowrank-feas")
 DENSE_CONE_LIMIT_GB = 0.2  # skip dense-PSD-cone solvers whose scaling block exceeds this
 CVXOPT_MAX_N = 140  # DESIGN.md section 6: CVXOPT took 69 s at 2x128 (N = 259)
 
@@ -97,6 +100,11 @@ def run_one(name: str, method: str, repeat: int) -> dict:
             st = sol.solver.get("solve_time_s")
             solver_time = float(st) if st is not None else float("nan")
             iters = sol.solver.get("iterations")
+        elif method == "lowrank-feas":  # feasibility only (phase 1): a certificate, no trace P optimum
+            feas = dataclasses.replace(inst.problem, c=np.zeros_like(inst.problem.c))
+            res = solve_lowrank(feas, max_iter=5000)
+            status, solver_time, iters = res.status, res.solve_time, res.iterations
+            P, lam = unpack(feas, res.y) if res.y is not None else (None, None)
         else:
             res = (solve_clarabel if method == "clarabel" else solve_lowrank)(inst.problem)
             status, solver_time, iters = res.status, res.solve_time, res.iterations
@@ -135,7 +143,7 @@ def main() -> None:
         return
     from networks import build
 
-    build()
+    build(names=args.sizes.split(","))
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     records: list[dict] = []
     for name in args.sizes.split(","):
@@ -181,12 +189,13 @@ def _fmt(x: object, spec: str) -> str:
 
 def _row(r: dict) -> str:
     if "wall_s" not in r:
-        return f"| {r['size']} | {r['method']} | {r['status']} |" + " |" * 8
+        return f"| {r['size']} | {r['method']} | {r['status']} |" + " |" * 9
     return (
         f"| {r['size']} | {r['method']} | {r['status']} | {_fmt(r['wall_s'] * 1e3, '.1f')} ms"
         f" | {_fmt(r['solver_s'] * 1e3, '.1f')} ms | {_fmt(r['iterations'], 'd')}"
         f" | {_fmt(r['rss_peak_mb'] - r['rss_base_mb'], '.0f')} MB ({_fmt(r['rss_peak_mb'], '.0f')})"
-        f" | {'yes' if r['verified'] else 'NO'} | {_fmt(r['max_eig_main'], '.2e')}"
+        f" | {('yes*' if r.get('rescaled') else 'yes') if r['verified'] else 'NO'}"
+        f" | {_fmt(r.get('trace_P'), '.6g')} | {_fmt(r['max_eig_main'], '.2e')}"
         f" | {_fmt(r['min_eig_P'], '.2e')} | {_fmt(r.get('speedup_vs_cvxpy_clarabel'), '.2f')} |"
     )
 

@@ -9,8 +9,9 @@ fail Thm 2 already at d = 0.1).
 
 ``d`` (a common first-layer half-width) is chosen at build time as the largest value of a
 fixed list for which Thm 2 (r = 0, sound chord sectors of :mod:`gym_nntrack.bounds`) solves
-(low-rank solver, or direct Clarabel for small LMIs) and passes the independent checks
-(``main LMI < 0``, ``P > 0``, region blocks). Networks are cached as ``benchmarks/data/net_<name>.npz`` (the
+as a feasibility problem (the low-rank solver's phase 1) and passes the independent checks
+(``main LMI < 0``, ``P > 0``, region blocks); the benchmark then solves the trace objective.
+Networks are cached as ``benchmarks/data/net_<name>.npz`` (the
 :class:`gym_nntrack.Network` file format) with ``benchmarks/data/networks.json`` (d, k_xi,
 fit error, sha256). Build or refresh: ``python benchmarks/networks.py [--force]``.
 """
@@ -18,6 +19,7 @@ fit error, sha256). Build or refresh: ``python benchmarks/networks.py [--force]`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -32,7 +34,6 @@ from gym_nntrack.lmi import LMIStructure, lmi_structure, main_lmi, region_slack
 from gym_nntrack.sdp import (
     LMIProblem,
     lmi_problem_from_structure,
-    solve_clarabel,
     solve_lowrank,
     unpack_symmetric,
 )
@@ -119,16 +120,31 @@ def thm2_instance(name: str, network: Network, k_xi: float, d: float, eps: float
 
 
 def verify(inst: Instance, P: np.ndarray, lam: np.ndarray) -> dict[str, float | bool]:
-    """Independent checks with :mod:`gym_nntrack.lmi`'s dense assembly (not the factored form)."""
-    M = main_lmi(inst.structure, P, lam, inst.alpha, inst.beta)
-    max_eig = float(np.linalg.eigvalsh(M)[-1])
-    min_eig_P = float(np.linalg.eigvalsh(P)[0])
+    """Independent checks with :mod:`gym_nntrack.lmi`'s dense assembly (not the factored form).
+
+    A region ratio ``c = max_j h_j P^-1 h_j' / d_j^2`` in ``(1, 1.01]`` (solver round-off) is
+    absorbed by the exact rescaling ``(P, Lam) -> c (P, Lam)`` (the main LMI is homogeneous, the
+    ratio scales by ``1/c``), as :func:`gym_nntrack.certify` does; ``rescaled`` reports it.
+    """
     try:
         slack = float(np.max(region_slack(inst.structure, P, None, inst.d)))
     except np.linalg.LinAlgError:
         slack = float("inf")
+    rescaled = 1.0 < slack <= 1.01
+    if rescaled:
+        P, lam = slack * P, slack * lam
+        slack = float(np.max(region_slack(inst.structure, P, None, inst.d)))
+    M = main_lmi(inst.structure, P, lam, inst.alpha, inst.beta)
+    max_eig = float(np.linalg.eigvalsh(M)[-1])
+    min_eig_P = float(np.linalg.eigvalsh(P)[0])
     ok = max_eig < 0 and min_eig_P > 0 and slack <= 1.0 and bool(np.all(lam >= 0))
-    return {"max_eig_main": max_eig, "min_eig_P": min_eig_P, "region_slack": slack, "verified": ok}
+    return {
+        "max_eig_main": max_eig,
+        "min_eig_P": min_eig_P,
+        "region_slack": slack,
+        "rescaled": rescaled,
+        "verified": ok,
+    }
 
 
 def unpack(prob: LMIProblem, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -137,31 +153,29 @@ def unpack(prob: LMIProblem, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def select_d(name: str, net: Network, k_xi: float) -> float | None:
-    """Largest ``d`` of :data:`D_CANDIDATES` whose Thm 2 solution passes :func:`verify`.
+    """Largest ``d`` of :data:`D_CANDIDATES` at which Thm 2 is certifiable.
 
-    Tries the low-rank solver, then (main LMI up to 70 x 70) the direct Clarabel backend.
+    Certifiable: the feasibility problem (objective dropped) solved by the low-rank solver's
+    phase 1 gives a point that passes :func:`verify` (independent dense checks).
     """
     for d in D_CANDIDATES:
         inst = thm2_instance(name, net, k_xi, d)
-        solvers = [solve_lowrank] + ([solve_clarabel] if inst.structure.size <= 70 else [])
-        for solve in solvers:
-            res = solve(inst.problem)
-            if (
-                res.status == "optimal"
-                and res.y is not None
-                and verify(inst, *unpack(inst.problem, res.y))["verified"]
-            ):
-                return d
+        feas = dataclasses.replace(inst.problem, c=np.zeros_like(inst.problem.c))
+        res = solve_lowrank(feas)
+        if res.status == "optimal" and res.y is not None and verify(inst, *unpack(feas, res.y))["verified"]:
+            return d
     return None
 
 
-def build(force: bool = False) -> dict[str, dict]:
-    """Fit (or load) every network and pick its ``d``; writes ``benchmarks/data``."""
+def build(force: bool = False, names: list[str] | None = None) -> dict[str, dict]:
+    """Fit (or load) the networks (default: all) and pick their ``d``; writes ``benchmarks/data``."""
     DATA.mkdir(parents=True, exist_ok=True)
     meta_path = DATA / "networks.json"
     meta: dict[str, dict] = json.loads(meta_path.read_text()) if meta_path.exists() and not force else {}
     _, k_xi = lqr_gains()
     for name, widths in SIZES.items():
+        if names is not None and name not in names:
+            continue
         path = DATA / f"net_{name}.npz"
         m = meta.get(name)
         if m is not None and path.exists() and (m["d"] is not None or m.get("d_searched")) and not force:
@@ -196,7 +210,7 @@ def build(force: bool = False) -> dict[str, dict]:
 
 def load_instances(names: list[str] | None = None) -> list[Instance]:
     """The cached benchmark instances (building missing ones first)."""
-    meta = build()
+    meta = build(names=names)
     out = []
     for name in names or list(SIZES):
         m = meta[name]

@@ -787,7 +787,7 @@ def solve_lowrank(
     problem: LMIProblem,
     y0: ArrayLike | None = None,
     tol_gap_abs: float = 1e-8,
-    tol_gap_rel: float = 1e-8,
+    tol_gap_rel: float = 1e-6,
     tol_infeas: float = 1e-9,
     mu: float = 20.0,
     max_iter: int = 500,
