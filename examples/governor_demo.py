@@ -76,13 +76,15 @@ def main() -> None:
     print(
         f"with governor:    final r_hat = {gov['final_reference']:+.6f} (closest admissible on a "
         f"200001-point grid: {closest:+.6f}), final |y - r_hat| = {gov['final_offset']:.2e}, "
-        f"max level = {gov['max_level']:.6f}, interventions = {gov['interventions']}/{gov['steps']}"
+        f"max level = {gov['max_level']:.17g} (<= 1: {gov['max_level'] <= 1.0}), "
+        f"interventions = {gov['interventions']}/{gov['steps']}"
     )
     y_free = free["y"]
     print(
         f"without governor: r = -1 applied; terminated = {free['terminated']} after {free['steps']} steps, "
         f"max level = {free['max_level']:.3g}, final y = {y_free[-1]:+.4f}, "
-        f"final |y - r| = {free['final_offset']:.3g}, max |y| = {np.max(np.abs(y_free)):.3g}"
+        f"final |y - r| = {free['final_offset']:.3g}, max |y| = {np.max(np.abs(y_free)):.3g}, "
+        f"max |x_i| = {np.max(np.abs(free['xts'][:, : cert.plant.n_x])):.3g}"
     )
 
 

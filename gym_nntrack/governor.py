@@ -482,7 +482,7 @@ class ReferenceGovernor:
         inner = np.full(m, np.nan)  # admissible bracket end behind each refined answer
         found = np.zeros(m, bool)
         brackets: list[tuple[int, float, float]] = []  # (row, admissible end, inadmissible end)
-        fallback: list[FloatArray] = []
+        fallback: list[tuple[FloatArray, FloatArray]] = []
         for i in range(m):
             c, e2, q = cands[i], ep[i], qq[i]
             for rnd in range(self.max_refine + 1):
@@ -491,9 +491,7 @@ class ReferenceGovernor:
                     break
                 c, e2, q = self._refine(xt[i], c, e2, q, sel["refine"])
             self.unresolved_cells += int(sel["n_uncleared"])
-            feas = (e2 + q) <= 1.0
-            order = np.argsort(np.abs(c - r[i]))
-            fallback.append(c[order][feas[order]])
+            fallback.append((c, (e2 + q) <= 1.0))  # admissible candidates, sorted on use
             if sel["exact"] is not None:
                 out[i], found[i] = sel["exact"], True
             upper = min((abs(a - r[i]) for a, _ in sel["brackets"]), default=np.inf)
@@ -518,7 +516,9 @@ class ReferenceGovernor:
             for i in idx[~(levels[idx] <= 1.0)]:
                 found[i] = False
                 tries = [out[i] + t * (inner[i] - out[i]) for t in 10.0 ** np.arange(-14.0, 1.0)]
-                for c in [*(t for t in tries if np.isfinite(t)), *fallback[i]]:
+                cands_i, feas_i = fallback[i]
+                order = np.argsort(np.abs(cands_i - r[i]))
+                for c in [*(t for t in tries if np.isfinite(t)), *cands_i[order][feas_i[order]]]:
                     lev_c = self._cert_level(xt[i : i + 1], np.array([[c]]))[0]
                     if lev_c <= 1.0:
                         out[i], found[i], levels[i] = c, True, lev_c
