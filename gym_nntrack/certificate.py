@@ -22,7 +22,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -294,13 +294,18 @@ class Certificate:
         return lev <= 1.0
 
     def ellipse_slice(
-        self, r: ArrayLike | None = None, dims: tuple[int, int] = (0, 1), n_points: int = 200
+        self,
+        r: ArrayLike | None = None,
+        dims: tuple[int, int] = (0, 1),
+        n_points: int = 200,
+        kind: Literal["slice", "projection"] = "slice",
     ) -> FloatArray:
-        """Boundary points ``(n_points, 2)`` of a 2-D slice of the certified set.
+        """Boundary points ``(n_points, 2)`` of the certified set at ``r`` in coordinates ``dims``.
 
-        The slice goes through ``xt*(r)`` in the coordinates ``dims`` (others fixed at their
-        steady-state values): Thm 2 ``{V <= 1}``; Thm 3 ``{V <= 1 - (r - r_nom)' Q (r - r_nom)}``
-        (empty when that is negative); Thm 1 the level set ``V = 1``.
+        Thm 2 ``{V <= 1}``; Thm 3 ``{V <= 1 - (r - r_nom)' Q (r - r_nom)}`` (empty when that is
+        negative); Thm 1 the level set ``V = 1``. ``kind="slice"`` cuts through ``xt*(r)`` (the
+        other coordinates at their steady-state values); ``kind="projection"`` gives the
+        shadow of the ellipsoid, which contains the projection of every state in the set.
         """
         if self.P is None:
             raise CertificateError(f"no certified set: status {self.status} ({self.reason})")
@@ -316,15 +321,7 @@ class Certificate:
             rho -= float((r - self.r_nom) @ self.Q @ (r - self.r_nom))
         elif self.theorem == "local" and not np.array_equal(r, self.reference):
             rho = -1.0
-        if rho <= 0:
-            return np.zeros((0, 2))
-        c = self.xt_star(r)[[i, j]]
-        Ps = self.P[np.ix_([i, j], [i, j])]
-        L = np.linalg.cholesky(Ps)
-        t = np.linspace(0.0, 2.0 * np.pi, n_points)
-        circle = np.stack([np.cos(t), np.sin(t)])
-        pts = np.linalg.solve(L.T, circle) * np.sqrt(rho)
-        return (c[:, None] + pts).T
+        return ellipse_points(self.P, self.xt_star(r), rho, dims, kind, n_points)
 
     # --------------------------------------------------------- verification
     def _compute_fingerprint(self) -> str:
@@ -639,6 +636,34 @@ class Certificate:
             lo, hi = self.reference_range
             extra += f", r in [{lo}, {hi}]"
         return f"Certificate({self.theorem}, {self.status}{extra}, sectors={self.sectors})"
+
+
+def ellipse_points(
+    P: ArrayLike,
+    center: ArrayLike,
+    rho: float = 1.0,
+    dims: tuple[int, int] = (0, 1),
+    kind: Literal["slice", "projection"] = "slice",
+    n_points: int = 200,
+) -> FloatArray:
+    """Boundary of ``{z: (z - c)' P (z - c) <= rho}`` in coordinates ``dims``, ``(n_points, 2)``.
+
+    ``kind="slice"`` uses the sub-block ``P[dims, dims]`` (a cut through the centre);
+    ``kind="projection"`` the inverse of the sub-block of ``P^{-1}`` (the shadow). Empty
+    ``(0, 2)`` when ``rho <= 0``.
+    """
+    if kind not in ("slice", "projection"):
+        raise ValueError(f"kind must be 'slice' or 'projection', got {kind!r}")
+    if rho <= 0:
+        return np.zeros((0, 2))
+    P = np.asarray(P, dtype=np.float64)
+    idx = np.ix_(dims, dims)
+    P2 = P[idx] if kind == "slice" else np.linalg.inv(np.linalg.inv(P)[idx])
+    L = np.linalg.cholesky(P2)  # z = c + sqrt(rho) L^{-T} u with |u| = 1
+    t = np.linspace(0.0, 2.0 * np.pi, n_points)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    c = np.asarray(center, dtype=np.float64)[list(dims)]
+    return (c[:, None] + np.sqrt(rho) * np.linalg.solve(L.T, circle)).T
 
 
 def _jsonable(obj: Any) -> Any:

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -25,7 +25,6 @@ if TYPE_CHECKING:
     from gym_nntrack.certificate import Certificate
 
 __all__ = [
-    "ellipse_points",
     "plot_certified_ellipse",
     "plot_ellipse_union",
     "plot_manifold",
@@ -33,7 +32,6 @@ __all__ = [
     "plot_time_series",
 ]
 
-FloatArray = NDArray[np.float64]
 STATE_LABELS = (r"$\theta$ [rad]", r"$\dot\theta$ [rad/s]", r"$\xi$")
 
 
@@ -43,47 +41,6 @@ def _axes(ax: Axes | None) -> Axes:
     import matplotlib.pyplot as plt
 
     return plt.figure().add_subplot()
-
-
-def ellipse_points(
-    P: ArrayLike,
-    center: ArrayLike,
-    rho: float = 1.0,
-    dims: tuple[int, int] = (0, 1),
-    kind: Literal["slice", "projection"] = "projection",
-    n: int = 200,
-) -> FloatArray:
-    """Boundary points of ``{z: (z - c)' P (z - c) <= rho}`` in coordinates ``dims``.
-
-    Parameters
-    ----------
-    P : (m, m) positive definite array
-    center : (m,) array
-    rho : float
-        Level (``1 - (r - r_nom)' Q (r - r_nom)`` for a Thm 3 cut); ``rho <= 0`` gives an
-        empty array.
-    dims : pair of int
-    kind : {"slice", "projection"}
-        Slice through the centre (sub-block ``P[dims, dims]``) or projection (inverse of
-        the sub-block of ``P^{-1}``).
-    n : int
-        Number of boundary points.
-
-    Returns
-    -------
-    (n, 2) array, or (0, 2) when ``rho <= 0``.
-    """
-    P = np.asarray(P, dtype=np.float64)
-    c = np.asarray(center, dtype=np.float64)[list(dims)]
-    if rho <= 0:
-        return np.zeros((0, 2))
-    idx = np.ix_(dims, dims)
-    P2 = P[idx] if kind == "slice" else np.linalg.inv(np.linalg.inv(P)[idx])
-    # z = c + sqrt(rho) L^{-T} u, with P2 = L L' and |u| = 1
-    L = np.linalg.cholesky(P2)
-    t = np.linspace(0.0, 2.0 * np.pi, n)
-    u = np.stack([np.cos(t), np.sin(t)])
-    return (c[:, None] + np.sqrt(rho) * np.linalg.solve(L.T, u)).T
 
 
 def plot_certified_ellipse(
@@ -97,12 +54,11 @@ def plot_certified_ellipse(
     """Draw the certified ellipse of ``cert`` at reference ``r`` (Thm 2 or Thm 3).
 
     For Thm 3 the ellipse at ``r`` is ``{xt: (xt - xt*(r))' P (xt - xt*(r)) <= 1 - (r -
-    r_nom)' Q (r - r_nom)}``; for Thm 2, ``r`` must be the certificate's reference.
+    r_nom)' Q (r - r_nom)}``; for Thm 2, ``r`` must be the certificate's reference (default:
+    the certificate's own reference or ``r_nom``). See :meth:`Certificate.ellipse_slice`.
     """
     ax = _axes(ax)
-    r = _reference_for(cert, r)
-    rho = 1.0 - _q_term(cert, r)
-    pts = ellipse_points(cert.P, cert.xt_star(r), rho, dims, kind)
+    pts = cert.ellipse_slice(r, dims, kind=kind)
     if len(pts):
         ax.plot(pts[:, 0], pts[:, 1], **style)
     return ax
@@ -114,7 +70,7 @@ def plot_ellipse_union(
     dims: tuple[int, int] = (0, 1),
     kind: Literal["slice", "projection"] = "projection",
     ax: Axes | None = None,
-    n_refs: int = 9,
+    n_refs: int = 13,
     fill: bool = True,
     **style: Any,
 ) -> Axes:
@@ -128,13 +84,13 @@ def plot_ellipse_union(
         lo, hi = cert.reference_range
         references = [np.array([v]) for v in np.linspace(lo[0], hi[0], n_refs)]
     style = {"color": "tab:red", "ls": "--", "lw": 0.9} | style
-    for i, r in enumerate(references):
-        rho = 1.0 - _q_term(cert, np.atleast_1d(np.asarray(r, dtype=np.float64)))
-        pts = ellipse_points(cert.P, cert.xt_star(r), rho, dims, kind)
+    label = style.pop("label", None)
+    for r in references:
+        pts = cert.ellipse_slice(r, dims, kind=kind)
         if not len(pts):
             continue
-        label = style.pop("label", None) if i == 0 else None
         ax.plot(pts[:, 0], pts[:, 1], label=label, **style)
+        label = None
         if fill:
             ax.fill(pts[:, 0], pts[:, 1], color=style.get("color"), alpha=0.06, lw=0)
     return ax
@@ -198,20 +154,3 @@ def plot_time_series(
     axes[1].set_ylabel("input u")
     axes[1].set_xlabel("time [s]")
     return axes
-
-
-def _reference_for(cert: Certificate, r: ArrayLike | None) -> FloatArray:
-    if r is not None:
-        return np.atleast_1d(np.asarray(r, dtype=np.float64))
-    for attr in ("reference", "r_nom"):
-        val = getattr(cert, attr, None)
-        if val is not None:
-            return np.atleast_1d(np.asarray(val, dtype=np.float64))
-    return np.zeros(cert.plant.n_r)
-
-
-def _q_term(cert: Certificate, r: FloatArray) -> float:
-    if cert.Q is None or cert.r_nom is None:
-        return 0.0
-    dr = r - np.asarray(cert.r_nom, dtype=np.float64)
-    return float(dr @ np.asarray(cert.Q) @ dr)

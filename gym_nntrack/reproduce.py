@@ -31,6 +31,7 @@ PAPER_D = 0.345
 
 
 def _row(name: str, sectors: str, cert: Certificate, wall: float) -> dict[str, Any]:
+    """One table row (and ``results.json`` entry) of a certificate, as measured."""
     lo, hi = cert.reference_range
     volume = None
     if cert.certified and cert.theorem != "global":
@@ -43,6 +44,7 @@ def _row(name: str, sectors: str, cert: Certificate, wall: float) -> dict[str, A
     return {
         "theorem": name,
         "sectors": sectors,
+        "objective": cert.objective,
         "status": cert.status,
         "certified": bool(cert.certified),
         "reason": cert.reason,
@@ -143,8 +145,8 @@ def governor_scenario(
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     """The results table as fixed-width text."""
-    head = f"{'theorem':<22}{'sectors':<8}{'d':>8}  {'status':<14}{'trace P':>11}{'volume':>11}"
-    head += f"  {'reference range':<20}{'solve [s]':>10}"
+    head = f"{'theorem':<24}{'sectors':<8}{'objective':<10}{'d':>10}  {'status':<14}"
+    head += f"{'trace P':>10}{'volume':>10}  {'reference range':<20}{'solve [s]':>10}"
     lines = [head, "-" * len(head)]
     for row in rows:
         d = row["d"]
@@ -159,7 +161,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         else:
             rr = f"[{lo[0]:+.3f}, {hi[0]:+.3f}]"
         lines.append(
-            f"{row['theorem']:<22}{row['sectors']:<8}{d_txt:>8}  {row['status']:<14}{tr:>11}{vol:>11}"
+            f"{row['theorem']:<24}{row['sectors']:<8}{row['objective']:<10}{d_txt:>10}  {row['status']:<14}"
+            f"{tr:>10}{vol:>10}"
             f"  {rr:<20}{row['solve_time_s']:>10.4f}"
         )
     return "\n".join(lines)
@@ -199,6 +202,11 @@ def reproduce(
         ("Thm 2 (r = 0, opt. d)", "sound", {"theorem": "local", "optimize_d": True, "reference": 0.0}),
         ("Thm 3 (r_nom = 0)", "paper", {"theorem": "reference-set", "d": PAPER_D, "sectors": "paper"}),
         ("Thm 3 (r_nom = 0)", "sound", {"theorem": "reference-set", "d": PAPER_D, "sectors": "sound"}),
+        (
+            "Thm 3 (range objective)",
+            "sound",
+            {"theorem": "reference-set", "d": PAPER_D, "sectors": "sound", "objective": "range"},
+        ),
     ]
     bar = tqdm(total=len(jobs) + 2 * steps, desc="reproduce", disable=not progress, unit="step")
     rows, certs = [], {}
@@ -219,6 +227,7 @@ def reproduce(
         "theorem2_optimized_d": rows[2],
         "theorem3_paper_sectors": rows[3],
         "theorem3": rows[4],
+        "theorem3_range_objective": rows[5],
     }
     if not thm3.certified:
         bar.close()
@@ -262,7 +271,7 @@ def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: d
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
     for ax, dims in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
-        plotting.plot_ellipse_union(thm3, dims=dims, ax=ax, label=r"$\mathcal{E}_{P,Q}(0)$ slices at r")
+        plotting.plot_ellipse_union(thm3, dims=dims, ax=ax, label=r"$\mathcal{E}_{P,Q}(0)$ at several r")
         if thm2.certified:
             plotting.plot_certified_ellipse(
                 thm2, dims=dims, ax=ax, color="tab:blue", lw=1.8, label=r"$\mathcal{E}_P(\tilde x_*(0))$"
@@ -271,15 +280,24 @@ def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: d
         plotting.plot_trajectory(
             gov["xts"], dims=dims, ax=ax, color="tab:green", label=r"$x_{RG}$ (governor)"
         )
-        keep = np.all(np.abs(free["xts"]) < 5, axis=1)
-        plotting.plot_trajectory(
-            free["xts"][keep], dims=dims, ax=ax, color="tab:gray", ls=":", label="no governor"
-        )
+        plotting.plot_trajectory(free["xts"], dims=dims, ax=ax, color="tab:gray", ls=":", label="no governor")
         ax.set_xlabel(plotting.STATE_LABELS[dims[0]])
         ax.set_ylabel(plotting.STATE_LABELS[dims[1]])
         ax.set_title("projection onto " + ", ".join(plotting.STATE_LABELS[i].split(" ")[0] for i in dims))
-        lim = np.abs(np.concatenate([gov["xts"][:, list(dims)].ravel(), [0.5]])).max() * 1.3
-        ax.set_xlim(-lim, lim)
+        # frame the certified sets and the governed run; the ungoverned one leaves the frame
+        box = np.vstack(
+            [
+                gov["xts"][:, list(dims)],
+                *(
+                    thm3.ellipse_slice(r, dims, kind="projection")
+                    for r in np.linspace(*thm3.reference_range, 13)[:, 0]
+                ),
+            ]
+        )
+        lo, hi = box.min(axis=0), box.max(axis=0)
+        pad = 0.15 * (hi - lo)
+        ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+        ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
     axes[0].legend(loc="best", fontsize=7)
     t = np.arange(len(gov["y"])) * thm3.plant.Ts
     ax = axes[2]
@@ -287,7 +305,8 @@ def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: d
     ax.plot(t, gov["applied"], color="tab:red", lw=1, label=r"applied $\hat r$")
     ax.plot(t, gov["requested"], "k--", lw=1, label="requested r")
     tf = np.arange(len(free["y"])) * thm3.plant.Ts
-    ax.plot(tf, np.clip(free["y"], -3, 3), color="tab:gray", ls=":", label="y (no governor)")
+    ax.plot(tf, free["y"], color="tab:gray", ls=":", label="y (no governor)")
+    ax.set_ylim(min(-1.2, float(np.min(gov["y"])) - 0.1), 0.3)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("angle [rad]")
     ax.set_title("reference governor, request r = -1")

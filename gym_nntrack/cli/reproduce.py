@@ -42,11 +42,11 @@ def run(args: argparse.Namespace) -> int:
     if args.network:
         network = Network.load(args.network)
     elif args.retrain:
-        from agents.default_network import train_default_network
+        from agents.default_network import build
 
-        path = Path(args.out) / "retrained_network.npz"
         Path(args.out).mkdir(parents=True, exist_ok=True)
-        network = train_default_network(path, progress=not args.no_progress)
+        network, _ = build(progress=not args.no_progress)
+        network.save(Path(args.out) / "retrained_network.npz")
     results = reproduce(
         args.out, network=network, steps=args.steps, seed=args.seed, progress=not args.no_progress
     )
