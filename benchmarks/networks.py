@@ -125,14 +125,18 @@ def verify(inst: Instance, P: np.ndarray, lam: np.ndarray) -> dict[str, float | 
     A region ratio ``c = max_j h_j P^-1 h_j' / d_j^2`` in ``(1, 1.01]`` (solver round-off) is
     absorbed by the exact rescaling ``(P, Lam) -> c (P, Lam)`` (the main LMI is homogeneous, the
     ratio scales by ``1/c``), as :func:`gym_nntrack.certify` does; ``rescaled`` reports it.
+    Multipliers below zero by round-off are clipped to 0 first; the main LMI is then evaluated
+    at the clipped values, so nothing is assumed.
     """
+    lam = np.maximum(np.asarray(lam, dtype=np.float64), 0.0)
     try:
         slack = float(np.max(region_slack(inst.structure, P, None, inst.d)))
     except np.linalg.LinAlgError:
         slack = float("inf")
     rescaled = 1.0 < slack <= 1.01
     if rescaled:
-        P, lam = slack * P, slack * lam
+        c = slack * (1.0 + 1e-9)  # a hair more, so that rounding cannot leave the ratio at 1 + ulp
+        P, lam = c * P, c * lam
         slack = float(np.max(region_slack(inst.structure, P, None, inst.d)))
     M = main_lmi(inst.structure, P, lam, inst.alpha, inst.beta)
     max_eig = float(np.linalg.eigvalsh(M)[-1])
