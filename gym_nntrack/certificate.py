@@ -46,7 +46,15 @@ from gym_nntrack.loop import TrackingLoop
 from gym_nntrack.network import Network, NetworkFormatError
 from gym_nntrack.plant import Plant
 
-__all__ = ["Certificate", "CertificateError", "CertificateFormatError", "STATUSES", "FORMAT_VERSION"]
+__all__ = [
+    "Certificate",
+    "CertificateError",
+    "CertificateFormatError",
+    "STATUSES",
+    "FORMAT_VERSION",
+    "ellipse_points",
+    "to_jsonable",
+]
 
 FloatArray = NDArray[np.float64]
 STATUSES = ("certified", "infeasible", "not_certified")
@@ -530,7 +538,7 @@ class Certificate:
             "margins": dict(self.margins),
             "fingerprint_sha256": self.fingerprint,
         }
-        return _jsonable(data)
+        return to_jsonable(data)
 
     def to_json(self, indent: int | None = 1) -> str:
         """The JSON text of :meth:`to_dict` (strict JSON: no NaN/Infinity literals)."""
@@ -666,15 +674,16 @@ def ellipse_points(
     return (c[:, None] + np.sqrt(rho) * np.linalg.solve(L.T, circle)).T
 
 
-def _jsonable(obj: Any) -> Any:
+def to_jsonable(obj: Any) -> Any:
+    """Nested lists/dicts of plain numbers; non-finite floats as ``"inf"``, ``"-inf"``, ``"nan"``."""
     if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
+        return {k: to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
+        return [to_jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
+        return to_jsonable(obj.tolist())
     if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
+        return to_jsonable(obj.item())
     if isinstance(obj, float):
         if math.isnan(obj):
             return "nan"
@@ -685,7 +694,7 @@ def _jsonable(obj: Any) -> Any:
 
 
 def _dec(obj: Any) -> Any:
-    """Inverse of the non-finite encoding of :func:`_jsonable`, as float arrays."""
+    """Inverse of the non-finite encoding of :func:`to_jsonable`, as float arrays."""
     if obj is None:
         return None
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from gym_nntrack.certificate import Certificate
+from gym_nntrack.certificate import Certificate, to_jsonable
 from gym_nntrack.certify import certify
 from gym_nntrack.network import Network
 
@@ -77,8 +77,9 @@ def governor_scenario(
     dict
         ``xts`` (trajectory), ``y``, ``requested``, ``applied``, ``u``, ``levels`` (the
         certificate's level of (xt_k, applied r_k)), ``final_reference``, ``final_offset``
-        (|y - applied r| at the end), ``max_level``, ``diverged``, ``terminated``,
-        ``interventions``.
+        (|y - applied r| at the end), ``max_level``, ``diverged`` (the state left the env's
+        bound or is not finite), ``converged`` (not diverged and final offset <= 1e-3),
+        ``terminated``, ``interventions``.
     """
     import gymnasium as gym
 
@@ -124,7 +125,8 @@ def governor_scenario(
     y_end = float(np.ravel(cert.plant.C @ xts_arr[-1, :n_x])[0])
     finite = bool(np.all(np.isfinite(xts_arr)))
     offset = abs(y_end - final_ref) if finite else float("inf")
-    diverged = bool(terminated or not finite or offset > 1e-3)
+    diverged = bool(terminated or not finite)  # the env terminates when |x| leaves its bound
+    converged = bool(not diverged and offset <= 1e-3)
     return {
         "xts": xts_arr,
         "y": np.array(ys),
@@ -137,6 +139,7 @@ def governor_scenario(
         "final_offset": offset,
         "max_level": float(np.max(levels)) if levels else float("nan"),
         "diverged": diverged,
+        "converged": converged,
         "terminated": bool(terminated),
         "steps": len(ys),
         "interventions": interventions,
@@ -240,7 +243,7 @@ def reproduce(
     bar.set_postfix_str("no governor")
     free = governor_scenario(thm3, net, steps=steps, seed=seed, governed=False, progress=bar.update)
     bar.close()
-    scalars = ("final_reference", "final_offset", "max_level", "diverged", "terminated", "steps")
+    scalars = ("final_reference", "final_offset", "max_level", "diverged", "converged", "terminated", "steps")
     results["governor"] = {k: gov[k] for k in (*scalars, "interventions", "initial_state")}
     results["no_governor"] = {k: free[k] for k in scalars}
     results["figure"] = str(out / "figure.png")
@@ -250,15 +253,8 @@ def reproduce(
 
 
 def _write(out: Path, results: dict[str, Any]) -> None:
-    (out / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+    """Strict JSON (non-finite numbers as strings, like certificate files)."""
+    (out / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False))
 
 
 def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: dict) -> None:

@@ -30,6 +30,7 @@ def run(args: argparse.Namespace) -> int:
     """Run :func:`gym_nntrack.reproduce.reproduce` and print the table."""
     from pathlib import Path
 
+    from gym_nntrack.certificate import to_jsonable
     from gym_nntrack.cli import UsageError
     from gym_nntrack.network import Network
     from gym_nntrack.reproduce import format_table, reproduce
@@ -51,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         args.out, network=network, steps=args.steps, seed=args.seed, progress=not args.no_progress
     )
     if args.json:
-        print(json.dumps({k: v for k, v in results.items() if k != "table"}, indent=2))
+        print(json.dumps(to_jsonable(results), indent=2, allow_nan=False))
     else:
         print(format_table(results["table"]))
         gov, free = results["governor"], results["no_governor"]

@@ -1,0 +1,85 @@
+"""The main job: ``gym_nntrack.reproduce`` and ``nntrack reproduce`` (paper section 4)."""
+
+import json
+
+import numpy as np
+import pytest
+
+import gym_nntrack
+from gym_nntrack.cli import main
+from gym_nntrack.network import default_network
+from gym_nntrack.reproduce import PAPER_D, format_table, reproduce
+
+REQUIRED = (
+    ("theorem1", "status"),
+    ("theorem2", "status"),
+    ("theorem2", "d"),
+    ("theorem3", "status"),
+    ("theorem3", "reference_range"),
+    ("governor", "final_reference"),
+    ("governor", "final_offset"),
+    ("governor", "max_level"),
+    ("no_governor", "diverged"),
+)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    results = reproduce(out, steps=400, progress=False)
+    return out, results
+
+
+def test_writes_results_and_figure(run):
+    out, results = run
+    data = json.loads((out / "results.json").read_text())  # strict JSON
+    for group, key in REQUIRED:
+        assert key in data[group], f"results.json lacks {group}.{key}"
+    assert (out / "figure.png").stat().st_size > 10_000
+    assert data["theorem2"]["d"] == [PAPER_D] * 5
+    assert data["network_sha256"] == default_network().sha256()
+
+
+def test_table_matches_fresh_certificates(run):
+    _, results = run
+    net = default_network()
+    thm3 = gym_nntrack.certify(net, theorem="reference-set", d=PAPER_D, sectors="sound")
+    assert results["theorem3"]["status"] == thm3.status
+    lo, hi = thm3.reference_range
+    if thm3.certified:
+        assert np.allclose(results["theorem3"]["reference_range"], [lo.tolist(), hi.tolist()])
+    thm1 = gym_nntrack.certify(net, theorem="global")
+    assert results["theorem1"]["status"] == thm1.status
+    text = format_table(results["table"])
+    assert text.count("\n") == len(results["table"]) + 1
+    for row in results["table"]:
+        assert row["status"] in text
+
+
+def test_governor_scenario_stays_certified(run):
+    _, results = run
+    gov, free = results["governor"], results["no_governor"]
+    if "skipped" in gov:
+        pytest.fail(f"the governor scenario did not run: {gov['skipped']}")
+    lo, hi = results["theorem3"]["reference_range"]
+    # the governor never leaves the certified set and ends inside the certified range
+    assert gov["max_level"] <= 1.0
+    assert lo[0] <= gov["final_reference"] <= hi[0]
+    assert not gov["diverged"]
+    # the request r = -1 lies outside the certified range, so the governor intervened
+    assert gov["interventions"] > 0
+    assert free["steps"] >= 1
+
+
+def test_cli_reproduce(tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path), "--steps", "60", "--no-progress"]) in (0, 1)
+    printed = capsys.readouterr().out
+    assert "Thm 1" in printed and "governor" in printed
+    assert (tmp_path / "results.json").is_file()
+
+
+def test_cli_reproduce_bad_input(tmp_path, capsys):
+    assert main(["reproduce", "--out", str(tmp_path), "--steps", "0"]) == 2
+    assert "steps" in capsys.readouterr().err
+    assert main(["reproduce", "--network", str(tmp_path / "missing.npz")]) == 2
+    assert "not found" in capsys.readouterr().err
