@@ -67,7 +67,6 @@ def test_optimize_d_and_plant_file(tmp_path, capsys) -> None:
     ("argv", "match"),
     [
         (["certify", "/nonexistent/net.npz"], "not found"),
-        (["certify", "default"], "not shipped yet"),
         (["certify", AUTHORS, "--d", "-0.1"], "--d must be"),
         (["certify", AUTHORS, "--theorem", "reference-set", "--no-integrator"], "needs the integrator"),
         (["certify", AUTHORS, "--plant", "/nonexistent/plant.npz"], "plant file not found"),
@@ -76,11 +75,6 @@ def test_optimize_d_and_plant_file(tmp_path, capsys) -> None:
     ],
 )
 def test_bad_input_exit_2_one_line(capsys, argv, match: str) -> None:
-    if argv[1] == "default":
-        from importlib.resources import files
-
-        if (files("gym_nntrack") / "data" / "default_network.npz").is_file():
-            pytest.skip("the default network is shipped in this checkout")
     code, out, err = run(capsys, *argv)
     assert code == 2
     assert match in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
@@ -114,17 +108,20 @@ def test_bad_flags_are_argparse_errors(capsys) -> None:
     assert exc.value.code == 2
 
 
-def test_default_network_when_shipped(capsys) -> None:
-    from importlib.resources import files
-
-    if not (files("gym_nntrack") / "data" / "default_network.npz").is_file():
-        code, _, err = run(capsys, "certify", "default")
-        assert code == 2 and "not shipped yet" in err
-        return
+def test_default_network(capsys, monkeypatch) -> None:
     code, out, _ = run(capsys, "certify", "default", "--theorem", "local", "--json")
     obj = json.loads(out)
     assert obj["status"] in ("certified", "infeasible", "not_certified")
     assert code == (0 if obj["status"] == "certified" else 1)
+    # an installation without the shipped file says so in one line, exit 2
+    import gym_nntrack.network as network_module
+
+    def missing() -> str:
+        raise FileNotFoundError("the default network is not shipped in this installation")
+
+    monkeypatch.setattr(network_module, "default_network_path", missing)
+    code, _, err = run(capsys, "certify", "default")
+    assert code == 2 and "not shipped" in err and len(err.strip().splitlines()) == 1
 
 
 def test_extra_rules_need_thm3(capsys) -> None:

@@ -58,19 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _load_network(spec: str) -> Any:
-    from gym_nntrack.network import Network
+    from gym_nntrack.network import Network, default_network
 
-    if spec == "default":
-        from importlib.resources import files
-
-        path = files("gym_nntrack") / "data" / "default_network.npz"
-        if not path.is_file():
-            raise ValueError(
-                "the default network is not shipped yet (gym_nntrack/data/default_network.npz); "
-                "pass a .npz network file"
-            )
-        return Network.load(str(path))
-    return Network.load(spec)
+    return default_network() if spec == "default" else Network.load(spec)
 
 
 def _load_plant(path: str | None) -> Any:
