@@ -11,7 +11,7 @@ from gym_nntrack.certify import certify
 from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
 from gym_nntrack.governor import ReferenceGovernor, ReferenceGovernorWrapper, VectorReferenceGovernorWrapper
 from gym_nntrack.loop import SteadyState, TrackingLoop, input_maps
-from gym_nntrack.network import Network, NetworkFormatError
+from gym_nntrack.network import Network, NetworkFormatError, default_network
 from gym_nntrack.plant import Plant, pendulum
 
 __all__ = [
@@ -25,6 +25,7 @@ __all__ = [
     "LinearTrackingVectorEnv",
     "Network",
     "NetworkFormatError",
+    "default_network",
     "Plant",
     "pendulum",
     "SteadyState",
