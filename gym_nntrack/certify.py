@@ -1,10 +1,13 @@
 """``certify``: solve the LMIs of Thm 1/2/3 and return a verified :class:`Certificate`.
 
-The flow (DESIGN.md section 3): steady state -> boxes and sectors -> the parametrised SDP of
-:class:`gym_nntrack.lmi.LMIProblem` (compiled once per network and loop, cached) solved with
-Clarabel with a margin (``<= -eps I``) -> the solver-independent checks of
-:meth:`Certificate.verify`. Only a solve with status ``optimal`` whose matrices pass every
-check is ``"certified"``.
+The flow (DESIGN.md section 3): steady state -> boxes and sectors -> the parametrised SDP
+(built once per network, loop and backend, cached) solved with a margin (``<= -eps I``) -> the
+solver-independent checks of :meth:`Certificate.verify`. Only a solve with status ``optimal``
+whose matrices pass every check is ``"certified"``. Backends (``solver=``): ``"clarabel"``
+(default; :class:`gym_nntrack.sdp.StructureSDP`, Clarabel's conic form assembled once, no
+cvxpy), ``"cvxpy"`` (:class:`gym_nntrack.lmi.LMIProblem`, compiled by cvxpy, Clarabel) and
+``"lowrank"`` (:func:`gym_nntrack.sdp.solve_lowrank`); ``objective="logdet"`` always uses the
+cvxpy problem's majorisation-minimisation.
 
 Region-of-attraction optimisation (the paper's future work, issue item 5): with
 ``optimize_d=True`` a search over ``d`` -- a common scale first, then per first-layer neuron --
@@ -47,13 +50,27 @@ from gym_nntrack.lmi import (
 from gym_nntrack.loop import NoEquilibriumError, TrackingLoop, input_maps
 from gym_nntrack.network import Network
 from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.sdp import StructureSDP
 
-__all__ = ["certify", "infer_input_maps", "DEFAULT_D", "SECTOR_CHOICES", "optimize_d_search"]
+__all__ = [
+    "certify",
+    "infer_input_maps",
+    "DEFAULT_D",
+    "SECTOR_CHOICES",
+    "SOLVERS",
+    "DEFAULT_SOLVER",
+    "optimize_d_search",
+]
 
 #: default first-layer half-width (the paper's example, section 4: d_i = 0.345)
 DEFAULT_D = 0.345
 SECTOR_CHOICES = ("sound", "paper", "sound-tight")
-_CACHE: OrderedDict[tuple[Any, ...], LMIProblem] = OrderedDict()
+#: solver backends: the direct Clarabel assembly (:class:`gym_nntrack.sdp.StructureSDP`), the cvxpy
+#: problem (:class:`gym_nntrack.lmi.LMIProblem`, Clarabel through cvxpy), the low-rank barrier method
+SOLVERS = ("clarabel", "cvxpy", "lowrank")
+#: same statuses and trace P (within 1e-4 relative) as "cvxpy" on the test suite, 2-4x faster
+DEFAULT_SOLVER = "clarabel"
+_CACHE: OrderedDict[tuple[Any, ...], LMIProblem | StructureSDP] = OrderedDict()
 _CACHE_SIZE = 16
 #: solve attempts (scaled variables?, margin factor, re-centring slack): numerically hard
 #: instances get a re-centred point (objective within 0.1 % of the optimum, largest extra
@@ -107,8 +124,12 @@ def infer_input_maps(network: Network, plant: Plant) -> Network:
     return network.with_input_maps(*input_maps(plant, modes[0]))  # type: ignore[arg-type]
 
 
-def _problem(network: Network, loop: TrackingLoop, theorem: str) -> LMIProblem:
+def _problem(
+    network: Network, loop: TrackingLoop, theorem: str, solver: str = DEFAULT_SOLVER
+) -> LMIProblem | StructureSDP:
+    """The problem of one network, loop, theorem and backend, built once and cached."""
     key = (
+        solver,
         network.sha256(),
         loop.plant.A.tobytes(),
         loop.plant.B.tobytes(),
@@ -119,7 +140,8 @@ def _problem(network: Network, loop: TrackingLoop, theorem: str) -> LMIProblem:
     )
     prob = _CACHE.get(key)
     if prob is None:
-        prob = LMIProblem(lmi_structure(network, loop, theorem))
+        structure = lmi_structure(network, loop, theorem)
+        prob = LMIProblem(structure) if solver == "cvxpy" else StructureSDP(structure, solver)
         _CACHE[key] = prob
         while len(_CACHE) > _CACHE_SIZE:
             _CACHE.popitem(last=False)
@@ -156,7 +178,7 @@ def certify(
     *,
     q_weight: float = 1.0,
     eps: float = DEFAULT_EPS,
-    solver: str = "CLARABEL",
+    solver: str = DEFAULT_SOLVER,
     solver_options: dict[str, Any] | None = None,
 ) -> Certificate:
     """Certify a network controller with Thm 1, 2 or 3 of the paper.
@@ -200,8 +222,17 @@ def certify(
     eps : float
         Margin of the strict LMIs (increased automatically when the solver's accuracy does not
         reach it).
-    solver : str
-        cvxpy solver name (default Clarabel).
+    solver : {"clarabel", "cvxpy", "lowrank"}
+        ``"clarabel"`` (default): the conic form assembled directly and solved by Clarabel
+        (:class:`gym_nntrack.sdp.StructureSDP`, no cvxpy); ``"cvxpy"``: the cvxpy problem
+        :class:`gym_nntrack.lmi.LMIProblem` solved by Clarabel; ``"lowrank"``: the barrier
+        method on the factored data (:func:`gym_nntrack.sdp.solve_lowrank`). The ``logdet``
+        objective (majorisation-minimisation) always runs on the cvxpy problem
+        (``solver["routed"]`` says so). Every result goes through the same independent
+        verification; only an ``optimal`` (lowrank: converged) solve that verifies is certified.
+    solver_options : dict, optional
+        Clarabel settings (``"clarabel"``), ``cvxpy.Problem.solve`` keywords (``"cvxpy"``) or
+        :func:`gym_nntrack.sdp.solve_lowrank` keywords (``"lowrank"``).
 
     Returns
     -------
@@ -226,6 +257,8 @@ def certify(
         raise ValueError(f"unknown objective {objective!r}; use one of {', '.join(OBJECTIVES)}")
     if objective == "range" and theorem != "reference-set":
         raise ValueError("objective 'range' needs theorem='reference-set'")
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
     if not isinstance(network, Network):
         raise TypeError(f"network must be a gym_nntrack.Network, got {type(network).__name__}")
     if not (np.isfinite(eps) and eps > 0) or not (np.isfinite(q_weight) and q_weight >= 0):
@@ -239,7 +272,8 @@ def certify(
         )
     net = infer_input_maps(network, plant)
     loop = TrackingLoop(plant, k_xi, integrator=integrator)
-    structure_problem = _problem(net, loop, theorem)
+    backend = "cvxpy" if objective == "logdet" else solver
+    structure_problem = _problem(net, loop, theorem, backend)
     n_r = plant.n_r
     n1 = net.layer_sizes[0]
 
@@ -314,6 +348,12 @@ def certify(
         q_weight=float(q_weight),
     )
     opts = dict(solver_options or {})
+    if backend != solver:  # logdet: the majorisation-minimisation of the cvxpy problem
+        opts = {}
+    label = {"clarabel": "clarabel", "cvxpy": "cvxpy+clarabel", "lowrank": "lowrank"}[backend]
+    if backend != solver:
+        label += f" (logdet routed from {solver})"
+    solver = label
     search_report = None
     if optimize_d and theorem != "global":
         assert d_vec is not None
@@ -366,6 +406,7 @@ def _solve_once(
     solve then imposes ``Q >= (1 + 1e-6) / rho^2 I``.
     """
     name = _THEOREM_NAMES[base["theorem"]]
+    cvxpy_solver = {"solver": "CLARABEL"} if isinstance(prob, LMIProblem) else {}
     if rho is not None:
         sec = make_sectors(d, rho)  # type: ignore[call-arg]
         base = dict(base, rho=float(rho))
@@ -379,6 +420,8 @@ def _solve_once(
     last: Certificate | None = None
     for attempt, (scaled, mult, recenter) in enumerate(_LADDER):
         cur_eps = float(eps) * mult
+        if recenter is not None and isinstance(prob, StructureSDP) and not prob.recentres:
+            continue  # the same solve as an earlier attempt
         sol = prob.solve(
             sec,
             d,
@@ -388,10 +431,12 @@ def _solve_once(
             q_min=q_min,
             scale=scaled,
             recenter=recenter,
-            solver=solver,
+            **cvxpy_solver,
             **opts,
         )
-        info = dict(sol.solver, eps=cur_eps, build_time_s=prob.build_time_s, attempt=attempt + 1)
+        info = dict(
+            sol.solver, backend=solver, eps=cur_eps, build_time_s=prob.build_time_s, attempt=attempt + 1
+        )
         how = f"{'scaled' if scaled else 'unscaled'} eps={cur_eps:g}{' re-centred' if recenter else ''}"
         label = f"{how}: {sol.status}"
         if sol.status in ("infeasible", "infeasible_inaccurate"):

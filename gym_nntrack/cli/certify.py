@@ -46,6 +46,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="trace",
         help="trace P (+ trace Q; the paper's), logdet (maximum volume), range (Thm 3: widest references)",
     )
+    p.add_argument(
+        "--solver",
+        choices=("clarabel", "cvxpy", "lowrank"),
+        default="clarabel",
+        help="clarabel (direct conic assembly, default), cvxpy (the cvxpy problem, Clarabel), lowrank "
+        "(factored barrier method); every result is verified independently",
+    )
     p.add_argument("--plant", metavar="FILE.npz", default=None, help="plant arrays A, B, C, Ts")
     p.add_argument("-o", "--output", metavar="CERT.json", default=None, help="write the certificate")
     p.add_argument("--json", action="store_true", help="print the certificate as one JSON object")
@@ -110,6 +117,7 @@ def run_certify(args: argparse.Namespace) -> int:
         plant=plant,
         k_xi=args.k_xi,
         optimize_d=args.optimize_d,
+        solver=args.solver,
     )
     if args.output:
         cert.save(args.output)

@@ -1,0 +1,209 @@
+"""``certify(..., solver=...)``: the direct Clarabel assembly, the cvxpy problem and the low-rank
+barrier method give the same verified answers, and none is certified on its status alone."""
+
+from __future__ import annotations
+
+import importlib
+import json
+from functools import cache
+from pathlib import Path
+
+import control
+import numpy as np
+import pytest
+from _certify_nets import lqr_gains, saturated_net, small_gain_net, stable_plant
+
+from gym_nntrack import Network, certify, pendulum
+from gym_nntrack.cli import main
+from gym_nntrack.lmi import LMIProblem, LMISolution
+from gym_nntrack.plant import Plant
+from gym_nntrack.sdp import StructureSDP
+
+certify_mod = importlib.import_module("gym_nntrack.certify")
+AUTHORS = Path(__file__).parent / "data" / "authors_2x5_tanh_biasfree.npz"
+
+
+@cache
+def _mimo() -> tuple[Network, Plant, np.ndarray]:
+    """Two coupled pendulums, a 3-hidden-layer net with an identity layer and an output clip."""
+    p = pendulum()
+    A = np.block([[p.A, 0.01 * np.eye(2)], [0.01 * np.eye(2), p.A]])
+    B = np.block([[p.B, np.zeros((2, 1))], [np.zeros((2, 1)), p.B]])
+    C = np.block([[p.C, np.zeros((1, 2))], [np.zeros((1, 2)), p.C]])
+    Aa = np.block([[A, np.zeros((4, 2))], [-C, np.eye(2)]])
+    Ba = np.vstack([B, np.zeros((2, 2))])
+    K, _, _ = control.dlqr(Aa, Ba, np.diag([10, 1, 10, 1, 1, 1.0]), np.eye(2))
+    net = Network(
+        (-K[:, :4] / 2, np.eye(2), np.eye(2), 2 * np.eye(2)), (np.zeros(2),) * 4, ("tanh", "identity", "tanh")
+    )
+    return net.with_output_clip(-1.5, 1.5), Plant(A, B, C, p.Ts), -K[:, 4:]
+
+
+def _case(name: str) -> tuple[Network, dict]:
+    _, kxi = lqr_gains()
+    if name == "thm1 infeasible":
+        return saturated_net(), dict(theorem="global", k_xi=kxi)
+    if name == "thm1 stable plant":
+        plant = stable_plant()
+        return small_gain_net(plant), dict(theorem="global", plant=plant, k_xi=0.1)
+    if name == "thm2":
+        return saturated_net(layer2=(0.8, 1.2)), dict(theorem="local", d=0.4, k_xi=kxi)
+    if name == "thm2 reference":
+        return saturated_net(gamma=0.9), dict(theorem="local", d=0.4, reference=0.3, k_xi=kxi)
+    if name == "thm2 infeasible":
+        return Network.load(AUTHORS), dict(theorem="local", d=0.345)
+    if name == "thm3 trace":
+        return saturated_net(gamma=0.7), dict(theorem="reference-set", d=0.345, k_xi=kxi)
+    if name == "thm3 range paper":
+        net = saturated_net(layer2=(0.8, 1.2), gamma=0.7)
+        return net, dict(theorem="reference-set", d=0.345, k_xi=kxi, objective="range", sectors="paper")
+    if name == "regulation thm2":
+        return Network.load(AUTHORS), dict(theorem="local", d=0.345, integrator=False)
+    if name == "mimo thm2":
+        net, plant, k = _mimo()
+        return net, dict(theorem="local", d=0.3, plant=plant, k_xi=k, reference=[0.05, -0.05])
+    if name == "mimo thm3":
+        net, plant, k = _mimo()
+        return net, dict(theorem="reference-set", d=0.3, plant=plant, k_xi=k, objective="range")
+    raise KeyError(name)
+
+
+CASES = [
+    "thm1 infeasible",
+    "thm1 stable plant",
+    "thm2",
+    "thm2 reference",
+    "thm2 infeasible",
+    "thm3 trace",
+    "thm3 range paper",
+    "regulation thm2",
+    "mimo thm2",
+    "mimo thm3",
+]
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_direct_clarabel_matches_cvxpy(name: str) -> None:
+    net, kw = _case(name)
+    ref = certify(net, solver="cvxpy", **kw)
+    got = certify(net, solver="clarabel", **kw)
+    assert got.status == ref.status, (got.reason, ref.reason)
+    assert got.solver["backend"] == "clarabel" and ref.solver["backend"] == "cvxpy+clarabel"
+    if ref.certified:
+        got.verify()
+        np.testing.assert_allclose(got.trace_P, ref.trace_P, rtol=1e-4)
+        if ref.Q is not None:
+            np.testing.assert_allclose(np.trace(got.Q), np.trace(ref.Q), rtol=1e-4)
+
+
+@pytest.mark.parametrize(
+    "name", ["thm1 infeasible", "thm1 stable plant", "thm2", "thm3 trace", "regulation thm2"]
+)
+def test_lowrank_agrees_where_it_converges(name: str) -> None:
+    net, kw = _case(name)
+    ref = certify(net, solver="cvxpy", **kw)
+    got = certify(net, solver="lowrank", **kw)
+    assert got.solver["backend"] == "lowrank"
+    assert got.status == ref.status, (got.reason, ref.reason)
+    if ref.certified:
+        got.verify()
+        np.testing.assert_allclose(got.trace_P, ref.trace_P, rtol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["mimo thm2", "thm3 range paper"])
+def test_lowrank_is_honest_where_it_does_not_converge(name: str) -> None:
+    """Certified only with status optimal and a passing verification; otherwise said why."""
+    net, kw = _case(name)
+    got = certify(net, solver="lowrank", **kw)
+    if got.certified:
+        assert got.solver["status"] == "optimal"
+        got.verify()
+    else:
+        assert got.status == "not_certified" and got.reason
+
+
+def test_default_is_the_direct_assembly_and_reuses_one_structure_across_the_d_search() -> None:
+    assert certify_mod.DEFAULT_SOLVER == "clarabel"
+    net, kw = _case("regulation thm2")
+    cert = certify(net, **kw)
+    assert cert.solver["backend"] == "clarabel"
+    prob = certify_mod._problem(cert.network, cert.loop, "local", "clarabel")
+    assert isinstance(prob, StructureSDP)
+    before_solves, before_builds = prob.n_solves, prob.n_assemblies
+    opt = certify(net, optimize_d=True, **kw)
+    assert opt.certified and certify_mod._problem(cert.network, cert.loop, "local", "clarabel") is prob
+    assert prob.n_solves - before_solves >= opt.solver["d_search"]["n_solves"] > 10
+    assert prob.n_assemblies - before_builds <= 1  # at most the re-centring form, built once
+    ref = certify(net, optimize_d=True, solver="cvxpy", **kw)
+    np.testing.assert_allclose(opt.d, ref.d, rtol=1e-6)
+    np.testing.assert_allclose(opt.trace_P, ref.trace_P, rtol=1e-4)
+
+
+def test_logdet_and_sound_tight_on_every_solver() -> None:
+    net, kw = _case("regulation thm2")
+    ld = {s: certify(net, objective="logdet", solver=s, **kw) for s in certify_mod.SOLVERS}
+    assert all(c.certified for c in ld.values())
+    assert "logdet routed from clarabel" in ld["clarabel"].solver["backend"]
+    np.testing.assert_allclose(ld["clarabel"].log_det_P, ld["cvxpy"].log_det_P, rtol=1e-9)
+    _, kxi = lqr_gains()
+    net = saturated_net(layer2=(0.8, 1.2), gamma=0.7)
+    kw = dict(theorem="reference-set", d=0.345, k_xi=kxi, objective="range", sectors="sound-tight")
+    ref, got = certify(net, solver="cvxpy", **kw), certify(net, solver="clarabel", **kw)
+    assert ref.certified and got.certified and got.sectors == ref.sectors
+    np.testing.assert_allclose(got.reference_range[1], ref.reference_range[1], rtol=1e-4)
+
+
+@pytest.mark.parametrize("solver", ["clarabel", "cvxpy", "lowrank"])
+@pytest.mark.parametrize(
+    ("status", "corrupt", "expect"),
+    [
+        ("optimal", True, "verification failed"),
+        ("optimal_inaccurate", False, "not optimal"),
+        ("max_iterations", False, "without a solution"),
+    ],
+)
+def test_no_backend_is_certified_on_its_status_alone(
+    monkeypatch, solver: str, status: str, corrupt: bool, expect: str
+) -> None:
+    net, kw = _case("thm2")
+    good = certify(net, solver="cvxpy", **kw)
+    assert good.certified
+
+    def fake_solve(self, sectors, d=None, **_):
+        if status == "max_iterations":
+            return LMISolution(status, None, None, None, float("nan"), {"status": status})
+        P = good.P * (np.diag([1.0, 1.0, 0.01]) if corrupt else 1.0)
+        return LMISolution(status, P, None, good.lam, 1.0, {"status": status})
+
+    monkeypatch.setattr(LMIProblem if solver == "cvxpy" else StructureSDP, "solve", fake_solve)
+    cert = certify(net, solver=solver, **kw)
+    assert cert.status == "not_certified" and expect in cert.reason
+
+
+def test_structure_sdp_refuses_what_it_does_not_solve() -> None:
+    net, kw = _case("thm2")
+    cert = certify(net, **kw)
+    prob = StructureSDP(certify_mod.lmi_structure(cert.network, cert.loop, "local"))
+    with pytest.raises(ValueError, match="logdet"):
+        prob.solve(cert, cert.d, objective="logdet")
+    with pytest.raises(ValueError, match="need d"):
+        prob.solve(cert)
+    with pytest.raises(ValueError, match="backend"):
+        StructureSDP(prob.structure, "scs")
+    with pytest.raises(ValueError, match="unknown solver"):
+        certify(net, solver="CLARABEL", **kw)
+
+
+def test_cli_solver_flag(capsys) -> None:
+    outs = {}
+    for solver in ("clarabel", "cvxpy", "lowrank"):
+        code = main(
+            ["certify", str(AUTHORS), "--no-integrator", "--d", "0.345", "--solver", solver, "--json"]
+        )
+        obj = json.loads(capsys.readouterr().out)
+        assert code == 0 and obj["status"] == "certified"
+        outs[solver] = obj["trace_P"]
+    np.testing.assert_allclose(outs["clarabel"], outs["cvxpy"], rtol=1e-4)
+    np.testing.assert_allclose(outs["lowrank"], outs["cvxpy"], rtol=1e-4)
+    with pytest.raises(SystemExit):
+        main(["certify", str(AUTHORS), "--solver", "scs"])
