@@ -1,16 +1,19 @@
-"""End-to-end certification time for Thm 1/2/3 on 2x5 pendulum networks.
+"""End-to-end certification time for Thm 1/2/3 on 2x5 pendulum networks, per solver backend.
 
-Measures ``gym_nntrack.certify`` (steady state, sectors, solve, independent verification)
-three ways in the same run:
+Measures ``gym_nntrack.certify`` (steady state, sectors, solve, independent verification) with
+each ``solver=`` in the same run, interleaved:
 
-* ``cold``     -- first call for a network/loop/theorem (builds and compiles the cvxpy problem);
-* ``warm``     -- later calls (the compiled, parametrised problem is reused; only the parameters
-  change) -- what a d search or a user re-certifying sees;
-* ``baseline`` -- the straightforward formulation: a fresh cvxpy problem built and compiled for
-  every call (the cache is cleared before each call).
+* ``cvxpy``    -- :class:`gym_nntrack.lmi.LMIProblem` compiled by cvxpy, solved by Clarabel (the
+  baseline of the ratio columns);
+* ``clarabel`` -- :class:`gym_nntrack.sdp.StructureSDP`, Clarabel's conic form assembled directly
+  (the default);
+* ``lowrank``  -- the factored barrier method :func:`gym_nntrack.sdp.solve_lowrank`.
 
-Prints a table with wall time, Clarabel's own solve time, iterations and the ratio
-``baseline / warm``. Usage: ``python benchmarks/bench_certify.py [--repeats N] [--json OUT]``.
+``cold`` = first call for a network/loop/theorem (the problem is built: cvxpy compilation, or
+the direct conic assembly); ``warm`` = later calls (the built problem is reused, only the
+numbers change) -- what a d search or a user re-certifying sees. Medians. Ratios are
+``cvxpy / solver`` (> 1: faster than the cvxpy formulation).
+Usage: ``python benchmarks/bench_certify.py [--repeats N] [--json OUT]``.
 """
 
 from __future__ import annotations
@@ -64,10 +67,41 @@ def cases() -> list[tuple[str, Network, dict[str, Any]]]:
     return out
 
 
+SOLVERS = ("cvxpy", "clarabel", "lowrank")
+
+
 def timed(net: Network, kw: dict[str, Any]) -> tuple[float, Any]:
     t0 = time.perf_counter()
     cert = certify(net, **kw)
     return time.perf_counter() - t0, cert
+
+
+def measure(net: Network, kw: dict[str, Any], repeats: int) -> dict[str, dict[str, Any]]:
+    """Cold and warm times of every solver on one case (interleaved, so load hits all alike)."""
+    cold: dict[str, list[float]] = {s: [] for s in SOLVERS}
+    warm: dict[str, list[float]] = {s: [] for s in SOLVERS}
+    certs: dict[str, Any] = {}
+    for _ in range(max(3, repeats // 3)):
+        for s in SOLVERS:
+            certify_mod._CACHE.clear()
+            t, certs[s] = timed(net, dict(kw, solver=s))
+            cold[s].append(t)
+    for _ in range(repeats):
+        for s in SOLVERS:
+            warm[s].append(timed(net, dict(kw, solver=s))[0])
+    out = {}
+    for s in SOLVERS:
+        c = certs[s]
+        out[s] = {
+            "status": c.status,
+            "attempt": c.solver.get("attempt"),
+            "trace_P": c.trace_P if c.P is not None else None,
+            "cold_s": statistics.median(cold[s]),
+            "warm_s": statistics.median(warm[s]),
+            "solve_s": c.solver.get("solve_time_s"),
+            "iterations": c.solver.get("iterations"),
+        }
+    return out
 
 
 def main() -> None:
@@ -77,44 +111,42 @@ def main() -> None:
     args = ap.parse_args()
     import cvxpy  # noqa: F401  (import time is not part of any measurement)
 
+    certify(cases()[0][1], theorem="local", integrator=False)  # first use of every library
     rows = []
     for name, net, kw in cases():
-        certify_mod._CACHE.clear()
-        cold, cert = timed(net, kw)
-        warm = [timed(net, kw)[0] for _ in range(args.repeats)]
-        base = []
-        for _ in range(max(3, args.repeats // 3)):
-            certify_mod._CACHE.clear()
-            base.append(timed(net, kw)[0])
-        row = {
-            "case": name,
-            "status": cert.status,
-            "trace_P": cert.trace_P,
-            "cold_s": cold,
-            "warm_s": statistics.median(warm),
-            "baseline_s": statistics.median(base),
-            "clarabel_solve_s": cert.solver.get("solve_time_s"),
-            "iterations": cert.solver.get("iterations"),
-        }
-        if cert.certified and cert.theorem == "reference-set":
-            row["reference_range"] = [float(cert.reference_range[0][0]), float(cert.reference_range[1][0])]
-        rows.append(row)
-    hdr = f"{'case':44s} {'status':13s} {'cold ms':>8s} {'warm ms':>8s} {'base ms':>8s} {'base/warm':>9s}"
-    hdr += f" {'solver ms':>9s} {'iters':>5s}"
-    print(hdr)
+        rows.append({"case": name, **measure(net, kw, args.repeats)})
+    print(
+        f"{'case':40s} {'status (cvxpy/clarabel/lowrank)':34s} {'cold ms cv/cl/lr':>20s} "
+        f"{'warm ms cv/cl/lr':>20s} {'warm x cl':>9s} {'warm x lr':>9s} {'cold x cl':>9s} "
+        f"{'trP rel diff cl/lr':>19s}"
+    )
     for r in rows:
-        st = r["clarabel_solve_s"]
+        cv, cl, lr = (r[s] for s in SOLVERS)
+        st = "/".join(
+            f"{x['status']}" + (f"({x['attempt']})" if x["attempt"] != 1 else "") for x in (cv, cl, lr)
+        )
+
+        def rel(x: dict[str, Any], ref: dict[str, Any] = cv) -> str:
+            if ref["trace_P"] is None or x["trace_P"] is None:
+                return "-"
+            return f"{abs(x['trace_P'] - ref['trace_P']) / ref['trace_P']:.1e}"
+
         print(
-            f"{r['case']:44s} {r['status']:13s} {1e3 * r['cold_s']:8.1f} {1e3 * r['warm_s']:8.1f} "
-            f"{1e3 * r['baseline_s']:8.1f} {r['baseline_s'] / r['warm_s']:9.2f} "
-            f"{'-' if st is None else f'{1e3 * st:9.2f}':>9s} {r['iterations'] or '-':>5}"
+            f"{r['case']:40s} {st:34s} "
+            f"{1e3 * cv['cold_s']:6.1f}/{1e3 * cl['cold_s']:5.1f}/{1e3 * lr['cold_s']:6.1f} "
+            f"{1e3 * cv['warm_s']:6.1f}/{1e3 * cl['warm_s']:5.1f}/{1e3 * lr['warm_s']:6.1f} "
+            f"{cv['warm_s'] / cl['warm_s']:9.2f} {cv['warm_s'] / lr['warm_s']:9.2f} "
+            f"{cv['cold_s'] / cl['cold_s']:9.2f} {rel(cl):>9s}/{rel(lr):>9s}"
         )
     target = 0.020
-    warm_all = [r["warm_s"] for r in rows]
-    print(
-        f"\nwarm end-to-end median over cases: {1e3 * float(np.median(warm_all)):.1f} ms "
-        f"(issue target for 2x5: {1e3 * target:.0f} ms)"
-    )
+    for s in SOLVERS:
+        w = [r[s]["warm_s"] for r in rows]
+        c = [r[s]["cold_s"] for r in rows]
+        print(
+            f"{s:8s}: warm median {1e3 * float(np.median(w)):6.1f} ms (max {1e3 * max(w):6.1f}), "
+            f"cold median {1e3 * float(np.median(c)):6.1f} ms (max {1e3 * max(c):6.1f}); "
+            f"cases with warm <= {1e3 * target:.0f} ms: {sum(x <= target for x in w)}/{len(w)}"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 
