@@ -8,8 +8,7 @@ r = -1, from an initial state inside the certified set:
 - without the governor the same start runs with r = -1 applied directly.
 
 Network: the shipped default network (``gym_nntrack/data/default_network.npz``), with the
-env's action clip as its last layer; if it is not shipped (or Thm 3 fails for it) a small
-hand-built tanh controller is used instead. Run: ``python examples/governor_demo.py [--steps N]``.
+env's action clip as its last layer. Run: ``python examples/governor_demo.py [--steps N]``.
 """
 
 from __future__ import annotations
@@ -18,38 +17,16 @@ import argparse
 
 import numpy as np
 
-from gym_nntrack import Network, certify, input_maps, pendulum
+from gym_nntrack import certify, default_network
 from gym_nntrack.reproduce import governor_scenario
 
 
-def fallback_network() -> Network:
-    """``kappa = sum_j c_j/2 tanh((-K (x - [r, 0]) + 0.4 r) / c_j)`` with ``K = [7, 0.5]``, then the clip."""
-    Hx, Hr = input_maps(pendulum(), "state_reference")
-    row = np.array([-7.0, -0.5, 7.0 + 0.4])
-    W0 = np.vstack([row / 0.8, row / 1.6])
-    net = Network((W0, np.array([[0.4, 0.8]])), (np.zeros(2), np.zeros(1)), ("tanh",), Hx, Hr)
-    return net.with_output_clip(-1.0, 1.0)
-
-
-def certified_network() -> tuple[str, object]:
-    try:
-        from gym_nntrack.network import default_network
-
-        net = default_network()
-        if net.activations[-1].kind != "hardtanh":
-            net = net.with_output_clip(-1.0, 1.0)
-        cert = certify(net, theorem="reference-set", d=0.345, r_nom=0.0, plant=pendulum())
-        if cert.certified:
-            return "shipped default network (d = 0.345)", cert
-        print(f"default network: Thm 3 {cert.status} ({cert.reason}); using the fallback network")
-    except FileNotFoundError:
-        print("no shipped default network; using the fallback network")
-    cert = certify(
-        fallback_network(), theorem="reference-set", d=0.3, r_nom=0.0, plant=pendulum(), q_weight=100.0
-    )
+def certified() -> object:
+    """Thm 3 certificate (sound sectors, d = 0.345, r_nom = 0) of the shipped default network."""
+    cert = certify(default_network(), theorem="reference-set", d=0.345, r_nom=0.0)
     if not cert.certified:
-        raise SystemExit(f"fallback network not certified: {cert.reason}")
-    return "hand-built 1x2 tanh network (d = 0.3)", cert
+        raise SystemExit(f"the default network is not Thm 3 certified: {cert.status} ({cert.reason})")
+    return cert
 
 
 def main() -> None:
@@ -58,9 +35,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial state")
     args = parser.parse_args()
 
-    name, cert = certified_network()
+    cert = certified()
     lo, hi = cert.reference_range
-    print(f"network: {name}; Thm 3 certified reference range [{lo[0]:+.4f}, {hi[0]:+.4f}]")
+    print(f"shipped default network: Thm 3 certified reference range [{lo[0]:+.4f}, {hi[0]:+.4f}]")
     gov = governor_scenario(cert, cert.network, request=-1.0, steps=args.steps, seed=args.seed, governed=True)
     free = governor_scenario(
         cert, cert.network, request=-1.0, steps=args.steps, seed=args.seed, governed=False

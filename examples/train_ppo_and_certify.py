@@ -7,7 +7,7 @@ The workflow of a user who brings their own controller:
 3. exact export of the deterministic policy (mean + action clip) to a ``Network``,
 4. Thm 1/2/3 certificates (sound sectors) and the reference governor around the policy.
 
-    python examples/train_ppo_and_certify.py [PPO_STEPS] [OUT_DIR]
+    python examples/train_ppo_and_certify.py [PPO_STEPS] [OUT_DIR] [BC_EPOCHS]
 
 Small budgets by default (about a minute on 2 cores); the figures it prints are measured
 in the run. Needs the ``[rl]`` extra.
@@ -27,6 +27,7 @@ from agents.rl import evaluate, train
 
 ppo_steps = int(sys.argv[1]) if len(sys.argv) > 1 else 4096
 out = Path(sys.argv[2] if len(sys.argv) > 2 else "out_ppo")
+bc_epochs = int(sys.argv[3]) if len(sys.argv) > 3 else 100
 out.mkdir(parents=True, exist_ok=True)
 plant = gym_nntrack.pendulum()
 
@@ -37,7 +38,7 @@ policy = im.make_policy(im.observation_space(plant, "state_reference"), im.actio
 bc = im.behaviour_cloning(
     policy,
     data,
-    epochs=100,
+    epochs=bc_epochs,
     reference_l2=1e-3,
     reference_direction=im.reference_direction(plant, "state_reference"),
 )
