@@ -47,6 +47,26 @@ class Activation:
     kind: str
     params: tuple[float, ...] = ()
 
+    def __post_init__(self) -> None:
+        """Validate ``kind`` and ``params`` (an invalid activation would make bounds unsound)."""
+        if self.kind not in ACTIVATION_NAMES:
+            raise ValueError(f"unknown activation {self.kind!r}; known: {', '.join(ACTIVATION_NAMES)}")
+        try:
+            params = tuple(float(p) for p in self.params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"activation {self.kind}: parameters must be numbers") from exc
+        if not all(np.isfinite(params)):
+            raise ValueError(f"activation {self.kind}{params}: parameters must be finite")
+        if self.kind == "leaky_relu":
+            if len(params) != 1 or params[0] < 0:
+                raise ValueError(f"activation leaky_relu{params}: takes one slope >= 0")
+        elif self.kind == "hardtanh":
+            if len(params) != 2 or not params[0] < params[1]:
+                raise ValueError(f"activation hardtanh{params}: takes (min_val, max_val), min < max")
+        elif params:
+            raise ValueError(f"activation {self.kind} takes no parameters, got {params}")
+        object.__setattr__(self, "params", params)
+
     # ------------------------------------------------------------------ naming
     @property
     def spec(self) -> str:
@@ -238,16 +258,9 @@ def get_activation(spec: str | Activation) -> Activation:
         params = tuple(float(p) for p in m.group(2).split(",")) if m.group(2) else ()
     except ValueError as exc:
         raise ValueError(f"activation {spec!r}: parameters must be numbers") from exc
-    if not all(np.isfinite(params)):
-        raise ValueError(f"activation {spec!r}: parameters must be finite")
-    if name == "leaky_relu":
-        params = params or (0.01,)
-        if len(params) != 1 or params[0] < 0:
-            raise ValueError(f"activation {spec!r}: leaky_relu takes one slope >= 0")
-    elif name == "hardtanh":
-        params = params or (-1.0, 1.0)
-        if len(params) != 2 or not params[0] < params[1]:
-            raise ValueError(f"activation {spec!r}: hardtanh takes (min_val, max_val), min < max")
-    elif params:
-        raise ValueError(f"activation {spec!r}: {name} takes no parameters")
-    return Activation(name, params)
+    if not params:
+        params = {"leaky_relu": (0.01,), "hardtanh": (-1.0, 1.0)}.get(name, ())
+    try:
+        return Activation(name, params)
+    except ValueError as exc:
+        raise ValueError(f"activation {spec!r}: {exc}") from exc

@@ -108,13 +108,18 @@ def propagate_boxes(
     n1 = network.layer_sizes[0] if network.n_hidden_layers else 0
     if lo.shape != (n1,) or hi.shape != (n1,):
         raise ValueError(f"first-layer box must have {n1} entries, got {lo.shape} and {hi.shape}")
-    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
-        raise ValueError("first-layer box must satisfy lo <= hi without NaN")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(lo > hi):
+        raise ValueError("first-layer box must be finite with lo <= hi")
     los, his = [lo], [hi]
     for i in range(1, network.n_hidden_layers):
         act = network.activations[i - 1]
         wlo, whi = act(los[-1]), act(his[-1])
-        nlo, nhi = _affine_box(network.weights[i], network.biases[i], wlo, whi)
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow is reported just below
+            nlo, nhi = _affine_box(network.weights[i], network.biases[i], wlo, whi)
+        if not (np.all(np.isfinite(nlo)) and np.all(np.isfinite(nhi))):
+            raise ValueError(
+                f"interval bounds of hidden layer {i + 1} overflow (weights or box too large for float64)"
+            )
         los.append(nlo)
         his.append(nhi)
     return los, his

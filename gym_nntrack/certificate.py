@@ -575,7 +575,7 @@ class Certificate:
             )
         try:
             pl = data["plant"]
-            plant = Plant(_dec(pl["A"]), _dec(pl["B"]), _dec(pl["C"]), float(pl["Ts"]))
+            plant = Plant.from_dict({k: _dec(v) for k, v in pl.items()})
             boxes = data.get("boxes") or {}
             cert = cls(
                 theorem=data["theorem"],

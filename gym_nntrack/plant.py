@@ -134,24 +134,38 @@ class Plant:
 
     @classmethod
     def from_dict(cls, data: dict[str, object]) -> Plant:
-        """Inverse of :meth:`to_dict` (also accepts the arrays of an ``.npz`` file)."""
-        missing = [k for k in ("A", "B", "C") if k not in data]
+        """Inverse of :meth:`to_dict` (also accepts the arrays of an ``.npz`` file).
+
+        Raises
+        ------
+        ValueError
+            When ``A``, ``B``, ``C`` or ``Ts`` is missing or ``Ts`` is not a scalar.
+        """
+        missing = [k for k in ("A", "B", "C", "Ts") if k not in data]
         if missing:
-            raise ValueError(f"plant data lacks {', '.join(missing)}")
-        ts = data.get("Ts", 1.0)
-        return cls(data["A"], data["B"], data["C"], float(np.asarray(ts).reshape(-1)[0]))
+            raise ValueError(f"plant data lacks {', '.join(missing)} (needs A, B, C, Ts)")
+        ts = np.asarray(data["Ts"], dtype=np.float64)
+        if ts.size != 1:
+            raise ValueError(f"plant Ts must be a scalar sampling time, got shape {ts.shape}")
+        return cls(data["A"], data["B"], data["C"], float(ts.reshape(())))
 
     @classmethod
     def load(cls, path: str) -> Plant:
         """Load a plant from an ``.npz`` file with arrays ``A``, ``B``, ``C`` and ``Ts``."""
         try:
             data = np.load(path, allow_pickle=False)
+        except FileNotFoundError as exc:
+            raise ValueError(f"plant file not found: {path!r}") from exc
         except (OSError, EOFError, ValueError) as exc:
             raise ValueError(f"cannot read plant file {path!r} (expected an .npz with A, B, C, Ts)") from exc
         if not isinstance(data, np.lib.npyio.NpzFile):
             raise ValueError(f"plant file {path!r} is a single array, expected an .npz with A, B, C, Ts")
         with data:
-            return cls.from_dict({k: data[k] for k in data.files})
+            arrays = {k: data[k] for k in data.files}
+        try:
+            return cls.from_dict(arrays)
+        except ValueError as exc:
+            raise ValueError(f"plant file {path!r}: {exc}") from exc
 
     def save(self, path: str) -> None:
         """Write ``A``, ``B``, ``C``, ``Ts`` to an ``.npz`` file."""

@@ -85,8 +85,14 @@ def test_plant_is_read_only_and_round_trips(tmp_path) -> None:
     assert Plant.load(str(path)) == p
     with pytest.raises(ValueError, match="lacks"):
         Plant.from_dict({"A": p.A})
-    with pytest.raises(ValueError, match="cannot read"):
+    with pytest.raises(ValueError, match="plant file not found"):
         Plant.load(str(tmp_path / "missing.npz"))
+    np.savez(tmp_path / "no_ts.npz", A=p.A, B=p.B, C=p.C)
+    with pytest.raises(ValueError, match="lacks Ts"):
+        Plant.load(str(tmp_path / "no_ts.npz"))
+    np.savez(tmp_path / "vector_ts.npz", A=p.A, B=p.B, C=p.C, Ts=np.array([0.1, 0.2]))
+    with pytest.raises(ValueError, match="scalar"):
+        Plant.load(str(tmp_path / "vector_ts.npz"))
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="cannot read plant file"):
         Plant.load(str(tmp_path / "bad.npz"))

@@ -73,22 +73,7 @@ def _load_network(spec: str) -> Any:
 def _load_plant(path: str | None) -> Any:
     from gym_nntrack.plant import Plant, pendulum
 
-    if path is None:
-        return pendulum()
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-    except FileNotFoundError as exc:
-        raise ValueError(f"plant file not found: {path!r}") from exc
-    except (OSError, ValueError, EOFError) as exc:
-        raise ValueError(f"cannot read plant file {path!r}: {exc}") from exc
-    missing = [k for k in ("A", "B", "C", "Ts") if k not in arrays]
-    if missing:
-        raise ValueError(f"plant file {path!r} lacks {', '.join(missing)} (needs A, B, C, Ts)")
-    ts = np.asarray(arrays["Ts"], dtype=np.float64)
-    if ts.size != 1:
-        raise ValueError(f"plant file {path!r}: Ts must be a scalar")
-    return Plant(arrays["A"], arrays["B"], arrays["C"], float(ts.reshape(())))
+    return pendulum() if path is None else Plant.load(path)
 
 
 def run_certify(args: argparse.Namespace) -> int:
