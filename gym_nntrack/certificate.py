@@ -558,7 +558,7 @@ class Certificate:
         ------
         CertificateError
             Missing keys, a network that does not match ``network_sha256``, or matrices that
-            do not match the recorded fingerprint.
+            do not match the recorded fingerprint, or (status "certified") a failed :meth:`verify`.
         """
         if not isinstance(data, dict):
             raise CertificateFormatError("a certificate file holds one JSON object")
@@ -604,7 +604,7 @@ class Certificate:
                 solver=dict(data.get("solver") or {}),
                 margins={k: float(_dec(v)) for k, v in (data.get("margins") or {}).items()},
                 time_s=float(_dec(data.get("time_s", float("nan")))),
-                fingerprint=str(data.get("fingerprint_sha256", "")),
+                fingerprint=str(data["fingerprint_sha256"]),
             )
         except KeyError as exc:
             raise CertificateFormatError(f"certificate lacks the key {exc.args[0]!r}") from exc
@@ -616,16 +616,24 @@ class Certificate:
             raise CertificateError(
                 "the certificate's matrices, sectors or plant do not match its fingerprint (tampered?)"
             )
+        if cert.certified:
+            # the fingerprint is an unkeyed hash: it catches accidents, not forgery, so a file
+            # that claims "certified" is re-checked from its network and plant before use
+            cert.verify()
         return cert
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Certificate:
         """Read a certificate JSON file (see :meth:`from_dict` for the checks).
 
+        A file whose status is ``"certified"`` is verified (:meth:`verify`, solver-independent)
+        while loading, so a loaded certificate is never trusted on its status string alone.
+
         Raises
         ------
         CertificateError
-            Unreadable or invalid file, hash or fingerprint mismatch.
+            Unreadable or invalid file, hash or fingerprint mismatch, missing fingerprint, or a
+            "certified" certificate that fails verification.
         """
         try:
             with open(path, encoding="utf-8") as fh:

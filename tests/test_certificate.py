@@ -170,6 +170,23 @@ def test_json_tampering_is_refused(tmp_path) -> None:
         Certificate.load(path)
 
 
+def test_a_forged_certified_file_is_verified_on_load(tmp_path) -> None:
+    # a forger shrinks P and Q (a wider set) and drops or recomputes the fingerprint
+    cert = thm3()
+    path = tmp_path / "forged.json"
+    data = cert.to_dict()
+    data.pop("fingerprint_sha256")
+    path.write_text(json.dumps(data))
+    with pytest.raises(CertificateError, match="fingerprint"):
+        Certificate.load(path)
+    forged = forge(cert, P=cert.P * 1e-4, Q=cert.Q * 1e-4)
+    forged.save(path)
+    with pytest.raises(CertificateError):
+        Certificate.load(path)
+    cert.save(path)
+    assert Certificate.load(path).certified  # the genuine file still loads
+
+
 @pytest.mark.parametrize(
     ("content", "match"),
     [
