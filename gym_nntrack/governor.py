@@ -29,7 +29,9 @@ VectorReferenceGovernorWrapper
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
+from operator import mul
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -80,6 +82,116 @@ def _raw_activation(act: Any) -> Any:
     if k == "identity":
         return _identity
     return act  # sigmoid, leaky_relu: the Activation itself
+
+
+#: largest network (number of weights) whose level is evaluated on Python floats for n_r = 1
+_PY_MAX_WEIGHTS = 400
+
+
+def _py_act(kind: str, params: tuple[float, ...]) -> Any:
+    """The activation of one Python float (NaN propagates: ``max(nan, 0.0)`` is nan), or None."""
+    if kind == "tanh":
+        return math.tanh
+    if kind == "relu":
+        return lambda v: max(v, 0.0)
+    if kind == "hardtanh":
+        lo, hi = params
+        return lambda v: min(max(v, lo), hi)
+    if kind == "identity":
+        return lambda v: v
+    return None
+
+
+class _ScalarLevel:
+    """``level(xt, rho)`` of eq. (RG) on Python floats, for ``n_r = 1`` and a small network.
+
+    The same formula as :meth:`ReferenceGovernor._level1` (first layer folded with
+    ``Hs = Hx M + Hr``): for a handful of neurons plain float arithmetic is several times
+    cheaper than numpy's per-call overhead. The terms that depend on ``rho`` only
+    (``xt*(rho)`` and the ``Q`` term) are kept for the last ``rho``: while the request stays
+    the same, a step costs one 3x3 quadratic form, with the same arithmetic as a full call.
+    Results agree with the certificate's level up to rounding (~1e-15 relative; tested).
+    Picklable (the closure is rebuilt on unpickling).
+    """
+
+    def __init__(self, gov: ReferenceGovernor) -> None:
+        (W0Hs, b0, _), rest = gov._first, gov._layers[1:]
+        acts = gov.network.activations
+        self._spec = (
+            W0Hs[:, 0].tolist(),
+            b0.tolist(),
+            [(W.tolist(), b.tolist()) for W, b, _ in rest],
+            [(a.kind, tuple(float(v) for v in a.params)) for a in acts],
+            gov._out[0][0].tolist(),
+            float(gov._out[1][0]),
+            gov._S0[:, 0].tolist(),
+            gov._T[:, 0].tolist(),
+            gov._P.tolist(),
+            float(gov._Q[0, 0]),
+            float(gov._r_nom[0]),
+        )
+        self._build()
+
+    @staticmethod
+    def supports(gov: ReferenceGovernor) -> bool:
+        net = gov.network
+        return (
+            gov.n_r == 1
+            and net.n_out == 1
+            and sum(W.size for W in net.weights) <= _PY_MAX_WEIGHTS
+            and all(_py_act(a.kind, tuple(a.params)) is not None for a in net.activations)
+        )
+
+    def _build(self) -> None:
+        col, b0, rest, acts, w_out, b_out, s0, t, P, q, rn = self._spec
+        tanh = math.tanh
+        # (W rows, b, kind, activation, lo, hi); tanh and hardtanh inlined (the common layers)
+        layers = [
+            (W, b, k, _py_act(k, p), *(p if k == "hardtanh" else (0.0, 0.0)))
+            for (W, b), (k, p) in zip([([[c] for c in col], b0), *rest], acts, strict=True)
+        ]
+        k0, act0, lo0, hi0 = layers[0][2:]
+        rest_l = layers[1:]
+        # the zips below pair lists whose lengths match by construction; zip(strict=...) would
+        # cost ~1 us per level in keyword handling, hence plain zip (noqa B905)
+
+        cache: list[Any] = [None, None, None, None]  # rho, [s rho], [t kappa], Q term
+
+        def level(xl: list[float], rho: float) -> float:
+            if rho == cache[0]:  # the same reference as last call: xt*(rho) and Q term cached
+                _, sr, tk, qd = cache
+                e = [x - a - b for x, a, b in zip(xl, sr, tk)]  # noqa: B905
+                return sum(map(mul, e, [sum(map(mul, row, e)) for row in P])) + qd
+            if k0 == "tanh":  # first layer folded: W^0 Hs rho + b^0
+                w = [tanh(c * rho + b) for c, b in zip(col, b0)]  # noqa: B905
+            elif k0 == "hardtanh":
+                w = [min(max(c * rho + b, lo0), hi0) for c, b in zip(col, b0)]  # noqa: B905
+            else:
+                w = [act0(c * rho + b) for c, b in zip(col, b0)]  # noqa: B905
+            for W, b, k, f, lo, hi in rest_l:
+                if k == "tanh":
+                    w = [tanh(sum(map(mul, row, w)) + bi) for row, bi in zip(W, b)]  # noqa: B905
+                elif k == "hardtanh":
+                    w = [min(max(sum(map(mul, row, w)) + bi, lo), hi) for row, bi in zip(W, b)]  # noqa: B905
+                else:
+                    w = [f(sum(map(mul, row, w)) + bi) for row, bi in zip(W, b)]  # noqa: B905
+            kap = sum(map(mul, w_out, w)) + b_out
+            sr = [s * rho for s in s0]
+            tk = [ti * kap for ti in t]
+            e = [x - a - b for x, a, b in zip(xl, sr, tk)]  # noqa: B905
+            d = rho - rn
+            qd = q * d * d
+            cache[:] = rho, sr, tk, qd
+            return sum(map(mul, e, [sum(map(mul, row, e)) for row in P])) + qd
+
+        self.level = level
+
+    def __getstate__(self) -> tuple[Any, ...]:
+        return self._spec
+
+    def __setstate__(self, spec: tuple[Any, ...]) -> None:
+        self._spec = spec
+        self._build()
 
 
 class CertificateMismatchError(ValueError):
@@ -227,6 +339,7 @@ class ReferenceGovernor:
         self.max_refine = int(max_refine)
         #: cells the Lipschitz guard could not clear at the finest refinement (cumulative)
         self.unresolved_cells = 0
+        self._py = None
         if theorem == "reference-set":
             self._setup_reference_set()
         elif theorem == "local":
@@ -273,6 +386,7 @@ class ReferenceGovernor:
         self._out = (net.weights[-1], net.biases[-1])
         W0, b0, act0 = self._layers[0]
         self._first = (W0 @ self._Hs, b0, act0)
+        self._py: _ScalarLevel | None = _ScalarLevel(self) if _ScalarLevel.supports(self) else None
 
     def _level1(self, xt: FloatArray, r: FloatArray) -> float:
         """Level of one ``(xt, r)`` with as few numpy calls as possible (the per-step fast path)."""
@@ -356,6 +470,7 @@ class ReferenceGovernor:
         ValueError
             On wrong shapes or NaN/inf in ``xt``, ``r`` or ``previous``.
         """
+        lev = np.inf
         if self.theorem == "reference-set":
             # fast path: shapes checked here, NaN/inf propagate into the level (never <= screen)
             # and are rejected by the full validation below
@@ -364,10 +479,17 @@ class ReferenceGovernor:
             if r_a.ndim == 0:
                 r_a = r_a.reshape(1)
             if xt_a.shape == (self.n_xt,) and r_a.shape == (self.n_r,):
-                with np.errstate(invalid="ignore", over="ignore"):
-                    lev = self._level1(xt_a, r_a)
+                if self._py is not None:
+                    lev = self._py.level(xt_a.tolist(), float(r_a[0]))
+                else:
+                    with np.errstate(invalid="ignore", over="ignore"):
+                        lev = self._level1(xt_a, r_a)
                 if lev <= _SCREEN:  # one level evaluation, clear of the boundary
                     return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
+        return self._decide(xt, r, previous, lev)
+
+    def _decide(self, xt: ArrayLike, r: ArrayLike, previous: ArrayLike | None, lev: float) -> GovernorResult:
+        """:meth:`__call__` after the fast-path screen (``lev``: the governor's level of ``r``)."""
         xt_a = self._check_xt(xt, batch=False)
         r_a = self._check_r(r, "reference r", batch=False)
         prev = None if previous is None else self._check_r(previous, "previous reference", batch=False)
@@ -454,8 +576,9 @@ class ReferenceGovernor:
         if self.theorem == "reference-set" and self.n_r == 1:
             # found rows: the certificate's level from the final check; unfound rows: the level
             # is only reported (every candidate was already rejected)
-            level = self._fast_level(xt, applied[:, None, :])[:, 0]
-            level[found] = checked[found]
+            level = checked.copy()
+            if not found.all():
+                level[~found] = self._fast_level(xt[~found], applied[~found][:, None, :])[:, 0]
         else:
             level = self._cert_level(xt, applied)
         certified = found & (level <= 1.0)
@@ -468,136 +591,202 @@ class ReferenceGovernor:
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Exact scalar projection for rows ``xt`` (m, n_xt), ``r`` (m,), ``prev`` (m,) (NaN = none).
 
+        All rows at once: one batched level evaluation of the candidate grid, batched bracket
+        selection and Lipschitz guard, batched refinement rounds and one batched root search.
         Returns ``(r_hat, found, level)``; where found, ``r_hat`` has passed the certificate's
-        level check and ``level`` is that check's value.
+        level check (one call for all rows) and ``level`` is that check's value.
         """
         m = xt.shape[0]
         lo, hi = self._lo[0], self._hi[0]
         rc = np.clip(r, lo, hi)
-        prev_c = np.where(np.isnan(prev), rc, prev)
-        extras = np.stack([rc, prev_c, np.full(m, self._r_nom[0])], axis=1)
-        cands = np.sort(np.concatenate([np.broadcast_to(self._grid, (m, self.grid)), extras], axis=1), axis=1)
-        ep, qq = self._terms(xt, cands[..., None])
-        out = np.full(m, np.nan)
+        g = self.grid
+        c = np.empty((m, g + 3))
+        c[:, :g] = self._grid
+        c[:, g] = rc
+        c[:, g + 1] = np.where(np.isnan(prev), rc, prev)
+        c[:, g + 2] = self._r_nom[0]
+        c.sort(axis=1)
+        e2, q = self._terms(xt, c[..., None])
+        rows = np.arange(m)
+        for rnd in range(self.max_refine + 1):
+            sel = self._select(c, e2, q, r, rc)
+            cells, valid = sel["refine"]
+            if not valid.any() or rnd == self.max_refine:
+                break
+            c, e2, q = self._refine(xt, c, e2, q, rc, sel["j"], cells, valid)
+        self.unresolved_cells += int(sel["n_uncleared"].sum())
+        exact, i_l, i_r = sel["exact"], sel["i_l"], sel["i_r"]
+        k = c.shape[1]
+        out = np.where(exact, rc, np.nan)
+        found = exact.copy()
         inner = np.full(m, np.nan)  # admissible bracket end behind each refined answer
-        found = np.zeros(m, bool)
-        brackets: list[tuple[int, float, float]] = []  # (row, admissible end, inadmissible end)
-        fallback: list[tuple[FloatArray, FloatArray]] = []
-        for i in range(m):
-            c, e2, q = cands[i], ep[i], qq[i]
-            for rnd in range(self.max_refine + 1):
-                sel = self._select(c, e2, q, r[i], rc[i])
-                if sel["refine"] is None or rnd == self.max_refine:
-                    break
-                c, e2, q = self._refine(xt[i], c, e2, q, sel["refine"])
-            self.unresolved_cells += int(sel["n_uncleared"])
-            fallback.append((c, (e2 + q) <= 1.0))  # admissible candidates, sorted on use
-            if sel["exact"] is not None:
-                out[i], found[i] = sel["exact"], True
-            upper = min((abs(a - r[i]) for a, _ in sel["brackets"]), default=np.inf)
-            for a, b in sel["brackets"]:
-                if abs(b - r[i]) < upper or abs(a - r[i]) == upper:  # prune brackets that cannot win
-                    brackets.append((i, a, b))
-        if brackets:
-            rows = np.array([b[0] for b in brackets])
-            ends = self._root(
-                xt[rows], np.array([b[1] for b in brackets]), np.array([b[2] for b in brackets])
-            )
-            starts = np.array([b[1] for b in brackets])
-            for row, end, a0 in zip(rows, ends, starts, strict=True):
-                if not found[row] or abs(end - r[row]) < abs(out[row] - r[row]):
-                    out[row], found[row], inner[row] = end, True, a0
-        # final check with the certificate's own level; where rounding differs at the boundary
-        # move inwards (towards the bracket's admissible end), then fall back on grid candidates
+        # brackets facing r: left (c[i_l] admissible, c[i_l + 1] not), right (c[i_r], c[i_r - 1])
+        has_l, has_r = ~exact & (i_l >= 0), ~exact & (i_r < k)
+        il, ir = np.clip(i_l, 0, k - 2), np.clip(i_r, 1, k - 1)
+        la, lb, ra, rb = c[rows, il], c[rows, il + 1], c[rows, ir], c[rows, ir - 1]
+        f = e2 + q - 1.0
+        fla, flb, fra, frb = f[rows, il], f[rows, il + 1], f[rows, ir], f[rows, ir - 1]
+        upper = np.minimum(np.where(has_l, np.abs(la - r), np.inf), np.where(has_r, np.abs(ra - r), np.inf))
+        # prune brackets that cannot win: their far (inadmissible) end is no closer than the other's
+        keep_l = has_l & ((np.abs(lb - r) < upper) | (np.abs(la - r) == upper))
+        keep_r = has_r & ((np.abs(rb - r) < upper) | (np.abs(ra - r) == upper))
+        br_rows = np.concatenate([rows[keep_l], rows[keep_r]])
+        if br_rows.size:
+            a0 = np.concatenate([la[keep_l], ra[keep_r]])
+            b0 = np.concatenate([lb[keep_l], rb[keep_r]])
+            fa0 = np.concatenate([fla[keep_l], fra[keep_r]])
+            fb0 = np.concatenate([flb[keep_l], frb[keep_r]])
+            ends = self._root(xt[br_rows], a0, b0, fa0, fb0)
+            n_l = int(keep_l.sum())
+            # left brackets first, then a right one replaces only when strictly closer
+            for part in (slice(0, n_l), slice(n_l, None)):
+                rr, ee, aa = br_rows[part], ends[part], a0[part]
+                better = ~found[rr] | (np.abs(ee - r[rr]) < np.abs(out[rr] - r[rr]))
+                rr, ee, aa = rr[better], ee[better], aa[better]
+                out[rr], found[rr], inner[rr] = ee, True, aa
+        # final check with the certificate's own level (one call for all rows); where rounding
+        # differs at the boundary move inwards (towards the bracket's admissible end), then fall
+        # back on the admissible candidates, closest first
         levels = np.full(m, np.nan)
         if np.any(found):
             idx = np.flatnonzero(found)
             levels[idx] = self._cert_level(xt[idx], out[idx, None])
+            feas = (e2 + q) <= 1.0
             for i in idx[~(levels[idx] <= 1.0)]:
                 found[i] = False
                 tries = [out[i] + t * (inner[i] - out[i]) for t in 10.0 ** np.arange(-14.0, 1.0)]
-                cands_i, feas_i = fallback[i]
-                order = np.argsort(np.abs(cands_i - r[i]))
-                for c in [*(t for t in tries if np.isfinite(t)), *cands_i[order][feas_i[order]]]:
-                    lev_c = self._cert_level(xt[i : i + 1], np.array([[c]]))[0]
+                order = np.argsort(np.abs(c[i] - r[i]), kind="stable")
+                for cand in [*(t for t in tries if np.isfinite(t)), *c[i][order][feas[i][order]]]:
+                    lev_c = self._cert_level(xt[i : i + 1], np.array([[cand]]))[0]
                     if lev_c <= 1.0:
-                        out[i], found[i], levels[i] = c, True, lev_c
+                        out[i], found[i], levels[i] = cand, True, lev_c
                         break
         return out, found, levels
 
-    def _select(self, c: FloatArray, e2: FloatArray, q: FloatArray, r: float, rc: float) -> dict[str, Any]:
-        """Brackets facing ``r`` on a sorted candidate row, and the guard's uncleared cells."""
+    def _select(
+        self, c: FloatArray, e2: FloatArray, q: FloatArray, r: FloatArray, rc: FloatArray
+    ) -> dict[str, Any]:
+        """Brackets facing ``r`` on sorted candidate rows ``c`` (m, k), and the guard's uncleared cells.
+
+        Returns ``exact`` (``rc`` admissible), ``j`` (index of ``rc``), ``i_l`` / ``i_r`` (nearest
+        admissible candidate left / right of ``rc``; ``-1`` / ``k`` when none), ``n_uncleared`` and
+        ``refine = (cells, valid)``: per row the (at most ``_REFINE_CELLS``) uncleared cells closest
+        to ``r``, padded where ``valid`` is False.
+        """
+        m, k = c.shape
         feas = (e2 + q) <= 1.0
-        k = c.shape[0]
-        j = int(np.searchsorted(c, rc))  # c[j] == rc (rc is a candidate)
-        res: dict[str, Any] = {"exact": None, "brackets": [], "refine": None, "n_uncleared": 0}
-        if feas[j]:
-            res["exact"] = float(c[j])
-            return res
-        left = np.flatnonzero(feas[:j])
-        right = np.flatnonzero(feas[j + 1 :]) + j + 1
-        i_l = int(left[-1]) if left.size else -1
-        i_r = int(right[0]) if right.size else k
-        best = np.inf
-        if i_l >= 0:
-            res["brackets"].append((float(c[i_l]), float(c[i_l + 1])))
-            best = min(best, r - c[i_l])
-        if i_r < k:
-            res["brackets"].append((float(c[i_r]), float(c[i_r - 1])))
-            best = min(best, c[i_r] - r)
+        idx = np.arange(k)
+        rows = np.arange(m)
+        j = np.count_nonzero(c < rc[:, None], axis=1)  # c[j] == rc (rc is a candidate)
+        exact = feas[rows, j]
+        left = feas & (idx < j[:, None])
+        right = feas & (idx > j[:, None])
+        i_l = np.where(left.any(1), k - 1 - np.argmax(left[:, ::-1], axis=1), -1)
+        i_r = np.where(right.any(1), np.argmax(right, axis=1), k)
+        best = np.minimum(
+            np.where(i_l >= 0, r - c[rows, np.maximum(i_l, 0)], np.inf),
+            np.where(i_r < k, c[rows, np.minimum(i_r, k - 1)] - r, np.inf),
+        )
         # Lipschitz guard on inadmissible-inadmissible cells between the brackets and r; the
         # cell touching a bracket's inadmissible end is left out (next to a boundary no
         # Lipschitz bound can clear a cell, see the class notes)
-        lo_cell = i_l + 2 if i_l >= 0 else 0  # cells (t, t+1) for lo_cell <= t < hi_cell
-        hi_cell = i_r - 2 if i_r < k else k - 1
-        if hi_cell <= lo_cell:
-            return res
-        t = np.arange(lo_cell, hi_cell)
+        lo_cell = np.where(i_l >= 0, i_l + 2, 0)  # cells (t, t+1) for lo_cell <= t < hi_cell
+        hi_cell = np.where(i_r < k, i_r - 2, k - 1)
+        t = idx[:-1]
         en = np.sqrt(np.maximum(e2, 0.0))
-        width = c[t + 1] - c[t]
+        c0, c1 = c[:, :-1], c[:, 1:]
+        width = c1 - c0
         # admissible needs ||xt - xt*(rho)||_P <= sqrt(1 - Q (rho - r_nom)^2) on the cell
         rn = self._r_nom[0]
-        dq = np.maximum(0.0, np.maximum(c[t] - rn, rn - c[t + 1]))
+        dq = np.maximum(0.0, np.maximum(c0 - rn, rn - c1))
         thr = np.sqrt(np.clip(1.0 - self._Q[0, 0] * dq**2, 0.0, 1.0))
-        cleared = (en[t] + en[t + 1] - self._lip * width) > 2.0 * thr
-        dist = np.maximum(0.0, np.maximum(c[t] - r, r - c[t + 1]))
-        relevant = (~cleared) & (dist < best) & (width > 0)
-        if np.any(relevant):
-            cells = t[relevant]
-            res["n_uncleared"] = int(cells.size)
-            res["refine"] = cells[np.argsort(dist[relevant], kind="stable")[:_REFINE_CELLS]]
-        return res
+        cleared = (en[:, :-1] + en[:, 1:] - self._lip * width) > 2.0 * thr
+        dist = np.maximum(0.0, np.maximum(c0 - r[:, None], r[:, None] - c1))
+        relevant = (
+            (~exact[:, None])
+            & (t >= lo_cell[:, None])
+            & (t < hi_cell[:, None])
+            & ~cleared
+            & (dist < best[:, None])
+            & (width > 0)
+        )
+        n_unc = relevant.sum(1)
+        n_cells = min(_REFINE_CELLS, k - 1)
+        if n_unc.any():
+            key = np.where(relevant, dist, np.inf)
+            cells = np.argsort(key, axis=1, kind="stable")[:, :n_cells]
+            valid = np.take_along_axis(relevant, cells, axis=1)
+        else:
+            cells = np.zeros((m, 0), np.int64)
+            valid = np.zeros((m, 0), bool)
+        return {
+            "exact": exact,
+            "j": j,
+            "i_l": i_l,
+            "i_r": i_r,
+            "n_uncleared": n_unc,
+            "refine": (cells, valid),
+        }
 
     def _refine(
-        self, xt: FloatArray, c: FloatArray, e2: FloatArray, q: FloatArray, cells: FloatArray
+        self,
+        xt: FloatArray,
+        c: FloatArray,
+        e2: FloatArray,
+        q: FloatArray,
+        rc: FloatArray,
+        j: FloatArray,
+        cells: FloatArray,
+        valid: FloatArray,
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        new = (
-            c[cells, None] + (c[cells + 1] - c[cells])[:, None] * np.linspace(0, 1, _REFINE_PIECES + 1)[1:-1]
-        ).ravel()
-        ep, qq = self._terms(xt[None], new[None, :, None])
-        c2 = np.concatenate([c, new])
-        order = np.argsort(c2, kind="stable")
-        return c2[order], np.concatenate([e2, ep[0]])[order], np.concatenate([q, qq[0]])[order]
+        """Subdivide the selected cells of every row into ``_REFINE_PIECES`` (rows padded with ``rc``)."""
+        m = c.shape[0]
+        rows = np.arange(m)
+        need = valid.any(1)
+        frac = np.linspace(0, 1, _REFINE_PIECES + 1)[1:-1]
+        c0 = np.take_along_axis(c, cells, axis=1)
+        c1 = np.take_along_axis(c, cells + 1, axis=1)
+        new = c0[..., None] + (c1 - c0)[..., None] * frac  # (m, cells, pieces - 1)
+        new = np.where(valid[..., None], new, rc[:, None, None]).reshape(m, -1)
+        ne2 = np.broadcast_to(e2[rows, j][:, None], new.shape).copy()  # padding: rc's values
+        nq = np.broadcast_to(q[rows, j][:, None], new.shape).copy()
+        if need.any():
+            sub = np.flatnonzero(need)
+            pe, pq = self._terms(xt[sub], new[sub][..., None])
+            vs = np.repeat(valid[sub], _REFINE_PIECES - 1, axis=1)
+            ne2[sub] = np.where(vs, pe, ne2[sub])
+            nq[sub] = np.where(vs, pq, nq[sub])
+        c2 = np.concatenate([c, new], axis=1)
+        order = np.argsort(c2, axis=1, kind="stable")
+        take = np.take_along_axis
+        return (
+            take(c2, order, axis=1),
+            take(np.concatenate([e2, ne2], axis=1), order, axis=1),
+            take(np.concatenate([q, nq], axis=1), order, axis=1),
+        )
 
-    def _root(self, xt: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    def _root(
+        self, xt: FloatArray, a: FloatArray, b: FloatArray, fa: FloatArray, fb: FloatArray
+    ) -> FloatArray:
         """Boundary of ``level <= 1`` in brackets ``[a, b]`` (``a`` admissible, ``b`` not), batched.
 
         Each round evaluates an Illinois regula-falsi point ``x`` (a bisection point every fourth
         round) together with ``x -+ delta`` (``delta`` = 2 eps ``|x|``) and shrinks the bracket to
         the sign change among them, until ``|b - a| <= 4 eps max(|a|, |b|)`` (a few ulps).
+        ``fa``, ``fb`` are ``level - 1`` at the ends (from the candidate evaluation).
         Returns the admissible end ``a`` (never an unchecked point).
         """
-        if a.shape[0] <= 4:  # few brackets: the same iteration on Python floats, one at a time
-            return np.array([self._root1(xt[i], float(a[i]), float(b[i])) for i in range(a.shape[0])])
+        if a.shape[0] <= 2:  # few brackets: the same iteration on Python floats, one at a time
+            return np.array(
+                [self._root1(xt[i], *map(float, (a[i], b[i], fa[i], fb[i]))) for i in range(a.shape[0])]
+            )
         a, b = a.astype(np.float64).copy(), b.astype(np.float64).copy()
+        fa, fb = fa.astype(np.float64).copy(), fb.astype(np.float64).copy()
         n = a.shape[0]
 
         def g(rho: FloatArray, rows: FloatArray) -> FloatArray:
             return self._fast_level(xt[rows], rho[..., None]) - 1.0
 
-        rows_all = np.arange(n)
-        f = g(np.stack([a, b], axis=1), rows_all)
-        fa, fb = f[:, 0], f[:, 1]
         side = np.zeros(n, int)
         for it in range(200):
             active = np.flatnonzero(np.abs(b - a) > 4 * _EPS * np.maximum(np.abs(a), np.abs(b)))
@@ -631,38 +820,55 @@ class ReferenceGovernor:
             side[active] = np.where(moved_a, 1, -1)
         return a
 
-    def _root1(self, xt: FloatArray, a: float, b: float) -> float:
-        """:meth:`_root` for one bracket (same steps, scalar bookkeeping)."""
-        xt1 = xt[None]
+    def _root1(self, xt: FloatArray, a: float, b: float, fa: float, fb: float) -> float:
+        """:meth:`_root` for one bracket on Python floats (``fa``, ``fb``: ``level - 1`` at the ends).
 
-        def g(pts: list[float]) -> FloatArray:
-            return self._fast_level(xt1, np.array(pts)[None, :, None])[0] - 1.0
+        One level per round: the Illinois regula-falsi point (a bisection after three rounds
+        that moved the same end), kept at least ``delta = 2 eps |x|`` inside the bracket so that
+        a point within one ulp of the boundary collapses the bracket in the next round. Stops
+        at ``|b - a| <= 4 eps max(|a|, |b|)``; returns the admissible end ``a``.
+        """
+        py = self._py
+        if py is not None:
+            xl = xt.tolist()
+            lev = py.level
 
-        fa, fb = (float(v) for v in g([a, b]))
-        side = 0
-        for it in range(200):
-            if abs(b - a) <= 4 * _EPS * max(abs(a), abs(b)):
+            def g(p: float) -> float:
+                return lev(xl, p) - 1.0
+        else:
+            xt1 = xt[None]
+
+            def g(p: float) -> float:
+                return float(self._fast_level(xt1, np.array([[[p]]]))[0, 0]) - 1.0
+
+        side = same = 0  # side: the end moved last (+1 a, -1 b); same: rounds in a row it did
+        for _ in range(400):
+            lo_e, hi_e = (a, b) if a < b else (b, a)
+            if hi_e - lo_e <= 4 * _EPS * max(abs(a), abs(b)):
                 break
-            mid = 0.5 * (a + b)
-            x = mid
-            if it % 4 != 3 and fb != fa:
+            x = 0.5 * (a + b)
+            if same >= 3:
+                same = 0
+            elif fb != fa:
                 sec = b - fb * (b - a) / (fb - fa)
-                if (sec - a) * (sec - b) < 0:
+                if math.isfinite(sec):
                     x = sec
-            delta = 2 * _EPS * max(abs(x), 1e-300) * (1.0 if b > a else -1.0)
-            lo_e, hi_e = min(a, b), max(a, b)
-            pts = [min(max(p, lo_e), hi_e) for p in (x - delta, x, x + delta)]
-            fp = g(pts)
-            seq, fseq = [a, *pts, b], [fa, *(float(v) for v in fp), fb]
-            j = next(k for k, v in enumerate(fseq) if v > 0.0)  # b is inadmissible: always found
-            na, nb, nfa, nfb = seq[j - 1], seq[j], fseq[j - 1], fseq[j]
-            moved_a = na != a
-            if moved_a and nb == b and side == 1:
-                nfb *= 0.5
-            if not moved_a and side == -1:
-                nfa *= 0.5
-            a, b, fa, fb = na, nb, nfa, nfb
-            side = 1 if moved_a else -1
+            delta = 2 * _EPS * max(abs(x), 1e-300)
+            if hi_e - lo_e > 2 * delta:
+                x = min(max(x, lo_e + delta), hi_e - delta)
+            fx = g(x)
+            if fx > 0.0:  # inadmissible: the new b
+                b, fb = x, fx
+                if side == -1:
+                    fa *= 0.5
+                same = same + 1 if side == -1 else 1
+                side = -1
+            else:
+                a, fa = x, fx
+                if side == 1:
+                    fb *= 0.5
+                same = same + 1 if side == 1 else 1
+                side = 1
         return a
 
     # ----------------------------------------------------- vector projection
@@ -918,17 +1124,48 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         _check_chain(env)
         check_certificate(certificate, base, network)
         self.governor = ReferenceGovernor(certificate, grid=grid)
+        self._base = base
+        from gym_nntrack.envs.tracking import LinearTrackingEnv
+
+        #: the env's private float copies and unchecked setter may be used (see _govern)
+        self._native = isinstance(base, LinearTrackingEnv)
         self._prev: FloatArray | None = None
         self._n_int = self._n_unc = self._n_steps = 0
         self.last_result: GovernorResult | None = None
 
     def _govern(self, info: dict[str, Any], obs: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
         """Govern from the env's current state; ``obs`` is the env's own observation, reused
-        when the env already applies exactly ``r_hat`` (no observation wrapper lies below)."""
-        base = self.env.unwrapped
-        res = self.governor(base.xt, base.reference_requested, self._prev)
+        when the env already applies exactly ``r_hat`` (no observation wrapper lies below).
+
+        Fast path (Thm 3, ``n_r = 1``, small network): the governor's float level of the
+        request on the env's own float copy of the state; clear of the boundary the request is
+        applied as is, without any array validation (the env's state and request are finite,
+        validated arrays of the right shape).
+        """
+        base = self._base
+        gov = self.governor
+        py = gov._py
+        if py is not None and self._native:
+            r_l = base._r_req_l
+            lev = py.level(base._xl, r_l[0])
+            if lev <= _SCREEN:
+                if obs is None or base._r_app_l != r_l:
+                    obs = base._apply_reference(base._r_req)
+                req, app = np.array(r_l), np.array(r_l)
+                res = GovernorResult(req, app, False, lev, 1.0 - lev, True)
+                self._prev = app
+                self.last_result = res
+                info["reference_applied"] = np.array(r_l)
+                info["governor"] = res.info()
+                return obs
+            res = gov._decide(base.xt, base.reference_requested, self._prev, lev)
+        else:
+            res = gov(base.xt, base.reference_requested, self._prev)
         if obs is None or not np.array_equal(res.applied, base.reference_applied):
-            obs = base.set_applied_reference(res.applied)
+            if self._native:
+                obs = base._apply_reference(res.applied.copy())
+            else:
+                obs = base.set_applied_reference(res.applied)
         self._prev = res.applied
         self.last_result = res
         self._n_int += int(res.intervened)

@@ -164,6 +164,10 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._u = np.zeros(task.n_u)
         self._state_cost = 0.0
         self._kxi_l = [0.0] * task.n_r
+        self._r_req_xs: FloatArray | None = None  # the r_req that _xs_l = x*(r_req) belongs to
+        self._xl: list[float] = []  # the current state as floats (a wrapper's fast path reads it)
+        self._x_l: list[float] = []
+        self._y_l: list[float] = []
         self._set_references(np.zeros(task.n_r), np.zeros(task.n_r))
         self._coins: FloatArray | None = None
         self._cands: FloatArray | None = None
@@ -243,9 +247,15 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         ValueError
             When ``r`` does not have shape ``(n_r,)`` or is not finite (nothing changes).
         """
-        xt = self._require_state()
-        self._set_references(self._r_req, self._reference(r))
-        return self._observe(xt)[0]
+        self._require_state()
+        return self._apply_reference(self._reference(r))
+
+    def _apply_reference(self, r_app: FloatArray) -> NDArray[np.float32]:
+        """:meth:`set_applied_reference` without validation, for a wrapper's own ``(n_r,)`` float64
+        array (``self._r_req`` itself: apply the request); the array is kept, not copied."""
+        self._set_references(self._r_req, r_app)
+        e_app = self._r_app_l if self._state_obs else list(map(sub, self._r_app_l, self._y_l))
+        return np.array(self._x_l + e_app if self._state_obs else e_app, dtype=np.float32)
 
     def set_requested_reference(self, r: ArrayLike) -> NDArray[np.float32]:
         """Set the requested reference (and the applied one to it); return the observation."""
@@ -265,8 +275,10 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         task = self.task
         self._r_req, self._r_app = r_req, r_app
         self._r_req_l = r_req.tolist()
+        if r_req is not self._r_req_xs:  # x*(r_req) changes only with the requested reference
+            self._xs_l = task.x_star(r_req).tolist()
+            self._r_req_xs = r_req
         self._r_app_l = self._r_req_l if r_app is r_req else r_app.tolist()
-        self._xs_l = task.x_star(r_req).tolist()
         self._rBr = r_app @ task._BrT  # the Br r term of loop.step, constant while r_app is
 
     # ------------------------------------------------------------------ API
@@ -350,6 +362,7 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             xl = xt.tolist()
         x_l = xl[:n_x]
         y = [sum(map(mul, row, x_l)) for row in self._C_rows]
+        self._xl, self._x_l, self._y_l = xl, x_l, y
         r_req, r_app = self._r_req_l, self._r_app_l
         e_req = list(map(sub, r_req, y))
         e_app = e_req if r_app is r_req else list(map(sub, r_app, y))

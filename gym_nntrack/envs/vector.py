@@ -194,9 +194,14 @@ class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32]
         ValueError
             On a shape other than ``(num_envs, n_r)`` / ``(n_r,)`` or non-finite values.
         """
-        xt = self._require_state()
-        self._r_app = self._batch_reference(r)
-        return self.task.observe(xt, self._r_app)
+        self._require_state()
+        return self._apply_reference(self._batch_reference(r))
+
+    def _apply_reference(self, r_app: FloatArray) -> NDArray[np.float32]:
+        """:meth:`set_applied_reference` without validation, for a wrapper's own finite
+        ``(num_envs, n_r)`` float64 array (kept, not copied)."""
+        self._r_app = r_app
+        return self.task.observe(self._require_state(), r_app)
 
     def set_requested_reference(self, r: ArrayLike) -> NDArray[np.float32]:
         """Set the requested references (and the applied ones to them); return the observations."""
