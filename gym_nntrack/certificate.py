@@ -277,6 +277,8 @@ class Certificate:
         xt = np.asarray(xt, dtype=np.float64)
         if xt.shape[-1:] != (self.loop.n_xt,):
             raise ValueError(f"xt must have last dimension {self.loop.n_xt}, got {xt.shape}")
+        if not np.all(np.isfinite(xt)):
+            raise ValueError("xt contains NaN or inf")
         r = self._ref(r)
         shape = np.broadcast_shapes(xt.shape[:-1], r.shape[:-1])
         r_b = np.broadcast_to(r, (*shape, self.plant.n_r))

@@ -285,7 +285,11 @@ class TrackingLoop:
         xts : (steps + 1, ..., n_xt) states; refs : (steps, ..., n_r) applied references.
         """
         kappa = _as_controller(controller)
+        if int(steps) != steps or steps < 0:
+            raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
         xt = np.asarray(xt0, dtype=np.float64)
+        if not np.all(np.isfinite(xt)):
+            raise ValueError("xt0 contains NaN or inf")
         if xt.shape[-1:] != (self.n_xt,):
             raise ValueError(f"xt0 must have last dimension {self.n_xt}, got {xt.shape}")
         xts = np.empty((steps + 1, *xt.shape))

@@ -179,6 +179,11 @@ class Network:
             raise ValueError("this network has no input maps Hx, Hr; use with_input_maps()")
         x = np.asarray(x, dtype=np.float64)
         r = np.asarray(r, dtype=np.float64)
+        if x.shape[-1:] != (self.Hx.shape[1],) or r.shape[-1:] != (self.Hr.shape[1],):
+            raise ValueError(
+                f"x must have last dimension {self.Hx.shape[1]} and r {self.Hr.shape[1]} "
+                f"(the input maps Hx, Hr), got {x.shape} and {r.shape}"
+            )
         return x @ self.Hx.T + r @ self.Hr.T
 
     def controller(self, x: ArrayLike, r: ArrayLike) -> FloatArray:
