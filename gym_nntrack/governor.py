@@ -56,6 +56,9 @@ _SCREEN = 1.0 - 1e-9
 #: Lipschitz-guard budget: cells subdivided per refinement round (closest to r first), pieces each
 _REFINE_CELLS = 32
 _REFINE_PIECES = 8
+#: inward offsets (in ulps) tried, in one certificate call, when the certificate's level rounds a
+#: refined boundary point to just above 1
+_INWARD = 2.0 ** np.arange(20)
 
 
 def _relu(v: FloatArray) -> FloatArray:
@@ -419,7 +422,13 @@ class ReferenceGovernor:
         return ep + qq
 
     def _cert_level(self, xt: FloatArray, r: FloatArray) -> FloatArray:
-        """The certificate's own level for rows ``xt`` (m, n_xt), ``r`` (m, n_r) -> (m,)."""
+        """The certificate's own level for rows ``xt`` (m, n_xt), ``r`` (m, n_r) -> (m,).
+
+        One row is checked in the 1-D form ``level(xt_i, r_i)`` - the call a user makes for one
+        state (a batched evaluation may round differently in the last bits).
+        """
+        if xt.shape[0] == 1:
+            return np.asarray(self.certificate.level(xt[0], r[0]), dtype=np.float64).reshape(1)
         lev = np.asarray(self.certificate.level(xt, r), dtype=np.float64)
         return np.broadcast_to(lev, xt.shape[:1]).copy() if lev.ndim == 0 else lev.reshape(xt.shape[0])
 
@@ -608,24 +617,51 @@ class ReferenceGovernor:
         c.sort(axis=1)
         e2, q = self._terms(xt, c[..., None])
         rows = np.arange(m)
+        # per row: rc admissible, and the brackets facing r with their level - 1 at the ends:
+        # left (la admissible, lb not), right (ra admissible, rb not)
+        exact, has_l, has_r = np.zeros(m, bool), np.zeros(m, bool), np.zeros(m, bool)
+        ends = np.full((8, m), np.nan)  # la, lb, ra, rb, fla, flb, fra, frb
+        groups: list[tuple[FloatArray, FloatArray, FloatArray]] = []  # (rows, c, admissible)
+        cur, r_cur, rc_cur = rows, r, rc
         for rnd in range(self.max_refine + 1):
-            sel = self._select(c, e2, q, r, rc)
+            sel = self._select(c, e2, q, r_cur, rc_cur)
             cells, valid = sel["refine"]
-            if not valid.any() or rnd == self.max_refine:
+            more = valid.any(axis=1) if rnd < self.max_refine else np.zeros(cur.size, bool)
+            done = np.flatnonzero(~more)
+            if done.size:  # rows whose search is settled: keep their brackets
+                k = c.shape[1]
+                dr = cur[done]
+                i_l, i_r, ex = sel["i_l"][done], sel["i_r"][done], sel["exact"][done]
+                exact[dr], has_l[dr], has_r[dr] = ex, ~ex & (i_l >= 0), ~ex & (i_r < k)
+                il, ir = np.clip(i_l, 0, k - 2), np.clip(i_r, 1, k - 1)
+                cd, fd = c[done], e2[done] + q[done] - 1.0
+                loc = np.arange(done.size)
+                for n_, (arr, col) in enumerate(
+                    [
+                        (cd, il),
+                        (cd, il + 1),
+                        (cd, ir),
+                        (cd, ir - 1),
+                        (fd, il),
+                        (fd, il + 1),
+                        (fd, ir),
+                        (fd, ir - 1),
+                    ]
+                ):
+                    ends[n_, dr] = arr[loc, col]
+                self.unresolved_cells += int(sel["n_uncleared"][done].sum())
+                groups.append((dr, cd, fd <= 0.0))
+            if not more.any():
                 break
-            c, e2, q = self._refine(xt, c, e2, q, rc, sel["j"], cells, valid)
-        self.unresolved_cells += int(sel["n_uncleared"].sum())
-        exact, i_l, i_r = sel["exact"], sel["i_l"], sel["i_r"]
-        k = c.shape[1]
+            sub = np.flatnonzero(more)
+            c, e2, q = self._refine(
+                xt[cur[sub]], c[sub], e2[sub], q[sub], rc_cur[sub], sel["j"][sub], cells[sub], valid[sub]
+            )
+            cur, r_cur, rc_cur = cur[sub], r_cur[sub], rc_cur[sub]
+        la, lb, ra, rb, fla, flb, fra, frb = ends
         out = np.where(exact, rc, np.nan)
         found = exact.copy()
         inner = np.full(m, np.nan)  # admissible bracket end behind each refined answer
-        # brackets facing r: left (c[i_l] admissible, c[i_l + 1] not), right (c[i_r], c[i_r - 1])
-        has_l, has_r = ~exact & (i_l >= 0), ~exact & (i_r < k)
-        il, ir = np.clip(i_l, 0, k - 2), np.clip(i_r, 1, k - 1)
-        la, lb, ra, rb = c[rows, il], c[rows, il + 1], c[rows, ir], c[rows, ir - 1]
-        f = e2 + q - 1.0
-        fla, flb, fra, frb = f[rows, il], f[rows, il + 1], f[rows, ir], f[rows, ir - 1]
         upper = np.minimum(np.where(has_l, np.abs(la - r), np.inf), np.where(has_r, np.abs(ra - r), np.inf))
         # prune brackets that cannot win: their far (inadmissible) end is no closer than the other's
         keep_l = has_l & ((np.abs(lb - r) < upper) | (np.abs(la - r) == upper))
@@ -651,12 +687,32 @@ class ReferenceGovernor:
         if np.any(found):
             idx = np.flatnonzero(found)
             levels[idx] = self._cert_level(xt[idx], out[idx, None])
-            feas = (e2 + q) <= 1.0
+            bad = idx[~(levels[idx] <= 1.0) & np.isfinite(inner[idx])]
+            if bad.size:  # 1, 2, 4, ... ulps inwards: every failing row in one certificate call
+                span = inner[bad] - out[bad]
+                cand = (
+                    out[bad, None] + np.sign(span)[:, None] * np.spacing(np.abs(out[bad]))[:, None] * _INWARD
+                )
+                cand = np.where(
+                    np.abs(cand - out[bad, None]) <= np.abs(span)[:, None], cand, inner[bad, None]
+                )
+                lev_c = self._cert_level(np.repeat(xt[bad], _INWARD.size, axis=0), cand.reshape(-1, 1))
+                # pick with a margin of 64 eps (other batch shapes round the level differently),
+                # then accept only what passes the same check as the refined points
+                ok_c = lev_c.reshape(cand.shape) <= 1.0 - 64 * _EPS
+                first = np.argmax(ok_c, axis=1)
+                hit = bad[ok_c.any(axis=1)]
+                if hit.size:
+                    pick = cand[ok_c.any(axis=1), first[ok_c.any(axis=1)]]
+                    lev_p = self._cert_level(xt[hit], pick[:, None])
+                    good = lev_p <= 1.0
+                    out[hit[good]], levels[hit[good]] = pick[good], lev_p[good]
             for i in idx[~(levels[idx] <= 1.0)]:
                 found[i] = False
                 tries = [out[i] + t * (inner[i] - out[i]) for t in 10.0 ** np.arange(-14.0, 1.0)]
-                order = np.argsort(np.abs(c[i] - r[i]), kind="stable")
-                for cand in [*(t for t in tries if np.isfinite(t)), *c[i][order][feas[i][order]]]:
+                ci, feas_i = next((gc[k], gf[k]) for gr, gc, gf in groups for k in np.flatnonzero(gr == i))
+                order = np.argsort(np.abs(ci - r[i]), kind="stable")
+                for cand in [*(t for t in tries if np.isfinite(t)), *ci[order][feas_i[order]]]:
                     lev_c = self._cert_level(xt[i : i + 1], np.array([[cand]]))[0]
                     if lev_c <= 1.0:
                         out[i], found[i], levels[i] = cand, True, lev_c
@@ -739,23 +795,25 @@ class ReferenceGovernor:
         cells: FloatArray,
         valid: FloatArray,
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Subdivide the selected cells of every row into ``_REFINE_PIECES`` (rows padded with ``rc``)."""
+        """Subdivide the selected cells of every row into ``_REFINE_PIECES``.
+
+        ``cells`` (m, n) holds each row's cells closest to ``r`` first; where ``valid`` is False
+        (a row with fewer cells) the new points are copies of ``rc`` with its values (no
+        evaluation, so equal candidates keep equal levels).
+        """
         m = c.shape[0]
         rows = np.arange(m)
-        need = valid.any(1)
+        n = int(valid.sum(axis=1).max())
+        cells, valid = cells[:, :n], valid[:, :n]
         frac = np.linspace(0, 1, _REFINE_PIECES + 1)[1:-1]
         c0 = np.take_along_axis(c, cells, axis=1)
         c1 = np.take_along_axis(c, cells + 1, axis=1)
-        new = c0[..., None] + (c1 - c0)[..., None] * frac  # (m, cells, pieces - 1)
-        new = np.where(valid[..., None], new, rc[:, None, None]).reshape(m, -1)
-        ne2 = np.broadcast_to(e2[rows, j][:, None], new.shape).copy()  # padding: rc's values
-        nq = np.broadcast_to(q[rows, j][:, None], new.shape).copy()
-        if need.any():
-            sub = np.flatnonzero(need)
-            pe, pq = self._terms(xt[sub], new[sub][..., None])
-            vs = np.repeat(valid[sub], _REFINE_PIECES - 1, axis=1)
-            ne2[sub] = np.where(vs, pe, ne2[sub])
-            nq[sub] = np.where(vs, pq, nq[sub])
+        new = (c0[..., None] + (c1 - c0)[..., None] * frac).reshape(m, -1)  # (m, n (pieces - 1))
+        pe, pq = self._terms(xt, new[..., None])
+        vs = np.repeat(valid, _REFINE_PIECES - 1, axis=1)
+        new = np.where(vs, new, rc[:, None])
+        ne2 = np.where(vs, pe, e2[rows, j][:, None])
+        nq = np.where(vs, pq, q[rows, j][:, None])
         c2 = np.concatenate([c, new], axis=1)
         order = np.argsort(c2, axis=1, kind="stable")
         take = np.take_along_axis
@@ -770,11 +828,12 @@ class ReferenceGovernor:
     ) -> FloatArray:
         """Boundary of ``level <= 1`` in brackets ``[a, b]`` (``a`` admissible, ``b`` not), batched.
 
-        Each round evaluates an Illinois regula-falsi point ``x`` (a bisection point every fourth
-        round) together with ``x -+ delta`` (``delta`` = 2 eps ``|x|``) and shrinks the bracket to
-        the sign change among them, until ``|b - a| <= 4 eps max(|a|, |b|)`` (a few ulps).
-        ``fa``, ``fb`` are ``level - 1`` at the ends (from the candidate evaluation).
-        Returns the admissible end ``a`` (never an unchecked point).
+        The iteration of :meth:`_root1` for all brackets at once (one batched level evaluation
+        per round for the brackets still open): Illinois regula falsi, a bisection after three
+        rounds that moved the same end, points kept ``2 eps |x|`` inside the bracket, until
+        ``|b - a| <= 4 eps max(|a|, |b|)`` (a few ulps). ``fa``, ``fb`` are ``level - 1`` at
+        the ends (from the candidate evaluation). Returns the admissible ends ``a`` (never an
+        unchecked point).
         """
         if a.shape[0] <= 2:  # few brackets: the same iteration on Python floats, one at a time
             return np.array(
@@ -783,41 +842,31 @@ class ReferenceGovernor:
         a, b = a.astype(np.float64).copy(), b.astype(np.float64).copy()
         fa, fb = fa.astype(np.float64).copy(), fb.astype(np.float64).copy()
         n = a.shape[0]
-
-        def g(rho: FloatArray, rows: FloatArray) -> FloatArray:
-            return self._fast_level(xt[rows], rho[..., None]) - 1.0
-
-        side = np.zeros(n, int)
-        for it in range(200):
-            active = np.flatnonzero(np.abs(b - a) > 4 * _EPS * np.maximum(np.abs(a), np.abs(b)))
-            if active.size == 0:
+        side = np.zeros(n, np.int64)  # +1: a moved last, -1: b moved last
+        same = np.zeros(n, np.int64)  # rounds in a row that moved the same end
+        for _ in range(400):
+            lo_e, hi_e = np.minimum(a, b), np.maximum(a, b)
+            act = np.flatnonzero(hi_e - lo_e > 4 * _EPS * np.maximum(np.abs(a), np.abs(b)))
+            if act.size == 0:
                 break
-            aa, bb, ffa, ffb = a[active], b[active], fa[active], fb[active]
-            mid = 0.5 * (aa + bb)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                sec = bb - ffb * (bb - aa) / (ffb - ffa)
-            ok = np.isfinite(sec) & ((sec - aa) * (sec - bb) < 0)
-            x = mid if it % 4 == 3 else np.where(ok, sec, mid)
-            delta = 2 * _EPS * np.maximum(np.abs(x), 1e-300) * np.sign(bb - aa)
-            # points ordered from a towards b, all strictly inside the bracket or clipped to it
-            pts = np.stack([x - delta, x, x + delta], axis=1)
-            lo_e, hi_e = np.minimum(aa, bb)[:, None], np.maximum(aa, bb)[:, None]
-            pts = np.clip(pts, lo_e, hi_e)
-            fp = g(pts, active)
-            seq = np.concatenate([aa[:, None], pts, bb[:, None]], axis=1)
-            fseq = np.concatenate([ffa[:, None], fp, ffb[:, None]], axis=1)
-            first_bad = np.argmax(fseq > 0.0, axis=1)  # b is inadmissible: always found
-            ia = first_bad - 1
-            r_ = np.arange(active.size)
-            na, nb = seq[r_, ia], seq[r_, first_bad]
-            nfa, nfb = fseq[r_, ia], fseq[r_, first_bad]
-            # Illinois: halve the kept end's value when the same end survives twice
-            moved_a = na != aa
-            s_ = side[active]
-            nfb = np.where(moved_a & (nb == bb) & (s_ == 1), nfb * 0.5, nfb)
-            nfa = np.where(~moved_a & (s_ == -1), nfa * 0.5, nfa)
-            a[active], b[active], fa[active], fb[active] = na, nb, nfa, nfb
-            side[active] = np.where(moved_a, 1, -1)
+            A, B, FA, FB, S, SM = a[act], b[act], fa[act], fb[act], side[act], same[act]
+            LO, HI = lo_e[act], hi_e[act]
+            bis = SM >= 3
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                sec = B - FB * (B - A) / (FB - FA)
+            x = np.where(~bis & (FB != FA) & np.isfinite(sec), sec, 0.5 * (A + B))
+            SM = np.where(bis, 0, SM)
+            delta = 2 * _EPS * np.maximum(np.abs(x), 1e-300)
+            x = np.where(HI - LO > 2 * delta, np.minimum(np.maximum(x, LO + delta), HI - delta), x)
+            fx = self._fast_level(xt[act], x[:, None, None])[:, 0] - 1.0
+            bad = fx > 0.0  # inadmissible: the new b (Illinois: halve fa if b moved before)
+            new_side = np.where(bad, -1, 1)
+            a[act] = np.where(bad, A, x)
+            b[act] = np.where(bad, x, B)
+            fa[act] = np.where(bad, np.where(S == -1, 0.5 * FA, FA), fx)
+            fb[act] = np.where(bad, fx, np.where(S == 1, 0.5 * FB, FB))
+            same[act] = np.where(S == new_side, SM + 1, 1)
+            side[act] = new_side
         return a
 
     def _root1(self, xt: FloatArray, a: float, b: float, fa: float, fb: float) -> float:
