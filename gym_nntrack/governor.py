@@ -279,8 +279,11 @@ class ReferenceGovernor:
     (all in one batched call). The closest admissible point is the end of an admissible run
     facing ``r``: on each side of ``r`` the nearest admissible candidate and its inadmissible
     neighbour towards ``r`` bracket a boundary, which a safeguarded regula falsi (Illinois
-    steps with forced bisection) refines until the bracket is two adjacent floats, always
-    keeping the admissible end. The answer is the closer of the two refined ends.
+    steps, a bisection after three one-sided rounds) refines until the bracket is at most
+    ``4 eps max(|rho|, max|r| of the range)`` wide (a few ulps on the reference's scale),
+    always keeping the admissible end. The answer is the closer of the two refined ends.
+    All rows of a batch run these steps together (batched grid evaluation, selection, guard
+    and refinement; one level evaluation per regula-falsi round for all open brackets).
 
     *What a grid can miss* is an admissible island narrower than the spacing between two
     inadmissible candidates that lie between ``r`` and the bracket. The guard: with the
@@ -309,9 +312,11 @@ class ReferenceGovernor:
     **Numerical safety.** Every projected ``r_hat`` (``intervened=True``, ``certified=True``)
     has been checked with the certificate's own ``level(xt, r_hat) <= 1`` (no tolerance); a
     request passed through unchanged was either checked the same way or has a level at least
-    ``1e-9`` below 1. If that check fails for the
-    refined point (rounding differences), the closest admissible grid candidate that passes it
-    is returned instead.
+    ``1e-9`` below 1. That check is one certificate call for all projected rows (a single
+    state is checked in the 1-D form ``level(xt, r_hat)``). If it fails for a refined point
+    (the governor's and the certificate's arithmetic round differently at the boundary),
+    points 1, 2, 4, ... ulps inwards are tried (one more call; picked with a 64 eps margin,
+    accepted by the same check), then the closest admissible grid candidate that passes it.
 
     **Outside every certified ellipse.** When no admissible reference exists, the result has
     ``certified=False`` and ``applied`` holds the previous ``r_hat`` (or the request when there
@@ -382,6 +387,8 @@ class ReferenceGovernor:
         )
         if n_r == 1:
             self._grid = np.linspace(self._lo[0], self._hi[0], self.grid)
+        #: the scale of "machine precision" of a reference: roots stop at 4 eps max(|r|, this)
+        self._ref_scale = float(max(np.max(np.abs(self._lo)), np.max(np.abs(self._hi)), 1e-300))
         self._layers = [
             (W, b, _raw_activation(a))
             for W, b, a in zip(net.weights[:-1], net.biases[:-1], net.activations, strict=True)
@@ -831,7 +838,7 @@ class ReferenceGovernor:
         The iteration of :meth:`_root1` for all brackets at once (one batched level evaluation
         per round for the brackets still open): Illinois regula falsi, a bisection after three
         rounds that moved the same end, points kept ``2 eps |x|`` inside the bracket, until
-        ``|b - a| <= 4 eps max(|a|, |b|)`` (a few ulps). ``fa``, ``fb`` are ``level - 1`` at
+        ``|b - a| <= 4 eps max(|a|, |b|, s)`` (see there). ``fa``, ``fb`` are ``level - 1`` at
         the ends (from the candidate evaluation). Returns the admissible ends ``a`` (never an
         unchecked point).
         """
@@ -842,11 +849,12 @@ class ReferenceGovernor:
         a, b = a.astype(np.float64).copy(), b.astype(np.float64).copy()
         fa, fb = fa.astype(np.float64).copy(), fb.astype(np.float64).copy()
         n = a.shape[0]
+        ref = self._ref_scale
         side = np.zeros(n, np.int64)  # +1: a moved last, -1: b moved last
         same = np.zeros(n, np.int64)  # rounds in a row that moved the same end
         for _ in range(400):
             lo_e, hi_e = np.minimum(a, b), np.maximum(a, b)
-            act = np.flatnonzero(hi_e - lo_e > 4 * _EPS * np.maximum(np.abs(a), np.abs(b)))
+            act = np.flatnonzero(hi_e - lo_e > 4 * _EPS * np.maximum(np.maximum(np.abs(a), np.abs(b)), ref))
             if act.size == 0:
                 break
             A, B, FA, FB, S, SM = a[act], b[act], fa[act], fb[act], side[act], same[act]
@@ -856,7 +864,7 @@ class ReferenceGovernor:
                 sec = B - FB * (B - A) / (FB - FA)
             x = np.where(~bis & (FB != FA) & np.isfinite(sec), sec, 0.5 * (A + B))
             SM = np.where(bis, 0, SM)
-            delta = 2 * _EPS * np.maximum(np.abs(x), 1e-300)
+            delta = 2 * _EPS * np.maximum(np.abs(x), ref)
             x = np.where(HI - LO > 2 * delta, np.minimum(np.maximum(x, LO + delta), HI - delta), x)
             fx = self._fast_level(xt[act], x[:, None, None])[:, 0] - 1.0
             bad = fx > 0.0  # inadmissible: the new b (Illinois: halve fa if b moved before)
@@ -875,7 +883,10 @@ class ReferenceGovernor:
         One level per round: the Illinois regula-falsi point (a bisection after three rounds
         that moved the same end), kept at least ``delta = 2 eps |x|`` inside the bracket so that
         a point within one ulp of the boundary collapses the bracket in the next round. Stops
-        at ``|b - a| <= 4 eps max(|a|, |b|)``; returns the admissible end ``a``.
+        at ``|b - a| <= 4 eps max(|a|, |b|, s)`` with ``s`` the largest ``|r|`` of the
+        certificate's reference range (machine precision on the reference's own scale: near
+        ``r = 0`` a relative test would chase rounding noise of the level down to denormals);
+        returns the admissible end ``a``.
         """
         py = self._py
         if py is not None:
@@ -891,9 +902,10 @@ class ReferenceGovernor:
                 return float(self._fast_level(xt1, np.array([[[p]]]))[0, 0]) - 1.0
 
         side = same = 0  # side: the end moved last (+1 a, -1 b); same: rounds in a row it did
+        ref = self._ref_scale
         for _ in range(400):
             lo_e, hi_e = (a, b) if a < b else (b, a)
-            if hi_e - lo_e <= 4 * _EPS * max(abs(a), abs(b)):
+            if hi_e - lo_e <= 4 * _EPS * max(abs(a), abs(b), ref):
                 break
             x = 0.5 * (a + b)
             if same >= 3:
@@ -902,7 +914,7 @@ class ReferenceGovernor:
                 sec = b - fb * (b - a) / (fb - fa)
                 if math.isfinite(sec):
                     x = sec
-            delta = 2 * _EPS * max(abs(x), 1e-300)
+            delta = 2 * _EPS * max(abs(x), ref)
             if hi_e - lo_e > 2 * delta:
                 x = min(max(x, lo_e + delta), hi_e - delta)
             fx = g(x)
