@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import control
 import numpy as np
 import pytest
@@ -20,11 +22,18 @@ from gym_nntrack.sdp import (
     lmi_problem_thm2,
     solve_clarabel,
     solve_lowrank,
+    solve_primal_dual,
     svec_upper_colmajor,
     unpack_symmetric,
 )
 
-BACKENDS = [solve_clarabel, solve_lowrank]
+
+def solve_barrier(problem: LMIProblem) -> object:
+    """The low-rank barrier method (``solve_lowrank`` defaults to the primal-dual method)."""
+    return solve_lowrank(problem, method="barrier")
+
+
+BACKENDS = [solve_clarabel, solve_lowrank, solve_barrier]
 
 
 def _sym_basis(m: int) -> list[np.ndarray]:
@@ -114,9 +123,23 @@ def test_unstable_system_is_infeasible(solve) -> None:
 
 def test_lowrank_infeasibility_bound_is_reported() -> None:
     A = np.array([[1.2, 0.0], [0.0, 0.5]])
-    res = solve_lowrank(_lyapunov_problem(A))
+    res = solve_lowrank(_lyapunov_problem(A), method="barrier")
     assert res.status == "infeasible"
     assert res.info["phase1_max_s_bound"] < 0
+    res = solve_lowrank(_lyapunov_problem(A))  # primal-dual: the dual ray X / tr X
+    assert res.status == "infeasible" and res.info["infeasibility_bound"] < 0
+
+
+def test_primal_dual_converges_in_tens_of_iterations_and_rejects_logdet() -> None:
+    """The NT predictor-corrector method on the factored Schur complement (Thm 2, tanh net)."""
+    net, loop, s, sec, pb = _thm2()
+    res = solve_primal_dual(pb)
+    assert res.status == "optimal" and res.iterations <= 40
+    assert res.info["pinf"] <= 1e-6 and res.info["dinf"] <= 1e-6 and res.info["relgap"] <= 1e-6
+    with pytest.raises(ValueError, match="log-det"):
+        solve_primal_dual(dataclasses.replace(pb, logdet_blocks=(1,)))
+    with pytest.raises(ValueError, match="method"):
+        solve_lowrank(pb, method="newton")
 
 
 @pytest.mark.parametrize("solve", BACKENDS)
