@@ -315,7 +315,7 @@ class ReferenceGovernor:
     ``1e-9`` below 1. That check is one certificate call for all projected rows (a single
     state is checked in the 1-D form ``level(xt, r_hat)``). If it fails for a refined point
     (the governor's and the certificate's arithmetic round differently at the boundary),
-    points 1, 2, 4, ... ulps inwards are tried (one more call; picked with a 64 eps margin,
+    points 1, 2, 4, ... ulps inwards are tried (one more call; picked with an 8 eps margin,
     accepted by the same check), then the closest admissible grid candidate that passes it.
 
     **Outside every certified ellipse.** When no admissible reference exists, the result has
@@ -410,19 +410,21 @@ class ReferenceGovernor:
 
     # ------------------------------------------------------------- internals
     def _xt_star(self, rho: FloatArray) -> FloatArray:
-        """``xt*(rho)`` for ``rho`` of shape ``(..., n_r)``."""
+        """``xt*(rho)`` for ``rho`` of shape ``(..., n_r)`` (evaluated as one 2-D batch)."""
         (W0Hs, b0, act0), rest = self._first, self._layers[1:]
-        w = act0(rho @ W0Hs.T + b0)
+        r2 = rho.reshape(-1, rho.shape[-1])  # 2-D products: much faster than stacked matmuls
+        w = act0(r2 @ W0Hs.T + b0)
         for W, b, act in rest:
             w = act(w @ W.T + b)
         kappa = w @ self._out[0].T + self._out[1]
-        return rho @ self._S0.T + kappa @ self._T.T
+        return (r2 @ self._S0.T + kappa @ self._T.T).reshape(*rho.shape[:-1], self.n_xt)
 
     def _terms(self, xt: FloatArray, rho: FloatArray) -> tuple[FloatArray, FloatArray]:
         """P-norm squared of ``xt - xt*(rho)`` and the Q term; ``xt`` (m, n_xt), ``rho`` (m, K, n_r)."""
-        e = xt[:, None, :] - self._xt_star(rho)
-        d = rho - self._r_nom
-        return ((e @ self._P) * e).sum(-1), ((d @ self._Q) * d).sum(-1)
+        m, k = rho.shape[:2]
+        e = (xt[:, None, :] - self._xt_star(rho)).reshape(m * k, self.n_xt)
+        d = (rho - self._r_nom).reshape(m * k, self.n_r)
+        return ((e @ self._P) * e).sum(-1).reshape(m, k), ((d @ self._Q) * d).sum(-1).reshape(m, k)
 
     def _fast_level(self, xt: FloatArray, rho: FloatArray) -> FloatArray:
         ep, qq = self._terms(xt, rho)
@@ -704,9 +706,9 @@ class ReferenceGovernor:
                     np.abs(cand - out[bad, None]) <= np.abs(span)[:, None], cand, inner[bad, None]
                 )
                 lev_c = self._cert_level(np.repeat(xt[bad], _INWARD.size, axis=0), cand.reshape(-1, 1))
-                # pick with a margin of 64 eps (other batch shapes round the level differently),
+                # pick with a margin of 8 eps (other batch shapes round the level differently),
                 # then accept only what passes the same check as the refined points
-                ok_c = lev_c.reshape(cand.shape) <= 1.0 - 64 * _EPS
+                ok_c = lev_c.reshape(cand.shape) <= 1.0 - 8 * _EPS
                 first = np.argmax(ok_c, axis=1)
                 hit = bad[ok_c.any(axis=1)]
                 if hit.size:

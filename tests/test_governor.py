@@ -101,6 +101,54 @@ def test_fast_level_agrees_with_certificate(cert, gov):
         assert abs(a - b) <= 1e-12 * max(1.0, abs(b))
 
 
+def test_float_level_agrees_with_certificate_and_survives_pickling(cert, gov):
+    """The Python-float level (n_r = 1 fast path), fresh and with the cached xt*(r), and a pickled copy."""
+    import pickle
+
+    assert gov._py is not None
+    copy = pickle.loads(pickle.dumps(gov))
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        xt, _ = state_in_set(cert, rng)
+        r = float(rng.uniform(-0.4, 0.4))
+        b = float(cert.level(xt, np.array([r])))
+        fresh = gov._py.level(xt.tolist(), r)
+        cached = gov._py.level(xt.tolist(), r)  # same r: xt*(r) and the Q term reused
+        assert fresh == cached == copy._py.level(xt.tolist(), r)
+        assert abs(fresh - b) <= 1e-12 * max(1.0, abs(b))
+        xt2 = xt + rng.normal(0.0, 0.01, xt.shape)  # new state, same r: the cached branch
+        b2 = float(cert.level(xt2, np.array([r])))
+        assert abs(gov._py.level(xt2.tolist(), r) - b2) <= 1e-12 * max(1.0, abs(b2))
+
+
+def test_projection_is_tight_to_a_few_ulps(cert, gov):
+    """Projected answers (request r = 0) are admissible and within a few ulps of the boundary.
+
+    (4 eps from the root search, plus a few ulps inwards when the certificate's rounding of the
+    level differs from the governor's at the boundary: 256 eps of the range's scale in all.)
+    """
+    rng = np.random.default_rng(5)
+    lo, hi = cert.reference_range
+    tol = 256 * np.finfo(float).eps * max(abs(lo[0]), abs(hi[0]))
+    checked = 0
+    for _ in range(300):
+        xt, r0 = state_in_set(cert, rng, shrink=0.999)
+        res = gov(xt, 0.0, previous=r0)
+        if not res.intervened:
+            continue
+        checked += 1
+        assert cert.level(xt, res.applied) <= 1.0
+        # one step of the tolerance towards the request leaves the admissible set or passes r
+        step = np.sign(0.0 - res.applied[0]) * tol
+        beyond = res.applied + step
+        assert (
+            cert.level(xt, beyond) > 1.0
+            or abs(beyond[0]) <= tol
+            or np.sign(beyond[0]) != np.sign(res.applied[0])
+        )
+    assert checked > 5
+
+
 def test_long_random_episodes_stay_certified(cert, gov):
     """10,000 steps with random setpoint jumps from random admissible starts never leave the set."""
     rng = np.random.default_rng(7)

@@ -82,6 +82,33 @@ def test_observation_timing_and_info(cert):
     assert np.allclose(base.xt, expected, rtol=0, atol=1e-12)
 
 
+def test_fast_path_matches_governor(cert):
+    """The wrapper's float fast path gives the governor's own answer, and r_hat = r when admissible."""
+    env = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID, setpoint_change_prob=0.05), cert)
+    gov = ReferenceGovernor(cert)
+    xt0, r0 = start_in_set(cert, 3)
+    obs, info = env.reset(seed=3, options={"x0": xt0[:2], "xi0": xt0[2:], "reference": r0})
+    act = policy(cert)
+    base = env.unwrapped
+    fast = 0
+    for _ in range(400):
+        xt, req, prev = base.xt, base.reference_requested, env._prev
+        obs, _, term, trunc, info = env.step(act(obs))
+        g = info["governor"]
+        ref = gov(base.xt, base.reference_requested, prev)
+        assert np.array_equal(g["applied"], ref.applied) and g["intervened"] == ref.intervened
+        assert g["certified"] and cert.level(base.xt, g["applied"]) <= 1.0
+        assert np.array_equal(info["reference_applied"], base.reference_applied)
+        assert obs[-1] == np.float32(g["applied"][0])
+        if not g["intervened"]:
+            fast += 1
+            assert np.array_equal(g["applied"], base.reference_requested)
+        del xt, req
+        if term or trunc:
+            break
+    assert fast > 50
+
+
 def test_set_requested_reference_is_governed(cert):
     env = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID), cert)
     env.reset(seed=0, options={"reference": np.array([0.0])})
