@@ -282,6 +282,9 @@ class ReferenceGovernor:
     steps, a bisection after three one-sided rounds) refines until the bracket is at most
     ``4 eps max(|rho|, max|r| of the range)`` wide (a few ulps on the reference's scale),
     always keeping the admissible end. The answer is the closer of the two refined ends.
+    With an admissible previous ``r_hat`` at distance ``D`` from ``r`` (recursive
+    feasibility), only ``[r - D, r + D]`` can hold a closer point: the grid then covers that
+    window (at least as densely as ``grid`` points over ``[lo, hi]``, at least 17 points).
     All rows of a batch run these steps together (batched grid evaluation, selection, guard
     and refinement; one level evaluation per regula-falsi round for all open brackets).
 
@@ -617,11 +620,27 @@ class ReferenceGovernor:
         m = xt.shape[0]
         lo, hi = self._lo[0], self._hi[0]
         rc = np.clip(r, lo, hi)
+        prev_c = np.where(np.isnan(prev), rc, prev)
+        # search window: with an admissible previous r_hat at distance D from r, no admissible
+        # point outside [r - D, r + D] is closer than it; the window's grid is at least as
+        # dense as the global one (``grid`` points over the whole range)
+        with np.errstate(invalid="ignore", over="ignore"):
+            if m == 1 and self._py is not None:
+                lev_p = np.array([self._py.level(xt[0].tolist(), float(prev_c[0]))])
+            else:
+                lev_p = self._fast_level(xt, prev_c[:, None, None])[:, 0]
+        win = lev_p <= 1.0
+        dist = np.abs(prev_c - r)
+        wl = np.where(win, np.maximum(lo, r - dist), lo)
+        wh = np.where(win, np.minimum(hi, r + dist), hi)
         g = self.grid
+        if hi > lo:
+            g = int(min(g, max(17, np.ceil((g - 1) * np.max(wh - wl) / (hi - lo)) + 1)))
         c = np.empty((m, g + 3))
-        c[:, :g] = self._grid
+        c[:, :g] = wl[:, None] + (wh - wl)[:, None] * np.linspace(0.0, 1.0, g)
+        c[:, g - 1] = wh
         c[:, g] = rc
-        c[:, g + 1] = np.where(np.isnan(prev), rc, prev)
+        c[:, g + 1] = prev_c
         c[:, g + 2] = self._r_nom[0]
         c.sort(axis=1)
         e2, q = self._terms(xt, c[..., None])
