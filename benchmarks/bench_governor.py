@@ -9,7 +9,9 @@ Prints, measured in this run (best of several interleaved repeats; the machine i
    (probability 0.01 per step); target ratio governed / bare <= 2;
 2. the governor call alone: fast path (request admissible) and intervention path (request
    r = -1 from the same states);
-3. the native vector env (256 envs) bare vs :class:`VectorReferenceGovernorWrapper`.
+3. the native vector env (256 envs) bare vs :class:`VectorReferenceGovernorWrapper` (one
+   batched projection per step for all sub-envs whose request is not admissible), with the
+   mean number of such sub-envs per step.
 """
 
 from __future__ import annotations
@@ -69,15 +71,18 @@ def run_single(env: gym.Env, cert, steps: int, seed: int, admissible: bool) -> t
     return step_time / steps, n_int
 
 
-def run_vector(env, net, steps: int) -> float:
+def run_vector(env, net, steps: int) -> tuple[float, float]:
+    """Seconds per vector ``step`` and the mean number of sub-envs the governor moved per step."""
     obs, _ = env.reset(seed=0)
-    t = 0.0
+    t, n_int = 0.0, 0
     for _ in range(steps):
         a = net.forward(obs.astype(np.float64)).astype(np.float32)
         t0 = time.perf_counter()
-        obs, *_ = env.step(a)
+        obs, *_, info = env.step(a)
         t += time.perf_counter() - t0
-    return t / steps
+        if "governor" in info:
+            n_int += int(np.sum(info["governor"]["intervened"]))
+    return t / steps, n_int / steps
 
 
 def main() -> None:
@@ -136,13 +141,15 @@ def main() -> None:
         LinearTrackingVectorEnv(num_envs=n, max_episode_steps=500, **kw), cert
     )
     steps = max(args.steps // 20, 50)
-    tvb = min(run_vector(vb, net, steps) for _ in range(args.repeats))
-    tvg = min(run_vector(vg, net, steps) for _ in range(args.repeats))
+    tvb = min(run_vector(vb, net, steps)[0] for _ in range(args.repeats))
+    runs = [run_vector(vg, net, steps) for _ in range(args.repeats)]
+    tvg, mean_int = min(runs)
     res = vg.last_result
     assert res is not None
     print(f"vector env ({n} envs) step: bare {tvb * 1e6:.1f} us ({tvb / n * 1e9:.0f} ns/env-step), governed "
-          f"{tvg * 1e6:.1f} us ({tvg / n * 1e9:.0f} ns/env-step), ratio {tvg / tvb:.2f}; last step: "
-          f"{int(res.certified.sum())}/{n} certified, {int(res.intervened.sum())} interventions")  # fmt: skip
+          f"{tvg * 1e6:.1f} us ({tvg / n * 1e9:.0f} ns/env-step), ratio {tvg / tvb:.2f}; "
+          f"{mean_int:.1f} sub-envs projected per step on average; last step: "
+          f"{int(res.certified.sum())}/{n} certified")  # fmt: skip
 
 
 if __name__ == "__main__":
