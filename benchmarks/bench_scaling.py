@@ -7,16 +7,18 @@ network's cached d) and each method, one fresh subprocess measures (best of ``--
   sectors (gym_nntrack.bounds), LMI structure (gym_nntrack.lmi), problem build, solve and the
   independent check (dense main LMI of gym_nntrack.lmi, eigenvalues);
 * ``solver``: time inside the solver (Clarabel's own timer; the whole barrier method for
-  ``lowrank``; cvxpy's ``solver_stats.solve_time``);
+  ``lowrank``; cvxpy's ``solver_stats.solve_time``, not reported for CVXOPT);
 * iterations, status, peak RSS of the subprocess (``ru_maxrss``) and its RSS after imports;
 * verification: max eigenvalue of the assembled main LMI (< 0), min eigenvalue of P (> 0), the
   largest region ratio ``h_j P^-1 h_j' / d_j^2`` (<= 1).
 
 Methods: ``cvxpy+clarabel`` (gym_nntrack.lmi.LMIProblem, the straightforward formulation),
 ``cvxpy+cvxopt`` (same problem, CVXOPT, if installed), ``clarabel`` (gym_nntrack.sdp direct
-conic assembly), ``lowrank`` (gym_nntrack.sdp barrier method on the factored data, default
-settings) and ``lowrank-feas`` (its phase 1 alone on the feasibility problem, up to 5000
-Newton steps: a certificate without the trace-P optimum). Sizes
+conic assembly), ``lowrank`` (``gym_nntrack.sdp.solve_lowrank`` with its default, the
+primal-dual NT predictor-corrector method on the factored data, ``solve_primal_dual``) and
+``lowrank-barrier`` (the same function's primal barrier method, 500 Newton steps). The
+speed-up column is against cvxpy+clarabel, or cvxpy+cvxopt where cvxpy+clarabel is skipped
+(both: the straightforward cvxpy formulation, same run). Sizes
 where a dense-PSD-cone solver needs minutes or GBs (DESIGN.md section 6) are skipped with the
 scaling-block size from the formula ``(N(N+1)/2)^2`` doubles, not timed.
 
@@ -28,7 +30,6 @@ multi-threaded OpenBLAS made small factorisations up to 20x slower.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import resource
@@ -38,9 +39,9 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-METHODS = ("cvxpy+clarabel", "cvxpy+cvxopt", "clarabel", "lowrank", "lowrank-feas")
+METHODS = ("cvxpy+clarabel", "cvxpy+cvxopt", "clarabel", "lowrank", "lowrank-barrier")
 DENSE_CONE_LIMIT_GB = 0.2  # skip dense-PSD-cone solvers whose scaling block exceeds this
-CVXOPT_MAX_N = 140  # DESIGN.md section 6: CVXOPT took 69 s at 2x128 (N = 259)
+CVXOPT_MAX_N = 200  # DESIGN.md section 6: CVXOPT took 69 s at 2x128 (N = 259)
 
 
 def _rss_mb() -> float:
@@ -100,11 +101,10 @@ def run_one(name: str, method: str, repeat: int) -> dict:
             st = sol.solver.get("solve_time_s")
             solver_time = float(st) if st is not None else float("nan")
             iters = sol.solver.get("iterations")
-        elif method == "lowrank-feas":  # feasibility only (phase 1): a certificate, no trace P optimum
-            feas = dataclasses.replace(inst.problem, c=np.zeros_like(inst.problem.c))
-            res = solve_lowrank(feas, max_iter=5000)
+        elif method == "lowrank-barrier":
+            res = solve_lowrank(inst.problem, method="barrier")
             status, solver_time, iters = res.status, res.solve_time, res.iterations
-            P, lam = unpack(feas, res.y) if res.y is not None else (None, None)
+            P, lam = unpack(inst.problem, res.y) if res.y is not None else (None, None)
         else:
             res = (solve_clarabel if method == "clarabel" else solve_lowrank)(inst.problem)
             status, solver_time, iters = res.status, res.solve_time, res.iterations
@@ -173,10 +173,11 @@ def main() -> None:
             else:
                 rec = {"status": reason}
             rec.update(size=name, method=method)
-            if method == "cvxpy+clarabel" and "wall_s" in rec:
+            if method in ("cvxpy+clarabel", "cvxpy+cvxopt") and "wall_s" in rec and base is None:
                 base = rec
             if base is not None and "wall_s" in rec:
                 rec["speedup_vs_cvxpy_clarabel"] = base["wall_s"] / rec["wall_s"]
+                rec["baseline"] = base["method"]
             records.append(rec)
             print(_row(rec), flush=True)
     if args.json:
