@@ -59,6 +59,8 @@ _REFINE_PIECES = 8
 #: inward offsets (in ulps) tried, in one certificate call, when the certificate's level rounds a
 #: refined boundary point to just above 1
 _INWARD = 2.0 ** np.arange(20)
+#: interior points of one refined cell
+_FRAC = np.linspace(0.0, 1.0, _REFINE_PIECES + 1)[1:-1]
 
 
 def _relu(v: FloatArray) -> FloatArray:
@@ -390,6 +392,7 @@ class ReferenceGovernor:
         )
         if n_r == 1:
             self._grid = np.linspace(self._lo[0], self._hi[0], self.grid)
+        self._unit_grids: dict[int, FloatArray] = {}  # linspace(0, 1, g) of the search windows
         #: the scale of "machine precision" of a reference: roots stop at 4 eps max(|r|, this)
         self._ref_scale = float(max(np.max(np.abs(self._lo)), np.max(np.abs(self._hi)), 1e-300))
         self._layers = [
@@ -619,7 +622,7 @@ class ReferenceGovernor:
         """
         m = xt.shape[0]
         lo, hi = self._lo[0], self._hi[0]
-        rc = np.clip(r, lo, hi)
+        rc = np.minimum(np.maximum(r, lo), hi)  # (np.clip's wrapper costs more than the work)
         prev_c = np.where(np.isnan(prev), rc, prev)
         # search window: with an admissible previous r_hat at distance D from r, no admissible
         # point outside [r - D, r + D] is closer than it; the window's grid is at least as
@@ -637,7 +640,10 @@ class ReferenceGovernor:
         if hi > lo:
             g = int(min(g, max(17, np.ceil((g - 1) * np.max(wh - wl) / (hi - lo)) + 1)))
         c = np.empty((m, g + 3))
-        c[:, :g] = wl[:, None] + (wh - wl)[:, None] * np.linspace(0.0, 1.0, g)
+        unit = self._unit_grids.get(g)
+        if unit is None:
+            unit = self._unit_grids[g] = np.linspace(0.0, 1.0, g)
+        c[:, :g] = wl[:, None] + (wh - wl)[:, None] * unit
         c[:, g - 1] = wh
         c[:, g] = rc
         c[:, g + 1] = prev_c
@@ -661,7 +667,7 @@ class ReferenceGovernor:
                 dr = cur[done]
                 i_l, i_r, ex = sel["i_l"][done], sel["i_r"][done], sel["exact"][done]
                 exact[dr], has_l[dr], has_r[dr] = ex, ~ex & (i_l >= 0), ~ex & (i_r < k)
-                il, ir = np.clip(i_l, 0, k - 2), np.clip(i_r, 1, k - 1)
+                il, ir = np.minimum(np.maximum(i_l, 0), k - 2), np.minimum(np.maximum(i_r, 1), k - 1)
                 cd, fd = c[done], e2[done] + q[done] - 1.0
                 loc = np.arange(done.size)
                 for n_, (arr, col) in enumerate(
@@ -783,7 +789,7 @@ class ReferenceGovernor:
         # admissible needs ||xt - xt*(rho)||_P <= sqrt(1 - Q (rho - r_nom)^2) on the cell
         rn = self._r_nom[0]
         dq = np.maximum(0.0, np.maximum(c0 - rn, rn - c1))
-        thr = np.sqrt(np.clip(1.0 - self._Q[0, 0] * dq**2, 0.0, 1.0))
+        thr = np.sqrt(np.minimum(np.maximum(1.0 - self._Q[0, 0] * dq**2, 0.0), 1.0))
         cleared = (en[:, :-1] + en[:, 1:] - self._lip * width) > 2.0 * thr
         dist = np.maximum(0.0, np.maximum(c0 - r[:, None], r[:, None] - c1))
         relevant = (
@@ -833,7 +839,7 @@ class ReferenceGovernor:
         rows = np.arange(m)
         n = int(valid.sum(axis=1).max())
         cells, valid = cells[:, :n], valid[:, :n]
-        frac = np.linspace(0, 1, _REFINE_PIECES + 1)[1:-1]
+        frac = _FRAC
         c0 = np.take_along_axis(c, cells, axis=1)
         c1 = np.take_along_axis(c, cells + 1, axis=1)
         new = (c0[..., None] + (c1 - c0)[..., None] * frac).reshape(m, -1)  # (m, n (pieces - 1))
