@@ -884,6 +884,10 @@ class ReferenceGovernor:
             act = np.flatnonzero(hi_e - lo_e > 4 * _EPS * np.maximum(np.maximum(np.abs(a), np.abs(b)), ref))
             if act.size == 0:
                 break
+            if act.size <= 2 and self._py is not None:  # the last few: cheaper on Python floats
+                for i in act.tolist():
+                    a[i] = self._root1(xt[i], float(a[i]), float(b[i]), float(fa[i]), float(fb[i]))
+                break
             A, B, FA, FB, S, SM = a[act], b[act], fa[act], fb[act], side[act], same[act]
             LO, HI = lo_e[act], hi_e[act]
             bis = SM >= 3
@@ -1318,6 +1322,9 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
             )
         check_certificate(certificate, base, network)
         self.governor = ReferenceGovernor(certificate, grid=grid)
+        from gym_nntrack.envs.vector import LinearTrackingVectorEnv
+
+        self._native = isinstance(base, LinearTrackingVectorEnv)
         n = self.num_envs
         self._prev = np.full((n, certificate.loop.n_r), np.nan)
         self._done = np.zeros(n, bool)
@@ -1328,8 +1335,12 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
 
     def _govern(self, info: dict[str, Any]) -> Any:
         base = self.env.unwrapped
-        res = self.governor.batch(base.xt, base.reference_requested, self._prev)
-        obs = base.set_applied_reference(res.applied)
+        if self._native:  # the env's own validated arrays; r_hat: the governor's finite array
+            res = self.governor.batch(base._require_state(), base._r_req.copy(), self._prev)
+            obs = base._apply_reference(res.applied.copy())
+        else:
+            res = self.governor.batch(base.xt, base.reference_requested, self._prev)
+            obs = base.set_applied_reference(res.applied)
         self._prev = res.applied.copy()
         self.last_result = res
         self._n_int += res.intervened
