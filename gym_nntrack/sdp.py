@@ -993,7 +993,7 @@ def _nt_scaling(X: FloatArray, S: FloatArray) -> tuple[FloatArray, ...]:
 
     With ``Ls' Lx = U diag(sig) V'`` (Cholesky factors, SVD): ``G = Ls^-T U diag(sig)^1/2``,
     ``W = G G'`` (``W S W = X``), and ``G^-1 X G^-T = G' S G = diag(sig)``. Returns
-    ``(W, S^-1, G, G^-1, sig)``.
+    ``(W, S^-1, G, G^-1, sig, Lx, Ls)``.
     """
     Lx = np.linalg.cholesky(X)
     Ls = np.linalg.cholesky(S)
@@ -1005,7 +1005,7 @@ def _nt_scaling(X: FloatArray, S: FloatArray) -> tuple[FloatArray, ...]:
     Ginv = (np.swapaxes(Ui, -1, -2) / rt[..., :, None]) @ np.swapaxes(Ls, -1, -2)
     W = G @ np.swapaxes(G, -1, -2)
     Sinv = LsiT @ Lsi
-    return 0.5 * (W + np.swapaxes(W, -1, -2)), 0.5 * (Sinv + np.swapaxes(Sinv, -1, -2)), G, Ginv, sig
+    return 0.5 * (W + np.swapaxes(W, -1, -2)), 0.5 * (Sinv + np.swapaxes(Sinv, -1, -2)), G, Ginv, sig, Lx, Ls
 
 
 def _max_step(L: FloatArray, D: FloatArray) -> float:
@@ -1095,19 +1095,24 @@ def _pd_mul(W: FloatArray, A: FloatArray) -> FloatArray:
 
 
 def _pd_step(
-    X: list[FloatArray], S: list[FloatArray], dX: list[FloatArray], dS: list[FloatArray]
+    X: list[FloatArray],
+    S: list[FloatArray],
+    dX: list[FloatArray],
+    dS: list[FloatArray],
+    scal: list[tuple[Any, ...]],
 ) -> tuple[float, float]:
-    """Primal and dual step lengths: ``_PD_STEP`` of the way to the cone boundary, at most 1."""
+    """Primal and dual step lengths: ``_PD_STEP`` of the way to the cone boundary, at most 1
+    (``scal``: :func:`_nt_scaling` of ``X``, ``S``, which holds their Cholesky factors)."""
     ap, ad = np.inf, np.inf
-    for x, s, dx, ds in zip(X, S, dX, dS, strict=True):
+    for x, s, dx, ds, sc in zip(X, S, dX, dS, scal, strict=True):
         if x.ndim == 1:
             neg = dx < 0
             ap = min(ap, float(np.min(-x[neg] / dx[neg])) if neg.any() else np.inf)
             neg = ds < 0
             ad = min(ad, float(np.min(-s[neg] / ds[neg])) if neg.any() else np.inf)
         else:
-            ap = min(ap, _max_step(np.linalg.cholesky(x), dx))
-            ad = min(ad, _max_step(np.linalg.cholesky(s), ds))
+            ap = min(ap, _max_step(sc[5], dx))
+            ad = min(ad, _max_step(sc[6], ds))
     return min(1.0, _PD_STEP * ap), min(1.0, _PD_STEP * ad)
 
 
@@ -1156,6 +1161,7 @@ def solve_primal_dual(
     tol_feas: float = 1e-6,
     max_iter: int = 100,
     proof_radius: float = 1e8,
+    multiplier_penalty: float = 1e-8,
 ) -> SDPResult:
     """Infeasible-start primal-dual interior-point method on the factored data (Nesterov-Todd
     direction, Mehrotra predictor-corrector).
@@ -1178,12 +1184,25 @@ def solve_primal_dual(
     ``"max_iterations"``, ``"numerical_error"`` otherwise. ``y`` is not forced to be strictly
     feasible (``F(y) = S`` up to ``tol_feas``): the caller verifies it, as for every backend.
     No log-det objectives (:func:`solve_lowrank` uses the barrier method for those).
+
+    ``multiplier_penalty``: the sign-constrained variables without an objective weight (the
+    multipliers ``lambda`` of the paper's LMIs) get the weight ``multiplier_penalty * max|c|``.
+    Multipliers of nearly linear or nearly dead neurons have huge or unbounded optimal values,
+    so the dual has no strictly feasible point and the primal residual stalls (measured: the
+    2x128 Thm 2 instance stops at ``|c - A(X)| ~ 5e-6`` after 108 iterations without it, and
+    converges in 55 with it). The point returned is then optimal for ``c'y + penalty``; the
+    penalty's value is ``info["penalty_term"]`` (``c'y`` is larger than the unpenalised optimum
+    by at most that). ``0`` disables it.
     """
     if problem.logdet_blocks:
         raise ValueError("the primal-dual method does not handle log-det objectives")
     t_start = time.perf_counter()
     D = _PDData(problem)
-    n, nu, c = D.n, D.nu, problem.c
+    n, nu = D.n, D.nu
+    c = problem.c.copy()
+    free = problem.nonneg[c[problem.nonneg] == 0]
+    weight = float(multiplier_penalty) * float(np.max(np.abs(c), initial=0.0))
+    c[free] = weight
     F0 = D.astar(np.zeros(n), True)
     norm_c = 1.0 + float(np.linalg.norm(c))
     norm_f0 = 1.0 + float(np.sqrt(_inner(F0, F0)))
@@ -1219,7 +1238,9 @@ def solve_primal_dual(
             break
         try:
             scal = [
-                _nt_scaling(x, s) if x.ndim > 1 else (np.sqrt(x / s), 1.0 / s, None, None, np.sqrt(x * s))
+                _nt_scaling(x, s)
+                if x.ndim > 1
+                else (np.sqrt(x / s), 1.0 / s, None, None, np.sqrt(x * s), None, None)
                 for x, s in zip(X, S, strict=True)
             ]
             W = [sc[0] for sc in scal]
@@ -1227,13 +1248,13 @@ def solve_primal_dual(
             dg = np.sqrt(np.maximum(np.diag(M), 1e-300))
             cf = sla.cho_factor(M / dg[:, None] / dg[None, :] + 1e-14 * np.eye(n), check_finite=False)
             dy, dX, dS = _pd_direction(D, W, (cf, dg), rp, rd, [-x for x in X])  # predictor
-            ap, ad = _pd_step(X, S, dX, dS)
+            ap, ad = _pd_step(X, S, dX, dS, scal)
             Xa = [x + ap * d for x, d in zip(X, dX, strict=True)]
             Sa = [s + ad * d for s, d in zip(S, dS, strict=True)]
             sigma = float(np.clip((_inner(Xa, Sa) / nu / mu) ** 3, 0.0, 1.0))
             Rc = _pd_corrector(X, scal, dX, dS, sigma * mu)
             dy, dX, dS = _pd_direction(D, W, (cf, dg), rp, rd, Rc)
-            ap, ad = _pd_step(X, S, dX, dS)
+            ap, ad = _pd_step(X, S, dX, dS, scal)
         except (np.linalg.LinAlgError, ValueError):
             status = "numerical_error"
             break
@@ -1243,6 +1264,7 @@ def solve_primal_dual(
         if max(ap, ad) < 1e-10:
             status = "numerical_error"
             break
+    info["penalty_term"] = weight * float(np.sum(y[free]))
     return SDPResult(
         y, status, iters, time.perf_counter() - t_start, 0.0, problem.objective(y), "primal-dual", info
     )
