@@ -272,6 +272,10 @@ class ReferenceGovernor:
     (one network forward, a few small products). Values ``<= 1 - 1e-9`` from the governor's
     own evaluation are accepted directly; values in the boundary layer above that are decided
     by the certificate's :meth:`level` (the two evaluations differ by rounding, ~1e-15).
+    For ``n_r = 1`` and a network of at most a few hundred weights (tanh, relu, hardtanh,
+    identity layers) that evaluation runs on Python floats and keeps ``xt*(r)`` of the last
+    ``r``, so a step with an unchanged request costs one small quadratic form;
+    :class:`ReferenceGovernorWrapper` feeds it the env's own float copy of the state.
 
     **Scalar references (``n_r = 1``), exact.** The admissible set
     ``S(xt) = {rho : level(xt, rho) <= 1}`` lies inside the certificate's reference range
