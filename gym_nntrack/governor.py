@@ -341,6 +341,13 @@ class ReferenceGovernor:
         theorem = str(certificate.theorem)
         if theorem not in ("global", "local", "reference-set"):
             raise ValueError(f"unknown certificate theorem {theorem!r}")
+        if theorem == "reference-set" and getattr(certificate, "sectors", None) == "paper":
+            raise ValueError(
+                "the certificate uses the paper's Thm 3 sectors (chords about v*(r_nom) only), which "
+                "are not sound for references r != r_nom; the governor needs sectors='sound' or "
+                "'sound-tight' (see DESIGN.md section 3)"
+            )
+        certificate.verify()  # never trust a status string: re-check from network and plant
         loop = certificate.loop
         if not loop.integrator:
             raise ValueError("the governor needs the tracking loop with integrator (offset-free tracking)")
@@ -1105,7 +1112,8 @@ def _network_clip(network: Any) -> tuple[FloatArray, FloatArray] | None:
 def check_certificate(certificate: Any, env: Any, network: Any | None = None) -> None:
     """Refuse a certificate that does not describe ``env``'s loop (and ``network``).
 
-    Compares plant ``(A, B, C, Ts)``, ``k_xi``, the observation maps ``Hx, Hr`` of the
+    Refuses an env with plant input saturation (``u_max``), which no certificate models, and
+    compares plant ``(A, B, C, Ts)``, ``k_xi``, the observation maps ``Hx, Hr`` of the
     certified network with the env's, and the env's action clip ``[-a_max, a_max]`` with the
     certified network's final clip layer (``Network.with_output_clip``). With ``network``
     (the policy the loop runs), its hash - or that of its clipped version - must equal the
@@ -1117,6 +1125,11 @@ def check_certificate(certificate: Any, env: Any, network: Any | None = None) ->
         Naming the first mismatch.
     """
     base = env.unwrapped if hasattr(env, "unwrapped") else env
+    if getattr(base, "u_max", None) is not None:
+        raise CertificateMismatchError(
+            f"the env saturates the plant input (u_max = {base.u_max}); certificates assume no "
+            "plant saturation, so this certificate does not describe the env's loop"
+        )
     cplant, eplant = certificate.plant, base.plant
     for name in ("A", "B", "C"):
         if not _close(getattr(cplant, name), getattr(eplant, name)):

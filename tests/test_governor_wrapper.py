@@ -130,9 +130,25 @@ def test_mismatched_certificates_refused(cert):
         )
     with pytest.raises(CertificateMismatchError, match="hash"):
         gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(), cert, network=pendulum_network(g=0.1))
+    with pytest.raises(CertificateMismatchError, match="saturates the plant input"):
+        gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(u_max=0.05), cert)
     # the certified network itself, clipped or not, is accepted
     gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(), cert, network=cert.network)
     gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(), cert, network=pendulum_network(a_max=None))
+
+
+def test_unsound_or_unverified_certificates_refused(cert):
+    paper = gym_nntrack.certify(
+        cert.network, theorem="reference-set", d=0.3, r_nom=0.0, k_xi=1.0, q_weight=100.0, sectors="paper"
+    )
+    assert paper.certified  # the paper's sectors certify this network, and are still refused
+    with pytest.raises(ValueError, match="not sound"):
+        ReferenceGovernor(paper)
+    import dataclasses
+
+    forged = dataclasses.replace(cert, P=cert.P * 1e-4, fingerprint="")
+    with pytest.raises(gym_nntrack.CertificateError):
+        ReferenceGovernor(forged)
 
 
 def test_observation_wrapper_below_refused(cert):
