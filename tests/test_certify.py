@@ -253,11 +253,14 @@ def test_failing_solves_are_never_certified(monkeypatch, status: str, corrupt: b
         P = good.P * (np.diag([1.0, 1.0, 0.01]) if corrupt else 1.0)
         return LMISolution(status, P, None, good.lam, 1.0, {"name": "fake", "status": status})
 
+    # every backend: the cvxpy problem and the direct Clarabel assembly
     monkeypatch.setattr(certify_mod.LMIProblem, "solve", fake_solve)
-    cert = certify(net, theorem="local", d=0.4, k_xi=kxi)
-    assert cert.status == "not_certified" and not cert.certified
-    assert expect in cert.reason
-    assert not cert.contains(np.zeros((1, 3))).any()
+    monkeypatch.setattr(certify_mod.StructureSDP, "solve", fake_solve)
+    for solver in ("cvxpy", "clarabel"):
+        cert = certify(net, theorem="local", d=0.4, k_xi=kxi, solver=solver)
+        assert cert.status == "not_certified" and not cert.certified, solver
+        assert expect in cert.reason
+        assert not cert.contains(np.zeros((1, 3))).any()
 
 
 def test_sound_tight_thm3_is_sound_and_never_narrower() -> None:
