@@ -810,13 +810,15 @@ def solve_lowrank(
     max_iter: int = 500,
     proof_radius: float = 1e8,
     method: str = "primal-dual",
+    multiplier_penalty: float = 1e-8,
 ) -> SDPResult:
     """Interior-point method exploiting factored coefficients ``F_ki = U_k D_ki U_k'``.
 
     ``method="primal-dual"`` (default): :func:`solve_primal_dual` with ``tol_feas =
     tol_gap_rel``, ``min(max_iter, 150)`` iterations and ``proof_radius`` (tens of iterations
     where the barrier method needs hundreds to thousands; ``y0``, ``tol_gap_abs``, ``mu`` and
-    ``tol_infeas`` are the barrier method's). Problems with a log-det objective, and
+    ``tol_infeas`` are the barrier method's; ``multiplier_penalty`` is the primal-dual
+    method's). Problems with a log-det objective, and
     ``method="barrier"``, use the barrier method below.
 
     Barrier method:
@@ -876,6 +878,7 @@ def solve_lowrank(
             tol_feas=tol_gap_rel,
             max_iter=min(max_iter, 150),
             proof_radius=proof_radius,
+            multiplier_penalty=multiplier_penalty,
         )
     t_start = time.perf_counter()
     n = problem.n_vars
@@ -1214,7 +1217,11 @@ def solve_primal_dual(
     ]
     S = [x.copy() for x in X]
     y = np.zeros(n)
-    info: dict[str, Any] = {"nu": nu, "method": "primal-dual"}
+    info: dict[str, Any] = {
+        "nu": nu,
+        "method": "primal-dual",
+        "multiplier_penalty": float(multiplier_penalty),
+    }
     status, iters = "max_iterations", 0
     for it in range(1, max_iter + 1):
         iters = it
@@ -1899,6 +1906,16 @@ class StructureSDP:
         )
         res = solve_lowrank(pb, **options)
         self.n_solves += 1
+        penalty = options.get("multiplier_penalty", 1e-8)
+        if res.status in ("numerical_error", "max_iterations") and penalty < 1e-6 and "method" not in options:
+            # the dual residual stalled (huge multipliers): once more with a 100x larger penalty
+            # on the multipliers (primal-dual method, solve_primal_dual's multiplier_penalty)
+            first = res
+            res = solve_lowrank(pb, **dict(options, multiplier_penalty=1e-6))
+            res.solve_time += first.solve_time
+            res.iterations += first.iterations
+            res.info["first_status"] = first.status
+            self.n_solves += 1
         info = {"status": res.status, "solve_time_s": res.solve_time, "iterations": res.iterations}
         info.update({k: v for k, v in res.info.items() if isinstance(v, (int, float, bool, str))})
         return res.status, res.y, info

@@ -62,6 +62,10 @@ def _case(name: str) -> tuple[Network, dict]:
     if name == "mimo thm2":
         net, plant, k = _mimo()
         return net, dict(theorem="local", d=0.3, plant=plant, k_xi=k, reference=[0.05, -0.05])
+    if name == "default thm2":  # the shipped network: w0 = [x; r] and a clip layer
+        from gym_nntrack.network import default_network
+
+        return default_network(), dict(theorem="local")
     if name == "mimo thm3":
         net, plant, k = _mimo()
         return net, dict(theorem="reference-set", d=0.3, plant=plant, k_xi=k, objective="range")
@@ -97,9 +101,20 @@ def test_direct_clarabel_matches_cvxpy(name: str) -> None:
 
 
 @pytest.mark.parametrize(
-    "name", ["thm1 infeasible", "thm1 stable plant", "thm2", "thm3 trace", "regulation thm2"]
+    "name",
+    [
+        "thm1 infeasible",
+        "thm1 stable plant",
+        "thm2",
+        "thm2 reference",
+        "thm2 infeasible",
+        "thm3 trace",
+        "regulation thm2",
+        "mimo thm2",
+        "default thm2",
+    ],
 )
-def test_lowrank_agrees_where_it_converges(name: str) -> None:
+def test_lowrank_agrees_with_cvxpy(name: str) -> None:
     net, kw = _case(name)
     ref = certify(net, solver="cvxpy", **kw)
     got = certify(net, solver="lowrank", **kw)
@@ -110,8 +125,8 @@ def test_lowrank_agrees_where_it_converges(name: str) -> None:
         np.testing.assert_allclose(got.trace_P, ref.trace_P, rtol=1e-4)
 
 
-@pytest.mark.parametrize("name", ["mimo thm2", "thm3 range paper"])
-def test_lowrank_is_honest_where_it_does_not_converge(name: str) -> None:
+@pytest.mark.parametrize("name", ["mimo thm3", "thm3 range paper"])
+def test_lowrank_is_certified_only_when_optimal_and_verified(name: str) -> None:
     """Certified only with status optimal and a passing verification; otherwise said why."""
     net, kw = _case(name)
     got = certify(net, solver="lowrank", **kw)
