@@ -314,3 +314,79 @@ class TrackingTask:
             "reward_weights": {"q_y": self.q_y, "q_x": self.q_x, "rho": self.rho},
             "termination_penalty": self.termination_penalty,
         }
+
+
+class TaskAttributes:
+    """The attributes both envs expose from their :class:`TrackingTask` and state arrays.
+
+    A certificate (and the reference governor) reads from these what the policy sees and
+    what the loop does: plant, loop, ``k_xi``, action clip, saturation, observation maps.
+    Subclasses set ``task``, ``_xt`` (``None`` before ``reset``), ``_r_req`` and ``_r_app``;
+    the state and reference properties are copies (single env: ``(n,)``, vector env:
+    ``(num_envs, n)``).
+    """
+
+    task: TrackingTask
+    _xt: FloatArray | None
+    _r_req: FloatArray
+    _r_app: FloatArray
+
+    @property
+    def plant(self) -> Plant:
+        """The plant."""
+        return self.task.plant
+
+    @property
+    def loop(self) -> TrackingLoop:
+        """The tracking loop whose ``step`` the env reproduces exactly."""
+        return self.task.loop
+
+    @property
+    def k_xi(self) -> FloatArray:
+        """Integrator gain ``(n_r, n_r)``."""
+        return self.task.loop.k_xi
+
+    @property
+    def a_max(self) -> FloatArray:
+        """Action clip bound ``(n_u,)``."""
+        return self.task.a_max
+
+    @property
+    def u_max(self) -> FloatArray | None:
+        """Plant input saturation ``(n_u,)`` or None (off, the default)."""
+        return self.task.u_max
+
+    @property
+    def Hx(self) -> FloatArray:
+        """Observation map of the plant state: ``obs = Hx x + Hr r_applied``."""
+        return self.task.Hx
+
+    @property
+    def Hr(self) -> FloatArray:
+        """Observation map of the applied reference."""
+        return self.task.Hr
+
+    @property
+    def observation_mode(self) -> ObservationMode:
+        """``"state"`` or ``"output_error"``."""
+        return self.task.observation_mode
+
+    @property
+    def xt(self) -> FloatArray:
+        """Copy of the augmented state ``[x; xi]``."""
+        return self._require_state().copy()
+
+    @property
+    def reference_requested(self) -> FloatArray:
+        """Copy of the requested reference."""
+        return self._r_req.copy()
+
+    @property
+    def reference_applied(self) -> FloatArray:
+        """Copy of the applied reference (in the loop and the observation)."""
+        return self._r_app.copy()
+
+    def _require_state(self) -> FloatArray:
+        if self._xt is None:
+            raise RuntimeError("call reset() before step() or reading the state")
+        return self._xt

@@ -14,8 +14,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.envs.task import ObservationMode, TrackingTask
-from gym_nntrack.loop import TrackingLoop
+from gym_nntrack.envs.task import ObservationMode, TaskAttributes, TrackingTask
 from gym_nntrack.plant import Plant
 
 __all__ = ["LinearTrackingEnv"]
@@ -23,7 +22,7 @@ __all__ = ["LinearTrackingEnv"]
 FloatArray = NDArray[np.float64]
 
 
-class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     """Offset-free setpoint tracking of a linear plant with an integrator (Pauli et al. 2021).
 
     ## Description
@@ -173,67 +172,6 @@ class LinearTrackingEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._cands: FloatArray | None = None
         self._ptr = 0
         self._renderer: Any = None
-
-    # ------------------------------------------------------------ attributes
-    @property
-    def plant(self) -> Plant:
-        """The plant."""
-        return self.task.plant
-
-    @property
-    def loop(self) -> TrackingLoop:
-        """The tracking loop whose ``step`` this env reproduces exactly."""
-        return self.task.loop
-
-    @property
-    def k_xi(self) -> FloatArray:
-        """Integrator gain ``(n_r, n_r)``."""
-        return self.task.loop.k_xi
-
-    @property
-    def a_max(self) -> FloatArray:
-        """Action clip bound ``(n_u,)``."""
-        return self.task.a_max
-
-    @property
-    def u_max(self) -> FloatArray | None:
-        """Plant input saturation ``(n_u,)`` or None (off, the default)."""
-        return self.task.u_max
-
-    @property
-    def Hx(self) -> FloatArray:
-        """Observation map of the plant state: ``obs = Hx x + Hr r_applied``."""
-        return self.task.Hx
-
-    @property
-    def Hr(self) -> FloatArray:
-        """Observation map of the applied reference."""
-        return self.task.Hr
-
-    @property
-    def observation_mode(self) -> ObservationMode:
-        """``"state"`` or ``"output_error"``."""
-        return self.task.observation_mode
-
-    @property
-    def xt(self) -> FloatArray:
-        """Copy of the augmented state ``[x; xi]``."""
-        return self._require_state().copy()
-
-    @property
-    def reference_requested(self) -> FloatArray:
-        """Copy of the requested reference ``(n_r,)``."""
-        return self._r_req.copy()
-
-    @property
-    def reference_applied(self) -> FloatArray:
-        """Copy of the applied reference ``(n_r,)`` (in the loop and the observation)."""
-        return self._r_app.copy()
-
-    def _require_state(self) -> FloatArray:
-        if self._xt is None:
-            raise RuntimeError("call reset() before step() or reading the state")
-        return self._xt
 
     # ------------------------------------------------------------ references
     def set_applied_reference(self, r: ArrayLike) -> NDArray[np.float32]:

@@ -18,8 +18,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.envs.task import SETPOINT_CHUNK, ObservationMode, TrackingTask
-from gym_nntrack.loop import TrackingLoop
+from gym_nntrack.envs.task import SETPOINT_CHUNK, ObservationMode, TaskAttributes, TrackingTask
 from gym_nntrack.plant import Plant
 
 __all__ = ["LinearTrackingVectorEnv"]
@@ -27,7 +26,9 @@ __all__ = ["LinearTrackingVectorEnv"]
 FloatArray = NDArray[np.float64]
 
 
-class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[Any]]):
+class LinearTrackingVectorEnv(
+    TaskAttributes, VectorEnv[NDArray[np.float32], NDArray[np.float32], NDArray[Any]]
+):
     """Native vector version of :class:`~gym_nntrack.envs.tracking.LinearTrackingEnv`.
 
     Parameters
@@ -112,66 +113,6 @@ class LinearTrackingVectorEnv(VectorEnv[NDArray[np.float32], NDArray[np.float32]
         self._ptr = np.zeros(N, dtype=np.int64)
 
     # ------------------------------------------------------------ attributes
-    @property
-    def plant(self) -> Plant:
-        """The plant."""
-        return self.task.plant
-
-    @property
-    def loop(self) -> TrackingLoop:
-        """The tracking loop (its ``step`` on the batch is what this env computes)."""
-        return self.task.loop
-
-    @property
-    def k_xi(self) -> FloatArray:
-        """Integrator gain ``(n_r, n_r)``."""
-        return self.task.loop.k_xi
-
-    @property
-    def a_max(self) -> FloatArray:
-        """Action clip bound ``(n_u,)``."""
-        return self.task.a_max
-
-    @property
-    def u_max(self) -> FloatArray | None:
-        """Plant input saturation ``(n_u,)`` or None (off)."""
-        return self.task.u_max
-
-    @property
-    def Hx(self) -> FloatArray:
-        """Observation map of the plant state."""
-        return self.task.Hx
-
-    @property
-    def Hr(self) -> FloatArray:
-        """Observation map of the applied reference."""
-        return self.task.Hr
-
-    @property
-    def observation_mode(self) -> ObservationMode:
-        """``"state"`` or ``"output_error"``."""
-        return self.task.observation_mode
-
-    @property
-    def xt(self) -> FloatArray:
-        """Copy of the augmented states ``(num_envs, n_xt)``."""
-        return self._require_state().copy()
-
-    @property
-    def reference_requested(self) -> FloatArray:
-        """Copy of the requested references ``(num_envs, n_r)``."""
-        return self._r_req.copy()
-
-    @property
-    def reference_applied(self) -> FloatArray:
-        """Copy of the applied references ``(num_envs, n_r)``."""
-        return self._r_app.copy()
-
-    def _require_state(self) -> FloatArray:
-        if self._xt is None:
-            raise RuntimeError("call reset() before step() or reading the state")
-        return self._xt
-
     # ------------------------------------------------------------ references
     def _batch_reference(self, r: ArrayLike) -> FloatArray:
         arr = np.asarray(r, dtype=np.float64)
