@@ -41,6 +41,7 @@ __all__ = [
     "split_layers",
     "steady_state_set",
     "set_chord_sectors",
+    "certificate_sectors",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -253,3 +254,41 @@ def set_chord_sectors(network: Network, box: Sectors, s_lo: ArrayLike, s_hi: Arr
         al.append(np.minimum(a1, a2))
         be.append(b1)
     return Sectors(_stack(al), _stack(be), box.v_lo.copy(), box.v_hi.copy(), "sound-tight")
+
+
+def certificate_sectors(
+    network: Network,
+    theorem: str,
+    rule: SectorRule,
+    vstar: ArrayLike | None,
+    d: ArrayLike | None,
+    G_r: ArrayLike | None = None,
+    rho: float = 0.0,
+) -> Sectors:
+    """The sectors a certificate of ``theorem`` uses under ``rule`` (one definition for
+    :func:`gym_nntrack.certify` and :meth:`gym_nntrack.Certificate.verify`).
+
+    - Thm 1 (``"global"``): the global slope bounds;
+    - Thm 2 (``"local"``): chords about the steady state ``vstar`` over the boxes of ``d``;
+    - Thm 3 (``"reference-set"``): ``"sound"`` every chord inside the boxes (valid for every
+      steady state of the certified set), ``"paper"`` chords about ``v*(r_nom)`` only (the
+      paper's procedure, not sound for ``r != r_nom``), ``"sound-tight"`` chords between the
+      boxes and the steady states of the reference ball of radius ``rho`` (``G_r`` is the
+      first-layer reference row ``W^0 (Hx M + Hr)``).
+    """
+    if theorem == "global":
+        return global_sectors(network)
+    if vstar is None or d is None:
+        raise ValueError(f"{theorem} sectors need the steady state and d")
+    if theorem == "local":
+        return chord_sectors(network, vstar, d, "sound")
+    if rule == "paper":
+        return chord_sectors(network, vstar, d, "paper")
+    v1 = np.asarray(vstar, dtype=np.float64)[: network.layer_sizes[0]]
+    box = box_sectors(network, v1, d)
+    if rule == "sound-tight":
+        if G_r is None:
+            raise ValueError("sound-tight sectors need the first-layer reference row G_r")
+        s_lo, s_hi = steady_state_set(network, v1, G_r, rho)
+        return set_chord_sectors(network, box, s_lo, s_hi)
+    return box

@@ -27,14 +27,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.bounds import (
-    Sectors,
-    box_sectors,
-    chord_sectors,
-    global_sectors,
-    set_chord_sectors,
-    steady_state_set,
-)
+from gym_nntrack.bounds import Sectors, certificate_sectors
 from gym_nntrack.lmi import (
     THEOREMS,
     lmi_structure,
@@ -359,7 +352,7 @@ class Certificate:
         """Sectors and boxes from the stored network, plant, ``d`` and reference(s)."""
         net, loop = self.network, TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
         if self.theorem == "global":
-            return global_sectors(net)
+            return certificate_sectors(net, "global", "global", None, None)
         if self.d is None:
             raise CertificateError("a local certificate needs d")
         if self.theorem == "local":
@@ -379,21 +372,16 @@ class Certificate:
                     )
                 vs, _ = net.forward_layers(net.input(self.x_star, self.reference))
                 v = np.concatenate(vs)
-            return chord_sectors(net, v, self.d, "sound")
+            return certificate_sectors(net, self.theorem, "sound", v, self.d)
         assert self.r_nom is not None
         ss = loop.steady_state(self.r_nom, net)
-        n1 = net.layer_sizes[0]
-        if self.sectors == "paper":
-            return chord_sectors(net, ss.v, self.d, "paper")
-        box = box_sectors(net, ss.v[:n1], self.d)
+        G_r = None
         if self.sectors == "sound-tight":
             if self.rho is None or not self.rho > 0:
                 raise CertificateError("a sound-tight certificate needs its reference radius rho")
             assert loop.M is not None and net.Hx is not None and net.Hr is not None
             G_r = net.weights[0] @ (net.Hx @ loop.M + net.Hr)
-            s_lo, s_hi = steady_state_set(net, ss.v[:n1], G_r, self.rho)
-            return set_chord_sectors(net, box, s_lo, s_hi)
-        return box
+        return certificate_sectors(net, self.theorem, self.sectors, ss.v, self.d, G_r, self.rho or 0.0)
 
     def _check(self) -> dict[str, float]:
         """The solver-independent checks (any status); raises :class:`CertificateError`."""

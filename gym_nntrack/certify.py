@@ -29,14 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from gym_nntrack.bounds import (
-    Sectors,
-    box_sectors,
-    chord_sectors,
-    global_sectors,
-    set_chord_sectors,
-    steady_state_set,
-)
+from gym_nntrack.bounds import Sectors, certificate_sectors
 from gym_nntrack.certificate import Certificate, CertificateError
 from gym_nntrack.lmi import (
     DEFAULT_EPS,
@@ -277,7 +270,7 @@ def certify(
     n_r = plant.n_r
     n1 = net.layer_sizes[0]
 
-    ref = rnom = x_star = None
+    ref = rnom = x_star = v_star = G_r = None
     d_vec = None
     if theorem != "global":
         d_vec = _vec(DEFAULT_D if d is None else d, n1, "d")
@@ -294,10 +287,6 @@ def certify(
             raise ValueError(f"regulation mode: {exc}") from exc
         x_star = ss.x
         v_star = ss.v
-
-        def make_sectors(dd: np.ndarray) -> Sectors:
-            return chord_sectors(net, v_star, dd, "sound")
-
         rule = "sound"
     elif theorem == "reference-set":
         rnom = loop.reference(_vec(0.0 if r_nom is None else r_nom, n_r, "r_nom"))
@@ -306,33 +295,14 @@ def certify(
         ss = loop.steady_state(rnom, net)
         x_star = ss.x
         v_star = ss.v
-        if sectors == "paper":
-
-            def make_sectors(dd: np.ndarray) -> Sectors:
-                return chord_sectors(net, v_star, dd, "paper")
-
-        elif sectors == "sound-tight":
-            assert structure_problem.structure.H is not None
-            G_r = structure_problem.structure.H[:, loop.n_xt :]
-
-            def make_sectors(dd: np.ndarray, rho: float = 0.0) -> Sectors:
-                box = box_sectors(net, v_star[:n1], dd)
-                s_lo, s_hi = steady_state_set(net, v_star[:n1], G_r, rho)
-                return set_chord_sectors(net, box, s_lo, s_hi)
-
-        else:
-
-            def make_sectors(dd: np.ndarray) -> Sectors:
-                return box_sectors(net, v_star[:n1], dd)
-
         rule = sectors
+        assert structure_problem.structure.H is not None
+        G_r = structure_problem.structure.H[:, loop.n_xt :]
     else:
-        gs = global_sectors(net)
-
-        def make_sectors(dd: np.ndarray) -> Sectors:
-            return gs
-
         rule = "global"
+
+    def make_sectors(dd: np.ndarray | None, rho: float = 0.0) -> Sectors:
+        return certificate_sectors(net, theorem, rule, v_star, dd, G_r, rho)
 
     base = dict(
         theorem=theorem,
@@ -362,7 +332,7 @@ def certify(
         if rule == "sound-tight":  # search d with the box rule, then the reference ball at the best d
 
             def search_sectors(dd: np.ndarray) -> Sectors:
-                return box_sectors(net, v_star[:n1], dd)
+                return certificate_sectors(net, theorem, "sound", v_star, dd)
 
             search_base = dict(base, sectors="sound")
         d_vec, search_report = optimize_d_search(
@@ -375,7 +345,7 @@ def certify(
         cert = _rho_search(
             structure_problem,
             make_sectors,
-            box_sectors(net, v_star[:n1], d_vec),
+            certificate_sectors(net, theorem, "sound", v_star, d_vec),
             d_vec,
             base,
             eps,
