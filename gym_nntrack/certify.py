@@ -410,7 +410,9 @@ def _solve_once(
         how = f"{'scaled' if scaled else 'unscaled'} eps={cur_eps:g}{' re-centred' if recenter else ''}"
         label = f"{how}: {sol.status}"
         if sol.status in ("infeasible", "infeasible_inaccurate"):
-            if attempt == 0:
+            # only a proven infeasibility is reported as "infeasible"; an inexact one is just
+            # "not certified" (after the remaining attempts)
+            if attempt == 0 and sol.status == "infeasible":
                 return Certificate(
                     status="infeasible",
                     reason=f"the LMIs of {name} are infeasible with margin eps = {cur_eps:g} for these "

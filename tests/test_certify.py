@@ -239,6 +239,7 @@ def test_bad_arguments_are_clear_errors() -> None:
         ("optimal_inaccurate", False, "not optimal"),
         ("solver_error", False, "without a solution"),
         ("unbounded", False, "without a solution"),
+        ("infeasible_inaccurate", False, "infeasible_inaccurate"),  # not a proof: not "infeasible"
     ],
 )
 def test_failing_solves_are_never_certified(monkeypatch, status: str, corrupt: bool, expect: str) -> None:
@@ -248,7 +249,7 @@ def test_failing_solves_are_never_certified(monkeypatch, status: str, corrupt: b
     assert good.certified
 
     def fake_solve(self, sectors, d=None, **kw):
-        if status in ("solver_error", "unbounded"):
+        if status in ("solver_error", "unbounded", "infeasible_inaccurate"):
             return LMISolution(status, None, None, None, float("nan"), {"name": "fake", "status": status})
         P = good.P * (np.diag([1.0, 1.0, 0.01]) if corrupt else 1.0)
         return LMISolution(status, P, None, good.lam, 1.0, {"name": "fake", "status": status})
