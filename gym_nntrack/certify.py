@@ -423,6 +423,9 @@ def _solve_once(
                     **base,
                 )
             failures.append(label)
+            last = last or Certificate(
+                status="not_certified", reason="", solver=info, eps=cur_eps, **sec_fields, **base
+            )
             continue
         if sol.P is None or sol.lam is None:
             failures.append(f"{label} without a solution")
