@@ -388,10 +388,18 @@ def _solve_once(
     failures: list[str] = []
     fallback: Certificate | None = None
     last: Certificate | None = None
-    for attempt, (scaled, mult, recenter) in enumerate(_LADDER):
+    tried: set[tuple[bool, float]] = set()
+    ladder = _LADDER
+    if isinstance(prob, StructureSDP) and not prob.recentres:
+        # no re-centring step: instead, one more attempt with a larger margin (its multipliers,
+        # and so the floating-point error bound of the check, are larger than Clarabel's)
+        ladder = _LADDER + ((True, 300.0, None),)
+    for attempt, (scaled, mult, recenter) in enumerate(ladder):
         cur_eps = float(eps) * mult
-        if recenter is not None and isinstance(prob, StructureSDP) and not prob.recentres:
-            continue  # the same solve as an earlier attempt
+        if isinstance(prob, StructureSDP) and not prob.recentres:
+            if (scaled, mult) in tried:
+                continue  # no re-centring step: the same solve as an earlier attempt
+            tried.add((scaled, mult))
         sol = prob.solve(
             sec,
             d,
