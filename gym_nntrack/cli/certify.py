@@ -135,24 +135,10 @@ def run_verify(args: argparse.Namespace) -> int:
     from gym_nntrack.certificate import Certificate, CertificateError, CertificateFormatError
 
     try:
-        with open(args.certificate, encoding="utf-8") as fh:
-            json.load(fh)
-    except FileNotFoundError as exc:
-        raise ValueError(f"certificate file not found: {args.certificate!r}") from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"cannot read certificate {args.certificate!r}: {exc}") from exc
-    try:
-        cert = Certificate.load(args.certificate)
-    except CertificateFormatError as exc:
-        raise ValueError(str(exc)) from exc
-    except CertificateError as exc:
-        if args.json:
-            sys.stdout.write(json.dumps({"verified": False, "error": str(exc)}) + "\n")
-        else:
-            print(f"NOT VERIFIED: {exc}")
-        return 1
-    try:
+        cert = Certificate.load(args.certificate)  # a "certified" file is verified while loading
         margins = cert.verify()
+    except CertificateFormatError as exc:  # unreadable or malformed: bad input
+        raise ValueError(str(exc)) from exc
     except CertificateError as exc:
         if args.json:
             sys.stdout.write(json.dumps({"verified": False, "error": str(exc)}) + "\n")
