@@ -211,7 +211,9 @@ class Activation:
         for end, side in ((lo, -1), (hi, +1)):
             gap = end - vs
             ok = np.abs(gap) > 0
-            with np.errstate(divide="ignore", invalid="ignore"):
+            # a sub-normal gap overflows the error bound to inf: that end point then falls back
+            # to the (sound) derivative bound dmin_side below
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 chord = (self(end) - f_s) / np.where(ok, gap, 1.0)
                 err = 8.0 * _EPS * (np.abs(self(end)) + np.abs(f_s) + 1.0) / np.where(ok, np.abs(gap), 1.0)
             side_lo, side_hi = (end, vs) if side < 0 else (vs, end)
