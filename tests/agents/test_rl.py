@@ -14,8 +14,9 @@ from gym_nntrack import pendulum
 
 
 def test_ppo_runs_with_checkpoints(tmp_path: Path) -> None:
+    # progress_bar=True as the CLI's default: needs tqdm and rich, which the [rl] extra installs
     model = train(
-        "ppo", 1024, seed=0, checkpoint_dir=tmp_path, checkpoint_freq=512, progress_bar=False,
+        "ppo", 1024, seed=0, checkpoint_dir=tmp_path, checkpoint_freq=512, progress_bar=True,
         algo_kwargs={"n_steps": 256, "batch_size": 128, "n_epochs": 2},
     )  # fmt: skip
     assert model.num_timesteps >= 1024
