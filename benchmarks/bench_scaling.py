@@ -16,7 +16,10 @@ Methods: ``cvxpy+clarabel`` (gym_nntrack.lmi.LMIProblem, the straightforward for
 ``cvxpy+cvxopt`` (same problem, CVXOPT, if installed), ``clarabel`` (gym_nntrack.sdp direct
 conic assembly), ``lowrank`` (``gym_nntrack.sdp.solve_lowrank`` with its default, the
 primal-dual NT predictor-corrector method on the factored data, ``solve_primal_dual``) and
-``lowrank-barrier`` (the same function's primal barrier method, 500 Newton steps). The
+``lowrank-barrier`` (the same function's primal barrier method, 500 Newton steps), and
+``certify-lowrank``: ``gym_nntrack.certify(net, theorem="local", d, k_xi, solver="lowrank")``
+end to end, i.e. with ``Certificate.verify``'s floating-point error bound on the main LMI
+(status column: the ladder attempt that certified, the margin used and that bound). The
 speed-up column is against cvxpy+clarabel, or cvxpy+cvxopt where cvxpy+clarabel is skipped
 (both: the straightforward cvxpy formulation, same run). Sizes
 where a dense-PSD-cone solver needs minutes or GBs (DESIGN.md section 6) are skipped with the
@@ -39,7 +42,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-METHODS = ("cvxpy+clarabel", "cvxpy+cvxopt", "clarabel", "lowrank", "lowrank-barrier")
+METHODS = ("cvxpy+clarabel", "cvxpy+cvxopt", "clarabel", "lowrank", "lowrank-barrier", "certify-lowrank")
 DENSE_CONE_LIMIT_GB = 0.2  # skip dense-PSD-cone solvers whose scaling block exceeds this
 CVXOPT_MAX_N = 200  # DESIGN.md section 6: CVXOPT took 69 s at 2x128 (N = 259)
 
@@ -75,7 +78,7 @@ def run_one(name: str, method: str, repeat: int) -> dict:
     import numpy as np
     from networks import DATA, thm2_instance, unpack, verify
 
-    from gym_nntrack import Network
+    from gym_nntrack import Network, certify
     from gym_nntrack.bounds import chord_sectors
     from gym_nntrack.lmi import LMIProblem as CvxpyProblem
     from gym_nntrack.sdp import solve_clarabel, solve_lowrank
@@ -90,6 +93,7 @@ def run_one(name: str, method: str, repeat: int) -> dict:
     rss_base = _rss_mb()
     best: dict | None = None
     for _ in range(repeat):
+        extra: dict = {}
         t0 = time.perf_counter()
         inst = thm2_instance(name, net, k_xi, d)
         if method.startswith("cvxpy"):
@@ -101,6 +105,20 @@ def run_one(name: str, method: str, repeat: int) -> dict:
             st = sol.solver.get("solve_time_s")
             solver_time = float(st) if st is not None else float("nan")
             iters = sol.solver.get("iterations")
+        elif method == "certify-lowrank":
+            # end to end through the public API: problem build, solve (margin raised to the
+            # check's float-error bound), Certificate.verify's checks; "optimal" = certified
+            cert = certify(net, theorem="local", d=d, k_xi=k_xi, solver="lowrank")
+            status = "optimal" if cert.certified else cert.status
+            solver_time = float(cert.solver.get("solve_time_s", float("nan")))
+            iters = cert.solver.get("iterations")
+            P, lam = cert.P, cert.lam
+            extra = {
+                "certified": cert.certified,
+                "attempt": cert.solver.get("attempt"),
+                "eps_used": cert.eps,
+                "main_lmi_error_bound": cert.margins.get("main_lmi_error_bound"),
+            }
         elif method == "lowrank-barrier":
             res = solve_lowrank(inst.problem, method="barrier")
             status, solver_time, iters = res.status, res.solve_time, res.iterations
@@ -118,6 +136,7 @@ def run_one(name: str, method: str, repeat: int) -> dict:
             "status": status,
             "trace_P": float(np.trace(P)) if P is not None else None,
             **checks,
+            **extra,
         }
         if best is None or wall < best["wall_s"]:
             best = rec
@@ -191,6 +210,14 @@ def _fmt(x: object, spec: str) -> str:
 def _row(r: dict) -> str:
     if "wall_s" not in r:
         return f"| {r['size']} | {r['method']} | {r['status']} |" + " |" * 9
+    if r["method"] == "certify-lowrank":
+        status = (
+            f"certified (attempt {r['attempt']}, eps {r['eps_used']:.2g}, err bound "
+            f"{r['main_lmi_error_bound']:.2g})"
+            if r.get("certified")
+            else r["status"]
+        )
+        r = dict(r, status=status)
     return (
         f"| {r['size']} | {r['method']} | {r['status']} | {_fmt(r['wall_s'] * 1e3, '.1f')} ms"
         f" | {_fmt(r['solver_s'] * 1e3, '.1f')} ms | {_fmt(r['iterations'], 'd')}"

@@ -412,6 +412,8 @@ def _solve_once(
             **cvxpy_solver,
             **opts,
         )
+        # lowrank: the margin raised during the solve to the check's float-error bound
+        cur_eps = max(cur_eps, float(sol.solver.get("margin", cur_eps)))
         info = dict(
             sol.solver, backend=solver, eps=cur_eps, build_time_s=prob.build_time_s, attempt=attempt + 1
         )

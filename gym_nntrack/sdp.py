@@ -45,7 +45,9 @@ to use.
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -811,14 +813,15 @@ def solve_lowrank(
     proof_radius: float = 1e8,
     method: str = "primal-dual",
     multiplier_penalty: float = 1e-8,
+    margin_rule: Callable[[FloatArray], float] | None = None,
 ) -> SDPResult:
     """Interior-point method exploiting factored coefficients ``F_ki = U_k D_ki U_k'``.
 
     ``method="primal-dual"`` (default): :func:`solve_primal_dual` with ``tol_feas =
     tol_gap_rel``, ``min(max_iter, 150)`` iterations and ``proof_radius`` (tens of iterations
     where the barrier method needs hundreds to thousands; ``y0``, ``tol_gap_abs``, ``mu`` and
-    ``tol_infeas`` are the barrier method's; ``multiplier_penalty`` is the primal-dual
-    method's). Problems with a log-det objective, and
+    ``tol_infeas`` are the barrier method's; ``multiplier_penalty`` and ``margin_rule`` are
+    the primal-dual method's). Problems with a log-det objective, and
     ``method="barrier"``, use the barrier method below.
 
     Barrier method:
@@ -879,7 +882,10 @@ def solve_lowrank(
             max_iter=min(max_iter, 150),
             proof_radius=proof_radius,
             multiplier_penalty=multiplier_penalty,
+            margin_rule=margin_rule,
         )
+    if margin_rule is not None:
+        raise ValueError("margin_rule needs the primal-dual method (no log-det objective)")
     t_start = time.perf_counter()
     n = problem.n_vars
     y = np.zeros(n) if y0 is None else np.asarray(y0, dtype=np.float64).copy()
@@ -1158,6 +1164,12 @@ def _pd_corrector(
     return Rc
 
 
+#: relative duality gap below which :func:`solve_primal_dual` evaluates its ``margin_rule``
+_MARGIN_RULE_GAP = 1e-5
+#: the margin is raised to this multiple of the rule's value (head-room for the last iterations)
+_MARGIN_RULE_FACTOR = 1.5
+
+
 def solve_primal_dual(
     problem: LMIProblem,
     tol_gap_rel: float = 1e-6,
@@ -1165,6 +1177,7 @@ def solve_primal_dual(
     max_iter: int = 100,
     proof_radius: float = 1e8,
     multiplier_penalty: float = 1e-8,
+    margin_rule: Callable[[FloatArray], float] | None = None,
 ) -> SDPResult:
     """Infeasible-start primal-dual interior-point method on the factored data (Nesterov-Todd
     direction, Mehrotra predictor-corrector).
@@ -1196,6 +1209,16 @@ def solve_primal_dual(
     converges in 55 with it). The point returned is then optimal for ``c'y + penalty``; the
     penalty's value is ``info["penalty_term"]`` (``c'y`` is larger than the unpenalised optimum
     by at most that). ``0`` disables it.
+
+    ``margin_rule`` (optional): ``y -> m``, the margin that block 0 (``F0 = -eps I``, the main
+    LMI of :func:`lmi_problem_from_structure`) needs at ``y`` -- e.g. the floating-point error
+    bound of the caller's independent check. Once the relative gap is below
+    :data:`_MARGIN_RULE_GAP` (the multipliers near their final values), whenever ``m`` exceeds
+    the block's current margin ``eps`` it is raised to ``f m`` (``F0 = -f m I``,
+    ``f =`` :data:`_MARGIN_RULE_FACTOR`; the caller's problem is not modified) and the
+    infeasible-start iteration continues on the new data, so one run gives a point optimal for
+    the final margin, reported as ``info["margin"]`` (``info["margin_updates"]`` the number of
+    raises). The margin only grows: a solution is still feasible for every smaller one.
     """
     if problem.logdet_blocks:
         raise ValueError("the primal-dual method does not handle log-det objectives")
@@ -1222,6 +1245,13 @@ def solve_primal_dual(
         "method": "primal-dual",
         "multiplier_penalty": float(multiplier_penalty),
     }
+    margin_k = -1
+    if margin_rule is not None:
+        if 0 not in D.factored:
+            raise ValueError("margin_rule: block 0 of the problem must be a factored (main LMI) block")
+        margin_k = D.factored.index(0)
+        margin = float(problem.meta.get("eps", 0.0))
+        info.update(margin=margin, margin_updates=0)
     status, iters = "max_iterations", 0
     for it in range(1, max_iter + 1):
         iters = it
@@ -1234,6 +1264,19 @@ def solve_primal_dual(
         dinf = float(np.sqrt(_inner(rd, rd))) / norm_f0
         relgap = abs(pobj - dobj) / (1.0 + abs(pobj) + abs(dobj))
         info.update(pinf=pinf, dinf=dinf, relgap=relgap, mu=mu)
+        if margin_rule is not None and relgap <= _MARGIN_RULE_GAP:
+            need = float(margin_rule(y))
+            if need > margin:
+                # raise the main block's margin above need and go on from the current iterate
+                new = _MARGIN_RULE_FACTOR * need
+                blk = D.fblocks[margin_k]
+                D.fblocks[margin_k] = dataclasses.replace(
+                    blk, F0=blk.F0 - (new - margin) * np.eye(blk.F0.shape[0])
+                )
+                margin = new
+                info.update(margin=margin, margin_updates=info["margin_updates"] + 1)
+                F0 = D.astar(np.zeros(n), True)
+                continue
         if pinf <= tol_feas and dinf <= tol_feas and relgap <= tol_gap_rel:
             status = "optimal"
             break
@@ -1904,6 +1947,9 @@ class StructureSDP:
             q_weight=w_q,
             q_min=q_lo if self.nQ else None,
         )
+        options = dict(options)
+        if options.pop("adaptive_margin", True) and options.get("method", "primal-dual") == "primal-dual":
+            options.setdefault("margin_rule", self._margin_rule(a, b))
         res = solve_lowrank(pb, **options)
         self.n_solves += 1
         penalty = options.get("multiplier_penalty", 1e-8)
@@ -1919,6 +1965,26 @@ class StructureSDP:
         info = {"status": res.status, "solve_time_s": res.solve_time, "iterations": res.iterations}
         info.update({k: v for k, v in res.info.items() if isinstance(v, (int, float, bool, str))})
         return res.status, res.y, info
+
+    def _margin_rule(self, a: FloatArray, b: FloatArray) -> Callable[[FloatArray], float]:
+        """``y -> `` the floating-point error bound of the check of the main LMI at ``y``.
+
+        :meth:`gym_nntrack.certificate.Certificate.verify` accepts the main LMI when its largest
+        eigenvalue plus :func:`gym_nntrack.lmi.main_lmi_error_bound` is below zero. Both are
+        homogeneous of degree one in ``(P, Lambda)``, so the bound at the solver's (scaled)
+        variables is the margin the scaled main LMI needs; :func:`solve_primal_dual` raises the
+        margin above it before converging. The check itself is unchanged.
+        """
+        from gym_nntrack.lmi import main_lmi_error_bound
+
+        s = self.structure
+        nxt, n, nP = int(s.n_xt), int(s.n), self.nP
+
+        def rule(y: FloatArray) -> float:
+            P = unpack_symmetric(y, slice(0, nP), nxt)
+            return main_lmi_error_bound(s, P, np.maximum(y[nP : nP + n], 0.0), a, b)
+
+        return rule
 
     def _solution(
         self,

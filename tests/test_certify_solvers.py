@@ -222,3 +222,48 @@ def test_cli_solver_flag(capsys) -> None:
     np.testing.assert_allclose(outs["lowrank"], outs["cvxpy"], rtol=1e-4)
     with pytest.raises(SystemExit):
         main(["certify", str(AUTHORS), "--solver", "scs"])
+
+
+def _bench_net(name: str) -> tuple[Network, dict]:
+    data = Path(__file__).parents[1] / "benchmarks" / "data"
+    return Network.load(data / f"net_{name}.npz"), json.loads((data / "networks.json").read_text())[name]
+
+
+def test_lowrank_margin_follows_the_check_error_bound_in_one_attempt() -> None:
+    """2x32 benchmark net: the multipliers (~1e5) make verify()'s float-error bound larger than
+    the 1e-6 margin; the solver raises the margin to it during the solve, so attempt 1 certifies;
+    without the rule the 1e-6-margin point fails verification and the ladder needs more attempts."""
+    net, meta = _bench_net("2x32")
+    kw = dict(theorem="local", d=meta["d"], k_xi=meta["k_xi"], solver="lowrank")
+    cert = certify(net, **kw)
+    assert cert.certified and cert.solver["attempt"] == 1
+    assert cert.solver["margin_updates"] >= 1 and cert.eps > 1e-6
+    m = cert.verify()
+    assert m["main_lmi_max_eig"] + m["main_lmi_error_bound"] < 0
+    assert m["main_lmi_error_bound"] > 1e-6 / min(cert.d) ** 2  # the bound beats the requested margin
+    plain = certify(net, **kw, solver_options={"adaptive_margin": False})
+    assert plain.solver["attempt"] > 1 and "verification failed" in plain.reason
+    assert cert.trace_P <= plain.trace_P * (1 + 1e-3)
+
+
+def test_primal_dual_margin_rule_raises_only_the_main_block_of_a_copy() -> None:
+    from gym_nntrack.bounds import chord_sectors
+    from gym_nntrack.lmi import lmi_structure
+    from gym_nntrack.loop import TrackingLoop
+    from gym_nntrack.sdp import lmi_problem_from_structure, solve_primal_dual
+
+    net, meta = _bench_net("2x5")
+    loop = TrackingLoop(pendulum(), meta["k_xi"])
+    ss = loop.steady_state(np.zeros(1), net)
+    sec = chord_sectors(net, ss.v, meta["d"])
+    s = lmi_structure(net, loop, "local")
+    pb = lmi_problem_from_structure(s, sec.alpha, sec.beta, d=meta["d"], eps=1e-6)
+    F0 = pb.blocks[0].F0.copy()
+    res = solve_primal_dual(pb, margin_rule=lambda y: 1e-3)
+    assert res.status == "optimal" and res.info["margin_updates"] == 1
+    assert res.info["margin"] == pytest.approx(1.5e-3)
+    assert np.array_equal(pb.blocks[0].F0, F0)  # the caller's problem is untouched
+    # block 0 holds -F(P, Lam) - 1e-6 I: now at least the raised margin (up to the tolerance)
+    assert np.linalg.eigvalsh(pb.blocks[0].value(res.y)).min() >= 1.5e-3 - 1e-6 - 1e-5
+    plain = solve_primal_dual(pb)
+    assert np.linalg.eigvalsh(pb.blocks[0].value(plain.y)).min() < 1e-4
