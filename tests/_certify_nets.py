@@ -25,6 +25,23 @@ def lqr_gains() -> tuple[np.ndarray, float]:
     return K[:, :2].copy(), float(-K[0, 2])
 
 
+@cache
+def coupled_pendulums() -> tuple[Plant, np.ndarray, np.ndarray]:
+    """Two weakly coupled pendulums (2 inputs/outputs) and their LQR ``(plant, Kx, k_xi)``.
+
+    ``Kx, k_xi`` from ``control.dlqr`` of ``[[A, 0], [-C, I]]``; the loop is
+    ``u = -Kx x + k_xi xi``.
+    """
+    p = pendulum()
+    A = np.block([[p.A, 0.01 * np.eye(2)], [0.01 * np.eye(2), p.A]])
+    B = np.block([[p.B, np.zeros((2, 1))], [np.zeros((2, 1)), p.B]])
+    C = np.block([[p.C, np.zeros((1, 2))], [np.zeros((1, 2)), p.C]])
+    Aa = np.block([[A, np.zeros((4, 2))], [-C, np.eye(2)]])
+    Ba = np.vstack([B, np.zeros((2, 2))])
+    K, _, _ = control.dlqr(Aa, Ba, np.diag([10, 1, 10, 1, 1, 1.0]), np.eye(2))
+    return Plant(A, B, C, p.Ts), K[:, :4].copy(), -K[:, 4:].copy()
+
+
 def saturated_net(
     a: float = 1.0,
     scales: tuple[float, ...] = (0.6, 1.0, 1.5),

@@ -54,19 +54,11 @@ def coupled_pendulums_certificate(linear: bool):
     ``linear=True``: identity activations, so ``xt*(r)`` is affine in ``r`` (ellipsoid case);
     ``linear=False``: tanh layers and an output clip (nonlinear ``xt*(r)``).
     """
-    import control
+    from _certify_nets import coupled_pendulums
 
-    from gym_nntrack import Plant, certify
+    from gym_nntrack import certify
 
-    p = pendulum()
-    A = np.block([[p.A, 0.01 * np.eye(2)], [0.01 * np.eye(2), p.A]])
-    B = np.block([[p.B, np.zeros((2, 1))], [np.zeros((2, 1)), p.B]])
-    C = np.block([[p.C, np.zeros((1, 2))], [np.zeros((1, 2)), p.C]])
-    plant = Plant(A, B, C, p.Ts)
-    Aa = np.block([[A, np.zeros((4, 2))], [-C, np.eye(2)]])
-    Ba = np.vstack([B, np.zeros((2, 2))])
-    K, _, _ = control.dlqr(Aa, Ba, np.diag([10, 1, 10, 1, 1, 1.0]), np.eye(2))
-    Kx, kxi = K[:, :4], -K[:, 4:]
+    plant, Kx, kxi = coupled_pendulums()
     s = 2.0
     if linear:
         net = Network((-Kx, np.eye(2)), (np.zeros(2), np.zeros(2)), ("identity",))

@@ -6,10 +6,16 @@ import dataclasses
 import importlib
 from pathlib import Path
 
-import control
 import numpy as np
 import pytest
-from _certify_nets import boundary_points, lqr_gains, saturated_net, small_gain_net, stable_plant
+from _certify_nets import (
+    boundary_points,
+    coupled_pendulums,
+    lqr_gains,
+    saturated_net,
+    small_gain_net,
+    stable_plant,
+)
 
 from gym_nntrack import Network, Plant, certify, input_maps, pendulum
 from gym_nntrack.lmi import LMISolution
@@ -153,15 +159,7 @@ def test_global_certificate_on_a_stable_plant_with_clip() -> None:
 
 def test_mimo_plant_deep_network_and_clip() -> None:
     """Two coupled pendulums (2 inputs/outputs), a 3-hidden-layer net with an output clip."""
-    p = pendulum()
-    A = np.block([[p.A, 0.01 * np.eye(2)], [0.01 * np.eye(2), p.A]])
-    B = np.block([[p.B, np.zeros((2, 1))], [np.zeros((2, 1)), p.B]])
-    C = np.block([[p.C, np.zeros((1, 2))], [np.zeros((1, 2)), p.C]])
-    plant = Plant(A, B, C, p.Ts)
-    Aa = np.block([[A, np.zeros((4, 2))], [-C, np.eye(2)]])
-    Ba = np.vstack([B, np.zeros((2, 2))])
-    K, _, _ = control.dlqr(Aa, Ba, np.diag([10, 1, 10, 1, 1, 1.0]), np.eye(2))
-    Kx, kxi = K[:, :4], -K[:, 4:]
+    plant, Kx, kxi = coupled_pendulums()
     s = 2.0
     W0, W1, W2 = -Kx / s, np.eye(2), s * np.eye(2)
     net = Network((W0, W1, np.eye(2), W2), (np.zeros(2),) * 4, ("tanh", "identity", "tanh"))
