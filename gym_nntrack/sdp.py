@@ -462,13 +462,20 @@ def _eval_block(block: LMIBlock, y: FloatArray, s: float | None) -> _BlockEval |
     S = block.value(y)
     if s is not None:
         S = S - s * np.eye(block.size)
+    fact = _cholesky_logdet(S)
+    return None if fact is None else _BlockEval(fact[0], float(fact[1]))
+
+
+def _cholesky_logdet(S: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+    """Cholesky factor(s) and ``log det`` of a (stack of) matrices; ``None`` unless all are
+    numerically positive definite."""
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         return None
     if not np.all(np.isfinite(L)):
         return None
-    return _BlockEval(L, 2.0 * float(np.sum(np.log(np.diag(L)))))
+    return L, 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
 
 
 def _block_derivative_data(
@@ -590,13 +597,10 @@ class _Barrier:
             S = gr.F0 + gr.A @ y[gr.act]
             if s is not None:
                 S = S - s * np.eye(S.shape[1])
-            try:
-                L = np.linalg.cholesky(S)
-            except np.linalg.LinAlgError:
+            group = _cholesky_logdet(S)
+            if group is None:
                 return None
-            if not np.all(np.isfinite(L)):
-                return None
-            groups.append((L, 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)))
+            groups.append(group)
         return _Eval(fact, groups)
 
     def _weights(self, t: float, index: list[int]) -> FloatArray:
