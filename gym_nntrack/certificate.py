@@ -198,7 +198,8 @@ class Certificate:
     def reference_range(self) -> tuple[FloatArray, FloatArray]:
         """Per-component range of certified references ``(lo, hi)``, each ``(n_r,)``.
 
-        Thm 3: ``r_nom -+ sqrt(diag(Q^-1))`` (the r-extent of ``E_PQ``); Thm 2: ``(r, r)``;
+        Thm 3: ``r_nom -+ sqrt(diag(Q^-1))`` (the r-extent of ``E_PQ``), shrunk by a relative
+        ``1e-12`` so that the end points themselves pass :meth:`contains` despite rounding; Thm 2: ``(r, r)``;
         Thm 1: ``(-inf, inf)``. NaN when nothing is certified.
         """
         n_r = self.plant.n_r
@@ -210,7 +211,7 @@ class Certificate:
             assert self.reference is not None
             return self.reference.copy(), self.reference.copy()
         assert self.Q is not None and self.r_nom is not None
-        half = np.sqrt(np.diag(np.linalg.inv(self.Q)))
+        half = np.sqrt(np.diag(np.linalg.inv(self.Q))) * (1.0 - 1e-12)
         return self.r_nom - half, self.r_nom + half
 
     # ---------------------------------------------------------- set queries

@@ -65,15 +65,23 @@ SOLVERS = ("clarabel", "cvxpy", "lowrank")
 DEFAULT_SOLVER = "clarabel"
 _CACHE: OrderedDict[tuple[Any, ...], LMIProblem | StructureSDP] = OrderedDict()
 _CACHE_SIZE = 16
-#: solve attempts (scaled variables?, margin factor, re-centring slack): numerically hard
-#: instances get a re-centred point (objective within 0.1 % of the optimum, largest extra
-#: margin), the other scaling and more head-room; every attempt is verified independently
-_LADDER = (
-    (True, 1.0, None),
-    (False, 1.0, None),
-    (True, 1.0, 1e-3),
-    (False, 1.0, 1e-3),
-    (True, 30.0, 1e-3),
+#: Clarabel tolerances of every attempt (clarabel and cvxpy backends): CVXOPT's defaults (1e-7)
+#: instead of Clarabel's 1e-8, which its iterates often miss by a factor of 2-3 on these LMIs (the
+#: primal residual jumps at the last step and the solve ends "AlmostSolved"). Feasibility is
+#: decided by the independent verification, never by this tolerance; a 1e-7 relative gap
+#: changes trace P by less than the digits reported
+_CLARABEL_TOLERANCES: dict[str, float] = {"tol_feas": 1e-7, "tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7}
+#: solve attempts (scaled variables?, margin factor, re-centring slack, extra Clarabel settings):
+#: numerically hard instances get shorter steps, a re-centred point (objective within 0.1 % of
+#: the optimum, largest extra margin), the other scaling and more head-room; every attempt is
+#: verified independently. ``solver_options`` of the caller override the settings of every rung
+_LADDER: tuple[tuple[bool, float, float | None, dict[str, float]], ...] = (
+    (True, 1.0, None, {}),
+    (False, 1.0, None, {}),
+    (True, 1.0, None, {"max_step_fraction": 0.95}),
+    (True, 1.0, 1e-3, {}),
+    (False, 1.0, 1e-3, {}),
+    (True, 30.0, 1e-3, {}),
 )
 _THEOREM_NAMES = {"global": "Thm 1", "local": "Thm 2", "reference-set": "Thm 3"}
 
@@ -393,13 +401,17 @@ def _solve_once(
     if isinstance(prob, StructureSDP) and not prob.recentres:
         # no re-centring step: instead, one more attempt with a larger margin (its multipliers,
         # and so the floating-point error bound of the check, are larger than Clarabel's)
-        ladder = _LADDER + ((True, 300.0, None),)
-    for attempt, (scaled, mult, recenter) in enumerate(ladder):
+        ladder = _LADDER + ((True, 300.0, None, {}),)
+    lowrank = isinstance(prob, StructureSDP) and not prob.recentres
+    for attempt, (scaled, mult, recenter, settings) in enumerate(ladder):
         cur_eps = float(eps) * mult
-        if isinstance(prob, StructureSDP) and not prob.recentres:
+        if lowrank:
             if (scaled, mult) in tried:
-                continue  # no re-centring step: the same solve as an earlier attempt
+                continue  # no re-centring step or Clarabel settings: the same solve as before
             tried.add((scaled, mult))
+            rung_opts = opts
+        else:
+            rung_opts = {**_CLARABEL_TOLERANCES, **settings, **opts}
         sol = prob.solve(
             sec,
             d,
@@ -410,14 +422,17 @@ def _solve_once(
             scale=scaled,
             recenter=recenter,
             **cvxpy_solver,
-            **opts,
+            **rung_opts,
         )
         # lowrank: the margin raised during the solve to the check's float-error bound
         cur_eps = max(cur_eps, float(sol.solver.get("margin", cur_eps)))
         info = dict(
             sol.solver, backend=solver, eps=cur_eps, build_time_s=prob.build_time_s, attempt=attempt + 1
         )
+        if not lowrank:
+            info["settings"] = {k: v for k, v in rung_opts.items() if isinstance(v, (int, float, str, bool))}
         how = f"{'scaled' if scaled else 'unscaled'} eps={cur_eps:g}{' re-centred' if recenter else ''}"
+        how += "".join(f" {k}={v:g}" for k, v in settings.items())
         label = f"{how}: {sol.status}"
         if sol.status in ("infeasible", "infeasible_inaccurate"):
             # only a proven infeasibility is reported as "infeasible"; an inexact one is just

@@ -59,6 +59,11 @@ _REFINE_PIECES = 8
 #: inward offsets (in ulps) tried, in one certificate call, when the certificate's level rounds a
 #: refined boundary point to just above 1
 _INWARD = 2.0 ** np.arange(20)
+#: a new reference is accepted only at a certificate level ``<= _ACCEPT``: the same level
+#: evaluated in another batch shape (a user's ``certificate.level(xt, r)``) can round a few ulps
+#: higher, and an accepted boundary point must still read ``<= 1`` there. The previous
+#: ``r_hat`` (recursive feasibility) stays admissible up to 1 itself
+_ACCEPT = 1.0 - 16 * _EPS
 #: interior points of one refined cell
 _FRAC = np.linspace(0.0, 1.0, _REFINE_PIECES + 1)[1:-1]
 
@@ -319,13 +324,15 @@ class ReferenceGovernor:
     points, *locally* optimal; global optimality is not guaranteed in this case.
 
     **Numerical safety.** Every projected ``r_hat`` (``intervened=True``, ``certified=True``)
-    has been checked with the certificate's own ``level(xt, r_hat) <= 1`` (no tolerance); a
-    request passed through unchanged was either checked the same way or has a level at least
-    ``1e-9`` below 1. That check is one certificate call for all projected rows (a single
+    has been checked with the certificate's own ``level(xt, r_hat) <= 1 - 16 eps`` (16 ulps
+    of head-room, because the same level evaluated in another batch shape, as a user's
+    ``certificate.level(xt, r_hat)``, may round a few ulps higher); a request passed through
+    unchanged was either checked the same way or has a level at least ``1e-9`` below 1. That check is one certificate call for all projected rows (a single
     state is checked in the 1-D form ``level(xt, r_hat)``). If it fails for a refined point
     (the governor's and the certificate's arithmetic round differently at the boundary),
     points 1, 2, 4, ... ulps inwards are tried (one more call; picked with an 8 eps margin,
     accepted by the same check), then the closest admissible grid candidate that passes it.
+    The previous ``r_hat`` kept as fallback is reported certified up to a level of 1 itself.
 
     **Outside every certified ellipse.** When no admissible reference exists, the result has
     ``certified=False`` and ``applied`` holds the previous ``r_hat`` (or the request when there
@@ -533,7 +540,7 @@ class ReferenceGovernor:
             return GovernorResult(r_a, r_a.copy(), False, lev, np.inf, True)
         if self.theorem == "local" or lev <= 1.0 + 1e-9:  # boundary layer: the certificate decides
             lev = float(self._cert_level(xt_a[None], r_a[None])[0])
-            if lev <= 1.0:
+            if lev <= _ACCEPT:
                 return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
         res = self._slow(xt_a[None], r_a[None], None if prev is None else prev[None])
         return GovernorResult(
@@ -574,7 +581,7 @@ class ReferenceGovernor:
                 lev[near] = self._cert_level(xt_a[near], r_a[near])
         else:
             lev = self._cert_level(xt_a, r_a)
-        ok = lev <= 1.0
+        ok = lev <= _ACCEPT
         applied = r_a.copy()
         certified = ok.copy()
         level = lev.copy()
@@ -596,7 +603,7 @@ class ReferenceGovernor:
         if self.theorem == "local":
             cand = np.broadcast_to(self._ref, r.shape).copy()
             lev = self._cert_level(xt, cand)
-            found = lev <= 1.0
+            found = lev <= _ACCEPT
         elif self.n_r == 1:
             cand, found, checked = self._project_scalar(xt, r[:, 0], prev[:, 0])
             cand = cand[:, None]
@@ -732,7 +739,7 @@ class ReferenceGovernor:
         if np.any(found):
             idx = np.flatnonzero(found)
             levels[idx] = self._cert_level(xt[idx], out[idx, None])
-            bad = idx[~(levels[idx] <= 1.0) & np.isfinite(inner[idx])]
+            bad = idx[~(levels[idx] <= _ACCEPT) & np.isfinite(inner[idx])]
             if bad.size:  # 1, 2, 4, ... ulps inwards: every failing row in one certificate call
                 span = inner[bad] - out[bad]
                 cand = (
@@ -744,22 +751,22 @@ class ReferenceGovernor:
                 lev_c = self._cert_level(np.repeat(xt[bad], _INWARD.size, axis=0), cand.reshape(-1, 1))
                 # pick with a margin of 8 eps (other batch shapes round the level differently),
                 # then accept only what passes the same check as the refined points
-                ok_c = lev_c.reshape(cand.shape) <= 1.0 - 8 * _EPS
+                ok_c = lev_c.reshape(cand.shape) <= _ACCEPT - 8 * _EPS
                 first = np.argmax(ok_c, axis=1)
                 hit = bad[ok_c.any(axis=1)]
                 if hit.size:
                     pick = cand[ok_c.any(axis=1), first[ok_c.any(axis=1)]]
                     lev_p = self._cert_level(xt[hit], pick[:, None])
-                    good = lev_p <= 1.0
+                    good = lev_p <= _ACCEPT
                     out[hit[good]], levels[hit[good]] = pick[good], lev_p[good]
-            for i in idx[~(levels[idx] <= 1.0)]:
+            for i in idx[~(levels[idx] <= _ACCEPT)]:
                 found[i] = False
                 tries = [out[i] + t * (inner[i] - out[i]) for t in 10.0 ** np.arange(-14.0, 1.0)]
                 ci, feas_i = next((gc[k], gf[k]) for gr, gc, gf in groups for k in np.flatnonzero(gr == i))
                 order = np.argsort(np.abs(ci - r[i]), kind="stable")
                 for cand in [*(t for t in tries if np.isfinite(t)), *ci[order][feas_i[order]]]:
                     lev_c = self._cert_level(xt[i : i + 1], np.array([[cand]]))[0]
-                    if lev_c <= 1.0:
+                    if lev_c <= _ACCEPT:
                         out[i], found[i], levels[i] = cand, True, lev_c
                         break
         return out, found, levels
@@ -982,7 +989,7 @@ class ReferenceGovernor:
         return self._project_search(xt, r, prev)
 
     def _ok(self, xt: FloatArray, rho: FloatArray) -> bool:
-        return bool(self._cert_level(xt[None], rho[None])[0] <= 1.0)
+        return bool(self._cert_level(xt[None], rho[None])[0] <= _ACCEPT)
 
     def _project_ellipsoid(self, xt: FloatArray, r: FloatArray) -> FloatArray | None:
         """Exact projection onto ``{rho : (rho - c)' H (rho - c) <= gamma}`` (affine ``xt*``)."""

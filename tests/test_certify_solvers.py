@@ -267,3 +267,26 @@ def test_primal_dual_margin_rule_raises_only_the_main_block_of_a_copy() -> None:
     assert np.linalg.eigvalsh(pb.blocks[0].value(res.y)).min() >= 1.5e-3 - 1e-6 - 1e-5
     plain = solve_primal_dual(pb)
     assert np.linalg.eigvalsh(pb.blocks[0].value(plain.y)).min() < 1e-4
+
+
+@pytest.mark.parametrize("solver", ["clarabel", "cvxpy"])
+def test_clarabel_tolerances_per_attempt_and_user_override(solver: str) -> None:
+    """Every Clarabel attempt runs at the ladder's tolerances (1e-7) unless the caller overrides
+    them; the settings used are recorded in the certificate. At Clarabel's own 1e-8 the shipped
+    network's first Thm 2 solve ends AlmostSolved, so the certificate needs a later attempt."""
+    from gym_nntrack.network import default_network
+
+    net = default_network()
+    cert = certify(net, theorem="local", solver=solver)
+    assert cert.certified, cert.reason
+    assert cert.solver["settings"]["tol_feas"] == 1e-7
+    strict = certify(
+        net,
+        theorem="local",
+        solver=solver,
+        solver_options={"tol_feas": 1e-8, "tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8},
+    )
+    assert strict.solver["settings"]["tol_gap_rel"] == 1e-8
+    assert strict.certified and strict.solver["attempt"] > 1, strict.reason
+    assert "optimal_inaccurate" in strict.reason
+    assert strict.trace_P == pytest.approx(cert.trace_P, rel=1e-4)
