@@ -327,8 +327,9 @@ class ReferenceGovernor:
     has been checked with the certificate's own ``level(xt, r_hat) <= 1 - 16 eps`` (16 ulps
     of head-room, because the same level evaluated in another batch shape, as a user's
     ``certificate.level(xt, r_hat)``, may round a few ulps higher); a request passed through
-    unchanged was either checked the same way or has a level at least ``1e-9`` below 1. That check is one certificate call for all projected rows (a single
-    state is checked in the 1-D form ``level(xt, r_hat)``). If it fails for a refined point
+    unchanged was either checked the same way or has a level at least ``1e-9`` below 1.
+    That check is one certificate call for all projected rows (a single state is checked in
+    the 1-D form ``level(xt, r_hat)``). If it fails for a refined point
     (the governor's and the certificate's arithmetic round differently at the boundary),
     points 1, 2, 4, ... ulps inwards are tried (one more call; picked with an 8 eps margin,
     accepted by the same check), then the closest admissible grid candidate that passes it.
