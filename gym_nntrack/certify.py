@@ -9,11 +9,13 @@ cvxpy), ``"cvxpy"`` (:class:`gym_nntrack.lmi.LMIProblem`, compiled by cvxpy, Cla
 ``"lowrank"`` (:func:`gym_nntrack.sdp.solve_lowrank`); ``objective="logdet"`` always uses the
 cvxpy problem's majorisation-minimisation.
 
-Region-of-attraction optimisation (the paper's future work, issue item 5): with
-``optimize_d=True`` a search over ``d`` -- a common scale first, then per first-layer neuron --
-re-solves the same compiled problem and keeps the ``d`` with the largest certified set: the
-volume of ``E_P`` (Thm 2, score ``-log det P / 2``) or the reference range (Thm 3, score
-``sum log`` of the half-widths). The gain over the starting ``d`` is recorded in
+Region-of-attraction optimisation (the paper's future work): with ``optimize_d`` a search over
+``d`` -- a common scale first, then per first-layer neuron -- re-solves the same compiled
+problem and keeps the ``d`` with the largest certified set, measured by a score
+(:data:`D_SCORES`): ``"volume"`` of ``E_P`` (Thm 2, ``-log det P / 2``; the default for Thm 2),
+``"range"``, the reference range (Thm 3, ``sum log`` of the half-widths; the default for Thm 3),
+or ``"union"``, the volume of the union of the Thm 3 ellipses over the certified references
+(:meth:`Certificate.state_volume`). The gain over the starting ``d`` is recorded in
 ``certificate.solver["d_search"]``.
 """
 
@@ -53,11 +55,14 @@ __all__ = [
     "SOLVERS",
     "DEFAULT_SOLVER",
     "optimize_d_search",
+    "D_SCORES",
 ]
 
 #: default first-layer half-width (the paper's example, section 4: d_i = 0.345)
 DEFAULT_D = 0.345
 SECTOR_CHOICES = ("sound", "paper", "sound-tight")
+#: scores of the d search per theorem (the first is the default of ``optimize_d=True``)
+D_SCORES = {"local": ("volume",), "reference-set": ("range", "union")}
 #: solver backends: the direct Clarabel assembly (:class:`gym_nntrack.sdp.StructureSDP`), the cvxpy
 #: problem (:class:`gym_nntrack.lmi.LMIProblem`, Clarabel through cvxpy), the low-rank barrier method
 SOLVERS = ("clarabel", "cvxpy", "lowrank")
@@ -175,7 +180,7 @@ def certify(
     objective: str = "trace",
     plant: Plant | None = None,
     k_xi: ArrayLike = 1.0,
-    optimize_d: bool = False,
+    optimize_d: bool | str = False,
     *,
     q_weight: float = 1.0,
     eps: float = DEFAULT_EPS,
@@ -216,8 +221,10 @@ def certify(
         Default :func:`gym_nntrack.pendulum`.
     k_xi : float or (n_r, n_r) array
         Integrator gain.
-    optimize_d : bool
-        Search ``d`` for the largest certified set (module docstring).
+    optimize_d : bool or {"volume", "range", "union"}
+        Search ``d`` for the largest certified set (module docstring): ``True`` with the
+        theorem's default score (Thm 2 ``"volume"``, Thm 3 ``"range"``), or a score by name
+        (Thm 3 also ``"union"``: the volume of the union of the ellipses). Thm 1 has no ``d``.
     q_weight : float
         Weight of ``trace Q`` in the Thm 3 ``trace`` objective (1 = the paper's).
     eps : float
@@ -260,6 +267,7 @@ def certify(
         raise ValueError("objective 'range' needs theorem='reference-set'")
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
+    d_score = _d_score(optimize_d, theorem)
     if not isinstance(network, Network):
         raise TypeError(f"network must be a gym_nntrack.Network, got {type(network).__name__}")
     if not (np.isfinite(eps) and eps > 0) or not (np.isfinite(q_weight) and q_weight >= 0):
@@ -333,7 +341,7 @@ def certify(
         label += f" (logdet routed from {solver})"
     solver = label
     search_report = None
-    if optimize_d and theorem != "global":
+    if d_score is not None:
         assert d_vec is not None
         search_sectors = make_sectors
         search_base = base
@@ -346,7 +354,7 @@ def certify(
         d_vec, search_report = optimize_d_search(
             lambda dd: _solve_once(structure_problem, search_sectors, dd, search_base, eps, solver, opts),
             d_vec,
-            theorem,
+            d_score,
         )
     if rule == "sound-tight":
         assert d_vec is not None
@@ -609,25 +617,50 @@ def _repair(prob: LMIProblem, sol: LMISolution, d: np.ndarray | None) -> tuple[A
     return P, Q, lam
 
 
-def _score(cert: Certificate) -> float:
-    """Size of the certified set: log volume of E_P (Thm 2) or log reference range (Thm 3)."""
+def _d_score(optimize_d: bool | str, theorem: str) -> str | None:
+    """The score of the d search asked for by ``optimize_d`` (None: no search)."""
+    if isinstance(optimize_d, (bool, np.bool_)):
+        if not optimize_d or theorem == "global":
+            return None
+        return D_SCORES[theorem][0]
+    if not isinstance(optimize_d, str):
+        raise TypeError(f"optimize_d must be a bool or a score name, got {type(optimize_d).__name__}")
+    allowed = D_SCORES.get(theorem, ())
+    if optimize_d not in allowed:
+        known = sorted({x for v in D_SCORES.values() for x in v})
+        if optimize_d not in known:
+            raise ValueError(f"unknown d score {optimize_d!r}; use one of {', '.join(known)}")
+        raise ValueError(
+            f"d score {optimize_d!r} does not apply to theorem {theorem!r}"
+            + (f" (use {', '.join(allowed)})" if allowed else " (Thm 1 has no d)")
+        )
+    return optimize_d
+
+
+def _score(cert: Certificate, score: str) -> float:
+    """Log size of the certified set: ``"volume"`` of E_P (Thm 2), ``"range"`` (log of the
+    reference half-widths, Thm 3) or ``"union"`` (log volume of the union of the Thm 3 ellipses)."""
     if not cert.certified or cert.P is None:
         return -np.inf
-    if cert.theorem == "reference-set":
+    if score == "range":
         lo, hi = cert.reference_range
         return float(np.sum(np.log(0.5 * (hi - lo))))
+    if score == "union":
+        vol = cert.state_volume(n_references=129)
+        return float(np.log(vol)) if vol > 0 else -np.inf
     sign, logdet = np.linalg.slogdet(cert.P)
     return -0.5 * float(logdet) if sign > 0 else -np.inf
 
 
 def optimize_d_search(
-    attempt: Callable[[np.ndarray], Certificate], d0: np.ndarray, theorem: str
+    attempt: Callable[[np.ndarray], Certificate], d0: np.ndarray, score: str
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """Search ``d``: common scale on a log grid, golden refinement, then per-neuron steps.
 
-    Returns the best ``d`` and a report with the score at ``d0`` and at the best ``d``, the
-    gain factor (volume ratio for Thm 2, reference-range ratio for Thm 3) and the number of
-    solves. Every candidate is a full solve + verification of the one compiled problem.
+    Returns the best ``d`` and a report with the score (:data:`D_SCORES`) at ``d0`` and at the
+    best ``d``, the gain factor (ratio of volumes, of reference ranges or of union volumes)
+    and the number of solves. Every candidate is a full solve + verification of the one
+    compiled problem.
     """
     t0 = time.perf_counter()
     evals: dict[bytes, float] = {}
@@ -636,7 +669,7 @@ def optimize_d_search(
         key = np.round(dd, 12).tobytes()
         if key not in evals:
             try:
-                evals[key] = _score(attempt(dd))
+                evals[key] = _score(attempt(dd), score)
             except ValueError:
                 evals[key] = -np.inf
         return evals[key]
@@ -680,7 +713,7 @@ def optimize_d_search(
                         if val > best + 1e-9:
                             best_d, best, improved = cand, val, True
     report = {
-        "score": "log_volume" if theorem == "local" else "log_reference_half_width",
+        "score": score,
         "d_start": d0.tolist(),
         "score_start": s0 if np.isfinite(s0) else None,
         "d_best": best_d.tolist(),

@@ -248,6 +248,7 @@ def test_thm1_semantics() -> None:
     net = Network((0.2 * np.ones((2, 2)), 0.2 * np.ones((1, 2))), (np.zeros(2), np.zeros(1)))
     cert = certify(net, theorem="global", plant=plant, k_xi=0.1)
     assert cert.certified, cert.reason
+    assert np.isinf(cert.state_volume())
     lo, hi = cert.reference_range
     assert np.isneginf(lo).all() and np.isposinf(hi).all()
     assert cert.contains(np.full(3, 1e3), 5.0)
@@ -255,3 +256,43 @@ def test_thm1_semantics() -> None:
     d = json.loads(cert.to_json())
     assert d["reference_range"] == [["-inf"], ["inf"]]
     Certificate.from_dict(d).verify()
+
+
+def _hit_or_miss_union(cert: Certificate, n_refs: int, n: int, seed: int) -> float:
+    """Independent estimate of the Thm 3 union volume: uniform points in a bounding box,
+    a point counts when ``level(xt, r) <= 1`` for some reference of a grid (certificate.level)."""
+    lo, hi = cert.reference_range
+    refs = np.linspace(lo[0], hi[0], n_refs)[:, None]
+    stars = cert.xt_star(refs)
+    half = np.sqrt(np.diag(np.linalg.inv(cert.P)))
+    box_lo, box_hi = stars.min(axis=0) - half, stars.max(axis=0) + half
+    pts = np.random.default_rng(seed).uniform(box_lo, box_hi, (n, stars.shape[1]))
+    inside = (cert.level(pts[:, None, :], refs[None, :, :]) <= 1.0).any(axis=1)
+    return float(np.prod(box_hi - box_lo) * inside.mean())
+
+
+def test_state_volume_thm2_is_the_ellipsoid_volume() -> None:
+    cert = thm2()
+    n = cert.P.shape[0]
+    # unit ball volume in n dimensions times det(P)^-1/2, by a route independent of lgamma
+    ball = {2: np.pi, 3: 4.0 / 3.0 * np.pi, 4: np.pi**2 / 2}[n]
+    assert cert.state_volume() == pytest.approx(ball / np.sqrt(np.linalg.det(cert.P)), rel=1e-10)
+    failed = certify(saturated_net(), theorem="global", k_xi=lqr_gains()[1])
+    assert failed.P is None, failed.status
+    with pytest.raises(CertificateError, match="no certified set"):
+        failed.state_volume()
+
+
+def test_state_volume_thm3_union_of_ellipses() -> None:
+    cert = thm3()
+    vol = cert.state_volume()
+    assert vol == cert.state_volume()  # fixed draws: the same certificate, the same number
+    assert cert.P.shape == (3, 3)
+    single = 4.0 / 3.0 * np.pi / np.sqrt(np.linalg.det(cert.P))  # the slice at r_nom
+    assert vol >= single * (1 - 0.03)  # the union contains it
+    ref = _hit_or_miss_union(cert, n_refs=257, n=8000, seed=1)
+    assert vol == pytest.approx(ref, rel=0.06), (vol, ref, single)
+    other_seed = cert.state_volume(seed=3)
+    assert other_seed == pytest.approx(vol, rel=0.06) and other_seed != vol
+    with pytest.raises(ValueError, match="n_references"):
+        cert.state_volume(n_references=1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import math
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +173,10 @@ def test_mimo_plant_deep_network_and_clip() -> None:
     assert c3.certified, c3.reason
     assert c3.reference_range[0].shape == (2,)
     _monte_carlo(c3, n=500, steps=1500, seed=6)
+    # union of the ellipses over the 2-D reference set: contains the r_nom slice
+    n = c3.P.shape[0]
+    ball = np.pi ** (n / 2) / math.gamma(n / 2 + 1) / np.sqrt(np.linalg.det(c3.P))
+    assert c3.state_volume(n_references=65, n_samples=2048) >= 0.97 * ball
 
 
 def test_optimize_d_reuses_the_compiled_problem_and_gains() -> None:
@@ -296,3 +301,26 @@ def test_paper_sectors_can_be_unsound_the_default_is_not() -> None:
     sound = certify(net, theorem="reference-set", d=0.1, objective="range")
     assert sound.certified
     _monte_carlo(sound, n=1000, steps=1500, seed=8)
+
+
+def test_optimize_d_union_score_and_bad_scores() -> None:
+    _, kxi = lqr_gains()
+    net = saturated_net(gamma=0.7)
+    kw = dict(theorem="reference-set", d=0.345, k_xi=kxi, objective="range")
+    fixed = certify(net, **kw)
+    opt = certify(net, **kw, optimize_d="union")
+    rep = opt.solver["d_search"]
+    assert fixed.certified and opt.certified, opt.reason
+    assert rep["score"] == "union" and rep["gain"] >= 1.0
+    # the score is the union volume with the search's fixed draws: recomputed, it agrees
+    assert opt.state_volume(n_references=129) >= fixed.state_volume(n_references=129) * (1 - 1e-12)
+    np.testing.assert_allclose(
+        rep["gain"], opt.state_volume(n_references=129) / fixed.state_volume(n_references=129), rtol=1e-6
+    )
+    assert certify(net, **kw, optimize_d=True).solver["d_search"]["score"] == "range"
+    with pytest.raises(ValueError, match="does not apply"):
+        certify(net, theorem="local", k_xi=kxi, optimize_d="union")
+    with pytest.raises(ValueError, match="unknown d score"):
+        certify(net, **kw, optimize_d="area")
+    with pytest.raises(ValueError, match="Thm 1 has no d"):
+        certify(net, theorem="global", k_xi=kxi, optimize_d="volume")

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _certify_nets import saturated_net
+from _certify_nets import coupled_pendulums, saturated_net
 
+from gym_nntrack import Network, certify
 from gym_nntrack.cli import main
 from gym_nntrack.plant import pendulum
 
@@ -60,7 +61,33 @@ def test_optimize_d_and_plant_file(tmp_path, capsys) -> None:
     np.savez(plant, A=p.A, B=p.B, C=p.C, Ts=p.Ts)
     code, out, err = run(capsys, "certify", AUTHORS, "--no-integrator", "--optimize-d", "--plant", str(plant))
     assert code == 0, err
-    assert "d search: gain" in out
+    assert "d search (volume): gain" in out and "state volume (ellipsoid E_P)" in out
+
+
+def test_mimo_k_xi_matrix_and_union_score(tmp_path, capsys) -> None:
+    """``--k-xi`` as a row-major matrix for a 2-output plant: the same certificate as the API."""
+    plant, Kx, kxi = coupled_pendulums()
+    plant_file, net_file = tmp_path / "plant.npz", tmp_path / "net.npz"
+    np.savez(plant_file, A=plant.A, B=plant.B, C=plant.C, Ts=plant.Ts)
+    net = Network((-Kx / 2.0, 2.0 * np.eye(2)), (np.zeros(2), np.zeros(2)))
+    net.save(net_file)
+    ref = certify(net, theorem="reference-set", d=0.3, plant=plant, k_xi=kxi, objective="range")
+    assert ref.certified, ref.reason
+    argv = ["certify", str(net_file), "--plant", str(plant_file), "--theorem", "reference-set"]
+    argv += ["--d", "0.3", "--objective", "range", "--json", "--k-xi", *map(str, kxi.ravel())]
+    code, out, err = run(capsys, *argv)
+    assert code == 0, err
+    data = json.loads(out)
+    np.testing.assert_array_equal(np.array(data["k_xi"]), kxi)
+    assert data["trace_P"] == pytest.approx(ref.trace_P, rel=1e-9)
+    code, out, err = run(capsys, *argv[:-5], "--k-xi", *map(str, np.diag(kxi)))  # a diagonal
+    assert code == 0, err
+    np.testing.assert_array_equal(np.array(json.loads(out)["k_xi"]), np.diag(np.diag(kxi)))
+    code, _, err = run(capsys, *argv[:-5], "--k-xi", "1", "2", "3")
+    assert code == 2 and "--k-xi takes 1, 2 (diagonal) or 4 (matrix) values" in err
+    code, out, err = run(capsys, "certify", "default", "--theorem", "reference-set", "--optimize-d", "union")
+    assert code == 0, err
+    assert "d search (union): gain" in out and "union of the ellipses" in out
 
 
 @pytest.mark.parametrize(
@@ -71,6 +98,9 @@ def test_optimize_d_and_plant_file(tmp_path, capsys) -> None:
         (["certify", AUTHORS, "--theorem", "reference-set", "--no-integrator"], "needs the integrator"),
         (["certify", AUTHORS, "--plant", "/nonexistent/plant.npz"], "plant file not found"),
         (["certify", AUTHORS, "--reference", "0.1", "0.2"], "reference"),
+        (["certify", AUTHORS, "--k-xi", "1", "2"], "--k-xi takes 1 value"),
+        (["certify", AUTHORS, "--k-xi", "nan"], "--k-xi must be finite"),
+        (["certify", AUTHORS, "--optimize-d", "union"], "does not apply"),
         (["verify", "/nonexistent/cert.json"], "not found"),
     ],
 )

@@ -27,10 +27,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--theorem", choices=("global", "local", "reference-set"), default="local")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--d", type=float, default=None, help="first-layer box half-width (default 0.345)")
-    g.add_argument("--optimize-d", action="store_true", help="search d for the largest certified set")
+    g.add_argument(
+        "--optimize-d",
+        nargs="?",
+        const=True,
+        default=False,
+        choices=("volume", "range", "union"),
+        metavar="SCORE",
+        help="search d for the largest certified set; SCORE: volume (Thm 2, default), range (Thm 3, "
+        "default) or union (Thm 3: volume of the union of the ellipses)",
+    )
     p.add_argument("--reference", type=float, nargs="+", default=None, help="Thm 2 reference r (default 0)")
     p.add_argument("--r-nom", type=float, nargs="+", default=None, help="Thm 3 nominal reference (default 0)")
-    p.add_argument("--k-xi", type=float, default=1.0, help="integrator gain (default 1)")
+    p.add_argument(
+        "--k-xi",
+        type=float,
+        nargs="+",
+        default=[1.0],
+        metavar="K",
+        help="integrator gain: one value (K I), n_r values (a diagonal) or n_r*n_r values (the "
+        "matrix, row by row); default 1",
+    )
     p.add_argument("--no-integrator", action="store_true", help="regulation loop without integrator")
     p.add_argument(
         "--sectors",
@@ -70,6 +87,21 @@ def _load_network(spec: str) -> Any:
     return default_network() if spec == "default" else Network.load(spec)
 
 
+def _k_xi(values: list[float], n_r: int) -> Any:
+    """``--k-xi`` values as the integrator gain: a scalar, a diagonal or a row-major matrix."""
+    arr = np.asarray(values, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("--k-xi must be finite numbers")
+    if arr.size == 1:
+        return float(arr[0])
+    if arr.size == n_r:
+        return np.diag(arr)
+    if arr.size == n_r * n_r:
+        return arr.reshape(n_r, n_r)
+    counts = "1 value" if n_r == 1 else f"1, {n_r} (diagonal) or {n_r * n_r} (matrix) values"
+    raise ValueError(f"--k-xi takes {counts} for this plant (n_r = {n_r}), got {arr.size}")
+
+
 def _load_plant(path: str | None) -> Any:
     from gym_nntrack.plant import Plant, pendulum
 
@@ -90,6 +122,7 @@ def run_certify(args: argparse.Namespace) -> int:
         raise ValueError("--theorem reference-set needs the integrator (drop --no-integrator)")
     network = _load_network(args.network)
     plant = _load_plant(args.plant)
+    k_xi = _k_xi(args.k_xi, plant.n_r)
     cert = certify(
         network,
         theorem=args.theorem,
@@ -100,7 +133,7 @@ def run_certify(args: argparse.Namespace) -> int:
         sectors=args.sectors,
         objective=args.objective,
         plant=plant,
-        k_xi=args.k_xi,
+        k_xi=k_xi,
         optimize_d=args.optimize_d,
         solver=args.solver,
     )
@@ -117,9 +150,15 @@ def run_certify(args: argparse.Namespace) -> int:
         if cert.certified and cert.theorem == "reference-set":
             lo, hi = cert.reference_range
             print(f"certified reference range: {np.round(lo, 6).tolist()} .. {np.round(hi, 6).tolist()}")
+        if cert.certified and cert.theorem != "global":
+            what = "union of the ellipses" if cert.theorem == "reference-set" else "ellipsoid E_P"
+            print(f"certified state volume ({what}): {cert.state_volume():.6g}")
         search = cert.solver.get("d_search")
         if search:
-            print(f"d search: gain {search['gain']} over the start d in {search['n_solves']} solves")
+            print(
+                f"d search ({search['score']}): gain {search['gain']:.4g} over the start d in "
+                f"{search['n_solves']} solves"
+            )
         st = cert.solver.get("solve_time_s")
         print(
             f"solver {cert.solver.get('name')} ({cert.solver.get('status')}), "
