@@ -66,7 +66,13 @@ D_SCORES = {"local": ("volume",), "reference-set": ("range", "union")}
 #: solver backends: the direct Clarabel assembly (:class:`gym_nntrack.sdp.StructureSDP`), the cvxpy
 #: problem (:class:`gym_nntrack.lmi.LMIProblem`, Clarabel through cvxpy), the low-rank barrier method
 SOLVERS = ("clarabel", "cvxpy", "lowrank")
-#: same statuses and trace P (within 1e-4 relative) as "cvxpy" on the test suite, 2-4x faster
+#: ``solver="auto"`` (the default): "clarabel" while the main LMI has at most this many rows
+#: (``n_xt +`` neurons), "lowrank" above. Measured (benchmarks/bench_certify.py, bench_scaling.py):
+#: 2x5 (13 rows) Clarabel 16 ms vs lowrank 33 ms; 2x16 (35 rows) Clarabel 0.58 s vs lowrank
+#: 53 ms; 2x32 (67 rows) Clarabel 86 s (4 attempts, 0.5 GB) vs lowrank 0.3 s
+AUTO_LOWRANK_ABOVE = 24
+#: Clarabel on the direct assembly: same statuses and trace P (within 1e-4 relative) as "cvxpy"
+#: on the test suite, 2-4x faster; chosen by "auto" for every network of the paper's size
 DEFAULT_SOLVER = "clarabel"
 _CACHE: OrderedDict[tuple[Any, ...], LMIProblem | StructureSDP] = OrderedDict()
 _CACHE_SIZE = 16
@@ -184,7 +190,7 @@ def certify(
     *,
     q_weight: float = 1.0,
     eps: float = DEFAULT_EPS,
-    solver: str = DEFAULT_SOLVER,
+    solver: str = "auto",
     solver_options: dict[str, Any] | None = None,
 ) -> Certificate:
     """Certify a network controller with Thm 1, 2 or 3 of the paper.
@@ -230,8 +236,12 @@ def certify(
     eps : float
         Margin of the strict LMIs (increased automatically when the solver's accuracy does not
         reach it).
-    solver : {"clarabel", "cvxpy", "lowrank"}
-        ``"clarabel"`` (default): the conic form assembled directly and solved by Clarabel
+    solver : {"auto", "clarabel", "cvxpy", "lowrank"}
+        ``"auto"`` (default): ``"clarabel"`` while the main LMI has at most
+        :data:`AUTO_LOWRANK_ABOVE` rows (every network of the paper's size), ``"lowrank"``
+        above, where Clarabel's dense PSD scaling blocks cost seconds to minutes and GBs
+        (``solver["selected_by"] = "auto"`` records the choice).
+        ``"clarabel"``: the conic form assembled directly and solved by Clarabel
         (:class:`gym_nntrack.sdp.StructureSDP`, no cvxpy); ``"cvxpy"``: the cvxpy problem
         :class:`gym_nntrack.lmi.LMIProblem` solved by Clarabel; ``"lowrank"``: the barrier
         method on the factored data (:func:`gym_nntrack.sdp.solve_lowrank`). The ``logdet``
@@ -240,7 +250,8 @@ def certify(
         verification; only an ``optimal`` (lowrank: converged) solve that verifies is certified.
     solver_options : dict, optional
         Clarabel settings (``"clarabel"``), ``cvxpy.Problem.solve`` keywords (``"cvxpy"``) or
-        :func:`gym_nntrack.sdp.solve_lowrank` keywords (``"lowrank"``).
+        :func:`gym_nntrack.sdp.solve_lowrank` keywords (``"lowrank"``); they need an explicit
+        ``solver`` (not ``"auto"``).
 
     Returns
     -------
@@ -265,8 +276,10 @@ def certify(
         raise ValueError(f"unknown objective {objective!r}; use one of {', '.join(OBJECTIVES)}")
     if objective == "range" and theorem != "reference-set":
         raise ValueError("objective 'range' needs theorem='reference-set'")
-    if solver not in SOLVERS:
-        raise ValueError(f"unknown solver {solver!r}; use one of {', '.join(SOLVERS)}")
+    if solver != "auto" and solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; use 'auto' or one of {', '.join(SOLVERS)}")
+    if solver == "auto" and solver_options:
+        raise ValueError("solver_options need an explicit solver= ('auto' picks the backend by size)")
     d_score = _d_score(optimize_d, theorem)
     if not isinstance(network, Network):
         raise TypeError(f"network must be a gym_nntrack.Network, got {type(network).__name__}")
@@ -281,6 +294,9 @@ def certify(
         )
     net = infer_input_maps(network, plant)
     loop = TrackingLoop(plant, k_xi, integrator=integrator)
+    auto = solver == "auto"
+    if auto:
+        solver = DEFAULT_SOLVER if loop.n_xt + net.n_neurons <= AUTO_LOWRANK_ABOVE else "lowrank"
     backend = "cvxpy" if objective == "logdet" else solver
     structure_problem = _problem(net, loop, theorem, backend)
     n_r = plant.n_r
@@ -372,6 +388,8 @@ def certify(
         cert = _solve_once(structure_problem, make_sectors, d_vec, base, eps, solver, opts)
     if search_report is not None:
         cert.solver["d_search"] = search_report
+    if auto:
+        cert.solver["selected_by"] = "auto"
     cert.time_s = time.perf_counter() - t_start
     return cert
 

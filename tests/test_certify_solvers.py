@@ -290,3 +290,20 @@ def test_clarabel_tolerances_per_attempt_and_user_override(solver: str) -> None:
     assert strict.certified and strict.solver["attempt"] > 1, strict.reason
     assert "optimal_inaccurate" in strict.reason
     assert strict.trace_P == pytest.approx(cert.trace_P, rel=1e-4)
+
+
+def test_auto_solver_picks_lowrank_for_large_networks() -> None:
+    """2x16 benchmark net (35 LMI rows > AUTO_LOWRANK_ABOVE): auto = lowrank, the same certificate
+    as Clarabel's within the tolerances; a 2x5 net stays on Clarabel."""
+    net, meta = _bench_net("2x16")
+    kw = dict(theorem="local", d=meta["d"], k_xi=meta["k_xi"])
+    auto = certify(net, **kw)
+    assert auto.certified, auto.reason
+    assert auto.solver["backend"] == "lowrank" and auto.solver["selected_by"] == "auto"
+    clar = certify(net, **kw, solver="clarabel")
+    assert clar.certified and "selected_by" not in clar.solver
+    np.testing.assert_allclose(auto.trace_P, clar.trace_P, rtol=1e-4)
+    small = certify(*_bench_net("2x5")[:1], theorem="local", k_xi=meta["k_xi"])
+    assert small.solver["backend"] == "clarabel" and small.solver["selected_by"] == "auto"
+    with pytest.raises(ValueError, match="explicit solver"):
+        certify(net, **kw, solver_options={"max_iter": 10})

@@ -65,10 +65,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--solver",
-        choices=("clarabel", "cvxpy", "lowrank"),
-        default="clarabel",
-        help="clarabel (direct conic assembly, default), cvxpy (the cvxpy problem, Clarabel), lowrank "
-        "(factored barrier method); every result is verified independently",
+        choices=("auto", "clarabel", "cvxpy", "lowrank"),
+        default="auto",
+        help="auto (default: clarabel for networks of the paper's size, lowrank for large ones), "
+        "clarabel (direct conic assembly), cvxpy (the cvxpy problem, Clarabel), lowrank (low-rank "
+        "primal-dual interior-point method); every result is verified independently",
     )
     p.add_argument("--plant", metavar="FILE.npz", default=None, help="plant arrays A, B, C, Ts")
     p.add_argument("-o", "--output", metavar="CERT.json", default=None, help="write the certificate")
