@@ -241,13 +241,7 @@ class Certificate:
         r = self._ref(r)
         loop = self.loop
         if self.integrator:
-            assert loop.M is not None and loop.M_u is not None
-            x = r @ loop.M.T
-            u = r @ loop.M_u.T
-            k = self.network.controller(x, r)
-            rhs = (u - k).reshape(-1, self.plant.n_r).T
-            xi = np.linalg.solve(loop.k_xi, rhs).T.reshape(u.shape)
-            return np.concatenate([x, xi], axis=-1)
+            return loop.xt_star(r, self.network)
         flat = r.reshape(-1, self.plant.n_r)
         base = self.reference if self.reference is not None else np.zeros(self.plant.n_r)
         out = np.empty((flat.shape[0], self.plant.n_x))
@@ -264,7 +258,9 @@ class Certificate:
 
         Thm 3: ``(xt - xt*(r))' P (xt - xt*(r)) + (r - r_nom)' Q (r - r_nom)``; Thm 2:
         ``(xt - xt*)' P (xt - xt*)`` for the certificate's reference and ``+inf`` for any other
-        ``r``; Thm 1: the Lyapunov value ``(xt - xt*(r))' P (xt - xt*(r))``.
+        ``r``; Thm 1: the Lyapunov value ``(xt - xt*(r))' P (xt - xt*(r))``. ``xt`` (..., n_xt)
+        and ``r`` (..., n_r) broadcast; with ``n_r = 1`` a scalar is one reference and an array
+        whose last dimension is not 1 is a batch of references (``(N,)`` reads as ``(N, 1)``).
         """
         if self.P is None:
             raise CertificateError(f"no certified set: status {self.status} ({self.reason})")
@@ -442,8 +438,7 @@ class Certificate:
         if self.sectors == "sound-tight":
             if self.rho is None or not self.rho > 0:
                 raise CertificateError("a sound-tight certificate needs its reference radius rho")
-            assert loop.M is not None and net.Hx is not None and net.Hr is not None
-            G_r = net.weights[0] @ (net.Hx @ loop.M + net.Hr)
+            G_r = net.weights[0] @ loop.steady_input_map(net)
         return certificate_sectors(net, self.theorem, self.sectors, ss.v, self.d, G_r, self.rho or 0.0)
 
     def _check(self) -> dict[str, float]:

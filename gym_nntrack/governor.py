@@ -388,7 +388,7 @@ class ReferenceGovernor:
         # xt*(rho) = rho S0' + kappa(rho) T'  with kappa(rho) = net(rho Hs')
         self._S0 = np.vstack([loop.M, kinv @ loop.M_u])  # (n_xt, n_r)
         self._T = np.vstack([np.zeros((n_x, n_r)), -kinv])  # (n_xt, n_r)
-        self._Hs = net.Hx @ loop.M + net.Hr  # (n_in, n_r)
+        self._Hs = loop.steady_input_map(net)  # (n_in, n_r)
         lo, hi = cert.reference_range
         self._lo = np.asarray(lo, dtype=np.float64).reshape(n_r)
         self._hi = np.asarray(hi, dtype=np.float64).reshape(n_r)

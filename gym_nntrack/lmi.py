@@ -139,7 +139,7 @@ def lmi_structure(network: Network, loop: TrackingLoop, theorem: str) -> LMIStru
     elif theorem == "reference-set":
         if not loop.integrator or loop.M is None:
             raise ValueError("Thm 3 (reference-set) needs the integrator (tracking mode)")
-        Hr_row = network.weights[0] @ (network.Hx @ loop.M + network.Hr)
+        Hr_row = network.weights[0] @ loop.steady_input_map(network)
         H = np.hstack([N0[:n1], Hr_row])
     for arr in (G, E, Rv, Rw) + ((H,) if H is not None else ()):
         arr.setflags(write=False)

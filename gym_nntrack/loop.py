@@ -216,11 +216,7 @@ class TrackingLoop:
         r = self.reference(r)
         kappa = _as_controller(controller)
         if self.integrator:
-            assert self.M is not None and self.M_u is not None
-            x = self.M @ r
-            u = self.M_u @ r
-            k = np.asarray(kappa(x, r), dtype=np.float64)
-            xi = np.linalg.solve(self.k_xi, u - k)
+            x, u, k, xi = self._integrator_steady_state(r, kappa)
         else:
             x = self._equilibrium(kappa, r)
             k = np.asarray(kappa(x, r), dtype=np.float64)
@@ -234,8 +230,47 @@ class TrackingLoop:
         return SteadyState(r, x, xi, np.concatenate([x, xi]), u, k, v, w)
 
     def xt_star(self, r: ArrayLike, controller: Network | Controller) -> FloatArray:
-        """Augmented steady state ``xt*(r)``."""
-        return self.steady_state(r, controller).xt
+        """Augmented steady state ``xt*(r)``; with the integrator batched over the leading
+        dimensions of ``r`` (``(..., n_r) -> (..., n_xt)``), in regulation mode one ``r``."""
+        if not self.integrator:
+            return self.steady_state(r, controller).xt
+        r = np.asarray(r, dtype=np.float64)
+        if r.shape[-1:] != (self.n_r,):
+            raise ValueError(f"reference must have last dimension {self.n_r}, got shape {r.shape}")
+        if not np.all(np.isfinite(r)):
+            raise ValueError("reference contains NaN or inf")
+        x, _, _, xi = self._integrator_steady_state(r, _as_controller(controller))
+        return np.concatenate([x, xi], axis=-1)
+
+    def _integrator_steady_state(
+        self, r: FloatArray, kappa: Controller
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``x* = M r``, ``u* = M_u r``, ``kappa* = kappa(x*, r)``, ``xi* = k_xi^-1 (u* - kappa*)``
+        (paper eq. steady_state), batched over the leading dimensions of ``r``."""
+        assert self.M is not None and self.M_u is not None
+        x = r @ self.M.T
+        u = r @ self.M_u.T
+        k = np.asarray(kappa(x, r), dtype=np.float64)
+        rhs = (u - k).reshape(-1, self.n_r).T
+        xi = np.linalg.solve(self.k_xi, rhs).T.reshape(u.shape)
+        return x, u, k, xi
+
+    def steady_input_map(self, network: Network) -> FloatArray:
+        """``Hx M + Hr`` (n_in, n_r): the network input at the steady state, ``w0*(r) = (Hx M + Hr) r``.
+
+        ``W^0 (Hx M + Hr)`` is the reference block of the corrected Thm 3 region row
+        (DESIGN.md section 3) and the slope of the first layer's steady state in ``r``.
+
+        Raises
+        ------
+        ValueError
+            Without the integrator (regulation mode has no ``M``) or without input maps.
+        """
+        if not self.integrator or self.M is None:
+            raise ValueError("the steady-state input map needs the integrator (tracking mode)")
+        if network.Hx is None or network.Hr is None:
+            raise ValueError("the network has no input maps Hx, Hr")
+        return network.Hx @ self.M + network.Hr
 
     def _equilibrium(self, kappa: Controller, r: FloatArray) -> FloatArray:
         """Solve ``(A - I) x + B kappa(x, r) = 0`` (scipy root, several starts)."""

@@ -142,3 +142,31 @@ def test_simulate_with_reference_schedule() -> None:
     assert np.allclose(xts[-1, 2], np.sum(refs[:, 0] - xts[:-1, 0]))  # the integrator sums r - y
     with pytest.raises(ValueError, match="xt0"):
         loop.simulate(lambda x, r: np.zeros(1), np.zeros(2), [0.0], 3)
+
+
+def test_batched_xt_star_and_steady_input_map() -> None:
+    """xt_star over a batch of references equals the single steady states; the steady-state
+    network input is (Hx M + Hr) r."""
+    plant = mimo_plant()
+    loop = TrackingLoop(plant, np.array([[0.5, 0.1], [0.0, 0.7]]))
+    rng = np.random.default_rng(2)
+    n_in = plant.n_x + plant.n_r
+    net = Network(
+        (rng.standard_normal((4, n_in)), rng.standard_normal((plant.n_u, 4))), (np.zeros(4), np.zeros(2))
+    )
+    net = net.with_input_maps(*input_maps(plant, "state_reference"))
+    refs = rng.uniform(-1, 1, (3, 5, plant.n_r))
+    batch = loop.xt_star(refs, net)
+    assert batch.shape == (3, 5, loop.n_xt)
+    for idx in np.ndindex(3, 5):
+        ss = loop.steady_state(refs[idx], net)
+        np.testing.assert_allclose(batch[idx], ss.xt, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(
+            loop.steady_input_map(net) @ refs[idx], net.input(ss.x, refs[idx]), atol=1e-12
+        )
+    with pytest.raises(ValueError, match="last dimension"):
+        loop.xt_star(np.zeros((4, 3)), net)
+    with pytest.raises(ValueError, match="NaN"):
+        loop.xt_star(np.full((1, 2), np.nan), net)
+    with pytest.raises(ValueError, match="integrator"):
+        TrackingLoop(plant, integrator=False).steady_input_map(net)
