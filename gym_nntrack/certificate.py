@@ -33,6 +33,7 @@ from gym_nntrack.lmi import (
     lmi_structure,
     main_lmi,
     main_lmi_error_bound,
+    region_error_bound,
     region_slack,
 )
 from gym_nntrack.loop import TrackingLoop
@@ -53,8 +54,6 @@ FloatArray = NDArray[np.float64]
 STATUSES = ("certified", "infeasible", "not_certified")
 SECTOR_RULES = ("global", "sound", "paper", "sound-tight")
 FORMAT_VERSION = 1
-#: the verified region ratio ``h Z^-1 h' / d^2`` must not exceed this (float-error head-room)
-REGION_TOL = 1.0 - 1e-12
 _EQ_TOL = 1e-9
 
 
@@ -518,12 +517,14 @@ class Certificate:
                 ratio = region_slack(s, P, self.Q, self.d)
             except np.linalg.LinAlgError as exc:
                 raise CertificateError("region matrix is not positive definite") from exc
+            r_err = region_error_bound(s, P, self.Q)
             margins["region_max_ratio"] = float(ratio.max())
-            if not np.all(ratio <= REGION_TOL):
+            margins["region_error_bound"] = r_err
+            if not np.all(ratio * (1.0 + r_err) <= 1.0):
                 j = int(np.argmax(ratio))
                 raise CertificateError(
                     f"region LMI of first-layer neuron {j} fails: the ellipsoid leaves the box "
-                    f"(h P^-1 h' / d^2 = {ratio[j]:.12g} > 1)"
+                    f"(h P^-1 h' / d^2 = {ratio[j]:.12g}, float error bound {r_err:.2g}, > 1)"
                 )
         return margins
 

@@ -40,6 +40,7 @@ from gym_nntrack.lmi import (
     LMIProblem,
     LMISolution,
     lmi_structure,
+    region_error_bound,
     region_slack,
 )
 from gym_nntrack.loop import NoEquilibriumError, TrackingLoop, input_maps
@@ -612,7 +613,7 @@ def _repair(prob: LMIProblem, sol: LMISolution, d: np.ndarray | None) -> tuple[A
     """Clip tiny negative multipliers and rescale ``(P, Q, Lambda)`` into the region constraints.
 
     The main LMI is homogeneous in ``(P, Lambda)``, so ``c (P, Q, Lambda)`` with ``c >= 1``
-    keeps it negative definite and shrinks the ellipsoid; used only to absorb the solver's
+    keeps it negative definite and shrinks the ellipsoid; used only to absorb the
     solver's small relative infeasibility of the region blocks (``c <= 1.01``; any ``c >= 1`` is
     sound, it only gives away up to 1 % of the ellipse).
     """
@@ -627,7 +628,8 @@ def _repair(prob: LMIProblem, sol: LMISolution, d: np.ndarray | None) -> tuple[A
         ratio = float(region_slack(s, P, Q, d).max())
     except np.linalg.LinAlgError:
         return P, Q, lam
-    target = 1.0 - 1e-9
+    # a little inside what the check accepts: ratio * (1 + its float-error bound) <= 1
+    target = (1.0 - 1e-9) / (1.0 + min(region_error_bound(s, P, Q), 1e-3))
     if target < ratio <= 1.01:
         c = ratio / target
         P, lam = P * c, lam * c

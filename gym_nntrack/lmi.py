@@ -44,6 +44,7 @@ __all__ = [
     "lmi_structure",
     "main_lmi",
     "region_slack",
+    "region_error_bound",
     "region_block",
     "LMIProblem",
     "LMISolution",
@@ -218,6 +219,35 @@ def region_slack(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None, d: ArrayLik
     y = np.linalg.solve(L, s.H.T)
     dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
     return np.sum(y * y, axis=0) / dd**2
+
+
+def region_error_bound(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None) -> float:
+    """A relative bound on the floating-point error of :func:`region_slack`.
+
+    With ``Z = blkdiag(P, Q)`` of size ``m``, unit roundoff ``u`` and ``gamma_k = k u / (1 - k u)``,
+    the computed Cholesky factor satisfies ``L L' = Z + dZ`` with
+    ``||dZ|| <= m gamma_{m+1} ||Z||`` and the triangular solve ``(L + dL) y = h'`` with
+    ``|dL| <= gamma_m |L|`` (Higham, *Accuracy and Stability of Numerical Algorithms*, Thms 10.3
+    and 8.5), so ``|y|^2 = h (Z + E)^-1 h'`` with ``||E|| <= e = (m gamma_{m+1} + 2 sqrt(m)
+    gamma_m + m gamma_m^2) ||Z||`` (doubled below). From ``Z >= (Z + E)(1 - e / lambda_min(Z + E))`` the exact
+    ratio is at most the computed one times ``(1 + 2 m u) / (1 - delta)``, ``delta = e /
+    (lambda_min(Z) - e)`` (the ``2 m u`` covers the sum of squares and the division by
+    ``d^2``). Returns ``(1 + 2 m u) / (1 - delta) - 1``, or ``inf`` when ``delta >= 1``; the
+    eigenvalue estimate is itself lowered by ``m u ||Z||``.
+    """
+    Z = _region_matrix(s, P, Q)
+    m = Z.shape[0]
+    u = float(np.finfo(np.float64).eps) / 2
+    gamma = lambda k: k * u / (1 - k * u)  # noqa: E731
+    ev = np.linalg.eigvalsh(0.5 * (Z + Z.T))
+    z_norm = float(np.max(np.abs(ev)))
+    # doubled: ||L||^2 = ||Z + dZ|| exceeds ||Z|| by at most ||dZ||, and for head-room
+    e = 2.0 * (m * gamma(m + 1) + 2 * np.sqrt(m) * gamma(m) + m * gamma(m) ** 2) * z_norm
+    lam_min = float(ev[0]) - m * u * z_norm
+    if not lam_min > e:
+        return float("inf")
+    delta = e / (lam_min - e)
+    return (1 + 2 * m * u) / (1 - delta) - 1 if delta < 1 else float("inf")
 
 
 # ----------------------------------------------------------------------------- cvxpy problem

@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
+from fractions import Fraction
+
 import numpy as np
 import pytest
 from _certify_nets import lqr_gains, saturated_net
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gym_nntrack import TrackingLoop, pendulum
 from gym_nntrack.bounds import chord_sectors, global_sectors
-from gym_nntrack.lmi import LMIProblem, lmi_structure, main_lmi, region_block, region_slack
+from gym_nntrack.lmi import (
+    LMIProblem,
+    lmi_structure,
+    main_lmi,
+    region_block,
+    region_error_bound,
+    region_slack,
+)
 
 
 def _random_spd(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -86,6 +97,55 @@ def test_region_slack_is_the_schur_complement_of_the_block() -> None:
     # scaling P by the worst ratio puts the ellipsoid exactly on the box edge
     ratio2 = region_slack(s, P * ratio.max(), None, d)
     assert ratio2.max() == pytest.approx(1.0)
+
+
+def _exact_quadratic(Z: np.ndarray, h: np.ndarray) -> Fraction:
+    """``h Z^-1 h'`` in exact rational arithmetic from the float entries (Gaussian elimination)."""
+    m = Z.shape[0]
+    a = [[Fraction(float(Z[i, j])) for j in range(m)] + [Fraction(float(h[i]))] for i in range(m)]
+    for k in range(m):
+        for i in range(k + 1, m):
+            f = a[i][k] / a[k][k]
+            a[i] = [x - f * y for x, y in zip(a[i], a[k], strict=True)]
+    y = [Fraction(0)] * m
+    for i in reversed(range(m)):
+        y[i] = (a[i][m] - sum(a[i][j] * y[j] for j in range(i + 1, m))) / a[i][i]
+    return sum(Fraction(float(h[i])) * y[i] for i in range(m))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    log_cond=st.floats(0.0, 9.0),
+    log_scale=st.floats(-3.0, 6.0),
+)
+def test_region_error_bound_covers_the_rounding_of_the_ratio(
+    seed: int, log_cond: float, log_scale: float
+) -> None:
+    """Exact (rational) ``h P^-1 h' / d^2`` <= computed ratio * (1 + bound), for P of condition
+    number up to 1e9 and any scale; the bound grows with the condition number."""
+    rng = np.random.default_rng(seed)
+    net = saturated_net()
+    s = lmi_structure(net, TrackingLoop(pendulum(), 1.0), "local")
+    U, _ = np.linalg.qr(rng.standard_normal((s.n_xt, s.n_xt)))
+    ev = 10.0 ** (log_scale + np.linspace(0.0, log_cond, s.n_xt))
+    P = (U * ev) @ U.T
+    P = 0.5 * (P + P.T)
+    d = np.full(s.n1, 0.3)
+    ratio = region_slack(s, P, None, d)
+    bound = region_error_bound(s, P, None)
+    assert 0 < bound < 1e-4
+    for j in range(s.n1):
+        exact = _exact_quadratic(P, s.H[j]) / Fraction(float(d[j] ** 2))
+        assert abs(exact - Fraction(float(ratio[j]))) <= Fraction(float(ratio[j])) * Fraction(bound)
+
+
+def test_region_error_bound_grows_with_conditioning_and_is_inf_when_singular() -> None:
+    s = lmi_structure(saturated_net(), TrackingLoop(pendulum(), 1.0), "local")
+    well = region_error_bound(s, np.eye(s.n_xt), None)
+    ill = region_error_bound(s, np.diag([1.0, 1.0, 1e-8]), None)
+    assert well < 1e-13 and ill > 1e6 * well
+    assert region_error_bound(s, np.diag([1.0, 1.0, 1e-17]), None) == np.inf
 
 
 def test_structure_errors() -> None:
