@@ -322,7 +322,7 @@ class Certificate:
             rho = -1.0
         return ellipse_points(self.P, self.xt_star(r), rho, dims, kind, n_points)
 
-    def state_volume(self, n_references: int = 257, n_samples: int = 4096, seed: int = 0) -> float:
+    def state_volume(self, n_references: int = 129, n_samples: int = 4096, seed: int = 0) -> float:
         """Volume of the certified states ``xt`` (the set the paper's figures draw).
 
         Thm 2: ``vol E_P = omega_n / sqrt(det P)`` (exact). Thm 3: the *union of the ellipses*,

@@ -666,7 +666,7 @@ def _score(cert: Certificate, score: str) -> float:
         lo, hi = cert.reference_range
         return float(np.sum(np.log(0.5 * (hi - lo))))
     if score == "union":
-        vol = cert.state_volume(n_references=129)
+        vol = cert.state_volume()
         return float(np.log(vol)) if vol > 0 else -np.inf
     sign, logdet = np.linalg.slogdet(cert.P)
     return -0.5 * float(logdet) if sign > 0 else -np.inf

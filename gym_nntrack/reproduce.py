@@ -33,13 +33,8 @@ PAPER_D = 0.345
 def _row(name: str, sectors: str, cert: Certificate, wall: float) -> dict[str, Any]:
     """One table row (and ``results.json`` entry) of a certificate, as measured."""
     lo, hi = cert.reference_range
-    volume = None
-    if cert.certified and cert.theorem != "global":
-        # volume of {xt: (xt - c)' P (xt - c) <= 1} = unit-ball volume / sqrt(det P)
-        from math import gamma, pi
-
-        n = cert.P.shape[0]
-        volume = float(pi ** (n / 2) / gamma(n / 2 + 1) / np.sqrt(np.linalg.det(cert.P)))
+    # certified states: the Thm 2 ellipsoid, the union of the Thm 3 ellipses over the references
+    volume = cert.state_volume() if cert.certified and cert.theorem != "global" else None
     d = None if cert.d is None else np.atleast_1d(cert.d).tolist()
     return {
         "theorem": name,
@@ -210,6 +205,7 @@ def reproduce(
             "sound",
             {"theorem": "reference-set", "d": PAPER_D, "sectors": "sound", "objective": "range"},
         ),
+        ("Thm 3 (opt. d, union)", "sound", {"theorem": "reference-set", "optimize_d": "union"}),
     ]
     bar = tqdm(total=len(jobs) + 2 * steps, desc="reproduce", disable=not progress, unit="step")
     rows, certs = [], {}
@@ -231,6 +227,7 @@ def reproduce(
         "theorem3_paper_sectors": rows[3],
         "theorem3": rows[4],
         "theorem3_range_objective": rows[5],
+        "theorem3_union_optimized_d": rows[6],
     }
     if not thm3.certified:
         bar.close()

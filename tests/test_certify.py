@@ -313,9 +313,9 @@ def test_optimize_d_union_score_and_bad_scores() -> None:
     assert fixed.certified and opt.certified, opt.reason
     assert rep["score"] == "union" and rep["gain"] >= 1.0
     # the score is the union volume with the search's fixed draws: recomputed, it agrees
-    assert opt.state_volume(n_references=129) >= fixed.state_volume(n_references=129) * (1 - 1e-12)
+    assert opt.state_volume() >= fixed.state_volume() * (1 - 1e-12)
     np.testing.assert_allclose(
-        rep["gain"], opt.state_volume(n_references=129) / fixed.state_volume(n_references=129), rtol=1e-6
+        rep["gain"], opt.state_volume() / fixed.state_volume(), rtol=1e-6
     )
     assert certify(net, **kw, optimize_d=True).solver["d_search"]["score"] == "range"
     with pytest.raises(ValueError, match="does not apply"):

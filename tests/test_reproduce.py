@@ -56,6 +56,16 @@ def test_table_matches_fresh_certificates(run):
         assert row["status"] in text
 
 
+def test_union_of_thm3_ellipses_is_larger_than_the_thm2_ellipse(run):
+    """DESIGN.md section 5: the union of the Thm 3 ellipses is notably larger than the Thm 2
+    ellipse; the d search for the union keeps at least the start's union volume."""
+    _, results = run
+    thm2, thm3, opt = results["theorem2"], results["theorem3"], results["theorem3_union_optimized_d"]
+    assert thm2["certified"] and thm3["certified"] and opt["certified"]
+    assert thm3["volume"] > 1.5 * thm2["volume"]
+    assert opt["volume"] >= thm3["volume"] * (1 - 1e-12)
+
+
 def test_governor_scenario_stays_certified(run):
     _, results = run
     gov, free = results["governor"], results["no_governor"]
