@@ -314,9 +314,7 @@ def test_optimize_d_union_score_and_bad_scores() -> None:
     assert rep["score"] == "union" and rep["gain"] >= 1.0
     # the score is the union volume with the search's fixed draws: recomputed, it agrees
     assert opt.state_volume() >= fixed.state_volume() * (1 - 1e-12)
-    np.testing.assert_allclose(
-        rep["gain"], opt.state_volume() / fixed.state_volume(), rtol=1e-6
-    )
+    np.testing.assert_allclose(rep["gain"], opt.state_volume() / fixed.state_volume(), rtol=1e-6)
     assert certify(net, **kw, optimize_d=True).solver["d_search"]["score"] == "range"
     with pytest.raises(ValueError, match="does not apply"):
         certify(net, theorem="local", k_xi=kxi, optimize_d="union")
