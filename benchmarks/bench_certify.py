@@ -6,8 +6,11 @@ each ``solver=`` in the same run, interleaved:
 * ``cvxpy``    -- :class:`gym_nntrack.lmi.LMIProblem` compiled by cvxpy, solved by Clarabel (the
   baseline of the ratio columns);
 * ``clarabel`` -- :class:`gym_nntrack.sdp.StructureSDP`, Clarabel's conic form assembled directly
-  (the default);
+  (chosen by ``solver="auto"``, the default, up to ``AUTO_LOWRANK_ABOVE`` LMI rows);
 * ``lowrank``  -- the factored barrier method :func:`gym_nntrack.sdp.solve_lowrank`.
+
+The ``auto`` column is the backend that ``solver="auto"`` (the ``certify`` default) picks for the
+case, from one extra untimed call (it runs the chosen backend, so its times are that column's).
 
 ``cold`` = first call for a network/loop/theorem (the problem is built: cvxpy compilation, or
 the direct conic assembly); ``warm`` = later calls (the built problem is reused, only the
@@ -76,7 +79,7 @@ def timed(net: Network, kw: dict[str, Any]) -> tuple[float, Any]:
     return time.perf_counter() - t0, cert
 
 
-def measure(net: Network, kw: dict[str, Any], repeats: int) -> dict[str, dict[str, Any]]:
+def measure(net: Network, kw: dict[str, Any], repeats: int) -> dict[str, Any]:
     """Cold and warm times of every solver on one case (interleaved, so load hits all alike)."""
     cold: dict[str, list[float]] = {s: [] for s in SOLVERS}
     warm: dict[str, list[float]] = {s: [] for s in SOLVERS}
@@ -89,7 +92,8 @@ def measure(net: Network, kw: dict[str, Any], repeats: int) -> dict[str, dict[st
     for _ in range(repeats):
         for s in SOLVERS:
             warm[s].append(timed(net, dict(kw, solver=s))[0])
-    out = {}
+    auto = certify(net, **kw)
+    out: dict[str, Any] = {"auto": f"{auto.solver.get('backend')} ({auto.status})"}
     for s in SOLVERS:
         c = certs[s]
         out[s] = {
@@ -118,7 +122,7 @@ def main() -> None:
     print(
         f"{'case':40s} {'status (cvxpy/clarabel/lowrank)':34s} {'cold ms cv/cl/lr':>20s} "
         f"{'warm ms cv/cl/lr':>20s} {'warm x cl':>9s} {'warm x lr':>9s} {'cold x cl':>9s} "
-        f"{'trP rel diff cl/lr':>19s}"
+        f"{'trP rel diff cl/lr':>19s}  auto"
     )
     for r in rows:
         cv, cl, lr = (r[s] for s in SOLVERS)
@@ -136,7 +140,7 @@ def main() -> None:
             f"{1e3 * cv['cold_s']:6.1f}/{1e3 * cl['cold_s']:5.1f}/{1e3 * lr['cold_s']:6.1f} "
             f"{1e3 * cv['warm_s']:6.1f}/{1e3 * cl['warm_s']:5.1f}/{1e3 * lr['warm_s']:6.1f} "
             f"{cv['warm_s'] / cl['warm_s']:9.2f} {cv['warm_s'] / lr['warm_s']:9.2f} "
-            f"{cv['cold_s'] / cl['cold_s']:9.2f} {rel(cl):>9s}/{rel(lr):>9s}"
+            f"{cv['cold_s'] / cl['cold_s']:9.2f} {rel(cl):>9s}/{rel(lr):>9s}  {r['auto']}"
         )
     target = 0.020
     for s in SOLVERS:
