@@ -325,25 +325,28 @@ class Certificate:
     def state_volume(self, n_references: int = 129, n_samples: int = 4096, seed: int = 0) -> float:
         """Volume of the certified states ``xt`` (the set the paper's figures draw).
 
-        Thm 2: ``vol E_P = omega_n / sqrt(det P)`` (exact). Thm 3: the *union of the ellipses*,
-        ``U = union over certified r of {xt : level(xt, r) <= 1}`` -- the states from which the
-        reference governor finds a certified reference (paper section 4, Fig. 2). ``U`` is
-        estimated over ``n_references`` references of the certified set (``n_r = 1``: evenly
-        spaced over the reference range; ``n_r > 1``: fixed pseudo-random points of the
-        ellipsoid ``(r - r_nom)' Q (r - r_nom) <= 1``), whose slices are balls in the coordinates
-        ``P^{1/2} xt``, by the Karp-Luby-Madras estimator: draw a slice with probability
-        proportional to its volume, a point uniformly in it, and average ``1 / (number of
-        slices containing the point)``. The union over a finite set of references lies inside
-        ``U``, so the estimate approaches ``vol U`` from below as ``n_references`` grows; its
-        relative standard error is at most ``sqrt((k - 1) / n_samples)`` with ``k`` the
-        largest overlap count (usually far less). ``seed`` fixes the draws, so equal
-        certificates give equal volumes (the ``"union"`` score of ``certify(optimize_d=...)``).
-        Thm 1: ``inf``.
+        Thm 2: ``vol E_P = omega_n / sqrt(det P)`` (exact). Thm 3 with a scalar reference: the
+        *union of the ellipses*, ``U = union over certified r of {xt : level(xt, r) <= 1}`` --
+        the states from which the reference governor finds a certified reference (paper
+        section 4, Fig. 2). ``U`` is estimated over evenly spaced references of the certified
+        range, whose slices are balls in the coordinates ``P^{1/2} xt``, by the Karp-Luby-Madras
+        estimator: draw a slice with probability proportional to its volume, a point uniformly
+        in it, and average ``1 / (number of slices containing the point)``. The union over a
+        finite set of references lies inside ``U``; the grid starts at ``n_references`` and is
+        refined (doubled, up to 4097 references) until neighbouring slice centres are at most
+        a quarter of the larger radius apart (slices of at least a tenth of the full radius),
+        so the discretisation misses little of ``U``. The relative standard error is at most
+        ``sqrt((k - 1) / n_samples)`` with ``k`` the largest overlap count (usually about 1 %
+        at the defaults). ``seed`` fixes the draws, so equal certificates give equal volumes
+        (the ``"union"`` score of ``certify(optimize_d=...)``). Thm 1: ``inf``.
 
         Raises
         ------
         CertificateError
             Without a certified set (no ``P``).
+        ValueError
+            Thm 3 with a vector reference (``n_r > 1``): a reference grid dense enough for the
+            union grows exponentially with ``n_r`` and is not implemented.
         """
         if self.P is None:
             raise CertificateError(f"no certified set: status {self.status} ({self.reason})")
@@ -356,33 +359,42 @@ class Certificate:
             raise CertificateError("P is not positive definite")
         if self.theorem == "local":
             return math.exp(log_ball - 0.5 * logdet)
+        if self.plant.n_r != 1:
+            raise ValueError(
+                f"the union volume of a Thm 3 certificate is implemented for a scalar reference; "
+                f"this one has n_r = {self.plant.n_r}"
+            )
         if n_references < 2 or n_samples < 1:
             raise ValueError("n_references must be at least 2 and n_samples at least 1")
         assert self.Q is not None and self.r_nom is not None
-        n_r = self.plant.n_r
-        rng = np.random.default_rng(seed)
-        if n_r == 1:
-            u = np.linspace(-1.0, 1.0, n_references)[:, None]
-        else:
-            g = rng.standard_normal((n_references, n_r))
-            u = g / np.linalg.norm(g, axis=1, keepdims=True) * rng.random((n_references, 1)) ** (1 / n_r)
-        lq = np.linalg.cholesky(self.Q)  # Q = Lq Lq': r = r_nom + Lq^-T u has (r-r_nom)' Q (r-r_nom) = |u|^2
-        refs = self.r_nom + np.linalg.solve(lq.T, u.T).T
-        radius = np.sqrt(np.maximum(1.0 - np.sum(u * u, axis=1), 0.0))
         lp = np.linalg.cholesky(self.P)
-        centres = self.xt_star(refs) @ lp  # rows z_k = Lp' xt*(r_k)
+        half = 1.0 / math.sqrt(float(self.Q[0, 0]))  # r = r_nom + half u, u in [-1, 1]
+        m = n_references
+        while True:
+            u = np.linspace(-1.0, 1.0, m)
+            radius = np.sqrt(np.maximum(1.0 - u * u, 0.0))
+            centres = self.xt_star((self.r_nom[0] + half * u)[:, None]) @ lp  # z_k = Lp' xt*(r_k)
+            gap = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+            big = np.maximum(radius[1:], radius[:-1])
+            wide = big >= 0.1
+            if m >= 4097 or not np.any(gap[wide] > 0.25 * big[wide]):
+                break
+            m = min(2 * m - 1, 4097)
         weights = radius**n
-        if weights.sum() <= 0:
-            return 0.0
-        k = rng.choice(n_references, size=n_samples, p=weights / weights.sum())
+        rng = np.random.default_rng(seed)
+        k = rng.choice(m, size=n_samples, p=weights / weights.sum())
         g = rng.standard_normal((n_samples, n))
         ball = g / np.linalg.norm(g, axis=1, keepdims=True) * rng.random((n_samples, 1)) ** (1 / n)
         z = centres[k] + radius[k, None] * ball
-        dist2 = np.sum((z[:, None, :] - centres[None, :, :]) ** 2, axis=-1)
-        count = np.count_nonzero(dist2 <= radius[None, :] ** 2, axis=1)
-        count = np.maximum(count, 1)  # the drawn slice itself (rounding at its boundary)
+        inv_count = np.empty(n_samples)
+        r2 = radius**2
+        chunk = max(1, 2_000_000 // (m * n))
+        for i in range(0, n_samples, chunk):
+            dist2 = np.sum((z[i : i + chunk, None, :] - centres[None, :, :]) ** 2, axis=-1)
+            count = np.count_nonzero(dist2 <= r2[None, :], axis=1)
+            inv_count[i : i + chunk] = 1.0 / np.maximum(count, 1)  # the drawn slice (rounding)
         log_total = log_ball + math.log(weights.sum()) - 0.5 * logdet
-        return math.exp(log_total) * float(np.mean(1.0 / count))
+        return math.exp(log_total) * float(np.mean(inv_count))
 
     # --------------------------------------------------------- verification
     def _compute_fingerprint(self) -> str:

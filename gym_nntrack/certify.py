@@ -293,6 +293,10 @@ def certify(
         raise ValueError(
             "Thm 3 (reference-set) needs the integrator; regulation mode supports global and local"
         )
+    if d_score == "union" and plant.n_r != 1:
+        raise ValueError(
+            f"d score 'union' needs a scalar reference (n_r = 1); this plant has n_r = {plant.n_r}"
+        )
     net = infer_input_maps(network, plant)
     loop = TrackingLoop(plant, k_xi, integrator=integrator)
     auto = solver == "auto"

@@ -615,7 +615,8 @@ class ReferenceGovernor:
                 c = self._project_vector(xt[i], r[i], prev[i])
                 if c is not None:
                     cand[i], found[i] = c, True
-        applied = np.where(found[:, None], cand, np.where(np.isnan(prev), r, prev))
+        has_prev = ~np.isnan(prev).any(axis=1)
+        applied = np.where(found[:, None], cand, np.where(has_prev[:, None], prev, r))
         if self.theorem == "reference-set" and self.n_r == 1:
             # found rows: the certificate's level from the final check; unfound rows: the level
             # is only reported (every candidate was already rejected)
@@ -625,6 +626,10 @@ class ReferenceGovernor:
         else:
             level = self._cert_level(xt, applied)
         certified = found & (level <= 1.0)
+        fallback = np.flatnonzero(~found & has_prev)
+        if fallback.size:  # the previous r_hat (recursive feasibility): the certificate decides
+            level[fallback] = self._cert_level(xt[fallback], applied[fallback])
+            certified[fallback] = level[fallback] <= 1.0
         intervened = np.any(applied != r, axis=1)
         return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)
 
@@ -674,7 +679,7 @@ class ReferenceGovernor:
         # left (la admissible, lb not), right (ra admissible, rb not)
         exact, has_l, has_r = np.zeros(m, bool), np.zeros(m, bool), np.zeros(m, bool)
         ends = np.full((8, m), np.nan)  # la, lb, ra, rb, fla, flb, fra, frb
-        groups: list[tuple[FloatArray, FloatArray, FloatArray]] = []  # (rows, c, admissible)
+        groups: list[tuple[FloatArray, FloatArray, FloatArray]] = []  # (rows, c, level - 1)
         cur, r_cur, rc_cur = rows, r, rc
         for rnd in range(self.max_refine + 1):
             sel = self._select(c, e2, q, r_cur, rc_cur)
@@ -703,7 +708,7 @@ class ReferenceGovernor:
                 ):
                     ends[n_, dr] = arr[loc, col]
                 self.unresolved_cells += int(sel["n_uncleared"][done].sum())
-                groups.append((dr, cd, fd <= 0.0))
+                groups.append((dr, cd, fd))
             if not more.any():
                 break
             sub = np.flatnonzero(more)
@@ -737,9 +742,23 @@ class ReferenceGovernor:
         # differs at the boundary move inwards (towards the bracket's admissible end), then fall
         # back on the admissible candidates, closest first
         levels = np.full(m, np.nan)
+
+        def grid_of(i: int) -> tuple[FloatArray, FloatArray]:
+            return next((gc[k], gf[k]) for gr, gc, gf in groups for k in np.flatnonzero(gr == i))
+
         if np.any(found):
             idx = np.flatnonzero(found)
             levels[idx] = self._cert_level(xt[idx], out[idx, None])
+            # a request admissible on the grid but within _ACCEPT's head-room of the boundary (its
+            # window may be that one point): the inner end is the closest of 2^k ulps to either
+            # side that passes with margin (one certificate call per such row)
+            for i in idx[exact[idx] & ~(levels[idx] <= _ACCEPT)]:
+                steps = np.spacing(max(abs(out[i]), abs(lo), abs(hi))) * 2.0 ** np.arange(64)
+                probe = np.clip(np.concatenate([out[i] - steps, out[i] + steps]), lo, hi)
+                lev_pr = self._cert_level(np.repeat(xt[i : i + 1], probe.size, axis=0), probe[:, None])
+                ok_pr = np.flatnonzero(lev_pr <= _ACCEPT - 8 * _EPS)
+                if ok_pr.size:
+                    inner[i] = probe[ok_pr[np.argmin(np.abs(probe[ok_pr] - out[i]))]]
             bad = idx[~(levels[idx] <= _ACCEPT) & np.isfinite(inner[idx])]
             if bad.size:  # 1, 2, 4, ... ulps inwards: every failing row in one certificate call
                 span = inner[bad] - out[bad]
@@ -763,7 +782,8 @@ class ReferenceGovernor:
             for i in idx[~(levels[idx] <= _ACCEPT)]:
                 found[i] = False
                 tries = [out[i] + t * (inner[i] - out[i]) for t in 10.0 ** np.arange(-14.0, 1.0)]
-                ci, feas_i = next((gc[k], gf[k]) for gr, gc, gf in groups for k in np.flatnonzero(gr == i))
+                ci, fi = grid_of(int(i))
+                feas_i = fi <= 0.0
                 order = np.argsort(np.abs(ci - r[i]), kind="stable")
                 for cand in [*(t for t in tries if np.isfinite(t)), *ci[order][feas_i[order]]]:
                     lev_c = self._cert_level(xt[i : i + 1], np.array([[cand]]))[0]

@@ -176,7 +176,7 @@ class TrackingLoop:
 
     # --------------------------------------------------------------- dynamics
     def reference(self, r: ArrayLike) -> FloatArray:
-        """Validate a reference: shape ``(n_r,)`` (or a scalar when ``n_r = 1``), finite."""
+        """Validate a reference: ``(n_r,)`` or a batch ``(..., n_r)`` (a scalar if ``n_r = 1``), finite."""
         arr = np.asarray(r, dtype=np.float64)
         if arr.ndim == 0 and self.n_r == 1:
             arr = arr.reshape(1)
@@ -234,12 +234,7 @@ class TrackingLoop:
         dimensions of ``r`` (``(..., n_r) -> (..., n_xt)``), in regulation mode one ``r``."""
         if not self.integrator:
             return self.steady_state(r, controller).xt
-        r = np.asarray(r, dtype=np.float64)
-        if r.shape[-1:] != (self.n_r,):
-            raise ValueError(f"reference must have last dimension {self.n_r}, got shape {r.shape}")
-        if not np.all(np.isfinite(r)):
-            raise ValueError("reference contains NaN or inf")
-        x, _, _, xi = self._integrator_steady_state(r, _as_controller(controller))
+        x, _, _, xi = self._integrator_steady_state(self.reference(r), _as_controller(controller))
         return np.concatenate([x, xi], axis=-1)
 
     def _integrator_steady_state(

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from _certify_nets import lqr_gains, saturated_net
 
-from gym_nntrack import Certificate, CertificateError, Network, Plant, certify, pendulum
+from gym_nntrack import Certificate, CertificateError, Network, Plant, TrackingLoop, certify, pendulum
 from gym_nntrack.certificate import CertificateFormatError
 
 
@@ -258,17 +258,32 @@ def test_thm1_semantics() -> None:
     Certificate.from_dict(d).verify()
 
 
-def _hit_or_miss_union(cert: Certificate, n_refs: int, n: int, seed: int) -> float:
-    """Independent estimate of the Thm 3 union volume: uniform points in a bounding box,
-    a point counts when ``level(xt, r) <= 1`` for some reference of a grid (certificate.level)."""
-    lo, hi = cert.reference_range
-    refs = np.linspace(lo[0], hi[0], n_refs)[:, None]
-    stars = cert.xt_star(refs)
-    half = np.sqrt(np.diag(np.linalg.inv(cert.P)))
-    box_lo, box_hi = stars.min(axis=0) - half, stars.max(axis=0) + half
-    pts = np.random.default_rng(seed).uniform(box_lo, box_hi, (n, stars.shape[1]))
-    inside = (cert.level(pts[:, None, :], refs[None, :, :]) <= 1.0).any(axis=1)
-    return float(np.prod(box_hi - box_lo) * inside.mean())
+def _linear_thm3(gamma: float) -> Certificate:
+    """Thm 3 for a network of identity layers: ``xt*(r)`` is affine in ``r``, so the union of
+    the ellipses is the projection of ``E_PQ`` onto ``xt``, an ellipsoid with shape matrix
+    ``P^-1 + S Q^-1 S'`` (``S = d xt* / d r``)."""
+    Kx, kxi = lqr_gains()
+    plant = pendulum()
+    loop = TrackingLoop(plant, kxi)
+    row = np.hstack([-Kx, gamma * Kx @ loop.M])  # u~ = -Kx (x - gamma M r), w0 = [x; r]
+    net = Network((np.vstack([row, row]), np.array([[0.5, 0.5]])), (np.zeros(2), np.zeros(1)), ("identity",))
+    cert = certify(net, theorem="reference-set", d=0.3, k_xi=kxi, objective="range")
+    assert cert.certified, cert.reason
+    return cert
+
+
+@pytest.mark.parametrize("gamma", [0.7, 0.95])
+def test_state_volume_thm3_is_exact_for_an_affine_steady_state(gamma: float) -> None:
+    cert = _linear_thm3(gamma)
+    S = (cert.xt_star(np.array([1.0])) - cert.xt_star(np.array([0.0])))[:, None]
+    shape = np.linalg.inv(cert.P) + S @ np.linalg.inv(cert.Q) @ S.T
+    exact = 4.0 / 3.0 * np.pi * np.sqrt(np.linalg.det(shape))
+    single = 4.0 / 3.0 * np.pi / np.sqrt(np.linalg.det(cert.P))  # the slice at r_nom
+    assert exact > 1.2 * single  # the steady state moves: the union is more than one slice
+    vol = cert.state_volume(n_samples=16384)
+    assert vol == pytest.approx(exact, rel=0.03)
+    assert vol == cert.state_volume(n_samples=16384)  # fixed draws
+    assert cert.state_volume(n_samples=16384, seed=4) == pytest.approx(exact, rel=0.03)
 
 
 def test_state_volume_thm2_is_the_ellipsoid_volume() -> None:
@@ -284,15 +299,12 @@ def test_state_volume_thm2_is_the_ellipsoid_volume() -> None:
 
 
 def test_state_volume_thm3_union_of_ellipses() -> None:
+    """Nonlinear xt*(r): the union contains the r_nom slice, and the default estimate agrees
+    with a much denser and larger one."""
     cert = thm3()
     vol = cert.state_volume()
-    assert vol == cert.state_volume()  # fixed draws: the same certificate, the same number
-    assert cert.P.shape == (3, 3)
-    single = 4.0 / 3.0 * np.pi / np.sqrt(np.linalg.det(cert.P))  # the slice at r_nom
-    assert vol >= single * (1 - 0.03)  # the union contains it
-    ref = _hit_or_miss_union(cert, n_refs=257, n=8000, seed=1)
-    assert vol == pytest.approx(ref, rel=0.06), (vol, ref, single)
-    other_seed = cert.state_volume(seed=3)
-    assert other_seed == pytest.approx(vol, rel=0.06) and other_seed != vol
+    single = 4.0 / 3.0 * np.pi / np.sqrt(np.linalg.det(cert.P))
+    assert vol > 1.2 * single
+    assert vol == pytest.approx(cert.state_volume(n_references=2049, n_samples=32768, seed=7), rel=0.04)
     with pytest.raises(ValueError, match="n_references"):
         cert.state_volume(n_references=1)

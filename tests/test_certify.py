@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import math
 from pathlib import Path
 
 import numpy as np
@@ -173,10 +172,10 @@ def test_mimo_plant_deep_network_and_clip() -> None:
     assert c3.certified, c3.reason
     assert c3.reference_range[0].shape == (2,)
     _monte_carlo(c3, n=500, steps=1500, seed=6)
-    # union of the ellipses over the 2-D reference set: contains the r_nom slice
-    n = c3.P.shape[0]
-    ball = np.pi ** (n / 2) / math.gamma(n / 2 + 1) / np.sqrt(np.linalg.det(c3.P))
-    assert c3.state_volume(n_references=65, n_samples=2048) >= 0.97 * ball
+    with pytest.raises(ValueError, match="scalar reference"):  # the union volume: n_r = 1 only
+        c3.state_volume()
+    with pytest.raises(ValueError, match="scalar reference"):
+        certify(net, theorem="reference-set", d=0.3, plant=plant, k_xi=kxi, optimize_d="union")
 
 
 def test_optimize_d_reuses_the_compiled_problem_and_gains() -> None:

@@ -90,6 +90,14 @@ def test_mimo_k_xi_matrix_and_union_score(tmp_path, capsys) -> None:
     assert "d search (union): gain" in out and "union of the ellipses" in out
 
 
+def test_optimize_d_from_an_uncertified_start(capsys) -> None:
+    """The authors' tracking net: Thm 3 fails at d = 0.345; the search certifies and says the
+    gain over the start is not defined."""
+    code, out, err = run(capsys, "certify", AUTHORS, "--theorem", "reference-set", "--optimize-d")
+    assert code == 0, err
+    assert "gain n/a (the start d is not certified)" in out and "Traceback" not in err
+
+
 @pytest.mark.parametrize(
     ("argv", "match"),
     [

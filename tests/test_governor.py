@@ -298,3 +298,42 @@ def test_vector_nonlinear_case_is_admissible_and_no_worse_than_previous(seed):
     xt1 = loop.step(xt, net.controller(xt[: loop.n_x], res.applied), res.applied)
     assert cert.level(xt1, res.applied) <= 1.0
     assert gov(xt1, request, previous=res.applied).certified
+
+
+def _state_at_level_just_below_one(cert, r: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A state whose certificate level at ``r`` lies in ``(1 - 16 eps, 1]``: bisection along a
+    random direction from ``xt*(r)``, then ulp steps."""
+    from gym_nntrack.governor import _ACCEPT
+
+    star, v = cert.xt_star(r), rng.standard_normal(cert.P.shape[0])
+    a, b = 0.0, 1.0
+    while cert.level(star + b * v, r) <= 1:
+        b *= 2
+    for _ in range(200):
+        mid = 0.5 * (a + b)
+        a, b = (mid, b) if cert.level(star + mid * v, r) <= 1 - 8 * np.finfo(float).eps else (a, mid)
+    t = a
+    for _ in range(400):
+        xt = star + t * v
+        if _ACCEPT < float(cert.level(xt, r)) <= 1.0:
+            return xt
+        t = np.nextafter(t, np.inf)
+    raise AssertionError("no state at level in (1 - 16 eps, 1] found")
+
+
+def test_requests_and_previous_references_at_the_rounding_boundary(cert, gov):
+    """A request whose level is within 16 ulps of 1 is moved a few ulps inwards (not dropped as
+    uncertified); a previous r_hat there is kept, certified; both read <= 1 in any batch shape."""
+    lo, hi = cert.reference_range
+    rng = np.random.default_rng(11)
+    for _ in range(4):
+        r = np.array([rng.uniform(lo[0] + 0.1 * (hi[0] - lo[0]), hi[0] - 0.1 * (hi[0] - lo[0]))])
+        xt = _state_at_level_just_below_one(cert, r, rng)
+        for res in (gov(xt, r), gov(xt, r, previous=r)):
+            assert res.certified
+            assert abs(res.applied[0] - r[0]) <= 1e3 * np.spacing(max(abs(lo[0]), abs(hi[0])))
+            assert cert.level(xt, res.applied) <= 1.0 and cert.level(xt[None], res.applied[None])[0] <= 1.0
+        batch = gov.batch(np.stack([xt, xt]), np.stack([r, r]))
+        assert batch.certified.all() and np.all(cert.level(np.stack([xt, xt]), batch.applied) <= 1.0)
+        far = gov(xt, np.array([hi[0] + 1.0]), previous=r)  # nothing closer admissible than r itself
+        assert far.certified and cert.level(xt, far.applied) <= 1.0

@@ -164,7 +164,7 @@ def test_batched_xt_star_and_steady_input_map() -> None:
         np.testing.assert_allclose(
             loop.steady_input_map(net) @ refs[idx], net.input(ss.x, refs[idx]), atol=1e-12
         )
-    with pytest.raises(ValueError, match="last dimension"):
+    with pytest.raises(ValueError, match="reference must have shape"):
         loop.xt_star(np.zeros((4, 3)), net)
     with pytest.raises(ValueError, match="NaN"):
         loop.xt_star(np.full((1, 2), np.nan), net)

@@ -151,14 +151,16 @@ def run_certify(args: argparse.Namespace) -> int:
         if cert.certified and cert.theorem == "reference-set":
             lo, hi = cert.reference_range
             print(f"certified reference range: {np.round(lo, 6).tolist()} .. {np.round(hi, 6).tolist()}")
-        if cert.certified and cert.theorem != "global":
+        if cert.certified and (
+            cert.theorem == "local" or (cert.theorem == "reference-set" and cert.plant.n_r == 1)
+        ):
             what = "union of the ellipses" if cert.theorem == "reference-set" else "ellipsoid E_P"
             print(f"certified state volume ({what}): {cert.state_volume():.6g}")
         search = cert.solver.get("d_search")
         if search:
+            gain = "n/a (the start d is not certified)" if search["gain"] is None else f"{search['gain']:.4g}"
             print(
-                f"d search ({search['score']}): gain {search['gain']:.4g} over the start d in "
-                f"{search['n_solves']} solves"
+                f"d search ({search['score']}): gain {gain} over the start d in {search['n_solves']} solves"
             )
         st = cert.solver.get("solve_time_s")
         print(
