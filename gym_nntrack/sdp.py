@@ -395,6 +395,8 @@ def _run_clarabel(
     s = clarabel.DefaultSettings()
     s.verbose = False
     for key, value in (settings or {}).items():
+        if not hasattr(s, key):
+            raise ValueError(f"unknown Clarabel setting {key!r} in solver_options")
         setattr(s, key, value)
     ntot = q.size
     solver = clarabel.DefaultSolver(sp.csc_matrix((ntot, ntot)), q, A, b, cones, s)

@@ -272,8 +272,9 @@ def test_primal_dual_margin_rule_raises_only_the_main_block_of_a_copy() -> None:
 @pytest.mark.parametrize("solver", ["clarabel", "cvxpy"])
 def test_clarabel_tolerances_per_attempt_and_user_override(solver: str) -> None:
     """Every Clarabel attempt runs at the ladder's tolerances (1e-7) unless the caller overrides
-    them; the settings used are recorded in the certificate. At Clarabel's own 1e-8 the shipped
-    network's first Thm 2 solve ends AlmostSolved, so the certificate needs a later attempt."""
+    them; the settings used are recorded in the certificate. (With Clarabel 0.11.1 at its own
+    1e-8 the shipped network's first Thm 2 solve ends AlmostSolved and a later attempt
+    certifies; that is solver-version behaviour, so only the certificate is compared here.)"""
     from gym_nntrack.network import default_network
 
     net = default_network()
@@ -287,8 +288,7 @@ def test_clarabel_tolerances_per_attempt_and_user_override(solver: str) -> None:
         solver_options={"tol_feas": 1e-8, "tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8},
     )
     assert strict.solver["settings"]["tol_gap_rel"] == 1e-8
-    assert strict.certified and strict.solver["attempt"] > 1, strict.reason
-    assert "optimal_inaccurate" in strict.reason
+    assert strict.certified, strict.reason
     assert strict.trace_P == pytest.approx(cert.trace_P, rel=1e-4)
 
 
@@ -307,3 +307,5 @@ def test_auto_solver_picks_lowrank_for_large_networks() -> None:
     assert small.solver["backend"] == "clarabel" and small.solver["selected_by"] == "auto"
     with pytest.raises(ValueError, match="explicit solver"):
         certify(net, **kw, solver_options={"max_iter": 10})
+    with pytest.raises(ValueError, match="unknown Clarabel setting 'max_iters'"):
+        certify(*_bench_net("2x5")[:1], theorem="local", solver="clarabel", solver_options={"max_iters": 10})
