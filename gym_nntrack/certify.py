@@ -15,8 +15,9 @@ problem and keeps the ``d`` with the largest certified set, measured by a score
 (:data:`D_SCORES`): ``"volume"`` of ``E_P`` (Thm 2, ``-log det P / 2``; the default for Thm 2),
 ``"range"``, the reference range (Thm 3, ``sum log`` of the half-widths; the default for Thm 3),
 or ``"union"``, the volume of the union of the Thm 3 ellipses over the certified references
-(:meth:`Certificate.state_volume`). The gain over the starting ``d`` is recorded in
-``certificate.solver["d_search"]``.
+(:meth:`Certificate.state_volume`; scalar references; a seeded Monte Carlo estimate whose
+~1.5 % noise varies with ``d``, so a reported union gain below about 1.05 is within it).
+The gain over the starting ``d`` is recorded in ``certificate.solver["d_search"]``.
 """
 
 from __future__ import annotations

@@ -158,6 +158,11 @@ def test_batched_xt_star_and_steady_input_map() -> None:
     refs = rng.uniform(-1, 1, (3, 5, plant.n_r))
     batch = loop.xt_star(refs, net)
     assert batch.shape == (3, 5, loop.n_xt)
+    # the steady-state equations themselves: x* = A x* + B u*, C x* = r, u* = k_xi xi* + kappa*
+    x, xi = batch[..., : plant.n_x], batch[..., plant.n_x :]
+    u = xi @ loop.k_xi.T + net.controller(x, refs)
+    np.testing.assert_allclose(x @ plant.A.T + u @ plant.B.T, x, atol=1e-12)
+    np.testing.assert_allclose(x @ plant.C.T, refs, atol=1e-12)
     for idx in np.ndindex(3, 5):
         ss = loop.steady_state(refs[idx], net)
         np.testing.assert_allclose(batch[idx], ss.xt, rtol=1e-12, atol=1e-14)
