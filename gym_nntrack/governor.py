@@ -64,6 +64,10 @@ _INWARD = 2.0 ** np.arange(20)
 #: higher, and an accepted boundary point must still read ``<= 1`` there. The previous
 #: ``r_hat`` (recursive feasibility) stays admissible up to 1 itself
 _ACCEPT = 1.0 - 16 * _EPS
+#: the scalar projection's grid, brackets and root search aim at ``level <= _TARGET``, so that
+#: its answer passes the ``_ACCEPT`` check in one certificate call (8 ulps for the rounding
+#: difference between the governor's and the certificate's level evaluation)
+_TARGET = _ACCEPT - 8 * _EPS
 #: interior points of one refined cell
 _FRAC = np.linspace(0.0, 1.0, _REFINE_PIECES + 1)[1:-1]
 
@@ -656,7 +660,7 @@ class ReferenceGovernor:
                 lev_p = np.array([self._py.level(xt[0].tolist(), float(prev_c[0]))])
             else:
                 lev_p = self._fast_level(xt, prev_c[:, None, None])[:, 0]
-        win = lev_p <= 1.0
+        win = lev_p <= _TARGET
         dist = np.abs(prev_c - r)
         wl = np.where(win, np.maximum(lo, r - dist), lo)
         wh = np.where(win, np.minimum(hi, r + dist), hi)
@@ -675,11 +679,11 @@ class ReferenceGovernor:
         c.sort(axis=1)
         e2, q = self._terms(xt, c[..., None])
         rows = np.arange(m)
-        # per row: rc admissible, and the brackets facing r with their level - 1 at the ends:
+        # per row: rc admissible, and the brackets facing r with their level - _TARGET at the ends:
         # left (la admissible, lb not), right (ra admissible, rb not)
         exact, has_l, has_r = np.zeros(m, bool), np.zeros(m, bool), np.zeros(m, bool)
         ends = np.full((8, m), np.nan)  # la, lb, ra, rb, fla, flb, fra, frb
-        groups: list[tuple[FloatArray, FloatArray, FloatArray]] = []  # (rows, c, level - 1)
+        groups: list[tuple[FloatArray, FloatArray, FloatArray]] = []  # (rows, c, level - _TARGET)
         cur, r_cur, rc_cur = rows, r, rc
         for rnd in range(self.max_refine + 1):
             sel = self._select(c, e2, q, r_cur, rc_cur)
@@ -692,7 +696,7 @@ class ReferenceGovernor:
                 i_l, i_r, ex = sel["i_l"][done], sel["i_r"][done], sel["exact"][done]
                 exact[dr], has_l[dr], has_r[dr] = ex, ~ex & (i_l >= 0), ~ex & (i_r < k)
                 il, ir = np.minimum(np.maximum(i_l, 0), k - 2), np.minimum(np.maximum(i_r, 1), k - 1)
-                cd, fd = c[done], e2[done] + q[done] - 1.0
+                cd, fd = c[done], e2[done] + q[done] - _TARGET
                 loc = np.arange(done.size)
                 for n_, (arr, col) in enumerate(
                     [
@@ -803,7 +807,7 @@ class ReferenceGovernor:
         to ``r``, padded where ``valid`` is False.
         """
         m, k = c.shape
-        feas = (e2 + q) <= 1.0
+        feas = (e2 + q) <= _TARGET
         idx = np.arange(k)
         rows = np.arange(m)
         j = np.count_nonzero(c < rc[:, None], axis=1)  # c[j] == rc (rc is a candidate)
@@ -904,7 +908,7 @@ class ReferenceGovernor:
         The iteration of :meth:`_root1` for all brackets at once (one batched level evaluation
         per round for the brackets still open): Illinois regula falsi, a bisection after three
         rounds that moved the same end, points kept ``2 eps |x|`` inside the bracket, until
-        ``|b - a| <= 4 eps max(|a|, |b|, s)`` (see there). ``fa``, ``fb`` are ``level - 1`` at
+        ``|b - a| <= 4 eps max(|a|, |b|, s)`` (see there). ``fa``, ``fb`` are ``level - _TARGET`` at
         the ends (from the candidate evaluation). Returns the admissible ends ``a`` (never an
         unchecked point).
         """
@@ -936,7 +940,7 @@ class ReferenceGovernor:
             SM = np.where(bis, 0, SM)
             delta = 2 * _EPS * np.maximum(np.abs(x), ref)
             x = np.where(HI - LO > 2 * delta, np.minimum(np.maximum(x, LO + delta), HI - delta), x)
-            fx = self._fast_level(xt[act], x[:, None, None])[:, 0] - 1.0
+            fx = self._fast_level(xt[act], x[:, None, None])[:, 0] - _TARGET
             bad = fx > 0.0  # inadmissible: the new b (Illinois: halve fa if b moved before)
             new_side = np.where(bad, -1, 1)
             a[act] = np.where(bad, A, x)
@@ -948,7 +952,7 @@ class ReferenceGovernor:
         return a
 
     def _root1(self, xt: FloatArray, a: float, b: float, fa: float, fb: float) -> float:
-        """:meth:`_root` for one bracket on Python floats (``fa``, ``fb``: ``level - 1`` at the ends).
+        """:meth:`_root` for one bracket on Python floats (``fa``, ``fb``: ``level - _TARGET`` at the ends).
 
         One level per round: the Illinois regula-falsi point (a bisection after three rounds
         that moved the same end), kept at least ``delta = 2 eps |x|`` inside the bracket so that
@@ -964,12 +968,12 @@ class ReferenceGovernor:
             lev = py.level
 
             def g(p: float) -> float:
-                return lev(xl, p) - 1.0
+                return lev(xl, p) - _TARGET
         else:
             xt1 = xt[None]
 
             def g(p: float) -> float:
-                return float(self._fast_level(xt1, np.array([[[p]]]))[0, 0]) - 1.0
+                return float(self._fast_level(xt1, np.array([[[p]]]))[0, 0]) - _TARGET
 
         side = same = 0  # side: the end moved last (+1 a, -1 b); same: rounds in a row it did
         ref = self._ref_scale
