@@ -386,13 +386,16 @@ class Certificate:
         g = rng.standard_normal((n_samples, n))
         ball = g / np.linalg.norm(g, axis=1, keepdims=True) * rng.random((n_samples, 1)) ** (1 / n)
         z = centres[k] + radius[k, None] * ball
-        inv_count = np.empty(n_samples)
-        r2 = radius**2
-        chunk = max(1, 2_000_000 // (m * n))
-        for i in range(0, n_samples, chunk):
-            dist2 = np.sum((z[i : i + chunk, None, :] - centres[None, :, :]) ** 2, axis=-1)
-            count = np.count_nonzero(dist2 <= r2[None, :], axis=1)
-            inv_count[i : i + chunk] = 1.0 / np.maximum(count, 1)  # the drawn slice (rounding)
+        # slices containing each point: centre pairs within the largest radius (k-d trees),
+        # then each slice's own radius
+        from scipy.spatial import cKDTree
+
+        near = cKDTree(centres).sparse_distance_matrix(
+            cKDTree(z), max_distance=float(radius.max()), output_type="ndarray"
+        )
+        inside = near["v"] <= radius[near["i"]]
+        count = np.bincount(near["j"][inside], minlength=n_samples)
+        inv_count = 1.0 / np.maximum(count, 1)  # at least the drawn slice (rounding at its edge)
         log_total = log_ball + math.log(weights.sum()) - 0.5 * logdet
         return math.exp(log_total) * float(np.mean(inv_count))
 
