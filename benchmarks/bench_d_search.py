@@ -37,7 +37,10 @@ def main() -> None:
     net = default_network()
     certify(net, theorem="local", d=D0)  # first use of every library (not timed)
     n_refs = inspect.signature(Certificate.state_volume).parameters["n_references"].default
-    print(f"state_volume defaults: n_references={n_refs} (Thm 3 union; Thm 2: exact ellipsoid volume)\n")
+    print(
+        f"state_volume defaults: n_references={n_refs} to start, refined (Thm 3 union; "
+        "Thm 2: exact ellipsoid volume)\n"
+    )
     print(
         "| theorem | objective | optimize_d | status | reference range | state_volume | trace P "
         "| d | n_solves | wall s |"
