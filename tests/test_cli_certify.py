@@ -137,13 +137,23 @@ def test_bad_files_exit_2(tmp_path, capsys) -> None:
     assert code == 2
 
 
-def test_bad_flags_are_argparse_errors(capsys) -> None:
+@pytest.mark.parametrize(
+    ("argv", "match"),
+    [
+        (["certify", AUTHORS, "--theorem", "thm9"], "invalid choice: 'thm9'"),
+        (["certify", AUTHORS, "--d", "0.3", "--optimize-d"], "not allowed with argument"),
+        (["certify", "default", "--optimize-d", "area"], "invalid choice: 'area'"),
+        (["certify"], "required: NETWORK"),
+        (["certify", AUTHORS, "--k-xi", "one"], "invalid float value"),
+    ],
+)
+def test_bad_flags_exit_2_with_one_line(capsys, argv, match: str) -> None:
     with pytest.raises(SystemExit) as exc:
-        main(["certify", AUTHORS, "--theorem", "thm9"])
+        main(argv)
     assert exc.value.code == 2
-    with pytest.raises(SystemExit) as exc:
-        main(["certify", AUTHORS, "--d", "0.3", "--optimize-d"])
-    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert match in err and len(err.strip().splitlines()) == 1, err
+    assert "nntrack certify: error:" in err and "--help" in err
 
 
 def test_default_network(capsys, monkeypatch) -> None:

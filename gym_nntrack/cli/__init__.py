@@ -13,6 +13,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from gym_nntrack._version import __version__
 
@@ -32,9 +33,17 @@ class UsageError(ValueError):
     """Bad input from the command line: printed as one line, exit code 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``PROG: error: MESSAGE (see PROG --help)``, exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The full argument parser with every registered subcommand."""
-    parser = argparse.ArgumentParser(
+    """The full argument parser with every registered subcommand (subparsers inherit the
+    one-line errors)."""
+    parser = _Parser(
         prog="nntrack",
         description="Certified NN tracking controllers: environments, certificates, governor.",
     )
