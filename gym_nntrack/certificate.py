@@ -364,8 +364,8 @@ class Certificate:
                 f"the union volume of a Thm 3 certificate is implemented for a scalar reference; "
                 f"this one has n_r = {self.plant.n_r}"
             )
-        if n_references < 2 or n_samples < 1:
-            raise ValueError("n_references must be at least 2 and n_samples at least 1")
+        if n_references < 3 or n_samples < 1:
+            raise ValueError("n_references must be at least 3 and n_samples at least 1")
         assert self.Q is not None and self.r_nom is not None
         lp = np.linalg.cholesky(self.P)
         half = 1.0 / math.sqrt(float(self.Q[0, 0]))  # r = r_nom + half u, u in [-1, 1]

@@ -59,15 +59,14 @@ _REFINE_PIECES = 8
 #: inward offsets (in ulps) tried, in one certificate call, when the certificate's level rounds a
 #: refined boundary point to just above 1
 _INWARD = 2.0 ** np.arange(20)
-#: a new reference is accepted only at a certificate level ``<= _ACCEPT``: the same level
-#: evaluated in another batch shape (a user's ``certificate.level(xt, r)``) can round a few ulps
-#: higher, and an accepted boundary point must still read ``<= 1`` there. The previous
-#: ``r_hat`` (recursive feasibility) stays admissible up to 1 itself
-_ACCEPT = 1.0 - 16 * _EPS
-#: the scalar projection's grid, brackets and root search aim at ``level <= _TARGET``, so that
-#: its answer passes the ``_ACCEPT`` check in one certificate call (8 ulps for the rounding
-#: difference between the governor's and the certificate's level evaluation)
-_TARGET = _ACCEPT - 8 * _EPS
+#: a new reference is accepted only at a certificate level ``<= 1 - h``, the head-room
+#: ``h = max(_HEADROOM, 16 eps S)`` with ``S`` the magnitude of the level's floating-point
+#: terms sampled over the certified set (:meth:`ReferenceGovernor._setup_headroom`): the same
+#: level evaluated in another batch shape (a user's ``certificate.level(xt, r)``) rounds up to
+#: ~``S eps`` differently, and an accepted point must read ``<= 1`` there too. The scalar
+#: projection's grid, brackets and root search aim 8 eps further inside, so that its answer
+#: usually passes the acceptance in one certificate call
+_HEADROOM = 16 * _EPS
 #: interior points of one refined cell
 _FRAC = np.linspace(0.0, 1.0, _REFINE_PIECES + 1)[1:-1]
 
@@ -328,16 +327,20 @@ class ReferenceGovernor:
     points, *locally* optimal; global optimality is not guaranteed in this case.
 
     **Numerical safety.** Every projected ``r_hat`` (``intervened=True``, ``certified=True``)
-    has been checked with the certificate's own ``level(xt, r_hat) <= 1 - 16 eps`` (16 ulps
-    of head-room, because the same level evaluated in another batch shape, as a user's
-    ``certificate.level(xt, r_hat)``, may round a few ulps higher); a request passed through
-    unchanged was either checked the same way or has a level at least ``1e-9`` below 1.
-    That check is one certificate call for all projected rows (a single state is checked in
-    the 1-D form ``level(xt, r_hat)``). If it fails for a refined point
-    (the governor's and the certificate's arithmetic round differently at the boundary),
-    points 1, 2, 4, ... ulps inwards are tried (one more call; picked with an 8 eps margin,
-    accepted by the same check), then the closest admissible grid candidate that passes it.
-    The previous ``r_hat`` kept as fallback is reported certified up to a level of 1 itself.
+    has been checked with the certificate's own ``level(xt, r_hat) <= 1 - h``. The head-room
+    ``h = max(16 eps, 16 eps S)`` comes from the size ``S`` of the level's floating-point terms,
+    sampled over the certified set (:meth:`_setup_headroom`; ``h`` is about 180 eps for the
+    shipped network), because the same level evaluated in another batch shape, as a user's
+    ``certificate.level(xt, r_hat)``, may round up to ~``S`` eps higher. A request passed
+    through unchanged was either checked the same way or has a level at least ``1e-9`` below
+    1. That check is one certificate call for all projected rows (a single state is checked in
+    the 1-D form ``level(xt, r_hat)``); the projection aims 8 eps further inside, so it
+    normally passes. If it fails for a refined point, points 1, 2, 4, ... ulps inwards are
+    tried (one more call), then the closest admissible grid candidate that passes it. A
+    request, or a previous ``r_hat`` kept as fallback, that is admissible but within the
+    head-room of the boundary is moved the few ulps inwards that pass the check (scalar
+    references); the previous ``r_hat`` is otherwise reported certified only if it passes the
+    same check.
 
     **Outside every certified ellipse.** When no admissible reference exists, the result has
     ``certified=False`` and ``applied`` holds the previous ``r_hat`` (or the request when there
@@ -380,6 +383,8 @@ class ReferenceGovernor:
             self._setup_reference_set()
         elif theorem == "local":
             self._ref = loop.reference(certificate.reference).copy()
+        if theorem != "global":
+            self._setup_headroom()
 
     # ------------------------------------------------------------------ setup
     def _setup_reference_set(self) -> None:
@@ -470,6 +475,50 @@ class ReferenceGovernor:
         lev = np.asarray(self.certificate.level(xt, r), dtype=np.float64)
         return np.broadcast_to(lev, xt.shape[:1]).copy() if lev.ndim == 0 else lev.reshape(xt.shape[0])
 
+    def _setup_headroom(self) -> None:
+        """The accepted level ``1 - max(16 eps, 16 eps S)`` and the search target 8 eps inside.
+
+        ``S`` is the largest value of ``|e|'|P||e| + 2 |P e|'(|xt| + |xt*|) + |d|'|Q||d| +
+        2 |Q d|'(|r| + |r_nom|)`` (``e = xt - xt*(r)``, ``d = r - r_nom``) on the boundary of the
+        certified set, sampled at 257 references (Thm 2: its one) times the ``P`` axes and 16
+        fixed random directions: the size of the rounding of ``e`` and of the quadratic forms,
+        which is what two evaluation orders of the same level can differ by (measured: up to
+        about ``S`` eps; the head-room is 16 times that).
+        """
+        cert = self.certificate
+        P = np.asarray(cert.P, dtype=np.float64)
+        n = P.shape[0]
+        rng = np.random.default_rng(0)
+        w, V = np.linalg.eigh(P)
+        dirs = np.vstack([V.T, -V.T, rng.standard_normal((16, n))])
+        dirs /= np.sqrt(np.einsum("ki,ij,kj->k", dirs, P, dirs))[:, None]  # unit P-norm
+        if self.theorem == "reference-set":
+            n_r = self.n_r
+            if n_r == 1:
+                u = np.linspace(-1.0, 1.0, 257)[:, None]
+            else:
+                g = rng.standard_normal((257, n_r))
+                u = g / np.linalg.norm(g, axis=1, keepdims=True) * rng.random((257, 1)) ** (1 / n_r)
+            refs = self._r_nom + np.linalg.solve(np.linalg.cholesky(self._Q).T, u.T).T
+            rad = np.sqrt(np.maximum(1.0 - np.sum(u * u, axis=1), 0.0))
+            stars, Q = self._xt_star(refs), self._Q
+        else:
+            refs = self._ref[None]
+            rad, stars, Q = np.ones(1), cert.xt_star(self._ref)[None], np.zeros((self.n_r, self.n_r))
+        e = (rad[:, None, None] * dirs[None]).reshape(-1, n)  # (refs x dirs, n)
+        star = np.repeat(stars, dirs.shape[0], axis=0)
+        r = np.repeat(refs, dirs.shape[0], axis=0)
+        d = r - (self._r_nom if self.theorem == "reference-set" else r)
+        xt = star + e
+        terms = (
+            (np.abs(e) @ np.abs(P) * np.abs(e)).sum(-1)
+            + 2 * (np.abs(e @ P) * (np.abs(xt) + np.abs(star))).sum(-1)
+            + (np.abs(d) @ np.abs(Q) * np.abs(d)).sum(-1)
+            + 2 * (np.abs(d @ Q) * (np.abs(r) + np.abs(r - d))).sum(-1)
+        )
+        self._accept = 1.0 - max(_HEADROOM, 16.0 * _EPS * float(np.max(terms)))
+        self._target = self._accept - 8 * _EPS
+
     # ------------------------------------------------------------ validation
     def _check_xt(self, xt: ArrayLike, batch: bool) -> FloatArray:
         arr = np.asarray(xt, dtype=np.float64)
@@ -545,7 +594,7 @@ class ReferenceGovernor:
             return GovernorResult(r_a, r_a.copy(), False, lev, np.inf, True)
         if self.theorem == "local" or lev <= 1.0 + 1e-9:  # boundary layer: the certificate decides
             lev = float(self._cert_level(xt_a[None], r_a[None])[0])
-            if lev <= _ACCEPT:
+            if lev <= self._accept:
                 return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
         res = self._slow(xt_a[None], r_a[None], None if prev is None else prev[None])
         return GovernorResult(
@@ -586,7 +635,10 @@ class ReferenceGovernor:
                 lev[near] = self._cert_level(xt_a[near], r_a[near])
         else:
             lev = self._cert_level(xt_a, r_a)
-        ok = lev <= _ACCEPT
+        ok = lev <= _SCREEN
+        edge = np.flatnonzero(~ok & (lev <= 1.0))
+        if edge.size:  # the boundary layer: accepted with the rounding head-room
+            ok[edge] = lev[edge] <= self._accept
         applied = r_a.copy()
         certified = ok.copy()
         level = lev.copy()
@@ -608,7 +660,7 @@ class ReferenceGovernor:
         if self.theorem == "local":
             cand = np.broadcast_to(self._ref, r.shape).copy()
             lev = self._cert_level(xt, cand)
-            found = lev <= _ACCEPT
+            found = lev <= self._accept
         elif self.n_r == 1:
             cand, found, checked = self._project_scalar(xt, r[:, 0], prev[:, 0])
             cand = cand[:, None]
@@ -631,9 +683,16 @@ class ReferenceGovernor:
             level = self._cert_level(xt, applied)
         certified = found & (level <= 1.0)
         fallback = np.flatnonzero(~found & has_prev)
-        if fallback.size:  # the previous r_hat (recursive feasibility): the certificate decides
-            level[fallback] = self._cert_level(xt[fallback], applied[fallback])
-            certified[fallback] = level[fallback] <= 1.0
+        if fallback.size:  # the previous r_hat (recursive feasibility), with the same head-room
+            xf, pf = xt[fallback], applied[fallback]
+            level[fallback] = self._cert_level(xf, pf)
+            certified[fallback] = level[fallback] <= self._accept
+            if self.theorem == "reference-set" and self.n_r == 1:  # within the head-room: inwards
+                for j in np.flatnonzero(~certified[fallback]):
+                    hit = self._inwards(xt[fallback[j]], float(pf[j, 0]))
+                    if hit is not None:
+                        i = fallback[j]
+                        applied[i, 0], level[i], certified[i] = hit[0], hit[1], True
         intervened = np.any(applied != r, axis=1)
         return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)
 
@@ -660,7 +719,7 @@ class ReferenceGovernor:
                 lev_p = np.array([self._py.level(xt[0].tolist(), float(prev_c[0]))])
             else:
                 lev_p = self._fast_level(xt, prev_c[:, None, None])[:, 0]
-        win = lev_p <= _TARGET
+        win = lev_p <= self._target
         dist = np.abs(prev_c - r)
         wl = np.where(win, np.maximum(lo, r - dist), lo)
         wh = np.where(win, np.minimum(hi, r + dist), hi)
@@ -679,11 +738,11 @@ class ReferenceGovernor:
         c.sort(axis=1)
         e2, q = self._terms(xt, c[..., None])
         rows = np.arange(m)
-        # per row: rc admissible, and the brackets facing r with their level - _TARGET at the ends:
+        # per row: rc admissible, and the brackets facing r with level - self._target at the ends:
         # left (la admissible, lb not), right (ra admissible, rb not)
         exact, has_l, has_r = np.zeros(m, bool), np.zeros(m, bool), np.zeros(m, bool)
         ends = np.full((8, m), np.nan)  # la, lb, ra, rb, fla, flb, fra, frb
-        groups: list[tuple[FloatArray, FloatArray, FloatArray]] = []  # (rows, c, level - _TARGET)
+        groups: list[tuple[FloatArray, FloatArray, FloatArray]] = []  # (rows, c, level - self._target)
         cur, r_cur, rc_cur = rows, r, rc
         for rnd in range(self.max_refine + 1):
             sel = self._select(c, e2, q, r_cur, rc_cur)
@@ -696,7 +755,7 @@ class ReferenceGovernor:
                 i_l, i_r, ex = sel["i_l"][done], sel["i_r"][done], sel["exact"][done]
                 exact[dr], has_l[dr], has_r[dr] = ex, ~ex & (i_l >= 0), ~ex & (i_r < k)
                 il, ir = np.minimum(np.maximum(i_l, 0), k - 2), np.minimum(np.maximum(i_r, 1), k - 1)
-                cd, fd = c[done], e2[done] + q[done] - _TARGET
+                cd, fd = c[done], e2[done] + q[done] - self._target
                 loc = np.arange(done.size)
                 for n_, (arr, col) in enumerate(
                     [
@@ -753,17 +812,14 @@ class ReferenceGovernor:
         if np.any(found):
             idx = np.flatnonzero(found)
             levels[idx] = self._cert_level(xt[idx], out[idx, None])
-            # a request admissible on the grid but within _ACCEPT's head-room of the boundary (its
-            # window may be that one point): the inner end is the closest of 2^k ulps to either
-            # side that passes with margin (one certificate call per such row)
-            for i in idx[exact[idx] & ~(levels[idx] <= _ACCEPT)]:
-                steps = np.spacing(max(abs(out[i]), abs(lo), abs(hi))) * 2.0 ** np.arange(64)
-                probe = np.clip(np.concatenate([out[i] - steps, out[i] + steps]), lo, hi)
-                lev_pr = self._cert_level(np.repeat(xt[i : i + 1], probe.size, axis=0), probe[:, None])
-                ok_pr = np.flatnonzero(lev_pr <= _ACCEPT - 8 * _EPS)
-                if ok_pr.size:
-                    inner[i] = probe[ok_pr[np.argmin(np.abs(probe[ok_pr] - out[i]))]]
-            bad = idx[~(levels[idx] <= _ACCEPT) & np.isfinite(inner[idx])]
+            room = np.full(m, self._accept)  # accepted level (rounding head-room)
+            # a request admissible on the grid but within the head-room of the boundary (its
+            # window may be that one point): a few ulps inwards
+            for i in idx[exact[idx] & ~(levels[idx] <= room[idx])]:
+                hit = self._inwards(xt[i], float(out[i]))
+                if hit is not None:
+                    out[i], levels[i] = hit
+            bad = idx[~(levels[idx] <= room[idx]) & np.isfinite(inner[idx])]
             if bad.size:  # 1, 2, 4, ... ulps inwards: every failing row in one certificate call
                 span = inner[bad] - out[bad]
                 cand = (
@@ -775,15 +831,15 @@ class ReferenceGovernor:
                 lev_c = self._cert_level(np.repeat(xt[bad], _INWARD.size, axis=0), cand.reshape(-1, 1))
                 # pick with a margin of 8 eps (other batch shapes round the level differently),
                 # then accept only what passes the same check as the refined points
-                ok_c = lev_c.reshape(cand.shape) <= _ACCEPT - 8 * _EPS
+                ok_c = lev_c.reshape(cand.shape) <= room[bad, None] - 8 * _EPS
                 first = np.argmax(ok_c, axis=1)
                 hit = bad[ok_c.any(axis=1)]
                 if hit.size:
                     pick = cand[ok_c.any(axis=1), first[ok_c.any(axis=1)]]
                     lev_p = self._cert_level(xt[hit], pick[:, None])
-                    good = lev_p <= _ACCEPT
+                    good = lev_p <= room[hit]
                     out[hit[good]], levels[hit[good]] = pick[good], lev_p[good]
-            for i in idx[~(levels[idx] <= _ACCEPT)]:
+            for i in idx[~(levels[idx] <= room[idx])]:
                 found[i] = False
                 tries = [out[i] + t * (inner[i] - out[i]) for t in 10.0 ** np.arange(-14.0, 1.0)]
                 ci, fi = grid_of(int(i))
@@ -791,7 +847,7 @@ class ReferenceGovernor:
                 order = np.argsort(np.abs(ci - r[i]), kind="stable")
                 for cand in [*(t for t in tries if np.isfinite(t)), *ci[order][feas_i[order]]]:
                     lev_c = self._cert_level(xt[i : i + 1], np.array([[cand]]))[0]
-                    if lev_c <= _ACCEPT:
+                    if lev_c <= self._accept:
                         out[i], found[i], levels[i] = cand, True, lev_c
                         break
         return out, found, levels
@@ -807,7 +863,7 @@ class ReferenceGovernor:
         to ``r``, padded where ``valid`` is False.
         """
         m, k = c.shape
-        feas = (e2 + q) <= _TARGET
+        feas = (e2 + q) <= self._target
         idx = np.arange(k)
         rows = np.arange(m)
         j = np.count_nonzero(c < rc[:, None], axis=1)  # c[j] == rc (rc is a candidate)
@@ -908,7 +964,7 @@ class ReferenceGovernor:
         The iteration of :meth:`_root1` for all brackets at once (one batched level evaluation
         per round for the brackets still open): Illinois regula falsi, a bisection after three
         rounds that moved the same end, points kept ``2 eps |x|`` inside the bracket, until
-        ``|b - a| <= 4 eps max(|a|, |b|, s)`` (see there). ``fa``, ``fb`` are ``level - _TARGET`` at
+        ``|b - a| <= 4 eps max(|a|, |b|, s)`` (see there). ``fa``, ``fb`` are ``level - self._target`` at
         the ends (from the candidate evaluation). Returns the admissible ends ``a`` (never an
         unchecked point).
         """
@@ -940,7 +996,7 @@ class ReferenceGovernor:
             SM = np.where(bis, 0, SM)
             delta = 2 * _EPS * np.maximum(np.abs(x), ref)
             x = np.where(HI - LO > 2 * delta, np.minimum(np.maximum(x, LO + delta), HI - delta), x)
-            fx = self._fast_level(xt[act], x[:, None, None])[:, 0] - _TARGET
+            fx = self._fast_level(xt[act], x[:, None, None])[:, 0] - self._target
             bad = fx > 0.0  # inadmissible: the new b (Illinois: halve fa if b moved before)
             new_side = np.where(bad, -1, 1)
             a[act] = np.where(bad, A, x)
@@ -952,7 +1008,7 @@ class ReferenceGovernor:
         return a
 
     def _root1(self, xt: FloatArray, a: float, b: float, fa: float, fb: float) -> float:
-        """:meth:`_root` for one bracket on Python floats (``fa``, ``fb``: ``level - _TARGET`` at the ends).
+        """:meth:`_root` for one bracket on Python floats (``fa``, ``fb``: level - target at the ends).
 
         One level per round: the Illinois regula-falsi point (a bisection after three rounds
         that moved the same end), kept at least ``delta = 2 eps |x|`` inside the bracket so that
@@ -963,17 +1019,18 @@ class ReferenceGovernor:
         returns the admissible end ``a``.
         """
         py = self._py
+        target = self._target
         if py is not None:
             xl = xt.tolist()
             lev = py.level
 
             def g(p: float) -> float:
-                return lev(xl, p) - _TARGET
+                return lev(xl, p) - target
         else:
             xt1 = xt[None]
 
             def g(p: float) -> float:
-                return float(self._fast_level(xt1, np.array([[[p]]]))[0, 0]) - _TARGET
+                return float(self._fast_level(xt1, np.array([[[p]]]))[0, 0]) - target
 
         side = same = 0  # side: the end moved last (+1 a, -1 b); same: rounds in a row it did
         ref = self._ref_scale
@@ -1014,7 +1071,22 @@ class ReferenceGovernor:
         return self._project_search(xt, r, prev)
 
     def _ok(self, xt: FloatArray, rho: FloatArray) -> bool:
-        return bool(self._cert_level(xt[None], rho[None])[0] <= _ACCEPT)
+        return bool(self._cert_level(xt[None], rho[None])[0] <= self._accept)
+
+    def _inwards(self, xt: FloatArray, rho: float) -> tuple[float, float] | None:
+        """The closest of ``rho -+ 2^k ulps`` (k < 64, inside the reference range) that the
+        certificate accepts with margin, as ``(reference, level)``; None if none does. For a
+        point admissible but within the rounding head-room of the boundary (one call)."""
+        lo, hi = self._lo[0], self._hi[0]
+        steps = np.spacing(max(abs(rho), abs(lo), abs(hi))) * 2.0 ** np.arange(64)
+        probe = np.clip(np.concatenate([rho - steps, rho + steps]), lo, hi)
+        rows = np.repeat(xt[None], probe.size, axis=0)
+        lev = self._cert_level(rows, probe[:, None])
+        ok = np.flatnonzero(lev <= self._target)
+        if not ok.size:
+            return None
+        k = ok[np.argmin(np.abs(probe[ok] - rho))]
+        return float(probe[k]), float(lev[k])
 
     def _project_ellipsoid(self, xt: FloatArray, r: FloatArray) -> FloatArray | None:
         """Exact projection onto ``{rho : (rho - c)' H (rho - c) <= gamma}`` (affine ``xt*``)."""

@@ -303,7 +303,7 @@ def test_vector_nonlinear_case_is_admissible_and_no_worse_than_previous(seed):
 def _state_at_level_just_below_one(cert, r: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A state whose certificate level at ``r`` lies in ``(1 - 16 eps, 1]``: bisection along a
     random direction from ``xt*(r)``, then ulp steps."""
-    from gym_nntrack.governor import _ACCEPT
+    accept = 1.0 - 16 * np.finfo(float).eps  # the smallest head-room of the governor
 
     star, v = cert.xt_star(r), rng.standard_normal(cert.P.shape[0])
     a, b = 0.0, 1.0
@@ -315,7 +315,7 @@ def _state_at_level_just_below_one(cert, r: np.ndarray, rng: np.random.Generator
     t = a
     for _ in range(400):
         xt = star + t * v
-        if _ACCEPT < float(cert.level(xt, r)) <= 1.0:
+        if accept < float(cert.level(xt, r)) <= 1.0:
             return xt
         t = np.nextafter(t, np.inf)
     raise AssertionError("no state at level in (1 - 16 eps, 1] found")
@@ -337,3 +337,6 @@ def test_requests_and_previous_references_at_the_rounding_boundary(cert, gov):
         assert batch.certified.all() and np.all(cert.level(np.stack([xt, xt]), batch.applied) <= 1.0)
         far = gov(xt, np.array([hi[0] + 1.0]), previous=r)  # nothing closer admissible than r itself
         assert far.certified and cert.level(xt, far.applied) <= 1.0
+        rows = gov.batch(np.stack([xt] * 3), np.full((3, 1), hi[0] + 1.0), np.stack([r] * 3))
+        assert rows.certified.all() and np.all(rows.applied == far.applied)  # single == batch
+        assert np.all(cert.level(np.stack([xt] * 3), rows.applied) <= 1.0)
