@@ -25,12 +25,12 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import control
 import numpy as np
 
 from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
 from gym_nntrack.bounds import chord_sectors
 from gym_nntrack.lmi import LMIStructure, lmi_structure, main_lmi, region_slack
+from gym_nntrack.loop import integral_lqr
 from gym_nntrack.sdp import (
     LMIProblem,
     lmi_problem_from_structure,
@@ -55,11 +55,8 @@ SEED = 0
 
 def lqr_gains() -> tuple[np.ndarray, float]:
     """``(Kx, k_xi)`` of the discrete LQR of the pendulum with integrator (Q = diag(10, 1, 1), R = 1)."""
-    p = pendulum()
-    A = np.block([[p.A, np.zeros((2, 1))], [-p.C, np.eye(1)]])
-    B = np.vstack([p.B, [[0.0]]])
-    K, _, _ = control.dlqr(A, B, np.diag([10.0, 1.0, 1.0]), np.eye(1))
-    return K[:, :2].copy(), float(-K[0, 2])
+    Kx, kxi = integral_lqr(pendulum(), np.diag([10.0, 1.0, 1.0]), np.eye(1))
+    return Kx, float(kxi[0, 0])
 
 
 def fit_network(widths: tuple[int, ...], seed: int = SEED, steps: int = 1500) -> tuple[Network, float]:

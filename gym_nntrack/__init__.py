@@ -10,7 +10,7 @@ from gym_nntrack.certificate import Certificate, CertificateError
 from gym_nntrack.certify import certify
 from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
 from gym_nntrack.governor import ReferenceGovernor, ReferenceGovernorWrapper, VectorReferenceGovernorWrapper
-from gym_nntrack.loop import SteadyState, TrackingLoop, input_maps
+from gym_nntrack.loop import SteadyState, TrackingLoop, input_maps, integral_lqr
 from gym_nntrack.network import Network, NetworkFormatError, default_network
 from gym_nntrack.plant import Plant, pendulum
 
@@ -31,6 +31,7 @@ __all__ = [
     "SteadyState",
     "TrackingLoop",
     "input_maps",
+    "integral_lqr",
     "ReferenceGovernor",
     "ReferenceGovernorWrapper",
     "VectorReferenceGovernorWrapper",

@@ -31,6 +31,7 @@ __all__ = [
     "SingularSteadyStateError",
     "NoEquilibriumError",
     "input_maps",
+    "integral_lqr",
     "InputMode",
 ]
 
@@ -69,6 +70,39 @@ def input_maps(plant: Plant, mode: InputMode) -> tuple[FloatArray, FloatArray]:
     if mode == "output_error":
         return -plant.C.copy(), np.eye(n_r)
     raise ValueError(f"unknown input mode {mode!r}; use 'state', 'state_reference' or 'output_error'")
+
+
+def integral_lqr(plant: Plant, Q: ArrayLike, R: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """LQR with integral action for the tracking loop: ``u = -Kx x + k_xi xi``.
+
+    ``control.dlqr`` on the loop's augmented state ``[x; xi]`` with ``xi+ = xi - C x`` (the
+    integrator of paper eq. (3) at ``r = 0``), i.e. ``A_aug = [[A, 0], [-C, I]]``,
+    ``B_aug = [B; 0]``. The result is a baseline (and an imitation teacher): the loop's
+    integrator gain ``k_xi`` and the state-feedback controller ``kappa(x, r) = -Kx x`` (or
+    ``-Kx (x - M r)`` for zero-offset transients), which a network can represent exactly.
+
+    Parameters
+    ----------
+    plant : Plant
+    Q : (n_x + n_r, n_x + n_r) array
+        State weight on ``[x; xi]``.
+    R : (n_u, n_u) array
+        Input weight.
+
+    Returns
+    -------
+    Kx : (n_u, n_x) array
+    k_xi : (n_u, n_r) array
+        Pass it as ``TrackingLoop(plant, k_xi)`` / the env's ``k_xi``.
+    """
+    import control
+
+    n_x, n_r, n_u = plant.n_x, plant.n_r, plant.n_u
+    A = np.block([[plant.A, np.zeros((n_x, n_r))], [-plant.C, np.eye(n_r)]])
+    B = np.vstack([plant.B, np.zeros((n_r, n_u))])
+    K, _, _ = control.dlqr(A, B, np.asarray(Q, dtype=np.float64), np.asarray(R, dtype=np.float64))
+    K = np.asarray(K, dtype=np.float64)
+    return K[:, :n_x].copy(), -K[:, n_x:].copy()
 
 
 @dataclass(frozen=True)

@@ -1434,6 +1434,17 @@ def lmi_problem_thm2(
     return _factored_problem(G, Rv, alpha, beta, region_rows, d, eps, p_min, p_weight, q_weight)
 
 
+def _standard_structure(s: Any) -> Any:
+    """``s`` if it has ``E = [I, 0]`` and ``Rw = [0, I]`` (as :func:`gym_nntrack.lmi.lmi_structure`
+    builds them), which the factored and the direct forms assume; else ValueError."""
+    nxt, n = int(s.n_xt), int(s.n)
+    E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
+    Rw = np.hstack([np.zeros((n, nxt)), np.eye(n)])
+    if not (np.array_equal(s.E, E) and np.array_equal(s.Rw, Rw)):
+        raise ValueError("structure must have E = [I, 0] and Rw = [0, I]")
+    return s
+
+
 def lmi_problem_from_structure(
     structure: Any,
     alpha: ArrayLike,
@@ -1451,12 +1462,7 @@ def lmi_problem_from_structure(
     ``E = [I, 0]`` and ``Rw = [0, I]`` (as :func:`gym_nntrack.lmi.lmi_structure` builds them).
     ``q_min`` (Thm 3): ``Q - q_min I >= 0`` instead of ``Q - eps I >= 0``.
     """
-    s = structure
-    nxt, n = int(s.n_xt), int(s.n)
-    E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
-    Rw = np.hstack([np.zeros((n, nxt)), np.eye(n)])
-    if not (np.array_equal(s.E, E) and np.array_equal(s.Rw, Rw)):
-        raise ValueError("structure must have E = [I, 0] and Rw = [0, I]")
+    s = _standard_structure(structure)
     return _factored_problem(s.G, s.Rv, alpha, beta, s.H, d, eps, p_min, p_weight, q_weight, q_min)
 
 
@@ -1641,12 +1647,8 @@ class StructureSDP:
         if backend not in STRUCTURE_BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; use one of {', '.join(STRUCTURE_BACKENDS)}")
         t0 = time.perf_counter()
-        s = structure
+        s = _standard_structure(structure)
         nxt, n = int(s.n_xt), int(s.n)
-        E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
-        Rw = np.hstack([np.zeros((n, nxt)), np.eye(n)])
-        if not (np.array_equal(s.E, E) and np.array_equal(s.Rw, Rw)):
-            raise ValueError("structure must have E = [I, 0] and Rw = [0, I]")
         self.structure = s
         self.backend = backend
         self.n_r = int(s.n_r) if s.theorem == "reference-set" else 0

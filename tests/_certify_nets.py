@@ -8,38 +8,32 @@ from __future__ import annotations
 
 from functools import cache
 
-import control
 import numpy as np
 
 from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
+from gym_nntrack.loop import integral_lqr
 from gym_nntrack.plant import Plant
 
 
 @cache
 def lqr_gains() -> tuple[np.ndarray, float]:
-    """``(Kx, k_xi)``: LQR of ``[[A, 0], [-C, I]]``, ``u = -Kx x + k_xi xi``."""
-    p = pendulum()
-    A = np.block([[p.A, np.zeros((2, 1))], [-p.C, np.eye(1)]])
-    B = np.vstack([p.B, [[0.0]]])
-    K, _, _ = control.dlqr(A, B, np.diag([10.0, 1.0, 1.0]), np.eye(1))
-    return K[:, :2].copy(), float(-K[0, 2])
+    """``(Kx, k_xi)``: LQR of ``[[A, 0], [-C, I]]`` (Q = diag(10, 1, 1), R = 1), ``u = -Kx x + k_xi xi``."""
+    Kx, kxi = integral_lqr(pendulum(), np.diag([10.0, 1.0, 1.0]), np.eye(1))
+    return Kx, float(kxi[0, 0])
 
 
 @cache
 def coupled_pendulums() -> tuple[Plant, np.ndarray, np.ndarray]:
-    """Two weakly coupled pendulums (2 inputs/outputs) and their LQR ``(plant, Kx, k_xi)``.
-
-    ``Kx, k_xi`` from ``control.dlqr`` of ``[[A, 0], [-C, I]]``; the loop is
-    ``u = -Kx x + k_xi xi``.
-    """
+    """Two weakly coupled pendulums (2 inputs/outputs) and their LQR ``(plant, Kx, k_xi)``
+    (:func:`gym_nntrack.loop.integral_lqr`, Q = diag(10, 1, 10, 1, 1, 1), R = I; the loop is
+    ``u = -Kx x + k_xi xi``)."""
     p = pendulum()
     A = np.block([[p.A, 0.01 * np.eye(2)], [0.01 * np.eye(2), p.A]])
     B = np.block([[p.B, np.zeros((2, 1))], [np.zeros((2, 1)), p.B]])
     C = np.block([[p.C, np.zeros((1, 2))], [np.zeros((1, 2)), p.C]])
-    Aa = np.block([[A, np.zeros((4, 2))], [-C, np.eye(2)]])
-    Ba = np.vstack([B, np.zeros((2, 2))])
-    K, _, _ = control.dlqr(Aa, Ba, np.diag([10, 1, 10, 1, 1, 1.0]), np.eye(2))
-    return Plant(A, B, C, p.Ts), K[:, :4].copy(), -K[:, 4:].copy()
+    plant = Plant(A, B, C, p.Ts)
+    Kx, kxi = integral_lqr(plant, np.diag([10, 1, 10, 1, 1, 1.0]), np.eye(2))
+    return plant, Kx, kxi
 
 
 def saturated_net(

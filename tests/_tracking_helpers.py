@@ -9,6 +9,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from gym_nntrack import Plant
+from gym_nntrack.loop import integral_lqr
 
 
 def mimo_plant() -> Plant:
@@ -41,16 +42,11 @@ def independent_matrices(plant: Plant, k_xi: np.ndarray) -> tuple[np.ndarray, np
 
 
 def lqr_integral_gains(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
-    """``(K_x, K_i)`` of ``control.dlqr`` on ``[x; xi]`` with ``xi+ = xi - y`` (``u = -K_x x - K_i xi``)."""
-    import control
-
-    n_x, n_r = plant.n_x, plant.n_r
-    Aaug = np.block([[plant.A, np.zeros((n_x, n_r))], [-plant.C, np.eye(n_r)]])
-    Baug = np.vstack([plant.B, np.zeros((n_r, n_r))])
-    Q = np.diag([10.0] * n_x + [1.0] * n_r)
-    K, _, _ = control.dlqr(Aaug, Baug, Q, 0.1 * np.eye(n_r))
-    K = np.asarray(K)
-    return K[:, :n_x], K[:, n_x:]
+    """``(K_x, K_i)`` with ``u = -K_x x - K_i xi``: :func:`gym_nntrack.loop.integral_lqr` with
+    ``Q = diag(10 I, I)``, ``R = 0.1 I`` (``K_i = -k_xi``)."""
+    Q = np.diag([10.0] * plant.n_x + [1.0] * plant.n_r)
+    K_x, k_xi = integral_lqr(plant, Q, 0.1 * np.eye(plant.n_r))
+    return K_x, -k_xi
 
 
 @contextmanager

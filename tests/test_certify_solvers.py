@@ -8,10 +8,9 @@ import json
 from functools import cache
 from pathlib import Path
 
-import control
 import numpy as np
 import pytest
-from _certify_nets import lqr_gains, saturated_net, small_gain_net, stable_plant
+from _certify_nets import coupled_pendulums, lqr_gains, saturated_net, small_gain_net, stable_plant
 
 from gym_nntrack import Network, certify, pendulum
 from gym_nntrack.cli import main
@@ -26,17 +25,11 @@ AUTHORS = Path(__file__).parent / "data" / "authors_2x5_tanh_biasfree.npz"
 @cache
 def _mimo() -> tuple[Network, Plant, np.ndarray]:
     """Two coupled pendulums, a 3-hidden-layer net with an identity layer and an output clip."""
-    p = pendulum()
-    A = np.block([[p.A, 0.01 * np.eye(2)], [0.01 * np.eye(2), p.A]])
-    B = np.block([[p.B, np.zeros((2, 1))], [np.zeros((2, 1)), p.B]])
-    C = np.block([[p.C, np.zeros((1, 2))], [np.zeros((1, 2)), p.C]])
-    Aa = np.block([[A, np.zeros((4, 2))], [-C, np.eye(2)]])
-    Ba = np.vstack([B, np.zeros((2, 2))])
-    K, _, _ = control.dlqr(Aa, Ba, np.diag([10, 1, 10, 1, 1, 1.0]), np.eye(2))
+    plant, Kx, kxi = coupled_pendulums()
     net = Network(
-        (-K[:, :4] / 2, np.eye(2), np.eye(2), 2 * np.eye(2)), (np.zeros(2),) * 4, ("tanh", "identity", "tanh")
+        (-Kx / 2, np.eye(2), np.eye(2), 2 * np.eye(2)), (np.zeros(2),) * 4, ("tanh", "identity", "tanh")
     )
-    return net.with_output_clip(-1.5, 1.5), Plant(A, B, C, p.Ts), -K[:, 4:]
+    return net.with_output_clip(-1.5, 1.5), plant, kxi
 
 
 def _case(name: str) -> tuple[Network, dict]:

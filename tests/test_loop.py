@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from _tracking_helpers import independent_matrices, lqr_integral_gains, mimo_plant
 
-from gym_nntrack import Network, Plant, TrackingLoop, input_maps, pendulum
+from gym_nntrack import Network, Plant, TrackingLoop, input_maps, integral_lqr, pendulum
 from gym_nntrack.loop import NoEquilibriumError, SingularSteadyStateError
 
 CASES = [(pendulum(), 1.0), (pendulum(), 0.7), (mimo_plant(), np.array([[0.8, 0.1], [-0.2, 0.9]]))]
@@ -175,3 +175,25 @@ def test_batched_xt_star_and_steady_input_map() -> None:
         loop.xt_star(np.full((1, 2), np.nan), net)
     with pytest.raises(ValueError, match="integrator"):
         TrackingLoop(plant, integrator=False).steady_input_map(net)
+
+
+def test_integral_lqr_stabilises_the_augmented_loop_with_zero_offset() -> None:
+    """integral_lqr: u = -Kx x + k_xi xi makes At - Bt Kx-feedback Schur stable (SISO and MIMO),
+    and the loop with kappa = -Kx (x - M r) tracks r without offset."""
+    for plant in (pendulum(), mimo_plant()):
+        n_x, n_r = plant.n_x, plant.n_r
+        Kx, k_xi = integral_lqr(plant, np.eye(n_x + n_r), np.eye(plant.n_u))
+        assert Kx.shape == (plant.n_u, n_x) and k_xi.shape == (plant.n_u, n_r)
+        loop = TrackingLoop(plant, k_xi)
+        closed = loop.At - loop.Bt @ np.hstack([Kx, np.zeros((plant.n_u, n_r))])
+        assert np.max(np.abs(np.linalg.eigvals(closed))) < 1.0
+        r = np.linspace(-0.1, 0.1, n_r)
+        M = loop.M
+
+        def kappa(x, rr, M=M, Kx=Kx):
+            return -(x - rr @ M.T) @ Kx.T
+
+        xts, _ = loop.simulate(kappa, np.zeros((1, loop.n_xt)), r, 3000)
+        np.testing.assert_allclose(xts[-1, 0, :n_x] @ plant.C.T, r, atol=1e-8)
+    with pytest.raises(ValueError):
+        integral_lqr(pendulum(), np.eye(2), np.eye(1))  # Q of the wrong size

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 
-import control
 import numpy as np
 import pytest
 import scipy.linalg as sla
+from _certify_nets import lqr_gains
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -174,10 +174,7 @@ def test_lowrank_feasibility_problem_stops_at_a_strictly_feasible_point() -> Non
 def _saturated_lqr_net() -> tuple[Network, TrackingLoop]:
     """A hand-built 2x5 tanh controller ~ saturated LQR (state feedback), its loop with k_xi."""
     p = pendulum()
-    A = np.block([[p.A, np.zeros((2, 1))], [-p.C, np.eye(1)]])
-    B = np.vstack([p.B, [[0.0]]])
-    K, _, _ = control.dlqr(A, B, np.diag([10.0, 1.0, 1.0]), np.eye(1))
-    Kx, k_xi = K[:, :2], -K[0, 2]
+    Kx, k_xi = lqr_gains()
     s1 = np.array([0.5, 0.8, 1.0, 1.3, 1.6])
     s2 = np.array([0.7, 0.9, 1.1, 1.3, 1.5])
     W0 = -Kx / s1[:, None]
