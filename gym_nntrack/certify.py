@@ -3,9 +3,10 @@
 The flow (DESIGN.md section 3): steady state -> boxes and sectors -> the parametrised SDP
 (built once per network, loop and backend, cached) solved with a margin (``<= -eps I``) -> the
 solver-independent checks of :meth:`Certificate.verify`. Only a solve with status ``optimal``
-whose matrices pass every check is ``"certified"``. Backends (``solver=``): ``"clarabel"``
-(default; :class:`gym_nntrack.sdp.StructureSDP`, Clarabel's conic form assembled once, no
-cvxpy), ``"cvxpy"`` (:class:`gym_nntrack.lmi.LMIProblem`, compiled by cvxpy, Clarabel) and
+whose matrices pass every check is ``"certified"``. Backends (``solver=``): ``"auto"``
+(default: ``"clarabel"`` up to :data:`AUTO_LOWRANK_ABOVE` LMI rows, ``"lowrank"`` above),
+``"clarabel"`` (:class:`gym_nntrack.sdp.StructureSDP`, Clarabel's conic form assembled once,
+no cvxpy), ``"cvxpy"`` (:class:`gym_nntrack.lmi.LMIProblem`, compiled by cvxpy, Clarabel) and
 ``"lowrank"`` (:func:`gym_nntrack.sdp.solve_lowrank`); ``objective="logdet"`` always uses the
 cvxpy problem's majorisation-minimisation.
 
