@@ -57,6 +57,7 @@ __all__ = [
     "SECTOR_CHOICES",
     "SOLVERS",
     "DEFAULT_SOLVER",
+    "AUTO_LOWRANK_ABOVE",
     "optimize_d_search",
     "D_SCORES",
 ]
