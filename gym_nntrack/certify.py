@@ -225,7 +225,9 @@ def certify(
         tighter; several solves). Thm 2 chords about its own steady state are sound either way
         (labelled ``"sound"``).
     objective : {"trace", "logdet", "range"}
-        ``trace`` P (+ ``q_weight`` trace Q): the paper's; ``logdet``: maximum volume;
+        ``trace`` P (+ ``q_weight`` trace Q): the paper's; ``logdet``: maximum volume (always
+        on the cvxpy problem with Clarabel, whatever ``solver``: above :data:`AUTO_LOWRANK_ABOVE`
+        LMI rows that means dense PSD cones, minutes and GBs);
         ``range`` (Thm 3): favour the reference range (DESIGN.md section 5).
     plant : Plant, optional
         Default :func:`gym_nntrack.pendulum`.
