@@ -812,14 +812,14 @@ class ReferenceGovernor:
         if np.any(found):
             idx = np.flatnonzero(found)
             levels[idx] = self._cert_level(xt[idx], out[idx, None])
-            room = np.full(m, self._accept)  # accepted level (rounding head-room)
+            accept = self._accept  # accepted level (rounding head-room)
             # a request admissible on the grid but within the head-room of the boundary (its
             # window may be that one point): a few ulps inwards
-            for i in idx[exact[idx] & ~(levels[idx] <= room[idx])]:
+            for i in idx[exact[idx] & ~(levels[idx] <= accept)]:
                 hit = self._inwards(xt[i], float(out[i]))
                 if hit is not None:
                     out[i], levels[i] = hit
-            bad = idx[~(levels[idx] <= room[idx]) & np.isfinite(inner[idx])]
+            bad = idx[~(levels[idx] <= accept) & np.isfinite(inner[idx])]
             if bad.size:  # 1, 2, 4, ... ulps inwards: every failing row in one certificate call
                 span = inner[bad] - out[bad]
                 cand = (
@@ -831,15 +831,15 @@ class ReferenceGovernor:
                 lev_c = self._cert_level(np.repeat(xt[bad], _INWARD.size, axis=0), cand.reshape(-1, 1))
                 # pick with a margin of 8 eps (other batch shapes round the level differently),
                 # then accept only what passes the same check as the refined points
-                ok_c = lev_c.reshape(cand.shape) <= room[bad, None] - 8 * _EPS
+                ok_c = lev_c.reshape(cand.shape) <= self._target
                 first = np.argmax(ok_c, axis=1)
                 hit = bad[ok_c.any(axis=1)]
                 if hit.size:
                     pick = cand[ok_c.any(axis=1), first[ok_c.any(axis=1)]]
                     lev_p = self._cert_level(xt[hit], pick[:, None])
-                    good = lev_p <= room[hit]
+                    good = lev_p <= accept
                     out[hit[good]], levels[hit[good]] = pick[good], lev_p[good]
-            for i in idx[~(levels[idx] <= room[idx])]:
+            for i in idx[~(levels[idx] <= accept)]:
                 found[i] = False
                 tries = [out[i] + t * (inner[i] - out[i]) for t in 10.0 ** np.arange(-14.0, 1.0)]
                 ci, fi = grid_of(int(i))
