@@ -116,18 +116,31 @@ def train_imitation(args: argparse.Namespace) -> int:
     return 0
 
 
-def train_rl(args: argparse.Namespace) -> int:
-    """Train PPO / SAC / TD3 on the tracking env and save the model."""
-    from agents.rl import train
+def _save_model(model: Any, out: str) -> None:
+    """``model.save`` to a temporary file beside ``out``, then an atomic rename."""
+    d, base = os.path.split(os.path.abspath(out))
+    tmp = os.path.join(d, f".{base}.{os.getpid()}.tmp.zip")
+    try:
+        model.save(tmp)
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
-    out = _check_out(args.output, ".zip")
-    _threads(args.torch_threads)
-    bc_policy = None
+
+def _rl_config(args: argparse.Namespace) -> Any:
+    """The :class:`agents.rl.TrainConfig` of ``nntrack train rl``'s arguments."""
+    from agents.hyperparams import apply_overrides, parse_assignments
+    from agents.rl import ENV_IDS, TrainConfig
+
+    hp = parse_assignments(args.hp, "--hp")
+    if args.net_arch:
+        hp = apply_overrides(hp, {"policy_kwargs": {"net_arch": {"pi": list(args.net_arch)}}})
+    bc_policy = cert = net = None
     if args.bc:
         from agents.export import load_model
 
         bc_policy = load_model(args.bc).policy
-    cert = net = None
     if args.governor:
         from gym_nntrack.certificate import Certificate
 
@@ -136,22 +149,46 @@ def train_rl(args: argparse.Namespace) -> int:
         from gym_nntrack.network import Network
 
         net = Network.load(args.governor_network)
-    model = train(
-        args.algo,
-        args.timesteps,
-        args.observation,
+    return TrainConfig(
+        algo=args.algo,
+        env_id=args.env or ENV_IDS[args.observation],
+        total_timesteps=args.timesteps,
         seed=args.seed,
         n_envs=args.n_envs,
-        net_arch=args.net_arch,
+        hyperparams_file=args.hyperparams,
+        hyperparams=hp,
+        env_kwargs=parse_assignments(args.env_kwargs, "--env-kwargs"),
+        vec_env=args.vec_env,
+        log_dir=args.log_dir,
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        checkpoint_freq=args.checkpoint_freq,
+        progress_bar=not args.no_progress,
+        torch_threads=args.torch_threads,
         bc_policy=bc_policy,
         certificate=cert,
         governor_network=net,
-        checkpoint_dir=args.checkpoint_dir,
-        checkpoint_freq=args.checkpoint_freq,
-        progress_bar=not args.no_progress,
+        verbose=args.verbose,
     )
-    model.save(out)
-    print(f"trained {args.algo} for {args.timesteps} steps; saved {out}")
+
+
+def train_rl(args: argparse.Namespace) -> int:
+    """Train PPO / SAC / TD3 on the tracking env and save the model (atomically)."""
+    from agents.rl import resolve_hyperparams, train
+
+    out = _check_out(args.output, ".zip")
+    if args.torch_threads < 1:
+        raise UsageError("--torch-threads must be positive")
+    config = _rl_config(args)
+    config.validate()
+    hp = resolve_hyperparams(config)  # unknown keys fail here, before anything is built
+    model = train(config)
+    _save_model(model, out)
+    where = f"; logs in {config.log_dir}" if config.log_dir else ""
+    print(
+        f"trained {args.algo} on {config.env_id} for {hp['n_timesteps']} steps "
+        f"({hp['n_envs']} envs); saved {out}{where}"
+    )
     return 0
 
 
@@ -174,29 +211,44 @@ def export(args: argparse.Namespace) -> int:
     return 0
 
 
-def evaluate(args: argparse.Namespace) -> int:
-    """Evaluate a model ``.zip``, a network ``.npz`` or the default network on the env."""
-    from agents.rl import evaluate as run_eval
+def _controller(target: str, observation: str | None) -> tuple[Any, str]:
+    """The controller named on the command line and its observation mode."""
+    from agents.baselines import BASELINES
     from gym_nntrack.network import Network, default_network
 
-    target = args.model
-    obs = args.observation
     if target == "default":
-        controller: Any = default_network()
-        obs = obs or "state"
-    elif target.endswith(".npz"):
-        controller = Network.load(target)
-        obs = obs or {3: "state", 1: "output_error"}.get(controller.n_in, "state")
-    else:
-        from agents.export import load_model
+        return default_network(), observation or "state"
+    if target in BASELINES:
+        if observation == "output_error":
+            raise UsageError(f"the {target} baseline needs the state observation")
+        return BASELINES[target](), "state"
+    if target.endswith(".npz"):
+        net = Network.load(target)
+        return net, observation or {3: "state", 1: "output_error"}.get(net.n_in, "state")
+    from agents.export import load_model
 
-        controller = load_model(target)
-        obs = obs or observation_of(controller)
+    model = load_model(target)
+    return model, observation or observation_of(model)
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    """Evaluate a model ``.zip``, a network ``.npz``, the default network or a baseline."""
+    import json
+
+    from agents.hyperparams import parse_assignments
+    from agents.rl import ENV_IDS
+    from agents.rl import evaluate as run_eval
+
     if args.episodes < 1:
         raise UsageError("--episodes must be positive")
-    kwargs = {}
+    kwargs = parse_assignments(args.env_kwargs, "--env-kwargs")
     if args.reference_range:
         kwargs["reference_range"] = (args.reference_range[0], args.reference_range[1])
-    res = run_eval(controller, args.episodes, obs, seed=args.seed, env_kwargs=kwargs)
-    print(res)
+    controller, obs = _controller(args.model, args.observation)
+    env_id = args.env or ENV_IDS[obs]
+    res = run_eval(controller, args.episodes, env_id, seed=args.seed, env_kwargs=kwargs)
+    if args.json:
+        print(json.dumps({"model": args.model, "env": env_id, **res.to_dict()}))
+    else:
+        print(f"{args.model} on {env_id}: {res}")
     return 0

@@ -91,6 +91,35 @@ def _modules(seq: Any) -> list[Any]:
     return [seq]
 
 
+def _identity_linear(n: int) -> Any:
+    """``Linear(n, n)`` with weight I and bias 0: exact in floating point (``1 * x + 0 = x``)."""
+    import torch
+    import torch.nn as nn
+
+    lin = nn.Linear(n, n)
+    with torch.no_grad():
+        lin.weight.copy_(torch.eye(n))
+        lin.bias.zero_()
+    return lin
+
+
+def _separate_activations(mods: list[Any]) -> list[Any]:
+    """Insert an identity ``Linear`` between two consecutive activations (a network alternates
+    affine maps and activations). SAC with gSDE clips its mean, ``Hardtanh(-2, 2)``, before
+    the squashing ``Tanh``."""
+    import torch.nn as nn
+
+    out: list[Any] = []
+    width = None
+    for m in mods:
+        if isinstance(m, nn.Linear):
+            width = m.out_features
+        elif out and not isinstance(out[-1], nn.Linear) and width is not None:
+            out.append(_identity_linear(width))
+        out.append(m)
+    return out
+
+
 def export_policy(
     policy: Any,
     mode: InputMode = "state_reference",
@@ -160,6 +189,7 @@ def export_policy(
     mods = _obs_normalizer_modules(vecnormalize, n_obs) + body
     if squash:
         mods += [nn.Tanh(), _rescale_module(low, high)]
+    mods = _separate_activations(mods)
     Hx, Hr = input_maps(plant, mode)
     if Hx.shape[0] != n_obs:
         raise ValueError(

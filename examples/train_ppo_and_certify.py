@@ -3,7 +3,8 @@
 The workflow of a user who brings their own controller:
 
 1. behaviour cloning of the tracking MPC into an SB3 ``ActorCriticPolicy`` (2x5 tanh),
-2. PPO on ``gym_nntrack/PendulumTracking-v0`` warm-started from it,
+2. PPO on the RL task ``gym_nntrack/PendulumTracking-v1`` warm-started from it (``agents.rl``;
+   ``nntrack train rl --algo ppo`` learns from scratch too, with the shipped hyperparameters),
 3. exact export of the deterministic policy (mean + action clip) to a ``Network``,
 4. Thm 1/2/3 certificates (sound sectors) and the reference governor around the policy.
 
@@ -23,7 +24,7 @@ import gym_nntrack
 from agents import imitation as im
 from agents.export import export_policy
 from agents.mpc import TrackingMPC
-from agents.rl import evaluate, train
+from agents.rl import TrainConfig, evaluate, train
 
 ppo_steps = int(sys.argv[1]) if len(sys.argv) > 1 else 4096
 out = Path(sys.argv[2] if len(sys.argv) > 2 else "out_ppo")
@@ -45,7 +46,7 @@ bc = im.behaviour_cloning(
 print(f"BC: MSE {bc.initial_loss:.4f} -> {bc.final_loss:.6f}")
 
 # 2. PPO fine-tuning from the cloned policy
-model = train("ppo", total_timesteps=ppo_steps, bc_policy=policy, seed=0, progress_bar=False)
+model = train(TrainConfig(algo="ppo", total_timesteps=ppo_steps, bc_policy=policy, seed=0))
 model.save(out / "ppo_policy.zip")
 
 # 3. exact export (what `nntrack export ppo_policy.zip -o net.npz` does)

@@ -58,4 +58,5 @@ def strict_warnings() -> Iterator[None]:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warnings.filterwarnings("ignore", message=r".*A Box observation space (minimum|maximum) value is")
+        warnings.filterwarnings("ignore", message=r".*-v0 is out of date", category=DeprecationWarning)
         yield

@@ -381,3 +381,88 @@ def test_bad_construction() -> None:
     ]:
         with pytest.raises(ValueError, match=match):
             LinearTrackingEnv(**kwargs)
+
+
+# ---------------------------------------------------------------- v1: the RL task
+V1_IDS = [i for i in IDS if i.endswith("-v1")]
+
+
+@pytest.mark.parametrize("env_id", V1_IDS)
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), gain=st.floats(0.0, 8.0), noise=st.floats(0.0, 1.0))
+def test_v1_ending_early_never_pays(env_id: str, seed: int, gain: float, noise: float) -> None:
+    """On random trajectories (a random stabilising-or-not linear policy plus noise), every
+    reward lies in (0, 1] minus nothing (no termination penalty), so the return of any prefix
+    of an episode is at most the return of the whole episode: ending early never pays."""
+    env = gym.make(env_id)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    rewards, done = [], False
+    while not done:
+        e = obs[-1] - obs[0] if env.unwrapped.observation_mode == "state" else obs[0]
+        a = np.clip(gain * e + noise * rng.normal(), -1, 1)
+        obs, r, term, trunc, _ = env.step(np.array([a], dtype=np.float32))
+        rewards.append(r)
+        done = term or trunc
+    rew = np.asarray(rewards)
+    assert np.all(rew > 0) and np.all(rew <= 1)
+    prefix = np.cumsum(rew)
+    assert np.all(prefix <= prefix[-1])
+
+
+def test_v0_reward_pays_for_falling() -> None:
+    """Why v1 exists: under v0's reward every step costs, so every prefix of an episode
+    returns at least as much as the whole episode (ending early is never worse)."""
+    env = gym.make(IDS[0])
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    rewards, done = [], False
+    while not done:
+        _, r, term, trunc, _ = env.step(rng.uniform(-1, 1, 1).astype(np.float32))
+        rewards.append(r)
+        done = term or trunc
+    prefix = np.cumsum(rewards)
+    assert np.all(np.asarray(rewards) <= 0) and np.all(prefix >= prefix[-1])
+
+
+@pytest.mark.parametrize("env_id", V1_IDS)
+def test_v1_observations_stay_in_the_bounded_space(env_id: str) -> None:
+    """Random actions until termination: every observation, the terminal one included, lies in
+    the observation space, whose x entries are bounded (state and integrator bounds)."""
+    env = gym.make(env_id)
+    space = env.observation_space
+    if env.unwrapped.observation_mode == "state":
+        assert np.all(np.isfinite(space.high[:2])) and np.all(np.isinf(space.high[2:]))
+    rng = np.random.default_rng(0)
+    for ep in range(30):
+        obs, _ = env.reset(seed=ep)
+        assert space.contains(obs)
+        done = False
+        while not done:
+            obs, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 1).astype(np.float32))
+            assert space.contains(obs), obs
+            done = term or trunc
+
+
+def test_v1_integrator_bound_terminates() -> None:
+    env = gym.make(V1_IDS[0])
+    env.reset(seed=0, options={"x0": [0.0, 0.0], "xi0": [4.99], "reference": [0.0]})
+    _, _, term, _, info = env.step(np.array([0.0], np.float32))
+    assert not term
+    env.reset(seed=0, options={"x0": [0.0, 0.0], "xi0": [4.99], "reference": [0.1]})
+    _, _, term, _, info = env.step(np.array([0.0], np.float32))
+    assert term and abs(info["xi"][0]) > 5.0
+
+
+def test_v1_starts_around_the_steady_state() -> None:
+    env = gym.make(V1_IDS[0])
+    for s in range(50):
+        _, info = env.reset(seed=s)
+        r = info["reference_requested"]
+        assert np.all(np.abs(info["x"] - env.unwrapped.loop.M @ r) <= 0.1)
+
+
+def test_v1_kwargs_are_validated() -> None:
+    for bad in ({"reward": "nope"}, {"reward_scale": 0.0}, {"integrator_bound": -1.0}, {"x0_center": "x"}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            gym.make(V1_IDS[0], **bad)

@@ -2,7 +2,10 @@
 
 Each subcommand lives in its own module with a ``register(subparsers)`` function that adds
 its parser and sets ``func``; ``func(args)`` returns the exit code. Heavy imports (cvxpy,
-torch, SB3) happen inside the subcommands, never at start-up.
+torch, SB3) happen inside the subcommands, never at start-up. Other packages add commands
+through the entry-point group :data:`ENTRY_POINT_GROUP` (each entry a ``register``
+function): that is how ``agents`` contributes ``train``, ``export`` and ``evaluate`` without
+the core importing it.
 
 Exit codes: 0 success/certified, 1 ran but not certified / failed check, 2 bad input.
 """
@@ -13,6 +16,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from importlib.metadata import entry_points
 from typing import NoReturn
 
 from gym_nntrack._version import __version__
@@ -25,8 +29,9 @@ SUBCOMMAND_MODULES = (
     "gym_nntrack.cli.certify",
     "gym_nntrack.cli.reproduce",
     "gym_nntrack.cli.simulate",
-    "gym_nntrack.cli.agents",
 )
+#: entry-point group of commands contributed by other packages (``agents``: train, export, evaluate)
+ENTRY_POINT_GROUP = "gym_nntrack.cli"
 
 
 class UsageError(ValueError):
@@ -51,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+        ep.load()(sub)
     return parser
 
 

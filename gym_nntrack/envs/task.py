@@ -19,10 +19,15 @@ from numpy.typing import ArrayLike, NDArray
 from gym_nntrack.loop import TrackingLoop, input_maps
 from gym_nntrack.plant import Plant, pendulum
 
-__all__ = ["TrackingTask", "ObservationMode", "SETPOINT_CHUNK"]
+__all__ = ["TrackingTask", "ObservationMode", "RewardKind", "X0Center", "REWARD_KINDS", "SETPOINT_CHUNK"]
 
 FloatArray = NDArray[np.float64]
 ObservationMode = Literal["state", "output_error"]
+RewardKind = Literal["negative_cost", "exp_cost"]
+X0Center = Literal["origin", "steady_state"]
+
+#: Reward kinds: ``-cost`` (v0, Pendulum-v1 style) or ``exp(-cost / reward_scale)`` in (0, 1] (v1).
+REWARD_KINDS: tuple[str, ...] = ("negative_cost", "exp_cost")
 
 #: Number of setpoint-change draws taken from a sub-env's generator at once (reset and refill).
 SETPOINT_CHUNK = 128
@@ -89,6 +94,10 @@ class TrackingTask:
         q_x: float = 0.1,
         rho: float = 0.001,
         termination_penalty: float = 0.0,
+        reward: RewardKind = "negative_cost",
+        reward_scale: float = 1.0,
+        integrator_bound: float = float("inf"),
+        x0_center: X0Center = "origin",
     ) -> None:
         if plant is None:
             plant = pendulum()
@@ -130,6 +139,20 @@ class TrackingTask:
         self.state_bound = bound
         self.q_y, self.q_x, self.rho = _weight(q_y, "q_y"), _weight(q_x, "q_x"), _weight(rho, "rho")
         self.termination_penalty = _weight(termination_penalty, "termination_penalty")
+        if reward not in REWARD_KINDS:
+            raise ValueError(f"reward must be one of {list(REWARD_KINDS)}, got {reward!r}")
+        self.reward_kind: RewardKind = reward
+        scale = float(reward_scale)
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}")
+        self.reward_scale = scale
+        xi_bound = float(integrator_bound)
+        if not xi_bound > 0:  # also rejects NaN; inf means no integrator bound (v0)
+            raise ValueError(f"integrator_bound must be > 0, got {integrator_bound!r}")
+        self.integrator_bound = xi_bound
+        if x0_center not in ("origin", "steady_state"):
+            raise ValueError(f"x0_center must be 'origin' or 'steady_state', got {x0_center!r}")
+        self.x0_center: X0Center = x0_center
 
         # Precomputed views used every step (the transposes are the views loop.step uses).
         loop = self.loop
@@ -156,8 +179,42 @@ class TrackingTask:
         )
 
     def observation_space(self) -> spaces.Box:
-        """Unbounded float32 Box of the controller input ``Hx x + Hr r``."""
-        return spaces.Box(low=-np.inf, high=np.inf, shape=(self.n_obs,), dtype=np.float32)
+        """Float32 Box of the controller input ``Hx x + Hr r``.
+
+        Unbounded unless both ``state_bound`` and ``integrator_bound`` are finite. Then every
+        non-terminal state has ``|x|_inf <= state_bound`` and ``|xi|_inf <= integrator_bound``,
+        and one more step (the terminating one) reaches at most :meth:`state_reach` in
+        ``|x_i|``; the ``x`` entries of a ``"state"`` observation are bounded by it (the
+        reference entries stay unbounded: a wrapper may request any reference).
+        """
+        low = np.full(self.n_obs, -np.inf)
+        if self.observation_mode == "state" and np.isfinite(self.state_bound * self.integrator_bound):
+            low[: self.n_x] = -self.state_reach()
+        low32 = low.astype(np.float32)
+        # round the float32 bound outwards so that every float64 state inside rounds inside
+        low32 = np.nextafter(low32, np.float32(-np.inf), dtype=np.float32)
+        return spaces.Box(low=low32, high=-low32, dtype=np.float32)
+
+    def state_reach(self) -> FloatArray:
+        """Bound on ``|x_i|`` one step after a state with ``|x| <= state_bound``, ``|xi| <=
+        integrator_bound`` and any action in the box (``|A| b + |B| (|k_xi| b_xi + a_max)``,
+        row by row, rounded up by a relative 1e-12)."""
+        plant = self.plant
+        b = np.full(self.n_x, self.state_bound)
+        u_bound = np.abs(self.loop.k_xi) @ np.full(self.n_r, self.integrator_bound) + self.a_max
+        reach = np.abs(plant.A) @ b + np.abs(plant.B) @ u_bound
+        return np.maximum(reach, b) * (1 + 1e-12)
+
+    def rewards(self, cost: Any, terminated: Any) -> Any:
+        """Rewards of the given costs (batched): ``-cost`` or ``exp(-cost / reward_scale)``,
+        minus ``termination_penalty`` where ``terminated``."""
+        if self.reward_kind == "exp_cost":
+            out = np.exp(-np.asarray(cost) / self.reward_scale)
+        else:
+            out = -np.asarray(cost, dtype=np.float64)
+        if self.termination_penalty:
+            out = out - np.where(terminated, self.termination_penalty, 0.0)
+        return out
 
     # ------------------------------------------------------------ step pieces
     def observe(self, xt: FloatArray, r_applied: FloatArray) -> NDArray[np.float32]:
@@ -211,6 +268,9 @@ class TrackingTask:
         bound = self.state_bound
         for j in range(self.n_x):  # column by column: faster than a reduction over a short axis
             out |= np.abs(xt[..., j]) > bound
+        if self.integrator_bound < np.inf:
+            for j in range(self.n_x, self.n_xt):
+                out |= np.abs(xt[..., j]) > self.integrator_bound
         return out
 
     def info(
@@ -244,14 +304,17 @@ class TrackingTask:
     def start(self, uniforms: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Map reset draws (any leading batch shape) to ``(xt0, r0)``.
 
-        ``x0 ~ U(-x0_range, x0_range)``, ``xi0`` fixed, ``r0 ~ U(reference_range)``: each entry is
-        ``low + (high - low) * U`` with ``U ~ U[0, 1)``, computed elementwise, so a batch of draws
-        gives bit for bit the starts of the single envs.
+        ``x0 ~ c + U(-x0_range, x0_range)`` with ``c = 0`` (``x0_center="origin"``) or
+        ``c = x*(r0)`` (``"steady_state"``), ``xi0`` fixed, ``r0 ~ U(reference_range)``: each entry
+        is ``low + (high - low) * U`` with ``U ~ U[0, 1)``, computed elementwise, so a batch of
+        draws gives bit for bit the starts of the single envs.
         """
         z = self._start_low + self._start_width * uniforms
         n_x = self.n_x
         xt0 = np.empty((*z.shape[:-1], self.n_xt))
         xt0[..., :n_x] = z[..., :n_x]
+        if self.x0_center == "steady_state":
+            xt0[..., :n_x] += self.x_star(z[..., n_x:])
         xt0[..., n_x:] = self.xi0
         return xt0, z[..., n_x:]
 
@@ -313,6 +376,10 @@ class TrackingTask:
             "state_bound": self.state_bound,
             "reward_weights": {"q_y": self.q_y, "q_x": self.q_x, "rho": self.rho},
             "termination_penalty": self.termination_penalty,
+            "reward": self.reward_kind,
+            "reward_scale": self.reward_scale,
+            "integrator_bound": self.integrator_bound,
+            "x0_center": self.x0_center,
         }
 
 

@@ -6,7 +6,7 @@ part: ``u = k_xi xi + u~`` (paper eq. G_tilde, ``xt+ = At xt + Bt u~ + Br r``).
 
 from __future__ import annotations
 
-from math import isfinite
+from math import exp, isfinite
 from operator import add, mul, sub
 from typing import Any
 
@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.envs.task import ObservationMode, TaskAttributes, TrackingTask
+from gym_nntrack.envs.task import ObservationMode, RewardKind, TaskAttributes, TrackingTask, X0Center
 from gym_nntrack.plant import Plant
 
 __all__ = ["LinearTrackingEnv"]
@@ -55,8 +55,11 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
 
     ## Observation Space
 
-    Exactly the controller input ``w0 = Hx x + Hr r_applied`` (float32, unbounded Box), with
-    ``Hx, Hr`` on the unwrapped env (``gym_nntrack.loop.input_maps``):
+    Exactly the controller input ``w0 = Hx x + Hr r_applied`` (float32), with ``Hx, Hr`` on the
+    unwrapped env (``gym_nntrack.loop.input_maps``). The Box is unbounded, except where the
+    termination bounds imply a bound: with finite ``state_bound`` and ``integrator_bound`` (v1),
+    the ``x`` entries of the ``"state"`` observation lie within ``TrackingTask.state_reach()``
+    (one step from the bounds with any clipped action; the terminal observation included).
 
     | observation      | vector            | size      | input_maps mode     |
     |------------------|-------------------|-----------|---------------------|
@@ -67,17 +70,27 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
 
     ## Rewards
 
-    Negative quadratic tracking cost of the current state and action (as ``Pendulum-v1``):
+    A quadratic tracking cost of the current state and action,
 
-        reward = -(q_y |r_req - y|^2 + q_x |x - x*(r_req)|^2 + rho |u~|^2)
+        cost = q_y |r_req - y|^2 + q_x |x - x*(r_req)|^2 + rho |u~|^2,
 
     with ``x*(r) = M r`` the offset-free steady state (``TrackingLoop.M``; ``[r, 0]`` for the
-    pendulum), defaults ``q_y = 1``, ``q_x = 0.1``, ``rho = 0.001`` (Pendulum-v1's weights). On
-    the terminating step ``termination_penalty`` (default 0) is subtracted as well.
+    pendulum), defaults ``q_y = 1``, ``q_x = 0.1``, ``rho = 0.001`` (Pendulum-v1's weights),
+    gives the reward
+
+    - ``reward="negative_cost"`` (v0): ``-cost``, as ``Pendulum-v1``. Every step costs, so an
+      episode that ends early collects *less* cost: this reward pays for falling.
+    - ``reward="exp_cost"`` (v1): ``exp(-cost / reward_scale)``, in ``(0, 1]``, 1 exactly at
+      the steady state with zero action. **Property:** every step alive earns ``> 0`` and an
+      ended episode earns nothing more, so for any trajectory, ending it at step ``t`` never
+      returns more than continuing it (tested on random trajectories).
+
+    On the terminating step ``termination_penalty`` (default 0) is subtracted as well.
 
     ## Starting State
 
-    ``x0 ~ U(-x0_range, x0_range)^n_x`` (default 0.5, the paper's training distribution),
+    ``x0 = c + U(-x0_range, x0_range)^n_x`` with ``c = 0`` (``x0_center="origin"``, v0; default
+    range 0.5, the paper's training distribution) or ``c = x*(r)`` (``"steady_state"``, v1),
     ``xi0 = 0`` (argument ``xi0``), reference ``r ~ U(reference_range)`` (default
     ``[-0.2, 0.2]``, the paper's certified range). ``reset(options=...)`` overrides any of
     ``"x0"`` (shape ``(n_x,)``), ``"xi0"`` (``(n_r,)``) and ``"reference"`` (``(n_r,)``); values
@@ -87,8 +100,9 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
 
     ## Episode Truncation/Termination
 
-    Terminated when the new state is non-finite or ``max_i |x_i| > state_bound`` (default 10,
-    on the plant state ``x``). The registered ids truncate after 500 steps (``TimeLimit``).
+    Terminated when the new state is non-finite, ``max_i |x_i| > state_bound`` (default 10, on
+    the plant state ``x``) or ``max_i |xi_i| > integrator_bound`` (default inf: off). The
+    registered ids truncate after 500 steps (``TimeLimit``).
 
     ## Info
 
@@ -113,8 +127,28 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
       ``info["input_saturated"]`` reports it).
     - `state_bound`: termination bound on ``max_i |x_i|`` (``inf``: only non-finite states).
     - `q_y`, `q_x`, `rho`, `termination_penalty`: reward weights above.
+    - `reward`: ``"negative_cost"`` or ``"exp_cost"``; `reward_scale`: the cost scale of
+      ``"exp_cost"`` (default 1).
+    - `integrator_bound`: termination bound on ``max_i |xi_i|`` (default inf).
+    - `x0_center`: ``"origin"`` or ``"steady_state"``: the centre of the start box.
     - `render_mode`: ``None`` or ``"rgb_array"`` (matplotlib Agg drawing of the pendulum angle
       ``y`` and the reference angles; headless).
+
+    ## Version History
+
+    - v1 (``gym_nntrack/PendulumTracking-v1``, ``PendulumTrackingError-v1``; the RL task,
+      ``gym_nntrack.envs.V1_KWARGS``): ``reward="exp_cost"`` with ``reward_scale=0.1``;
+      starts ``x0 = x*(r) + U(-0.1, 0.1)^2``; ``state_bound=3``, ``integrator_bound=5``, so the
+      observation space is bounded. How they were chosen (measured, ``benchmarks/results_rl.md``):
+      the v0 reward pays for falling; from v0's starts ``U(-0.5, 0.5)^2`` the MPC expert (the
+      shipped network's teacher, acting as ``kappa``) falls in 37 of 60 episodes and still in 4
+      of 60 from ``U(-0.1, 0.1)^2``: with ``k_xi = 1`` the integrator adds ``r - y`` to the input
+      every step, winds up during a large initial error and topples the pendulum. Around the
+      steady state it converged in every episode: 200 of 200 from ``x*(r) + U(-0.1, 0.1)^2``
+      and 200 of 200 from ``x*(r) + U(-0.2, 0.2)^2`` (``x0_range=0.2``, an option; PPO needs
+      about three times the steps there), with ``max |x| = (0.42, 1.20)`` and ``max |xi| = 1.72``
+      on the wider box; the bounds are 2.5 times those.
+    - v0: the paper's setting (reward ``-cost``, ``x0 ~ U(-0.5, 0.5)^2``, bound 10 on ``x``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
@@ -135,6 +169,10 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         q_x: float = 0.1,
         rho: float = 0.001,
         termination_penalty: float = 0.0,
+        reward: RewardKind = "negative_cost",
+        reward_scale: float = 1.0,
+        integrator_bound: float = float("inf"),
+        x0_center: X0Center = "origin",
         render_mode: str | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -142,6 +180,7 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         task = TrackingTask(
             plant, k_xi, observation, a_max, reference_range, x0_range, xi0,
             setpoint_change_prob, u_max, state_bound, q_y, q_x, rho, termination_penalty,
+            reward, reward_scale, integrator_bound, x0_center,
         )  # fmt: skip
         self.task = task
         self.render_mode = render_mode
@@ -159,6 +198,8 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         self._bt_col = task.loop.Bt[:, 0].copy() if task.n_u == 1 else None
         self._AtT = task._AtT  # the view loop.step multiplies with
         self._q_y, self._q_x, self._rho, self._bound = task.q_y, task.q_x, task.rho, task.state_bound
+        self._xi_bound = task.integrator_bound if task.integrator_bound < float("inf") else None
+        self._exp_reward = task.reward_kind == "exp_cost"
         self._xt: FloatArray | None = None
         self._u = np.zeros(task.n_u)
         self._state_cost = 0.0
@@ -264,7 +305,8 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
             raise ValueError(f"action contains NaN or inf: {al}")
         task = self.task
         al = list(map(min, map(max, al, self._a_lo), self._a_hi))  # clip (no NaN here)
-        reward = -(self._state_cost + self._rho * sum(map(mul, al, al)))
+        cost = self._state_cost + self._rho * sum(map(mul, al, al))
+        reward = exp(-cost / task.reward_scale) if self._exp_reward else -cost
         ul = list(map(add, self._kxi_l, al))
         saturated = False
         if self._u_lo is not None:
@@ -282,6 +324,8 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         self._u = u = np.array(ul)
         xl = xt_next.tolist()
         terminated = not all(map(isfinite, xl)) or max(map(abs, xl[: self._n_x])) > self._bound
+        if self._xi_bound is not None and not terminated:
+            terminated = max(map(abs, xl[self._n_x :])) > self._xi_bound
         if terminated:
             reward -= task.termination_penalty
         if self._coins is not None:

@@ -18,7 +18,14 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.envs.task import SETPOINT_CHUNK, ObservationMode, TaskAttributes, TrackingTask
+from gym_nntrack.envs.task import (
+    SETPOINT_CHUNK,
+    ObservationMode,
+    RewardKind,
+    TaskAttributes,
+    TrackingTask,
+    X0Center,
+)
 from gym_nntrack.plant import Plant
 
 __all__ = ["LinearTrackingVectorEnv"]
@@ -55,6 +62,8 @@ class LinearTrackingVectorEnv(
     """
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    #: the autoreset modes this env implements (``autoreset_mode`` argument)
+    AUTORESET_MODES = (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)
 
     def __init__(
         self,
@@ -73,8 +82,13 @@ class LinearTrackingVectorEnv(
         q_x: float = 0.1,
         rho: float = 0.001,
         termination_penalty: float = 0.0,
+        reward: RewardKind = "negative_cost",
+        reward_scale: float = 1.0,
+        integrator_bound: float = float("inf"),
+        x0_center: X0Center = "origin",
         max_episode_steps: int | None = None,
         render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -86,9 +100,16 @@ class LinearTrackingVectorEnv(
             raise ValueError(
                 f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}"
             )
+        modes = [m.value for m in self.AUTORESET_MODES]
+        if autoreset_mode not in self.AUTORESET_MODES and autoreset_mode not in modes:
+            raise ValueError(f"autoreset_mode must be one of {modes}, got {autoreset_mode!r}")
+        mode = AutoresetMode(autoreset_mode)
+        self.metadata = {**self.metadata, "autoreset_mode": mode}
+        self._same_step = mode == AutoresetMode.SAME_STEP
         task = TrackingTask(
             plant, k_xi, observation, a_max, reference_range, x0_range, xi0,
             setpoint_change_prob, u_max, state_bound, q_y, q_x, rho, termination_penalty,
+            reward, reward_scale, integrator_bound, x0_center,
         )  # fmt: skip
         self.task = task
         self.num_envs = int(num_envs)
@@ -234,9 +255,7 @@ class LinearTrackingVectorEnv(
         with np.errstate(over="ignore", invalid="ignore"):  # rows about to reset may hold inf/NaN
             xt_next, u, saturated, cost = task.transition(xt, a, self._r_app, self._r_req, self._x_req)
             terminated = task.terminated(xt_next)
-        rewards = -cost
-        if task.termination_penalty:
-            rewards -= np.where(terminated, task.termination_penalty, 0.0)
+        rewards = task.rewards(cost, terminated)
         steps = self._steps + 1
         if self.max_episode_steps is not None:
             truncated = steps >= self.max_episode_steps
@@ -248,26 +267,79 @@ class LinearTrackingVectorEnv(
             self._change_setpoints(~prev_done)
         if any_reset:
             idx = np.flatnonzero(prev_done)
-            xt0, r0 = self._draw_starts(idx.tolist())
-            xt_next[idx] = xt0
-            r_req, r_app, x_req = self._r_req.copy(), self._r_app.copy(), self._x_req.copy()
-            r_req[idx] = r0
-            r_app[idx] = r0
-            x_req[idx] = task.x_star(r0)
-            self._r_req, self._r_app, self._x_req = r_req, r_app, x_req
-            u[idx] = 0.0
-            saturated[idx] = False
+            self._reset_rows(idx, xt_next, u, saturated, steps)
             rewards[idx] = 0.0
             terminated[idx] = False
             truncated[idx] = False
-            steps[idx] = 0
+        done = terminated | truncated
+        if self._same_step and done.any():
+            return self._same_step_reset(xt_next, u, saturated, steps, rewards, terminated, truncated, done)
         xt_next.flags.writeable = False  # info["x"], info["xi"] are views of it
         self._xt = xt_next
         self._u = u
         self._steps = steps
-        self._prev_done = terminated | truncated
+        self._prev_done = done if not self._same_step else self._prev_done
         obs = task.observe(xt_next, self._r_app)
         return obs, rewards, terminated, truncated, self._infos(xt_next, saturated)
+
+    def _reset_rows(
+        self,
+        idx: NDArray[np.intp],
+        xt_next: FloatArray,
+        u: FloatArray,
+        saturated: NDArray[np.bool_],
+        steps: NDArray[np.int64],
+    ) -> None:
+        """Reset sub-envs ``idx`` in place: draw their starts (each from its own generator, in
+        the single env's order), set their references and clear their input and step count."""
+        xt0, r0 = self._draw_starts(idx.tolist())
+        xt_next[idx] = xt0
+        r_req, r_app, x_req = self._r_req.copy(), self._r_app.copy(), self._x_req.copy()
+        r_req[idx] = r0
+        r_app[idx] = r0
+        x_req[idx] = self.task.x_star(r0)
+        self._r_req, self._r_app, self._x_req = r_req, r_app, x_req
+        u[idx] = 0.0
+        saturated[idx] = False
+        steps[idx] = 0
+
+    def _same_step_reset(
+        self,
+        xt_next: FloatArray,
+        u: FloatArray,
+        saturated: NDArray[np.bool_],
+        steps: NDArray[np.int64],
+        rewards: NDArray[np.float64],
+        terminated: NDArray[np.bool_],
+        truncated: NDArray[np.bool_],
+        done: NDArray[np.bool_],
+    ) -> tuple[
+        NDArray[np.float32], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], dict[str, Any]
+    ]:
+        """``AutoresetMode.SAME_STEP``: the sub-envs that ended are reset within this step.
+
+        As ``SyncVectorEnv(autoreset_mode=SAME_STEP)``: the returned observation and info of an
+        ended sub-env are those of its reset; its last observation and info are in
+        ``info["final_obs"]`` and ``info["final_info"]`` (masks ``"_final_obs"``, ``"_final_info"``);
+        reward and flags are those of the ending step.
+        """
+        task = self.task
+        final_obs = task.observe(xt_next, self._r_app)
+        self._u = u
+        final_info = self._infos(xt_next, saturated.copy())
+        xt_next = xt_next.copy()
+        u = u.copy()
+        self._reset_rows(np.flatnonzero(done), xt_next, u, saturated, steps)
+        xt_next.flags.writeable = False
+        self._xt, self._u, self._steps = xt_next, u, steps
+        obs = task.observe(xt_next, self._r_app)
+        infos = self._infos(xt_next, saturated)
+        obs_col = np.empty(self.num_envs, dtype=object)
+        for i in np.flatnonzero(done).tolist():
+            obs_col[i] = final_obs[i]
+        infos["final_obs"], infos["_final_obs"] = obs_col, done.copy()
+        infos["final_info"], infos["_final_info"] = final_info, done.copy()
+        return obs, rewards, terminated, truncated, infos
 
     def _change_setpoints(self, active: NDArray[np.bool_]) -> None:
         """Consume one setpoint-change draw per active sub-env (refill used-up chunks)."""

@@ -1,35 +1,136 @@
-"""RL on the tracking env: PPO and SAC run, checkpoint, warm start from BC, evaluate."""
+"""RL on the tracking env: configs, hyperparameter files, logs, warm start, evaluation, learning."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from agents import hyperparams as hpm
 from agents import imitation as im
 from agents.export import export_policy
-from agents.rl import EvalResult, evaluate, make_env, train
+from agents.rl import EvalResult, TrainConfig, evaluate, make_env, resolve_hyperparams, train
 from gym_nntrack import pendulum
 
+TINY_PPO = {"n_steps": 64, "batch_size": 64, "n_epochs": 1}
 
-def test_ppo_runs_with_checkpoints(tmp_path: Path) -> None:
-    # progress_bar=True as the CLI's default: needs tqdm and rich, which the [rl] extra installs
+
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
+def test_shipped_hyperparameters_are_applied(algo: str) -> None:
+    """Every value of the shipped file reaches the SB3 model (a 1-step run builds it)."""
+    file_hp = hpm.load(algo, "gym_nntrack/PendulumTracking-v1")
     model = train(
-        "ppo", 1024, seed=0, checkpoint_dir=tmp_path, checkpoint_freq=512, progress_bar=True,
-        algo_kwargs={"n_steps": 256, "batch_size": 128, "n_epochs": 2},
-    )  # fmt: skip
-    assert model.num_timesteps >= 1024
-    assert len(list(tmp_path.glob("ppo_*_steps.zip"))) >= 2
-    res = evaluate(model, n_episodes=2)
-    assert isinstance(res, EvalResult) and np.isfinite(res.mean_tracking_error)
-
-
-def test_sac_runs() -> None:
-    model = train(
-        "sac", 1500, seed=0, progress_bar=False, algo_kwargs={"learning_starts": 500, "batch_size": 64}
+        TrainConfig(algo=algo, total_timesteps=1, hyperparams={"learning_starts": 0} if algo != "ppo" else {})
     )
-    assert model.num_timesteps >= 1500
+    for key, value in file_hp.items():
+        if key in hpm.SPECIAL_KEYS or key in ("policy_kwargs", "learning_starts"):
+            continue
+        got = getattr(model, key)
+        if callable(got):  # SB3 turns clip_range into a schedule
+            got = got(1.0)
+        if key == "learning_rate":
+            assert model.lr_schedule(1.0) == pytest.approx(float(value))
+        elif key in ("train_freq",):
+            assert got.frequency == value
+        else:
+            assert got == pytest.approx(value) if isinstance(value, float) else got == value, key
+    assert model.n_envs == file_hp["n_envs"]
+    pk = file_hp["policy_kwargs"]
+    pi = pk["net_arch"]["pi"]
+    actor = {
+        "ppo": lambda p: p.mlp_extractor.policy_net,
+        "sac": lambda p: p.actor.latent_pi,
+        "td3": lambda p: p.actor.mu[:-2],  # without the output layer and its tanh
+    }[algo](model.policy)
+    widths = [m.out_features for m in actor if hasattr(m, "out_features")]
+    assert widths == pi
+    if algo == "ppo":
+        # one update of lr 1e-3 moves it by a few hundredths; SB3's default would be 0
+        assert float(model.policy.log_std.detach().mean()) == pytest.approx(pk["log_std_init"], abs=0.1)
+    if algo == "td3":
+        assert model.action_noise is not None and np.allclose(model.action_noise._sigma, file_hp["noise_std"])
+
+
+def test_overrides_and_files(tmp_path: Path) -> None:
+    over = hpm.parse_assignments(["learning_rate=3e-4", "policy_kwargs.net_arch.pi=[8]", "gamma=0.9"], "--hp")
+    cfg = TrainConfig(algo="ppo", total_timesteps=64, n_envs=2, hyperparams={**over, **TINY_PPO})
+    hp = resolve_hyperparams(cfg)
+    assert hp["learning_rate"] == 3e-4 and hp["policy_kwargs"]["net_arch"] == {"pi": [8], "vf": [64, 64]}
+    assert hp["n_envs"] == 2 and hp["n_timesteps"] == 64
+    model = train(cfg)
+    assert model.gamma == 0.9 and model.lr_schedule(1.0) == pytest.approx(3e-4)
+    # a user's own file, with the zoo's linear schedule
+    f = tmp_path / "my.yml"
+    f.write_text(
+        "gym_nntrack/PendulumTracking-v1:\n  n_timesteps: 64\n  learning_rate: lin_1e-3\n  n_steps: 64\n"
+    )
+    model = train(TrainConfig(hyperparams_file=str(f)))
+    assert model.lr_schedule(1.0) == pytest.approx(1e-3) and model.lr_schedule(0.5) == pytest.approx(5e-4)
+
+
+@pytest.mark.parametrize(
+    ("cfg", "match"),
+    [
+        (TrainConfig(hyperparams={"learning_rat": 1e-3}), "unknown hyperparameter 'learning_rat'"),
+        (TrainConfig(hyperparams={"policy_kwargs": {"net_arc": [4]}}), "unknown policy_kwargs key 'net_arc'"),
+        (TrainConfig(env_kwargs={"x0_rnge": 0.1}), "unknown env kwarg 'x0_rnge'"),
+        (TrainConfig(algo="dqn"), "algo"),
+        (TrainConfig(env_id="gym_nntrack/PendulumTracking-v0"), "has no hyperparameters"),
+        (TrainConfig(eval_freq=10), "log_dir"),
+        (TrainConfig(hyperparams={"policy_kwargs": {"activation_fn": "gelu"}}), "activation_fn"),
+    ],
+)
+def test_bad_config_is_one_clear_error(cfg: TrainConfig, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        train(cfg)
+
+
+def test_parse_assignments_errors() -> None:
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        hpm.parse_assignments(["gamma"], "--hp")
+    assert hpm.parse_assignments(["a.b=1", "a.c=[1, 2]"], "--hp") == {"a": {"b": 1, "c": [1, 2]}}
+
+
+def test_logs_checkpoints_and_best_model(tmp_path: Path) -> None:
+    """Monitor CSV, TensorBoard events, config.json, evaluations, best model and checkpoints."""
+    cfg = TrainConfig(
+        total_timesteps=1024, n_envs=2, hyperparams=TINY_PPO, log_dir=str(tmp_path),
+        eval_freq=256, eval_episodes=2, checkpoint_freq=512, progress_bar=True,
+    )  # fmt: skip
+    train(cfg)
+    rows = (tmp_path / "monitor.csv").read_text().splitlines()
+    assert rows[0].startswith("#") and rows[1] == "r,l,t" and len(rows) > 2
+    assert list((tmp_path / "tb").rglob("events.out.tfevents.*"))
+    assert (tmp_path / "best_model.zip").exists() and (tmp_path / "evaluations.npz").exists()
+    assert len(list((tmp_path / "checkpoints").glob("ppo_*_steps.zip"))) >= 2
+    record = json.loads((tmp_path / "config.json").read_text())
+    assert record["resolved_hyperparams"]["n_steps"] == 64 and record["seed"] == 0
+
+
+def test_torch_threads_one_by_default_and_restored() -> None:
+    import torch
+
+    seen = []
+
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Probe(BaseCallback):
+        def _on_step(self) -> bool:
+            seen.append(torch.get_num_threads())
+            return True
+
+    before = torch.get_num_threads()
+    train(TrainConfig(total_timesteps=64, n_envs=1, hyperparams=TINY_PPO, callbacks=[Probe()]))
+    assert set(seen) == {1}
+    assert torch.get_num_threads() == before
+
+
+def test_sac_export_is_exact() -> None:
+    model = train(
+        TrainConfig(algo="sac", total_timesteps=300, hyperparams={"learning_starts": 100, "batch_size": 64})
+    )
     net = export_policy(model.policy, "state_reference", pendulum())
     obs = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
     np.testing.assert_allclose(net.forward(obs), model.predict(obs, deterministic=True)[0], atol=1e-6)
@@ -42,31 +143,30 @@ def test_bc_warm_start_carries_the_policy() -> None:
     obs = rng.normal(size=(256, 3))
     data = im.Dataset(obs, -obs[:, :1] * 2.0, obs[:, :2], obs[:, 2:])
     im.behaviour_cloning(pol, data, epochs=5, progress=False)
-    kw = {"n_steps": 64, "batch_size": 64, "learning_rate": 0.0}
-    model = train("ppo", 64, seed=1, bc_policy=pol, progress_bar=False, algo_kwargs=kw)
+    model = train(
+        TrainConfig(
+            total_timesteps=64, n_envs=1, bc_policy=pol, hyperparams={**TINY_PPO, "learning_rate": 0.0}
+        )
+    )
     o = obs[:50].astype(np.float32)
     np.testing.assert_allclose(model.predict(o, deterministic=True)[0], pol.predict(o, deterministic=True)[0])
     with pytest.raises(ValueError, match="PPO"):
-        train("sac", 10, bc_policy=pol, progress_bar=False)
-    with pytest.raises(ValueError, match="algo"):
-        train("dqn", 10, progress_bar=False)
+        train(TrainConfig(algo="sac", total_timesteps=10, bc_policy=pol))
 
 
-def test_evaluate_default_like_network_converges() -> None:
-    """A clipped LQR-like network tracks: evaluation reports convergence and ~zero offset."""
-    from agents.mpc import TrackingMPC
-    from gym_nntrack import Network
+def test_baselines_converge_on_v1() -> None:
+    """The MPC expert and its LQR on the v1 task: converged, zero offset, high return."""
+    from agents.baselines import lqr_controller, mpc_expert
 
-    K = TrackingMPC(pendulum()).K
-    # kappa([x, r]) = -K (x - [r, 0]) + u*(r) would need M_u; the integrator supplies it
-    W = np.hstack([-K, K[:, :1]])
-    net = Network(
-        [W], [np.zeros(1)], (), *__import__("gym_nntrack").input_maps(pendulum(), "state_reference")
-    )
-    net = net.with_output_clip(-1.0, 1.0)
-    res = evaluate(net, n_episodes=4, env_kwargs={"x0_range": 0.05})
-    assert res.converged_fraction == 1.0
-    assert res.steady_state_offset < 1e-3
+    for ctrl in (mpc_expert(), lqr_controller()):
+        res = evaluate(ctrl, n_episodes=3, seed=100)
+        assert res.converged_fraction == 1.0 and res.terminated_fraction == 0.0
+        assert res.mean_offset < 1e-3 and res.mean_return > 450
+    assert isinstance(res, EvalResult) and set(res.to_dict()) >= {
+        "converged_fraction",
+        "mean_offset",
+        "mean_return",
+    }
 
 
 def test_governed_env_and_training() -> None:
@@ -82,6 +182,24 @@ def test_governed_env_and_training() -> None:
     res = evaluate(net, n_episodes=2, env=env)
     assert np.isfinite(res.mean_tracking_error)
     model = train(
-        "ppo", 128, certificate=cert, progress_bar=False, algo_kwargs={"n_steps": 64, "batch_size": 64}
+        TrainConfig(
+            total_timesteps=128, n_envs=1, certificate=cert, governor_network=net, hyperparams=TINY_PPO
+        )
     )
     assert model.num_timesteps >= 128
+
+
+def test_ppo_from_scratch_learns() -> None:
+    """Seeded PPO with the shipped hyperparameters and a CI-sized budget (60k steps, about a
+    minute): the untrained policy falls in every episode; the trained one survives. Measured
+    here: return 28 untrained, 99 after 30k steps, 497 after 50k (every episode converged)."""
+    from stable_baselines3 import PPO
+
+    cfg = TrainConfig(total_timesteps=60_000, seed=0)
+    untrained = PPO(
+        "MlpPolicy", make_env(), seed=0, device="cpu", **hpm.build_kwargs("ppo", resolve_hyperparams(cfg), 1)
+    )
+    before = evaluate(untrained, n_episodes=10, seed=500)
+    after = evaluate(train(cfg), n_episodes=10, seed=500)
+    assert before.terminated_fraction == 1.0
+    assert after.terminated_fraction < 0.5 and after.mean_return > before.mean_return + 150
