@@ -455,7 +455,7 @@ class Certificate:
             G_r = net.weights[0] @ loop.steady_input_map(net)
         return certificate_sectors(net, self.theorem, self.sectors, ss.v, self.d, G_r, self.rho or 0.0)
 
-    def _check(self) -> dict[str, float]:
+    def _check(self) -> dict[str, float]:  # noqa: C901 -- a flat list of independent checks, each raising
         """The solver-independent checks (any status); raises :class:`CertificateError`."""
         if self.P is None or self.lam is None:
             raise CertificateError(f"the certificate holds no matrices (status {self.status})")

@@ -179,7 +179,7 @@ def _vec(value: ArrayLike | None, n: int, name: str) -> np.ndarray | None:
     return arr
 
 
-def certify(
+def certify(  # noqa: C901 -- temporary: issue 14 splits it into per-theorem setup
     network: Network,
     theorem: str = "local",
     d: ArrayLike | None = None,

@@ -697,7 +697,7 @@ class ReferenceGovernor:
         return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)
 
     # ----------------------------------------------------- scalar projection
-    def _project_scalar(
+    def _project_scalar(  # noqa: C901 -- the exact projection's steps, batched; see class Notes
         self, xt: FloatArray, r: FloatArray, prev: FloatArray
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Exact scalar projection for rows ``xt`` (m, n_xt), ``r`` (m,), ``prev`` (m,) (NaN = none).
@@ -1088,7 +1088,7 @@ class ReferenceGovernor:
         k = ok[np.argmin(np.abs(probe[ok] - rho))]
         return float(probe[k]), float(lev[k])
 
-    def _project_ellipsoid(self, xt: FloatArray, r: FloatArray) -> FloatArray | None:
+    def _project_ellipsoid(self, xt: FloatArray, r: FloatArray) -> FloatArray | None:  # noqa: C901 -- secular equation, safeguarded
         """Exact projection onto ``{rho : (rho - c)' H (rho - c) <= gamma}`` (affine ``xt*``)."""
         n_r = self.n_r
         s0 = self._xt_star(np.zeros((1, n_r)))[0]

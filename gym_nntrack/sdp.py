@@ -808,7 +808,7 @@ def _barrier_dimension(problem: LMIProblem) -> int:
     return int(sum(b.size for b in problem.blocks) + problem.nonneg.size)
 
 
-def solve_lowrank(
+def solve_lowrank(  # noqa: C901 -- one interior-point loop; its safeguards read best in sequence
     problem: LMIProblem,
     y0: ArrayLike | None = None,
     tol_gap_abs: float = 1e-8,
