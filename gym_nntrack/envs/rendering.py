@@ -1,8 +1,9 @@
 """Headless ``rgb_array`` frames of a tracking env (matplotlib Agg, imported lazily).
 
 One dial per tracked output: the output drawn as a pendulum rod at angle ``y`` (0 = upright,
-positive counter-clockwise), the requested reference as a dashed line and the applied one
-(e.g. the governor's ``r_hat``) as a dotted line.
+positive counter-clockwise), the requested reference as a dashed blue line and the applied one
+(e.g. the governor's ``r_hat``) as a dotted green line. A key at the top names the two lines;
+the text at the bottom gives ``y``, both references and the plant input ``u = k_xi xi + u~``.
 """
 
 from __future__ import annotations
@@ -36,7 +37,9 @@ class TrackingRenderer:
             (rod,) = ax.plot([0, 0], [0, 1], color="#cc4d4d", lw=6, solid_capstyle="round")
             (req,) = ax.plot([0, 0], [0, 1.1], color="tab:blue", ls="--", lw=2)
             (app,) = ax.plot([0, 0], [0, 1.1], color="tab:green", ls=":", lw=2)
-            text = ax.text(-1.15, -1.15, "", fontsize=9, family="monospace")
+            ax.text(-1.15, 1.12, "-- requested r", fontsize=8, color="tab:blue", family="monospace")
+            ax.text(0.05, 1.12, ".. applied r", fontsize=8, color="tab:green", family="monospace")
+            text = ax.text(-1.15, -1.15, "", fontsize=8, family="monospace", va="bottom")
             self._artists.append((rod, req, app, text))
 
     def draw(
@@ -51,7 +54,9 @@ class TrackingRenderer:
             for line, angle, length in ((rod, y[j], 1.0), (req, r_req[j], 1.1), (app, r_app[j], 1.1)):
                 line.set_data([0.0, -length * np.sin(angle)], [0.0, length * np.cos(angle)])
             uj = u[j] if j < len(u) else float("nan")
-            text.set_text(f"y={y[j]:+.3f} r={r_req[j]:+.3f} u={uj:+.2f}")
+            text.set_text(
+                f"y={y[j]:+.3f} u={uj:+.2f}\nr requested={r_req[j]:+.3f}\nr applied  ={r_app[j]:+.3f}"
+            )
         self.canvas.draw()
         return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
 
