@@ -30,9 +30,18 @@ __all__ = [
     "plot_manifold",
     "plot_trajectory",
     "plot_time_series",
+    "STATE_LABELS",
+    "OUTPUT_LABEL",
+    "INPUT_LABEL",
 ]
 
-STATE_LABELS = (r"$\theta$ [rad]", r"$\dot\theta$ [rad/s]", r"$\xi$")
+#: axis labels of the pendulum's augmented state ``[theta, theta_dot, xi]``; the integrator
+#: ``xi+ = xi + r - y`` sums angle errors once per step, so ``xi`` is in rad
+STATE_LABELS = (r"$\theta$ [rad]", r"$\dot\theta$ [rad/s]", r"$\xi$ [rad]")
+#: the pendulum's output (the angle)
+OUTPUT_LABEL = r"angle $y = \theta$ [rad]"
+#: the plant input is the total torque, integrator part plus the network's action
+INPUT_LABEL = r"plant input $u = k_\xi \xi + \tilde u$ [N m]"
 
 
 def _axes(ax: Axes | None) -> Axes:
@@ -139,7 +148,10 @@ def plot_time_series(
     u: ArrayLike,
     axes: Sequence[Axes] | None = None,
 ) -> Sequence[Axes]:
-    """Output, requested and applied reference (top) and plant input (bottom) over time."""
+    """Output, requested and applied reference (top) and plant input (bottom) over time.
+
+    ``u`` is the total plant input ``k_xi xi + u~`` (the env's ``info["u"]``), not the action.
+    """
     if axes is None:
         import matplotlib.pyplot as plt
 
@@ -148,9 +160,9 @@ def plot_time_series(
     axes[0].plot(t, np.asarray(y), label="y")
     axes[0].plot(t, np.asarray(requested), "k--", lw=1, label="requested r")
     axes[0].plot(t, np.asarray(applied), "tab:red", lw=1, label=r"applied $\hat r$")
-    axes[0].set_ylabel("angle [rad]")
+    axes[0].set_ylabel(OUTPUT_LABEL)
     axes[0].legend(loc="best")
     axes[1].plot(t, np.asarray(u), label="u")
-    axes[1].set_ylabel("input u")
+    axes[1].set_ylabel(INPUT_LABEL)
     axes[1].set_xlabel("time [s]")
     return axes

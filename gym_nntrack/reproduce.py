@@ -24,7 +24,7 @@ from gym_nntrack.certificate import Certificate, to_jsonable
 from gym_nntrack.certify import certify
 from gym_nntrack.network import Network
 
-__all__ = ["reproduce", "governor_scenario", "format_table", "PAPER_D"]
+__all__ = ["reproduce", "governor_scenario", "format_table", "figure_title", "union_label", "PAPER_D"]
 
 #: the paper's first-layer box half-width (section 4)
 PAPER_D = 0.345
@@ -207,7 +207,15 @@ def reproduce(
         ),
         ("Thm 3 (opt. d, union)", "sound", {"theorem": "reference-set", "optimize_d": "union"}),
     ]
-    bar = tqdm(total=len(jobs) + 2 * steps, desc="reproduce", disable=not progress, unit="step")
+    # one unit per task (7 certificates, 2 scenarios): tasks take from milliseconds to seconds,
+    # so the bar counts them and shows no ETA (a rate over such units would be meaningless)
+    bar = tqdm(
+        total=len(jobs) + 2,
+        desc="reproduce",
+        disable=not progress,
+        unit="task",
+        bar_format="{desc}: {n_fmt}/{total_fmt} tasks |{bar}| {elapsed}{postfix}",
+    )
     rows, certs = [], {}
     for name, sectors, kwargs in jobs:
         bar.set_postfix_str(f"{name} {sectors}")
@@ -230,15 +238,20 @@ def reproduce(
         "theorem3_union_optimized_d": rows[6],
     }
     if not thm3.certified:
+        bar.set_postfix_str("governor scenarios skipped")
+        bar.update(2)
         bar.close()
         results["governor"] = {"skipped": f"Thm 3 not certified: {thm3.reason}"}
         results["no_governor"] = {"skipped": "no Thm 3 certificate"}
         _write(out, results)
         return results
-    bar.set_postfix_str("governor")
-    gov = governor_scenario(thm3, net, steps=steps, seed=seed, governed=True, progress=bar.update)
-    bar.set_postfix_str("no governor")
-    free = governor_scenario(thm3, net, steps=steps, seed=seed, governed=False, progress=bar.update)
+    bar.set_postfix_str("governor on")
+    gov = governor_scenario(thm3, net, steps=steps, seed=seed, governed=True)
+    bar.update(1)
+    bar.set_postfix_str("governor off")
+    free = governor_scenario(thm3, net, steps=steps, seed=seed, governed=False)
+    bar.update(1)
+    bar.set_postfix_str("done")
     bar.close()
     scalars = ("final_reference", "final_offset", "max_level", "diverged", "converged", "terminated", "steps")
     results["governor"] = {k: gov[k] for k in (*scalars, "interventions", "initial_state")}
@@ -254,56 +267,97 @@ def _write(out: Path, results: dict[str, Any]) -> None:
     (out / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False))
 
 
+def figure_title(network: Network, thm3: Certificate, request: float) -> str:
+    """The figure's title: which network, which certificate, the request, governor on and off."""
+    acts = "/".join(sorted({a.spec for a in network.activations[:-1]} or {"-"}))
+    sizes = "x".join(str(n) for n in network.layer_sizes[:-1])
+    d = np.atleast_1d(thm3.d)
+    d_txt = f"d = {d[0]:.3g}" if np.allclose(d, d[0]) else "per-neuron d"
+    r_nom = float(np.ravel(thm3.r_nom)[0])
+    return (
+        f"network {network.sha256()[:12]} ({sizes} {acts}); Thm 3, {thm3.sectors} sectors, {d_txt}, "
+        f"r_nom = {r_nom:g}; request r = {request:g}: governor on (green), off (grey)"
+    )
+
+
+def union_label(thm3: Certificate) -> str:
+    """Legend entry of the Thm 3 ellipses, with the certificate's own reference range."""
+    lo, hi = thm3.reference_range
+    return rf"Thm 3: $\mathcal{{E}}_{{P,Q}}$ at r in [{lo[0]:+.3f}, {hi[0]:+.3f}]"
+
+
 def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: dict) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from gym_nntrack import plotting
-
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    for ax, dims in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
-        plotting.plot_ellipse_union(thm3, dims=dims, ax=ax, label=r"$\mathcal{E}_{P,Q}(0)$ at several r")
-        if thm2.certified:
-            plotting.plot_certified_ellipse(
-                thm2, dims=dims, ax=ax, color="tab:blue", lw=1.8, label=r"$\mathcal{E}_P(\tilde x_*(0))$"
-            )
-        plotting.plot_manifold(thm3, dims=dims, ax=ax)
-        plotting.plot_trajectory(
-            gov["xts"], dims=dims, ax=ax, color="tab:green", label=r"$x_{RG}$ (governor)"
-        )
-        plotting.plot_trajectory(free["xts"], dims=dims, ax=ax, color="tab:gray", ls=":", label="no governor")
-        ax.set_xlabel(plotting.STATE_LABELS[dims[0]])
-        ax.set_ylabel(plotting.STATE_LABELS[dims[1]])
-        ax.set_title("projection onto " + ", ".join(plotting.STATE_LABELS[i].split(" ")[0] for i in dims))
-        # frame the certified sets and the governed run; the ungoverned one leaves the frame
-        box = np.vstack(
-            [
-                gov["xts"][:, list(dims)],
-                *(
-                    thm3.ellipse_slice(r, dims, kind="projection")
-                    for r in np.linspace(*thm3.reference_range, 13)[:, 0]
-                ),
-            ]
-        )
-        lo, hi = box.min(axis=0), box.max(axis=0)
-        pad = 0.15 * (hi - lo)
-        ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
-        ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+    request = float(gov["requested"][0]) if len(gov["requested"]) else float("nan")
+    fig = plt.figure(figsize=(15, 5.2))
+    grid = fig.add_gridspec(2, 3)
+    axes = [fig.add_subplot(grid[:, 0]), fig.add_subplot(grid[:, 1])]
+    for ax, dims in zip(axes, ((0, 1), (0, 2)), strict=True):
+        _state_panel(ax, dims, thm2, thm3, gov, free)
     axes[0].legend(loc="best", fontsize=7)
-    t = np.arange(len(gov["y"])) * thm3.plant.Ts
-    ax = axes[2]
-    ax.plot(t, gov["y"], color="tab:green", label="y (governor)")
-    ax.plot(t, gov["applied"], color="tab:red", lw=1, label=r"applied $\hat r$")
-    ax.plot(t, gov["requested"], "k--", lw=1, label="requested r")
-    tf = np.arange(len(free["y"])) * thm3.plant.Ts
-    ax.plot(tf, free["y"], color="tab:gray", ls=":", label="y (no governor)")
-    ax.set_ylim(min(-1.2, float(np.min(gov["y"])) - 0.1), 0.3)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("angle [rad]")
-    ax.set_title("reference governor, request r = -1")
-    ax.legend(loc="best", fontsize=7)
+    ax_y = fig.add_subplot(grid[0, 2])
+    ax_u = fig.add_subplot(grid[1, 2], sharex=ax_y)
+    _time_panels(ax_y, ax_u, thm3.plant.Ts, gov, free)
+    fig.suptitle(figure_title(thm3.network, thm3, request), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+
+
+def _state_panel(
+    ax: Any, dims: tuple[int, int], thm2: Certificate, thm3: Certificate, gov: dict, free: dict
+) -> None:
+    """Certified sets, steady states and both trajectories projected onto ``dims``."""
+    from gym_nntrack import plotting
+
+    plotting.plot_ellipse_union(thm3, dims=dims, ax=ax, label=union_label(thm3))
+    if thm2.certified:
+        r2 = float(np.ravel(thm2.reference)[0])
+        plotting.plot_certified_ellipse(
+            thm2, dims=dims, ax=ax, color="tab:blue", lw=1.8, label=rf"Thm 2: $\mathcal{{E}}_P$ at r = {r2:g}"
+        )
+    plotting.plot_manifold(thm3, dims=dims, ax=ax)
+    plotting.plot_trajectory(gov["xts"], dims=dims, ax=ax, color="tab:green", label="governor on")
+    plotting.plot_trajectory(free["xts"], dims=dims, ax=ax, color="tab:gray", ls=":", label="governor off")
+    ax.set_xlabel(plotting.STATE_LABELS[dims[0]])
+    ax.set_ylabel(plotting.STATE_LABELS[dims[1]])
+    ax.set_title("projection onto " + ", ".join(plotting.STATE_LABELS[i].split(" ")[0] for i in dims))
+    # frame the certified sets and the governed run; the ungoverned one leaves the frame
+    box = np.vstack(
+        [
+            gov["xts"][:, list(dims)],
+            *(
+                thm3.ellipse_slice(r, dims, kind="projection")
+                for r in np.linspace(*thm3.reference_range, 13)[:, 0]
+            ),
+        ]
+    )
+    lo, hi = box.min(axis=0), box.max(axis=0)
+    pad = 0.15 * (hi - lo)
+    ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+    ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+
+
+def _time_panels(ax_y: Any, ax_u: Any, Ts: float, gov: dict, free: dict) -> None:
+    """Output and references (top), the total plant input (bottom), governor on and off."""
+    from gym_nntrack import plotting
+
+    t = np.arange(len(gov["y"])) * Ts
+    tf = np.arange(len(free["y"])) * Ts
+    ax_y.plot(t, gov["y"], color="tab:green", label="y, governor on")
+    ax_y.plot(t, gov["applied"], color="tab:red", lw=1, label=r"applied $\hat r$")
+    ax_y.plot(t, gov["requested"], "k--", lw=1, label="requested r")
+    ax_y.plot(tf, free["y"], color="tab:gray", ls=":", label="y, governor off")
+    ax_y.set_ylim(min(-1.2, float(np.min(gov["y"])) - 0.1), 0.3)
+    ax_y.set_ylabel(plotting.OUTPUT_LABEL)
+    ax_y.set_title("output and references")
+    ax_y.legend(loc="best", fontsize=7)
+    ax_u.plot(t, gov["u"], color="tab:green", label="governor on")
+    ax_u.plot(tf, free["u"], color="tab:gray", ls=":", label="governor off")
+    ax_u.set_xlabel("time [s]")
+    ax_u.set_ylabel(plotting.INPUT_LABEL, fontsize=8)
+    ax_u.legend(loc="best", fontsize=7)

@@ -8,7 +8,7 @@ import pytest
 import gym_nntrack
 from gym_nntrack.cli import main
 from gym_nntrack.network import default_network
-from gym_nntrack.reproduce import PAPER_D, format_table, reproduce
+from gym_nntrack.reproduce import PAPER_D, figure_title, format_table, reproduce, union_label
 
 REQUIRED = (
     ("theorem1", "status"),
@@ -82,10 +82,26 @@ def test_governor_scenario_stays_certified(run):
 
 
 def test_cli_reproduce(tmp_path, capsys):
-    assert main(["reproduce", "--out", str(tmp_path), "--steps", "60", "--no-progress"]) in (0, 1)
-    printed = capsys.readouterr().out
-    assert "Thm 1" in printed and "governor" in printed
+    assert main(["reproduce", "--out", str(tmp_path), "--steps", "60"]) in (0, 1)
+    captured = capsys.readouterr()
+    assert "Thm 1" in captured.out and "governor" in captured.out
     assert (tmp_path / "results.json").is_file()
+    # the progress bar counts tasks (7 certificates, 2 scenarios), ends full, promises no ETA
+    bar = captured.err.replace("\r", "\n").strip().splitlines()
+    assert bar[0].startswith("reproduce: 0/9 tasks")
+    assert "9/9 tasks" in bar[-1] and "done" in bar[-1]
+    assert "<" not in captured.err and "ETA" not in captured.err
+
+
+def test_figure_title_and_legend_name_what_is_shown():
+    net = default_network()
+    cert = gym_nntrack.certify(net, theorem="reference-set", d=PAPER_D, sectors="sound")
+    title = figure_title(net, cert, -1.0)
+    assert net.sha256()[:12] in title and "5x5 tanh" in title
+    assert "sound sectors" in title and "d = 0.345" in title and "r = -1" in title
+    assert "governor on" in title and "off" in title
+    lo, hi = cert.reference_range
+    assert f"[{lo[0]:+.3f}, {hi[0]:+.3f}]" in union_label(cert)
 
 
 def test_cli_reproduce_bad_input(tmp_path, capsys):
