@@ -24,7 +24,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "network", metavar="NETWORK", help="network .npz file, or 'default' for the shipped network"
     )
-    p.add_argument("--theorem", choices=("global", "local", "reference-set"), default="local")
+    p.add_argument(
+        "--theorem",
+        choices=("global", "local", "reference-set"),
+        default="local",
+        help="global (Thm 1), local (Thm 2, one reference; default) or reference-set (Thm 3)",
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--d", type=float, default=None, help="first-layer box half-width (default 0.345)")
     g.add_argument(
@@ -163,9 +168,10 @@ def run_certify(args: argparse.Namespace) -> int:
                 f"d search ({search['score']}): gain {gain} over the start d in {search['n_solves']} solves"
             )
         st = cert.solver.get("solve_time_s")
+        st_txt = f"{st:.3g} s" if isinstance(st, (int, float)) else "not reported"
         print(
             f"solver {cert.solver.get('name')} ({cert.solver.get('status')}), "
-            f"solve {st} s, total {cert.time_s:.3g} s"
+            f"solve {st_txt}, total {cert.time_s:.3g} s"
         )
         if args.output:
             print(f"written {args.output}")

@@ -11,13 +11,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` subcommand."""
     p = sub.add_parser("simulate", help="simulate a network in the pendulum tracking env and plot y, r, u")
     p.add_argument("--network", default="default", help="a .npz network or 'default' (the shipped one)")
-    p.add_argument("--certificate", help="a Thm 3 certificate JSON: run with the reference governor")
+    p.add_argument(
+        "--certificate",
+        help="a Thm 3 certificate JSON: run with the reference governor (default: no governor)",
+    )
     p.add_argument("--reference", type=float, required=True, help="requested reference angle [rad]")
-    p.add_argument("--x0", type=float, nargs=2, metavar=("THETA", "THETA_DOT"), default=(0.0, 0.0))
+    p.add_argument(
+        "--x0",
+        type=float,
+        nargs=2,
+        metavar=("THETA", "THETA_DOT"),
+        default=(0.0, 0.0),
+        help="initial angle [rad] and angular velocity [rad/s] (default 0 0)",
+    )
     p.add_argument("--xi0", type=float, default=None, help="initial integrator state (default 0)")
-    p.add_argument("--steps", type=int, default=500, help="number of steps (Ts = 0.02 s)")
-    p.add_argument("--observation", choices=("state", "output_error"), default="state")
-    p.add_argument("--plot", help="write the plot to this PNG file")
+    p.add_argument("--steps", type=int, default=500, help="number of steps, Ts = 0.02 s each (default 500)")
+    p.add_argument(
+        "--observation",
+        choices=("state", "output_error"),
+        default="state",
+        help="the network's input: state [x, r] (PendulumTracking-v0, default) or output_error "
+        "r - y (PendulumTrackingError-v0)",
+    )
+    p.add_argument("--plot", help="write the plot to this PNG file (default: no plot)")
     p.set_defaults(func=run)
 
 
