@@ -4,13 +4,15 @@ Each subcommand lives in its own module with a ``register(subparsers)`` function
 its parser and sets ``func``; ``func(args)`` returns the exit code. Heavy imports (cvxpy,
 torch, SB3) happen inside the subcommands, never at start-up.
 
-Exit codes: 0 success/certified, 1 ran but not certified / failed check, 2 bad input.
+Exit codes: 0 success/certified, 1 ran but not certified / failed check, 2 bad input
+(141, as for any process killed by SIGPIPE, when the reader of stdout closed the pipe).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
@@ -62,13 +64,29 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args))
+        code = int(args.func(args))
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        return _closed_pipe()
     except (UsageError, ValueError, FileNotFoundError, OSError) as exc:
         print(f"nntrack {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+
+
+def _closed_pipe() -> int:
+    """The reader of stdout went away (``nntrack ... | head``): stop quietly, like ``yes | head``.
+
+    stdout is pointed at ``/dev/null`` so that the interpreter's final flush cannot raise again
+    (the recipe of the Python docs, "Note on SIGPIPE"); the exit code is the shell's for a
+    process ended by SIGPIPE, 128 + 13.
+    """
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 141
 
 
 if __name__ == "__main__":  # pragma: no cover
