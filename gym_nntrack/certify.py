@@ -47,7 +47,7 @@ from gym_nntrack.lmi import (
 )
 from gym_nntrack.loop import NoEquilibriumError, TrackingLoop, input_maps
 from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.plant import Plant, as_plant, pendulum
 from gym_nntrack.sdp import StructureSDP
 
 __all__ = [
@@ -292,8 +292,7 @@ def certify(  # noqa: C901 -- temporary: issue 14 splits it into per-theorem set
     if not (np.isfinite(eps) and eps > 0) or not (np.isfinite(q_weight) and q_weight >= 0):
         raise ValueError("eps must be positive and q_weight non-negative")
     plant = _default_plant() if plant is None else plant
-    if not isinstance(plant, Plant):
-        raise TypeError(f"plant must be a gym_nntrack.Plant, got {type(plant).__name__}")
+    plant = as_plant(plant)  # a Plant or a discrete control.StateSpace
     if not integrator and theorem == "reference-set":
         raise ValueError(
             "Thm 3 (reference-set) needs the integrator; regulation mode supports global and local"

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, as_matrix
+from gym_nntrack.plant import Plant, as_matrix, as_plant
 
 __all__ = [
     "TrackingLoop",
@@ -59,6 +59,7 @@ def input_maps(plant: Plant, mode: InputMode) -> tuple[FloatArray, FloatArray]:
         ``"state_reference"``: ``w0 = [x; r]`` (the state-feedback env's observation);
         ``"output_error"``: ``w0 = r - y`` (``Hx = -C``, ``Hr = I``).
     """
+    plant = as_plant(plant)
     n_x, n_r = plant.n_x, plant.n_r
     if mode == "state":
         return np.eye(n_x), np.zeros((n_x, n_r))
@@ -97,6 +98,7 @@ def integral_lqr(plant: Plant, Q: ArrayLike, R: ArrayLike) -> tuple[FloatArray, 
     """
     import control
 
+    plant = as_plant(plant)
     n_x, n_r, n_u = plant.n_x, plant.n_r, plant.n_u
     A = np.block([[plant.A, np.zeros((n_x, n_r))], [-plant.C, np.eye(n_r)]])
     B = np.vstack([plant.B, np.zeros((n_r, n_u))])
@@ -148,6 +150,7 @@ class TrackingLoop:
     """
 
     def __init__(self, plant: Plant, k_xi: ArrayLike = 1.0, integrator: bool = True) -> None:
+        plant = as_plant(plant)  # a Plant or a discrete control.StateSpace
         self.plant = plant
         self.integrator = bool(integrator)
         n_x, n_r = plant.n_x, plant.n_r

@@ -7,12 +7,12 @@ errata of DESIGN.md section 1 applied (``C = [1 0]``, ``B_c = [0; 1/(m L^2)]``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Plant", "pendulum", "as_matrix"]
+__all__ = ["Plant", "PlantTypeError", "pendulum", "as_matrix", "as_plant"]
 
 FloatArray = NDArray[np.float64]
 
@@ -36,6 +36,14 @@ def as_matrix(value: ArrayLike, name: str, ndim: int = 2) -> FloatArray:
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} contains NaN or inf")
     return arr
+
+
+class PlantTypeError(TypeError, ValueError):
+    """Neither a :class:`Plant` nor a python-control ``StateSpace`` was given as the plant.
+
+    A ``TypeError`` (the wrong kind of object) that is also a ``ValueError``, which is what the
+    environments raised for it before they accepted ``StateSpace`` objects.
+    """
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,6 +181,75 @@ class Plant:
 
     def __repr__(self) -> str:
         return f"Plant(n_x={self.n_x}, n_u={self.n_u}, Ts={self.Ts})"
+
+    @classmethod
+    def from_statespace(cls, sys: Any) -> Plant:
+        """The plant of a discrete-time python-control ``StateSpace`` ``(A, B, C, D, dt)``.
+
+        Parameters
+        ----------
+        sys : control.StateSpace
+            Discrete time with a sampling time (``dt > 0``) and no direct feedthrough
+            (``D = 0``): the loop of paper eq. (1) is ``x+ = A x + B u``, ``y = C x``.
+
+        Raises
+        ------
+        PlantTypeError
+            When ``sys`` is not a ``control.StateSpace``.
+        ValueError
+            For a continuous-time system (discretise it first, e.g. ``control.c2d(sys, Ts,
+            method="zoh")``), a discrete one without a sampling time (``dt=True``) or a
+            non-zero ``D``.
+        """
+        import control
+
+        if not isinstance(sys, control.StateSpace):
+            raise PlantTypeError(f"expected a control.StateSpace, got {type(sys).__name__}")
+        dt = sys.dt
+        if dt is None or dt is False or dt == 0:
+            raise ValueError(
+                "the StateSpace is continuous-time (dt = 0); the loop is discrete: use "
+                'control.c2d(sys, Ts, method="zoh") first'
+            )
+        if dt is True:
+            raise ValueError("the StateSpace is discrete-time without a sampling time (dt=True): give dt")
+        D = np.asarray(sys.D, dtype=np.float64)
+        if D.size and np.any(D != 0):
+            raise ValueError(
+                f"the StateSpace has a direct feedthrough D != 0 (max |D| = {np.max(np.abs(D)):.3g}); "
+                "the tracking loop models y = C x, i.e. D = 0"
+            )
+        return cls(np.asarray(sys.A), np.asarray(sys.B), np.asarray(sys.C), float(dt))
+
+    def to_statespace(self) -> Any:
+        """This plant as a discrete-time ``control.StateSpace`` (``D = 0``, ``dt = Ts``)."""
+        import control
+
+        return control.ss(self.A, self.B, self.C, np.zeros((self.n_r, self.n_u)), self.Ts)
+
+
+def as_plant(plant: Any, name: str = "plant") -> Plant:
+    """``plant`` as a :class:`Plant`: a Plant itself, or a discrete ``control.StateSpace``.
+
+    Raises
+    ------
+    PlantTypeError
+        For any other object (naming ``name``).
+    ValueError
+        For a StateSpace that is continuous-time or has a ``D`` term
+        (:meth:`Plant.from_statespace`).
+    """
+    if isinstance(plant, Plant):
+        return plant
+    if type(plant).__module__.split(".")[0] == "control":  # python-control, imported only then
+        import control
+
+        if isinstance(plant, control.StateSpace):
+            return Plant.from_statespace(plant)
+    raise PlantTypeError(
+        f"{name} must be a gym_nntrack.Plant or a discrete-time control.StateSpace, "
+        f"got {type(plant).__name__}"
+    )
 
 
 def pendulum(

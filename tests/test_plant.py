@@ -8,6 +8,7 @@ from _tracking_helpers import mimo_plant
 from scipy.linalg import expm
 
 from gym_nntrack import Plant, pendulum
+from gym_nntrack.plant import PlantTypeError, as_plant
 
 
 def _zoh(Ac: np.ndarray, Bc: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -101,3 +102,78 @@ def test_plant_is_read_only_and_round_trips(tmp_path) -> None:
         Plant.load(str(tmp_path / "single.npy"))
     # a single-input B given as a row is accepted as the column it means
     assert Plant(np.eye(2), [[0.0, 1.0]], [[1.0, 0.0]]).B.shape == (2, 1)
+
+
+# ------------------------------------------------------------------ python-control interop
+def test_from_statespace_round_trip() -> None:
+    import control
+
+    p = pendulum()
+    q = Plant.from_statespace(control.ss(p.A, p.B, p.C, 0, p.Ts))
+    assert q == p
+    back = p.to_statespace()
+    assert control.isdtime(back, strict=True) and back.dt == p.Ts
+    np.testing.assert_array_equal(back.D, np.zeros((1, 1)))
+    assert Plant.from_statespace(back) == p
+    m = mimo_plant()
+    assert Plant.from_statespace(m.to_statespace()) == m
+
+
+def test_from_statespace_clear_errors() -> None:
+    import control
+
+    p = pendulum()
+    with pytest.raises(ValueError, match="direct feedthrough D"):
+        Plant.from_statespace(control.ss(p.A, p.B, p.C, 0.1, p.Ts))
+    with pytest.raises(ValueError, match="continuous-time.*c2d"):
+        Plant.from_statespace(control.ss([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]], [[1.0, 0.0]], 0))
+    with pytest.raises(ValueError, match="without a sampling time"):
+        Plant.from_statespace(control.ss(p.A, p.B, p.C, 0, True))
+    with pytest.raises(TypeError, match="control.StateSpace"):
+        Plant.from_statespace(control.tf([1], [1, 2], 0.1))
+    with pytest.raises(ValueError, match="n_u = n_r"):  # Plant's own checks still apply
+        Plant.from_statespace(control.ss(p.A, np.hstack([p.B, p.B]), p.C, 0, p.Ts))
+
+
+def test_as_plant() -> None:
+    import control
+
+    p = pendulum()
+    assert as_plant(p) is p
+    assert as_plant(control.ss(p.A, p.B, p.C, 0, p.Ts)) == p
+    for bad in ("pendulum", np.eye(2), control.tf([1], [1, 2], 0.1)):
+        with pytest.raises(PlantTypeError, match="plant must be a gym_nntrack.Plant or a discrete"):
+            as_plant(bad)
+    assert issubclass(PlantTypeError, TypeError) and issubclass(PlantTypeError, ValueError)
+
+
+def test_statespace_accepted_wherever_a_plant_is_taken() -> None:
+    """certify, TrackingLoop, input_maps, integral_lqr and the env take a discrete StateSpace."""
+    import control
+
+    from gym_nntrack import (
+        LinearTrackingEnv,
+        TrackingLoop,
+        certify,
+        default_network,
+        input_maps,
+        integral_lqr,
+    )
+
+    p = pendulum()
+    ss = control.ss(p.A, p.B, p.C, 0, p.Ts)
+    cert = certify(default_network(), plant=ss, theorem="local", d=0.345)
+    ref = certify(default_network(), plant=p, theorem="local", d=0.345)
+    assert cert.certified and cert.plant == p and cert.trace_P == pytest.approx(ref.trace_P, rel=1e-9)
+    assert TrackingLoop(ss).plant == p
+    for a, b in zip(input_maps(ss, "state_reference"), input_maps(p, "state_reference"), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(
+        integral_lqr(ss, np.eye(3), np.eye(1)), integral_lqr(p, np.eye(3), np.eye(1)), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    assert LinearTrackingEnv(plant=ss).plant == p
+    with pytest.raises(ValueError, match="direct feedthrough"):
+        certify(default_network(), plant=control.ss(p.A, p.B, p.C, 1.0, p.Ts))
+    with pytest.raises(ValueError, match="continuous-time"):
+        LinearTrackingEnv(plant=control.ss(p.A, p.B, p.C, 0))

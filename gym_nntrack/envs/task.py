@@ -17,7 +17,7 @@ from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.loop import TrackingLoop, input_maps
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.plant import Plant, as_plant, pendulum
 
 __all__ = ["TrackingTask", "ObservationMode", "SETPOINT_CHUNK"]
 
@@ -92,8 +92,7 @@ class TrackingTask:
     ) -> None:
         if plant is None:
             plant = pendulum()
-        if not isinstance(plant, Plant):
-            raise ValueError(f"plant must be a gym_nntrack.Plant, got {type(plant).__name__}")
+        plant = as_plant(plant)  # a Plant or a discrete control.StateSpace
         if observation not in ("state", "output_error"):
             raise ValueError(f"observation must be 'state' or 'output_error', got {observation!r}")
         self.plant = plant
