@@ -14,11 +14,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="out", help="output directory (default: ./out)")
     p.add_argument(
-        "--retrain",
-        action="store_true",
-        help="retrain the default network with its recipe first (needs the [rl] extra; minutes)",
+        "--network",
+        help="a .npz network to use instead of the shipped default (to retrain the default with its "
+        "recipe: python -m agents.default_network -o NET.npz, then --network NET.npz)",
     )
-    p.add_argument("--network", help="a .npz network to use instead of the shipped default")
     p.add_argument("--steps", type=int, default=750, help="steps of the governor scenario (default 750)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenario's initial state")
     p.add_argument("--json", action="store_true", help="print results.json to stdout instead of the table")
@@ -37,17 +36,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.steps < 1:
         raise UsageError("--steps must be positive")
-    if args.retrain and args.network:
-        raise UsageError("give --retrain or --network, not both")
-    network = None
-    if args.network:
-        network = Network.load(args.network)
-    elif args.retrain:
-        from agents.default_network import build
-
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        network, _ = build(progress=not args.no_progress)
-        network.save(Path(args.out) / "retrained_network.npz")
+    network = Network.load(args.network) if args.network else None
     results = reproduce(
         args.out, network=network, steps=args.steps, seed=args.seed, progress=not args.no_progress
     )

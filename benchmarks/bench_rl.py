@@ -1,0 +1,158 @@
+"""RL from scratch on the v1 task: PPO and SAC over seeds, against the LQR and MPC rows.
+
+Every run trains with the shipped hyperparameters (``agents/hyperparams``), nothing else set,
+and is evaluated at checkpoints on the same 50 seeded episodes as the baselines. Runs go to a
+process pool (one torch and BLAS thread each); the speed section times PPO with 8 envs on the
+native adapter against ``DummyVecEnv`` in the same run.
+
+    python benchmarks/bench_rl.py [--algos ppo,sac] [--seeds 5] [--workers 2] [--out FILE.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+EVAL_SEED = 10_000
+BUDGET = {"ppo": 200_000, "sac": 50_000, "td3": 50_000}
+MARKS = {"ppo": (50_000, 100_000, 150_000, 200_000), "sac": (10_000, 20_000, 30_000, 40_000, 50_000)}
+
+
+def _row(res: Any) -> dict[str, float]:
+    return {
+        "converged": res.converged_fraction,
+        "terminated": res.terminated_fraction,
+        "offset": res.mean_offset,
+        "return": res.mean_return,
+    }
+
+
+def run_one(algo: str, seed: int, episodes: int, budget: int, marks: tuple[int, ...]) -> dict[str, Any]:
+    """Train ``algo`` from scratch with seed ``seed``; evaluate at the step marks."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from agents.rl import TrainConfig, evaluate, train
+
+    t0 = time.perf_counter()
+    curve: list[dict[str, Any]] = []
+    train_time = [0.0]
+
+    class Marks(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.todo = [m for m in marks if m <= budget]
+
+        def _on_step(self) -> bool:
+            if self.todo and self.num_timesteps >= self.todo[0]:
+                self.todo.pop(0)
+                t_eval = time.perf_counter()
+                res = evaluate(self.model, n_episodes=episodes, seed=EVAL_SEED)
+                train_time[0] -= time.perf_counter() - t_eval
+                curve.append({"steps": self.num_timesteps, **_row(res)})
+            return True
+
+    model = train(TrainConfig(algo=algo, seed=seed, total_timesteps=budget, callbacks=[Marks()]))
+    wall = time.perf_counter() - t0 + train_time[0]
+    final = evaluate(model, n_episodes=episodes, seed=EVAL_SEED)
+    first95 = next((c["steps"] for c in curve if c["converged"] >= 0.95), None)
+    return {
+        "algo": algo,
+        "seed": seed,
+        "train_seconds": wall,
+        "first_95": first95,
+        "curve": curve,
+        **_row(final),
+    }
+
+
+def baselines(episodes: int) -> list[dict[str, Any]]:
+    from agents.baselines import lqr_controller, mpc_expert
+    from agents.rl import evaluate
+
+    out = []
+    for name, ctrl in (("LQR", lqr_controller()), ("MPC", mpc_expert())):
+        out.append({"algo": name, **_row(evaluate(ctrl, n_episodes=episodes, seed=EVAL_SEED))})
+    return out
+
+
+def speed(steps: int) -> dict[str, float]:
+    """PPO steps/s with 8 envs: the native adapter against DummyVecEnv, one process, same run."""
+    import torch
+
+    from agents.rl import TrainConfig, train
+
+    torch.set_num_threads(1)
+    out = {}
+    for vec in ("native", "dummy"):
+        t0 = time.perf_counter()
+        train(TrainConfig(total_timesteps=steps, n_envs=8, vec_env=vec, seed=0))
+        out[vec] = steps / (time.perf_counter() - t0)
+    out["ratio"] = out["native"] / out["dummy"]
+    return out
+
+
+def table(runs: list[dict[str, Any]], base: list[dict[str, Any]]) -> str:
+    lines = [
+        "| algo | seed | steps | train wall [s] | first eval >= 95 % | converged | offset | return |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        steps = r["curve"][-1]["steps"] if r["curve"] else "-"
+        lines.append(
+            f"| {r['algo'].upper()} | {r['seed']} | {steps} | {r['train_seconds']:.0f} | "
+            f"{r['first_95'] or '-'} | {100 * r['converged']:.0f} % | {r['offset']:.2e} | {r['return']:.1f} |"
+        )
+    for b in base:
+        lines.append(
+            f"| {b['algo']} | - | - | - | - | {100 * b['converged']:.0f} % | {b['offset']:.2e} | {b['return']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--algos", default="ppo,sac")
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--speed-steps", type=int, default=20_000)
+    p.add_argument("--out", default="benchmarks/results_rl.json")
+    args = p.parse_args()
+    algos = [a for a in args.algos.split(",") if a]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.workers) as pool:
+        base_f = pool.submit(baselines, args.episodes)
+        futs = [
+            pool.submit(run_one, a, s, args.episodes, BUDGET[a], MARKS.get(a, (BUDGET[a],)))
+            for a in algos
+            for s in range(args.seeds)
+        ]
+        runs = [f.result() for f in futs]
+        base = base_f.result()
+    result = {"runs": runs, "baselines": base, "wall_seconds": time.perf_counter() - t0}
+    if args.speed_steps:
+        result["speed"] = speed(args.speed_steps)
+    tmp = args.out + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(result, fh, indent=2)
+    os.replace(tmp, args.out)
+    print(table(runs, base))
+    for r in runs:
+        print(r["algo"], r["seed"], " ".join(f"{c['steps']}:{100 * c['converged']:.0f}%" for c in r["curve"]))
+    if "speed" in result:
+        s = result["speed"]
+        print(
+            f"PPO, 8 envs: native {s['native']:.0f} steps/s, DummyVecEnv {s['dummy']:.0f} steps/s, "
+            f"ratio {s['ratio']:.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
