@@ -111,7 +111,8 @@ def table(runs: list[dict[str, Any]], base: list[dict[str, Any]]) -> str:
         )
     for b in base:
         lines.append(
-            f"| {b['algo']} | - | - | - | - | {100 * b['converged']:.0f} % | {b['offset']:.2e} | {b['return']:.1f} |"
+            f"| {b['algo']} | - | - | - | - | {100 * b['converged']:.0f} % | {b['offset']:.2e} | "
+            f"{b['return']:.1f} |"
         )
     return "\n".join(lines)
 
