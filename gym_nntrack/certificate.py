@@ -170,6 +170,16 @@ class Certificate:
         """The tracking (or regulation) loop of this certificate."""
         return TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
 
+    @cached_property
+    def _level_function(self) -> Any:
+        """The shared ``xt*(r)`` / level evaluator (:class:`gym_nntrack.governor.level.LevelFunction`)."""
+        from gym_nntrack.governor.level import LevelFunction
+
+        ref_set = self.theorem == "reference-set"
+        return LevelFunction(
+            self.loop, self.network, self.P, self.Q if ref_set else None, self.r_nom if ref_set else None
+        )
+
     @property
     def network_sha256(self) -> str:
         """Content hash of the certified network (:meth:`Network.sha256`)."""
@@ -240,7 +250,7 @@ class Certificate:
         r = self._ref(r)
         loop = self.loop
         if self.integrator:
-            return loop.xt_star(r, self.network)
+            return self._level_function.xt_star(r)
         flat = r.reshape(-1, self.plant.n_r)
         base = self.reference if self.reference is not None else np.zeros(self.plant.n_r)
         out = np.empty((flat.shape[0], self.plant.n_x))
@@ -271,13 +281,12 @@ class Certificate:
         r = self._ref(r)
         shape = np.broadcast_shapes(xt.shape[:-1], r.shape[:-1])
         r_b = np.broadcast_to(r, (*shape, self.plant.n_r))
-        dx = xt - self.xt_star(r_b)
-        V = np.einsum("...i,ij,...j->...", dx, self.P, dx)
-        if self.theorem == "reference-set":
-            assert self.Q is not None and self.r_nom is not None
-            dr = r_b - self.r_nom
-            V = V + np.einsum("...i,ij,...j->...", dr, self.Q, dr)
-        elif self.theorem == "local":
+        if self.integrator:  # the evaluator the reference governor shares (governor/level.py)
+            V = self._level_function.level(np.broadcast_to(xt, (*shape, xt.shape[-1])), r_b)
+        else:
+            dx = xt - self.xt_star(r_b)
+            V = np.einsum("...i,ij,...j->...", dx, self.P, dx)
+        if self.theorem == "local":
             assert self.reference is not None
             V = np.where(np.all(r_b == self.reference, axis=-1), V, np.inf)
         return V

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from gym_nntrack import certify, pendulum
 from gym_nntrack.governor import ReferenceGovernor
+from gym_nntrack.governor.vector import _is_affine
 
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -48,7 +49,7 @@ def admissible_grid(cert, xt: np.ndarray, n: int = 40001) -> np.ndarray:
 def test_certificate_is_nonlinear_in_r(cert, gov):
     """The test certificate exercises the non-convex case (xt*(r) nonlinear in r)."""
     assert cert.certified and cert.theorem == "reference-set"
-    assert not gov._affine
+    assert not _is_affine(gov)
     r = np.array([[0.0], [0.15], [0.3]])
     xs = cert.xt_star(r)
     assert abs((xs[2, 2] - xs[1, 2]) - (xs[1, 2] - xs[0, 2])) > 1e-4
@@ -92,33 +93,36 @@ def test_recursive_feasibility(cert, gov, seed, request):
     assert abs(nxt.applied[0] - request) <= abs(r_hat[0] - request) + 1e-12
 
 
-def test_fast_level_agrees_with_certificate(cert, gov):
+def test_cached_request_level_agrees_with_certificate(cert, gov):
+    """The fast path's level (xt*(r) of the request cached) is the certificate's up to rounding."""
     rng = np.random.default_rng(1)
     for _ in range(200):
         xt, _ = state_in_set(cert, rng)
         r = rng.uniform(-0.4, 0.4, 1)
-        a, b = gov._level1(xt, r), float(cert.level(xt, r))
+        a, b = gov._request_level(xt, r), float(cert.level(xt, r))
         assert abs(a - b) <= 1e-12 * max(1.0, abs(b))
+        xt2 = xt + rng.normal(0.0, 0.01, xt.shape)  # new state, same r: the cached branch
+        a2, b2 = gov._request_level(xt2, r), float(cert.level(xt2, r))
+        assert abs(a2 - b2) <= 1e-12 * max(1.0, abs(b2))
 
 
-def test_float_level_agrees_with_certificate_and_survives_pickling(cert, gov):
-    """The Python-float level (n_r = 1 fast path), fresh and with the cached xt*(r), and a pickled copy."""
+def test_governor_uses_the_certificates_level_function(cert, gov):
+    """One evaluator: the governor's level function is the object behind Certificate.level."""
+    assert gov.fn is cert._level_function
+    rng = np.random.default_rng(3)
+    xt = np.stack([state_in_set(cert, rng)[0] for _ in range(20)])
+    r = rng.uniform(-0.3, 0.3, (20, 1))
+    assert np.array_equal(gov._levels(xt, r), cert.level(xt, r))
+
+
+def test_governor_pickles(cert, gov):
     import pickle
 
-    assert gov._py is not None
     copy = pickle.loads(pickle.dumps(gov))
     rng = np.random.default_rng(2)
-    for _ in range(200):
-        xt, _ = state_in_set(cert, rng)
-        r = float(rng.uniform(-0.4, 0.4))
-        b = float(cert.level(xt, np.array([r])))
-        fresh = gov._py.level(xt.tolist(), r)
-        cached = gov._py.level(xt.tolist(), r)  # same r: xt*(r) and the Q term reused
-        assert fresh == cached == copy._py.level(xt.tolist(), r)
-        assert abs(fresh - b) <= 1e-12 * max(1.0, abs(b))
-        xt2 = xt + rng.normal(0.0, 0.01, xt.shape)  # new state, same r: the cached branch
-        b2 = float(cert.level(xt2, np.array([r])))
-        assert abs(gov._py.level(xt2.tolist(), r) - b2) <= 1e-12 * max(1.0, abs(b2))
+    xt, r0 = state_in_set(cert, rng)
+    a, b = gov(xt, -1.0, previous=r0), copy(xt, -1.0, previous=r0)
+    assert a.applied[0] == b.applied[0] and a.certified and b.certified
 
 
 def test_projection_is_tight_to_a_few_ulps(cert, gov):
@@ -263,7 +267,7 @@ def test_vector_affine_case_is_exact_projection(seed):
     """n_r = 2, linear controller: xt*(r) affine, the admissible set an ellipse; exact projection."""
     cert = coupled_pendulums_certificate(linear=True)
     gov = ReferenceGovernor(cert)
-    assert gov._affine
+    assert _is_affine(gov)
     rng = np.random.default_rng(seed)
     xt, r0 = vector_state_in_set(cert, rng)
     request = rng.uniform(-0.2, 0.2, 2)
@@ -281,7 +285,7 @@ def test_vector_nonlinear_case_is_admissible_and_no_worse_than_previous(seed):
     """n_r = 2, tanh controller: projected search; admissible and at least as close as r_hat_{k-1}."""
     cert = coupled_pendulums_certificate(linear=False)
     gov = ReferenceGovernor(cert)
-    assert not gov._affine
+    assert not _is_affine(gov)
     rng = np.random.default_rng(seed)
     xt, r0 = vector_state_in_set(cert, rng)
     request = rng.uniform(-0.2, 0.2, 2)

@@ -1,0 +1,31 @@
+"""Certified reference governor (paper section 3.4, eq. RG) and its Gymnasium wrappers.
+
+Modules
+-------
+level
+    :class:`~gym_nntrack.governor.level.LevelFunction`: ``xt*(r)`` and the level, shared with
+    :meth:`gym_nntrack.Certificate.level`.
+core
+    :class:`ReferenceGovernor` (single state or batch) and :class:`GovernorResult`.
+scalar
+    The exact scalar projection on a table of ``xt*(r)`` built once.
+vector
+    The projection for vector references.
+matching
+    :func:`check_certificate`: does a certificate describe an env's loop and network?
+wrappers
+    :class:`ReferenceGovernorWrapper`, :class:`VectorReferenceGovernorWrapper`.
+"""
+
+from gym_nntrack.governor.core import GovernorResult, ReferenceGovernor
+from gym_nntrack.governor.matching import CertificateMismatchError, check_certificate
+from gym_nntrack.governor.wrappers import ReferenceGovernorWrapper, VectorReferenceGovernorWrapper
+
+__all__ = [
+    "GovernorResult",
+    "ReferenceGovernor",
+    "ReferenceGovernorWrapper",
+    "VectorReferenceGovernorWrapper",
+    "CertificateMismatchError",
+    "check_certificate",
+]

@@ -1,0 +1,432 @@
+"""The certified reference governor of paper section 3.4, eq. (RG): :class:`ReferenceGovernor`.
+
+Given a Theorem 3 certificate ``(P, Q, r_nom)`` of the tracking loop, the governor replaces a
+requested reference ``r`` by
+
+    r_hat_k = argmin ||r - r_hat||^2  s.t.  level(xt_k, r_hat) <= 1,
+    level(xt, r) = (xt - xt*(r))' P (xt - xt*(r)) + (r - r_nom)' Q (r - r_nom)     (eq. RG)
+
+so that ``(xt_k, r_hat_k)`` always lies in the certified set ``E_{P,Q}(r_nom)``. Because
+``E_{P,Q}`` is positively invariant for a constant reference (Thm 3: ``V`` does not increase),
+``r_hat_{k-1}`` is admissible again at step ``k`` (recursive feasibility), so once the loop is
+certified it stays certified and ``y`` converges with zero offset to the last ``r_hat``.
+
+The level is the certificate's own (:class:`~gym_nntrack.governor.level.LevelFunction`, which
+:meth:`Certificate.level` delegates to). The scalar projection runs on a table of ``xt*(r)``
+built once (:mod:`gym_nntrack.governor.scalar`), the vector one in
+:mod:`gym_nntrack.governor.vector`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gym_nntrack.governor.level import LevelFunction
+from gym_nntrack.governor.scalar import ScalarTable
+from gym_nntrack.governor.vector import project_vector
+
+__all__ = ["GovernorResult", "ReferenceGovernor"]
+
+FloatArray = NDArray[np.float64]
+_EPS = float(np.finfo(np.float64).eps)
+#: a request whose level (the shared evaluator's value) is at most this is accepted at once;
+#: above it the request is checked against the accepted level ``1 - h`` (see the class notes)
+_SCREEN = 1.0 - 1e-9
+#: smallest rounding head-room of an accepted level
+_HEADROOM = 16 * _EPS
+
+
+@dataclass(frozen=True)
+class GovernorResult:
+    """Outcome of one governor evaluation (single state, or a batch along axis 0).
+
+    Attributes
+    ----------
+    requested : (n_r,) or (N, n_r)
+        The reference asked for.
+    applied : (n_r,) or (N, n_r)
+        ``r_hat``, the reference to apply.
+    intervened : bool or (N,) bool
+        ``applied != requested``.
+    level : float or (N,)
+        ``level(xt, r_hat)`` by the certificate's level function (``<= 1`` when certified).
+        Thm 1: the Lyapunov value.
+    margin : float or (N,)
+        ``1 - level`` (``inf`` for a Thm 1 certificate: every reference is admissible).
+    certified : bool or (N,) bool
+        ``True`` when ``(xt, r_hat)`` lies in the certified set. ``False`` means no admissible
+        reference was found (the state is outside every certified ellipse): ``applied`` then
+        holds the previous applied reference (or the request when there is none) and nothing is
+        guaranteed.
+    """
+
+    requested: FloatArray
+    applied: FloatArray
+    intervened: Any
+    level: Any
+    margin: Any
+    certified: Any
+
+    def info(self) -> dict[str, Any]:
+        """The ``info["governor"]`` dictionary of the wrappers."""
+        return {
+            "requested": self.requested,
+            "applied": self.applied,
+            "intervened": self.intervened,
+            "level": self.level,
+            "margin": self.margin,
+            "certified": self.certified,
+        }
+
+
+class ReferenceGovernor:
+    """Reference governor of the paper's eq. (RG) for a certificate.
+
+    Parameters
+    ----------
+    certificate : gym_nntrack.Certificate
+        A *certified* certificate. Theorem 3 (``"reference-set"``): the projection (RG).
+        Theorem 2 (``"local"``): its single reference is the only admissible one.
+        Theorem 1 (``"global"``): every reference is admissible (``r_hat = r``).
+    grid : int
+        Table points over the certificate's reference range for scalar references (>= 3).
+    max_refine : int
+        Refinement rounds of cells the table's bound cannot clear (see
+        :class:`~gym_nntrack.governor.scalar.ScalarTable`).
+
+    Raises
+    ------
+    ValueError
+        If the certificate is not certified, uses the paper's (unsound for ``r != r_nom``)
+        sectors, or has no integrator.
+
+    Notes
+    -----
+    **One level.** Every level the governor computes is the certificate's level function
+    (:attr:`Certificate._level_function`, the code behind :meth:`Certificate.level`); there is
+    no second implementation of the network.
+
+    **Fast path.** The steady state ``xt*(r)`` of the last request is cached, so while the
+    request stays the same a step costs one small quadratic form. A request with level
+    ``<= 1 - 1e-9`` is applied as is; one in the boundary layer above is accepted when its
+    level is ``<= 1 - h``.
+
+    **Numerical safety.** A new reference is accepted only at a level ``<= 1 - h``, the
+    head-room ``h = max(16 eps, 16 eps S)`` with ``S`` the size of the level's floating-point
+    terms sampled over the certified set (:meth:`_setup_headroom`; about 180 eps for the
+    shipped network): the same level evaluated in another batch shape (a user's
+    ``certificate.level(xt, r_hat)``) may round up to ~``S eps`` differently, and an accepted
+    point must read ``<= 1`` there too.
+
+    **Outside every certified ellipse.** When no admissible reference exists, the result has
+    ``certified=False`` and ``applied`` holds the previous ``r_hat`` (or the request when there
+    is none); nothing is guaranteed and nothing pretends otherwise.
+    """
+
+    def __init__(self, certificate: Any, grid: int = 129, max_refine: int = 3) -> None:
+        if not bool(getattr(certificate, "certified", False)):
+            raise ValueError(
+                f"the certificate is not certified (status {getattr(certificate, 'status', '?')!r}); "
+                "a governor needs a verified certificate"
+            )
+        theorem = str(certificate.theorem)
+        if theorem not in ("global", "local", "reference-set"):
+            raise ValueError(f"unknown certificate theorem {theorem!r}")
+        if theorem == "reference-set" and getattr(certificate, "sectors", None) == "paper":
+            raise ValueError(
+                "the certificate uses the paper's Thm 3 sectors (chords about v*(r_nom) only), which "
+                "are not sound for references r != r_nom; the governor needs sectors='sound' or "
+                "'sound-tight' (see DESIGN.md section 3)"
+            )
+        certificate.verify()  # never trust a status string: re-check from network and plant
+        loop = certificate.loop
+        if not loop.integrator:
+            raise ValueError("the governor needs the tracking loop with integrator (offset-free tracking)")
+        if int(grid) < 3:
+            raise ValueError(f"grid must be >= 3, got {grid}")
+        self.certificate = certificate
+        self.theorem = theorem
+        self.loop = loop
+        self.network = certificate.network
+        self.n_r = loop.n_r
+        self.n_xt = loop.n_xt
+        self.grid = int(grid)
+        self.max_refine = int(max_refine)
+        #: the certificate's level function (shared with Certificate.level)
+        self.fn: LevelFunction = certificate._level_function
+        self.table: ScalarTable | None = None
+        self._cache: tuple[Any, FloatArray, float] | None = None  # (r key, xt*(r), Q term)
+        self._batch_cache: tuple[FloatArray, FloatArray] | None = None  # (requests, xt*(requests))
+        if theorem == "reference-set":
+            lo, hi = certificate.reference_range
+            self._lo = np.asarray(lo, dtype=np.float64).reshape(self.n_r)
+            self._hi = np.asarray(hi, dtype=np.float64).reshape(self.n_r)
+            self._r_nom = loop.reference(certificate.r_nom).astype(np.float64)
+        elif theorem == "local":
+            self._ref = loop.reference(certificate.reference).copy()
+        self._accept = self._target = np.inf
+        if theorem != "global":
+            self._setup_headroom()
+        if theorem == "reference-set" and self.n_r == 1:
+            self.table = ScalarTable(self, self.grid, self.max_refine)
+
+    @property
+    def unresolved_cells(self) -> int:
+        """Cells the table's bound could not clear at the finest refinement (cumulative)."""
+        return 0 if self.table is None else self.table.unresolved_cells
+
+    @property
+    def accepted_level(self) -> float:
+        """The largest level at which a new reference is accepted (``1 - h``)."""
+        return self._accept
+
+    # ------------------------------------------------------------------ setup
+    def _setup_headroom(self) -> None:
+        """The accepted level ``1 - max(16 eps, 16 eps S)`` and the search target 8 eps inside.
+
+        ``S`` is the largest value of ``|e|'|P||e| + 2 |P e|'(|xt| + |xt*|) + |d|'|Q||d| +
+        2 |Q d|'(|r| + |r_nom|)`` (``e = xt - xt*(r)``, ``d = r - r_nom``) on the boundary of the
+        certified set, sampled at 257 references (Thm 2: its one) times the ``P`` axes and 16
+        fixed random directions: the size of the rounding of ``e`` and of the quadratic forms,
+        which is what two evaluation orders of the same level can differ by (measured: up to
+        about ``S`` eps; the head-room is 16 times that).
+        """
+        cert = self.certificate
+        P = np.asarray(cert.P, dtype=np.float64)
+        n = P.shape[0]
+        rng = np.random.default_rng(0)
+        _, V = np.linalg.eigh(P)
+        dirs = np.vstack([V.T, -V.T, rng.standard_normal((16, n))])
+        dirs /= np.sqrt(np.einsum("ki,ij,kj->k", dirs, P, dirs))[:, None]  # unit P-norm
+        if self.theorem == "reference-set":
+            n_r = self.n_r
+            Q = np.asarray(cert.Q, dtype=np.float64)
+            if n_r == 1:
+                u = np.linspace(-1.0, 1.0, 257)[:, None]
+            else:
+                g = rng.standard_normal((257, n_r))
+                u = g / np.linalg.norm(g, axis=1, keepdims=True) * rng.random((257, 1)) ** (1 / n_r)
+            refs = self._r_nom + np.linalg.solve(np.linalg.cholesky(Q).T, u.T).T
+            rad = np.sqrt(np.maximum(1.0 - np.sum(u * u, axis=1), 0.0))
+            stars = self.fn.xt_star(refs)
+            r_nom = self._r_nom
+        else:
+            refs = self._ref[None]
+            rad, stars, Q = np.ones(1), self.fn.xt_star(self._ref[None]), np.zeros((self.n_r, self.n_r))
+            r_nom = self._ref
+        e = (rad[:, None, None] * dirs[None]).reshape(-1, n)  # (refs x dirs, n)
+        star = np.repeat(stars, dirs.shape[0], axis=0)
+        r = np.repeat(refs, dirs.shape[0], axis=0)
+        d = r - r_nom
+        xt = star + e
+        terms = (
+            (np.abs(e) @ np.abs(P) * np.abs(e)).sum(-1)
+            + 2 * (np.abs(e @ P) * (np.abs(xt) + np.abs(star))).sum(-1)
+            + (np.abs(d) @ np.abs(Q) * np.abs(d)).sum(-1)
+            + 2 * (np.abs(d @ Q) * (np.abs(r) + np.abs(r_nom))).sum(-1)
+        )
+        self._accept = 1.0 - max(_HEADROOM, 16.0 * _EPS * float(np.max(terms)))
+        self._target = self._accept - 8 * _EPS
+
+    # -------------------------------------------------------------- levels
+    def _levels(self, xt: FloatArray, r: FloatArray) -> FloatArray:
+        """The certificate's level function for rows ``xt`` (m, n_xt), ``r`` (m, n_r) -> (m,)."""
+        if self.theorem == "local":
+            lev = self.fn.level(xt, np.broadcast_to(self._ref, r.shape))
+            return np.where(np.all(r == self._ref, axis=1), lev, np.inf)
+        return self.fn.level(xt, r)
+
+    def _batch_levels(self, xt: FloatArray, r: FloatArray) -> FloatArray:
+        """Levels of a batch of requests, ``xt*(r)`` cached for the rows whose request is unchanged.
+
+        Values ``<= 1 - 1e-9`` of the cached form are final; the others are recomputed with the
+        level function itself (the boundary layer decides on the certificate's arithmetic).
+        """
+        if self.theorem != "reference-set":
+            return self._levels(xt, r)
+        c = self._batch_cache
+        if c is None or c[0].shape != r.shape:
+            stars, key = self.fn.xt_star(r), r.copy()
+        else:
+            key, stars = c[0], c[1]
+            new = np.flatnonzero(np.any(key != r, axis=1))
+            if new.size:
+                key, stars = key.copy(), stars.copy()
+                key[new], stars[new] = r[new], self.fn.xt_star(r[new])
+        self._batch_cache = (key, stars)
+        e = xt - stars
+        d = r - self._r_nom
+        lev = ((e @ self.fn.P) * e).sum(-1) + ((d @ self.fn.Q) * d).sum(-1)
+        near = np.flatnonzero(lev > _SCREEN)
+        if near.size:
+            lev[near] = self._levels(xt[near], r[near])
+        return lev
+
+    def _request_level(self, xt: FloatArray, r: FloatArray) -> float:
+        """Level of one request with ``xt*(r)`` and its Q term cached per request (Thm 3)."""
+        key = r.tobytes()
+        c = self._cache
+        if c is None or c[0] != key:
+            star = self.fn.xt_star(r[None])[0]
+            d = r - self._r_nom
+            c = self._cache = (key, star, float(d @ self.fn.Q @ d))
+        e = xt - c[1]
+        return float(e @ self.fn.P @ e) + c[2]
+
+    # ------------------------------------------------------------ validation
+    def _check_xt(self, xt: ArrayLike, batch: bool) -> FloatArray:
+        arr = np.asarray(xt, dtype=np.float64)
+        want = f"(N, {self.n_xt})" if batch else f"({self.n_xt},)"
+        if (batch and (arr.ndim != 2 or arr.shape[1] != self.n_xt)) or (
+            not batch and arr.shape != (self.n_xt,)
+        ):
+            raise ValueError(f"augmented state xt must have shape {want}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("augmented state xt contains NaN or inf")
+        return arr
+
+    def _check_r(self, r: ArrayLike, name: str, batch: bool, n: int = 0) -> FloatArray:
+        arr = np.asarray(r, dtype=np.float64)
+        if not batch and arr.ndim == 0 and self.n_r == 1:
+            arr = arr.reshape(1)
+        if batch and arr.ndim == 1 and self.n_r == 1 and arr.shape[0] == n:
+            arr = arr.reshape(n, 1)
+        want = (n, self.n_r) if batch else (self.n_r,)
+        if arr.shape != want:
+            raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} contains NaN or inf")
+        return arr
+
+    # ------------------------------------------------------------------- API
+    def level(self, xt: ArrayLike, r: ArrayLike) -> FloatArray:
+        """The certificate's ``level(xt, r)`` (eq. RG's constraint function), batched."""
+        return np.asarray(self.certificate.level(np.asarray(xt, float), np.asarray(r, float)))
+
+    def __call__(self, xt: ArrayLike, r: ArrayLike, previous: ArrayLike | None = None) -> GovernorResult:
+        """``r_hat`` for one augmented state.
+
+        Parameters
+        ----------
+        xt : (n_xt,) array
+            Current augmented state ``[x; xi]``.
+        r : (n_r,) array (or a scalar when ``n_r = 1``)
+            Requested reference.
+        previous : (n_r,) array, optional
+            Previous ``r_hat`` (a candidate, and the hold value when nothing is admissible).
+
+        Raises
+        ------
+        ValueError
+            On wrong shapes or NaN/inf in ``xt``, ``r`` or ``previous``.
+        """
+        xt_a = self._check_xt(xt, batch=False)
+        r_a = self._check_r(r, "reference r", batch=False)
+        prev = None if previous is None else self._check_r(previous, "previous reference", batch=False)
+        if self.theorem == "global":
+            lev = float(self.fn.level(xt_a[None], r_a[None])[0])
+            return GovernorResult(r_a, r_a.copy(), False, lev, np.inf, True)
+        lev = np.inf
+        if self.theorem == "reference-set":
+            lev = self._request_level(xt_a, r_a)
+            if lev <= _SCREEN:
+                return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
+        if lev <= 1.0 + 1e-9:  # the boundary layer (or Thm 2): the certificate's level decides
+            lev = float(self._levels(xt_a[None], r_a[None])[0])
+        if lev <= self._accept:
+            return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
+        res = self._slow(xt_a[None], r_a[None], None if prev is None else prev[None], np.array([lev]))
+        return GovernorResult(
+            r_a,
+            res.applied[0],
+            bool(res.intervened[0]),
+            float(res.level[0]),
+            float(res.margin[0]),
+            bool(res.certified[0]),
+        )
+
+    def batch(self, xt: ArrayLike, r: ArrayLike, previous: ArrayLike | None = None) -> GovernorResult:
+        """``r_hat`` for a batch of states (rows); all fields are arrays along axis 0.
+
+        ``previous`` may hold NaN rows for "no previous reference" (e.g. right after a reset).
+        """
+        xt_a = self._check_xt(xt, batch=True)
+        n = xt_a.shape[0]
+        r_a = self._check_r(r, "reference r", batch=True, n=n)
+        prev = None
+        if previous is not None:
+            prev = np.asarray(previous, dtype=np.float64)
+            if prev.ndim == 1 and self.n_r == 1:
+                prev = prev.reshape(-1, 1)
+            if prev.shape != (n, self.n_r):
+                raise ValueError(f"previous reference must have shape {(n, self.n_r)}, got {prev.shape}")
+            if np.any(np.isinf(prev)):
+                raise ValueError("previous reference contains inf")
+        lev = self._batch_levels(xt_a, r_a)
+        if self.theorem == "global":
+            return GovernorResult(
+                r_a, r_a.copy(), np.zeros(n, bool), lev, np.full(n, np.inf), np.ones(n, bool)
+            )
+        return self.batch_from_levels(xt_a, r_a, prev, lev)
+
+    def batch_from_levels(
+        self, xt: FloatArray, r: FloatArray, prev: FloatArray | None, lev: FloatArray
+    ) -> GovernorResult:
+        """:meth:`batch` for validated rows whose request levels ``lev`` are known."""
+        ok = lev <= self._accept
+        applied = r.copy()
+        certified = ok.copy()
+        level = lev.copy()
+        bad = np.flatnonzero(~ok)
+        if bad.size:
+            res = self._slow(xt[bad], r[bad], None if prev is None else prev[bad], lev[bad])
+            applied[bad] = res.applied
+            certified[bad] = res.certified
+            level[bad] = res.level
+        intervened = np.any(applied != r, axis=1)
+        return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)
+
+    # -------------------------------------------------------------- slow path
+    def _slow(
+        self, xt: FloatArray, r: FloatArray, prev: FloatArray | None, lev_r: FloatArray
+    ) -> GovernorResult:
+        """Rows whose request is not admissible (``lev_r``: their levels)."""
+        m = xt.shape[0]
+        if prev is None:
+            prev = np.full_like(r, np.nan)
+        if self.theorem == "local":
+            cand = np.broadcast_to(self._ref, r.shape).copy()
+            level = self._levels(xt, cand)
+            found = level <= self._accept
+        elif self.table is not None:
+            c, found, level = self.table.project(xt, r[:, 0], lev_r)
+            cand = c[:, None]
+        else:
+            cand = np.empty_like(r)
+            found = np.zeros(m, bool)
+            for i in range(m):
+                c = project_vector(self, xt[i], r[i], prev[i])
+                if c is not None:
+                    cand[i], found[i] = c, True
+            level = self._levels(xt, np.where(found[:, None], cand, r))
+        has_prev = ~np.isnan(prev).any(axis=1)
+        applied = np.where(found[:, None], cand, np.where(has_prev[:, None], prev, r))
+        fallback = np.flatnonzero(~found & has_prev)
+        if fallback.size:  # the previous r_hat (recursive feasibility), with the same head-room
+            level[fallback] = self._levels(xt[fallback], applied[fallback])
+            found[fallback] = level[fallback] <= self._accept
+            if self.table is not None:  # within the head-room of the boundary: a few ulps inwards
+                for j in fallback[~found[fallback]]:
+                    hit = self.table.inwards(xt[j], float(applied[j, 0]))
+                    if hit is not None:
+                        applied[j, 0], level[j], found[j] = hit[0], hit[1], True
+        none = ~found & ~has_prev
+        if none.any():  # nothing admissible and no previous reference: the request, uncertified
+            level[none] = lev_r[none]
+        certified = found & (level <= 1.0)
+        intervened = np.any(applied != r, axis=1)
+        return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)

@@ -1,0 +1,313 @@
+"""Gymnasium wrappers applying the reference governor: single env and native vector env.
+
+Both use only the envs' public interface: ``xt``, ``reference_requested``,
+``reference_applied`` and ``set_applied_reference`` (the hook for the governor's ``r_hat``),
+plus ``set_requested_reference``. Before every step they check that the env still applies the
+``r_hat`` they set; if anything changed the reference on the env behind the wrapper (e.g.
+``wrapper.env.set_requested_reference(r)``), the new request is governed before the step.
+"""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gym_nntrack.governor.core import GovernorResult, ReferenceGovernor
+from gym_nntrack.governor.matching import check_certificate
+
+__all__ = ["ReferenceGovernorWrapper", "VectorReferenceGovernorWrapper"]
+
+FloatArray = NDArray[np.float64]
+_HOOKS = (
+    "xt",
+    "reference_requested",
+    "reference_applied",
+    "set_applied_reference",
+    "set_requested_reference",
+)
+
+
+def _check_chain(env: gym.Env) -> None:
+    """The governed observation comes from the unwrapped env: no observation wrapper below."""
+    e: Any = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, gym.ObservationWrapper):
+            raise ValueError(
+                f"{type(e).__name__} transforms observations below the governor; put observation "
+                "wrappers above ReferenceGovernorWrapper"
+            )
+        e = e.env
+
+
+def _check_hooks(base: Any) -> None:
+    missing = [h for h in _HOOKS if not hasattr(type(base), h)]
+    if missing:
+        raise TypeError(
+            f"{type(base).__name__} lacks the governor hooks {missing}; use a LinearTrackingEnv "
+            "(or LinearTrackingVectorEnv for the vector wrapper)"
+        )
+
+
+class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Apply the certified reference governor to a :class:`~gym_nntrack.envs.LinearTrackingEnv`.
+
+    Right after ``reset`` and after every transition the governor computes ``r_hat_k`` from
+    ``xt_k`` and the env's requested reference (eq. RG) and sets it with
+    ``env.unwrapped.set_applied_reference``; the returned observation therefore already
+    contains the ``r_hat_k`` that the next step applies, so a policy equal to the certified
+    network computes ``kappa(x_k, r_hat_k)`` - the loop the certificate covers.
+
+    Parameters
+    ----------
+    env : gymnasium.Env
+        A ``LinearTrackingEnv`` (e.g. ``gym.make("gym_nntrack/PendulumTracking-v0")``), with
+        no observation-transforming wrapper between it and this wrapper.
+    certificate : gym_nntrack.Certificate
+        A certified certificate of this env's loop.
+    network : gym_nntrack.Network, optional
+        The policy network the loop runs; its hash is checked against the certificate.
+    grid : int
+        Table size of the scalar projection (see :class:`ReferenceGovernor`).
+
+    Raises
+    ------
+    CertificateMismatchError
+        Plant, ``k_xi``, observation maps, action clip or network hash differ.
+
+    Notes
+    -----
+    ``info["reference_applied"]`` is ``r_hat_k``; ``info["governor"]`` holds ``requested``,
+    ``applied``, ``intervened``, ``level``, ``margin``, ``certified`` (see
+    :class:`GovernorResult`); on the last step of an episode (terminated or truncated) it also
+    holds ``episode_interventions``, ``episode_uncertified`` and ``episode_steps``.
+    The guarantee only holds when the actions are the certified network's outputs; with any
+    other policy the governor still projects, but a previous ``r_hat`` may stop being
+    admissible (then ``certified`` turns False and the previous reference is held).
+    Gymnasium's ``SyncVectorEnv`` / ``AsyncVectorEnv`` (and SB3's vec envs) work with this
+    wrapper around each sub-env.
+    """
+
+    def __init__(self, env: gym.Env, certificate: Any, network: Any | None = None, grid: int = 129) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, certificate=certificate, network=network, grid=grid)
+        gym.Wrapper.__init__(self, env)
+        base = env.unwrapped
+        _check_hooks(base)
+        _check_chain(env)
+        check_certificate(certificate, base, network)
+        self.governor = ReferenceGovernor(certificate, grid=grid)
+        self._prev: FloatArray | None = None
+        self._n_int = self._n_unc = self._n_steps = 0
+        self.last_result: GovernorResult | None = None
+
+    def _govern(self, info: dict[str, Any], obs: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
+        """Govern from the env's current state; ``obs`` is the env's own observation, kept when
+        the env already applies exactly ``r_hat``."""
+        base = self.env.unwrapped
+        res = self.governor(base.xt, base.reference_requested, self._prev)
+        if obs is None or not np.array_equal(res.applied, base.reference_applied):
+            obs = base.set_applied_reference(res.applied)
+        self._prev = res.applied
+        self.last_result = res
+        self._n_int += int(res.intervened)
+        self._n_unc += int(not res.certified)
+        info["reference_applied"] = res.applied.copy()
+        info["governor"] = res.info()
+        return obs
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset the env, then govern the initial reference."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._prev = None
+        self._n_int = self._n_unc = self._n_steps = 0
+        return self._govern(info, obs), info
+
+    def step(
+        self, action: ArrayLike
+    ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step with the applied ``r_hat_k``, then govern ``r_hat_{k+1}`` from the new state."""
+        if self._prev is not None and not np.array_equal(self.env.unwrapped.reference_applied, self._prev):
+            self._govern({})  # the reference was changed on the env behind the wrapper
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._n_steps += 1
+        obs = self._govern(info, obs)
+        if terminated or truncated:
+            info["governor"].update(
+                episode_interventions=self._n_int,
+                episode_uncertified=self._n_unc,
+                episode_steps=self._n_steps,
+            )
+        return obs, reward, terminated, truncated, info
+
+    def set_requested_reference(self, r: ArrayLike) -> NDArray[np.float32]:
+        """Change the requested reference now; returns the observation with the governed ``r_hat``."""
+        self.env.unwrapped.set_requested_reference(r)
+        return self._govern({})
+
+
+class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
+    """Batched reference governor for :class:`~gym_nntrack.envs.LinearTrackingVectorEnv`.
+
+    Same semantics as :class:`ReferenceGovernorWrapper` for each sub-env, with one batched
+    :meth:`ReferenceGovernor.batch` call per step (one level evaluation for all sub-envs, the
+    projection only for the rows whose request is not admissible). Follows the env's
+    ``NEXT_STEP`` autoreset: a sub-env that is reset inside ``step`` starts without a previous
+    ``r_hat`` and with zero episode counters.
+
+    ``info["reference_applied"]`` is ``(num_envs, n_r)``; ``info["governor"]`` holds the
+    :class:`GovernorResult` arrays plus ``episode_interventions``, ``episode_uncertified``
+    and ``episode_steps`` (running totals per sub-env; on a sub-env's last step they are that
+    episode's totals). ``"_reference_applied"`` and ``"_governor"`` are the usual masks.
+
+    References are changed through :meth:`set_requested_reference` (all sub-envs or some);
+    :meth:`call` and :meth:`set_attr` reach the env and then govern again, and
+    ``set_applied_reference`` is refused. A reference changed on the env directly is governed
+    before the next step.
+
+    Raises
+    ------
+    TypeError
+        For Gymnasium's ``SyncVectorEnv`` / ``AsyncVectorEnv``: wrap each sub-env in
+        :class:`ReferenceGovernorWrapper` instead (``gym.make_vec(id, n, wrappers=[...])``).
+    """
+
+    def __init__(
+        self, env: gym.vector.VectorEnv, certificate: Any, network: Any | None = None, grid: int = 129
+    ):
+        super().__init__(env)
+        base = env.unwrapped
+        if isinstance(base, gym.vector.SyncVectorEnv | gym.vector.AsyncVectorEnv):
+            raise TypeError(
+                f"VectorReferenceGovernorWrapper needs the native LinearTrackingVectorEnv, not "
+                f"{type(base).__name__}; wrap each sub-env in ReferenceGovernorWrapper instead, e.g. "
+                "gym.make_vec(env_id, n, vectorization_mode='sync', "
+                "wrappers=[lambda e: ReferenceGovernorWrapper(e, certificate, network)])"
+            )
+        _check_hooks(base)
+        check_certificate(certificate, base, network)
+        self.governor = ReferenceGovernor(certificate, grid=grid)
+        n = self.num_envs
+        self._prev = np.full((n, certificate.loop.n_r), np.nan)
+        self._done = np.zeros(n, bool)
+        self._n_int = np.zeros(n, np.int64)
+        self._n_unc = np.zeros(n, np.int64)
+        self._n_steps = np.zeros(n, np.int64)
+        self.last_result: GovernorResult | None = None
+
+    def _govern(self, info: dict[str, Any]) -> Any:
+        base = self.env.unwrapped
+        res = self.governor.batch(base.xt, base.reference_requested, self._prev)
+        obs = base.set_applied_reference(res.applied)
+        self._prev = res.applied.copy()
+        self.last_result = res
+        self._n_int += res.intervened
+        self._n_unc += ~res.certified
+        gi = res.info()
+        gi.update(
+            episode_interventions=self._n_int.copy(),
+            episode_uncertified=self._n_unc.copy(),
+            episode_steps=self._n_steps.copy(),
+        )
+        mask = np.ones(self.num_envs, bool)
+        info["reference_applied"], info["_reference_applied"] = res.applied.copy(), mask
+        info["governor"], info["_governor"] = gi, mask.copy()
+        return obs
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None) -> Any:
+        """Reset all sub-envs, then govern their initial references."""
+        _, info = self.env.reset(seed=seed, options=options)
+        self._prev[:] = np.nan
+        self._done[:] = False
+        self._n_int[:] = 0
+        self._n_unc[:] = 0
+        self._n_steps[:] = 0
+        return self._govern(info), info
+
+    def step(self, actions: Any) -> Any:
+        """Step all sub-envs, then govern from the new states (autoreset rows start afresh)."""
+        if not np.isnan(self._prev).all() and not np.array_equal(
+            self.env.unwrapped.reference_applied, self._prev
+        ):
+            self._govern({})  # a reference was changed on the env behind the wrapper
+        _, reward, terminated, truncated, info = self.env.step(actions)
+        reset_rows = self._done  # NEXT_STEP autoreset: these rows were reset inside this step
+        self._prev[reset_rows] = np.nan
+        self._n_int[reset_rows] = 0
+        self._n_unc[reset_rows] = 0
+        self._n_steps[reset_rows] = 0
+        self._n_steps[~reset_rows] += 1
+        obs = self._govern(info)
+        self._done = np.asarray(terminated, bool) | np.asarray(truncated, bool)
+        return obs, reward, terminated, truncated, info
+
+    # ----------------------------------------------------------- references
+    def set_requested_reference(self, r: ArrayLike, indices: ArrayLike | None = None) -> Any:
+        """Change requested references now, projected like the single env's; returns the observations.
+
+        Parameters
+        ----------
+        r : (n_r,) or (num_envs, n_r) array, or (len(indices), n_r) with ``indices``
+            The new requests (one for all, or one per sub-env).
+        indices : sequence of int, optional
+            The sub-envs to change (default: all).
+
+        Raises
+        ------
+        ValueError
+            On a bad shape, NaN/inf or an index out of range (nothing changes).
+        """
+        base = self.env.unwrapped
+        n, n_r = self.num_envs, self.governor.n_r
+        arr = np.asarray(r, dtype=np.float64)
+        if arr.ndim == 0 and n_r == 1:
+            arr = arr.reshape(1)
+        if indices is None:
+            new = arr
+        else:
+            idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+            if idx.size and (idx.min() < -n or idx.max() >= n):
+                raise ValueError(f"indices must lie in [0, {n}), got {idx.tolist()}")
+            rows = np.broadcast_to(arr, (idx.size, n_r)) if arr.shape == (n_r,) else arr
+            if rows.shape != (idx.size, n_r):
+                raise ValueError(f"r must have shape ({n_r},) or ({idx.size}, {n_r}), got {arr.shape}")
+            new = base.reference_requested
+            new[idx] = rows
+        base.set_requested_reference(new)  # validates; sets applied = requested for all rows
+        return self._govern({})
+
+    def set_applied_reference(self, r: ArrayLike) -> Any:
+        """Refused: the governor sets the applied references."""
+        raise AttributeError(
+            "the governor sets the applied references; use set_requested_reference (projected)"
+        )
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> Any:
+        """Call ``name`` on the vector env, then govern again (``set_requested_reference`` is projected)."""
+        if name == "set_requested_reference":
+            return self.set_requested_reference(*args, **kwargs)
+        if name == "set_applied_reference":
+            return self.set_applied_reference(*args)
+        out = getattr(self.env.unwrapped, name)
+        out = out(*args, **kwargs) if callable(out) else out
+        if not np.isnan(self._prev).all():
+            self._govern({})
+        return out
+
+    def get_attr(self, name: str) -> Any:
+        """An attribute of the vector env."""
+        return getattr(self.env.unwrapped, name)
+
+    def set_attr(self, name: str, value: Any) -> None:
+        """Set an attribute of the vector env, then govern again (references: projected)."""
+        if name in ("reference", "reference_requested"):
+            self.set_requested_reference(value)
+            return
+        if name == "reference_applied":
+            self.set_applied_reference(value)
+        setattr(self.env.unwrapped, name, value)
+        if not np.isnan(self._prev).all():
+            self._govern({})
