@@ -159,6 +159,8 @@ class ReferenceGovernor:
         #: the certificate's level function (shared with Certificate.level)
         self.fn: LevelFunction = certificate._level_function
         self.table: ScalarTable | None = None
+        #: rows the per-step fast path left to the general scalar projection (cumulative)
+        self.general_rows = 0
         self._cache: tuple[Any, FloatArray, float] | None = None  # (r key, xt*(r), Q term)
         self._batch_cache: tuple[FloatArray, FloatArray] | None = None  # (requests, xt*(requests))
         if theorem == "reference-set":
@@ -339,6 +341,15 @@ class ReferenceGovernor:
             lev = float(self._levels(xt_a[None], r_a[None])[0])
         if lev <= self._accept:
             return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
+        if self.table is not None:  # the per-step fast path of one state
+            got = self.table.fine.project(xt_a, float(r_a[0]), lev)
+            if got is not None:
+                return GovernorResult(r_a, np.array([got[0]]), got[0] != r_a[0], got[1], 1.0 - got[1], True)
+            self.general_rows += 1
+            lev_r = np.array([lev])
+            c, f, lv = self.table.project(xt_a[None], r_a, lev_r)
+            if f[0]:
+                return GovernorResult(r_a, c, bool(c[0] != r_a[0]), float(lv[0]), 1.0 - float(lv[0]), True)
         res = self._slow(xt_a[None], r_a[None], None if prev is None else prev[None], np.array([lev]))
         return GovernorResult(
             r_a,
@@ -391,6 +402,27 @@ class ReferenceGovernor:
         return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)
 
     # -------------------------------------------------------------- slow path
+    def _project_scalar(
+        self, xt: FloatArray, r: FloatArray, lev_r: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Scalar projection: the fast path per row, the general (batched) path for the rest."""
+        assert self.table is not None
+        m = xt.shape[0]
+        cand = np.full((m, 1), np.nan)
+        found = np.zeros(m, bool)
+        level = np.full(m, np.nan)
+        fine = self.table.fine
+        for i in range(m):
+            got = fine.project(xt[i], float(r[i, 0]), float(lev_r[i]))
+            if got is not None:
+                cand[i, 0], level[i], found[i] = got[0], got[1], True
+        rest = np.flatnonzero(~found)
+        if rest.size:
+            self.general_rows += rest.size
+            c, f, lv = self.table.project(xt[rest], r[rest, 0], lev_r[rest])
+            cand[rest, 0], found[rest], level[rest] = c, f, lv
+        return cand, found, level
+
     def _slow(
         self, xt: FloatArray, r: FloatArray, prev: FloatArray | None, lev_r: FloatArray
     ) -> GovernorResult:
@@ -403,8 +435,7 @@ class ReferenceGovernor:
             level = self._levels(xt, cand)
             found = level <= self._accept
         elif self.table is not None:
-            c, found, level = self.table.project(xt, r[:, 0], lev_r)
-            cand = c[:, None]
+            cand, found, level = self._project_scalar(xt, r, lev_r)
         else:
             cand = np.empty_like(r)
             found = np.zeros(m, bool)

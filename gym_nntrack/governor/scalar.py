@@ -76,7 +76,14 @@ class ScalarTable:
         self.q = float(fn.Q[0, 0])
         self.qterm = self.q * (g - rn) ** 2
         self.lip = self._cell_lipschitz(g)
+        dq = np.maximum(0.0, np.maximum(g[:-1] - rn, rn - g[1:]))
+        #: per cell: an admissible rho needs ||xt - xt*(rho)||_P <= thr
+        self.thr = np.sqrt(np.minimum(np.maximum(1.0 - self.q * dq**2, 0.0), 1.0))
         self.scale = max(abs(lo), abs(hi), 1e-300)
+        from gym_nntrack.governor.hermite import FineTable
+
+        #: the fine Hermite table of the per-step fast path
+        self.fine = FineTable(self)
         #: cells the bound could not clear at the finest refinement (cumulative)
         self.unresolved_cells = 0
 

@@ -1,0 +1,279 @@
+"""The per-step fast projection of one state (``n_r = 1``): coarse table, fine table, one check.
+
+Built once per governor (:class:`FineTable`), over the coarse cells of
+:class:`~gym_nntrack.governor.scalar.ScalarTable`:
+
+- the coarse table's level at every point as ``xt' P xt - 2 (P xt*_j)' xt + c_j`` (one
+  matrix-vector product per step, no network) and the per-cell bound that clears cells;
+- a fine table, ``F`` points per coarse cell, of ``xt*`` and ``d xt*/dr``; on each fine cell the
+  cubic Hermite interpolant ``xt~(t) = xt*_i + t a_1 + t^2 a_2 + t^3 a_3`` turns the level into
+  a polynomial of degree 6 in ``t``,
+  ``p(t) = d' P d - 2 sum_k t^k d' P a_k + (xt~ - xt*_i)' P (xt~ - xt*_i) + Q (rho(t) - r_nom)^2``
+  (``d = xt - xt*_i``), whose coefficients are tabulated except for the ``d`` terms.
+
+A step with a request out of reach then costs: the coarse scan, a fine scan of the bracket cell
+(and its neighbour towards the request), a Newton solve of ``p(t) = target`` on the crossing fine
+cell (Python floats: a polynomial, not the network), and **one** call of the certificate's level
+function on probes ``rho_m -+ k u`` (``u = 2 eps s``) around the model root. The answer is the
+admissible probe next to an inadmissible one at most ``4 eps max(|rho|, s)`` away, so it is exact
+to the same few ulps as the general path; everything the fast path cannot settle (a cell the
+bound does not clear, probes that do not bracket the boundary tightly) goes to the general path.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["FineTable"]
+
+FloatArray = NDArray[np.float64]
+_EPS = float(np.finfo(np.float64).eps)
+#: probe offsets around the model root, in units of u = 2 eps s
+_STEPS = np.array([0.0, 1, 2, 3, 4, 6, 8, 12, 32, 1024, 2.0**14, 2.0**18])
+_OFFSETS = np.concatenate([-_STEPS[:0:-1], _STEPS])
+
+
+class FineTable:
+    """Coarse-scan data and the fine Hermite table of a :class:`ScalarTable`.
+
+    Parameters
+    ----------
+    table : ScalarTable
+        The coarse table (points, bound per cell).
+    fine : int
+        Fine points per coarse cell.
+    """
+
+    def __init__(self, table: Any, fine: int = 16) -> None:
+        fn, P = table.fn, table.P
+        self.table = table
+        rho, S = table.rho, table.S
+        self.G2 = 2.0 * (S @ P)  # (K, n): 2 P xt*_j
+        self.C = (S @ P * S).sum(1) + table.qterm  # xt*_j' P xt*_j + Q term
+        w = np.diff(rho)
+        self.lipw = table.lip * w
+        self.thr2 = 2.0 * table.thr * (1.0 + 1e-9) + 1e-10
+        self.F = int(fine)
+        t = np.linspace(0.0, 1.0, self.F + 1)[:-1]
+        phi = np.append((rho[:-1, None] + w[:, None] * t).ravel(), rho[-1])
+        s, ds = fn.xt_star_derivative(phi[:, None])
+        ds = ds[:, :, 0]
+        self.phi, self.Sf = phi, s
+        self.qf = table.q * (phi - table.rn) ** 2
+        h = np.diff(phi)[:, None]
+        dS = s[1:] - s[:-1]
+        a1 = h * ds[:-1]
+        a2 = 3.0 * dS - h * (2.0 * ds[:-1] + ds[1:])
+        a3 = -2.0 * dS + h * (ds[:-1] + ds[1:])
+        self.Pa = np.stack([a1 @ P, a2 @ P, a3 @ P], axis=1)  # (Kf-1, 3, n)
+
+        def qf(x: FloatArray, y: FloatArray) -> FloatArray:
+            return (x @ P * y).sum(1)
+
+        q, h1 = table.q, h[:, 0]
+        d0 = phi[:-1] - table.rn
+        # coefficients t^0..t^6 of (xt~ - xt*_i)' P (xt~ - xt*_i) + Q (rho(t) - r_nom)^2
+        coef = np.zeros((phi.size - 1, 7))
+        coef[:, 0] = q * d0**2
+        coef[:, 1] = 2.0 * q * d0 * h1
+        coef[:, 2] = qf(a1, a1) + q * h1**2
+        coef[:, 3] = 2.0 * qf(a1, a2)
+        coef[:, 4] = qf(a2, a2) + 2.0 * qf(a1, a3)
+        coef[:, 5] = 2.0 * qf(a2, a3)
+        coef[:, 6] = qf(a3, a3)
+        self.coef = coef
+
+    # ----------------------------------------------------------------- step
+    def project(self, xt: FloatArray, r: float, lev_r: float) -> tuple[float, float] | None:
+        """``(r_hat, level)`` for one state whose request ``r`` (level ``lev_r``) is not admissible.
+
+        None when the fast path cannot settle the row (the general path then decides).
+        """
+        tab = self.table
+        target = tab.gov._target
+        lo, hi = tab.lo, tab.hi
+        L = self.C - self.G2 @ xt
+        L += xt @ tab.P @ xt  # the level at every coarse point
+        feas = L <= target
+        K = L.size
+        if r <= lo or r >= hi:
+            if r <= lo:
+                i = int(feas.argmax())
+                if not feas[i]:
+                    return None
+                if i == 0:
+                    return self._point(xt, lo)
+                sides = [(i, -1, i - 1)]  # (admissible index a, direction towards r, bracket cell)
+                need = (0, i - 2)  # coarse cells [0, i-2) must be cleared (cell i-2 is skipped)
+            else:
+                i = K - 1 - int(feas[::-1].argmax())
+                if not feas[i]:
+                    return None
+                if i == K - 1:
+                    return self._point(xt, hi)
+                sides = [(i, 1, i)]
+                need = (i + 2, K - 1)
+            if need[1] > need[0] and not self._cleared(L)[need[0] : need[1]].all():
+                return None
+            a_idx, direction, cell = sides[0]
+            return self._crossing(xt, cell, direction, None, lev_r, target)
+        return self._inside(xt, r, lev_r, L, feas, target)
+
+    def _cleared(self, L: FloatArray) -> NDArray[np.bool_]:
+        e = np.sqrt(np.maximum(L - self.table.qterm, 0.0))
+        return (e[:-1] + e[1:] - self.lipw) > self.thr2
+
+    def _inside(
+        self, xt: FloatArray, r: float, lev_r: float, L: FloatArray, feas: NDArray[np.bool_], target: float
+    ) -> tuple[float, float] | None:
+        """Request inside the range: the closer of the two sides' crossings."""
+        rho = self.table.rho
+        K = rho.size
+        j = int(np.searchsorted(rho, r))  # rho[j-1] < r <= rho[j]
+        fl, fr = feas[:j], feas[j:]
+        il = j - 1 - int(fl[::-1].argmax()) if fl.size and fl.any() else -1
+        ir = j + int(fr.argmax()) if fr.size and fr.any() else K
+        if il < 0 and ir >= K:
+            return None
+        cleared = self._cleared(L)
+        cands = []
+        d_l = r - rho[il] if il >= 0 else np.inf
+        d_r = rho[ir] - r if ir < K else np.inf
+        if il >= 0:
+            b_l = rho[il + 1] if il + 1 <= j - 1 else r
+            if r - b_l < d_r:  # the left side can win
+                if not cleared[il + 2 : j].all():
+                    return None
+                cands.append((il, 1, il))
+        if ir < K:
+            b_r = rho[ir - 1] if ir - 1 >= j else r
+            if b_r - r < d_l:
+                if not cleared[j - 1 : max(ir - 2, j - 1)].all():
+                    return None
+                cands.append((ir, -1, ir - 1))
+        best: tuple[float, float] | None = None
+        for _, direction, cell in cands:
+            got = self._crossing(xt, cell, direction, r, lev_r, target)
+            if got is None:
+                return None
+            if best is None or abs(got[0] - r) < abs(best[0] - r):
+                best = got
+        return best
+
+    def _point(self, xt: FloatArray, rho: float) -> tuple[float, float] | None:
+        """An end of the range admissible on the table: checked by the level function."""
+        f = float(self.table._exact(xt[None], np.array([[rho]]))[0, 0])
+        return (rho, f + self.table.gov._target) if f <= 0.0 else None
+
+    def _crossing(
+        self, xt: FloatArray, cell: int, direction: int, r: float | None, lev_r: float, target: float
+    ) -> tuple[float, float] | None:
+        """Crossing in coarse cell ``cell`` whose admissible end lies at ``-direction``.
+
+        ``direction`` +1: the request lies to the right of the admissible end (``r`` inside the
+        cell or beyond), -1: to the left. The fine points of the cell and of its neighbour
+        towards the request (up to ``r``) are scanned; the first admissible one seen from the
+        request's side and its predecessor bound the crossing fine cell.
+        """
+        F, phi = self.F, self.phi
+        lo_f = cell * F if direction > 0 else max(cell - 1, 0) * F
+        hi_f = min((cell + 2) * F if direction > 0 else (cell + 1) * F, phi.size - 1) + 1
+        if r is not None:  # only the fine points on the admissible side of r
+            cut = int(np.searchsorted(phi, r))  # phi[cut - 1] < r <= phi[cut]
+            if direction > 0:
+                hi_f = min(hi_f, cut)
+            else:
+                lo_f = max(lo_f, cut + 1 if phi[cut] == r else cut)
+        if hi_f <= lo_f:
+            return None
+        d = xt - self.Sf[lo_f:hi_f]
+        ok = (d @ self.table.P * d).sum(1) + self.qf[lo_f:hi_f] <= target
+        # scanning from the request's side towards the admissible end
+        okk = ok[::-1] if direction > 0 else ok
+        k = int(okk.argmax())
+        if not okk[k]:
+            return None
+        a_f = hi_f - 1 - k if direction > 0 else lo_f + k
+        if k == 0:  # the fine point next to the request (or r's neighbour) is admissible
+            if r is None:
+                return None  # the coarse scan saw an inadmissible point there: rounding, give up
+            b_f = None
+        else:
+            b_f = a_f + 1 if direction > 0 else a_f - 1
+        i = min(a_f, b_f) if b_f is not None else (a_f if direction > 0 else a_f - 1)
+        if i < 0 or i >= phi.size - 1:
+            return None
+        t_r = None
+        if b_f is None:  # the crossing lies between a_f and r, inside fine cell i
+            t_r = (r - phi[i]) / (phi[i + 1] - phi[i])
+        rho_m = self._model_root(xt, i, a_f == i, t_r, target)
+        if rho_m is None:
+            return None
+        return self._probe(xt, rho_m, direction)
+
+    def _model_root(
+        self, xt: FloatArray, i: int, adm_left: bool, t_r: float | None, target: float
+    ) -> float | None:
+        """Root of ``p(t) = target`` on fine cell ``i`` (safeguarded Newton on Python floats).
+
+        ``adm_left``: the admissible end is ``t = 0``. ``t_r``: the request's position when it
+        lies inside the cell (the inadmissible end is then ``t_r``).
+        """
+        d = xt - self.Sf[i]
+        pa = self.Pa[i] @ d  # d' P a_k
+        c = self.coef[i].tolist()
+        c[0] += float(d @ self.table.P @ d)
+        c[1] -= 2.0 * float(pa[0])
+        c[2] -= 2.0 * float(pa[1])
+        c[3] -= 2.0 * float(pa[2])
+        c[0] -= target
+        c6, c5, c4, c3, c2, c1, c0 = c[::-1]
+
+        def p(t: float) -> tuple[float, float]:
+            v = ((((((c6 * t + c5) * t + c4) * t + c3) * t + c2) * t + c1) * t) + c0
+            dv = (((((6 * c6 * t + 5 * c5) * t + 4 * c4) * t + 3 * c3) * t + 2 * c2) * t) + c1
+            return v, dv
+
+        ta, tb = (0.0, 1.0) if adm_left else (1.0, 0.0)
+        if t_r is not None:
+            tb = t_r
+        fa, fb = p(ta)[0], p(tb)[0]
+        if not (fa <= 0.0 < fb):
+            return None
+        h = float(self.phi[i + 1] - self.phi[i])
+        tol = 0.25 * _EPS * self.table.scale / h  # a quarter ulp of rho on the reference's scale
+        t = ta + (tb - ta) * fa / (fa - fb)
+        for _ in range(30):
+            v, dv = p(t)
+            if v <= 0.0:
+                ta = t
+            else:
+                tb = t
+            tn = t - v / dv if dv != 0.0 else 0.5 * (ta + tb)
+            if not (min(ta, tb) < tn < max(ta, tb)):
+                tn = 0.5 * (ta + tb)
+            done = abs(tn - t) <= tol
+            t = tn
+            if done:
+                break
+        return float(self.phi[i]) + t * h
+
+    def _probe(self, xt: FloatArray, rho_m: float, direction: int) -> tuple[float, float] | None:
+        """One level-function call on ``rho_m -+ k u``: the admissible probe next to the boundary."""
+        tab = self.table
+        u = 2.0 * _EPS * tab.scale
+        probes = np.clip(rho_m + direction * u * _OFFSETS, tab.lo, tab.hi)  # increasing towards r
+        f = tab._exact(xt[None], probes[None])[0]
+        adm = f <= 0.0
+        if not adm.any() or adm.all():
+            return None
+        k = int(np.flatnonzero(adm).max())  # the admissible probe closest to the request
+        if k + 1 >= probes.size:
+            return None
+        a, b = float(probes[k]), float(probes[k + 1])
+        if abs(b - a) > 4 * _EPS * max(abs(a), abs(b), tab.scale):
+            return None
+        return a, float(f[k]) + tab.gov._target
