@@ -44,9 +44,15 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.certificate:
         from gym_nntrack.certificate import Certificate
-        from gym_nntrack.governor import ReferenceGovernorWrapper
+        from gym_nntrack.governor import CertificateMismatchError, ReferenceGovernorWrapper
 
-        env = ReferenceGovernorWrapper(env, Certificate.load(args.certificate))
+        cert = Certificate.load(args.certificate)
+        try:  # the hash check: the certificate must be the simulated network's
+            env = ReferenceGovernorWrapper(env, cert, network=net)
+        except CertificateMismatchError as exc:
+            raise UsageError(
+                f"--certificate {args.certificate} does not match --network {args.network}: {exc}"
+            ) from None
     options = {"x0": np.array(args.x0), "reference": np.array([args.reference])}
     if args.xi0 is not None:
         options["xi0"] = np.array([args.xi0])
