@@ -90,7 +90,7 @@ def governor_scenario(
     n_x = cert.plant.n_x
     env = gym.make("gym_nntrack/PendulumTracking-v0", max_episode_steps=steps)
     if governed:
-        env = ReferenceGovernorWrapper(env, cert)
+        env = ReferenceGovernorWrapper(env, cert, network=network)  # hash check
     obs, info = env.reset(
         seed=seed, options={"x0": xt0[:n_x], "xi0": xt0[n_x:], "reference": np.array([request])}
     )
