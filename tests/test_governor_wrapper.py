@@ -226,3 +226,97 @@ def test_vector_wrapper_matches_single_governor(cert):
         if trunc.any():
             assert np.all(info["governor"]["episode_steps"][trunc] == 40)
     assert ended > 0
+
+
+# ------------------------------------------------------------------ issue 16 item 2 and issue 13
+def _vector_at(cert, n: int, frac: float = 0.9) -> tuple[VectorReferenceGovernorWrapper, np.ndarray]:
+    """A governed native vector env, every sub-env at ``xt*(frac r_max)`` with that request."""
+    venv = VectorReferenceGovernorWrapper(LinearTrackingVectorEnv(num_envs=n), cert, network=cert.network)
+    r0 = np.array([frac * cert.reference_range[1][0]])
+    xs = cert.xt_star(r0)
+    n_x = cert.plant.n_x
+    obs, _ = venv.reset(seed=0, options={"x0": xs[:n_x], "xi0": xs[n_x:], "reference": r0})
+    return venv, obs
+
+
+def _levels(cert, venv) -> np.ndarray:
+    base = venv.unwrapped
+    return cert.level(base.xt, base.reference_applied)
+
+
+@pytest.mark.parametrize("request_", [-1.0, -50.0])
+def test_vector_set_requested_reference_is_projected(cert, request_):
+    """From xt*(0.9 r_max) a request of -1 (or -50) must be projected, for all and per env."""
+    n = 4
+    venv, _ = _vector_at(cert, n)
+    act = policy(cert)
+    obs = venv.set_requested_reference(np.array([request_]))  # all sub-envs
+    gov = ReferenceGovernor(cert)
+    base = venv.unwrapped
+    for i in range(n):
+        single = gov(base.xt[i], np.array([request_]))
+        assert base.reference_applied[i, 0] == single.applied[0]
+    assert np.all(base.reference_requested == request_)
+    assert np.all(_levels(cert, venv) <= 1.0)
+    obs = venv.set_requested_reference(np.array([[request_], [0.05]]), indices=[1, 3])  # per env
+    assert base.reference_requested[:, 0].tolist() == [request_, request_, request_, 0.05]
+    for _ in range(30):
+        obs, *_ = venv.step(act(obs))
+        assert np.all(_levels(cert, venv) <= 1.0)
+    assert np.all(base.reference_applied[:3, 0] > cert.reference_range[0][0] - 1e-12)
+
+
+def test_vector_env_access_never_bypasses_the_governor(cert):
+    """call/set_attr through the wrapper and a request set on the inner env are all governed."""
+    n = 3
+    venv, obs = _vector_at(cert, n)
+    act = policy(cert)
+    venv.call("set_requested_reference", np.array([-1.0]))
+    assert np.all(_levels(cert, venv) <= 1.0) and np.all(venv.unwrapped.reference_applied > -1.0)
+    venv.set_attr("reference", np.array([-50.0]))
+    assert np.all(_levels(cert, venv) <= 1.0) and np.all(venv.unwrapped.reference_applied > -1.0)
+    with pytest.raises(AttributeError, match="set_requested_reference"):
+        venv.call("set_applied_reference", np.array([-1.0]))
+    # behind the wrapper's back: the inner env would apply -50 raw; the observed r_hat is kept
+    obs = venv.set_requested_reference(np.array([0.0]))
+    venv.env.set_requested_reference(np.array([-50.0]))
+    obs, *_ = venv.step(act(obs))
+    assert np.all(_levels(cert, venv) <= 1.0)
+    assert np.all(venv.unwrapped.reference_applied > cert.reference_range[0][0] - 1e-12)
+    assert np.all(venv.unwrapped.reference_requested == -50.0)
+    kept = venv.unwrapped.reference_applied
+    venv.env.set_requested_reference(np.array([-50.0]))  # applied = -50 on the env, raw
+    venv.call("close")  # any other call: the governed references are put back
+    assert np.array_equal(venv.unwrapped.reference_applied, kept)
+
+
+def test_single_env_reference_set_behind_the_wrapper_is_governed(cert):
+    env = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID), cert)
+    r0 = np.array([0.9 * cert.reference_range[1][0]])
+    xs = cert.xt_star(r0)
+    obs, _ = env.reset(seed=0, options={"x0": xs[:2], "xi0": xs[2:], "reference": r0})
+    env.unwrapped.set_requested_reference(np.array([-50.0]))  # raw on the env
+    obs, *_, info = env.step(policy(cert)(obs))
+    base = env.unwrapped
+    assert cert.level(base.xt, base.reference_applied) <= 1.0
+    assert info["governor"]["certified"]
+
+
+def test_gymnasium_vector_envs_refused_with_a_clear_error(cert):
+    def make():
+        return gym.make(ENV_ID)
+
+    vec = gym.vector.SyncVectorEnv([make, make])
+    with pytest.raises(TypeError, match="wrap each sub-env in ReferenceGovernorWrapper"):
+        VectorReferenceGovernorWrapper(vec, cert)
+    vec.close()
+    # the documented alternative: the single-env wrapper inside each sub-env
+    vec = gym.make_vec(
+        ENV_ID,
+        2,
+        vectorization_mode="sync",
+        wrappers=[lambda e: gym_nntrack.ReferenceGovernorWrapper(e, cert)],
+    )
+    obs, info = vec.reset(seed=0, options={"reference": np.array([-1.0])})
+    assert info["governor"]["intervened"].all()
+    vec.close()

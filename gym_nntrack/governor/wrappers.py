@@ -3,8 +3,10 @@
 Both use only the envs' public interface: ``xt``, ``reference_requested``,
 ``reference_applied`` and ``set_applied_reference`` (the hook for the governor's ``r_hat``),
 plus ``set_requested_reference``. Before every step they check that the env still applies the
-``r_hat`` they set; if anything changed the reference on the env behind the wrapper (e.g.
-``wrapper.env.set_requested_reference(r)``), the new request is governed before the step.
+``r_hat`` of the last observation they returned; if anything changed the reference on the env
+behind the wrapper (e.g. ``wrapper.env.set_requested_reference(r)``), that ``r_hat`` is put
+back for the step (the policy computed its action from that observation, and ``r_hat`` stays
+admissible: recursive feasibility), and the new request is governed from the next state on.
 """
 
 from __future__ import annotations
@@ -130,8 +132,9 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self, action: ArrayLike
     ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
         """Step with the applied ``r_hat_k``, then govern ``r_hat_{k+1}`` from the new state."""
-        if self._prev is not None and not np.array_equal(self.env.unwrapped.reference_applied, self._prev):
-            self._govern({})  # the reference was changed on the env behind the wrapper
+        base = self.env.unwrapped
+        if self._prev is not None and not np.array_equal(base.reference_applied, self._prev):
+            base.set_applied_reference(self._prev)  # changed behind the wrapper: the observed r_hat
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._n_steps += 1
         obs = self._govern(info, obs)
@@ -164,9 +167,11 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
     episode's totals). ``"_reference_applied"`` and ``"_governor"`` are the usual masks.
 
     References are changed through :meth:`set_requested_reference` (all sub-envs or some);
-    :meth:`call` and :meth:`set_attr` reach the env and then govern again, and
-    ``set_applied_reference`` is refused. A reference changed on the env directly is governed
-    before the next step.
+    :meth:`call` and :meth:`set_attr` route requests there and refuse
+    ``set_applied_reference``. A reference changed on the env directly never reaches the loop
+    ungoverned: the observed ``r_hat`` is put back for the next step, and the new request is
+    governed from the state after it. (A policy fed the env's own, ungoverned observation is
+    outside the guarantee.)
 
     Raises
     ------
@@ -229,10 +234,7 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
 
     def step(self, actions: Any) -> Any:
         """Step all sub-envs, then govern from the new states (autoreset rows start afresh)."""
-        if not np.isnan(self._prev).all() and not np.array_equal(
-            self.env.unwrapped.reference_applied, self._prev
-        ):
-            self._govern({})  # a reference was changed on the env behind the wrapper
+        self._restore()  # a reference changed behind the wrapper: the observed r_hat for this step
         _, reward, terminated, truncated, info = self.env.step(actions)
         reset_rows = self._done  # NEXT_STEP autoreset: these rows were reset inside this step
         self._prev[reset_rows] = np.nan
@@ -279,6 +281,12 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
         base.set_requested_reference(new)  # validates; sets applied = requested for all rows
         return self._govern({})
 
+    def _restore(self) -> None:
+        """Put back the ``r_hat`` of the last returned observation if the env applies another."""
+        base = self.env.unwrapped
+        if not np.isnan(self._prev).any() and not np.array_equal(base.reference_applied, self._prev):
+            base.set_applied_reference(self._prev)
+
     def set_applied_reference(self, r: ArrayLike) -> Any:
         """Refused: the governor sets the applied references."""
         raise AttributeError(
@@ -286,15 +294,15 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
         )
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> Any:
-        """Call ``name`` on the vector env, then govern again (``set_requested_reference`` is projected)."""
+        """Call ``name`` on the vector env; ``set_requested_reference`` is projected (see there),
+        ``set_applied_reference`` refused, and any other call leaves the governed references."""
         if name == "set_requested_reference":
             return self.set_requested_reference(*args, **kwargs)
         if name == "set_applied_reference":
             return self.set_applied_reference(*args)
         out = getattr(self.env.unwrapped, name)
         out = out(*args, **kwargs) if callable(out) else out
-        if not np.isnan(self._prev).all():
-            self._govern({})
+        self._restore()
         return out
 
     def get_attr(self, name: str) -> Any:
@@ -302,12 +310,11 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
         return getattr(self.env.unwrapped, name)
 
     def set_attr(self, name: str, value: Any) -> None:
-        """Set an attribute of the vector env, then govern again (references: projected)."""
+        """Set an attribute of the vector env (requested references: projected, applied: refused)."""
         if name in ("reference", "reference_requested"):
             self.set_requested_reference(value)
             return
         if name == "reference_applied":
             self.set_applied_reference(value)
         setattr(self.env.unwrapped, name, value)
-        if not np.isnan(self._prev).all():
-            self._govern({})
+        self._restore()
