@@ -34,6 +34,8 @@ _EPS = float(np.finfo(np.float64).eps)
 #: probe offsets around the model root, in units of u = 2 eps s
 _STEPS = np.array([0.0, 1, 2, 3, 4, 6, 8, 12, 32, 1024, 2.0**14, 2.0**18])
 _OFFSETS = np.concatenate([-_STEPS[:0:-1], _STEPS])
+#: pieces of a cell in the second clearing test
+_PIECES = np.linspace(0.0, 1.0, 9)
 
 
 class FineTable:
@@ -54,7 +56,6 @@ class FineTable:
         self.G2 = 2.0 * (S @ P)  # (K, n): 2 P xt*_j
         self.C = (S @ P * S).sum(1) + table.qterm  # xt*_j' P xt*_j + Q term
         w = np.diff(rho)
-        self.lipw = table.lip * w
         self.thr2 = 2.0 * table.thr * (1.0 + 1e-9) + 1e-10
         self.F = int(fine)
         t = np.linspace(0.0, 1.0, self.F + 1)[:-1]
@@ -69,6 +70,16 @@ class FineTable:
         a2 = 3.0 * dS - h * (2.0 * ds[:-1] + ds[1:])
         a3 = -2.0 * dS + h * (ds[:-1] + ds[1:])
         self.Pa = np.stack([a1 @ P, a2 @ P, a3 @ P], axis=1)  # (Kf-1, 3, n)
+        # the fine grid as a scan grid (when no coarse point is admissible); the bound of a
+        # fine cell is that of its coarse cell
+        self.G2f = 2.0 * (s @ P)
+        self.Cf = (s @ P * s).sum(1) + self.qf
+        coarse_of = np.minimum(np.arange(phi.size - 1) // self.F, rho.size - 2)
+        self.lip_f = table.lip[coarse_of]
+        dq = np.maximum(0.0, np.maximum(phi[:-1] - table.rn, table.rn - phi[1:]))
+        self.thr2_f = (
+            2.0 * np.sqrt(np.minimum(np.maximum(1.0 - table.q * dq**2, 0.0), 1.0)) * (1.0 + 1e-9) + 1e-10
+        )
 
         def qf(x: FloatArray, y: FloatArray) -> FloatArray:
             return (x @ P * y).sum(1)
@@ -94,74 +105,132 @@ class FineTable:
         """
         tab = self.table
         target = tab.gov._target
-        lo, hi = tab.lo, tab.hi
+        xPx = xt @ tab.P @ xt
         L = self.C - self.G2 @ xt
-        L += xt @ tab.P @ xt  # the level at every coarse point
-        feas = L <= target
-        K = L.size
-        if r <= lo or r >= hi:
-            if r <= lo:
-                i = int(feas.argmax())
-                if not feas[i]:
+        L += xPx  # the level at every coarse point
+        coarse = self._brackets(
+            tab.rho, L <= target, self._clearer(tab.rho, L, tab.qterm, tab.lip, self.thr2), r
+        )
+        if coarse is not None:
+            if isinstance(coarse, float):
+                return self._point(xt, coarse)
+            best: tuple[float, float] | None = None
+            for direction, cell in coarse:
+                got = self._crossing(xt, cell, direction, r if tab.lo < r < tab.hi else None, target)
+                if got is None:
                     return None
-                if i == 0:
-                    return self._point(xt, lo)
-                sides = [(i, -1, i - 1)]  # (admissible index a, direction towards r, bracket cell)
-                need = (0, i - 2)  # coarse cells [0, i-2) must be cleared (cell i-2 is skipped)
-            else:
-                i = K - 1 - int(feas[::-1].argmax())
-                if not feas[i]:
-                    return None
-                if i == K - 1:
-                    return self._point(xt, hi)
-                sides = [(i, 1, i)]
-                need = (i + 2, K - 1)
-            if need[1] > need[0] and not self._cleared(L)[need[0] : need[1]].all():
-                return None
-            a_idx, direction, cell = sides[0]
-            return self._crossing(xt, cell, direction, None, lev_r, target)
-        return self._inside(xt, r, lev_r, L, feas, target)
-
-    def _cleared(self, L: FloatArray) -> NDArray[np.bool_]:
-        e = np.sqrt(np.maximum(L - self.table.qterm, 0.0))
-        return (e[:-1] + e[1:] - self.lipw) > self.thr2
-
-    def _inside(
-        self, xt: FloatArray, r: float, lev_r: float, L: FloatArray, feas: NDArray[np.bool_], target: float
-    ) -> tuple[float, float] | None:
-        """Request inside the range: the closer of the two sides' crossings."""
-        rho = self.table.rho
-        K = rho.size
-        j = int(np.searchsorted(rho, r))  # rho[j-1] < r <= rho[j]
-        fl, fr = feas[:j], feas[j:]
-        il = j - 1 - int(fl[::-1].argmax()) if fl.size and fl.any() else -1
-        ir = j + int(fr.argmax()) if fr.size and fr.any() else K
-        if il < 0 and ir >= K:
+                if best is None or abs(got[0] - r) < abs(best[0] - r):
+                    best = got
+            return best
+        # no admissible coarse point (an admissible set narrower than a coarse cell): the fine grid
+        Lf = self.Cf - self.G2f @ xt
+        Lf += xPx
+        feas = Lf <= target
+        if not feas.any():
             return None
-        cleared = self._cleared(L)
-        cands = []
-        d_l = r - rho[il] if il >= 0 else np.inf
-        d_r = rho[ir] - r if ir < K else np.inf
-        if il >= 0:
-            b_l = rho[il + 1] if il + 1 <= j - 1 else r
-            if r - b_l < d_r:  # the left side can win
-                if not cleared[il + 2 : j].all():
-                    return None
-                cands.append((il, 1, il))
-        if ir < K:
-            b_r = rho[ir - 1] if ir - 1 >= j else r
-            if b_r - r < d_l:
-                if not cleared[j - 1 : max(ir - 2, j - 1)].all():
-                    return None
-                cands.append((ir, -1, ir - 1))
-        best: tuple[float, float] | None = None
-        for _, direction, cell in cands:
-            got = self._crossing(xt, cell, direction, r, lev_r, target)
+        fine = self._brackets(
+            self.phi, feas, self._clearer(self.phi, Lf, self.qf, self.lip_f, self.thr2_f), r
+        )
+        if fine is None:
+            return None
+        if isinstance(fine, float):
+            return self._point(xt, fine)
+        best = None
+        for direction, cell in fine:
+            got = self._fine_crossing(xt, cell, direction, r, target)
             if got is None:
                 return None
             if best is None or abs(got[0] - r) < abs(best[0] - r):
                 best = got
         return best
+
+    def _clearer(
+        self, grid: FloatArray, L: FloatArray, qterm: FloatArray, lip: FloatArray, thr2: FloatArray
+    ) -> Any:
+        """``cleared(i, j)``: do cells ``i..j-1`` of ``grid`` provably hold no admissible point?
+
+        First test per cell: ``e_a + e_b - L_c w > 2 sqrt(1 - Q dist(r_nom, cell)^2)``. A cell
+        that fails it is split into 8 pieces: on a piece ``[c0, c1]``,
+        ``e >= max(e_a - L_c (c1 - a), e_b - L_c (b - c0))`` and the Q term is at least
+        ``Q dist(r_nom, piece)^2``; the cell is cleared when every piece's bound exceeds 1.
+        """
+        e = np.sqrt(np.maximum(L - qterm, 0.0))
+        w = np.diff(grid)
+        simple = (e[:-1] + e[1:] - lip * w) > thr2
+        q, rn = self.table.q, self.table.rn
+
+        def cleared(i: int, j: int) -> bool:
+            if j <= i:
+                return True
+            bad = np.flatnonzero(~simple[i:j]) + i
+            if bad.size == 0:
+                return True
+            a, b = grid[bad][:, None], grid[bad + 1][:, None]
+            c0 = a + (b - a) * _PIECES[:-1]
+            c1 = a + (b - a) * _PIECES[1:]
+            Lc = lip[bad][:, None]
+            m = np.maximum(e[bad][:, None] - Lc * (c1 - a), e[bad + 1][:, None] - Lc * (b - c0))
+            dq = np.maximum(0.0, np.maximum(c0 - rn, rn - c1))
+            return bool(np.all(np.maximum(m, 0.0) ** 2 + q * dq**2 > 1.0 + 1e-9))
+
+        return cleared
+
+    @staticmethod
+    def _brackets(
+        grid: FloatArray, feas: NDArray[np.bool_], cleared: Any, r: float
+    ) -> list[tuple[int, int]] | float | None:
+        """The bracket cells facing ``r`` on a grid, as ``(direction, cell)``; a float for an
+        admissible end point of the range; None when a cell between cannot be cleared.
+
+        ``direction`` is +1 when ``r`` lies to the right of the cell's admissible end. The cell
+        next to a bracket's inadmissible end is not tested (see the module notes).
+        """
+        K = grid.size
+        if not feas.any():
+            return None
+        if r <= grid[0] or r >= grid[-1]:
+            if r <= grid[0]:
+                i = int(feas.argmax())
+                if i == 0:
+                    return float(grid[0])
+                ok = cleared(0, i - 2)
+                return [(-1, i - 1)] if ok else None
+            i = K - 1 - int(feas[::-1].argmax())
+            if i == K - 1:
+                return float(grid[-1])
+            ok = cleared(i + 2, K - 1)
+            return [(1, i)] if ok else None
+        j = int(np.searchsorted(grid, r))  # grid[j-1] < r <= grid[j]
+        fl, fr = feas[:j], feas[j:]
+        il = j - 1 - int(fl[::-1].argmax()) if fl.any() else -1
+        ir = j + int(fr.argmax()) if fr.any() else K
+        out: list[tuple[int, int]] = []
+        d_l = r - grid[il] if il >= 0 else np.inf
+        d_r = grid[ir] - r if ir < K else np.inf
+        if il >= 0:
+            b_l = grid[il + 1] if il + 1 <= j - 1 else r
+            if r - b_l < d_r:  # the left side can win
+                if not cleared(il + 2, j):
+                    return None
+                out.append((1, il))
+        if ir < K:
+            b_r = grid[ir - 1] if ir - 1 >= j else r
+            if b_r - r < d_l:
+                if not cleared(j - 1, ir - 2):
+                    return None
+                out.append((-1, ir - 1))
+        return out
+
+    def _fine_crossing(
+        self, xt: FloatArray, i: int, direction: int, r: float, target: float
+    ) -> tuple[float, float] | None:
+        """Crossing in fine cell ``i`` (admissible end at ``-direction``): model root and probes."""
+        phi = self.phi
+        t_r = None
+        if phi[i] < r < phi[i + 1]:
+            t_r = (r - phi[i]) / (phi[i + 1] - phi[i])
+        rho_m = self._model_root(xt, i, direction > 0, t_r, target)
+        return None if rho_m is None else self._probe(xt, rho_m, direction)
 
     def _point(self, xt: FloatArray, rho: float) -> tuple[float, float] | None:
         """An end of the range admissible on the table: checked by the level function."""
@@ -169,7 +238,7 @@ class FineTable:
         return (rho, f + self.table.gov._target) if f <= 0.0 else None
 
     def _crossing(
-        self, xt: FloatArray, cell: int, direction: int, r: float | None, lev_r: float, target: float
+        self, xt: FloatArray, cell: int, direction: int, r: float | None, target: float
     ) -> tuple[float, float] | None:
         """Crossing in coarse cell ``cell`` whose admissible end lies at ``-direction``.
 

@@ -1,0 +1,122 @@
+"""Tests of the scalar projection on the table (gym_nntrack.governor.scalar, .hermite)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _governor_helpers import pendulum_certificate
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from gym_nntrack import certify, default_network, pendulum
+from gym_nntrack.governor import ReferenceGovernor
+
+SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+EPS = np.finfo(float).eps
+
+
+@pytest.fixture(scope="module", params=["test", "shipped"])
+def cert(request):
+    if request.param == "test":
+        return pendulum_certificate()
+    c = certify(default_network(), theorem="reference-set", d=0.345, r_nom=0.0, plant=pendulum())
+    assert c.certified, c.reason
+    return c
+
+
+@pytest.fixture(scope="module")
+def gov(cert):
+    return ReferenceGovernor(cert)
+
+
+def state(cert, seed: int, shrink: float = 0.98) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    lo, hi = cert.reference_range
+    r0 = rng.uniform(0.95 * lo, 0.95 * hi)
+    rho = 1.0 - float((r0 - cert.r_nom) @ cert.Q @ (r0 - cert.r_nom))
+    d = rng.standard_normal(cert.P.shape[0])
+    d /= np.sqrt(d @ cert.P @ d)
+    return cert.xt_star(r0) + np.sqrt(shrink * rho * rng.uniform()) * d
+
+
+def brute_force(cert, xt: np.ndarray, request: float, n: int = 100_001) -> tuple[float, float]:
+    """The closest admissible point of a dense grid, and the grid spacing."""
+    lo, hi = cert.reference_range
+    g = np.linspace(lo[0], hi[0], n)
+    adm = g[cert.level(np.broadcast_to(xt, (n, xt.size)), g[:, None]) <= 1.0]
+    return float(adm[np.argmin(np.abs(adm - request))]), float(g[1] - g[0])
+
+
+@SETTINGS
+@given(cell=st.integers(0, 10_000), u=st.floats(0.0, 1.0), v=st.floats(0.0, 1.0))
+def test_cell_lipschitz_bound_is_sound(gov, cell, u, v):
+    """|P^1/2 (xt*(a) - xt*(b))| <= L_j |a - b| for a, b in table cell j (the clearing bound)."""
+    tab = gov.table
+    j = cell % (tab.rho.size - 1)
+    a0, a1 = tab.rho[j], tab.rho[j + 1]
+    a, b = a0 + u * (a1 - a0), a0 + v * (a1 - a0)
+    if a == b:
+        return
+    s = gov.fn.xt_star(np.array([[a], [b]]))
+    d = s[0] - s[1]
+    norm = np.sqrt(d @ gov.fn.P @ d)
+    assert norm <= tab.lip[j] * abs(a - b) + 1e-12
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), request=st.floats(-2.0, 2.0))
+def test_fast_and_general_paths_are_sound_and_agree(cert, gov, seed, request):
+    """Both paths return a reference with the certificate's level <= 1 (1-D call), equally close."""
+    xt = state(cert, seed)
+    r = np.array([request])
+    lev = float(cert.level(xt, r))
+    if lev <= gov.accepted_level:
+        assert gov(xt, r).applied[0] == request
+        return
+    fast = gov.table.fine.project(xt, request, lev)
+    c, found, level = gov.table.project(xt[None], r, np.array([lev]))
+    assert found[0]
+    assert cert.level(xt, c) <= 1.0 and level[0] <= gov.accepted_level
+    tol = 256 * EPS * gov.table.scale
+    if fast is not None:
+        assert cert.level(xt, np.array([fast[0]])) <= 1.0 and fast[1] <= gov.accepted_level
+        assert abs(abs(fast[0] - request) - abs(c[0] - request)) <= tol
+    res = gov(xt, r)
+    assert res.certified and cert.level(xt, res.applied) <= 1.0
+    assert cert.level(xt[None], res.applied[None])[0] <= 1.0  # any batch shape
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_projection_matches_a_dense_grid(cert, gov, seed):
+    """No admissible grid point is closer than r_hat, and r_hat is within one spacing of the best."""
+    xt = state(cert, seed)
+    rng = np.random.default_rng(seed)
+    for request in (-1.0, 1.0, float(rng.uniform(-0.3, 0.3))):
+        res = gov(xt, request)
+        assert res.certified and cert.level(xt, res.applied) <= 1.0
+        best, h = brute_force(cert, xt, request)
+        d_hat, d_grid = abs(res.applied[0] - request), abs(best - request)
+        assert d_hat <= d_grid + 1e-15
+        assert d_grid - d_hat <= h
+
+
+def test_fast_path_handles_the_paper_scenario(cert, gov):
+    """r = -1 from states in the set: the fast path settles (almost) every step, each exact."""
+    loop, net = cert.loop, cert.network
+    n_x = loop.n_x
+    before = gov.general_rows
+    steps = 0
+    for seed in range(5):
+        xt, prev = state(cert, seed), None
+        for _ in range(60):
+            res = gov(xt, -1.0, prev)
+            assert res.certified and cert.level(xt, res.applied) <= 1.0
+            # tight: a few ulps towards the request the level exceeds the accepted level (1 - h)
+            beyond = res.applied - 256 * EPS * gov.table.scale
+            edge = res.applied[0] == cert.reference_range[0][0]
+            assert edge or cert.level(xt, beyond) > gov.accepted_level - 64 * EPS
+            prev = res.applied
+            xt = loop.step(xt, net.controller(xt[:n_x], prev), prev)
+            steps += 1
+    # the rest (e.g. an admissible set narrower than one table cell) goes to the general path
+    assert gov.general_rows - before <= steps // 4
