@@ -120,3 +120,29 @@ def test_fast_path_handles_the_paper_scenario(cert, gov):
             steps += 1
     # the rest (e.g. an admissible set narrower than one table cell) goes to the general path
     assert gov.general_rows - before <= steps // 4
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_batched_fast_path_is_sound_and_matches_the_general_path(cert, gov, seed):
+    """30 states with requests in [-2, 2]: the batched fast path (governor.batch) is admissible
+    by the certificate's 1-D level and as close as the general path (to a few ulps)."""
+    from gym_nntrack.governor.batch import project_batch
+
+    rng = np.random.default_rng(seed)
+    xt = np.stack([state(cert, int(s)) for s in rng.integers(0, 2**31, 30)])
+    r = rng.uniform(-2.0, 2.0, 30)
+    lev = cert.level(xt, r[:, None])
+    out = lev > gov.accepted_level
+    if not out.any():
+        return
+    xt, r, lev = xt[out], r[out], lev[out]
+    c, found, level = project_batch(gov.table.fine, xt, r)
+    g, g_found, _ = gov.table.project(xt, r, lev)
+    tol = 256 * EPS * gov.table.scale
+    for i in np.flatnonzero(found):
+        assert cert.level(xt[i], np.array([c[i]])) <= 1.0 and level[i] <= gov.accepted_level
+        assert g_found[i] and abs(abs(c[i] - r[i]) - abs(g[i] - r[i])) <= tol
+    res = gov.batch(xt, r)
+    assert res.certified.all()
+    assert all(cert.level(xt[i], res.applied[i]) <= 1.0 for i in range(r.size))

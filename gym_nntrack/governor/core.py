@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gym_nntrack.governor.batch import project_batch
 from gym_nntrack.governor.level import LevelFunction
 from gym_nntrack.governor.scalar import ScalarTable
 from gym_nntrack.governor.vector import project_vector
@@ -412,10 +413,13 @@ class ReferenceGovernor:
         found = np.zeros(m, bool)
         level = np.full(m, np.nan)
         fine = self.table.fine
-        for i in range(m):
-            got = fine.project(xt[i], float(r[i, 0]), float(lev_r[i]))
+        if m == 1:
+            got = fine.project(xt[0], float(r[0, 0]), float(lev_r[0]))
             if got is not None:
-                cand[i, 0], level[i], found[i] = got[0], got[1], True
+                cand[0, 0], level[0], found[0] = got[0], got[1], True
+        else:
+            c, found, level = project_batch(fine, xt, r[:, 0])
+            cand[:, 0] = c
         rest = np.flatnonzero(~found)
         if rest.size:
             self.general_rows += rest.size

@@ -317,12 +317,17 @@ class FineTable:
         t = ta + (tb - ta) * fa / (fa - fb)
         for _ in range(30):
             v, dv = p(t)
-            if v <= 0.0:
-                ta = t
+            if v == 0.0:  # the root itself (in floating point)
+                break
+            if v <= 0.0:  # Illinois: halve the value kept at the end that did not move
+                ta, fa, fb = t, v, 0.5 * fb
             else:
-                tb = t
-            tn = t - v / dv if dv != 0.0 else 0.5 * (ta + tb)
-            if not (min(ta, tb) < tn < max(ta, tb)):
+                tb, fb, fa = t, v, 0.5 * fa
+            lo_t, hi_t = min(ta, tb), max(ta, tb)
+            tn = t - v / dv if dv != 0.0 else ta
+            if not (lo_t < tn < hi_t):
+                tn = ta + (tb - ta) * fa / (fa - fb) if fa != fb else ta
+            if not (lo_t < tn < hi_t):
                 tn = 0.5 * (ta + tb)
             done = abs(tn - t) <= tol
             t = tn

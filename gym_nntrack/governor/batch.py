@@ -1,0 +1,257 @@
+"""The fast scalar projection of :mod:`gym_nntrack.governor.hermite`, batched over states.
+
+The same steps for ``m`` rows at once (the vector env's sub-envs whose request is out of
+reach): the coarse scan ``(m, K)``, the bracket cells facing each request and the clearing of
+the cells between (with the piece test for the cells the first test leaves), the fine scan of
+each bracket cell and its neighbour, a vectorised Newton solve of the Hermite polynomial, and
+**one** level-function call for the probes of all brackets. Rows it cannot settle (no
+admissible coarse point, a cell not cleared, probes that do not bracket the boundary tightly)
+are returned as not found, for the general path.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["project_batch"]
+
+FloatArray = NDArray[np.float64]
+_EPS = float(np.finfo(np.float64).eps)
+
+
+def _last_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
+    k = mask.shape[1]
+    return np.where(mask.any(1), k - 1 - np.argmax(mask[:, ::-1], axis=1), -1)
+
+
+def _first_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
+    return np.where(mask.any(1), np.argmax(mask, axis=1), mask.shape[1])
+
+
+def _cleared(
+    ft: Any, e: FloatArray, simple: NDArray[np.bool_], lo: NDArray[np.int64], hi: NDArray[np.int64]
+) -> NDArray[np.bool_]:
+    """Per row: are the coarse cells ``lo..hi-1`` cleared (first test, then the piece test)?"""
+    from gym_nntrack.governor.hermite import _PIECES
+
+    tab = ft.table
+    t = np.arange(simple.shape[1])
+    need = (t >= lo[:, None]) & (t < hi[:, None]) & ~simple
+    rows, cells = np.nonzero(need)
+    ok = np.ones(e.shape[0], bool)
+    if rows.size:
+        g = tab.rho
+        a, b = g[cells][:, None], g[cells + 1][:, None]
+        c0, c1 = a + (b - a) * _PIECES[:-1], a + (b - a) * _PIECES[1:]
+        Lc = tab.lip[cells][:, None]
+        m = np.maximum(e[rows, cells][:, None] - Lc * (c1 - a), e[rows, cells + 1][:, None] - Lc * (b - c0))
+        dq = np.maximum(0.0, np.maximum(c0 - tab.rn, tab.rn - c1))
+        good = np.all(np.maximum(m, 0.0) ** 2 + tab.q * dq**2 > 1.0 + 1e-9, axis=1)
+        ok[rows[~good]] = False
+    return ok
+
+
+def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
+    """``(r_hat, found, level)`` for rows ``xt`` (m, n) whose requests ``r`` (m,) are not admissible."""
+    tab = ft.table
+    target = tab.gov._target
+    m = xt.shape[0]
+    g, K = tab.rho, tab.rho.size
+    rc = np.minimum(np.maximum(r, tab.lo), tab.hi)
+    L = ft.C[None] - xt @ ft.G2.T + ((xt @ tab.P) * xt).sum(1)[:, None]
+    feas = L <= target
+    e = np.sqrt(np.maximum(L - tab.qterm, 0.0))
+    simple = (e[:, :-1] + e[:, 1:] - tab.lip * np.diff(g)) > ft.thr2
+    out = np.full(m, np.nan)
+    level = np.full(m, np.nan)
+    found = np.zeros(m, bool)
+    fail = ~feas.any(1)
+    # the clipped request itself, a table point admissible on the table: the range's ends
+    at = feas & (g[None] == rc[:, None])
+    exact = at.any(1) & ~fail
+    il = _last_true(feas & (g[None] < rc[:, None]))
+    ir = _first_true(feas & (g[None] > rc[:, None]))
+    nl = np.count_nonzero(g[None] < rc[:, None], axis=1)
+    cr = np.count_nonzero(g[None] <= rc[:, None], axis=1) - 1
+    d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
+    d_r = np.where(ir < K, g[np.minimum(ir, K - 1)] - r, np.inf)
+    b_l = np.where(il >= 0, np.minimum(g[np.minimum(il + 1, K - 1)], rc), np.nan)
+    b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
+    use_l = ~exact & ~fail & (il >= 0) & (r - b_l < d_r)
+    use_r = ~exact & ~fail & (ir < K) & (b_r - r < d_l)
+    fail |= use_l & ~_cleared(ft, e, simple, il + 2, nl)
+    fail |= use_r & ~_cleared(ft, e, simple, np.maximum(cr, 0), ir - 2)
+    use_l &= ~fail
+    use_r &= ~fail
+    # brackets: (row, coarse cell, direction +1: r right of the admissible end)
+    br_rows = np.concatenate([np.flatnonzero(use_l), np.flatnonzero(use_r)])
+    br_cell = np.concatenate([il[use_l], ir[use_r] - 1])
+    br_dir = np.concatenate([np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)])
+    ex_rows = np.flatnonzero(exact)
+    probes_rho, probes_row, probes_dir = _brackets_to_roots(ft, xt, r, rc, br_rows, br_cell, br_dir, target)
+    # one level-function call: the exact end points and every bracket's probes
+    n_ex = ex_rows.size
+    pts = np.concatenate([rc[ex_rows], probes_rho.ravel()])
+    rows_all = np.concatenate([ex_rows, np.repeat(probes_row, probes_rho.shape[1] if probes_rho.size else 0)])
+    if pts.size:
+        f = tab.fn.level(xt[rows_all], pts[:, None]) - target
+        fe = f[:n_ex]
+        ok = fe <= 0.0
+        out[ex_rows[ok]], level[ex_rows[ok]], found[ex_rows[ok]] = rc[ex_rows[ok]], fe[ok] + target, True
+        fail[ex_rows[~ok]] = True
+        if probes_rho.size:
+            _select(
+                ft,
+                probes_rho,
+                f[n_ex:].reshape(probes_rho.shape),
+                probes_row,
+                probes_dir,
+                r,
+                target,
+                out,
+                level,
+                found,
+                fail,
+            )
+    found &= ~fail
+    return out, found, level
+
+
+def _brackets_to_roots(
+    ft: Any,
+    xt: FloatArray,
+    r: FloatArray,
+    rc: FloatArray,
+    rows: NDArray[np.int64],
+    cell: NDArray[np.int64],
+    direction: NDArray[np.int64],
+    target: float,
+) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]:
+    """Fine scan and model root per bracket; returns the probe points (nb, n_probe) of the
+    brackets it could solve, their rows and directions."""
+    from gym_nntrack.governor.hermite import _OFFSETS
+
+    tab = ft.table
+    F, phi = ft.F, ft.phi
+    nb = rows.size
+    if nb == 0:
+        return np.zeros((0, _OFFSETS.size)), rows, direction
+    # fine window: 2F + 1 points covering the bracket cell and its neighbour towards r
+    start = np.where(direction > 0, cell * F, np.maximum(cell - 1, 0) * F)
+    idx = np.minimum(start[:, None] + np.arange(2 * F + 1), phi.size - 1)  # (nb, 2F+1)
+    d = xt[rows][:, None, :] - ft.Sf[idx]
+    lev = ((d @ tab.P) * d).sum(-1) + ft.qf[idx]
+    pos = phi[idx]
+    rr = r[rows][:, None]
+    side = np.where(direction[:, None] > 0, pos < rr, pos > rr)  # the admissible side of r
+    inside = (tab.lo < r[rows]) & (r[rows] < tab.hi)
+    side |= ~inside[:, None]
+    a_end = np.where(direction > 0, tab.rho[cell], tab.rho[np.minimum(cell + 1, tab.rho.size - 1)])
+    side &= np.where(direction[:, None] > 0, pos >= a_end[:, None], pos <= a_end[:, None])
+    ok = (lev <= target) & side
+    # scan from the request's side: +1 scans from the high end
+    order = np.where(direction[:, None] > 0, np.arange(2 * F, -1, -1), np.arange(2 * F + 1))
+    ok_o = np.take_along_axis(ok, order, 1)
+    side_o = np.take_along_axis(side, order, 1)
+    k = np.argmax(ok_o, axis=1)
+    first_side = np.argmax(side_o, axis=1)  # the first point on the admissible side
+    good = ok_o[np.arange(nb), k]
+    a_pos = order[np.arange(nb), k]
+    a_f = idx[np.arange(nb), a_pos]
+    # a_f is the first admissible fine point; its predecessor (towards r) is inadmissible unless
+    # a_f is the first point on the admissible side (then r itself bounds the crossing)
+    at_r = k == first_side
+    good &= ~(at_r & ~inside)
+    i = np.where(direction > 0, a_f, a_f - 1)
+    good &= (i >= 0) & (i < phi.size - 1)
+    i = np.clip(i, 0, phi.size - 2)
+    h = phi[i + 1] - phi[i]
+    t_r = np.where(at_r, (r[rows] - phi[i]) / h, np.nan)
+    t = _newton(ft, xt[rows], i, direction > 0, t_r, target, good)
+    good &= np.isfinite(t)
+    rho_m = phi[i] + np.where(good, t, 0.0) * h
+    u = 2.0 * _EPS * tab.scale
+    probes = np.clip(rho_m[:, None] + direction[:, None] * u * _OFFSETS, tab.lo, tab.hi)
+    return probes[good], rows[good], direction[good]
+
+
+def _newton(
+    ft: Any,
+    xt: FloatArray,
+    i: NDArray[np.int64],
+    adm_left: NDArray[np.bool_],
+    t_r: FloatArray,
+    target: float,
+    good: NDArray[np.bool_],
+) -> FloatArray:
+    """Root of the Hermite polynomial ``p(t) = target`` per bracket (vectorised, safeguarded)."""
+    P = ft.table.P
+    d = xt - ft.Sf[i]
+    pa = np.einsum("bkn,bn->bk", ft.Pa[i], d)
+    c = ft.coef[i].copy()
+    c[:, 0] += ((d @ P) * d).sum(1) - target
+    c[:, 1:4] -= 2.0 * pa
+
+    def p(t: FloatArray) -> tuple[FloatArray, FloatArray]:
+        v = c[:, 6] * t + c[:, 5]
+        dv = 6.0 * c[:, 6] * t + 5.0 * c[:, 5]
+        for k in (4, 3, 2):
+            v = v * t + c[:, k]
+            dv = dv * t + k * c[:, k]
+        return (v * t + c[:, 1]) * t + c[:, 0], dv * t + c[:, 1]
+
+    ta = np.where(adm_left, 0.0, 1.0)
+    tb = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
+    fa, fb = p(ta)[0], p(tb)[0]
+    ok = good & (fa <= 0.0) & (fb > 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(ok, ta + (tb - ta) * fa / (fa - fb), 0.5)
+        done = ~ok
+        for _ in range(12):
+            v, dv = p(t)
+            done |= v == 0.0  # the root itself (in floating point)
+            adm = v <= 0.0
+            # Illinois: halve the value kept at the end that did not move
+            fa, fb = np.where(adm, v, 0.5 * fa), np.where(adm, 0.5 * fb, v)
+            ta, tb = np.where(adm, t, ta), np.where(adm, tb, t)
+            lo_t, hi_t = np.minimum(ta, tb), np.maximum(ta, tb)
+            tn = t - v / dv
+            sec = ta + (tb - ta) * fa / (fa - fb)
+            tn = np.where((tn > lo_t) & (tn < hi_t), tn, sec)
+            t = np.where(done, t, np.where((tn > lo_t) & (tn < hi_t), tn, 0.5 * (ta + tb)))
+    return np.where(ok, t, np.nan)
+
+
+def _select(
+    ft: Any,
+    probes: FloatArray,
+    f: FloatArray,
+    rows: NDArray[np.int64],
+    direction: NDArray[np.int64],
+    r: FloatArray,
+    target: float,
+    out: FloatArray,
+    level: FloatArray,
+    found: NDArray[np.bool_],
+    fail: NDArray[np.bool_],
+) -> None:
+    """Per bracket the admissible probe closest to r next to an inadmissible one (ulps apart);
+    the closer of a row's brackets wins; a row with an unsettled bracket fails."""
+    scale = ft.table.scale
+    nb, n = probes.shape
+    adm = f <= 0.0
+    k = np.where(adm.any(1), n - 1 - np.argmax(adm[:, ::-1], axis=1), -1)
+    kk = np.clip(k, 0, n - 2)
+    a = probes[np.arange(nb), kk]
+    b = probes[np.arange(nb), kk + 1]
+    tight = np.abs(b - a) <= 4 * _EPS * np.maximum(np.maximum(np.abs(a), np.abs(b)), scale)
+    ok = (k >= 0) & (k < n - 1) & tight
+    fail[rows[~ok]] = True
+    fa = f[np.arange(nb), kk] + target
+    for j in np.flatnonzero(ok).tolist():
+        i = int(rows[j])
+        if not found[i] or abs(a[j] - r[i]) < abs(out[i] - r[i]):
+            out[i], level[i], found[i] = a[j], fa[j], True
