@@ -56,6 +56,7 @@ class FineTable:
         self.G2 = 2.0 * (S @ P)  # (K, n): 2 P xt*_j
         self.C = (S @ P * S).sum(1) + table.qterm  # xt*_j' P xt*_j + Q term
         w = np.diff(rho)
+        self.lipw = table.lip * w
         self.thr2 = 2.0 * table.thr * (1.0 + 1e-9) + 1e-10
         self.F = int(fine)
         t = np.linspace(0.0, 1.0, self.F + 1)[:-1]
@@ -76,6 +77,7 @@ class FineTable:
         self.Cf = (s @ P * s).sum(1) + self.qf
         coarse_of = np.minimum(np.arange(phi.size - 1) // self.F, rho.size - 2)
         self.lip_f = table.lip[coarse_of]
+        self.lipw_f = self.lip_f * np.diff(phi)
         dq = np.maximum(0.0, np.maximum(phi[:-1] - table.rn, table.rn - phi[1:]))
         self.thr2_f = (
             2.0 * np.sqrt(np.minimum(np.maximum(1.0 - table.q * dq**2, 0.0), 1.0)) * (1.0 + 1e-9) + 1e-10
@@ -109,14 +111,14 @@ class FineTable:
         L = self.C - self.G2 @ xt
         L += xPx  # the level at every coarse point
         coarse = self._brackets(
-            tab.rho, L <= target, self._clearer(tab.rho, L, tab.qterm, tab.lip, self.thr2), r
+            tab.rho, L <= target, self._clearer(tab.rho, L, tab.qterm, tab.lip, self.lipw, self.thr2), r
         )
         if coarse is not None:
             if isinstance(coarse, float):
                 return self._point(xt, coarse)
             best: tuple[float, float] | None = None
             for direction, cell in coarse:
-                got = self._crossing(xt, cell, direction, r if tab.lo < r < tab.hi else None, target)
+                got = self._crossing(xt, xPx, cell, direction, r if tab.lo < r < tab.hi else None, target)
                 if got is None:
                     return None
                 if best is None or abs(got[0] - r) < abs(best[0] - r):
@@ -129,7 +131,7 @@ class FineTable:
         if not feas.any():
             return None
         fine = self._brackets(
-            self.phi, feas, self._clearer(self.phi, Lf, self.qf, self.lip_f, self.thr2_f), r
+            self.phi, feas, self._clearer(self.phi, Lf, self.qf, self.lip_f, self.lipw_f, self.thr2_f), r
         )
         if fine is None:
             return None
@@ -145,7 +147,13 @@ class FineTable:
         return best
 
     def _clearer(
-        self, grid: FloatArray, L: FloatArray, qterm: FloatArray, lip: FloatArray, thr2: FloatArray
+        self,
+        grid: FloatArray,
+        L: FloatArray,
+        qterm: FloatArray,
+        lip: FloatArray,
+        lipw: FloatArray,
+        thr2: FloatArray,
     ) -> Any:
         """``cleared(i, j)``: do cells ``i..j-1`` of ``grid`` provably hold no admissible point?
 
@@ -155,8 +163,7 @@ class FineTable:
         ``Q dist(r_nom, piece)^2``; the cell is cleared when every piece's bound exceeds 1.
         """
         e = np.sqrt(np.maximum(L - qterm, 0.0))
-        w = np.diff(grid)
-        simple = (e[:-1] + e[1:] - lip * w) > thr2
+        simple = (e[:-1] + e[1:] - lipw) > thr2
         q, rn = self.table.q, self.table.rn
 
         def cleared(i: int, j: int) -> bool:
@@ -238,7 +245,7 @@ class FineTable:
         return (rho, f + self.table.gov._target) if f <= 0.0 else None
 
     def _crossing(
-        self, xt: FloatArray, cell: int, direction: int, r: float | None, target: float
+        self, xt: FloatArray, xPx: float, cell: int, direction: int, r: float | None, target: float
     ) -> tuple[float, float] | None:
         """Crossing in coarse cell ``cell`` whose admissible end lies at ``-direction``.
 
@@ -258,8 +265,8 @@ class FineTable:
                 lo_f = max(lo_f, cut + 1 if phi[cut] == r else cut)
         if hi_f <= lo_f:
             return None
-        d = xt - self.Sf[lo_f:hi_f]
-        ok = (d @ self.table.P * d).sum(1) + self.qf[lo_f:hi_f] <= target
+        # the expanded form, like the coarse scan (only to locate the crossing)
+        ok = self.Cf[lo_f:hi_f] - self.G2f[lo_f:hi_f] @ xt <= target - xPx
         # scanning from the request's side towards the admissible end
         okk = ok[::-1] if direction > 0 else ok
         k = int(okk.argmax())
@@ -339,15 +346,17 @@ class FineTable:
         """One level-function call on ``rho_m -+ k u``: the admissible probe next to the boundary."""
         tab = self.table
         u = 2.0 * _EPS * tab.scale
-        probes = np.clip(rho_m + direction * u * _OFFSETS, tab.lo, tab.hi)  # increasing towards r
-        f = tab._exact(xt[None], probes[None])[0]
-        adm = f <= 0.0
-        if not adm.any() or adm.all():
+        probes = rho_m + direction * u * _OFFSETS  # increasing towards r
+        if not (tab.lo <= probes[0] <= tab.hi and tab.lo <= probes[-1] <= tab.hi):
+            probes = np.minimum(np.maximum(probes, tab.lo), tab.hi)
+        lev = tab.fn.level(xt[None], probes[:, None])  # the certificate's level function
+        adm = np.flatnonzero(lev <= tab.gov._target)
+        if adm.size == 0:
             return None
-        k = int(np.flatnonzero(adm).max())  # the admissible probe closest to the request
+        k = int(adm[-1])  # the admissible probe closest to the request
         if k + 1 >= probes.size:
             return None
         a, b = float(probes[k]), float(probes[k + 1])
         if abs(b - a) > 4 * _EPS * max(abs(a), abs(b), tab.scale):
             return None
-        return a, float(f[k]) + tab.gov._target
+        return a, float(lev[k])

@@ -109,7 +109,7 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         the env already applies exactly ``r_hat``."""
         base = self.env.unwrapped
         res = self.governor(base.xt, base.reference_requested, self._prev)
-        if obs is None or not np.array_equal(res.applied, base.reference_applied):
+        if obs is None or res.applied.tolist() != base.reference_applied.tolist():
             obs = base.set_applied_reference(res.applied)
         self._prev = res.applied
         self.last_result = res
@@ -133,7 +133,7 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
         """Step with the applied ``r_hat_k``, then govern ``r_hat_{k+1}`` from the new state."""
         base = self.env.unwrapped
-        if self._prev is not None and not np.array_equal(base.reference_applied, self._prev):
+        if self._prev is not None and base.reference_applied.tolist() != self._prev.tolist():
             base.set_applied_reference(self._prev)  # changed behind the wrapper: the observed r_hat
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._n_steps += 1
