@@ -15,6 +15,10 @@ best of ``--repeats`` interleaved repeats). The step times include the policy's 
    setpoint jumps, and as well with every sub-env asking for ``r = -1``;
 5. the construction of :class:`ReferenceGovernor` (its table included; target <= 50 ms), and
    separately the certificate re-verification it runs.
+
+``--compare-with OLD.py`` times an earlier governor module in the same run (its
+``ReferenceGovernorWrapper`` / ``VectorReferenceGovernorWrapper``), e.g. the single-file governor
+before issue 13: ``git show 379de46:gym_nntrack/governor.py > /tmp/old_governor.py``.
 """
 
 from __future__ import annotations
@@ -94,14 +98,31 @@ def best(runs: list[tuple[Any, ...]]) -> tuple[Any, ...]:
     return min(runs, key=lambda t: t[0])
 
 
-def single_env(cert: Any, steps: int, repeats: int) -> None:
+def load_old(path: str) -> Any:
+    """An earlier governor module, imported from a file."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("old_governor", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["old_governor"] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def single_env(cert: Any, steps: int, repeats: int, old: Any = None) -> None:
     bare = gym.make(ID)
     governed = gym_nntrack.ReferenceGovernorWrapper(gym.make(ID), cert, network=cert.network)
-    tb, ta, tv = [], [], []
+    prev = None if old is None else old.ReferenceGovernorWrapper(gym.make(ID), cert, network=cert.network)
+    tb, ta, tv, oa, ov = [], [], [], [], []
     for rep in range(repeats):  # interleaved
         tb.append(run_single(bare, cert, steps, rep, 0.1))
         ta.append(run_single(governed, cert, steps, rep, 0.1))
         tv.append(run_single(governed, cert, steps, rep, -1.0))
+        if prev is not None:
+            oa.append(run_single(prev, cert, steps, rep, 0.1))
+            ov.append(run_single(prev, cert, steps, rep, -1.0))
     b, a, v = best(tb), best(ta), best(tv)
     print(f"bare env step (policy forward included): {b[0] * 1e6:.1f} us")
     print(
@@ -112,20 +133,33 @@ def single_env(cert: Any, steps: int, repeats: int) -> None:
         f"governed, r = -1 (paper scenario):        {v[0] * 1e6:.1f} us = {v[0] / b[0]:.2f}x bare "
         f"(target <= 2x; interventions {v[1]}/{steps})"
     )
+    if prev is not None:
+        a_old, v_old = best(oa), best(ov)
+        print(
+            f"  old governor: r = 0.1 {a_old[0] * 1e6:.1f} us = {a_old[0] / b[0]:.2f}x bare, "
+            f"r = -1 {v_old[0] * 1e6:.1f} us = {v_old[0] / b[0]:.2f}x bare"
+        )
 
 
-def vector_env(cert: Any, n: int, steps: int, repeats: int) -> None:
+def vector_env(cert: Any, n: int, steps: int, repeats: int, old: Any = None) -> None:
     net = cert.network
     kw = {"setpoint_change_prob": 0.01, "x0_range": 0.01, "reference_range": (-0.1, 0.1)}
     vb = LinearTrackingVectorEnv(num_envs=n, max_episode_steps=500, **kw)
     vg = VectorReferenceGovernorWrapper(
         LinearTrackingVectorEnv(num_envs=n, max_episode_steps=500, **kw), cert, network=net
     )
-    tb, tg, tv = [], [], []
+    vo = None
+    if old is not None:
+        vo = old.VectorReferenceGovernorWrapper(
+            LinearTrackingVectorEnv(num_envs=n, max_episode_steps=500, **kw), cert, network=net
+        )
+    tb, tg, tv, to = [], [], [], []
     for _ in range(repeats):
         tb.append(run_vector(vb, net, steps, None))
         tg.append(run_vector(vg, net, steps, None))
         tv.append(run_vector(vg, net, steps, -1.0))
+        if vo is not None:
+            to.append(run_vector(vo, net, steps, None))
     b, g, v = best(tb), best(tg), best(tv)
     print(f"vector env, {n} envs, bare step:   {b[0] * 1e6:.0f} us ({b[0] / n * 1e9:.0f} ns/env-step)")
     print(
@@ -136,6 +170,9 @@ def vector_env(cert: Any, n: int, steps: int, repeats: int) -> None:
         f"vector env, governed, all r = -1:         {v[0] * 1e6:.0f} us = {v[0] / b[0]:.2f}x bare "
         f"({v[1]:.1f} sub-envs projected per step, {v[2]} uncertified)"
     )
+    if vo is not None:
+        o = best(to)
+        print(f"  old governor, jumps in [-0.1, 0.1]: {o[0] * 1e6:.0f} us = {o[0] / b[0]:.2f}x bare")
 
 
 def construction(cert: Any, repeats: int) -> None:
@@ -160,13 +197,15 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--num-envs", type=int, default=1024)
+    p.add_argument("--compare-with", metavar="OLD.py", help="an earlier governor module to time as well")
     args = p.parse_args()
+    old = None if args.compare_with is None else load_old(args.compare_with)
     cert = certificate()
     lo, hi = cert.reference_range
     print(f"certificate: shipped network, Thm 3 range [{lo[0]:+.4f}, {hi[0]:+.4f}]")
     construction(cert, args.repeats)
-    single_env(cert, args.steps, args.repeats)
-    vector_env(cert, args.num_envs, max(args.steps // 20, 50), args.repeats)
+    single_env(cert, args.steps, args.repeats, old)
+    vector_env(cert, args.num_envs, max(args.steps // 20, 50), args.repeats, old)
 
 
 if __name__ == "__main__":

@@ -146,3 +146,46 @@ def test_batched_fast_path_is_sound_and_matches_the_general_path(cert, gov, seed
     res = gov.batch(xt, r)
     assert res.certified.all()
     assert all(cert.level(xt[i], res.applied[i]) <= 1.0 for i in range(r.size))
+
+
+#: the single-file governor before issue 13 (for the comparison test)
+OLD_COMMIT = "379de46"
+
+
+@pytest.fixture(scope="module")
+def old_governor(tmp_path_factory):
+    """The pre-issue-13 implementation, from the repository's history (skipped without git)."""
+    import importlib.util
+    import pathlib
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(
+            ["git", "show", f"{OLD_COMMIT}:gym_nntrack/governor.py"],
+            cwd=root, capture_output=True, check=True, text=True, timeout=30,
+        ).stdout  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        pytest.skip("the old implementation is not available (no git history)")
+    path = tmp_path_factory.mktemp("old") / "old_governor.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("old_governor", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["old_governor"] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), request=st.floats(-2.0, 2.0))
+def test_matches_the_old_implementation(cert, gov, old_governor, seed, request):
+    """Same certificate, same state: the new answer is admissible and at least as close as the old."""
+    old = old_governor.ReferenceGovernor(cert)
+    xt = state(cert, seed)
+    new_res, old_res = gov(xt, request), old(xt, request)
+    assert new_res.certified and cert.level(xt, new_res.applied) <= 1.0
+    if old_res.certified:
+        tol = 256 * EPS * gov.table.scale
+        assert abs(new_res.applied[0] - request) <= abs(old_res.applied[0] - request) + tol
+        assert abs(new_res.applied[0] - old_res.applied[0]) <= tol
