@@ -47,6 +47,14 @@ def _check_out(path: str | None, suffix: str) -> str:
     return path
 
 
+def _save_model(model: Any, path: str) -> None:
+    """``model.save`` to ``path`` atomically (an interrupted save leaves an old file intact)."""
+    from gym_nntrack._atomic import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        model.save(fh)
+
+
 def _threads(n: int) -> None:
     import torch
 
@@ -102,7 +110,7 @@ def train_imitation(args: argparse.Namespace) -> int:
     kwargs = policy_kwargs("ppo", args.net_arch)
     model = sb3.PPO("MlpPolicy", env, seed=args.seed, device="cpu", policy_kwargs=kwargs)
     model.policy.load_state_dict(policy.state_dict())
-    model.save(out)
+    _save_model(model, out)
     print(
         f"behaviour cloning: {len(data)} samples, MSE {res.initial_loss:.4g} -> {res.final_loss:.4g} "
         f"({len(res.dataset_sizes)} round(s)); saved {out}"
@@ -150,7 +158,7 @@ def train_rl(args: argparse.Namespace) -> int:
         checkpoint_freq=args.checkpoint_freq,
         progress_bar=not args.no_progress,
     )
-    model.save(out)
+    _save_model(model, out)
     print(f"trained {args.algo} for {args.timesteps} steps; saved {out}")
     return 0
 

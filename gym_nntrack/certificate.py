@@ -27,6 +27,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gym_nntrack._atomic import write_text
 from gym_nntrack.bounds import Sectors, certificate_sectors
 from gym_nntrack.lmi import (
     THEOREMS,
@@ -609,10 +610,9 @@ class Certificate:
         return json.dumps(self.to_dict(), indent=indent, allow_nan=False)
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the certificate as JSON."""
-        with open(path, "w", encoding="utf-8") as fh:
-            fh.write(self.to_json())
-            fh.write("\n")
+        """Write the certificate as JSON, atomically (a failure leaves an existing file intact)."""
+        text = self.to_json() + "\n"  # serialise first: an error here writes nothing
+        write_text(path, text)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Certificate:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gym_nntrack._atomic import atomic_write
 from gym_nntrack.activations import Activation, get_activation
 from gym_nntrack.plant import as_matrix
 
@@ -277,7 +278,11 @@ class Network:
 
     # ----------------------------------------------------------------- files
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the ``.npz`` network file (see module docstring)."""
+        """Write the ``.npz`` network file (see module docstring), atomically.
+
+        Like :func:`numpy.savez`, ``.npz`` is appended to a path without that suffix. A failure
+        leaves an existing file intact.
+        """
         arrays: dict[str, np.ndarray] = {}
         for i, (W, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             arrays[f"W{i}"] = W
@@ -285,7 +290,11 @@ class Network:
         arrays["activations"] = np.array([a.spec for a in self.activations], dtype=str)
         if self.Hx is not None:
             arrays["Hx"], arrays["Hr"] = self.Hx, self.Hr
-        np.savez(path, **arrays)
+        target = os.fspath(path)
+        if not target.endswith(".npz"):
+            target += ".npz"
+        with atomic_write(target, "wb") as fh:
+            np.savez(fh, **arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Network:

@@ -6,11 +6,14 @@ errata of DESIGN.md section 1 applied (``C = [1 0]``, ``B_c = [0; 1/(m L^2)]``).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from gym_nntrack._atomic import atomic_write
 
 __all__ = ["Plant", "pendulum", "as_matrix"]
 
@@ -168,8 +171,16 @@ class Plant:
             raise ValueError(f"plant file {path!r}: {exc}") from exc
 
     def save(self, path: str) -> None:
-        """Write ``A``, ``B``, ``C``, ``Ts`` to an ``.npz`` file."""
-        np.savez(path, A=self.A, B=self.B, C=self.C, Ts=np.array(self.Ts))
+        """Write ``A``, ``B``, ``C``, ``Ts`` to an ``.npz`` file, atomically.
+
+        Like :func:`numpy.savez`, ``.npz`` is appended to a path without that suffix. A failure
+        leaves an existing file intact.
+        """
+        target = os.fspath(path)
+        if not target.endswith(".npz"):
+            target += ".npz"
+        with atomic_write(target, "wb") as fh:
+            np.savez(fh, A=self.A, B=self.B, C=self.C, Ts=np.array(self.Ts))
 
     def __repr__(self) -> str:
         return f"Plant(n_x={self.n_x}, n_u={self.n_u}, Ts={self.Ts})"

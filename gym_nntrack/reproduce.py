@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from gym_nntrack._atomic import save_figure, write_text
 from gym_nntrack.certificate import Certificate, to_jsonable
 from gym_nntrack.certify import certify
 from gym_nntrack.network import Network
@@ -251,7 +252,7 @@ def reproduce(
 
 def _write(out: Path, results: dict[str, Any]) -> None:
     """Strict JSON (non-finite numbers as strings, like certificate files)."""
-    (out / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False))
+    write_text(out / "results.json", json.dumps(to_jsonable(results), indent=2, allow_nan=False))
 
 
 def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: dict) -> None:
@@ -305,5 +306,5 @@ def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: d
     ax.set_title("reference governor, request r = -1")
     ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    save_figure(fig, path, dpi=130)
     plt.close(fig)

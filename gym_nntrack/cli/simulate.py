@@ -77,7 +77,9 @@ def run(args: argparse.Namespace) -> int:
         t = np.arange(1, len(ys) + 1) * 0.02
         axes = plot_time_series(t, ys, req, app, us)
         axes[0].figure.tight_layout()
-        axes[0].figure.savefig(args.plot, dpi=120)
+        from gym_nntrack._atomic import save_figure
+
+        save_figure(axes[0].figure, args.plot, dpi=120)
         plt.close(axes[0].figure)
         print(f"wrote {args.plot}")
     return 1 if terminated else 0
