@@ -38,7 +38,7 @@ from gym_nntrack.lmi import (
     region_slack,
 )
 from gym_nntrack.loop import TrackingLoop
-from gym_nntrack.network import Network, NetworkFormatError
+from gym_nntrack.network import Network
 from gym_nntrack.plant import Plant
 
 __all__ = [
@@ -46,13 +46,29 @@ __all__ = [
     "CertificateError",
     "CertificateFormatError",
     "STATUSES",
+    "PAPER_RULE_STATUS",
+    "PAPER_RULE_WARNING",
+    "MAX_CERTIFICATE_BYTES",
+    "MAX_JSON_DEPTH",
     "FORMAT_VERSION",
     "ellipse_points",
     "to_jsonable",
 ]
 
 FloatArray = NDArray[np.float64]
-STATUSES = ("certified", "infeasible", "not_certified")
+STATUSES = ("certified", "certified_paper_rule", "infeasible", "not_certified")
+#: status of a Thm 3 result with the paper's sector rule whose LMIs hold: NOT a certificate
+PAPER_RULE_STATUS = "certified_paper_rule"
+#: the loud line printed with every paper-rule result
+PAPER_RULE_WARNING = (
+    "WARNING: sectors='paper' (the paper's Thm 3 chords about v*(r_nom)) are UNSOUND for r != r_nom: "
+    "this is NOT a stability certificate (the LMIs hold for the printed rule only; kept to reproduce "
+    "the paper)"
+)
+#: largest certificate file read by :meth:`Certificate.load` (bytes)
+MAX_CERTIFICATE_BYTES = 256 * 2**20
+#: deepest JSON nesting accepted in a certificate file (a valid one nests at most 5 deep)
+MAX_JSON_DEPTH = 32
 SECTOR_RULES = ("global", "sound", "paper", "sound-tight")
 FORMAT_VERSION = 1
 _EQ_TOL = 1e-9
@@ -152,6 +168,14 @@ class Certificate:
             raise ValueError(f"unknown status {self.status!r}")
         if self.sectors not in SECTOR_RULES:
             raise ValueError(f"unknown sector rule {self.sectors!r}")
+        paper = self.theorem == "reference-set" and self.sectors == "paper"
+        if self.status == "certified" and paper:
+            raise ValueError(
+                f"a result with the paper's sector rule cannot be 'certified' (use {PAPER_RULE_STATUS!r}: "
+                "the rule is unsound for r != r_nom)"
+            )
+        if self.status == PAPER_RULE_STATUS and not paper:
+            raise ValueError(f"status {PAPER_RULE_STATUS!r} is for Thm 3 with sectors='paper' only")
         for name in ("P", "Q", "lam", "d", "reference", "r_nom", "x_star", "alpha", "beta", "v_lo", "v_hi"):
             setattr(self, name, _arr(getattr(self, name)))
         self.k_xi = np.array(self.k_xi, dtype=np.float64)
@@ -163,8 +187,21 @@ class Certificate:
     # ----------------------------------------------------------- properties
     @property
     def certified(self) -> bool:
-        """True only for a verified certificate (status ``"certified"``)."""
+        """True only for a verified certificate (status ``"certified"``).
+
+        False for ``"certified_paper_rule"``: its LMIs hold, but for sectors that are not sound.
+        """
         return self.status == "certified"
+
+    @property
+    def lmis_hold(self) -> bool:
+        """True when the stored matrices passed the checks: ``"certified"`` or ``"certified_paper_rule"``."""
+        return self.status in ("certified", PAPER_RULE_STATUS)
+
+    @property
+    def paper_rule(self) -> bool:
+        """True for the paper's (unsound) Thm 3 sector rule (:data:`PAPER_RULE_WARNING`)."""
+        return self.theorem == "reference-set" and self.sectors == "paper"
 
     @cached_property
     def loop(self) -> TrackingLoop:
@@ -200,10 +237,11 @@ class Certificate:
 
         Thm 3: ``r_nom -+ sqrt(diag(Q^-1))`` (the r-extent of ``E_PQ``), shrunk by a relative
         ``1e-12`` so that the end points themselves pass :meth:`contains` despite rounding; Thm 2: ``(r, r)``;
-        Thm 1: ``(-inf, inf)``. NaN when nothing is certified.
+        Thm 1: ``(-inf, inf)``. NaN when nothing is certified. For ``"certified_paper_rule"``
+        it is the range the paper's (unsound) rule claims, for the reproduction table only.
         """
         n_r = self.plant.n_r
-        if not self.certified:
+        if not self.lmis_hold:
             return np.full(n_r, np.nan), np.full(n_r, np.nan)
         if self.theorem == "global":
             return np.full(n_r, -np.inf), np.full(n_r, np.inf)
@@ -556,8 +594,12 @@ class Certificate:
         Raises
         ------
         CertificateError
-            If the status is not ``"certified"`` or any check fails, naming the check.
+            If the status is not ``"certified"`` or any check fails, naming the check. A
+            ``"certified_paper_rule"`` result is refused after its checks (the rule is unsound).
         """
+        if self.status == PAPER_RULE_STATUS:
+            self.margins = self._check()
+            raise CertificateError(f"not a certificate: status {self.status}. {PAPER_RULE_WARNING}")
         if not self.certified:
             raise CertificateError(f"not a certificate: status {self.status} ({self.reason})")
         margins = self._check()
@@ -616,96 +658,168 @@ class Certificate:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Certificate:
-        """Inverse of :meth:`to_dict`; checks the network hash and the fingerprint.
+        """Inverse of :meth:`to_dict`; checks the network hash, the fingerprint and every derived field.
+
+        Authoritative fields (the claim, checked by :meth:`verify` from first principles):
+        ``theorem``, ``status``, ``plant``, ``network``, ``k_xi``, ``integrator``, ``P``, ``Q``,
+        ``lambda``, ``d``, ``reference``, ``r_nom``, ``x_star``, ``rho``, ``sectors``, ``alpha``,
+        ``beta``, ``boxes``. Derived fields, recomputed here and refused on a mismatch:
+        ``certified``, ``reference_range``, ``network_sha256``, ``trace_P``, ``log_det_P``,
+        ``fingerprint_sha256`` and (when the matrices pass the checks) ``margins``, which are
+        then replaced by the recomputed values. Informational only (never trusted, never part
+        of a claim): ``reason``, ``objective``, ``q_weight``, ``eps``, ``solver``,
+        ``solve_time_s``, ``time_s``.
 
         Raises
         ------
         CertificateError
-            Missing keys, a network that does not match ``network_sha256``, or matrices that
-            do not match the recorded fingerprint, or (status "certified") a failed :meth:`verify`.
+            (:class:`CertificateFormatError` for malformed data, naming the field.) Missing keys,
+            a network that does not match ``network_sha256``, matrices that do not match the
+            recorded fingerprint, a derived field that does not match, or (status
+            "certified" or "certified_paper_rule") failed checks.
         """
         if not isinstance(data, dict):
             raise CertificateFormatError("a certificate file holds one JSON object")
-        if "network" not in data:
-            raise CertificateFormatError("certificate lacks the key 'network'")
-        try:
-            net = Network.from_dict(data["network"])
-        except (KeyError, TypeError, NetworkFormatError) as exc:
-            raise CertificateFormatError(f"certificate network is invalid: {exc}") from exc
-        if data.get("network_sha256") != net.sha256():
-            raise CertificateError(
-                "network_sha256 does not match the stored network (the weights were changed or the "
-                "hash is wrong)"
+        if data.get("format_version", FORMAT_VERSION) != FORMAT_VERSION:
+            raise CertificateFormatError(
+                f"certificate field 'format_version' is {data.get('format_version')!r}; this version "
+                f"reads {FORMAT_VERSION}"
             )
         try:
-            pl = data["plant"]
-            plant = Plant.from_dict({k: _dec(v) for k, v in pl.items()})
-            boxes = data.get("boxes") or {}
-            cert = cls(
-                theorem=data["theorem"],
-                status=data["status"],
-                reason=str(data.get("reason", "")),
-                plant=plant,
-                network=net,
-                k_xi=_dec(data["k_xi"]),
-                integrator=bool(data.get("integrator", True)),
-                P=_dec(data.get("P")),
-                Q=_dec(data.get("Q")),
-                lam=_dec(data.get("lambda")),
-                d=_dec(data.get("d")),
-                reference=_dec(data.get("reference")),
-                r_nom=_dec(data.get("r_nom")),
-                x_star=_dec(data.get("x_star")),
-                rho=None if data.get("rho") is None else float(data["rho"]),
-                sectors=data.get("sectors", "global"),
-                alpha=_dec(data.get("alpha")),
-                beta=_dec(data.get("beta")),
-                v_lo=_dec(boxes.get("v_lo")),
-                v_hi=_dec(boxes.get("v_hi")),
-                objective=data.get("objective", "trace"),
-                q_weight=float(data.get("q_weight", 1.0)),
-                eps=float(_dec(data.get("eps", 0.0))),
-                solver=dict(data.get("solver") or {}),
-                margins={k: float(_dec(v)) for k, v in (data.get("margins") or {}).items()},
-                time_s=float(_dec(data.get("time_s", float("nan")))),
-                fingerprint=str(data["fingerprint_sha256"]),
-            )
-        except KeyError as exc:
-            raise CertificateFormatError(f"certificate lacks the key {exc.args[0]!r}") from exc
-        except (TypeError, ValueError, AttributeError) as exc:
-            if isinstance(exc, CertificateError):
-                raise
+            cert = cls._from_fields(data)
+        except CertificateError:
+            raise
+        except (
+            TypeError,
+            ValueError,
+            AttributeError,
+            ArithmeticError,
+            IndexError,
+            np.linalg.LinAlgError,
+        ) as exc:
             raise CertificateFormatError(f"certificate data is invalid: {exc}") from exc
         if cert.fingerprint != cert._compute_fingerprint():
             raise CertificateError(
                 "the certificate's matrices, sectors or plant do not match its fingerprint (tampered?)"
             )
-        if cert.certified:
-            # the fingerprint is an unkeyed hash: it catches accidents, not forgery, so a file
-            # that claims "certified" is re-checked from its network and plant before use
-            cert.verify()
+        # the fingerprint is an unkeyed hash: it catches accidents, not forgery, so a file whose
+        # matrices are claimed to pass is re-checked from its network and plant before use
+        if cert.lmis_hold:
+            try:
+                fresh = cert._check()
+            except CertificateError:
+                raise
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                raise CertificateError(f"the certificate cannot be checked: {exc}") from exc
+            _same_margins(cert.margins, fresh)
+            cert.margins = fresh
+        _check_derived(cert, data)
         return cert
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> Certificate:
+    def _from_fields(cls, data: dict[str, Any]) -> Certificate:
+        """Build the certificate from the JSON fields, naming the field on every error."""
+        if "network" not in data:
+            raise CertificateFormatError("certificate lacks the key 'network'")
+        try:
+            net = Network.from_dict(data["network"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CertificateFormatError(f"certificate field 'network' is invalid: {exc}") from exc
+        if data.get("network_sha256") != net.sha256():
+            raise CertificateError(
+                "network_sha256 does not match the stored network (the weights were changed or the "
+                "hash is wrong)"
+            )
+        for key in ("plant", "theorem", "status", "k_xi", "fingerprint_sha256"):
+            if key not in data:
+                raise CertificateFormatError(f"certificate lacks the key {key!r}")
+        pl = _typed(data, "plant", dict)
+        missing = [k for k in ("A", "B", "C", "Ts") if k not in pl]
+        if missing:
+            raise CertificateFormatError(f"certificate field 'plant' lacks {', '.join(missing)}")
+        try:
+            plant = Plant.from_dict({k: _dec(pl[k], f"plant.{k}") for k in ("A", "B", "C", "Ts")})
+        except ValueError as exc:
+            if isinstance(exc, CertificateError):
+                raise
+            raise CertificateFormatError(f"certificate field 'plant' is invalid: {exc}") from exc
+        boxes = _typed(data, "boxes", dict, {})
+        fields: dict[str, Any] = {
+            "theorem": _typed(data, "theorem", str),
+            "status": _typed(data, "status", str),
+            "reason": _typed(data, "reason", str, ""),
+            "integrator": _typed(data, "integrator", bool, True),
+            "sectors": _typed(data, "sectors", str, "global"),
+            "objective": _typed(data, "objective", str, "trace"),
+            "solver": dict(_typed(data, "solver", dict, {})),
+            "fingerprint": _typed(data, "fingerprint_sha256", str),
+            "k_xi": _dec(data["k_xi"], "k_xi"),
+        }
+        for name, key in (
+            ("P", "P"),
+            ("Q", "Q"),
+            ("lam", "lambda"),
+            ("d", "d"),
+            ("reference", "reference"),
+            ("r_nom", "r_nom"),
+            ("x_star", "x_star"),
+            ("alpha", "alpha"),
+            ("beta", "beta"),
+        ):
+            fields[name] = _dec(data.get(key), key)
+        fields["v_lo"] = _dec(boxes.get("v_lo"), "boxes.v_lo")
+        fields["v_hi"] = _dec(boxes.get("v_hi"), "boxes.v_hi")
+        for name in ("rho", "q_weight", "eps", "time_s"):
+            default = {"q_weight": 1.0, "eps": 0.0, "time_s": float("nan"), "rho": None}[name]
+            val = data.get(name, default)
+            fields[name] = None if val is None else _scalar(val, name)
+        margins = _typed(data, "margins", dict, {})
+        fields["margins"] = {str(k): _scalar(v, f"margins.{k}") for k, v in margins.items()}
+        try:
+            return cls(plant=plant, network=net, **fields)
+        except ValueError as exc:
+            raise CertificateFormatError(f"certificate data is invalid: {exc}") from exc
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], max_bytes: int | None = None) -> Certificate:
         """Read a certificate JSON file (see :meth:`from_dict` for the checks).
 
         A file whose status is ``"certified"`` is verified (:meth:`verify`, solver-independent)
         while loading, so a loaded certificate is never trusted on its status string alone.
+        Files above ``max_bytes`` (default :data:`MAX_CERTIFICATE_BYTES`) or nested deeper than
+        :data:`MAX_JSON_DEPTH` are refused before parsing.
 
         Raises
         ------
         CertificateError
-            Unreadable or invalid file, hash or fingerprint mismatch, missing fingerprint, or a
-            "certified" certificate that fails verification.
+            For every bad file: unreadable or invalid file (:class:`CertificateFormatError`),
+            hash or fingerprint mismatch, a derived field that does not match, or a "certified"
+            certificate that fails verification.
         """
+        p = os.fspath(path)
+        limit = MAX_CERTIFICATE_BYTES if max_bytes is None else int(max_bytes)
         try:
-            with open(path, encoding="utf-8") as fh:
-                data = json.load(fh)
+            size = os.path.getsize(p)
+            if size > limit:
+                raise CertificateFormatError(
+                    f"certificate {p!r} has {size:,} bytes, above the limit of {limit:,} bytes"
+                )
+            with open(p, encoding="utf-8") as fh:
+                text = fh.read()
         except FileNotFoundError as exc:
-            raise CertificateFormatError(f"certificate file not found: {os.fspath(path)!r}") from exc
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise CertificateFormatError(f"cannot read certificate {os.fspath(path)!r}: {exc}") from exc
+            raise CertificateFormatError(f"certificate file not found: {p!r}") from exc
+        except (OSError, UnicodeDecodeError) as exc:
+            raise CertificateFormatError(f"cannot read certificate {p!r}: {exc}") from exc
+        depth = json_depth(text)
+        if depth > MAX_JSON_DEPTH:
+            raise CertificateFormatError(
+                f"certificate {p!r} nests JSON {depth} levels deep (limit {MAX_JSON_DEPTH}): "
+                "not a certificate"
+            )
+        try:
+            data = json.loads(text, parse_constant=_refuse_constant)
+        except (ValueError, RecursionError) as exc:
+            raise CertificateFormatError(f"cannot read certificate {p!r}: {exc}") from exc
         return cls.from_dict(data)
 
     def __repr__(self) -> str:
@@ -765,8 +879,8 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
-def _dec(obj: Any) -> Any:
-    """Inverse of the non-finite encoding of :func:`to_jsonable`, as float arrays."""
+def _dec(obj: Any, name: str = "value") -> Any:
+    """Inverse of the non-finite encoding of :func:`to_jsonable`, as float arrays (field ``name``)."""
     if obj is None:
         return None
 
@@ -776,7 +890,99 @@ def _dec(obj: Any) -> Any:
         if isinstance(v, str):
             if v in ("inf", "-inf", "nan"):
                 return float(v)
-            raise ValueError(f"unexpected string {v!r} in numeric data")
+            raise CertificateFormatError(
+                f"certificate field {name!r}: unexpected string {v!r:.40} in numeric data"
+            )
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise CertificateFormatError(
+                f"certificate field {name!r}: expected numbers, got {type(v).__name__} {v!r:.40}"
+            )
         return v
 
-    return np.array(conv(obj), dtype=np.float64)
+    try:
+        return np.array(conv(obj), dtype=np.float64)
+    except CertificateFormatError:
+        raise
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise CertificateFormatError(f"certificate field {name!r}: not a numeric array ({exc})") from exc
+
+
+def _scalar(obj: Any, name: str) -> float:
+    arr = _dec(obj, name)
+    if arr.ndim != 0:
+        raise CertificateFormatError(f"certificate field {name!r} must be one number, got shape {arr.shape}")
+    return float(arr)
+
+
+_MISSING = object()
+
+
+def _typed(data: dict[str, Any], key: str, kind: type, default: Any = _MISSING) -> Any:
+    """``data[key]`` checked to be a ``kind`` (``default`` when absent or null)."""
+    val = data.get(key)
+    if val is None:
+        if default is _MISSING:
+            raise CertificateFormatError(f"certificate lacks the key {key!r}")
+        return default
+    if not isinstance(val, kind):
+        raise CertificateFormatError(
+            f"certificate field {key!r} must be a {kind.__name__}, got {type(val).__name__}"
+        )
+    return val
+
+
+def _refuse_constant(token: str) -> Any:
+    raise CertificateFormatError(
+        f"non-standard JSON constant {token} (certificates write 'inf'/'nan' strings)"
+    )
+
+
+def json_depth(text: str) -> int:
+    """Deepest nesting of ``[``/``{`` in the JSON ``text`` (strings skipped), without parsing it."""
+    import re
+
+    stripped = re.sub(r'"(?:[^"\\]|\\.)*"', '""', text)
+    raw = np.frombuffer(stripped.encode("utf-8", "replace"), dtype=np.uint8)
+    step = np.isin(raw, (ord("["), ord("{"))).astype(np.int64) - np.isin(raw, (ord("]"), ord("}")))
+    return int(np.cumsum(step).max()) if step.size else 0
+
+
+def _close(a: Any, b: Any) -> bool:
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-9, atol=1e-12, equal_nan=True))
+
+
+def _same_margins(stored: dict[str, float], fresh: dict[str, float]) -> None:
+    """Stored margins must be the recomputed ones (up to rounding across platforms)."""
+    for key, val in stored.items():
+        if key not in fresh:
+            raise CertificateError(
+                f"certificate field 'margins' has {key!r}, which the checks do not compute"
+            )
+        ref = fresh[key]
+        if not np.isclose(val, ref, rtol=1e-6, atol=1e-9 * max(1.0, abs(ref))):
+            raise CertificateError(
+                f"certificate field 'margins.{key}' is {val:.12g}, the checks give {ref:.12g} (tampered?)"
+            )
+
+
+def _check_derived(cert: Certificate, data: dict[str, Any]) -> None:
+    """Refuse a stored derived field that differs from the value recomputed from the claim."""
+    if "certified" in data and data["certified"] is not cert.certified:
+        raise CertificateError(
+            f"certificate field 'certified' is {data['certified']!r} but the status is {cert.status!r}"
+        )
+    if data.get("reference_range") is not None:
+        lo, hi = cert.reference_range
+        stored = _dec(data["reference_range"], "reference_range")
+        if not _close(stored, np.stack([lo, hi])):
+            raise CertificateError(
+                "certificate field 'reference_range' does not match the range recomputed from Q and r_nom "
+                f"({np.round(lo, 9).tolist()} .. {np.round(hi, 9).tolist()})"
+            )
+    for key, fresh in (("trace_P", cert.trace_P), ("log_det_P", cert.log_det_P)):
+        if data.get(key) is not None or fresh is not None:
+            stored = None if data.get(key) is None else _scalar(data[key], key)
+            if (stored is None) != (fresh is None) or (stored is not None and not _close(stored, fresh)):
+                raise CertificateError(f"certificate field {key!r} does not match P ({fresh!r})")

@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gym_nntrack.bounds import Sectors, certificate_sectors
-from gym_nntrack.certificate import Certificate, CertificateError
+from gym_nntrack.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certificate, CertificateError
 from gym_nntrack.lmi import (
     DEFAULT_EPS,
     OBJECTIVES,
@@ -516,11 +516,13 @@ def _solve_once(
             failures.append(f"{label} (passes the independent checks)")
             fallback = fallback or dataclasses.replace(draft, margins=margins, fingerprint="")
             continue
+        paper = base["theorem"] == "reference-set" and base["sectors"] == "paper"
         return dataclasses.replace(
             draft,
-            status="certified",
+            status=PAPER_RULE_STATUS if paper else "certified",
             reason=f"{name} LMIs solved ({solver}: optimal) and verified independently"
-            + (f" (attempt {attempt + 1}; earlier: {'; '.join(failures)})" if failures else ""),
+            + (f" (attempt {attempt + 1}; earlier: {'; '.join(failures)})" if failures else "")
+            + (f". {PAPER_RULE_WARNING}" if paper else ""),
             margins=margins,
             fingerprint="",
         )

@@ -20,8 +20,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack._atomic import atomic_write
+from gym_nntrack._npzio import NpzFormatError, read_npz
 from gym_nntrack.activations import Activation, get_activation
-from gym_nntrack.plant import as_matrix
+from gym_nntrack.plant import as_matrix, real_array
 
 __all__ = ["Network", "NetworkFormatError", "default_network", "default_network_path"]
 
@@ -65,7 +66,7 @@ class Network:
         try:
             Ws = tuple(as_matrix(W, f"W{i}") for i, W in enumerate(self.weights))
             bs = tuple(
-                as_matrix(np.ravel(np.asarray(b, dtype=np.float64)), f"b{i}", ndim=1)
+                as_matrix(np.ravel(real_array(b, f"b{i}")), f"b{i}", ndim=1)
                 for i, b in enumerate(self.biases)
             )
         except ValueError as exc:
@@ -75,6 +76,10 @@ class Network:
         if len(bs) != len(Ws):
             raise NetworkFormatError(f"{len(Ws)} weight matrices but {len(bs)} bias vectors")
         for i, (W, b) in enumerate(zip(Ws, bs, strict=True)):
+            if W.size == 0:
+                raise NetworkFormatError(
+                    f"W{i} has shape {W.shape}: every layer needs at least one neuron and one input"
+                )
             if b.shape[0] != W.shape[0]:
                 raise NetworkFormatError(f"b{i} has {b.shape[0]} entries, W{i} has {W.shape[0]} rows")
             if i > 0 and W.shape[1] != Ws[i - 1].shape[0]:
@@ -265,16 +270,30 @@ class Network:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Network:
         """Inverse of :meth:`to_dict`."""
+        if not isinstance(data, dict):
+            raise NetworkFormatError(f"network data must be an object, got {type(data).__name__}")
         try:
-            return cls(
-                tuple(np.asarray(W, dtype=np.float64) for W in data["weights"]),
-                tuple(np.asarray(b, dtype=np.float64) for b in data["biases"]),
-                tuple(data.get("activations") or ()),
-                data.get("Hx"),
-                data.get("Hr"),
-            )
+            weights, biases = data["weights"], data["biases"]
         except KeyError as exc:
             raise NetworkFormatError(f"network data lacks {exc.args[0]!r}") from exc
+        acts = data.get("activations") or ()
+        for name, val in (("weights", weights), ("biases", biases), ("activations", acts)):
+            if not isinstance(val, list | tuple):
+                raise NetworkFormatError(f"network field {name!r} must be a list, got {type(val).__name__}")
+        if not all(isinstance(a, str) for a in acts):
+            raise NetworkFormatError("network field 'activations' must hold activation names (strings)")
+        try:
+            return cls(
+                tuple(real_array(W, f"W{i}") for i, W in enumerate(weights)),
+                tuple(real_array(b, f"b{i}") for i, b in enumerate(biases)),
+                tuple(acts),
+                None if data.get("Hx") is None else real_array(data["Hx"], "Hx"),
+                None if data.get("Hr") is None else real_array(data["Hr"], "Hr"),
+            )
+        except NetworkFormatError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise NetworkFormatError(str(exc)) from exc
 
     # ----------------------------------------------------------------- files
     def save(self, path: str | os.PathLike[str]) -> None:
@@ -297,22 +316,23 @@ class Network:
             np.savez(fh, **arrays)
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> Network:
+    def load(cls, path: str | os.PathLike[str], max_bytes: int | None = None) -> Network:
         """Read and validate an ``.npz`` network file.
+
+        The array headers are checked before any data is read (:func:`gym_nntrack._npzio.read_npz`):
+        real dtypes only (text for ``activations``), declared sizes within ``max_bytes``
+        (default :data:`gym_nntrack._npzio.DEFAULT_MAX_BYTES`, 256 MiB).
 
         Raises
         ------
         NetworkFormatError
-            Unreadable file, missing or extra layers, shapes that do not chain, non-finite
-            values, unknown activations.
+            No such file; unreadable, truncated or corrupt file, a non-real or oversized array,
+            missing or extra layers, shapes that do not chain, non-finite values, unknown activations.
         """
         try:
-            with np.load(path, allow_pickle=False) as data:
-                files = {k: data[k] for k in data.files}
-        except FileNotFoundError as exc:
-            raise NetworkFormatError(f"network file not found: {os.fspath(path)!r}") from exc
-        except (OSError, ValueError, EOFError) as exc:
-            raise NetworkFormatError(f"cannot read network file {os.fspath(path)!r}: {exc}") from exc
+            files = read_npz(path, "network", max_bytes, text_arrays=("activations",))
+        except (NpzFormatError, FileNotFoundError) as exc:
+            raise NetworkFormatError(str(exc)) from exc
         n_layers = 0
         while f"W{n_layers}" in files:
             n_layers += 1

@@ -14,10 +14,40 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack._atomic import atomic_write
+from gym_nntrack._npzio import read_npz
 
-__all__ = ["Plant", "pendulum", "as_matrix"]
+__all__ = ["Plant", "pendulum", "as_matrix", "real_array"]
 
 FloatArray = NDArray[np.float64]
+
+
+def real_array(value: ArrayLike, name: str) -> FloatArray:
+    """``value`` as a float64 array, refusing everything that is not real numbers.
+
+    Complex values are refused (never silently made real), as are text, bytes, ``None``,
+    objects and ragged nested lists; booleans and integers are converted.
+
+    Raises
+    ------
+    ValueError
+        Naming ``name`` and the problem.
+    """
+    if isinstance(value, str | bytes):
+        raise ValueError(f"{name} must be numeric (real numbers), got text {value!r:.40}")
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a numeric (rectangular, real) array: {exc}") from exc
+    if arr.dtype.kind == "c":
+        raise ValueError(f"{name} has complex values; only real numbers are accepted")
+    if arr.dtype.kind not in "biuf":
+        raise ValueError(f"{name} must be numeric (real numbers), got dtype {arr.dtype.str} ({_sample(arr)})")
+    return np.array(arr, dtype=np.float64)
+
+
+def _sample(arr: np.ndarray) -> str:
+    flat = arr.reshape(-1)
+    return "empty" if flat.size == 0 else f"first entry {flat[0]!r:.40}"
 
 
 def as_matrix(value: ArrayLike, name: str, ndim: int = 2) -> FloatArray:
@@ -28,10 +58,7 @@ def as_matrix(value: ArrayLike, name: str, ndim: int = 2) -> FloatArray:
     ValueError
         Naming ``name`` when the value is not numeric, has the wrong rank or is not finite.
     """
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be numeric, got {value!r}") from exc
+    arr = real_array(value, name)
     if ndim == 2 and arr.ndim < 2:
         arr = np.atleast_2d(arr)
     if arr.ndim != ndim:
@@ -69,6 +96,8 @@ class Plant:
         A = as_matrix(self.A, "A")
         B = as_matrix(self.B, "B")
         C = as_matrix(self.C, "C")
+        if A.size == 0:
+            raise ValueError(f"A has shape {A.shape}: a plant needs at least one state")
         if A.shape[0] != A.shape[1]:
             raise ValueError(f"A must be square, got shape {A.shape}")
         n_x = A.shape[0]
@@ -147,24 +176,32 @@ class Plant:
         missing = [k for k in ("A", "B", "C", "Ts") if k not in data]
         if missing:
             raise ValueError(f"plant data lacks {', '.join(missing)} (needs A, B, C, Ts)")
-        ts = np.asarray(data["Ts"], dtype=np.float64)
+        ts = real_array(data["Ts"], "Ts")
         if ts.size != 1:
             raise ValueError(f"plant Ts must be a scalar sampling time, got shape {ts.shape}")
         return cls(data["A"], data["B"], data["C"], float(ts.reshape(())))
 
     @classmethod
-    def load(cls, path: str) -> Plant:
-        """Load a plant from an ``.npz`` file with arrays ``A``, ``B``, ``C`` and ``Ts``."""
+    def load(cls, path: str | os.PathLike[str], max_bytes: int | None = None) -> Plant:
+        """Load a plant from an ``.npz`` file with arrays ``A``, ``B``, ``C`` and ``Ts``.
+
+        The headers are checked before reading (:func:`gym_nntrack._npzio.read_npz`: real
+        dtypes, declared sizes within ``max_bytes``).
+
+        Raises
+        ------
+        ValueError
+            No such file; an unreadable, corrupt, non-real or oversized file, or an invalid
+            plant, naming the array.
+        """
+        path = os.fspath(path)
         try:
-            data = np.load(path, allow_pickle=False)
+            arrays = read_npz(path, "plant", max_bytes)
         except FileNotFoundError as exc:
-            raise ValueError(f"plant file not found: {path!r}") from exc
-        except (OSError, EOFError, ValueError) as exc:
-            raise ValueError(f"cannot read plant file {path!r} (expected an .npz with A, B, C, Ts)") from exc
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise ValueError(f"plant file {path!r} is a single array, expected an .npz with A, B, C, Ts")
-        with data:
-            arrays = {k: data[k] for k in data.files}
+            raise ValueError(str(exc)) from exc
+        extra = sorted(set(arrays) - {"A", "B", "C", "Ts"})
+        if extra:
+            raise ValueError(f"plant file {path!r}: unexpected arrays {extra} (needs A, B, C, Ts)")
         try:
             return cls.from_dict(arrays)
         except ValueError as exc:

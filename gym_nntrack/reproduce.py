@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from gym_nntrack._atomic import save_figure, write_text
-from gym_nntrack.certificate import Certificate, to_jsonable
+from gym_nntrack.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certificate, to_jsonable
 from gym_nntrack.certify import certify
 from gym_nntrack.network import Network
 
@@ -35,7 +35,7 @@ def _row(name: str, sectors: str, cert: Certificate, wall: float) -> dict[str, A
     """One table row (and ``results.json`` entry) of a certificate, as measured."""
     lo, hi = cert.reference_range
     # certified states: the Thm 2 ellipsoid, the union of the Thm 3 ellipses over the references
-    volume = cert.state_volume() if cert.certified and cert.theorem != "global" else None
+    volume = cert.state_volume() if cert.lmis_hold and cert.theorem != "global" else None
     d = None if cert.d is None else np.atleast_1d(cert.d).tolist()
     return {
         "theorem": name,
@@ -43,6 +43,7 @@ def _row(name: str, sectors: str, cert: Certificate, wall: float) -> dict[str, A
         "objective": cert.objective,
         "status": cert.status,
         "certified": bool(cert.certified),
+        "lmis_hold": bool(cert.lmis_hold),
         "reason": cert.reason,
         "d": d,
         "trace_P": float(np.trace(cert.P)) if cert.P is not None else None,
@@ -143,27 +144,37 @@ def governor_scenario(
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    """The results table as fixed-width text."""
-    head = f"{'theorem':<24}{'sectors':<8}{'objective':<10}{'d':>10}  {'status':<14}"
+    """The results table as fixed-width text.
+
+    A row with the paper's (unsound) Thm 3 rule shows its status ``certified_paper_rule`` and
+    the values the rule claims, marked ``*``, with :data:`PAPER_RULE_WARNING` below the table.
+    """
+    head = f"{'theorem':<24}{'sectors':<8}{'objective':<10}{'d':>10}  {'status':<22}"
     head += f"{'trace P':>10}{'volume':>10}  {'reference range':<20}{'solve [s]':>10}"
     lines = [head, "-" * len(head)]
     for row in rows:
         d = row["d"]
         d_txt = "-" if d is None else (f"{d[0]:.3f}" if len(set(np.round(d, 6))) == 1 else "per-neuron")
-        tr = "-" if row["trace_P"] is None or not row["certified"] else f"{row['trace_P']:.4g}"
+        shown = row["certified"] or row.get("lmis_hold", False)
+        tr = "-" if row["trace_P"] is None or not shown else f"{row['trace_P']:.4g}"
         vol = "-" if row["volume"] is None else f"{row['volume']:.3g}"
         lo, hi = row["reference_range"]
-        if not row["certified"]:
+        paper = row["status"] == PAPER_RULE_STATUS
+        if not shown:
             rr = "-"
         elif np.isinf(lo[0]):
             rr = "all r"
         else:
             rr = f"[{lo[0]:+.3f}, {hi[0]:+.3f}]"
         lines.append(
-            f"{row['theorem']:<24}{row['sectors']:<8}{row['objective']:<10}{d_txt:>10}  {row['status']:<14}"
+            f"{row['theorem']:<24}{row['sectors'] + ('*' if paper else ''):<8}"
+            f"{row['objective']:<10}{d_txt:>10}"
+            f"  {row['status']:<22}"
             f"{tr:>10}{vol:>10}"
             f"  {rr:<20}{row['solve_time_s']:>10.4f}"
         )
+    if any(row["status"] == PAPER_RULE_STATUS for row in rows):
+        lines.append(f"* {PAPER_RULE_WARNING}")
     return "\n".join(lines)
 
 

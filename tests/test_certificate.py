@@ -90,7 +90,9 @@ def test_verify_rejects_wrong_sectors_or_d() -> None:
     with pytest.raises(CertificateError, match="do not match"):
         forge(cert, d=cert.d * 1.5).verify()
     with pytest.raises(CertificateError, match="do not match"):
-        forge(cert, sectors="paper").verify()  # the label decides how they are recomputed
+        forge(cert, sectors="paper", status="certified_paper_rule").verify()  # the label decides the rule
+    with pytest.raises(ValueError, match="cannot be 'certified'"):
+        forge(cert, sectors="paper")  # a paper-rule result is never labelled certified
 
 
 def test_non_certificates_do_not_verify() -> None:

@@ -18,6 +18,7 @@ from _certify_nets import (
 )
 
 from gym_nntrack import Network, Plant, certify, input_maps, pendulum
+from gym_nntrack.certificate import CertificateError
 from gym_nntrack.lmi import LMISolution
 
 certify_mod = importlib.import_module("gym_nntrack.certify")  # the package exports the function
@@ -68,12 +69,18 @@ def test_thm3_reference_range_and_monte_carlo(sectors: str) -> None:
     _, kxi = lqr_gains()
     net = saturated_net(layer2=(0.8, 1.2), gamma=0.7)
     cert = certify(net, theorem="reference-set", d=0.345, k_xi=kxi, sectors=sectors, objective="range")
-    assert cert.certified, cert.reason
+    assert cert.lmis_hold, cert.reason
+    assert cert.certified == (sectors == "sound")  # the paper's rule is never "certified"
     assert cert.sectors == sectors and cert.Q is not None
     lo, hi = cert.reference_range
     assert lo[0] < 0.0 < hi[0] and hi[0] - lo[0] > 1e-3
     np.testing.assert_allclose(hi - 0.0, 1 / np.sqrt(cert.Q[0, 0]))
-    cert.verify()
+    if sectors == "paper":
+        assert cert.status == "certified_paper_rule" and "UNSOUND" in cert.reason
+        with pytest.raises(CertificateError, match="UNSOUND"):
+            cert.verify()
+    else:
+        cert.verify()
     _monte_carlo(cert, seed=2)
 
 
@@ -291,7 +298,7 @@ def test_paper_sectors_can_be_unsound_the_default_is_not() -> None:
     net = Network.load(AUTHORS)
     d = [0.2196, 0.2196, 0.1819, 0.1653, 0.1653]
     paper = certify(net, theorem="reference-set", d=d, sectors="paper", objective="range")
-    assert paper.certified and paper.sectors == "paper"
+    assert paper.status == "certified_paper_rule" and not paper.certified and paper.sectors == "paper"
     assert certify(net, theorem="reference-set", d=d, objective="range").status != "certified"
     xt0, r = boundary_points(paper, 3000, 0)
     xts, _ = paper.loop.simulate(paper.network, xt0, r, 400)

@@ -126,6 +126,8 @@ def test_lowrank_is_certified_only_when_optimal_and_verified(name: str) -> None:
     if got.certified:
         assert got.solver["status"] == "optimal"
         got.verify()
+    elif got.status == "certified_paper_rule":  # LMIs hold for the (unsound) paper rule
+        assert got.solver["status"] == "optimal" and "UNSOUND" in got.reason
     else:
         assert got.status == "not_certified" and got.reason
 

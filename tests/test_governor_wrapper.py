@@ -141,8 +141,8 @@ def test_unsound_or_unverified_certificates_refused(cert):
     paper = gym_nntrack.certify(
         cert.network, theorem="reference-set", d=0.3, r_nom=0.0, k_xi=1.0, q_weight=100.0, sectors="paper"
     )
-    assert paper.certified  # the paper's sectors certify this network, and are still refused
-    with pytest.raises(ValueError, match="not sound"):
+    assert paper.lmis_hold and not paper.certified  # the paper's sectors pass the LMIs, still refused
+    with pytest.raises(ValueError, match="not certified|not sound"):
         ReferenceGovernor(paper)
     import dataclasses
 

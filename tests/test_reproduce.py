@@ -51,7 +51,11 @@ def test_table_matches_fresh_certificates(run):
     thm1 = gym_nntrack.certify(net, theorem="global")
     assert results["theorem1"]["status"] == thm1.status
     text = format_table(results["table"])
-    assert text.count("\n") == len(results["table"]) + 1
+    paper = results["theorem3_paper_sectors"]
+    assert paper["status"] != "certified" and not paper["certified"]  # the unsound rule never is
+    footnote = int(paper["status"] == "certified_paper_rule")
+    assert text.count("\n") == len(results["table"]) + 1 + footnote
+    assert ("UNSOUND" in text) == bool(footnote)
     for row in results["table"]:
         assert row["status"] in text
 

@@ -54,6 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _error(command: str, message: str) -> None:
+    """Print ``nntrack COMMAND: error: MESSAGE`` as exactly one line on stderr."""
+    line = " ".join(part.strip() for part in message.splitlines() if part.strip())
+    print(f"nntrack {command}: error: {line}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``nntrack`` console script."""
     parser = build_parser()
@@ -64,7 +70,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except (UsageError, ValueError, FileNotFoundError, OSError) as exc:
-        print(f"nntrack {args.command}: error: {exc}", file=sys.stderr)
+        _error(args.command, str(exc) or type(exc).__name__)
+        return 2
+    except MemoryError as exc:
+        _error(args.command, f"out of memory ({exc or 'MemoryError'}); see the size limits in the README")
+        return 2
+    except RecursionError as exc:
+        _error(args.command, f"input nested too deeply ({exc})")
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -1,7 +1,10 @@
 """``nntrack certify`` and ``nntrack verify``: certificates from the command line.
 
-Exit codes: ``certify`` 0 certified, 1 not certified (infeasible / failed), 2 bad input;
-``verify`` 0 verified, 1 verification failed, 2 unreadable file.
+Exit codes: ``certify`` 0 certified, 1 not certified (infeasible / failed / time limit / the
+paper's unsound rule, status ``certified_paper_rule``), 2 bad input; ``verify`` 0 verified, 1
+verification failed or not a certificate (including ``certified_paper_rule``), 2 unreadable or
+malformed file. A paper-rule result always prints :data:`gym_nntrack.certificate.PAPER_RULE_WARNING`
+to stderr.
 """
 
 from __future__ import annotations
@@ -72,20 +75,39 @@ def register(sub: argparse._SubParsersAction) -> None:
         "primal-dual interior-point method); every result is verified independently",
     )
     p.add_argument("--plant", metavar="FILE.npz", default=None, help="plant arrays A, B, C, Ts")
+    p.add_argument(
+        "--max-input-mb",
+        type=float,
+        default=None,
+        metavar="MB",
+        help="size limit of the arrays of the network and plant files, checked from their headers "
+        "before reading (default 256 MiB)",
+    )
     p.add_argument("-o", "--output", metavar="CERT.json", default=None, help="write the certificate")
     p.add_argument("--json", action="store_true", help="print the certificate as one JSON object")
     p.set_defaults(func=run_certify)
 
     v = sub.add_parser("verify", help="check a certificate JSON file independently of any solver")
     v.add_argument("certificate", metavar="CERT.json")
+    v.add_argument(
+        "--max-input-mb", type=float, default=None, metavar="MB", help="file size limit (default 256 MiB)"
+    )
     v.add_argument("--json", action="store_true", help="print the result as one JSON object")
     v.set_defaults(func=run_verify)
 
 
-def _load_network(spec: str) -> Any:
+def _max_bytes(mb: float | None) -> int | None:
+    if mb is None:
+        return None
+    if not (np.isfinite(mb) and mb > 0):
+        raise ValueError("--max-input-mb must be a positive number")
+    return int(mb * 2**20)
+
+
+def _load_network(spec: str, max_bytes: int | None = None) -> Any:
     from gym_nntrack.network import Network, default_network
 
-    return default_network() if spec == "default" else Network.load(spec)
+    return default_network() if spec == "default" else Network.load(spec, max_bytes=max_bytes)
 
 
 def _k_xi(values: list[float], n_r: int) -> Any:
@@ -103,14 +125,15 @@ def _k_xi(values: list[float], n_r: int) -> Any:
     raise ValueError(f"--k-xi takes {counts} for this plant (n_r = {n_r}), got {arr.size}")
 
 
-def _load_plant(path: str | None) -> Any:
+def _load_plant(path: str | None, max_bytes: int | None = None) -> Any:
     from gym_nntrack.plant import Plant, pendulum
 
-    return pendulum() if path is None else Plant.load(path)
+    return pendulum() if path is None else Plant.load(path, max_bytes=max_bytes)
 
 
 def run_certify(args: argparse.Namespace) -> int:
     """Certify; print a summary (or the JSON) and return the exit code."""
+    from gym_nntrack.certificate import PAPER_RULE_WARNING
     from gym_nntrack.certify import certify
 
     if args.d is not None and not (np.isfinite(args.d) and args.d > 0):
@@ -121,8 +144,9 @@ def run_certify(args: argparse.Namespace) -> int:
         raise ValueError("--objective range applies to --theorem reference-set only")
     if args.no_integrator and args.theorem == "reference-set":
         raise ValueError("--theorem reference-set needs the integrator (drop --no-integrator)")
-    network = _load_network(args.network)
-    plant = _load_plant(args.plant)
+    limit = _max_bytes(args.max_input_mb)
+    network = _load_network(args.network, limit)
+    plant = _load_plant(args.plant, limit)
     k_xi = _k_xi(args.k_xi, plant.n_r)
     cert = certify(
         network,
@@ -140,6 +164,8 @@ def run_certify(args: argparse.Namespace) -> int:
     )
     if args.output:
         cert.save(args.output)
+    if cert.paper_rule and cert.lmis_hold:
+        print(PAPER_RULE_WARNING, file=sys.stderr)
     if args.json:
         sys.stdout.write(cert.to_json(indent=None) + "\n")
     else:
@@ -174,10 +200,19 @@ def run_certify(args: argparse.Namespace) -> int:
 
 def run_verify(args: argparse.Namespace) -> int:
     """Verify a certificate file; 0 verified, 1 failed, 2 unreadable."""
-    from gym_nntrack.certificate import Certificate, CertificateError, CertificateFormatError
+    from gym_nntrack.certificate import (
+        PAPER_RULE_STATUS,
+        PAPER_RULE_WARNING,
+        Certificate,
+        CertificateError,
+        CertificateFormatError,
+    )
 
     try:
-        cert = Certificate.load(args.certificate)  # a "certified" file is verified while loading
+        # a "certified" file is verified while loading, and its derived fields recomputed
+        cert = Certificate.load(args.certificate, max_bytes=_max_bytes(args.max_input_mb))
+        if cert.status == PAPER_RULE_STATUS:
+            print(PAPER_RULE_WARNING, file=sys.stderr)
         margins = cert.verify()
     except CertificateFormatError as exc:  # unreadable or malformed: bad input
         raise ValueError(str(exc)) from exc

@@ -251,6 +251,8 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         if xt is None:
             raise RuntimeError("call reset() before step()")
         if type(action) is not np.ndarray or action.dtype.kind != "f":
+            if np.iscomplexobj(action):
+                raise ValueError(f"action must be real, got complex values {action!r}")
             try:
                 action = np.asarray(action, dtype=np.float64)
             except (TypeError, ValueError) as exc:

@@ -219,6 +219,8 @@ class LinearTrackingVectorEnv(
         xt = self._require_state()
         task = self.task
         N = self.num_envs
+        if np.iscomplexobj(actions):
+            raise ValueError("actions must be real, got complex values")
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != (N, task.n_u):
             raise ValueError(f"actions must have shape ({N}, {task.n_u}), got {a.shape}")
