@@ -134,7 +134,7 @@ def train_rl(args: argparse.Namespace) -> int:
     if args.bc:
         from agents.export import load_model
 
-        bc_policy = load_model(args.bc).policy
+        bc_policy = load_model(args.bc, trust=getattr(args, "trust_model", False)).policy
     cert = net = None
     if args.governor:
         from gym_nntrack.certificate import Certificate
@@ -168,16 +168,18 @@ def export(args: argparse.Namespace) -> int:
     from agents.export import export_policy, load_model
 
     out = _check_out(args.output, ".npz")
-    model = load_model(args.model)
+    trust = bool(getattr(args, "trust_model", False))
+    model = load_model(args.model, trust=trust)
     obs = args.observation or observation_of(model)
     vn = None
     if args.vecnormalize:
         from agents.export import load_vecnormalize
 
-        vn = load_vecnormalize(args.vecnormalize)
+        vn = load_vecnormalize(args.vecnormalize, trust=trust)
     net = export_policy(model.policy, INPUT_MODE[obs], vecnormalize=vn)
     net.save(out)
-    print(f"exported {args.model} ({type(model).__name__}, observation {obs}) -> {out}: {net!r}")
+    kind = getattr(model, "algorithm", type(model).__name__).upper()
+    print(f"exported {args.model} ({kind}, observation {obs}) -> {out}: {net!r}")
     print(f"sha256 {net.sha256()}")
     return 0
 
@@ -198,7 +200,7 @@ def evaluate(args: argparse.Namespace) -> int:
     else:
         from agents.export import load_model
 
-        controller = load_model(target)
+        controller = load_model(target, trust=bool(getattr(args, "trust_model", False)))
         obs = obs or observation_of(controller)
     if args.episodes < 1:
         raise UsageError("--episodes must be positive")

@@ -11,6 +11,8 @@ the paper's NN form (section 2.1), so the certificate of Thm 1-3 covers the depl
 - **SAC / TD3**: the actor's ``latent_pi`` + ``mu`` (SAC) or ``mu`` (TD3), then ``tanh``
   squashing as a hidden layer and the rescaling ``low + (a + 1)(high - low)/2`` folded into
   the output layer.
+- **Loading** never runs code from the file unless ``trust=True`` (``--trust-model``):
+  :mod:`agents.safe_load` rebuilds standard policies from the JSON data and the weights.
 - **VecNormalize**: ``clip((obs - mean) / sqrt(var + eps), -c, c)`` is an affine first layer
   with a ``hardtanh(-c, c)`` activation (exact everywhere); with ``clip_obs = inf`` the
   affine map is folded into ``W0``.
@@ -23,11 +25,11 @@ The network input is the env observation; ``Hx``, ``Hr`` are set from the observ
 from __future__ import annotations
 
 import os
-import zipfile
 from typing import Any
 
 import numpy as np
 
+from agents.safe_load import algorithm_of, load_model_safely, load_vecnormalize_safely, read_model_zip
 from gym_nntrack.loop import InputMode, input_maps
 from gym_nntrack.network import Network
 from gym_nntrack.plant import Plant, pendulum
@@ -171,27 +173,29 @@ def export_policy(
     return net
 
 
-def detect_algorithm(path: str | os.PathLike[str]) -> str:
+def detect_algorithm(path: str | os.PathLike[str], trust: bool = False) -> str:
     """Algorithm (``"ppo"``, ``"a2c"``, ``"sac"``, ``"td3"``) of a saved SB3 model ``.zip``.
 
     Reads the saved policy class (SAC/TD3 policies) and, for actor-critic policies, the
-    PPO-only ``clip_range`` entry.
+    PPO-only ``clip_range`` entry. Without ``trust`` only the readable JSON is used (nothing
+    is unpickled, :mod:`agents.safe_load`); with ``trust`` SB3 unpickles the class.
 
     Raises
     ------
-    ValueError
-        When the file is not an SB3 model of a supported algorithm.
+    FileNotFoundError, ValueError
+        When the file is not an SB3 model of a supported algorithm
+        (:class:`agents.safe_load.UntrustedModelError` when it needs ``trust``).
     """
+    path = os.fspath(path)
+    data, zf = read_model_zip(path)
+    zf.close()
+    if not trust:
+        return algorithm_of(data, repr(path))
     from stable_baselines3.common.policies import ActorCriticPolicy
     from stable_baselines3.common.save_util import load_from_zip_file
     from stable_baselines3.sac.policies import SACPolicy
     from stable_baselines3.td3.policies import TD3Policy
 
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"model file not found: {path!r}")
-    if not zipfile.is_zipfile(path):
-        raise ValueError(f"{path!r} is not an SB3 model (.zip)")
     data, _, _ = load_from_zip_file(path, load_data=True, print_system_info=False)
     cls = (data or {}).get("policy_class")
     if not isinstance(cls, type):
@@ -205,11 +209,25 @@ def detect_algorithm(path: str | os.PathLike[str]) -> str:
     raise ValueError(f"{path!r}: unsupported policy class {cls.__name__}")
 
 
-def load_model(path: str | os.PathLike[str]) -> Any:
-    """Load a saved SB3 model, detecting its algorithm (:func:`detect_algorithm`)."""
+def load_model(path: str | os.PathLike[str], trust: bool = False) -> Any:
+    """Load a saved SB3 model.
+
+    Without ``trust`` (the default) nothing from the file is executed: the policy is rebuilt
+    from the JSON data and ``policy.pth`` (``torch.load(weights_only=True)``) as a
+    :class:`agents.safe_load.LoadedModel` (``.policy``, ``.predict``, ``.observation_space``).
+    With ``trust=True`` (``--trust-model``) SB3's loader runs, which unpickles -- and so
+    executes -- the objects stored in the file; needed for custom policies only.
+
+    Raises
+    ------
+    agents.safe_load.UntrustedModelError
+        Without ``trust``, for a model that cannot be rebuilt without running its code.
+    """
+    if not trust:
+        return load_model_safely(path)
     import stable_baselines3 as sb3
 
-    algo = detect_algorithm(path)
+    algo = detect_algorithm(path, trust=True)
     return getattr(sb3, algo.upper()).load(os.fspath(path), device="cpu")
 
 
@@ -218,23 +236,33 @@ def export_model(
     mode: InputMode = "state_reference",
     plant: Plant | None = None,
     vecnormalize: str | os.PathLike[str] | None = None,
+    trust: bool = False,
 ) -> Network:
-    """Export a saved SB3 model ``.zip`` (and optional saved VecNormalize) to a Network."""
-    model = load_model(path)
-    vn = None if vecnormalize is None else load_vecnormalize(vecnormalize)
+    """Export a saved SB3 model ``.zip`` (and optional saved VecNormalize) to a Network.
+
+    ``trust`` as in :func:`load_model` and :func:`load_vecnormalize`.
+    """
+    model = load_model(path, trust=trust)
+    vn = None if vecnormalize is None else load_vecnormalize(vecnormalize, trust=trust)
     return export_policy(model.policy, mode=mode, plant=plant, vecnormalize=vn)
 
 
-def load_vecnormalize(path: str | os.PathLike[str]) -> Any:
+def load_vecnormalize(path: str | os.PathLike[str], trust: bool = False) -> Any:
     """Read a file written by ``VecNormalize.save`` (a pickle of the wrapper without its env).
 
-    Only load files you trust: unpickling runs code.
+    Without ``trust`` a restricted unpickler reads the statistics only (numpy arrays and
+    record stand-ins, :func:`agents.safe_load.load_vecnormalize_safely`); any other pickled
+    global is refused. With ``trust=True`` the file is unpickled normally (runs code: only
+    for files you trust).
 
     Raises
     ------
     FileNotFoundError, ValueError
-        Missing file; a file that is not a saved VecNormalize.
+        Missing file; a file that is not a saved VecNormalize
+        (:class:`agents.safe_load.UntrustedModelError` when it needs ``trust``).
     """
+    if not trust:
+        return load_vecnormalize_safely(path)
     import pickle
 
     vpath = os.fspath(path)

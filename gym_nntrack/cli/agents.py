@@ -30,6 +30,13 @@ def _common(p: argparse.ArgumentParser, obs_default: str | None = "state") -> No
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
 
 
+_TRUST_HELP = (
+    "allow running code stored in the model file (SB3's cloudpickle, the VecNormalize pickle); "
+    "without it the policy is rebuilt from the file's JSON and weights only and nothing from the "
+    "file is executed. Use only for files you trust (custom policies need it)"
+)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``train`` (with ``imitation`` and ``rl``), ``export`` and ``evaluate``."""
     train = sub.add_parser("train", help="train an NN controller (imitation of the MPC, or RL)")
@@ -67,6 +74,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     rl.add_argument("--checkpoint-freq", type=int, default=10_000)
     rl.add_argument("--no-progress", action="store_true", help="no progress bar")
     rl.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: tiny networks)")
+    rl.add_argument("--trust-model", action="store_true", help="for --bc: " + _TRUST_HELP)
     rl.set_defaults(func=_lazy("train_rl"))
 
     ex = sub.add_parser("export", help="export an SB3 model .zip exactly to a network .npz")
@@ -76,6 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ex.add_argument(
         "--observation", choices=("state", "output_error"), default=None, help="default: from the policy"
     )
+    ex.add_argument("--trust-model", action="store_true", help=_TRUST_HELP)
     ex.set_defaults(func=_lazy("export"))
 
     ev = sub.add_parser("evaluate", help="tracking metrics of a model .zip, a network .npz or 'default'")
@@ -83,4 +92,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(ev, obs_default=None)
     ev.add_argument("--episodes", type=int, default=20)
     ev.add_argument("--reference-range", type=float, nargs=2, metavar=("LO", "HI"), default=None)
+    ev.add_argument("--trust-model", action="store_true", help=_TRUST_HELP)
     ev.set_defaults(func=_lazy("evaluate"))
