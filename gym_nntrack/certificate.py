@@ -957,27 +957,31 @@ def _same_margins(stored: dict[str, float], fresh: dict[str, float]) -> None:
     """Stored margins must be the recomputed ones (up to rounding across platforms)."""
     for key, val in stored.items():
         if key not in fresh:
-            raise CertificateError(
+            raise CertificateFormatError(
                 f"certificate field 'margins' has {key!r}, which the checks do not compute"
             )
         ref = fresh[key]
         if not np.isclose(val, ref, rtol=1e-6, atol=1e-9 * max(1.0, abs(ref))):
-            raise CertificateError(
+            raise CertificateFormatError(
                 f"certificate field 'margins.{key}' is {val:.12g}, the checks give {ref:.12g} (tampered?)"
             )
 
 
 def _check_derived(cert: Certificate, data: dict[str, Any]) -> None:
-    """Refuse a stored derived field that differs from the value recomputed from the claim."""
+    """Refuse a stored derived field that differs from the value recomputed from the claim.
+
+    An inconsistent file is malformed (:class:`CertificateFormatError`, exit code 2 of
+    ``nntrack verify``), whatever its claim.
+    """
     if "certified" in data and data["certified"] is not cert.certified:
-        raise CertificateError(
+        raise CertificateFormatError(
             f"certificate field 'certified' is {data['certified']!r} but the status is {cert.status!r}"
         )
     if data.get("reference_range") is not None:
         lo, hi = cert.reference_range
         stored = _dec(data["reference_range"], "reference_range")
         if not _close(stored, np.stack([lo, hi])):
-            raise CertificateError(
+            raise CertificateFormatError(
                 "certificate field 'reference_range' does not match the range recomputed from Q and r_nom "
                 f"({np.round(lo, 9).tolist()} .. {np.round(hi, 9).tolist()})"
             )
@@ -985,4 +989,4 @@ def _check_derived(cert: Certificate, data: dict[str, Any]) -> None:
         if data.get(key) is not None or fresh is not None:
             stored = None if data.get(key) is None else _scalar(data[key], key)
             if (stored is None) != (fresh is None) or (stored is not None and not _close(stored, fresh)):
-                raise CertificateError(f"certificate field {key!r} does not match P ({fresh!r})")
+                raise CertificateFormatError(f"certificate field {key!r} does not match P ({fresh!r})")

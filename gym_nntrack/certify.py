@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from gym_nntrack import limits
 from gym_nntrack.bounds import Sectors, certificate_sectors
 from gym_nntrack.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certificate, CertificateError
 from gym_nntrack.lmi import (
@@ -196,6 +197,8 @@ def certify(
     eps: float = DEFAULT_EPS,
     solver: str = "auto",
     solver_options: dict[str, Any] | None = None,
+    time_limit: float | None = None,
+    memory_budget: float | None = None,
 ) -> Certificate:
     """Certify a network controller with Thm 1, 2 or 3 of the paper.
 
@@ -258,6 +261,12 @@ def certify(
         Clarabel settings (``"clarabel"``), ``cvxpy.Problem.solve`` keywords (``"cvxpy"``) or
         :func:`gym_nntrack.sdp.solve_lowrank` keywords (``"lowrank"``); they need an explicit
         ``solver`` (not ``"auto"``).
+    time_limit : float, optional
+        Wall-clock limit in seconds (:mod:`gym_nntrack.limits`): when it passes the result is
+        ``"not_certified"`` with a reason starting ``"time limit"``.
+    memory_budget : float, optional
+        Bytes (default :data:`gym_nntrack.limits.DEFAULT_MEMORY_BUDGET`, 4 GiB): a network
+        whose estimated peak memory is above it is refused before anything is allocated.
 
     Returns
     -------
@@ -269,8 +278,45 @@ def certify(
     ------
     ValueError
         Bad arguments, a plant without offset-free steady state, no regulation equilibrium,
-        a network that does not fit the plant.
+        a network that does not fit the plant, an estimated memory above ``memory_budget``
+        (:class:`gym_nntrack.limits.ResourceLimitError`).
     """
+    with limits.deadline(time_limit):
+        cert = _certify(
+            network, theorem, d, reference, r_nom, integrator, sectors, objective, plant, k_xi,
+            optimize_d, q_weight, eps, solver, solver_options, memory_budget,
+        )  # fmt: skip
+        timed_out = limits.expired()
+    if timed_out and cert.status == "not_certified":
+        cert = dataclasses.replace(
+            cert,
+            status="not_certified",
+            reason=f"{limits.TIME_LIMIT_REASON} of {float(time_limit):g} s reached after {cert.time_s:.3g} s "
+            f"({cert.reason})",
+            fingerprint="",
+        )
+    return cert
+
+
+def _certify(
+    network: Network,
+    theorem: str,
+    d: ArrayLike | None,
+    reference: ArrayLike | None,
+    r_nom: ArrayLike | None,
+    integrator: bool,
+    sectors: str,
+    objective: str,
+    plant: Plant | None,
+    k_xi: ArrayLike,
+    optimize_d: bool | str,
+    q_weight: float,
+    eps: float,
+    solver: str,
+    solver_options: dict[str, Any] | None,
+    memory_budget: float | None,
+) -> Certificate:
+    """:func:`certify` inside its deadline (arguments as there)."""
     t_start = time.perf_counter()
     if theorem not in THEOREMS:
         raise ValueError(f"unknown theorem {theorem!r}; use one of {', '.join(THEOREMS)}")
@@ -308,6 +354,7 @@ def certify(
     if auto:
         solver = DEFAULT_SOLVER if loop.n_xt + net.n_neurons <= AUTO_LOWRANK_ABOVE else "lowrank"
     backend = "cvxpy" if objective == "logdet" else solver
+    limits.check_memory(loop.n_xt, net.n_neurons, plant.n_r, theorem, backend, memory_budget)
     structure_problem = _problem(net, loop, theorem, backend)
     n_r = plant.n_r
     n1 = net.layer_sizes[0]
@@ -440,6 +487,12 @@ def _solve_once(
         ladder = _LADDER + ((True, 300.0, None, {}),)
     lowrank = isinstance(prob, StructureSDP) and not prob.recentres
     for attempt, (scaled, mult, recenter, settings) in enumerate(ladder):
+        if limits.expired():
+            failures.append(limits.TIME_LIMIT_REASON)
+            last = last or Certificate(
+                status="not_certified", reason="", solver={}, eps=float(eps), **sec_fields, **base
+            )
+            break
         cur_eps = float(eps) * mult
         if lowrank:
             if (scaled, mult) in tried:
@@ -448,6 +501,9 @@ def _solve_once(
             rung_opts = opts
         else:
             rung_opts = {**_CLARABEL_TOLERANCES, **settings, **opts}
+            left = limits.remaining()
+            if left is not None:
+                rung_opts["time_limit"] = max(left, 1e-3)
         sol = prob.solve(
             sec,
             d,

@@ -56,6 +56,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from gym_nntrack import limits
+
 __all__ = [
     "LMIBlock",
     "LMIProblem",
@@ -1260,6 +1262,9 @@ def solve_primal_dual(
         info.update(margin=margin, margin_updates=0)
     status, iters = "max_iterations", 0
     for it in range(1, max_iter + 1):
+        if limits.expired():  # certify(..., time_limit=...)
+            status = "max_time"
+            break
         iters = it
         AX = D.a_op(X)
         rp = c - AX

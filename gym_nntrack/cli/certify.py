@@ -83,6 +83,21 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="size limit of the arrays of the network and plant files, checked from their headers "
         "before reading (default 256 MiB)",
     )
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        metavar="S",
+        help="wall-clock limit in seconds: when it passes the result is not_certified (reason 'time "
+        "limit'), exit 1",
+    )
+    p.add_argument(
+        "--memory-budget",
+        type=float,
+        default=None,
+        metavar="GB",
+        help="refuse (exit 2) before allocating when the estimated peak memory is above GB GiB (default 4)",
+    )
     p.add_argument("-o", "--output", metavar="CERT.json", default=None, help="write the certificate")
     p.add_argument("--json", action="store_true", help="print the certificate as one JSON object")
     p.set_defaults(func=run_certify)
@@ -94,6 +109,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     v.add_argument("--json", action="store_true", help="print the result as one JSON object")
     v.set_defaults(func=run_verify)
+
+
+def _positive(value: float, flag: str) -> float:
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{flag} must be a positive number")
+    return float(value)
 
 
 def _max_bytes(mb: float | None) -> int | None:
@@ -138,6 +159,8 @@ def run_certify(args: argparse.Namespace) -> int:
 
     if args.d is not None and not (np.isfinite(args.d) and args.d > 0):
         raise ValueError("--d must be a positive number")
+    if args.time_limit is not None:
+        _positive(args.time_limit, "--time-limit")
     if args.sectors == "sound-tight" and args.theorem != "reference-set":
         raise ValueError("--sectors sound-tight applies to --theorem reference-set only")
     if args.objective == "range" and args.theorem != "reference-set":
@@ -161,6 +184,10 @@ def run_certify(args: argparse.Namespace) -> int:
         k_xi=k_xi,
         optimize_d=args.optimize_d,
         solver=args.solver,
+        time_limit=args.time_limit,
+        memory_budget=None
+        if args.memory_budget is None
+        else _positive(args.memory_budget, "--memory-budget") * 2**30,
     )
     if args.output:
         cert.save(args.output)
