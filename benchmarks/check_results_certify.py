@@ -59,8 +59,8 @@ def row(name: str, net: Network, kw: dict[str, Any]) -> str:
     t0 = time.perf_counter()
     c = certify(net, **kw)
     wall = time.perf_counter() - t0
-    out = f"{name:34s} {c.status:14s} attempt {c.solver.get('attempt')} {c.solver.get('backend')}"
-    if c.certified:
+    out = f"{name:34s} {c.status:20s} attempt {c.solver.get('attempt')} {c.solver.get('backend')}"
+    if c.lmis_hold:  # certified, or certified_paper_rule (the paper's unsound rule, never certified)
         out += f" trP {c.trace_P:.7g} logdetP {c.log_det_P:.4f}"
         if c.theorem == "reference-set":
             lo, hi = c.reference_range

@@ -142,7 +142,7 @@ def _check_members(
         if total > limit:
             raise NpzFormatError(
                 f"{label} declares shape {shape} ({nbytes:,} bytes): the arrays of the file exceed the "
-                f"size limit of {limit:,} bytes (raise it with max_bytes= or --max-input-mb)"
+                f"size limit of {limit:,} bytes (raise it with max_bytes= or nntrack certify --max-input-mb)"
             )
         if info.file_size < offset + nbytes:
             raise NpzFormatError(
