@@ -47,6 +47,14 @@ def _check_out(path: str | None, suffix: str) -> str:
     return path
 
 
+def _save_model(model: Any, path: str) -> None:
+    """``model.save`` to ``path`` atomically (an interrupted save leaves an old file intact)."""
+    from gym_nntrack._atomic import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        model.save(fh)
+
+
 def _threads(n: int) -> None:
     import torch
 
@@ -102,7 +110,7 @@ def train_imitation(args: argparse.Namespace) -> int:
     kwargs = policy_kwargs("ppo", args.net_arch)
     model = sb3.PPO("MlpPolicy", env, seed=args.seed, device="cpu", policy_kwargs=kwargs)
     model.policy.load_state_dict(policy.state_dict())
-    model.save(out)
+    _save_model(model, out)
     print(
         f"behaviour cloning: {len(data)} samples, MSE {res.initial_loss:.4g} -> {res.final_loss:.4g} "
         f"({len(res.dataset_sizes)} round(s)); saved {out}"
@@ -114,18 +122,6 @@ def train_imitation(args: argparse.Namespace) -> int:
         net.save(args.network)
         print(f"exported network {args.network} sha256 {net.sha256()}")
     return 0
-
-
-def _save_model(model: Any, out: str) -> None:
-    """``model.save`` to a temporary file beside ``out``, then an atomic rename."""
-    d, base = os.path.split(os.path.abspath(out))
-    tmp = os.path.join(d, f".{base}.{os.getpid()}.tmp.zip")
-    try:
-        model.save(tmp)
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _rl_config(args: argparse.Namespace) -> Any:
@@ -140,7 +136,7 @@ def _rl_config(args: argparse.Namespace) -> Any:
     if args.bc:
         from agents.export import load_model
 
-        bc_policy = load_model(args.bc).policy
+        bc_policy = load_model(args.bc, trust=args.trust_model).policy
     if args.governor:
         from gym_nntrack.certificate import Certificate
 
@@ -197,21 +193,23 @@ def export(args: argparse.Namespace) -> int:
     from agents.export import export_policy, load_model
 
     out = _check_out(args.output, ".npz")
-    model = load_model(args.model)
+    trust = bool(getattr(args, "trust_model", False))
+    model = load_model(args.model, trust=trust)
     obs = args.observation or observation_of(model)
     vn = None
     if args.vecnormalize:
         from agents.export import load_vecnormalize
 
-        vn = load_vecnormalize(args.vecnormalize)
+        vn = load_vecnormalize(args.vecnormalize, trust=trust)
     net = export_policy(model.policy, INPUT_MODE[obs], vecnormalize=vn)
     net.save(out)
-    print(f"exported {args.model} ({type(model).__name__}, observation {obs}) -> {out}: {net!r}")
+    kind = getattr(model, "algorithm", type(model).__name__).upper()
+    print(f"exported {args.model} ({kind}, observation {obs}) -> {out}: {net!r}")
     print(f"sha256 {net.sha256()}")
     return 0
 
 
-def _controller(target: str, observation: str | None) -> tuple[Any, str]:
+def _controller(target: str, observation: str | None, trust: bool = False) -> tuple[Any, str]:
     """The controller named on the command line and its observation mode."""
     from agents.baselines import BASELINES
     from gym_nntrack.network import Network, default_network
@@ -227,7 +225,7 @@ def _controller(target: str, observation: str | None) -> tuple[Any, str]:
         return net, observation or {3: "state", 1: "output_error"}.get(net.n_in, "state")
     from agents.export import load_model
 
-    model = load_model(target)
+    model = load_model(target, trust=trust)
     return model, observation or observation_of(model)
 
 
@@ -244,7 +242,7 @@ def evaluate(args: argparse.Namespace) -> int:
     kwargs = parse_assignments(args.env_kwargs, "--env-kwargs")
     if args.reference_range:
         kwargs["reference_range"] = (args.reference_range[0], args.reference_range[1])
-    controller, obs = _controller(args.model, args.observation)
+    controller, obs = _controller(args.model, args.observation, args.trust_model)
     env_id = args.env or ENV_IDS[obs]
     res = run_eval(controller, args.episodes, env_id, seed=args.seed, env_kwargs=kwargs)
     if args.json:

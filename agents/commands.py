@@ -32,6 +32,13 @@ def _common(p: argparse.ArgumentParser, obs_default: str | None = "state") -> No
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
 
 
+_TRUST_HELP = (
+    "allow running code stored in the model file (SB3's cloudpickle, the VecNormalize pickle); "
+    "without it the policy is rebuilt from the file's JSON and weights only and nothing from the "
+    "file is executed. Use only for files you trust (custom policies need it)"
+)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``train`` (with ``imitation`` and ``rl``), ``export`` and ``evaluate``."""
     train = sub.add_parser("train", help="train an NN controller (imitation of the MPC, or RL)")
@@ -131,6 +138,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="save a checkpoint every N env steps under --log-dir/checkpoints (default 0: off)",
     )
     rl.add_argument("--bc", metavar="MODEL.zip", help="warm start from `nntrack train imitation` (PPO)")
+    rl.add_argument("--trust-model", action="store_true", help="for --bc: " + _TRUST_HELP)
     rl.add_argument("--governor", metavar="CERT.json", help="train inside the certified reference governor")
     rl.add_argument("--governor-network", metavar="NET.npz", help="network checked against the certificate")
     rl.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -145,6 +153,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ex.add_argument(
         "--observation", choices=("state", "output_error"), default=None, help="default: from the policy"
     )
+    ex.add_argument("--trust-model", action="store_true", help=_TRUST_HELP)
     ex.set_defaults(func=_lazy("export"))
 
     ev = sub.add_parser(
@@ -188,4 +197,5 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="env keyword arguments, values in YAML",
     )
     ev.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    ev.add_argument("--trust-model", action="store_true", help=_TRUST_HELP)
     ev.set_defaults(func=_lazy("evaluate"))

@@ -45,7 +45,7 @@ def _ok(gov: Any, xt: FloatArray, rho: FloatArray) -> bool:
     return bool(gov._levels(xt[None], rho[None])[0] <= gov._accept)
 
 
-def _project_ellipsoid(gov: Any, xt: FloatArray, r: FloatArray) -> FloatArray | None:
+def _project_ellipsoid(gov: Any, xt: FloatArray, r: FloatArray) -> FloatArray | None:  # noqa: C901 - secular equation with safeguards, one loop
     """Exact projection onto ``{rho : (rho - c)' H (rho - c) <= gamma}`` (affine ``xt*``)."""
     n_r = gov.n_r
     s0 = gov.fn.xt_star(np.zeros((1, n_r)))[0]
