@@ -298,7 +298,7 @@ def certify(  # noqa: C901 -- temporary: issue 14 splits it into per-theorem set
     return cert
 
 
-def _certify(
+def _certify(  # noqa: C901 -- temporary: issue 14 splits it into per-theorem setup
     network: Network,
     theorem: str,
     d: ArrayLike | None,
