@@ -21,12 +21,14 @@ Every bound comes from the activation's shape (:meth:`Activation.slope_range`,
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gym_nntrack.activations import Activation
 from gym_nntrack.network import Network
 
 __all__ = [
@@ -42,11 +44,19 @@ __all__ = [
     "steady_state_set",
     "set_chord_sectors",
     "certificate_sectors",
+    "chord_sup",
 ]
 
 FloatArray = NDArray[np.float64]
 SectorRule = Literal["global", "sound", "paper", "sound-tight"]
 _EPS = float(np.finfo(np.float64).eps)
+#: refinement of the tangent-point bracket in :func:`chord_sup`: each round evaluates
+#: ``len(_GRID)`` points inside the bracket at once and keeps the certified ones next to the
+#: tangent point, shrinking it by about ``len(_GRID) + 1``; 5 rounds of 31 leave ~3e-8 of the
+#: bracket (the bound's excess over the exact maximum is of that order times ``|phi''|``).
+#: The bound is sound after any number of rounds; only its tightness depends on them
+_TANGENT_ROUNDS = 5
+_GRID = np.arange(1, 32, dtype=np.float64)[None, :] / 32.0
 
 
 @dataclass(frozen=True)
@@ -163,6 +173,151 @@ def global_sectors(network: Network) -> Sectors:
     return Sectors(_stack(al), _stack(be), np.full(n, -np.inf), np.full(n, np.inf), "global")
 
 
+def _chord_error(f_num: FloatArray, f_star: FloatArray, gap: FloatArray, value: FloatArray) -> FloatArray:
+    """Bound on the rounding error of ``(f_num - f_star) / gap`` (the convention of
+    :meth:`Activation.chord_range`: a few ulps of each activation value, of one, of the
+    difference and of the quotient)."""
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        return 8.0 * _EPS * (np.abs(f_num) + np.abs(f_star) + 1.0) / np.abs(gap) + 4.0 * _EPS * np.abs(value)
+
+
+def _right_chord_sup(
+    f: Callable[[FloatArray], FloatArray],
+    dbounds: Callable[[FloatArray], tuple[FloatArray, FloatArray]],
+    mode: float,
+    vs: FloatArray,
+    end: FloatArray,
+) -> FloatArray:
+    """Sound upper bound of ``s(v) = (f(v) - f(vs)) / (v - vs)`` over ``v in (vs, end]``.
+
+    ``f`` is non-decreasing with a derivative that is non-decreasing up to ``mode`` and
+    non-increasing after it; ``dbounds(x)`` encloses both one-sided derivatives at ``x``.
+    ``s`` is the mean of ``f'`` over ``[vs, v]``, quasi-concave in ``v`` (it grows while
+    ``f'(v) >= s(v)`` and falls after); its supremum is, per entry:
+
+    - ``vs >= mode``: ``f'`` is non-increasing on ``[vs, end]``, so every mean is at most
+      ``f'_+(vs)``;
+    - ``end <= mode``: ``f'`` is non-decreasing, ``s`` grows, the supremum is ``s(end)``;
+    - otherwise ``s`` peaks at the tangent point ``v^`` (``f'(v^) = s(v^)``) or at ``end``.
+      Any ``a >= mode`` with ``f'(a) >= s(a)`` (certified: the lower derivative bound exceeds
+      the chord by its rounding bound) lies left of ``v^``; then every ``s(v) <= f'(a)`` (for
+      ``v > a``, ``s(v)`` averages ``s(a) <= f'(a)`` with a mean of the non-increasing ``f'`` on
+      ``[a, v]``; for ``v < a`` it is below ``s(a)``). Any ``b`` with ``s(b) >= f'(b)``
+      (certified likewise) lies right of ``v^``. With such a bracket ``a <= v^ <= b``, on
+      ``[a, b]`` the chord is at most ``(f(b) - f(vs)) / (a - vs)`` (monotone ``f``). The
+      bracket starts at ``[mode, end]`` (``f'(mode) = sup f' >= s``) and is narrowed by
+      rounds of grid evaluations (:data:`_TANGENT_ROUNDS`); the bound is
+      ``min(f'(a), (f(b) - f(vs)) / (a - vs))`` plus the rounding bounds, which tends to the
+      exact maximum as the bracket shrinks.
+
+    Entries with ``end <= vs`` (no chord on this side) get ``-inf``.
+    """
+    out = np.full(vs.shape, -np.inf)
+    live = end > vs
+    f_vs = f(vs)
+    _, d_hi_vs = dbounds(vs)
+    concave = live & (vs >= mode)
+    out[concave] = d_hi_vs[concave]
+    rest = live & ~concave
+    if not np.any(rest):
+        return out
+    v0, e0, f0 = vs[rest], end[rest], f_vs[rest]
+
+    def chord(x: FloatArray, mask: NDArray[np.bool_] | slice = slice(None)) -> tuple[FloatArray, FloatArray]:
+        fx = f(x)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = (fx - f0[mask]) / (x - v0[mask])
+        return c, _chord_error(fx, f0[mask], x - v0[mask], c)
+
+    s_end, e_end = chord(e0)
+    d_lo_end, _ = dbounds(e0)
+    # the chord still rises at ``end`` (or f' grows all the way): the supremum is s(end)
+    at_end = (e0 <= mode) | (d_lo_end - s_end >= e_end)
+    res = np.where(at_end, s_end + e_end, np.inf)
+    idx = np.flatnonzero(~at_end)
+    if idx.size:
+        v_i, f_i = v0[idx][:, None], f0[idx][:, None]
+        a = np.full((idx.size, 1), float(mode))
+        b = e0[idx][:, None].copy()
+        for _ in range(_TANGENT_ROUNDS):
+            grid = a + (b - a) * _GRID  # (k, K): candidates strictly inside each bracket
+            fx = f(grid)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                c = (fx - f_i) / (grid - v_i)
+            err = _chord_error(fx, f_i, grid - v_i, c)
+            d_lo, d_hi = dbounds(grid)
+            left = d_lo - c >= err  # grid point <= v^ certified
+            right = c - d_hi >= err  # grid point >= v^ certified
+            a = np.max(np.where(left, grid, a), axis=1, keepdims=True)
+            b = np.min(np.where(right & (grid > a), grid, b), axis=1, keepdims=True)
+        a, b, v_i, f_i = a[:, 0], b[:, 0], v_i[:, 0], f_i[:, 0]
+        _, d_hi_a = dbounds(a)
+        f_b = f(b)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = (f_b - f_i) / (a - v_i)
+        ratio = ratio + _chord_error(f_b, f_i, a - v_i, ratio)
+        res[idx] = np.minimum(d_hi_a, np.where(a > v_i, ratio, np.inf))
+    out[rest] = res
+    return out
+
+
+#: absolute error bound of the smooth derivatives ``1 - tanh^2`` and ``s (1 - s)``: at least
+#: :meth:`Activation.slope_range`'s (tests/test_bounds.py checks the enclosure)
+_SMOOTH_DERIVATIVE_ERROR = 16.0 * _EPS
+
+
+def _derivative_bounds(act: Activation) -> Callable[[FloatArray], tuple[FloatArray, FloatArray]]:
+    """``x ->`` an enclosure of both one-sided derivatives of ``act`` at ``x``.
+
+    Smooth kinds: the derivative widened by :data:`_SMOOTH_DERIVATIVE_ERROR` (cheap; the grid
+    rounds of :func:`_right_chord_sup` evaluate it thousands of times); kinked kinds: the exact
+    one-sided values of :meth:`Activation.slope_range` on the point.
+    """
+    if act.kind in ("tanh", "sigmoid"):
+
+        def smooth(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+            d = act.derivative(x)
+            return d - _SMOOTH_DERIVATIVE_ERROR, d + _SMOOTH_DERIVATIVE_ERROR
+
+        return smooth
+    return lambda x: act.slope_range(x, x)
+
+
+def chord_sup(act: Activation, vstar: ArrayLike, lo: ArrayLike, hi: ArrayLike) -> FloatArray:
+    """Sound, tight upper bound of the chord slopes through ``v*`` over ``[lo, hi]`` (Thm 2).
+
+    ``sup {(phi(v) - phi(v*)) / (v - v*) : v in [lo, hi], v != v*}``, the exact ``beta`` of the
+    local sector condition of paper Thm 2 (only chords through ``v*`` enter it), bounded from
+    above per side by :func:`_right_chord_sup` (the left side by the reflection
+    ``psi(u) = -phi(-u)``, whose derivative ``phi'(-u)`` is unimodal with mode ``-mode``).
+    Never above ``sup phi'`` over the box (:meth:`Activation.slope_range`, the earlier rule),
+    to which it reduces when the box contains the tangent points (e.g. ``v* = 0`` and a
+    symmetric box for tanh).
+    """
+    vs = np.asarray(vstar, dtype=np.float64)
+    lo_a = np.asarray(lo, dtype=np.float64)
+    hi_a = np.asarray(hi, dtype=np.float64)
+    vs, lo_a, hi_a = np.broadcast_arrays(vs, lo_a, hi_a)
+    if np.any(lo_a > vs) or np.any(vs > hi_a):
+        raise ValueError("chord_sup: steady state outside its box")
+
+    dbounds = _derivative_bounds(act)
+
+    def reflected(u: FloatArray) -> FloatArray:
+        return -act(-u)
+
+    def dbounds_reflected(u: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return dbounds(-u)
+
+    right = _right_chord_sup(act, dbounds, act.mode, vs, hi_a)
+    left = _right_chord_sup(reflected, dbounds_reflected, -act.mode, -vs, -lo_a)
+    _, d_max = act.slope_range(lo_a, hi_a)
+    _, d_point = act.slope_range(vs, vs)
+    beta = np.minimum(np.maximum(right, left), d_max)
+    # a box of one point has no chord: keep the derivative there (alpha <= beta stays true)
+    return np.where(np.isfinite(beta), beta, d_point)
+
+
 def chord_sectors(network: Network, vstar: ArrayLike, d: ArrayLike, rule: SectorRule = "sound") -> Sectors:
     """Local incremental sectors about ``v*`` over the Thm 2 boxes (paper Thm 2, eq. LMI_local).
 
@@ -184,9 +339,9 @@ def chord_sectors(network: Network, vstar: ArrayLike, d: ArrayLike, rule: Sector
     for act, v_i, lo, hi in zip(network.activations, vs, los, his, strict=True):
         if np.any(v_i < lo) or np.any(v_i > hi):
             raise ValueError("steady state outside its interval box (inconsistent steady state)")
-        a, b = act.chord_range(v_i, lo, hi)
+        a, _ = act.chord_range(v_i, lo, hi)
         al.append(a)
-        be.append(b)
+        be.append(np.maximum(chord_sup(act, v_i, lo, hi), a))
     return Sectors(_stack(al), _stack(be), _stack(los), _stack(his), rule)
 
 
@@ -234,7 +389,9 @@ def set_chord_sectors(network: Network, box: Sectors, s_lo: ArrayLike, s_hi: Arr
     limit ``phi'(v*)``) is quasi-concave in ``v*`` as well, so its minimum over the set of
     steady states is at one of the set's ends: ``alpha = min(chord_range(s_lo), chord_range(s_hi))``.
     The set is intersected with the box first (every certified steady state lies in the box).
-    The upper bound is the slope range's ``sup phi'`` over the box.
+    The upper bound is :func:`_set_chord_sup`: the tight chord bound about the end of the
+    steady-state set nearest to the activation's mode, ``sup phi'`` over the box when the set
+    contains the mode.
     """
     lo_all = np.maximum(np.asarray(s_lo, dtype=np.float64), box.v_lo)
     hi_all = np.minimum(np.asarray(s_hi, dtype=np.float64), box.v_hi)
@@ -252,8 +409,31 @@ def set_chord_sectors(network: Network, box: Sectors, s_lo: ArrayLike, s_hi: Arr
         a1, b1 = act.chord_range(sl, lo, hi)
         a2, _ = act.chord_range(sh, lo, hi)
         al.append(np.minimum(a1, a2))
-        be.append(b1)
+        be.append(np.maximum(_set_chord_sup(act, sl, sh, lo, hi, b1), np.minimum(a1, a2)))
     return Sectors(_stack(al), _stack(be), box.v_lo.copy(), box.v_hi.copy(), "sound-tight")
+
+
+def _set_chord_sup(
+    act: Activation, s_lo: FloatArray, s_hi: FloatArray, lo: FloatArray, hi: FloatArray, box_sup: FloatArray
+) -> FloatArray:
+    """Upper bound of the chords between any ``v`` in ``[lo, hi]`` and any ``s`` in ``[s_lo, s_hi]``.
+
+    If the set lies left of the mode (``s_hi < mode``; ``phi'`` non-decreasing on it), every such
+    chord is at most a chord through ``s_hi`` or ``phi'(s_hi)``: for ``v > s_hi`` the chord
+    averages the mean of ``phi'`` over ``[s, s_hi]`` (at most ``phi'(s_hi)``) with the chord
+    from ``s_hi`` to ``v``; for ``v <= s_hi`` it is a mean of ``phi'`` left of ``s_hi``. Hence
+    :func:`chord_sup` about ``s_hi`` (which includes the limit ``phi'(s_hi)``) bounds them all;
+    symmetrically about ``s_lo`` when ``s_lo > mode``. Otherwise ``box_sup = sup phi'``.
+    """
+    m = act.mode
+    left = s_hi < m
+    right = s_lo > m
+    out = np.array(box_sup, dtype=np.float64, copy=True)
+    if np.any(left):
+        out[left] = np.minimum(out[left], chord_sup(act, s_hi[left], lo[left], hi[left]))
+    if np.any(right):
+        out[right] = np.minimum(out[right], chord_sup(act, s_lo[right], lo[right], hi[right]))
+    return out
 
 
 def certificate_sectors(

@@ -16,6 +16,7 @@ Certified sets (paper section 3):
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -455,6 +456,31 @@ class Certificate:
             G_r = net.weights[0] @ loop.steady_input_map(net)
         return certificate_sectors(net, self.theorem, self.sectors, ss.v, self.d, G_r, self.rho or 0.0)
 
+    def _sectors_to_check(self, sec: Sectors) -> Sectors:
+        """The sectors the main LMI is checked with (recomputed ones, ``beta`` widened to the stored).
+
+        Boxes and ``alpha`` must match the recomputed ones. The stored ``beta`` may be larger
+        than the recomputed tight one (a certificate issued before issue 12, when ``beta`` was
+        ``sup phi'`` over the box), never smaller beyond rounding: the quadratic constraint of a
+        sector ``[a, b]`` holds for every ``b' >= b``, so checking the main LMI with
+        ``max(stored, recomputed)`` is sound whichever rule issued the certificate.
+        """
+        for name in ("alpha", "beta", "v_lo", "v_hi"):
+            stored, fresh = getattr(self, name), getattr(sec, name)
+            if stored is None or stored.shape != fresh.shape:
+                raise CertificateError(f"stored {name} do not fit the network ({self.sectors} rule)")
+            if name == "beta":
+                ok = bool(np.all(stored >= fresh - (_EQ_TOL * np.abs(fresh) + 1e-12)))
+            else:
+                ok = bool(np.allclose(stored, fresh, rtol=_EQ_TOL, atol=1e-12))
+            if not ok:
+                raise CertificateError(
+                    f"stored {name} do not match the sectors recomputed from the network, plant, d and "
+                    f"reference ({self.sectors} rule)"
+                )
+        assert self.beta is not None
+        return dataclasses.replace(sec, beta=np.maximum(self.beta, sec.beta))
+
     def _check(self) -> dict[str, float]:
         """The solver-independent checks (any status); raises :class:`CertificateError`."""
         if self.P is None or self.lam is None:
@@ -479,17 +505,7 @@ class Certificate:
             sec = self.recompute_sectors()
         except ValueError as exc:
             raise CertificateError(f"cannot recompute the sectors: {exc}") from exc
-        for name in ("alpha", "beta", "v_lo", "v_hi"):
-            stored, fresh = getattr(self, name), getattr(sec, name)
-            if (
-                stored is None
-                or stored.shape != fresh.shape
-                or not np.allclose(stored, fresh, rtol=_EQ_TOL, atol=1e-12)
-            ):
-                raise CertificateError(
-                    f"stored {name} do not match the sectors recomputed from the network, plant, d and "
-                    f"reference ({self.sectors} rule)"
-                )
+        sec = self._sectors_to_check(sec)
         if np.any(sec.alpha > sec.beta):
             raise CertificateError("recomputed sectors have alpha > beta")
         margins: dict[str, float] = {}

@@ -48,7 +48,7 @@ from gym_nntrack.lmi import (
 from gym_nntrack.loop import NoEquilibriumError, TrackingLoop, input_maps
 from gym_nntrack.network import Network
 from gym_nntrack.plant import Plant, pendulum
-from gym_nntrack.sdp import StructureSDP
+from gym_nntrack.sdp import StructureSDP, blas_limited
 
 __all__ = [
     "certify",
@@ -179,6 +179,7 @@ def _vec(value: ArrayLike | None, n: int, name: str) -> np.ndarray | None:
     return arr
 
 
+@blas_limited
 def certify(
     network: Network,
     theorem: str = "local",

@@ -46,6 +46,7 @@ to use.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -68,11 +69,40 @@ __all__ = [
     "svec_upper_colmajor",
     "unpack_symmetric",
     "lmi_problem_from_structure",
+    "BLAS_THREADS",
+    "blas_limited",
 ]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 _SQRT2 = float(np.sqrt(2.0))
+
+#: BLAS threads inside the solvers and the checks (issue 12). The factorisations here are of
+#: matrices with at most a few hundred rows: a second thread gains little even on an idle machine,
+#: and on a loaded one the threads wait for each other (measured: 29 iterations of a 67-row LMI took
+#: 8 s on the shared 2-core machine with OpenBLAS's default of 2 threads)
+BLAS_THREADS = 1
+_F = Callable[..., Any]
+
+
+@functools.cache
+def _threadpools() -> Any:
+    """One :class:`threadpoolctl.ThreadpoolController` (its construction scans the loaded
+    libraries, ~6 ms; a limit on it afterwards costs ~10 us)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def blas_limited(fn: _F) -> _F:
+    """Run ``fn`` with BLAS limited to :data:`BLAS_THREADS` threads (threadpoolctl), restored after."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        with _threadpools().limit(limits=BLAS_THREADS, user_api="blas"):
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 # --------------------------------------------------------------------------- data
@@ -315,6 +345,7 @@ _CLARABEL_STATUS = {
 }
 
 
+@blas_limited
 def solve_clarabel(problem: LMIProblem, settings: dict[str, Any] | None = None) -> SDPResult:
     """Solve with Clarabel's Python API, assembling ``A y + s = b, s in K`` directly.
 
@@ -808,6 +839,7 @@ def _barrier_dimension(problem: LMIProblem) -> int:
     return int(sum(b.size for b in problem.blocks) + problem.nonneg.size)
 
 
+@blas_limited
 def solve_lowrank(
     problem: LMIProblem,
     y0: ArrayLike | None = None,
@@ -1176,6 +1208,7 @@ _MARGIN_RULE_GAP = 1e-5
 _MARGIN_RULE_FACTOR = 1.5
 
 
+@blas_limited
 def solve_primal_dual(
     problem: LMIProblem,
     tol_gap_rel: float = 1e-6,
@@ -1819,6 +1852,7 @@ class StructureSDP:
         )
 
     # ------------------------------------------------------------------ solve
+    @blas_limited
     def solve(
         self,
         sectors: Any,

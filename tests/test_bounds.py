@@ -10,8 +10,10 @@ from hypothesis import strategies as st
 
 from gym_nntrack import Network, get_activation
 from gym_nntrack.bounds import (
+    _derivative_bounds,
     box_sectors,
     chord_sectors,
+    chord_sup,
     first_layer_box,
     global_sectors,
     input_boxes,
@@ -239,3 +241,90 @@ def test_kinks_outside_the_box_do_not_loosen_it() -> None:
         assert abs(dmin) < 1e-300 and abs(dmax) < 1e-300
     dmin, dmax = get_activation("leaky_relu(2.0)").slope_range(0.0, 1.0)
     assert dmin <= 1.0 <= dmax < 1.0 + 1e-15
+
+
+# ------------------------------------------------ tight chord bound through v* (issue 12)
+def _dense_max_chord(spec: str, vs: float, lo: float, hi: float, k: int = 4001) -> float:
+    """Largest chord through ``vs`` on a dense grid of the box (float arithmetic; a lower bound
+    of the true maximum, used only for the tightness check)."""
+    act = get_activation(spec)
+    v = np.linspace(lo, hi, k)
+    v = v[np.abs(v - vs) > 1e-5 * (hi - lo)]  # float chords of tiny gaps are rounding noise
+    if v.size == 0:
+        return -np.inf
+    best = float(np.max((act(v) - act(np.float64(vs))) / (v - vs)))
+    # the supremum includes the one-sided limits phi'(v*+-) of the non-empty sides
+    for end, toward in ((hi, np.inf), (lo, -np.inf)):
+        if end != vs:
+            best = max(best, float(act.derivative(np.nextafter(np.float64(vs), toward))))
+    return best
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(SPECS), finite, finite, st.floats(0, 1), st.floats(0, 1))
+def test_chord_sup_bounds_every_chord_through_vstar(
+    spec: str, x: float, y: float, s: float, t: float
+) -> None:
+    """Soundness against 50+-digit chords: no chord through v* exceeds the tight beta."""
+    lo, hi = min(x, y), max(x, y)
+    vs = min(max(lo + s * (hi - lo), lo), hi)
+    v = min(max(lo + t * (hi - lo), lo), hi)
+    beta = chord_sup(get_activation(spec), vs, lo, hi)
+    alpha, _ = get_activation(spec).chord_range(vs, lo, hi)
+    assert alpha <= beta
+    for w in (v, lo, hi):  # the end points are where the earlier rules were tight
+        if w != vs:
+            c = chord(spec, vs, w)
+            assert c <= mpmath.mpf(float(beta)), (spec, lo, hi, vs, w, float(c), float(beta))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from(SPECS), finite, st.floats(0.01, 6.0), st.floats(0, 1))
+def test_chord_sup_is_tight(spec: str, x: float, width: float, s: float) -> None:
+    """The bound exceeds the largest chord through v* by no more than the grid can resolve."""
+    lo, hi = x, x + width
+    vs = min(max(lo + s * (hi - lo), lo), hi)
+    beta = float(chord_sup(get_activation(spec), vs, lo, hi))
+    dense = _dense_max_chord(spec, vs, lo, hi)
+    if not np.isfinite(dense):
+        return
+    # smooth kinds: the maximum is flat (grid error ~ h^2); kinks: ~ h * jump / distance
+    tol = 1e-6 if spec in ("tanh", "sigmoid") else 2e-3 * (1.0 + width)
+    assert dense - 1e-9 <= beta <= dense + tol, (spec, lo, hi, vs, beta, dense)
+    assert beta <= float(get_activation(spec).slope_range(lo, hi)[1])
+
+
+def test_chord_sup_issue_example() -> None:
+    """Issue 12, neuron 67: box [-2.816, -0.765], v* = -1.793, chords through v* in [0.046, 0.294];
+    the earlier rule used sup tanh' over the box, 0.585."""
+    act = get_activation("tanh")
+    beta = float(chord_sup(act, -1.793, -2.816, -0.765))
+    assert 0.2938 <= beta <= 0.2939
+    assert float(act.slope_range(-2.816, -0.765)[1]) > 0.58
+    # v* = 0 with a symmetric box: the tangent point is v* itself, beta = tanh'(0) = 1 as before
+    assert float(chord_sup(act, 0.0, -0.5, 0.5)) == pytest.approx(1.0, abs=1e-14)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from(SPECS), st.floats(0.05, 2.0))
+def test_chord_sectors_use_the_tight_beta(seed: int, a1: str, d: float) -> None:
+    """Every neuron of every layer gets ``beta = chord_sup`` over its propagated box."""
+    net = random_network(seed, (a1, "tanh"), n_in=2)
+    vs_layers, _ = net.forward_layers(np.random.default_rng(seed).standard_normal(net.n_in))
+    vstar = np.concatenate(vs_layers)
+    sec = chord_sectors(net, vstar, d)
+    acts = [net.activations[0]] * 4 + [net.activations[1]] * 3
+    for j in range(7):
+        b = float(chord_sup(acts[j], vstar[j], sec.v_lo[j], sec.v_hi[j]))
+        assert sec.beta[j] == max(b, float(sec.alpha[j]))
+        assert sec.beta[j] <= float(acts[j].slope_range(sec.v_lo[j], sec.v_hi[j])[1])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from(SPECS), finite)
+def test_derivative_bounds_enclose_the_one_sided_derivatives(spec: str, x: float) -> None:
+    """The cheap derivative enclosure of chord_sup contains slope_range's on the point."""
+    act = get_activation(spec)
+    lo, hi = _derivative_bounds(act)(np.float64(x))
+    dlo, dhi = act.slope_range(x, x)
+    assert lo <= dlo and dhi <= hi

@@ -308,3 +308,15 @@ def test_state_volume_thm3_union_of_ellipses() -> None:
     assert vol == pytest.approx(cert.state_volume(n_references=2049, n_samples=32768, seed=7), rel=0.04)
     with pytest.raises(ValueError, match="n_references"):
         cert.state_volume(n_references=1)
+
+
+def test_verify_widens_beta_to_a_looser_stored_rule_never_tightens() -> None:
+    """A certificate of the earlier, looser beta rule (sup phi' over the box) is checked with its
+    own beta; a stored beta below the recomputed sound one is rejected (issue 12)."""
+    cert = thm2()
+    fresh = cert.recompute_sectors()
+    looser = forge(cert, beta=cert.beta + 0.1)
+    assert np.array_equal(looser._sectors_to_check(fresh).beta, cert.beta + 0.1)
+    assert np.array_equal(cert._sectors_to_check(fresh).beta, fresh.beta)
+    with pytest.raises(CertificateError, match="beta"):
+        forge(cert, beta=cert.beta - 1e-3).verify()
