@@ -31,6 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 from gym_nntrack.bounds import Sectors, certificate_sectors
 from gym_nntrack.lmi import (
     THEOREMS,
+    farkas_check,
     lmi_structure,
     main_lmi,
     main_lmi_error_bound,
@@ -576,6 +577,51 @@ class Certificate:
         if not self.certified:
             raise CertificateError(f"not a certificate: status {self.status} ({self.reason})")
         margins = self._check()
+        self.margins = margins
+        return margins
+
+    def verify_infeasibility(self) -> dict[str, float]:
+        """Re-check the dual (Farkas) certificate of an ``"infeasible"`` certificate.
+
+        Rebuilds the LMI structure and the sectors from the stored network, plant, ``d`` and
+        reference (they must match the stored ones exactly: a claim of infeasibility for other
+        sectors says nothing about these), then checks the stored dual point
+        (``solver["farkas"]``) with :func:`gym_nntrack.lmi.farkas_check` (floating-point error
+        bounds). Returns its margins.
+
+        Raises
+        ------
+        CertificateError
+            If the status is not ``"infeasible"``, no dual certificate is stored, or a check fails.
+        """
+        if self.status != "infeasible":
+            raise CertificateError(f"not an infeasibility claim: status {self.status}")
+        ev = self.solver.get("farkas")
+        if not isinstance(ev, dict) or "X" not in ev:
+            raise CertificateError("the infeasibility claim carries no dual certificate (solver's word only)")
+        try:
+            loop = TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
+            s = lmi_structure(self.network, loop, self.theorem)
+            sec = self.recompute_sectors()
+        except ValueError as exc:
+            raise CertificateError(f"cannot rebuild the LMI: {exc}") from exc
+        for name in ("alpha", "beta", "v_lo", "v_hi"):
+            stored, fresh = getattr(self, name), getattr(sec, name)
+            if stored is None or stored.shape != fresh.shape or not np.allclose(stored, fresh, rtol=_EQ_TOL):
+                raise CertificateError(
+                    f"stored {name} do not match the sectors recomputed ({self.sectors} rule)"
+                )
+        try:
+            scale = float(_dec(ev["scale"]))
+            eps, p_min = float(_dec(ev["eps"])), float(_dec(ev["p_min"]))
+            if not (scale > 0 and np.isfinite(scale)):
+                raise ValueError("bad scale")
+            X = np.asarray(_dec(ev["X"]), dtype=np.float64)
+            T = None if ev.get("T") is None else np.asarray(_dec(ev["T"]), dtype=np.float64)
+            d = None if self.d is None or s.H is None else self.d / np.sqrt(scale)
+            margins = farkas_check(s, sec.alpha, sec.beta, d, eps, p_min, X, T)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CertificateError(f"the dual certificate does not verify: {exc}") from exc
         self.margins = margins
         return margins
 

@@ -41,6 +41,8 @@ from gym_nntrack.lmi import (
     THEOREMS,
     LMIProblem,
     LMISolution,
+    LMIStructure,
+    farkas_check,
     lmi_structure,
     region_error_bound,
     region_slack,
@@ -48,7 +50,7 @@ from gym_nntrack.lmi import (
 from gym_nntrack.loop import NoEquilibriumError, TrackingLoop, input_maps
 from gym_nntrack.network import Network
 from gym_nntrack.plant import Plant, pendulum
-from gym_nntrack.sdp import StructureSDP, blas_limited
+from gym_nntrack.sdp import StructureSDP, blas_limited, farkas_dual
 
 __all__ = [
     "certify",
@@ -434,6 +436,7 @@ def _solve_once(
     fallback: Certificate | None = None
     last: Certificate | None = None
     tried: set[tuple[bool, float]] = set()
+    farkas_tried = False
     ladder = _LADDER
     if isinstance(prob, StructureSDP) and not prob.recentres:
         # no re-centring step: instead, one more attempt with a larger margin (its multipliers,
@@ -472,18 +475,23 @@ def _solve_once(
         how += "".join(f" {k}={v:g}" for k, v in settings.items())
         label = f"{how}: {sol.status}"
         if sol.status in ("infeasible", "infeasible_inaccurate"):
-            # only a proven infeasibility is reported as "infeasible"; an inexact one is just
-            # "not certified" (after the remaining attempts)
-            if attempt == 0 and sol.status == "infeasible":
-                return Certificate(
-                    status="infeasible",
-                    reason=f"the LMIs of {name} are infeasible with margin eps = {cur_eps:g} for these "
-                    f"sectors (solver {solver}: {sol.status})",
-                    solver=info,
-                    eps=cur_eps,
-                    **sec_fields,
-                    **base,
-                )
+            # "infeasible" only with a dual (Farkas) certificate that the independent check
+            # accepts; otherwise the solver's word is just "not certified" (after the other attempts)
+            if not farkas_tried:
+                farkas_tried = True
+                evidence = farkas_evidence(prob.structure, sec, d, float(eps))
+                if isinstance(evidence, dict):
+                    return Certificate(
+                        status="infeasible",
+                        reason=f"the LMIs of {name} are infeasible for these sectors: {evidence['claim']} "
+                        f"(solver {solver}: {sol.status}; dual certificate verified independently)",
+                        solver=dict(info, farkas=evidence),
+                        eps=float(eps),
+                        margins=dict(evidence["margins"]),
+                        **sec_fields,
+                        **base,
+                    )
+                label += f", no verified dual certificate ({evidence})"
             failures.append(label)
             last = last or Certificate(
                 status="not_certified", reason="", solver=info, eps=cur_eps, **sec_fields, **base
@@ -535,6 +543,66 @@ def _solve_once(
         )
     assert last is not None
     return dataclasses.replace(last, reason=f"not certified: {summary}", fingerprint="")
+
+
+def farkas_evidence(
+    structure: LMIStructure, sec: Sectors, d: np.ndarray | None, eps: float
+) -> dict[str, Any] | str:
+    """A verified dual (Farkas) certificate that the LMIs have no solution, or why there is none.
+
+    The problem is the one ``certify`` solves first (scaled: ``P_s = c P``, ``c = min d_j^2``,
+    so that the region blocks read ``[[d_j^2 / c, h_j], [h_j', P_s]]``): no ``P_s >= p_min I``
+    (``p_min = 1`` for Thm 1, ``eps`` otherwise), ``Lambda_s >= 0`` with main LMI
+    ``<= -eps I``. :func:`gym_nntrack.sdp.farkas_dual` proposes the dual point and
+    :func:`gym_nntrack.lmi.farkas_check` checks it with floating-point error bounds; only a
+    checked point is returned (as ``{"X", "T", "scale", "eps", "p_min", "claim", "margins"}``,
+    stored in ``certificate.solver["farkas"]`` and re-checked by
+    :meth:`gym_nntrack.Certificate.verify_infeasibility`).
+    """
+    p_min = 1.0 if structure.theorem == "global" else float(eps)
+    c = 1.0 if d is None or structure.H is None else float(np.min(d) ** 2)
+    d_s = None if d is None or structure.H is None else np.asarray(d, dtype=np.float64) / np.sqrt(c)
+    rows = None if structure.H is None else structure.H[:, : structure.n_xt]
+    from gym_nntrack.sdp import _factored_problem
+
+    pb = _factored_problem(
+        structure.G, structure.Rv, sec.alpha, sec.beta, rows, d_s, float(eps), p_min, 1.0, 1.0
+    )
+    found = farkas_dual(pb)
+    if found is None:
+        return "the primal-dual method found no dual ray"
+    duals, run = found
+    X = _psd_part(duals[0])
+    T = None
+    if rows is not None:
+        T = np.stack([_psd_part(duals[k]) for k in pb.meta["region_blocks"]])
+    try:
+        margins = farkas_check(structure, sec.alpha, sec.beta, d_s, float(eps), p_min, X, T)
+    except ValueError as exc:
+        return f"dual check failed: {exc}"
+    claim = f"no P >= {p_min / c:.3g} I, Lambda >= 0 with main LMI <= -{eps / c:.3g} I" + (
+        "" if rows is None else " and E_P inside the boxes of d"
+    )
+    return {
+        "X": X,
+        "T": T,
+        "scale": c,
+        "eps": float(eps),
+        "p_min": p_min,
+        "claim": claim,
+        "margins": margins,
+        "iterations": run.get("iterations"),
+    }
+
+
+def _psd_part(M: np.ndarray) -> np.ndarray:
+    """``M`` exactly symmetric and shifted by a few ulps of its norm, so that its smallest
+    eigenvalue clears the eigenvalue error bound of the check (the shift is part of the evidence:
+    the check uses this matrix, nothing else)."""
+    S = 0.5 * (M + M.T)
+    lo = float(np.linalg.eigvalsh(S)[0])
+    shift = max(0.0, -lo) + 16.0 * S.shape[0] * float(np.finfo(np.float64).eps) * float(np.linalg.norm(S))
+    return S + shift * np.eye(S.shape[0])
 
 
 def _rho_search(

@@ -48,6 +48,7 @@ __all__ = [
     "region_block",
     "LMIProblem",
     "LMISolution",
+    "farkas_check",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -528,3 +529,149 @@ def _logdet(P: FloatArray | None, Q: FloatArray | None) -> float:
             sign, val = np.linalg.slogdet(M)
             total += val if sign > 0 else np.inf
     return float(total)
+
+
+# ----------------------------------------------------------------------------- infeasibility
+def _gamma(k: int) -> float:
+    """``gamma_k = k u / (1 - k u)`` (Higham's bound for ``k`` floating-point operations)."""
+    u = float(np.finfo(np.float64).eps) / 2
+    return k * u / (1 - k * u)
+
+
+def _eig_error(M: FloatArray) -> float:
+    """Bound on the error of ``eigvalsh``'s eigenvalues of ``M`` (backward stable: a small
+    multiple of ``m u ||M||``; taken 4x)."""
+    m = M.shape[-1]
+    return 4.0 * m * float(np.finfo(np.float64).eps) * float(np.linalg.norm(M))
+
+
+def farkas_check(
+    s: LMIStructure,
+    alpha: ArrayLike,
+    beta: ArrayLike,
+    d: ArrayLike | None,
+    eps: float,
+    p_min: float,
+    X: ArrayLike,
+    T: ArrayLike | None,
+) -> dict[str, float]:
+    """Check a dual (Farkas) certificate that the LMIs of ``s`` have no solution.
+
+    The claim: no ``P >= p_min I``, ``Lambda >= 0`` (and, Thm 3, no ``Q``) with
+    ``-M(P, Lambda) - eps I >= 0`` (:func:`main_lmi`) and every region block
+    ``[[d_j^2, h_j], [h_j', Z]] >= 0``. Evidence: ``X >= 0`` (size of the main LMI) and, for the
+    local theorems, ``T_j >= 0`` of size ``1 + n_xt`` (the ``[1, P]`` principal part of the region
+    blocks; ``Q`` only loosens a region block, so it takes no part). For a solution, the sum
+    ``<-M - eps I, X> + sum_j <[[d_j^2, h_j], [h_j', P]], T_j>`` is non-negative; it equals
+    ``<P, C_P> + c_lam' Lambda + k`` with
+
+        C_P = E X E' - G X G' + sum_j T_j[P, P],
+        c_lam_i = 2 a_i b_i (Rv X Rv')_ii - 2 (a_i + b_i) (Rv X Rw')_ii + 2 (Rw X Rw')_ii,
+        k = -eps tr X + sum_j (d_j^2 T_j[0, 0] + 2 h_j T_j[P, 0]).
+
+    If ``C_P <= 0`` then ``<P, C_P> <= p_min tr C_P`` for ``P >= p_min I``; with ``c_lam <= 0``
+    the sum is at most ``k + p_min tr C_P``, so ``k + p_min tr C_P < 0`` contradicts the
+    solution: the LMIs are infeasible (a theorem of alternatives, e.g. Boyd & Vandenberghe,
+    *Convex Optimization*, section 5.9.4). Every inequality is checked with a floating-point
+    error bound (``gamma_k`` sums of absolute values, eigenvalue backward error).
+
+    Returns
+    -------
+    dict
+        ``farkas_value`` (the bound ``k + p_min tr C_P`` plus its error bound, < 0),
+        ``farkas_C_P_max_eig``, ``farkas_lambda_max``, ``farkas_X_min_eig``.
+
+    Raises
+    ------
+    ValueError
+        Naming the condition that fails.
+    """
+    N = s.n_xt + s.n
+    X = np.asarray(X, dtype=np.float64)
+    a = np.asarray(alpha, dtype=np.float64)
+    b = np.asarray(beta, dtype=np.float64)
+    if X.shape != (N, N) or not np.all(np.isfinite(X)) or not np.array_equal(X, X.T):
+        raise ValueError(f"the dual main block must be a finite symmetric {N}x{N} matrix")
+    if a.shape != (s.n,) or b.shape != (s.n,):
+        raise ValueError(f"sectors must have {s.n} entries")
+    if not (eps > 0 and p_min > 0):
+        raise ValueError("eps and p_min must be positive")
+    margins: dict[str, float] = {}
+    x_min = float(np.linalg.eigvalsh(X)[0])
+    margins["farkas_X_min_eig"] = x_min
+    if not x_min - _eig_error(X) >= 0:
+        raise ValueError(
+            f"the dual main block is not positive semidefinite (smallest eigenvalue {x_min:.3g})"
+        )
+    C = s.E @ X @ s.E.T - s.G @ X @ s.G.T
+    Xa = np.abs(X)
+    mag = np.abs(s.E) @ Xa @ np.abs(s.E).T + np.abs(s.G) @ Xa @ np.abs(s.G).T
+    kappa = -eps * float(np.trace(X))
+    kmag = eps * float(np.trace(Xa))
+    n_ops = N + 4
+    if s.H is not None:
+        if T is None or d is None:
+            raise ValueError("the local theorems need the region duals T and d")
+        T = np.asarray(T, dtype=np.float64)
+        m = 1 + s.n_xt
+        if (
+            T.shape != (s.n1, m, m)
+            or not np.all(np.isfinite(T))
+            or not np.array_equal(T, T.transpose(0, 2, 1))
+        ):
+            raise ValueError(f"the region duals must be {s.n1} finite symmetric {m}x{m} matrices")
+        t_min = np.linalg.eigvalsh(T)[:, 0]
+        t_err = np.array([_eig_error(t) for t in T])
+        margins["farkas_T_min_eig"] = float(t_min.min())
+        if not np.all(t_min - t_err >= 0):
+            raise ValueError("a region dual is not positive semidefinite")
+        dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
+        hP = s.H[:, : s.n_xt]
+        C = C + T[:, 1:, 1:].sum(axis=0)
+        mag = mag + np.abs(T[:, 1:, 1:]).sum(axis=0)
+        terms = dd**2 * T[:, 0, 0] + 2.0 * np.sum(hP * T[:, 1:, 0], axis=1)
+        kappa += float(np.sum(terms))
+        kmag += float(np.sum(dd**2 * np.abs(T[:, 0, 0]) + 2.0 * np.sum(np.abs(hP * T[:, 1:, 0]), axis=1)))
+        n_ops += s.n1 + s.n_xt
+    C = 0.5 * (C + C.T)
+    e_C = 2.0 * _gamma(n_ops) * float(np.linalg.norm(mag)) + _eig_error(C)
+    c_max = float(np.linalg.eigvalsh(C)[-1])
+    margins["farkas_C_P_max_eig"] = c_max
+    if not c_max + e_C <= 0:
+        raise ValueError(
+            f"the dual does not bound P: C_P has eigenvalue {c_max:.3g} "
+            f"(float error bound {e_C:.2g}), not <= 0"
+        )
+    V = s.Rv @ X
+    nx = s.n_xt
+    idx = np.arange(s.n)
+    rvr = np.sum(V * s.Rv, axis=1)
+    rvw = V[idx, nx + idx]
+    rww = X[nx + idx, nx + idx]
+    c_lam = 2.0 * a * b * rvr - 2.0 * (a + b) * rvw + 2.0 * rww
+    Va = np.abs(s.Rv) @ Xa
+    e_lam = (
+        4.0
+        * _gamma(N + 4)
+        * (
+            np.abs(2.0 * a * b) * np.sum(Va * np.abs(s.Rv), axis=1)
+            + 2.0 * np.abs(a + b) * Va[idx, nx + idx]
+            + 2.0 * np.abs(rww)
+        )
+    )
+    margins["farkas_lambda_max"] = float(np.max(c_lam + e_lam, initial=-np.inf))
+    if not np.all(c_lam + e_lam <= 0):
+        i = int(np.argmax(c_lam + e_lam))
+        raise ValueError(
+            f"the dual does not bound multiplier {i}: coefficient {c_lam[i]:.3g} > 0 within rounding"
+        )
+    tr_C = float(np.trace(C))
+    value = kappa + p_min * tr_C
+    err = 2.0 * _gamma(n_ops + s.n1 + N) * (kmag + p_min * abs(tr_C)) + p_min * s.n_xt * e_C
+    margins["farkas_value"] = value + err
+    if not value + err < 0:
+        raise ValueError(
+            f"the dual does not separate: k + p_min tr C_P = {value:.3g} "
+            f"(float error bound {err:.2g}), not < 0"
+        )
+    return margins

@@ -321,3 +321,36 @@ def test_optimize_d_union_score_and_bad_scores() -> None:
         certify(net, **kw, optimize_d="area")
     with pytest.raises(ValueError, match="Thm 1 has no d"):
         certify(net, theorem="global", k_xi=kxi, optimize_d="volume")
+
+
+def test_infeasible_only_with_a_verified_dual_certificate(tmp_path) -> None:
+    """Every "infeasible" carries a Farkas certificate that re-checks after a JSON round trip;
+    a tampered one does not (issue 12)."""
+    from gym_nntrack.certificate import Certificate, CertificateError
+
+    _, kxi = lqr_gains()
+    cert = certify(saturated_net(), theorem="global", k_xi=kxi)
+    assert cert.status == "infeasible" and "dual certificate verified" in cert.reason
+    assert cert.verify_infeasibility()["farkas_value"] < 0
+    path = tmp_path / "inf.json"
+    cert.save(path)
+    again = Certificate.load(path)
+    assert again.verify_infeasibility()["farkas_value"] < 0
+    data = again.to_dict()
+    data["solver"]["farkas"]["X"] = (-np.asarray(data["solver"]["farkas"]["X"])).tolist()
+    with pytest.raises(CertificateError, match="dual certificate does not verify"):
+        Certificate.from_dict(data).verify_infeasibility()
+    del data["solver"]["farkas"]
+    with pytest.raises(CertificateError, match="no dual certificate"):
+        Certificate.from_dict(data).verify_infeasibility()
+    with pytest.raises(CertificateError, match="not an infeasibility claim"):
+        certify(saturated_net(), theorem="local", d=0.4, k_xi=kxi).verify_infeasibility()
+
+
+def test_unverifiable_infeasibility_is_not_certified(monkeypatch) -> None:
+    """A solver that says "infeasible" without a dual the check accepts yields "not_certified"."""
+    _, kxi = lqr_gains()
+    monkeypatch.setattr(certify_mod, "farkas_dual", lambda problem: None)
+    cert = certify(saturated_net(), theorem="global", k_xi=kxi)
+    assert cert.status == "not_certified"
+    assert "no verified dual certificate" in cert.reason

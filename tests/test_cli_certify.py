@@ -177,3 +177,20 @@ def test_extra_rules_need_thm3(capsys) -> None:
     assert code == 2 and "reference-set" in err
     code, _, err = run(capsys, "certify", AUTHORS, "--objective", "range")
     assert code == 2 and "reference-set" in err
+
+
+def test_verify_rechecks_an_infeasibility_claim(tmp_path, capsys) -> None:
+    net = tmp_path / "net.npz"
+    saturated_net().save(net)
+    out_file = tmp_path / "inf.json"
+    code, out, _ = run(
+        capsys, "certify", str(net), "--theorem", "global", "--k-xi", "0.768", "-o", str(out_file)
+    )
+    assert code == 1 and "infeasible" in out
+    code, out, _ = run(capsys, "verify", str(out_file))
+    assert code == 0 and "infeasibility claim" in out
+    data = json.loads(out_file.read_text())
+    data["solver"]["farkas"]["X"] = (-np.asarray(data["solver"]["farkas"]["X"])).tolist()
+    out_file.write_text(json.dumps(data))
+    code, out, _ = run(capsys, "verify", str(out_file))
+    assert code == 1 and "NOT VERIFIED" in out

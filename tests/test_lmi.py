@@ -220,3 +220,58 @@ def test_recentring_and_scaling_and_history_independence() -> None:
         return np.linalg.eigvalsh(main_lmi(s, sol.P, np.maximum(sol.lam, 0), sec.alpha, sec.beta)).max()  # noqa: E731
 
     assert margin(rec) < margin(first) < 0  # the re-centred point is further inside
+
+
+# ------------------------------------------------ Farkas certificates of infeasibility (issue 12)
+def _thm1_infeasible():
+    from gym_nntrack import certify
+
+    cert = certify(saturated_net(), theorem="global", k_xi=lqr_gains()[1])
+    assert cert.status == "infeasible", cert.reason
+    return cert
+
+
+def test_farkas_check_accepts_the_stored_dual_and_rejects_edits() -> None:
+    from gym_nntrack.lmi import farkas_check
+
+    cert = _thm1_infeasible()
+    ev = cert.solver["farkas"]
+    s = lmi_structure(cert.network, cert.loop, "global")
+    sec = global_sectors(cert.network)
+    margins = farkas_check(s, sec.alpha, sec.beta, None, ev["eps"], ev["p_min"], ev["X"], None)
+    assert margins["farkas_value"] < 0 and margins["farkas_C_P_max_eig"] < 0
+    X = np.asarray(ev["X"])
+    with pytest.raises(ValueError, match="positive semidefinite"):
+        farkas_check(s, sec.alpha, sec.beta, None, ev["eps"], ev["p_min"], -X, None)
+    with pytest.raises(ValueError, match="symmetric"):
+        bad = X.copy()
+        bad[0, 1] += 1e-3
+        farkas_check(s, sec.alpha, sec.beta, None, ev["eps"], ev["p_min"], bad, None)
+    # tighter sectors make the LMIs easier: this dual need not (and does not) prove anything then
+    with pytest.raises(ValueError, match="does not"):
+        farkas_check(s, sec.alpha + 0.4, sec.beta - 0.4, None, ev["eps"], ev["p_min"], X, None)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.0, 1.0))
+def test_farkas_check_never_accepts_a_dual_of_a_feasible_problem(seed: int, mix: float) -> None:
+    """A certified Thm 2 instance is feasible, so no dual point may pass: random PSD duals, and a
+    mix with the dual of the infeasible Thm 1 instance, are all rejected."""
+    from gym_nntrack import certify
+    from gym_nntrack.lmi import farkas_check
+
+    _, kxi = lqr_gains()
+    cert = certify(saturated_net(), theorem="local", d=0.4, k_xi=kxi)
+    assert cert.certified
+    s = lmi_structure(cert.network, cert.loop, "local")
+    rng = np.random.default_rng(seed)
+    N, m = s.n_xt + s.n, 1 + s.n_xt
+    A = rng.standard_normal((N, N)) * rng.uniform(0, 1, N)
+    X = A @ A.T
+    X = (1 - mix) * X / np.trace(X) + mix * np.asarray(_thm1_infeasible().solver["farkas"]["X"])
+    X = 0.5 * (X + X.T)
+    B = rng.standard_normal((s.n1, m, m))
+    T = B @ B.transpose(0, 2, 1) * rng.uniform(0, 2)
+    T = 0.5 * (T + T.transpose(0, 2, 1))
+    with pytest.raises(ValueError):
+        farkas_check(s, cert.alpha, cert.beta, cert.d, 1e-6, 1e-6, X, T)

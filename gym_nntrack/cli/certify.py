@@ -178,7 +178,8 @@ def run_verify(args: argparse.Namespace) -> int:
 
     try:
         cert = Certificate.load(args.certificate)  # a "certified" file is verified while loading
-        margins = cert.verify()
+        # an "infeasible" claim is checked through its stored dual (Farkas) certificate
+        margins = cert.verify_infeasibility() if cert.status == "infeasible" else cert.verify()
     except CertificateFormatError as exc:  # unreadable or malformed: bad input
         raise ValueError(str(exc)) from exc
     except CertificateError as exc:
@@ -191,7 +192,8 @@ def run_verify(args: argparse.Namespace) -> int:
         out = {"verified": True, "theorem": cert.theorem, "margins": margins}
         sys.stdout.write(json.dumps(out) + "\n")
     else:
-        print(f"verified: {cert.theorem} certificate of network {cert.network_sha256[:12]}")
+        what = "infeasibility claim" if cert.status == "infeasible" else "certificate"
+        print(f"verified: {cert.theorem} {what} of network {cert.network_sha256[:12]}")
         for k, val in margins.items():
             print(f"  {k} = {val:.6g}")
     return 0
