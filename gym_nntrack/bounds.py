@@ -7,9 +7,12 @@ quadratic constraint of paper eq. ``QC_NN``. Three rules:
 * ``"global"`` -- the activation's global slope restriction (Thm 1, eq. ``sector_bounds``);
 * ``"sound"`` about a steady state -- chords about ``v*`` over boxes
   ``v^1 in [v^1* - d, v^1* + d]`` propagated by interval arithmetic (Thm 2, the paper's local
-  sectors); for a *set* of references (Thm 3) the sound rule is the slope range of ``phi`` over
-  each box, valid for every chord between two points of the box, hence about every steady state
-  ``v*(r)`` of the certified set (DESIGN.md section 3);
+  sectors): ``alpha`` the smallest end chord, ``beta`` the largest chord through ``v*``
+  (:func:`chord_sup`, a rounding-safe bracket of the tangent point; before issue 12 it was
+  ``sup phi'`` over the box, loose whenever ``v*`` is off the centre of its box); for a *set*
+  of references (Thm 3) the sound rule is the slope range of ``phi`` over each box, valid for
+  every chord between two points of the box, hence about every steady state ``v*(r)`` of the
+  certified set (DESIGN.md section 3);
 * ``"paper"`` (Thm 3 only) -- chords about ``v*(r_nom)`` only, as printed; reproduction only;
 * ``"sound-tight"`` (Thm 3) -- chords between any point of the box and any steady state
   ``v*(r)`` of a given reference ball ``|r - r_nom| <= rho`` (the tighter sound variant of

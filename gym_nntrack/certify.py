@@ -3,7 +3,10 @@
 The flow (DESIGN.md section 3): steady state -> boxes and sectors -> the parametrised SDP
 (built once per network, loop and backend, cached) solved with a margin (``<= -eps I``) -> the
 solver-independent checks of :meth:`Certificate.verify`. Only a solve with status ``optimal``
-whose matrices pass every check is ``"certified"``. Backends (``solver=``): ``"auto"``
+whose matrices pass every check is ``"certified"``; ``"infeasible"`` only with a dual (Farkas)
+certificate that :func:`gym_nntrack.lmi.farkas_check` verifies (:func:`farkas_evidence`, stored
+in ``certificate.solver["farkas"]``), otherwise ``"not_certified"`` with the reason. BLAS runs
+single-threaded inside (:func:`gym_nntrack.sdp.blas_limited`). Backends (``solver=``): ``"auto"``
 (default: ``"clarabel"`` up to :data:`AUTO_LOWRANK_ABOVE` LMI rows, ``"lowrank"`` above),
 ``"clarabel"`` (:class:`gym_nntrack.sdp.StructureSDP`, Clarabel's conic form assembled once,
 no cvxpy), ``"cvxpy"`` (:class:`gym_nntrack.lmi.LMIProblem`, compiled by cvxpy, Clarabel) and
@@ -265,8 +268,8 @@ def certify(
     Returns
     -------
     Certificate
-        Status ``"certified"`` (verified), ``"infeasible"`` or ``"not_certified"`` with the
-        reason.
+        Status ``"certified"`` (verified), ``"infeasible"`` (a verified dual certificate, see
+        :meth:`Certificate.verify_infeasibility`) or ``"not_certified"`` with the reason.
 
     Raises
     ------
