@@ -16,6 +16,7 @@ Certified sets (paper section 3):
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -31,6 +32,7 @@ from gym_nntrack._atomic import write_text
 from gym_nntrack.bounds import Sectors, certificate_sectors
 from gym_nntrack.lmi import (
     THEOREMS,
+    farkas_check,
     lmi_structure,
     main_lmi,
     main_lmi_error_bound,
@@ -503,6 +505,31 @@ class Certificate:
             G_r = net.weights[0] @ loop.steady_input_map(net)
         return certificate_sectors(net, self.theorem, self.sectors, ss.v, self.d, G_r, self.rho or 0.0)
 
+    def _sectors_to_check(self, sec: Sectors) -> Sectors:
+        """The sectors the main LMI is checked with (recomputed ones, ``beta`` widened to the stored).
+
+        Boxes and ``alpha`` must match the recomputed ones. The stored ``beta`` may be larger
+        than the recomputed tight one (a certificate issued before issue 12, when ``beta`` was
+        ``sup phi'`` over the box), never smaller beyond rounding: the quadratic constraint of a
+        sector ``[a, b]`` holds for every ``b' >= b``, so checking the main LMI with
+        ``max(stored, recomputed)`` is sound whichever rule issued the certificate.
+        """
+        for name in ("alpha", "beta", "v_lo", "v_hi"):
+            stored, fresh = getattr(self, name), getattr(sec, name)
+            if stored is None or stored.shape != fresh.shape:
+                raise CertificateError(f"stored {name} do not fit the network ({self.sectors} rule)")
+            if name == "beta":
+                ok = bool(np.all(stored >= fresh - (_EQ_TOL * np.abs(fresh) + 1e-12)))
+            else:
+                ok = bool(np.allclose(stored, fresh, rtol=_EQ_TOL, atol=1e-12))
+            if not ok:
+                raise CertificateError(
+                    f"stored {name} do not match the sectors recomputed from the network, plant, d and "
+                    f"reference ({self.sectors} rule)"
+                )
+        assert self.beta is not None
+        return dataclasses.replace(sec, beta=np.maximum(self.beta, sec.beta))
+
     def _check(self) -> dict[str, float]:  # noqa: C901 -- a flat list of independent checks, each raising
         """The solver-independent checks (any status); raises :class:`CertificateError`."""
         if self.P is None or self.lam is None:
@@ -527,17 +554,7 @@ class Certificate:
             sec = self.recompute_sectors()
         except ValueError as exc:
             raise CertificateError(f"cannot recompute the sectors: {exc}") from exc
-        for name in ("alpha", "beta", "v_lo", "v_hi"):
-            stored, fresh = getattr(self, name), getattr(sec, name)
-            if (
-                stored is None
-                or stored.shape != fresh.shape
-                or not np.allclose(stored, fresh, rtol=_EQ_TOL, atol=1e-12)
-            ):
-                raise CertificateError(
-                    f"stored {name} do not match the sectors recomputed from the network, plant, d and "
-                    f"reference ({self.sectors} rule)"
-                )
+        sec = self._sectors_to_check(sec)
         if np.any(sec.alpha > sec.beta):
             raise CertificateError("recomputed sectors have alpha > beta")
         margins: dict[str, float] = {}
@@ -612,6 +629,51 @@ class Certificate:
         if not self.certified:
             raise CertificateError(f"not a certificate: status {self.status} ({self.reason})")
         margins = self._check()
+        self.margins = margins
+        return margins
+
+    def verify_infeasibility(self) -> dict[str, float]:
+        """Re-check the dual (Farkas) certificate of an ``"infeasible"`` certificate.
+
+        Rebuilds the LMI structure and the sectors from the stored network, plant, ``d`` and
+        reference (they must match the stored ones exactly: a claim of infeasibility for other
+        sectors says nothing about these), then checks the stored dual point
+        (``solver["farkas"]``) with :func:`gym_nntrack.lmi.farkas_check` (floating-point error
+        bounds). Returns its margins.
+
+        Raises
+        ------
+        CertificateError
+            If the status is not ``"infeasible"``, no dual certificate is stored, or a check fails.
+        """
+        if self.status != "infeasible":
+            raise CertificateError(f"not an infeasibility claim: status {self.status}")
+        ev = self.solver.get("farkas")
+        if not isinstance(ev, dict) or "X" not in ev:
+            raise CertificateError("the infeasibility claim carries no dual certificate (solver's word only)")
+        try:
+            loop = TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
+            s = lmi_structure(self.network, loop, self.theorem)
+            sec = self.recompute_sectors()
+        except ValueError as exc:
+            raise CertificateError(f"cannot rebuild the LMI: {exc}") from exc
+        for name in ("alpha", "beta", "v_lo", "v_hi"):
+            stored, fresh = getattr(self, name), getattr(sec, name)
+            if stored is None or stored.shape != fresh.shape or not np.allclose(stored, fresh, rtol=_EQ_TOL):
+                raise CertificateError(
+                    f"stored {name} do not match the sectors recomputed ({self.sectors} rule)"
+                )
+        try:
+            scale = float(_dec(ev["scale"]))
+            eps, p_min = float(_dec(ev["eps"])), float(_dec(ev["p_min"]))
+            if not (scale > 0 and np.isfinite(scale)):
+                raise ValueError("bad scale")
+            X = np.asarray(_dec(ev["X"]), dtype=np.float64)
+            T = None if ev.get("T") is None else np.asarray(_dec(ev["T"]), dtype=np.float64)
+            d = None if self.d is None or s.H is None else self.d / np.sqrt(scale)
+            margins = farkas_check(s, sec.alpha, sec.beta, d, eps, p_min, X, T)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CertificateError(f"the dual certificate does not verify: {exc}") from exc
         self.margins = margins
         return margins
 
@@ -889,9 +951,18 @@ def to_jsonable(obj: Any) -> Any:
 
 
 def _dec(obj: Any, name: str = "value") -> Any:
-    """Inverse of the non-finite encoding of :func:`to_jsonable`, as float arrays (field ``name``)."""
+    """Inverse of the non-finite encoding of :func:`to_jsonable`, as float arrays (field ``name``).
+
+    An in-memory numpy array (a certificate not yet written to JSON) passes when its dtype is real.
+    """
     if obj is None:
         return None
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in "fiu":
+            raise CertificateFormatError(
+                f"certificate field {name!r}: expected real numbers, got dtype {obj.dtype}"
+            )
+        return obj.astype(np.float64)
 
     def conv(v: Any) -> Any:
         if isinstance(v, list):
