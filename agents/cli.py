@@ -57,6 +57,10 @@ def _threads(n: int) -> None:
 
 def train_imitation(args: argparse.Namespace) -> int:
     """Clone the MPC into an ActorCriticPolicy and save it inside a PPO model."""
+    if getattr(args, "certified", False):
+        from agents.certified.cli import train_imitation_certified
+
+        return train_imitation_certified(args)
     import stable_baselines3 as sb3
 
     from agents import imitation as im

@@ -51,6 +51,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     im.add_argument("--dagger-rounds", type=int, default=1, help="DAgger rounds (1 = plain BC)")
     im.add_argument("--no-progress", action="store_true", help="no progress bars")
     im.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: tiny networks)")
+    im.add_argument("--certified", action="store_true", help="certified BC: every emitted policy certified")
+    im.add_argument(
+        "--theorem", choices=("local", "reference-set"), default="reference-set", help="(certified)"
+    )
+    im.add_argument("--d", type=float, default=0.345, help="--certified: first-layer box half-width")
+    im.add_argument("--objective", choices=("trace", "range"), default="trace", help="(certified) objective")
+    im.add_argument("--target-range", type=float, default=None, help="--certified: Thm 3 half-range to reach")
+    im.add_argument("--checkpoint-dir", metavar="DIR", help="--certified: certified checkpoints, best, final")
     im.set_defaults(func=_lazy("train_imitation"))
 
     rl = tsub.add_parser("rl", help="reinforcement learning with Stable-Baselines3")

@@ -1,0 +1,292 @@
+"""Certified RL: an SB3 callback that keeps the acting deterministic policy certified.
+
+:class:`CertifiedCallback` works with PPO / A2C / SAC / TD3 policies (the deterministic map is
+exported exactly by :func:`agents.export.export_policy`):
+
+- **certified updates** -- at the start of every rollout (after each ``train()``: PPO every
+  ``n_steps * n_envs`` steps, SAC/TD3 every ``train_freq``) the policy is certified; an update
+  that broke certification is line-searched towards the last certified parameters or
+  rejected (:class:`agents.certified.updates.CertifiedUpdater`), so every rollout is collected
+  with a certified deterministic policy, and the counts are kept;
+- **files** -- every ``save_freq`` steps, and at the end, the model ``.zip``, its network
+  ``.npz`` and the verified ``.cert.json`` (only certified policies are written;
+  :class:`CertifiedBestCallback` does the same for ``EvalCallback``'s best model);
+- **the governor** -- every :class:`gym_nntrack.ReferenceGovernorWrapper` /
+  ``VectorReferenceGovernorWrapper`` found in the training env is switched to the new
+  certificate whenever the certified network changes, through
+  :func:`gym_nntrack.governor.check_certificate` with the new network (hash check): the
+  governor never runs with another network's certificate;
+- **the loss** -- with ``penalty=PenaltyConfig(...)`` the certificate penalty
+  (:mod:`agents.certified.loss`, anchored on the current certificate) is added to the actor's
+  gradient at every optimiser step (:func:`agents.certified.loss.attach_to_optimizer`).
+
+What is **not** covered: the certificate is about the deterministic policy (the mean action,
+clipped). Exploration noise (PPO's Gaussian sampling, SAC's entropy-driven sampling, TD3's
+action noise) acts on the loop as a disturbance outside the certificate: during training the
+applied actions are not those of the certified map, so the invariance of the certified set
+(and so the governor's recursive feasibility) is not guaranteed for the training
+trajectories; it is for the deterministic policy (``predict(deterministic=True)``) every
+emitted file describes. Also, between two checks SAC/TD3 with ``gradient_steps`` spread over a
+rollout act with the parameters certified at its start only if ``train_freq`` covers the
+whole rollout (SB3 trains after collecting), which is SB3's default order.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from agents.certified.loss import CertificatePenalty, PenaltyConfig, TorchNetwork, attach_to_optimizer
+from agents.certified.updates import CertifiedUpdater, CertifyConfig, half_range, write_certified
+from gym_nntrack.certificate import Certificate
+from gym_nntrack.network import Network
+from gym_nntrack.plant import Plant
+
+__all__ = ["CertifiedCallback", "CertifiedBestCallback", "find_governors", "switch_governor"]
+
+
+def find_governors(env: Any) -> list[Any]:
+    """Every governor wrapper inside ``env`` (an SB3 VecEnv, a gymnasium env or vector env).
+
+    Walks ``envs`` (``DummyVecEnv``), ``venv`` (VecEnv wrappers), ``env`` (gymnasium wrappers)
+    and ``vector_env`` attributes; a wrapper is an object with a ``governor`` attribute that
+    is a :class:`gym_nntrack.governor.ReferenceGovernor`.
+    """
+    from gym_nntrack.governor import ReferenceGovernor
+
+    found: list[Any] = []
+    seen: set[int] = set()
+    stack = [env]
+    while stack:
+        obj = stack.pop()
+        if obj is None or id(obj) in seen:
+            continue
+        seen.add(id(obj))
+        if isinstance(getattr(obj, "governor", None), ReferenceGovernor):
+            found.append(obj)
+        for name in ("envs", "venv", "env", "vector_env"):
+            child = getattr(obj, name, None) if name in getattr(obj, "__dict__", {}) else None
+            if isinstance(child, (list, tuple)):
+                stack.extend(child)
+            elif child is not None:
+                stack.append(child)
+    return found
+
+
+def switch_governor(wrapper: Any, certificate: Certificate, network: Network) -> None:
+    """Give a governor wrapper ``certificate`` for ``network`` (checked: plant, maps, clip, hash).
+
+    Raises
+    ------
+    gym_nntrack.governor.CertificateMismatchError
+        When the certificate does not describe the wrapper's loop or is not ``network``'s.
+    """
+    from gym_nntrack.governor import ReferenceGovernor, check_certificate
+
+    if not certificate.certified:
+        raise ValueError(f"a governor needs a certified certificate, got {certificate.status!r}")
+    check_certificate(certificate, wrapper.env.unwrapped, network)
+    wrapper.governor = ReferenceGovernor(certificate, grid=getattr(wrapper.governor, "grid", 129))
+
+
+def _sb3_callback_base() -> Any:
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    return BaseCallback
+
+
+class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
+    """Keep an SB3 agent's deterministic policy certified (module docstring).
+
+    Parameters
+    ----------
+    cfg : CertifyConfig
+        The certificate asked for (Thm 2 / Thm 3, ``d``, objective, target range).
+    plant : Plant, optional
+    out_dir : path, optional
+        Where checkpoints and the final files go (``PREFIX_STEPS_steps.{zip,npz,cert.json}``,
+        ``PREFIX_final.*``).
+    save_freq : int
+        Checkpoint every this many env steps (0: only the final files).
+    prefix : str
+    penalty : PenaltyConfig, optional
+        Add the certificate penalty to the actor's optimiser steps.
+    halvings : int
+        Line-search steps.
+    vecnormalize : VecNormalize, optional
+        Folded into the exported network.
+    require_certified_start : bool
+        Raise at the start when the initial policy is not certified (always, when the env is
+        governed: a governor needs the certificate of the acting network).
+    verbose : int
+
+    Attributes
+    ----------
+    updater : CertifiedUpdater
+    history : list of dict
+        ``timesteps``, ``status``, ``half_range`` per check.
+    files : list of str
+    """
+
+    def __init__(
+        self,
+        cfg: CertifyConfig | None = None,
+        plant: Plant | None = None,
+        out_dir: str | os.PathLike[str] | None = None,
+        save_freq: int = 0,
+        prefix: str = "certified",
+        penalty: PenaltyConfig | None = None,
+        halvings: int = 4,
+        vecnormalize: Any = None,
+        require_certified_start: bool = False,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if save_freq < 0:
+            raise ValueError("save_freq must be >= 0")
+        if out_dir is not None and not os.path.isdir(out_dir):
+            raise ValueError(f"output directory {os.fspath(out_dir)!r} does not exist")
+        self.cfg = cfg or CertifyConfig()
+        self.plant = plant
+        self.out_dir = None if out_dir is None else os.fspath(out_dir)
+        self.save_freq = int(save_freq)
+        self.prefix = prefix
+        self.penalty_cfg = penalty
+        self.halvings = halvings
+        self.vecnormalize = vecnormalize
+        self.require_certified_start = require_certified_start
+        self.updater: CertifiedUpdater | None = None
+        self.penalty: CertificatePenalty | None = None
+        self._hook: Any = None
+        self._governed_sha: str | None = None
+        self._last_save = 0
+        self.history: list[dict[str, Any]] = []
+        self.files: list[str] = []
+
+    # ----------------------------------------------------------- SB3 hooks
+    def _on_training_start(self) -> None:
+        self.updater = CertifiedUpdater(
+            self.model.policy, self.cfg, self.plant, halvings=self.halvings, vecnormalize=self.vecnormalize
+        )
+        status = self._check()
+        governed = find_governors(self.training_env)
+        if status == "uncertified" and (governed or self.require_certified_start):
+            why = "the training env is governed, and a governor needs the acting network's certificate"
+            last = self.updater.last.status if self.updater.last else "?"
+            raise ValueError(
+                f"the initial policy is not certified ({last}); "
+                + (why if governed else "require_certified_start=True")
+            )
+        if self.penalty_cfg is not None:
+            self._attach_penalty()
+
+    def _on_rollout_start(self) -> None:
+        self._check()
+
+    def _on_step(self) -> bool:
+        if self.save_freq and self.out_dir and self.num_timesteps - self._last_save >= self.save_freq:
+            self._last_save = self.num_timesteps
+            self.save(os.path.join(self.out_dir, f"{self.prefix}_{self.num_timesteps}_steps"))
+        return True
+
+    def _on_training_end(self) -> None:
+        self._check()  # the last train() ran after the last rollout
+        if self._hook is not None:
+            self._hook.remove()
+            self._hook = None
+        if self.out_dir and self.updater is not None and self.updater.certificate is not None:
+            self.save(os.path.join(self.out_dir, f"{self.prefix}_final"))
+
+    # ----------------------------------------------------------- pieces
+    def _optimizer(self) -> Any:
+        pol = self.model.policy
+        return (
+            pol.actor.optimizer
+            if hasattr(pol, "actor") and hasattr(pol.actor, "optimizer")
+            else pol.optimizer
+        )
+
+    def _attach_penalty(self) -> None:
+        assert self.updater is not None and self.penalty_cfg is not None
+        anchor = self.updater.certificate
+        if anchor is None:
+            from agents.certified.imitation import default_anchor
+
+            anchor = default_anchor(self.cfg, self.plant)
+        if anchor is None:
+            return
+        net = TorchNetwork(self.updater.export(), self.updater.linears)
+        self.penalty = CertificatePenalty(anchor, net, self.penalty_cfg)
+        self._hook = attach_to_optimizer(self._optimizer(), self.penalty)
+
+    def _check(self) -> str:
+        assert self.updater is not None
+        status = self.updater.check()
+        cert = self.updater.certificate
+        self.history.append(
+            {
+                "timesteps": int(self.num_timesteps),
+                "status": status,
+                "half_range": half_range(cert) if cert is not None else float("nan"),
+            }
+        )
+        if cert is not None and status != "uncertified":
+            if self.penalty is not None:
+                self.penalty.update(cert)
+            self._switch_governors()
+        if self.verbose:
+            print(f"certified callback @ {self.num_timesteps}: {status} ({self.updater.stats.as_dict()})")
+        return status
+
+    def _switch_governors(self) -> None:
+        assert self.updater is not None and self.updater.certificate is not None
+        net, cert = self.updater.network, self.updater.certificate
+        assert net is not None
+        if net.sha256() == self._governed_sha:
+            return
+        for wrapper in find_governors(self.training_env):
+            switch_governor(wrapper, cert, net)
+        self._governed_sha = net.sha256()
+
+    def save(self, stem: str) -> list[str]:
+        """Write ``STEM.zip`` (the model), ``STEM.npz`` and ``STEM.cert.json`` (certified only).
+
+        The model is saved only when its current deterministic policy is the certified
+        network (hash check); otherwise only the certified network and its certificate.
+        """
+        assert self.updater is not None
+        paths = list(self.updater.emit(stem + ".npz"))
+        if (
+            self.updater.network is not None
+            and self.updater.export().sha256() == self.updater.network.sha256()
+        ):
+            self.model.save(stem + ".zip")
+            paths.insert(0, stem + ".zip")
+        self.files.extend(paths)
+        return paths
+
+
+class CertifiedBestCallback(_sb3_callback_base()):  # type: ignore[misc]
+    """``EvalCallback(callback_on_new_best=...)``: write the certificate beside ``best_model.zip``.
+
+    Parameters
+    ----------
+    certified : CertifiedCallback
+        The running certified callback (its certificate is the acting policy's).
+    best_model_path : path of ``best_model.zip`` (EvalCallback's ``best_model_save_path``)
+    """
+
+    def __init__(self, certified: CertifiedCallback, best_model_path: str | os.PathLike[str]) -> None:
+        super().__init__(0)
+        self.certified = certified
+        self.best_model_path = os.fspath(best_model_path)
+
+    def _on_step(self) -> bool:
+        up = self.certified.updater
+        if up is None or up.certificate is None or up.network is None:
+            return True
+        if up.export().sha256() != up.network.sha256():
+            return True  # not the certified map: write nothing
+        stem, _ = os.path.splitext(self.best_model_path)
+        write_certified(up.network, up.certificate, stem + ".npz")
+        return True

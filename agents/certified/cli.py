@@ -1,0 +1,98 @@
+"""``nntrack train imitation --certified``: certified behaviour cloning from the command line.
+
+Wired from :func:`agents.cli.train_imitation` (one ``if``). Writes, for ``-o OUT.zip``:
+
+- ``OUT.zip``: a PPO model holding the **best** certified policy (target range met: the lowest
+  MSE among the policies meeting it; otherwise the widest certified range);
+- ``OUT.npz`` and ``OUT.cert.json``: its network and verified certificate (``--network``
+  writes the network there too, with its certificate beside it);
+- with ``--checkpoint-dir DIR``: ``ckpt_EEEE``, ``best`` and ``final`` networks with certificates.
+
+Exit 0 when certified (and the target range, if any, met); 1 when the target was not met (the
+best certified policy is still written and the message says so) or nothing certified
+(nothing written); 2 for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from gym_nntrack.cli import UsageError
+
+__all__ = ["train_imitation_certified"]
+
+
+def train_imitation_certified(args: argparse.Namespace) -> int:
+    """Run certified BC with the imitation parser's arguments (see module docstring)."""
+    import stable_baselines3 as sb3
+
+    from agents import imitation as im
+    from agents.certified.imitation import (
+        CertifiedBCConfig,
+        NotCertifiedError,
+        certified_behaviour_cloning,
+        load_params,
+    )
+    from agents.certified.updates import CertifyConfig, certificate_path, half_range, write_certified
+    from agents.cli import INPUT_MODE, _check_out, _threads
+    from agents.mpc import TrackingMPC
+    from agents.rl import make_env, policy_kwargs
+    from gym_nntrack.plant import pendulum
+
+    out = _check_out(args.output, ".zip")
+    _threads(args.torch_threads)
+    if args.epochs < 1 or args.trajectories < 1 or args.steps < 1:
+        raise UsageError("--epochs, --trajectories and --steps must be positive")
+    if args.dagger_rounds > 1:
+        raise UsageError("--certified does not support DAgger rounds (use --dagger-rounds 1)")
+    if args.checkpoint_dir and not os.path.isdir(args.checkpoint_dir):
+        raise UsageError(f"--checkpoint-dir {args.checkpoint_dir!r} does not exist")
+    mode = INPUT_MODE[args.observation]
+    try:
+        ccfg = CertifyConfig(
+            theorem=args.theorem,
+            d=args.d,
+            objective=args.objective,
+            target_range=args.target_range,
+            mode=mode,
+        )
+        cfg = CertifiedBCConfig(epochs=args.epochs, seed=args.seed, hidden_l2=0.0, reference_l2=0.0)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+    plant = pendulum()
+    env = make_env(args.observation)
+    policy = im.make_policy(env.observation_space, env.action_space, args.net_arch, seed=args.seed)
+    mpc = TrackingMPC(plant, horizon=args.horizon)
+    r_range = (args.r_range[0], args.r_range[1])
+    data = im.mpc_dataset(
+        mpc, mode, args.trajectories, args.steps, r_range, seed=args.seed, progress=not args.no_progress
+    )
+    try:
+        res = certified_behaviour_cloning(
+            policy, data, ccfg, cfg, plant, out_dir=args.checkpoint_dir, progress=not args.no_progress
+        )
+    except NotCertifiedError as exc:
+        print(f"certified BC: {exc}")
+        return 1
+    load_params(policy, res.best_params)
+    model = sb3.PPO(
+        "MlpPolicy", env, seed=args.seed, device="cpu", policy_kwargs=policy_kwargs("ppo", args.net_arch)
+    )
+    model.policy.load_state_dict(policy.state_dict())
+    net_path, cert_path = write_certified(
+        res.best_network, res.best_certificate, os.path.splitext(out)[0] + ".npz"
+    )
+    model.save(out)
+    if args.network:
+        write_certified(res.best_network, res.best_certificate, args.network)
+        print(f"exported network {args.network} (certificate {certificate_path(args.network)})")
+    rng = f", range +-{half_range(res.best_certificate):.3f}" if args.theorem == "reference-set" else ""
+    print(
+        f"{res.message}\nsaved {out}, {net_path}, {cert_path} "
+        f"(sha256 {res.best_network.sha256()[:12]}...{rng}); "
+        f"updates: {res.stats['accepted']} accepted, {res.stats['shortened']} shortened, "
+        f"{res.stats['rejected']} rejected; certification {res.certify_time_s:.1f} s of "
+        f"{res.certify_time_s + res.train_time_s:.1f} s"
+    )
+    return 1 if res.target_met is False else 0

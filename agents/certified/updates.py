@@ -1,0 +1,384 @@
+"""Certified updates: every policy a trainer emits is certified, with its certificate beside it.
+
+After an update the deterministic policy is exported exactly (:func:`agents.export.export_policy`)
+and certified (:func:`gym_nntrack.certify`, Thm 2 or Thm 3; ``"certified"`` means solved
+``optimal`` *and* verified independently). When the update breaks certification,
+:class:`CertifiedUpdater` line-searches the interpolation ``theta(t) = theta_c + t (theta_new -
+theta_c)`` from the last certified parameters ``theta_c``, ``t = 1/2, 1/4, ...``, and keeps the
+largest ``t`` that certifies (a *shortened* update) or, when none does, the last certified
+parameters (a *rejected* update). The counts are kept in :class:`UpdateStats`.
+
+Only the actor's ``nn.Linear`` layers (:func:`agents.certified.loss.actor_linears`) define the
+deterministic policy, so only they are interpolated; the value network, ``log_std`` and the
+optimiser state are left as they are.
+
+Files (:meth:`CertifiedUpdater.emit`): ``STEM.npz`` (the network, :meth:`Network.save`) and
+``STEM.cert.json`` (:meth:`Certificate.save`), written only for a certified network and read
+back (:meth:`Certificate.load` re-verifies a certified file) before the call returns.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from gym_nntrack.certificate import Certificate
+from gym_nntrack.certify import DEFAULT_D, certify
+from gym_nntrack.loop import InputMode
+from gym_nntrack.network import Network
+from gym_nntrack.plant import Plant, pendulum
+
+__all__ = [
+    "CertifyConfig",
+    "UpdateStats",
+    "CertifiedUpdater",
+    "certify_network",
+    "half_range",
+    "certificate_path",
+    "load_network",
+    "write_certified",
+]
+
+
+@dataclass(frozen=True)
+class CertifyConfig:
+    """Which certificate a certified trainer asks for.
+
+    Attributes
+    ----------
+    theorem : {"local", "reference-set"}
+        Thm 2 (one reference) or Thm 3 (a reference set about ``r_nom = 0``).
+    d : float
+        First-layer box half-width (default the paper's 0.345).
+    objective : {"trace", "range"}
+        Objective of the solve (``"range"``: Thm 3 only).
+    optimize_d : bool
+        Search ``d`` (slower: tens of solves per check).
+    target_range : float or None
+        Thm 3: the reference half-range the run should reach; reported, used for the "best"
+        policy and to steer the penalty.
+    mode : observation mode of the policy (:func:`gym_nntrack.loop.input_maps`)
+    k_xi : float
+        Integrator gain of the loop.
+    """
+
+    theorem: str = "reference-set"
+    d: float = DEFAULT_D
+    objective: str = "trace"
+    optimize_d: bool = False
+    target_range: float | None = None
+    mode: InputMode = "state_reference"
+    k_xi: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.theorem not in ("local", "reference-set"):
+            raise ValueError(f"theorem must be 'local' or 'reference-set', got {self.theorem!r}")
+        if self.objective not in ("trace", "range"):
+            raise ValueError(f"objective must be 'trace' or 'range', got {self.objective!r}")
+        if self.objective == "range" and self.theorem != "reference-set":
+            raise ValueError("objective 'range' needs theorem 'reference-set'")
+        if not (np.isfinite(self.d) and self.d > 0):
+            raise ValueError(f"d must be positive, got {self.d}")
+        if self.target_range is not None:
+            if self.theorem != "reference-set":
+                raise ValueError("a target range needs theorem 'reference-set'")
+            if not (np.isfinite(self.target_range) and self.target_range > 0):
+                raise ValueError(f"target range must be positive, got {self.target_range}")
+
+
+def certify_network(net: Network, cfg: CertifyConfig, plant: Plant | None = None) -> Certificate:
+    """``certify(net, ...)`` with the settings of ``cfg``."""
+    return certify(
+        net,
+        theorem=cfg.theorem,
+        d=cfg.d,
+        objective=cfg.objective,
+        optimize_d=cfg.optimize_d,
+        plant=plant,
+        k_xi=cfg.k_xi,
+    )
+
+
+def half_range(cert: Certificate) -> float:
+    """Smallest certified reference half-width (Thm 3), 0 for Thm 2, NaN if not certified."""
+    if not cert.certified:
+        return float("nan")
+    lo, hi = cert.reference_range
+    return float(np.min(0.5 * (hi - lo)))
+
+
+def certificate_path(network_path: str | os.PathLike[str]) -> str:
+    """``X.npz`` / ``X.zip`` -> ``X.cert.json`` (the certificate file beside a policy file)."""
+    stem, _ = os.path.splitext(os.fspath(network_path))
+    return stem + ".cert.json"
+
+
+@dataclass
+class UpdateStats:
+    """Counts of the certified updates.
+
+    Attributes
+    ----------
+    checks : updates checked; accepted : certified as they were; shortened : certified after
+        a line-search step ``t < 1``; rejected : no step certified, last certified kept;
+        uncertified_start : checks before any certified policy existed (nothing to fall back
+        to, nothing emitted); certify_time_s : wall time in certification and line search;
+        steps : the accepted ``t`` of every shortened update
+    """
+
+    checks: int = 0
+    accepted: int = 0
+    shortened: int = 0
+    rejected: int = 0
+    uncertified_start: int = 0
+    certify_time_s: float = 0.0
+    steps: list[float] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-friendly copy."""
+        return {
+            "checks": self.checks,
+            "accepted": self.accepted,
+            "shortened": self.shortened,
+            "rejected": self.rejected,
+            "uncertified_start": self.uncertified_start,
+            "certify_time_s": round(self.certify_time_s, 3),
+            "shortened_steps": [round(t, 4) for t in self.steps],
+        }
+
+
+class CertifiedUpdater:
+    """Keeps a policy certified across updates (line search or rollback), and emits it.
+
+    Parameters
+    ----------
+    policy : SB3 policy (PPO/A2C ``ActorCriticPolicy``, SAC or TD3 policy)
+    cfg : CertifyConfig
+    plant : Plant, optional (default the pendulum)
+    halvings : int
+        Line-search steps tried: ``t = 2^-1 .. 2^-halvings`` after ``t = 1`` failed.
+    vecnormalize : VecNormalize, optional
+        Folded into the exported network (:func:`agents.export.export_policy`).
+
+    Attributes
+    ----------
+    certificate : Certificate or None
+        Certificate of the last certified parameters (None before the first).
+    network : Network or None
+        The network it certifies.
+    last : Certificate or None
+        Result of the latest solve (certified or not; its matrices, if any, can anchor a
+        penalty).
+    stats : UpdateStats
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        cfg: CertifyConfig,
+        plant: Plant | None = None,
+        halvings: int = 4,
+        vecnormalize: Any = None,
+    ) -> None:
+        from agents.certified.loss import actor_linears
+
+        if halvings < 0:
+            raise ValueError("halvings must be >= 0")
+        self.policy = policy
+        self.cfg = cfg
+        self.plant = plant or pendulum()
+        self.halvings = int(halvings)
+        self.vecnormalize = vecnormalize
+        self.linears = actor_linears(policy)
+        self.certificate: Certificate | None = None
+        self.network: Network | None = None
+        self.last: Certificate | None = None
+        self._theta_c: list[Any] | None = None
+        self._checked = b""
+        self.stats = UpdateStats()
+
+    # ----------------------------------------------------------- parameters
+    def _params(self) -> list[Any]:
+        return [p for lin in self.linears for p in (lin.weight, lin.bias)]
+
+    def _get(self) -> list[Any]:
+        return [p.detach().clone() for p in self._params()]
+
+    def _set(self, values: list[Any]) -> None:
+        import torch
+
+        with torch.no_grad():
+            for p, v in zip(self._params(), values, strict=True):
+                p.copy_(v)
+
+    def export(self) -> Network:
+        """The current deterministic policy as a Network (exact)."""
+        from agents.export import export_policy
+
+        return export_policy(
+            self.policy, mode=self.cfg.mode, plant=self.plant, vecnormalize=self.vecnormalize
+        )
+
+    def _certify_current(self) -> tuple[Network, Certificate]:
+        net = self.export()
+        cert = certify_network(net, self.cfg, self.plant)
+        self.last = cert
+        return net, cert
+
+    def _accept(self, net: Network, cert: Certificate) -> None:
+        self.network, self.certificate = net, cert
+        self._theta_c = self._get()
+
+    # ----------------------------------------------------------- the update
+    def check(self) -> str:
+        """Check the policy's current parameters; repair them if they broke certification.
+
+        Returns
+        -------
+        str
+            ``"accepted"``, ``"shortened"``, ``"rejected"``, ``"unchanged"`` (the parameters
+            are those of the last check, which certified them) or ``"uncertified"`` (no
+            certified policy yet: the parameters are left as they are and nothing can be
+            emitted).
+            After ``"accepted"`` / ``"shortened"`` / ``"rejected"`` the policy's parameters are
+            certified by :attr:`certificate`.
+        """
+        import time
+
+        t0 = time.perf_counter()
+        try:
+            return self._check()
+        finally:
+            self.stats.certify_time_s += time.perf_counter() - t0
+
+    def _fingerprint(self) -> bytes:
+        import hashlib
+
+        h = hashlib.sha256()
+        for p in self._params():
+            h.update(p.detach().cpu().numpy().tobytes())
+        return h.digest()
+
+    def _check(self) -> str:
+        fp = self._fingerprint()
+        if self.certificate is not None and fp == self._checked:
+            return "unchanged"
+        self.stats.checks += 1
+        try:
+            return self._check_changed()
+        finally:
+            self._checked = self._fingerprint()
+
+    def _check_changed(self) -> str:
+        net, cert = self._certify_current()
+        if cert.certified:
+            self.stats.accepted += 1
+            self._accept(net, cert)
+            return "accepted"
+        if self._theta_c is None:
+            self.stats.uncertified_start += 1
+            return "uncertified"
+        new = self._get()
+        t = 1.0
+        for _ in range(self.halvings):
+            t *= 0.5
+            self._set([c + t * (n - c) for c, n in zip(self._theta_c, new, strict=True)])
+            net, cert = self._certify_current()
+            if cert.certified:
+                self.stats.shortened += 1
+                self.stats.steps.append(t)
+                self._accept(net, cert)
+                return "shortened"
+        self._set(self._theta_c)
+        self.stats.rejected += 1
+        assert self.network is not None
+        if self.export().sha256() != self.network.sha256():  # restoring must give the certified map
+            raise RuntimeError(
+                "restoring the last certified parameters did not reproduce the certified network"
+            )
+        return "rejected"
+
+    def adopt(self, net: Network, cert: Certificate) -> None:
+        """Declare the policy's current parameters certified by ``cert`` (hash-checked)."""
+        if not cert.certified:
+            raise ValueError(f"cannot adopt a certificate with status {cert.status!r}")
+        if self.export().sha256() != cert.network_sha256 or net.sha256() != cert.network_sha256:
+            raise ValueError("the certificate is not for the policy's current network (hash mismatch)")
+        self._accept(net, cert)
+
+    # ----------------------------------------------------------- files
+    def emit(self, path: str | os.PathLike[str]) -> tuple[str, str]:
+        """Write the last certified network to ``path`` (``.npz``) and its certificate beside it.
+
+        Returns ``(network_path, certificate_path)``. The certificate file is read back with
+        :meth:`Certificate.load` (which verifies it) and its hash compared with the network's.
+
+        Raises
+        ------
+        RuntimeError
+            When no certified policy exists yet (nothing uncertified is ever written).
+        """
+        if self.certificate is None or self.network is None:
+            raise RuntimeError("no certified policy to emit yet")
+        return write_certified(self.network, self.certificate, path)
+
+
+def load_network(policy: Any, net: Network) -> None:
+    """Copy ``net``'s first layers into the policy's actor (a certified warm start).
+
+    The actor's ``nn.Linear`` layers (:func:`agents.certified.loss.actor_linears`) take
+    ``net.weights[i], net.biases[i]`` in order; the remaining layers of ``net`` must be those
+    the export adds (action clip), which :func:`agents.export.export_policy` checks below.
+
+    Raises
+    ------
+    ValueError
+        When the shapes differ or the exported policy is not ``net`` afterwards.
+    """
+    import torch
+
+    from agents.certified.loss import actor_linears
+    from agents.export import export_policy
+
+    lins = actor_linears(policy)
+    if len(lins) > len(net.weights):
+        raise ValueError(f"the actor has {len(lins)} layers, the network {len(net.weights)}")
+    with torch.no_grad():
+        for lin, W, b in zip(lins, net.weights, net.biases, strict=False):
+            if tuple(lin.weight.shape) != W.shape:
+                raise ValueError(f"layer shape {tuple(lin.weight.shape)} != network's {W.shape}")
+            lin.weight.copy_(torch.as_tensor(W))
+            lin.bias.copy_(torch.as_tensor(b))
+    assert net.Hx is not None
+    out = export_policy(policy, mode="state_reference" if net.Hx.shape[0] == 3 else "output_error")
+    if len(out.weights) != len(net.weights) or not all(
+        np.allclose(a, b, atol=1e-6) for a, b in zip(out.weights, net.weights, strict=True)
+    ):
+        raise ValueError("the policy does not reproduce the network after loading (other tail layers)")
+
+
+def write_certified(net: Network, cert: Certificate, path: str | os.PathLike[str]) -> tuple[str, str]:
+    """Write ``net`` to ``path`` and ``cert`` beside it; verify what was written.
+
+    Raises
+    ------
+    ValueError
+        When ``cert`` is not certified or not for ``net``.
+    """
+    if not cert.certified:
+        raise ValueError(f"refusing to write a policy whose certificate is {cert.status!r}")
+    if cert.network_sha256 != net.sha256():
+        raise ValueError("certificate and network differ (hash mismatch)")
+    npath = os.fspath(path)
+    if not npath.endswith(".npz"):
+        npath += ".npz"
+    cpath = certificate_path(npath)
+    net.save(npath)
+    cert.save(cpath)
+    back = Certificate.load(cpath)
+    if not back.certified or back.network_sha256 != Network.load(npath).sha256():
+        raise RuntimeError(f"written certificate {cpath} does not verify for {npath}")
+    return npath, cpath
