@@ -8,6 +8,10 @@ Wired from :func:`agents.cli.train_imitation` (one ``if``). Writes, for ``-o OUT
   writes the network there too, with its certificate beside it);
 - with ``--checkpoint-dir DIR``: ``ckpt_EEEE``, ``best`` and ``final`` networks with certificates.
 
+``--init-network NET.npz`` (or ``default``, the shipped network) starts from a network of the
+same structure (certified fine-tuning); otherwise the policy starts from SB3's random
+initialisation and today's heuristic penalties steer it until the first certificate.
+
 Exit 0 when certified (and the target range, if any, met); 1 when the target was not met (the
 best certified policy is still written and the message says so) or nothing certified
 (nothing written); 2 for bad input.
@@ -34,7 +38,13 @@ def train_imitation_certified(args: argparse.Namespace) -> int:
         certified_behaviour_cloning,
         load_params,
     )
-    from agents.certified.updates import CertifyConfig, certificate_path, half_range, write_certified
+    from agents.certified.updates import (
+        CertifyConfig,
+        certificate_path,
+        half_range,
+        load_network,
+        write_certified,
+    )
     from agents.cli import INPUT_MODE, _check_out, _threads
     from agents.mpc import TrackingMPC
     from agents.rl import make_env, policy_kwargs
@@ -63,6 +73,11 @@ def train_imitation_certified(args: argparse.Namespace) -> int:
     plant = pendulum()
     env = make_env(args.observation)
     policy = im.make_policy(env.observation_space, env.action_space, args.net_arch, seed=args.seed)
+    if args.init_network:
+        from gym_nntrack.network import Network, default_network
+
+        init = default_network() if args.init_network == "default" else Network.load(args.init_network)
+        load_network(policy, init)
     mpc = TrackingMPC(plant, horizon=args.horizon)
     r_range = (args.r_range[0], args.r_range[1])
     data = im.mpc_dataset(

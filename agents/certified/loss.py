@@ -381,6 +381,13 @@ class CertificatePenalty:
         region = torch.sum(torch.relu(self.region_ratios() - 1 + tau) ** 2)
         return main, region
 
+    def value(self) -> float:
+        """The penalty as a float (no graph)."""
+        import torch
+
+        with torch.no_grad():
+            return float(self())
+
     def __call__(self) -> Any:
         """``weight * (main + region)`` as a float32 scalar tensor (add it to the loss)."""
         main, region = self.terms()

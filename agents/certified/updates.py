@@ -350,8 +350,8 @@ def load_network(policy: Any, net: Network) -> None:
         for lin, W, b in zip(lins, net.weights, net.biases, strict=False):
             if tuple(lin.weight.shape) != W.shape:
                 raise ValueError(f"layer shape {tuple(lin.weight.shape)} != network's {W.shape}")
-            lin.weight.copy_(torch.as_tensor(W))
-            lin.bias.copy_(torch.as_tensor(b))
+            lin.weight.copy_(torch.tensor(np.array(W)))
+            lin.bias.copy_(torch.tensor(np.array(b)))
     assert net.Hx is not None
     out = export_policy(policy, mode="state_reference" if net.Hx.shape[0] == 3 else "output_error")
     if len(out.weights) != len(net.weights) or not all(

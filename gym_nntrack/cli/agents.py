@@ -59,6 +59,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     im.add_argument("--objective", choices=("trace", "range"), default="trace", help="(certified) objective")
     im.add_argument("--target-range", type=float, default=None, help="--certified: Thm 3 half-range to reach")
     im.add_argument("--checkpoint-dir", metavar="DIR", help="--certified: certified checkpoints, best, final")
+    im.add_argument(
+        "--init-network", metavar="NET.npz", help="--certified: start from this network ('default')"
+    )
     im.set_defaults(func=_lazy("train_imitation"))
 
     rl = tsub.add_parser("rl", help="reinforcement learning with Stable-Baselines3")

@@ -1,0 +1,90 @@
+"""The SB3 callback: certified rollouts and files, the governor switched with a hash check."""
+
+from __future__ import annotations
+
+import glob
+import os
+
+import pytest
+import stable_baselines3 as sb3
+import torch
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from agents.certified.callback import CertifiedCallback, find_governors, switch_governor
+from agents.certified.loss import PenaltyConfig, actor_linears
+from agents.certified.updates import CertifyConfig, certificate_path, load_network
+from agents.rl import make_env, policy_kwargs
+from gym_nntrack import Certificate, Network, certify, default_network
+from gym_nntrack.governor import CertificateMismatchError
+
+
+def _model(governed: bool, algo: str = "ppo") -> object:
+    net = default_network()
+    cert = certify(net, theorem="reference-set")
+    env = DummyVecEnv([lambda: make_env("state", certificate=cert if governed else None, network=net)])
+    if algo == "ppo":
+        kw = policy_kwargs("ppo")
+        model = sb3.PPO(
+            "MlpPolicy", env, seed=0, device="cpu", policy_kwargs=kw, n_steps=64, batch_size=32, n_epochs=2
+        )
+    else:
+        model = sb3.SAC("MlpPolicy", env, seed=0, device="cpu", policy_kwargs=policy_kwargs("sac"),
+                        learning_starts=32, train_freq=32, gradient_steps=4)  # fmt: skip
+    load_network(model.policy, net) if algo == "ppo" else None
+    return model
+
+
+def test_ppo_governed_rollouts_and_files(tmp_path: os.PathLike[str]) -> None:
+    model = _model(governed=True)
+    cb = CertifiedCallback(CertifyConfig(), out_dir=tmp_path, save_freq=64, penalty=PenaltyConfig())
+    model.learn(192, callback=cb)
+    up = cb.updater
+    assert up is not None and up.certificate is not None and up.certificate.certified
+    # the acting policy is the certified network, and the governor holds its certificate
+    assert up.export().sha256() == up.network.sha256()
+    (gov,) = find_governors(model.get_env())
+    assert gov.governor.certificate.network_sha256 == up.network.sha256()
+    assert all(h["status"] in ("accepted", "shortened", "rejected", "unchanged") for h in cb.history)
+    files = sorted(glob.glob(os.path.join(tmp_path, "*.npz")))
+    assert any(p.endswith("_final.npz") for p in files) and len(files) >= 3
+    for path in files:
+        cert = Certificate.load(certificate_path(path))
+        assert cert.certified and cert.network_sha256 == Network.load(path).sha256()
+        zpath = path[:-4] + ".zip"
+        if os.path.exists(zpath):  # the saved model's deterministic policy is that network
+            from agents.export import export_model
+
+            assert export_model(zpath).sha256() == cert.network_sha256
+
+
+def test_governed_env_needs_a_certified_start() -> None:
+    model = _model(governed=True)
+    with torch.no_grad():
+        actor_linears(model.policy)[1].weight.mul_(10.0)  # not the certified network any more
+    with pytest.raises(ValueError, match="not certified"):
+        model.learn(64, callback=CertifiedCallback(CertifyConfig()))
+
+
+def test_switch_governor_checks_the_hash() -> None:
+    model = _model(governed=True)
+    (gov,) = find_governors(model.get_env())
+    net = default_network()
+    other = Network(net.weights, (net.biases[0] + 0.01, *net.biases[1:]), net.activations, net.Hx, net.Hr)
+    cert_other = certify(other, theorem="reference-set")
+    assert cert_other.certified
+    before = gov.governor
+    with pytest.raises(CertificateMismatchError, match="hash"):
+        switch_governor(gov, cert_other, net)  # a certificate of another network
+    assert gov.governor is before
+    switch_governor(gov, cert_other, other)
+    assert gov.governor.certificate.network_sha256 == other.sha256()
+
+
+def test_sac_uncertified_start_is_allowed_ungoverned(tmp_path: os.PathLike[str]) -> None:
+    model = _model(governed=False, algo="sac")  # random SAC actor: not certified
+    cb = CertifiedCallback(CertifyConfig(), out_dir=tmp_path)
+    model.learn(64, callback=cb)
+    assert cb.updater is not None
+    if cb.updater.certificate is None:  # nothing certified: nothing written
+        assert os.listdir(tmp_path) == []
+        assert cb.updater.stats.uncertified_start == cb.updater.stats.checks

@@ -1,0 +1,50 @@
+"""``nntrack train imitation --certified`` end to end (small budget)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from gym_nntrack import Certificate, Network
+from gym_nntrack.cli import main
+
+SMALL = ["--trajectories", "16", "--steps", "60", "--no-progress", "--init-network", "default"]
+
+
+def test_certified_imitation_writes_verified_files(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out, net, ck = tmp_path / "bc.zip", tmp_path / "net.npz", tmp_path / "ck"
+    ck.mkdir()
+    rc = main(["train", "imitation", "--certified", "-o", str(out), "--network", str(net), "--epochs", "20",
+               "--checkpoint-dir", str(ck), *SMALL])  # fmt: skip
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "accepted" in text and out.exists()
+    for npz in [tmp_path / "bc.npz", net, *sorted(ck.glob("*.npz"))]:
+        cert = Certificate.load(str(npz)[:-4] + ".cert.json")
+        assert cert.certified and cert.theorem == "reference-set"
+        assert cert.network_sha256 == Network.load(npz).sha256()
+    from agents.export import export_model
+
+    assert export_model(out).sha256() == Network.load(net).sha256()  # the model is the certified policy
+
+
+def test_unreachable_target_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "bc.zip"
+    rc = main(["train", "imitation", "--certified", "-o", str(out), "--epochs", "5", "--target-range", "50",
+               *SMALL])  # fmt: skip
+    assert rc == 1
+    assert "NOT met" in capsys.readouterr().out
+    assert Certificate.load(str(tmp_path / "bc.cert.json")).certified  # the best certified one is kept
+
+
+def test_bad_input_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "bc.zip")
+    assert main(["train", "imitation", "--certified", "-o", out, "--dagger-rounds", "2", *SMALL]) == 2
+    assert "DAgger" in capsys.readouterr().err
+    assert main(["train", "imitation", "--certified", "-o", out, "--theorem", "local", "--target-range", "1",
+                 *SMALL]) == 2  # fmt: skip
+    assert "target range" in capsys.readouterr().err
+    assert not (tmp_path / "bc.zip").exists()

@@ -1,0 +1,108 @@
+"""Certified behaviour cloning: ends certified where plain BC does not; every file verifies."""
+
+from __future__ import annotations
+
+import glob
+import os
+
+import numpy as np
+import pytest
+
+from agents import imitation as im
+from agents.certified.imitation import (
+    CertifiedBCConfig,
+    NotCertifiedError,
+    certified_behaviour_cloning,
+    load_params,
+)
+from agents.certified.updates import (
+    CertifyConfig,
+    certificate_path,
+    certify_network,
+    half_range,
+    load_network,
+)
+from agents.mpc import TrackingMPC
+from gym_nntrack import Certificate, Network, default_network, pendulum
+
+MODE = "state_reference"
+#: measured (3 seeds, this budget): plain BC from the shipped network ends not_certified /
+#: infeasible (MSE 4-5e-4), certified BC certified (MSE 1.0-1.4e-3), about 4 s per run
+EPOCHS = 30
+
+
+@pytest.fixture(scope="module")
+def data() -> im.Dataset:
+    return im.mpc_dataset(TrackingMPC(pendulum()), MODE, n_trajectories=16, steps=60, seed=0, progress=False)
+
+
+def _policy(seed: int, load: bool = True) -> object:
+    plant = pendulum()
+    pol = im.make_policy(im.observation_space(plant, MODE), im.action_space(plant), seed=seed)
+    if load:
+        load_network(pol, default_network())  # both runs start from the same certified network
+    return pol
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_certified_where_plain_bc_is_not(data: im.Dataset, seed: int, tmp_path: os.PathLike[str]) -> None:
+    plant = pendulum()
+    plain = _policy(seed)
+    im.behaviour_cloning(plain, data, epochs=EPOCHS, batch_size=64, hidden_l2=0, seed=seed, progress=False)
+    assert not certify_network(im.policy_network(plain, plant, MODE), CertifyConfig()).certified
+
+    pol = _policy(seed)
+    cfg = CertifiedBCConfig(epochs=EPOCHS, batch_size=64, check_every=5, seed=seed)
+    res = certified_behaviour_cloning(pol, data, CertifyConfig(), cfg, out_dir=tmp_path)
+    final = certify_network(im.policy_network(pol, plant, MODE), CertifyConfig())  # from scratch
+    assert final.certified and final.network_sha256 == res.network.sha256()
+    assert res.final_mse < 0.5 * res.losses[0] or res.final_mse < 2e-3  # it does imitate
+    # every checkpoint, the best and the final file verify against the network beside them
+    nets = sorted(glob.glob(os.path.join(tmp_path, "*.npz")))
+    assert {"best.npz", "final.npz"} <= {os.path.basename(p) for p in nets}
+    assert len(nets) >= 4
+    for path in nets:
+        cert = Certificate.load(certificate_path(path))
+        assert cert.certified and cert.network_sha256 == Network.load(path).sha256()
+    st = res.stats
+    assert st["checks"] == st["accepted"] + st["shortened"] + st["rejected"] + st["uncertified_start"]
+
+
+def test_target_not_met_keeps_the_widest(data: im.Dataset) -> None:
+    pol = _policy(0)
+    res = certified_behaviour_cloning(
+        pol,
+        data,
+        CertifyConfig(target_range=50.0),
+        CertifiedBCConfig(epochs=10, batch_size=64, check_every=5),
+    )
+    assert res.target_met is False and "NOT met" in res.message
+    widest = max(h["half_range"] for h in res.history if "half_range" in h)
+    assert half_range(res.best_certificate) == pytest.approx(widest)
+    load_params(pol, res.best_params)
+    assert im.policy_network(pol, pendulum(), MODE).sha256() == res.best_network.sha256()
+
+
+def test_never_certified_raises_and_writes_nothing(data: im.Dataset, tmp_path: os.PathLike[str]) -> None:
+    pol = _policy(0, load=False)  # random init; 2 epochs cannot reach a certified network
+    with pytest.raises(NotCertifiedError, match="nothing was written") as info:
+        certified_behaviour_cloning(
+            pol, data, CertifyConfig(), CertifiedBCConfig(epochs=2, check_every=1), out_dir=tmp_path
+        )
+    assert [h["status"] for h in info.value.history] == ["uncertified"] * 3
+    assert os.listdir(tmp_path) == []
+
+
+def test_bad_input(data: im.Dataset) -> None:
+    pol = _policy(0)
+    with pytest.raises(ValueError, match="empty"):
+        certified_behaviour_cloning(pol, im.Dataset(*(a[:0] for a in data.astuple())))
+    bad = im.Dataset(data.obs.copy(), data.act.copy(), data.x, data.r)
+    bad.act[0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        certified_behaviour_cloning(pol, bad)
+    with pytest.raises(ValueError, match="does not exist"):
+        certified_behaviour_cloning(pol, data, out_dir="/nonexistent/dir")
+    for kw in ({"epochs": 0}, {"mu_growth": 0.5}, {"mu0": -1.0}):
+        with pytest.raises(ValueError):
+            CertifiedBCConfig(**kw)
