@@ -48,28 +48,30 @@ __all__ = ["CertifiedCallback", "CertifiedBestCallback", "find_governors", "swit
 def find_governors(env: Any) -> list[Any]:
     """Every governor wrapper inside ``env`` (an SB3 VecEnv, a gymnasium env or vector env).
 
-    Walks ``envs`` (``DummyVecEnv``), ``venv`` (VecEnv wrappers), ``env`` (gymnasium wrappers)
-    and ``vector_env`` attributes; a wrapper is an object with a ``governor`` attribute that
-    is a :class:`gym_nntrack.governor.ReferenceGovernor`.
+    Walks the attributes of ``env`` that hold environments (gymnasium ``Env`` / ``VectorEnv``
+    and SB3 ``VecEnv`` objects, or lists of them: ``DummyVecEnv.envs``, ``VecEnvWrapper.venv``,
+    ``Wrapper.env``, an adapter's vector env); a wrapper is an object whose ``governor``
+    attribute is a :class:`gym_nntrack.governor.ReferenceGovernor`.
     """
+    import gymnasium as gym
+    from stable_baselines3.common.vec_env import VecEnv
+
     from gym_nntrack.governor import ReferenceGovernor
 
+    kinds = (gym.Env, gym.vector.VectorEnv, VecEnv)
     found: list[Any] = []
     seen: set[int] = set()
     stack = [env]
     while stack:
         obj = stack.pop()
-        if obj is None or id(obj) in seen:
+        if id(obj) in seen:
             continue
         seen.add(id(obj))
         if isinstance(getattr(obj, "governor", None), ReferenceGovernor):
             found.append(obj)
-        for name in ("envs", "venv", "env", "vector_env"):
-            child = getattr(obj, name, None) if name in getattr(obj, "__dict__", {}) else None
-            if isinstance(child, (list, tuple)):
-                stack.extend(child)
-            elif child is not None:
-                stack.append(child)
+        for child in getattr(obj, "__dict__", {}).values():
+            items = child if isinstance(child, (list, tuple)) else (child,)
+            stack.extend(c for c in items if isinstance(c, kinds))
     return found
 
 

@@ -88,3 +88,26 @@ def test_sac_uncertified_start_is_allowed_ungoverned(tmp_path: os.PathLike[str])
     if cb.updater.certificate is None:  # nothing certified: nothing written
         assert os.listdir(tmp_path) == []
         assert cb.updater.stats.uncertified_start == cb.updater.stats.checks
+
+
+def test_vector_governor_is_found_and_switched() -> None:
+    import gymnasium as gym
+
+    import gym_nntrack  # noqa: F401 - registers the env ids
+    from gym_nntrack.governor import VectorReferenceGovernorWrapper
+
+    net = default_network()
+    cert = certify(net, theorem="reference-set")
+    venv = gym.make_vec(
+        "gym_nntrack/PendulumTracking-v0", num_envs=4, vectorization_mode="vector_entry_point"
+    )
+    wrapped = VectorReferenceGovernorWrapper(venv, cert, network=net)
+
+    class Adapter:  # any holder of a vector env, like an SB3 adapter over it
+        def __init__(self, env: object) -> None:
+            self.vector_env = env
+
+    assert find_governors(Adapter(wrapped)) == [wrapped]
+    other = Network(net.weights, (net.biases[0] + 0.01, *net.biases[1:]), net.activations, net.Hx, net.Hr)
+    switch_governor(wrapped, certify(other, theorem="reference-set"), other)
+    assert wrapped.governor.certificate.network_sha256 == other.sha256()
