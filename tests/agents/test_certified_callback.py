@@ -111,3 +111,22 @@ def test_vector_governor_is_found_and_switched() -> None:
     other = Network(net.weights, (net.biases[0] + 0.01, *net.biases[1:]), net.activations, net.Hx, net.Hr)
     switch_governor(wrapped, certify(other, theorem="reference-set"), other)
     assert wrapped.governor.certificate.network_sha256 == other.sha256()
+
+
+def test_best_model_of_eval_callback_gets_its_certificate(tmp_path: os.PathLike[str]) -> None:
+    from stable_baselines3.common.callbacks import EvalCallback
+
+    from agents.certified.callback import CertifiedBestCallback
+    from agents.export import export_model
+
+    model = _model(governed=False)
+    cb = CertifiedCallback(CertifyConfig())
+    best = os.path.join(tmp_path, "best_model.zip")
+    on_best = CertifiedBestCallback(cb, best)
+    eval_env = DummyVecEnv([lambda: make_env("state")])
+    ev = EvalCallback(eval_env, eval_freq=64, n_eval_episodes=1, best_model_save_path=str(tmp_path),
+                      callback_on_new_best=on_best)  # fmt: skip
+    model.learn(128, callback=[cb, ev])
+    assert os.path.exists(best)
+    cert = Certificate.load(certificate_path(best))
+    assert cert.certified and export_model(best).sha256() == cert.network_sha256
