@@ -82,7 +82,8 @@ class CertifiedBCConfig:
         (``mu_growth = mu_decay = 1``: a constant weight)
     penalty_every : the penalty's gradient is recomputed every this many minibatches and
         reused in between (it does not depend on the data; its weights move slowly)
-    tau : requested LMI margin of the penalty (:class:`PenaltyConfig`)
+    tau, range_step : requested LMI margin and target-range continuation of the penalty
+        (:class:`PenaltyConfig`)
     hidden_l2, reference_l2 : today's heuristic penalties throughout (0: off)
     warmup_l2 : both heuristic penalties at this weight while no certified network exists yet
         (the steering before the first LMI anchor; see ``fallback``)
@@ -105,6 +106,7 @@ class CertifiedBCConfig:
     mu_max: float = 1e4
     penalty_every: int = 8
     tau: float = 1e-3
+    range_step: float = 1.25
     hidden_l2: float = 0.0
     reference_l2: float = 0.0
     warmup_l2: float = 1e-3
@@ -251,7 +253,7 @@ def certified_behaviour_cloning(
     if out_dir is not None and not os.path.isdir(out_dir):
         raise ValueError(f"output directory {os.fspath(out_dir)!r} does not exist")
     updater = CertifiedUpdater(policy, cert_cfg, plant, halvings=cfg.halvings)
-    pcfg = PenaltyConfig(weight=cfg.mu0, tau=cfg.tau, target_range=cert_cfg.target_range)
+    pcfg = PenaltyConfig(cfg.mu0, cfg.tau, cert_cfg.target_range, cfg.range_step)
     obs = torch.as_tensor(data.obs, dtype=torch.float32)
     act = torch.as_tensor(data.act, dtype=torch.float32)
     params = [p for lin in updater.linears for p in (lin.weight, lin.bias)]
@@ -296,7 +298,7 @@ def certified_behaviour_cloning(
                 penalty = CertificatePenalty(anchor, TorchNetwork(updater.export(), updater.linears), pcfg)
             else:
                 penalty.update(anchor)
-            penalty.config = PenaltyConfig(weight=mu, tau=cfg.tau, target_range=cert_cfg.target_range)
+            penalty.config = PenaltyConfig(mu, cfg.tau, cert_cfg.target_range, cfg.range_step)
         rec: dict[str, Any] = {"epoch": epoch, "status": status, "mse": mse, "mu": mu}
         if penalty is not None:
             with torch.no_grad():

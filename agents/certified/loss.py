@@ -55,11 +55,15 @@ class PenaltyConfig:
     target_range : float or None
         Thm 3: penalise the region rows with ``Q`` shrunk so that its reference ellipse holds
         the ball of this radius (steers towards a wider certified range); None keeps ``Q``.
+    range_step : float
+        Continuation of the target: each anchor asks for at most ``range_step`` times its own
+        certified half-range (``inf``: the target at once).
     """
 
     weight: float = 1.0
     tau: float = 1e-3
     target_range: float | None = None
+    range_step: float = float("inf")
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.weight) and self.weight >= 0):
@@ -68,6 +72,8 @@ class PenaltyConfig:
             raise ValueError(f"tau must be in [0, 1), got {self.tau}")
         if self.target_range is not None and not (np.isfinite(self.target_range) and self.target_range > 0):
             raise ValueError(f"target_range must be positive, got {self.target_range}")
+        if not self.range_step > 1:
+            raise ValueError(f"range_step must be > 1, got {self.range_step}")
 
 
 def actor_linears(policy: Any) -> list[Any]:
@@ -292,7 +298,9 @@ class CertificatePenalty:
         if R is None:
             return Q
         top = float(np.linalg.eigvalsh(Q).max())
-        return Q * min(1.0, 1.0 / (R * R * top))
+        now = 1.0 / np.sqrt(top)  # the anchor's smallest certified half-range
+        goal = min(R, now * self.config.range_step)  # continuation: widen step by step
+        return Q * min(1.0, 1.0 / (goal * goal * top))
 
     # ----------------------------------------------------------- pieces
     def sectors(self) -> tuple[Any, Any, list[Any]]:
