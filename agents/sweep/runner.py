@@ -1,0 +1,280 @@
+"""Run a sweep on Ray Tune: the search space, the Tune trial, restore, the results.
+
+- **Where:** an existing Ray cluster when ``address`` (or ``RAY_ADDRESS``) is given, else a
+  local Ray started here with ``resources.num_cpus`` CPUs (default: the machine's); a Ray
+  already initialised in this process is used as it is. On a cluster the storage must be
+  visible to every node (a shared file system or a URI such as ``s3://``), and the nodes
+  need this package installed; each trial's metrics come back to the driver in the
+  ``ResultGrid``, its artifacts are in its storage directory.
+- **A trial** (:func:`_tune_trial`) runs :func:`agents.sweep.trial.run_trial` in a scratch
+  directory and reports its metrics with that directory as the Tune checkpoint, so Tune
+  persists the artifacts into ``STORAGE/NAME/<trial id>/checkpoint_000000/``. Torch gets as
+  many threads as the trial has CPUs (``resources.cpus_per_trial``), so concurrent trials
+  do not oversubscribe the cores.
+- **Resume** (:func:`run` with ``resume=True``): ``Tuner.restore`` with finished and errored
+  trials skipped and unfinished ones resumed. The experiment state is saved every second
+  (``TUNE_GLOBAL_CHECKPOINT_S``, unless set) and a resumed trial that had already persisted its
+  artifacts re-reports them instead of training again, so no finished trial is lost or rerun.
+- **Failures:** a trial that raises is retried ``stop.max_failures`` times, then reported
+  with its error; the other trials go on (unless ``stop.fail_fast``).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any
+
+from agents.sweep.config import SweepConfig, SweepConfigError, trial_from_dict
+
+__all__ = ["run", "SweepResult", "TrialRecord", "param_space", "connect"]
+
+
+@dataclass
+class TrialRecord:
+    """One trial of the sweep, as the driver sees it.
+
+    Attributes
+    ----------
+    trial_id : Tune's id (also the trial's directory name)
+    params : the sampled values of the space keys
+    metrics : the reported metrics (empty if the trial failed or did not run)
+    status : ``ok``, ``failed`` or ``not_run`` (stopped by the time budget before reporting)
+    error : the failure, one line
+    path : the trial's directory in the storage; artifacts : its artifact directory
+    """
+
+    trial_id: str
+    params: dict[str, Any]
+    metrics: dict[str, Any] = field(default_factory=dict)
+    status: str = "ok"
+    error: str = ""
+    path: str = ""
+    artifacts: str = ""
+
+
+@dataclass
+class SweepResult:
+    """All trials of a sweep and where its outputs are."""
+
+    config: SweepConfig
+    trials: list[TrialRecord]
+    experiment_path: str
+    best: TrialRecord | None = None
+    table_path: str = ""
+    csv_path: str = ""
+    figure_path: str = ""
+
+    @property
+    def failed(self) -> list[TrialRecord]:
+        """The trials that raised."""
+        return [t for t in self.trials if t.status == "failed"]
+
+
+def param_space(cfg: SweepConfig) -> dict[str, Any]:
+    """Tune's ``param_space`` of the space keys (grid: lists -> ``grid_search``; random: ``choice``)."""
+    from ray import tune
+
+    out: dict[str, Any] = {}
+    for key, spec in cfg.space.items():
+        if isinstance(spec, list):
+            out[key] = tune.grid_search(spec) if cfg.search.mode == "grid" else tune.choice(spec)
+            continue
+        (dist, args), = spec.items()  # fmt: skip
+        if dist == "choice":
+            out[key] = tune.choice(list(args))
+        elif dist == "uniform":
+            out[key] = tune.uniform(float(args[0]), float(args[1]))
+        elif dist == "loguniform":
+            out[key] = tune.loguniform(float(args[0]), float(args[1]))
+        else:
+            out[key] = tune.randint(int(args[0]), int(args[1]))
+    return out
+
+
+def _trial_dirname(trial: Any) -> str:
+    """The trial's directory: its id (stable across a restore)."""
+    return str(trial.trial_id)
+
+
+def _finished_artifacts(experiment_path: str, trial_id: str) -> str | None:
+    """The artifact directory a previous run of this trial persisted (local/shared storage)."""
+    if "://" in experiment_path:
+        return None
+    hits = sorted(glob.glob(os.path.join(experiment_path, trial_id, "checkpoint_*", "metrics.json")))
+    return os.path.dirname(hits[-1]) if hits else None
+
+
+def _tune_trial(params: dict[str, Any], base: dict[str, Any], experiment_path: str, cpus: float) -> None:
+    """The Tune function trainable: one :func:`agents.sweep.trial.run_trial`, reported once."""
+    from ray import tune
+
+    from agents.sweep.trial import run_trial
+
+    trial_id = tune.get_context().get_trial_id()
+    previous = _finished_artifacts(experiment_path, trial_id)
+    ckpt = tune.get_checkpoint()
+    if previous is not None or ckpt is not None:
+        if previous is None:
+            with ckpt.as_directory() as d:  # type: ignore[union-attr]
+                metrics = _read_metrics(d)
+        else:
+            metrics = _read_metrics(previous)
+        tune.report({**metrics, "reused": True})
+        return
+    cfg = trial_from_dict(base, params)
+    scratch = tempfile.mkdtemp(prefix=f"nntrack-{trial_id}-")
+    try:
+        metrics = run_trial(cfg, scratch, cpus=cpus)
+        tune.report({**metrics, "reused": False}, checkpoint=tune.Checkpoint.from_directory(scratch))
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _read_metrics(directory: str) -> dict[str, Any]:
+    with open(os.path.join(directory, "metrics.json"), encoding="utf-8") as fh:
+        return dict(json.load(fh))
+
+
+def connect(address: str | None = None, num_cpus: int = 0) -> bool:
+    """Connect to Ray: ``address`` / ``RAY_ADDRESS``, else start a local Ray.
+
+    Returns True when this call started (or connected) Ray and should shut it down.
+    """
+    import ray
+
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=num_cpus or None, include_dashboard=False, log_to_driver=False)
+    return True
+
+
+def _tuner(cfg: SweepConfig, resume: bool) -> Any:
+    from ray import tune
+    from ray.tune.search.basic_variant import BasicVariantGenerator
+
+    cpus = float(cfg.resources.cpus_per_trial)
+    trainable = tune.with_resources(
+        tune.with_parameters(
+            _tune_trial, base=cfg.trial.to_dict(), experiment_path=cfg.experiment_path, cpus=cpus
+        ),
+        {"cpu": cpus},
+    )
+    if resume:
+        return tune.Tuner.restore(
+            cfg.experiment_path,
+            trainable,
+            resume_unfinished=True,
+            resume_errored=False,
+            restart_errored=False,
+        )
+    s, st = cfg.search, cfg.stop
+    tune_config = tune.TuneConfig(
+        num_samples=s.num_samples,
+        search_alg=BasicVariantGenerator(random_state=s.seed),
+        max_concurrent_trials=cfg.resources.max_concurrent_trials or None,
+        time_budget_s=st.time_budget_s or None,
+        trial_dirname_creator=_trial_dirname,
+    )
+    run_config = tune.RunConfig(
+        name=cfg.name,
+        storage_path=cfg.storage,
+        failure_config=tune.FailureConfig(max_failures=st.max_failures, fail_fast=st.fail_fast),
+        verbose=0,
+    )
+    return tune.Tuner(trainable, param_space=param_space(cfg), tune_config=tune_config, run_config=run_config)
+
+
+def _records(grid: Any, cfg: SweepConfig) -> list[TrialRecord]:
+    out = []
+    for res in grid:
+        conf = dict(res.config or {})
+        rec = TrialRecord(str((res.metrics or {}).get("trial_id", "")), {k: conf.get(k) for k in cfg.space})
+        rec.path = str(res.path)
+        rec.trial_id = rec.trial_id or os.path.basename(rec.path)
+        if res.error is not None:
+            rec.status = "failed"
+            rec.error = _one_line(res.error)
+        elif not res.metrics or "mean_return" not in res.metrics:
+            rec.status = "not_run"
+        else:
+            rec.metrics = dict(res.metrics)
+            rec.artifacts = str(res.checkpoint.path) if res.checkpoint is not None else ""
+        out.append(rec)
+    return sorted(out, key=lambda r: r.trial_id)
+
+
+def _one_line(exc: BaseException) -> str:
+    """The innermost error of a Tune failure, as ``Type: message`` on one line."""
+    cause: BaseException = exc
+    while getattr(cause, "cause", None) is not None and cause is not cause.cause:  # type: ignore[attr-defined]
+        cause = cause.cause  # type: ignore[attr-defined]
+    text = str(cause).strip().splitlines()
+    last = [ln.strip() for ln in text if ln.strip()]
+    msg = last[-1] if last else type(cause).__name__
+    return msg if len(msg) <= 300 else msg[:297] + "..."
+
+
+def _check_storage(cfg: SweepConfig, resume: bool) -> None:
+    from ray import tune
+
+    exists = tune.Tuner.can_restore(cfg.experiment_path)
+    if resume and not exists:
+        raise SweepConfigError(f"nothing to resume at {cfg.experiment_path!r}")
+    if not resume and exists:
+        raise SweepConfigError(
+            f"{cfg.experiment_path!r} already holds a sweep (use --resume or another name)"
+        )
+
+
+def run(
+    cfg: SweepConfig, address: str | None = None, resume: bool = False, figure: bool = True
+) -> SweepResult:
+    """Run (or resume) a sweep and write its table and Pareto figure.
+
+    Parameters
+    ----------
+    cfg : SweepConfig
+    address : str, optional
+        A Ray cluster (``ray://HOST:PORT`` or a GCS address); default ``RAY_ADDRESS``, else a
+        local Ray.
+    resume : bool
+        Continue the interrupted sweep at ``cfg.experiment_path`` (Tune's restore).
+    figure : bool
+        Write the Pareto figure (matplotlib).
+
+    Returns
+    -------
+    SweepResult
+        Every trial (failed ones with their error) and the best one (:mod:`agents.sweep.results`).
+
+    Raises
+    ------
+    SweepConfigError
+        Resume without a sweep, or a new sweep over an existing one.
+    """
+    from agents.sweep import results
+
+    os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
+    if "://" not in cfg.storage:
+        os.makedirs(cfg.storage, exist_ok=True)
+    _check_storage(cfg, resume)  # before Ray starts: a bad request fails fast
+    owned = connect(address, cfg.resources.num_cpus)
+    try:
+        grid = _tuner(cfg, resume).fit()
+    finally:
+        if owned:
+            import ray
+
+            ray.shutdown()
+    out = SweepResult(cfg, _records(grid, cfg), cfg.experiment_path)
+    return results.write(out, figure=figure)

@@ -1,0 +1,253 @@
+"""One sweep trial, without Ray: train, export, certify (Thm 2 and 3), evaluate, keep artifacts.
+
+:func:`run_trial` is what a Tune trial runs (:mod:`agents.sweep.runner`) and what the
+sequential baseline of ``benchmarks/bench_sweep.py`` runs in one process. It writes into its
+directory:
+
+- ``model.zip``: the SB3 model (for ``bc`` a PPO model holding the cloned policy, as
+  ``nntrack train imitation`` saves it);
+- ``network.npz``: the exact export (:func:`agents.export.export_policy`), what is certified;
+- ``cert_local.json`` / ``cert_reference-set.json``: the certificates of Thm 2 (``r = 0``) and
+  Thm 3 (``r_nom = 0``), with ``d`` optimised when asked (:func:`gym_nntrack.certify`);
+- ``evaluation.json``: :func:`agents.rl.evaluate` without and with the reference governor;
+- ``trial.json``: the trial configuration; ``metrics.json``: the flat metrics reported to Tune.
+
+A certificate that is not certified is a result (its status is reported), not a failure; an
+exception anywhere is a failed trial.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+from agents.sweep.config import TrialConfig
+
+__all__ = [
+    "run_trial",
+    "train_bc",
+    "train_rl",
+    "certify_network",
+    "evaluate_network",
+    "write_json",
+    "INPUT_MODE",
+]
+
+#: env observation mode -> network input mode (:func:`gym_nntrack.loop.input_maps`)
+INPUT_MODE = {"state": "state_reference", "output_error": "output_error"}
+
+
+def write_json(path: str, obj: Any) -> None:
+    """Write JSON atomically (a temporary file in the same directory, then ``os.replace``)."""
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(obj, fh, indent=1, default=_jsonable)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def train_bc(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
+    """Behaviour cloning (or DAgger) of the tracking MPC into a PPO model.
+
+    Returns
+    -------
+    model, info
+        A ``stable_baselines3.PPO`` whose policy is the cloned one, and the MSE before/after.
+    """
+    import stable_baselines3 as sb3
+
+    from agents import imitation as im
+    from agents.mpc import TrackingMPC
+    from agents.rl import make_env, policy_kwargs
+    from gym_nntrack.plant import pendulum
+
+    s = cfg.imitation
+    plant = pendulum()
+    mode = INPUT_MODE[cfg.observation]
+    env = make_env(cfg.observation)  # type: ignore[arg-type]
+    policy = im.make_policy(
+        env.observation_space, env.action_space, cfg.net_arch, cfg.activation, seed=cfg.seed
+    )
+    bc = {"epochs": s.epochs, "batch_size": s.batch_size, "lr": s.lr, "hidden_l2": s.hidden_l2,
+          "reference_l2": s.reference_l2, "reference_direction": im.reference_direction(plant, mode),
+          "progress": False}  # fmt: skip
+    mpc = TrackingMPC(plant, horizon=s.horizon)
+    if s.dagger_rounds > 1:
+        res, data = im.dagger(policy, mpc, mode, rounds=s.dagger_rounds, n_trajectories=s.trajectories,
+                              steps=s.steps, r_range=s.r_range, x0_range=s.x0_range, bc_kwargs=bc,
+                              seed=cfg.seed, progress=False)  # fmt: skip
+    else:
+        data = im.mpc_dataset(mpc, mode, s.trajectories, s.steps, s.r_range, s.x0_range, seed=cfg.seed,
+                              progress=False)  # fmt: skip
+        res = im.behaviour_cloning(policy, data, seed=cfg.seed, **bc)
+    pk = policy_kwargs("ppo", cfg.net_arch, cfg.activation)
+    model = sb3.PPO("MlpPolicy", env, seed=cfg.seed, device="cpu", policy_kwargs=pk)
+    model.policy.load_state_dict(policy.state_dict())
+    return model, {"samples": len(data), "mse_initial": res.initial_loss, "mse_final": res.final_loss}
+
+
+def train_rl(cfg: TrialConfig, bc_policy: Any = None) -> Any:
+    """The ONE adapter from a trial configuration to :func:`agents.rl.train`.
+
+    Everything the sweep needs from the RL API goes through here, so a change of that API
+    (issue 10: a configuration dataclass and ``train(config)``) is a change of this function
+    only. Returns the trained SB3 model.
+    """
+    from agents.rl import train
+
+    r = cfg.rl
+    return train(
+        cfg.algo,
+        r.timesteps,
+        cfg.observation,  # type: ignore[arg-type]
+        seed=cfg.seed,
+        n_envs=r.n_envs,
+        net_arch=cfg.net_arch,
+        bc_policy=bc_policy,
+        env_kwargs=dict(r.env_kwargs) or None,
+        progress_bar=False,
+        algo_kwargs=dict(r.hyperparams) or None,
+    )
+
+
+def _train(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
+    if cfg.algo == "bc":
+        return train_bc(cfg)
+    bc_policy, info = None, {}
+    if cfg.rl.bc_warm_start:
+        bc_model, info = train_bc(cfg)
+        bc_policy = bc_model.policy
+    return train_rl(cfg, bc_policy), info
+
+
+def certify_network(net: Any, cfg: TrialConfig, theorem: str) -> Any:
+    """Thm 2 (``theorem="local"``, ``r = 0``) or Thm 3 (``"reference-set"``, ``r_nom = 0``)."""
+    from gym_nntrack.certify import certify
+
+    c = cfg.certify
+    objective = c.objective if (theorem == "reference-set" or c.objective != "range") else "trace"
+    return certify(net, theorem=theorem, d=c.d, sectors=c.sectors, objective=objective,
+                   optimize_d=c.optimize_d, solver=c.solver)  # fmt: skip
+
+
+def _cert_metrics(cert: Any, prefix: str) -> dict[str, Any]:
+    """Status, volume (``Certificate.state_volume``) and, for Thm 3, the reference range."""
+    out: dict[str, Any] = {f"{prefix}_status": cert.status, f"{prefix}_volume": float("nan")}
+    if prefix == "thm3":
+        out["thm3_range"] = 0.0
+        out["thm3_lo"] = out["thm3_hi"] = float("nan")
+    if cert.certified:
+        out[f"{prefix}_volume"] = float(cert.state_volume())
+        if prefix == "thm3":
+            lo, hi = cert.reference_range
+            out["thm3_lo"], out["thm3_hi"] = float(np.min(lo)), float(np.max(hi))
+            out["thm3_range"] = float(np.min(hi - lo))
+    return out
+
+
+def evaluate_network(net: Any, cfg: TrialConfig, certificate: Any = None) -> dict[str, Any]:
+    """:func:`agents.rl.evaluate` of the exported network, inside the governor if a certificate is given."""
+    from agents.rl import evaluate, make_env
+
+    e = cfg.evaluate
+    env = None
+    if certificate is not None:
+        env = make_env(cfg.observation, certificate, net, dict(e.env_kwargs) or None)  # type: ignore[arg-type]
+    try:
+        res = evaluate(net, e.episodes, cfg.observation, seed=e.seed, env=env,  # type: ignore[arg-type]
+                       env_kwargs=dict(e.env_kwargs) or None)  # fmt: skip
+    finally:
+        if env is not None:
+            env.close()
+    return {"converged": res.converged_fraction, "mean_return": res.mean_return,
+            "mean_offset": res.steady_state_offset, "mean_tracking_error": res.mean_tracking_error,
+            "episodes": res.episodes}  # fmt: skip
+
+
+def _set_threads(cfg: TrialConfig, cpus: float) -> int:
+    import torch
+
+    n = cfg.torch_threads or max(int(math.floor(cpus)), 1)
+    torch.set_num_threads(n)
+    return n
+
+
+def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, Any]:
+    """Train, export, certify and evaluate one configuration; artifacts in ``trial_dir``.
+
+    Parameters
+    ----------
+    cfg : TrialConfig
+    trial_dir : str
+        Created if missing; receives the files listed in the module docstring.
+    cpus : float
+        CPUs of the trial; torch gets ``cfg.torch_threads`` threads, or this many when 0.
+
+    Returns
+    -------
+    dict
+        Flat metrics (also in ``metrics.json``): ``converged``, ``mean_return``,
+        ``mean_offset``, the same with the ``gov_`` prefix (NaN when no certified Thm 3
+        certificate), ``thm2_status``, ``thm2_volume``, ``thm3_status``, ``thm3_volume``,
+        ``thm3_range`` (width of the certified reference interval, 0 when not certified),
+        ``certified`` (every requested theorem certified) and the times of each stage.
+    """
+    from agents.export import export_policy
+    from gym_nntrack.plant import pendulum
+
+    os.makedirs(trial_dir, exist_ok=True)
+    started = time.time()
+    write_json(os.path.join(trial_dir, "trial.json"), cfg.to_dict())
+    m: dict[str, Any] = {"started_at": started, "pid": os.getpid(), "torch_threads": _set_threads(cfg, cpus)}
+    t0 = time.perf_counter()
+    model, info = _train(cfg)
+    m["train_s"] = time.perf_counter() - t0
+    m.update({f"bc_{k}": v for k, v in info.items()})
+    model.save(os.path.join(trial_dir, "model.zip"))
+    net = export_policy(model.policy, INPUT_MODE[cfg.observation], pendulum())  # type: ignore[arg-type]
+    net.save(os.path.join(trial_dir, "network.npz"))
+    m["network_sha256"] = net.sha256()
+
+    t0 = time.perf_counter()
+    certs: dict[str, Any] = {}
+    for theorem in cfg.certify.theorems:
+        cert = certify_network(net, cfg, theorem)
+        cert.save(os.path.join(trial_dir, f"cert_{theorem}.json"))
+        certs[theorem] = cert
+        m.update(_cert_metrics(cert, "thm2" if theorem == "local" else "thm3"))
+    m["certify_s"] = time.perf_counter() - t0
+    m["certified"] = bool(certs) and all(c.certified for c in certs.values())
+
+    t0 = time.perf_counter()
+    evaluation = {"plain": evaluate_network(net, cfg)}
+    thm3 = certs.get("reference-set")
+    if cfg.evaluate.governor and thm3 is not None and thm3.certified:
+        evaluation["governor"] = evaluate_network(net, cfg, thm3)
+    write_json(os.path.join(trial_dir, "evaluation.json"), evaluation)
+    m["evaluate_s"] = time.perf_counter() - t0
+    m.update({k: evaluation["plain"][k] for k in ("converged", "mean_return", "mean_offset")})
+    gov = evaluation.get("governor", {})
+    for k in ("converged", "mean_return", "mean_offset"):
+        m[f"gov_{k}"] = gov.get(k, float("nan"))
+    m["wall_s"] = time.time() - started
+    write_json(os.path.join(trial_dir, "metrics.json"), m)
+    return m
