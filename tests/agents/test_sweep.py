@@ -1,0 +1,208 @@
+"""Sweeps on Ray Tune: config validation, a 4-trial sweep, a failing trial, resume after a kill.
+
+One local Ray (``num_cpus=2``) for the whole module (``ray_address``); the resume test drives a
+second process against it through ``--address``. Without ray installed the Ray tests skip.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from agents.sweep.config import SweepConfigError, parse_config, trial_from_dict
+from agents.sweep.results import pareto_front, select_best
+from agents.sweep.runner import TrialRecord
+
+#: a trial of a few seconds: BC on a small MPC data set, 5 evaluation episodes
+TINY = {
+    "imitation": {"trajectories": 20, "steps": 50, "epochs": 60, "batch_size": 64},
+    "evaluate": {"episodes": 5},
+}
+#: a trial of about a second (resume / failure tests: certification status irrelevant)
+TINIER = {
+    "imitation": {"trajectories": 4, "steps": 20, "epochs": 3, "horizon": 10},
+    "evaluate": {"episodes": 2},
+}
+ARTIFACTS = ("model.zip", "network.npz", "cert_local.json", "cert_reference-set.json", "evaluation.json",
+             "trial.json", "metrics.json")  # fmt: skip
+
+
+# ------------------------------------------------------------------ config (no Ray)
+def test_unknown_keys_are_named() -> None:
+    with pytest.raises(SweepConfigError, match=r"^unknown key 'trial.imitation.epoch' \("):
+        parse_config({"trial": {"imitation": {"epoch": 3}}})
+    with pytest.raises(SweepConfigError, match="unknown key 'resource'"):
+        parse_config({"resource": {}})
+    with pytest.raises(SweepConfigError, match="unknown space key 'imitation.lr_'"):
+        parse_config({"space": {"imitation.lr_": [1e-3]}})
+    with pytest.raises(SweepConfigError, match="unknown distribution 'normal'"):
+        parse_config({"space": {"imitation.lr": {"normal": [0, 1]}}})
+    for bad in ({"trial": {"algo": "dqn"}}, {"trial": {"seed": "one"}}, {"search": {"mode": "bayes"}},
+                {"trial": {"rl": {"bc_warm_start": True}}}, {"trial": {"net_arch": [0]}}):  # fmt: skip
+        with pytest.raises(SweepConfigError) as info:
+            parse_config(bad)
+        assert "\n" not in str(info.value)
+
+
+def test_config_values_and_overrides(tmp_path: Path) -> None:
+    cfg = parse_config(
+        {"name": "x", "storage": "out", "trial": {"net_arch": [8, 8], "certify": {"optimize_d": "union"}},
+         "space": {"seed": [0, 1], "imitation.hidden_l2": {"loguniform": [1e-4, 1e-2]}}},
+        base_dir=tmp_path,
+    )  # fmt: skip
+    assert cfg.storage == str(tmp_path / "out") and cfg.experiment_path == str(tmp_path / "out" / "x")
+    assert cfg.trial.net_arch == (8, 8) and cfg.trial.certify.optimize_d == "union"
+    t = trial_from_dict(cfg.trial.to_dict(), {"seed": 3, "imitation.hidden_l2": 0.01, "net_arch": [4]})
+    assert (t.seed, t.imitation.hidden_l2, t.net_arch, t.certify.optimize_d) == (3, 0.01, (4,), "union")
+    with pytest.raises(SweepConfigError, match="trial.activation"):
+        trial_from_dict({}, {"activation": 1})
+
+
+def test_load_config_yaml(tmp_path: Path) -> None:
+    pytest.importorskip("yaml")
+    from agents.sweep import load_config
+
+    p = tmp_path / "s.yaml"
+    p.write_text("name: a\ntrial:\n  algo: ppo\n  rl: {timesteps: 100, hyperparams: {n_steps: 64}}\n")
+    cfg = load_config(p)
+    assert cfg.trial.algo == "ppo" and cfg.trial.rl.hyperparams == {"n_steps": 64}
+    p.write_text("trial: [1, 2\n")
+    with pytest.raises(SweepConfigError, match="not valid YAML"):
+        load_config(p)
+    with pytest.raises(FileNotFoundError):
+        load_config(tmp_path / "missing.yaml")
+
+
+def test_pareto_and_best() -> None:
+    pts = [(0.1, -10.0), (0.2, -20.0), (0.05, -30.0), (0.2, -10.0), (float("nan"), 0.0)]
+    assert pareto_front(pts) == [3]
+    recs = [TrialRecord(str(i), {}, {"mean_return": r, "certified": c}) for i, (r, c) in
+            enumerate([(-5.0, False), (-7.0, True), (-6.0, True), (float("nan"), True)])]  # fmt: skip
+    assert select_best(recs, "mean_return", "max", True).trial_id == "2"  # type: ignore[union-attr]
+    assert select_best(recs, "mean_return", "max", False).trial_id == "0"  # type: ignore[union-attr]
+    assert select_best(recs, "mean_return", "min", True).trial_id == "1"  # type: ignore[union-attr]
+    assert select_best(recs[:1], "mean_return", "max", True) is None
+
+
+# ------------------------------------------------------------------ Ray
+@pytest.fixture(scope="module")
+def ray_address() -> Any:
+    """One local Ray with 2 CPUs for the module; yields its address for other drivers."""
+    ray = pytest.importorskip("ray")
+    pytest.importorskip("yaml")
+    ctx = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ctx.address_info["address"]
+    ray.shutdown()
+
+
+def _cfg(tmp_path: Path, name: str, trial: dict[str, Any], space: dict[str, Any], **extra: Any) -> Any:
+    return parse_config({"name": name, "storage": str(tmp_path), "trial": trial, "space": space,
+                         "resources": {"cpus_per_trial": 1}, **extra})  # fmt: skip
+
+
+def test_four_trial_sweep(ray_address: str, tmp_path: Path) -> None:
+    from agents.sweep import run
+    from gym_nntrack import Certificate, Network
+
+    cfg = _cfg(tmp_path, "four", TINY, {"seed": [1, 2], "net_arch": [[5, 5], [4, 4]]},
+               select={"require_certified": False})  # fmt: skip
+    res = run(cfg)
+    assert len(res.trials) == 4 and all(t.status == "ok" for t in res.trials), [t.error for t in res.trials]
+    assert {(t.params["seed"], tuple(t.params["net_arch"])) for t in res.trials} == {
+        (1, (5, 5)), (1, (4, 4)), (2, (5, 5)), (2, (4, 4))}  # fmt: skip
+    n_certified = 0
+    for t in res.trials:
+        assert t.artifacts.startswith(str(tmp_path / "four" / t.trial_id))
+        for name in ARTIFACTS:
+            assert os.path.isfile(os.path.join(t.artifacts, name)), name
+        net = Network.load(os.path.join(t.artifacts, "network.npz"))
+        assert net.sha256() == t.metrics["network_sha256"]
+        assert list(net.weights[0].shape) == [t.params["net_arch"][0], 3]
+        for theorem, key in (("local", "thm2_status"), ("reference-set", "thm3_status")):
+            cert = Certificate.load(
+                os.path.join(t.artifacts, f"cert_{theorem}.json")
+            )  # re-verifies if certified
+            assert cert.status == t.metrics[key] and cert.network_sha256 == net.sha256()
+            if cert.certified:
+                cert.verify()
+                n_certified += 1
+        ev = json.loads(Path(t.artifacts, "evaluation.json").read_text())
+        assert ev["plain"]["episodes"] == 5 and ev["plain"]["mean_return"] == t.metrics["mean_return"]
+        assert ("governor" in ev) == (t.metrics["thm3_status"] == "certified")
+        assert t.metrics["torch_threads"] == 1
+    assert n_certified >= 1, "no certificate to verify: the tiny budget certifies nothing"
+    assert res.best is not None and res.best.metrics["mean_return"] == max(
+        t.metrics["mean_return"] for t in res.trials
+    )
+    text = Path(res.table_path).read_text()
+    assert f"*  {res.best.trial_id}" in text and "4 trials: 4 ok" in text
+    assert os.path.getsize(res.figure_path) > 1000 and len(Path(res.csv_path).read_text().splitlines()) == 5
+
+
+def test_failing_trial_is_reported_and_the_sweep_goes_on(ray_address: str, tmp_path: Path) -> None:
+    from agents.sweep import run
+
+    cfg = _cfg(tmp_path, "fail", TINIER, {"activation": ["softsign", "tanh"]},
+               resources={"cpus_per_trial": 1, "max_concurrent_trials": 1})  # fmt: skip
+    res = run(cfg, figure=False)
+    by = {t.params["activation"]: t for t in res.trials}
+    assert by["softsign"].status == "failed" and "activation must be one of" in by["softsign"].error
+    assert by["tanh"].status == "ok" and os.path.isfile(os.path.join(by["tanh"].artifacts, "network.npz"))
+    assert "failed: " in Path(res.table_path).read_text() and res.failed == [by["softsign"]]
+
+
+def _finished(exp: Path) -> dict[str, float]:
+    """Trial id -> ``started_at`` of every trial whose artifacts are persisted."""
+    out = {}
+    for f in glob.glob(str(exp / "*" / "checkpoint_*" / "metrics.json")):
+        out[Path(f).parent.parent.name] = json.loads(Path(f).read_text())["started_at"]
+    return out
+
+
+def test_resume_after_killing_the_driver(ray_address: str, tmp_path: Path) -> None:
+    import yaml
+
+    from agents.sweep import run
+
+    spec = {"name": "resume", "storage": str(tmp_path), "trial": TINIER, "space": {"seed": [0, 1, 2, 3]},
+            "resources": {"cpus_per_trial": 1, "max_concurrent_trials": 1}}  # fmt: skip
+    path = tmp_path / "resume.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    exp = tmp_path / "resume"
+    env = {**os.environ, "RAY_ADDRESS": ""}
+    cmd = [sys.executable, "-m", "agents.sweep", str(path), "--address", ray_address, "--no-figure"]
+    proc = subprocess.Popen(
+        cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not _finished(exp) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert proc.poll() is None, f"driver ended before the kill: {proc.stderr.read().decode()[-2000:]}"  # type: ignore[union-attr]
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    before = _finished(exp)
+    assert 1 <= len(before) < 4, f"kill not mid-sweep: {len(before)} finished"
+    res = run(parse_config(spec), resume=True, figure=False)
+    assert sorted(t.params["seed"] for t in res.trials) == [0, 1, 2, 3]
+    assert all(t.status == "ok" for t in res.trials), [t.error for t in res.trials]
+    after = _finished(exp)
+    assert set(after) == {t.trial_id for t in res.trials}
+    for tid, started in before.items():  # finished before the kill: kept, not trained again
+        assert after[tid] == started
+    for t in res.trials:
+        assert len(glob.glob(str(exp / t.trial_id / "checkpoint_*"))) == 1
+        assert t.metrics["started_at"] == after[t.trial_id]
+    with pytest.raises(SweepConfigError, match="already holds a sweep"):
+        run(parse_config(spec))
