@@ -264,7 +264,6 @@ def run(
     from agents.sweep import results
 
     os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
     if "://" not in cfg.storage:
         os.makedirs(cfg.storage, exist_ok=True)
     _check_storage(cfg, resume)  # before Ray starts: a bad request fails fast

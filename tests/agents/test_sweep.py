@@ -93,6 +93,30 @@ def test_pareto_and_best() -> None:
     assert select_best(recs[:1], "mean_return", "max", True) is None
 
 
+def test_importing_the_package_and_the_sweep_config_does_not_import_ray() -> None:
+    code = "import sys, gym_nntrack, agents, agents.sweep, agents.sweep.cli; assert 'ray' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_rl_trial_through_the_adapter(tmp_path: Path) -> None:
+    """A PPO trial warm-started from BC runs without Ray: train_rl -> export -> certify -> evaluate."""
+    from stable_baselines3 import PPO
+
+    from agents.sweep.trial import run_trial
+
+    hp = {"n_steps": 128, "batch_size": 64, "n_epochs": 1}
+    cfg = trial_from_dict(
+        TINIER, {"algo": "ppo", "rl.timesteps": 256, "rl.hyperparams": hp, "rl.bc_warm_start": True}
+    )
+    m = run_trial(cfg, str(tmp_path / "t"))
+    for name in ARTIFACTS:
+        assert (tmp_path / "t" / name).is_file(), name
+    model = PPO.load(tmp_path / "t" / "model.zip", device="cpu")
+    assert model.num_timesteps >= 256 and model.n_steps == 128
+    assert m["bc_samples"] == 4 * 20 and m["thm2_status"] in ("certified", "infeasible", "not_certified")
+    assert json.loads((tmp_path / "t" / "trial.json").read_text())["algo"] == "ppo"
+
+
 # ------------------------------------------------------------------ Ray
 @pytest.fixture(scope="module")
 def ray_address() -> Any:
