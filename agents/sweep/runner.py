@@ -183,6 +183,7 @@ def _tuner(cfg: SweepConfig, resume: bool) -> Any:
         max_concurrent_trials=cfg.resources.max_concurrent_trials or None,
         time_budget_s=st.time_budget_s or None,
         trial_dirname_creator=_trial_dirname,
+        reuse_actors=True,  # a worker imports torch, SB3 and cvxpy once, not once per trial
     )
     run_config = tune.RunConfig(
         name=cfg.name,
@@ -193,13 +194,24 @@ def _tuner(cfg: SweepConfig, resume: bool) -> Any:
     return tune.Tuner(trainable, param_space=param_space(cfg), tune_config=tune_config, run_config=run_config)
 
 
+def _trial_configs(grid: Any) -> dict[str, dict[str, Any]]:
+    """Trial id -> sampled config of every trial, also those that never reported."""
+    from ray import tune
+
+    try:
+        analysis = tune.ExperimentAnalysis(grid.experiment_path)
+    except Exception:  # noqa: BLE001 - the configs of reported trials are still in the results
+        return {}
+    return {str(t.trial_id): dict(t.config or {}) for t in analysis.trials}
+
+
 def _records(grid: Any, cfg: SweepConfig) -> list[TrialRecord]:
+    configs = _trial_configs(grid)
     out = []
     for res in grid:
-        conf = dict(res.config or {})
-        rec = TrialRecord(str((res.metrics or {}).get("trial_id", "")), {k: conf.get(k) for k in cfg.space})
-        rec.path = str(res.path)
-        rec.trial_id = rec.trial_id or os.path.basename(rec.path)
+        tid = os.path.basename(str(res.path))  # the trial's directory is its id (_trial_dirname)
+        conf = dict(res.config or configs.get(tid, {}))
+        rec = TrialRecord(tid, {k: conf.get(k) for k in cfg.space}, path=str(res.path))
         if res.error is not None:
             rec.status = "failed"
             rec.error = _one_line(res.error)

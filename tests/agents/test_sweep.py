@@ -184,6 +184,19 @@ def test_failing_trial_is_reported_and_the_sweep_goes_on(ray_address: str, tmp_p
     assert "failed: " in Path(res.table_path).read_text() and res.failed == [by["softsign"]]
 
 
+def test_time_budget_stops_the_sweep(ray_address: str, tmp_path: Path) -> None:
+    from agents.sweep import run
+
+    cfg = _cfg(tmp_path, "budget", TINIER, {"seed": [0, 1, 2]}, stop={"time_budget_s": 2},
+               resources={"cpus_per_trial": 1, "max_concurrent_trials": 1})  # fmt: skip
+    res = run(cfg, figure=False)
+    assert sorted(t.params["seed"] for t in res.trials) == [0, 1, 2]
+    assert {t.status for t in res.trials} <= {"ok", "not_run"} and any(
+        t.status == "not_run" for t in res.trials
+    )
+    assert "not run" in Path(res.table_path).read_text()
+
+
 def _finished(exp: Path) -> dict[str, float]:
     """Trial id -> ``started_at`` of every trial whose artifacts are persisted."""
     out = {}
