@@ -2,7 +2,7 @@
 
 :func:`register` adds the parser to the ``nntrack`` subcommands (the agents' entry-point
 group); the work is imported inside :func:`sweep`, so registering costs no Ray import.
-Exit codes: 0 every trial ran, 1 some trial failed or did not run, 2 bad input (an unknown
+Exit codes: 0 every trial ran, 1 some trial failed or did not run (time budget), 2 bad input (an unknown
 key of the sweep file, a missing file, resume without a sweep, Ray not installed).
 """
 
@@ -61,4 +61,4 @@ def sweep(args: argparse.Namespace) -> int:
     ):
         if path:
             print(f"{label}: {path}")
-    return 0 if all(t.status == "ok" for t in result.trials) else 1
+    return 0 if result.complete else 1

@@ -124,7 +124,10 @@ def table(result: SweepResult) -> str:
     for t in result.failed:
         lines.append(f"failed: {t.trial_id}: {t.error}")
     n = {s: sum(t.status == s for t in result.trials) for s in ("ok", "failed", "not_run")}
-    lines.append(f"{len(result.trials)} trials: {n['ok']} ok, {n['failed']} failed, {n['not_run']} not run")
+    summary = f"{len(result.trials)} trials: {n['ok']} ok, {n['failed']} failed, {n['not_run']} not run"
+    if result.never_started:
+        summary += f"; {result.never_started} more configurations never started (time budget)"
+    lines.append(summary)
     return "\n".join(lines) + "\n"
 
 

@@ -30,8 +30,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agents.sweep.config import SweepConfig, SweepConfigError, trial_from_dict
+from agents.sweep.trial import write_json
 
-__all__ = ["run", "SweepResult", "TrialRecord", "param_space", "connect"]
+__all__ = ["run", "SweepResult", "TrialRecord", "param_space", "connect", "expected_trials", "SNAPSHOT"]
+
+#: the trial and space sections as the sweep started (``--resume`` refuses a changed file)
+SNAPSHOT = "sweep_config.json"
 
 
 @dataclass
@@ -73,6 +77,26 @@ class SweepResult:
     def failed(self) -> list[TrialRecord]:
         """The trials that raised."""
         return [t for t in self.trials if t.status == "failed"]
+
+    @property
+    def never_started(self) -> int:
+        """Configurations of the space that Tune never generated (the time budget ran out first)."""
+        return max(expected_trials(self.config) - len(self.trials), 0)
+
+    @property
+    def complete(self) -> bool:
+        """Every configuration of the space ran and reported."""
+        return self.never_started == 0 and all(t.status == "ok" for t in self.trials)
+
+
+def expected_trials(cfg: SweepConfig) -> int:
+    """Trials of the sweep: the grid's product times ``num_samples`` (random search: ``num_samples``)."""
+    n = cfg.search.num_samples
+    if cfg.search.mode == "grid":
+        for spec in cfg.space.values():
+            if isinstance(spec, list):
+                n *= len(spec)
+    return n
 
 
 def param_space(cfg: SweepConfig) -> dict[str, Any]:
@@ -150,10 +174,16 @@ def connect(address: str | None = None, num_cpus: int = 0) -> bool:
     if ray.is_initialized():
         return False
     address = address or os.environ.get("RAY_ADDRESS") or None
-    if address:
-        ray.init(address=address, log_to_driver=False)
-    else:
-        ray.init(num_cpus=num_cpus or None, include_dashboard=False, log_to_driver=False)
+    try:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=num_cpus or None, include_dashboard=False, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        where = address or "a local Ray"
+        raise SweepConfigError(
+            f"cannot start or reach Ray ({where}): {str(exc).strip().splitlines()[0]}"
+        ) from exc
     return True
 
 
@@ -179,8 +209,10 @@ def _tuner(cfg: SweepConfig, resume: bool) -> Any:
     s, st = cfg.search, cfg.stop
     tune_config = tune.TuneConfig(
         num_samples=s.num_samples,
-        search_alg=BasicVariantGenerator(random_state=s.seed),
-        max_concurrent_trials=cfg.resources.max_concurrent_trials or None,
+        # the generator's own limit: Tune ignores max_concurrent_trials with a SearchGenerator
+        search_alg=BasicVariantGenerator(
+            random_state=s.seed, max_concurrent=cfg.resources.max_concurrent_trials
+        ),
         time_budget_s=st.time_budget_s or None,
         trial_dirname_creator=_trial_dirname,
         reuse_actors=True,  # a worker imports torch, SB3 and cvxpy once, not once per trial
@@ -245,6 +277,30 @@ def _check_storage(cfg: SweepConfig, resume: bool) -> None:
         raise SweepConfigError(
             f"{cfg.experiment_path!r} already holds a sweep (use --resume or another name)"
         )
+    if "://" in cfg.experiment_path:
+        return
+    snapshot = os.path.join(cfg.experiment_path, SNAPSHOT)
+    current = {"trial": cfg.trial.to_dict(), "space": json.loads(json.dumps(cfg.space))}
+    if not resume:
+        os.makedirs(cfg.experiment_path, exist_ok=True)
+        write_json(snapshot, current)
+    elif os.path.isfile(snapshot):
+        with open(snapshot, encoding="utf-8") as fh:
+            stored = json.load(fh)
+        changed = _first_difference(stored, current)
+        if changed:
+            raise SweepConfigError(f"the sweep file changed since the sweep started: {changed!r} differs")
+
+
+def _first_difference(a: Any, b: Any, prefix: str = "") -> str:
+    """The first dotted key whose value differs between two nested dicts ('' if none)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            d = _first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
+            if d:
+                return d
+        return ""
+    return "" if a == b else prefix.rstrip(".")
 
 
 def run(

@@ -9,6 +9,7 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -172,16 +173,44 @@ def test_four_trial_sweep(ray_address: str, tmp_path: Path) -> None:
     assert os.path.getsize(res.figure_path) > 1000 and len(Path(res.csv_path).read_text().splitlines()) == 5
 
 
-def test_failing_trial_is_reported_and_the_sweep_goes_on(ray_address: str, tmp_path: Path) -> None:
-    from agents.sweep import run
+def test_failing_trial_is_reported_and_the_sweep_goes_on(
+    ray_address: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import yaml
 
-    cfg = _cfg(tmp_path, "fail", TINIER, {"activation": ["softsign", "tanh"]},
-               resources={"cpus_per_trial": 1, "max_concurrent_trials": 1})  # fmt: skip
-    res = run(cfg, figure=False)
-    by = {t.params["activation"]: t for t in res.trials}
-    assert by["softsign"].status == "failed" and "activation must be one of" in by["softsign"].error
-    assert by["tanh"].status == "ok" and os.path.isfile(os.path.join(by["tanh"].artifacts, "network.npz"))
-    assert "failed: " in Path(res.table_path).read_text() and res.failed == [by["softsign"]]
+    from agents.sweep.__main__ import main
+
+    space = {"activation": ["softsign", "tanh"]}
+    spec = {"name": "fail", "storage": str(tmp_path), "trial": TINIER, "space": space,
+            "resources": {"cpus_per_trial": 1, "max_concurrent_trials": 1}}  # fmt: skip
+    (tmp_path / "fail.yaml").write_text(yaml.safe_dump(spec))
+    capsys.readouterr()
+    assert main([str(tmp_path / "fail.yaml"), "--no-figure"]) == 1  # the command: exit 1, a trial failed
+    out = capsys.readouterr().out
+    failed = [ln for ln in out.splitlines() if ln.startswith("failed: ")]
+    assert len(failed) == 1 and "activation must be one of" in failed[0]
+    assert "2 trials: 1 ok, 1 failed" in out
+    rows = {
+        re.search(r"\w{5}_\d{5}", ln).group(0): ln for ln in out.splitlines() if re.match(r"[* ] +\w{5}_", ln)
+    }
+    ok = [tid for tid, ln in rows.items() if " ok " in ln]
+    assert len(rows) == 2 and len(ok) == 1
+    assert (tmp_path / "fail" / ok[0] / "checkpoint_000000" / "network.npz").is_file()
+
+
+def test_cli_bad_input_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("yaml")
+    from agents.sweep.__main__ import main
+
+    (tmp_path / "bad.yaml").write_text("trial:\n  imitation: {epochz: 3}\n")
+    assert main([str(tmp_path / "bad.yaml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "unknown key 'trial.imitation.epochz'" in err
+    assert main([str(tmp_path / "missing.yaml")]) == 2
+    with pytest.raises(SystemExit) as info:  # argparse: one line too
+        main([str(tmp_path / "bad.yaml"), "--bogus"])
+    assert info.value.code == 2
+    assert capsys.readouterr().err.strip().count("\n") == 1  # the missing file's line + argparse's
 
 
 def test_time_budget_stops_the_sweep(ray_address: str, tmp_path: Path) -> None:
@@ -190,11 +219,16 @@ def test_time_budget_stops_the_sweep(ray_address: str, tmp_path: Path) -> None:
     cfg = _cfg(tmp_path, "budget", TINIER, {"seed": [0, 1, 2]}, stop={"time_budget_s": 2},
                resources={"cpus_per_trial": 1, "max_concurrent_trials": 1})  # fmt: skip
     res = run(cfg, figure=False)
-    assert sorted(t.params["seed"] for t in res.trials) == [0, 1, 2]
-    assert {t.status for t in res.trials} <= {"ok", "not_run"} and any(
-        t.status == "not_run" for t in res.trials
+    # one at a time: Tune generates a configuration when a slot frees, so some never start
+    assert len(res.trials) + res.never_started == 3 and not res.complete
+    assert {t.status for t in res.trials} <= {"ok", "not_run"}
+    assert all(t.params["seed"] in (0, 1, 2) for t in res.trials)
+    n_not_run = sum(t.status == "not_run" for t in res.trials)
+    assert res.never_started + n_not_run >= 1
+    text = Path(res.table_path).read_text()
+    assert f"{n_not_run} not run" in text and (
+        res.never_started == 0 or "never started (time budget)" in text
     )
-    assert "not run" in Path(res.table_path).read_text()
 
 
 def _finished(exp: Path) -> dict[str, float]:
@@ -243,3 +277,6 @@ def test_resume_after_killing_the_driver(ray_address: str, tmp_path: Path) -> No
         assert t.metrics["started_at"] == after[t.trial_id]
     with pytest.raises(SweepConfigError, match="already holds a sweep"):
         run(parse_config(spec))
+    changed = {**spec, "trial": {**TINIER, "seed": 7}}
+    with pytest.raises(SweepConfigError, match="'trial.seed' differs"):
+        run(parse_config(changed), resume=True)
