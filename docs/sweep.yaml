@@ -3,8 +3,8 @@
 # The values shown are the defaults unless the comment says otherwise.
 
 name: bc-seeds-arch          # experiment name: a directory under `storage`
-storage: ../sweeps           # Tune's storage, relative to this file (absolute paths and s3://... work too;
-                             # on a cluster it must be visible to every node)
+storage: ~/nntrack_sweeps    # Tune's storage (default "sweeps"); a relative path is taken from this file's
+                             # directory; s3://... works too. On a cluster it must be visible to every node
 
 trial:                       # the base trial; `space` overrides keys of it per trial
   algo: bc                   # bc (imitation of the MPC) | ppo | sac | td3 (RL with Stable-Baselines3)

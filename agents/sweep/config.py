@@ -426,8 +426,8 @@ def _dotted_keys(cls: type, prefix: str = "") -> set[str]:
 def parse_config(data: Any, base_dir: str | os.PathLike[str] = ".") -> SweepConfig:
     """Validate a loaded YAML document into a :class:`SweepConfig`.
 
-    ``storage`` is resolved against ``base_dir`` (the YAML file's directory) unless it is
-    absolute or a URI (``s3://...``, for a cluster).
+    ``storage`` (``~`` expanded) is resolved against ``base_dir`` (the YAML file's directory)
+    unless it is absolute or a URI (``s3://...``, for a cluster).
     """
     cfg: SweepConfig = _build(SweepConfig, data, "")
     _check_trial(cfg.trial)
@@ -442,7 +442,7 @@ def parse_config(data: Any, base_dir: str | os.PathLike[str] = ".") -> SweepConf
         raise SweepConfigError(f"select.mode must be 'max' or 'min', got {cfg.select.mode!r}")
     if not cfg.name or os.sep in cfg.name:
         raise SweepConfigError(f"name must be a plain directory name, got {cfg.name!r}")
-    storage = cfg.storage
+    storage = os.path.expanduser(cfg.storage)
     if "://" not in storage and not os.path.isabs(storage):
         storage = os.path.abspath(os.path.join(os.fspath(base_dir), storage))
     return dataclasses.replace(cfg, storage=storage)

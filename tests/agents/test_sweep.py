@@ -83,6 +83,19 @@ def test_load_config_yaml(tmp_path: Path) -> None:
         load_config(tmp_path / "missing.yaml")
 
 
+def test_documented_example_shows_the_defaults() -> None:
+    """docs/sweep.yaml parses and shows every default (except name, storage and the example space)."""
+    pytest.importorskip("yaml")
+    from agents.sweep import load_config
+    from agents.sweep.config import Resources, SearchSettings, SelectSettings, StopSettings, TrialConfig
+
+    cfg = load_config(Path(__file__).parents[2] / "docs" / "sweep.yaml")
+    assert cfg.trial == TrialConfig() and cfg.search == SearchSettings() and cfg.resources == Resources()
+    assert cfg.stop == StopSettings() and cfg.select == SelectSettings()
+    assert cfg.storage == os.path.expanduser("~/nntrack_sweeps") and set(cfg.space) == {
+        "seed", "net_arch", "imitation.reference_l2"}  # fmt: skip
+
+
 def test_pareto_and_best() -> None:
     pts = [(0.1, -10.0), (0.2, -20.0), (0.05, -30.0), (0.2, -10.0), (float("nan"), 0.0)]
     assert pareto_front(pts) == [3]
