@@ -35,7 +35,7 @@ LARGEST_TRIAL: dict[str, Any] = {
     "evaluate": {"episodes": 20},
 }
 LARGEST_SPACE: dict[str, Any] = {
-    "seed": list(range(8)),
+    "seed": list(range(12)),
     "net_arch": [[5, 5], [8, 8], [16, 16]],
     "imitation.reference_l2": [0.0, 1e-3, 1e-2],
 }

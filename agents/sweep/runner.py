@@ -228,12 +228,19 @@ def _tuner(cfg: SweepConfig, resume: bool) -> Any:
 
 def _trial_configs(grid: Any) -> dict[str, dict[str, Any]]:
     """Trial id -> sampled config of every trial, also those that never reported."""
+    import logging
+
     from ray import tune
 
+    log = logging.getLogger("ray.tune.analysis.experiment_analysis")
+    level = log.level
+    log.setLevel(logging.ERROR)  # its warning lists every trial without results: the table says it
     try:
         analysis = tune.ExperimentAnalysis(grid.experiment_path)
     except Exception:  # noqa: BLE001 - the configs of reported trials are still in the results
         return {}
+    finally:
+        log.setLevel(level)
     return {str(t.trial_id): dict(t.config or {}) for t in analysis.trials}
 
 
