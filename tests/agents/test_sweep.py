@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from agents.sweep.config import SweepConfigError, parse_config, trial_from_dict
 from agents.sweep.results import pareto_front, select_best
@@ -129,6 +131,20 @@ def test_rl_trial_through_the_adapter(tmp_path: Path) -> None:
     assert model.num_timesteps >= 256 and model.n_steps == 128
     assert m["bc_samples"] == 4 * 20 and m["thm2_status"] in ("certified", "infeasible", "not_certified")
     assert json.loads((tmp_path / "t" / "trial.json").read_text())["algo"] == "ppo"
+
+
+@given(st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), max_size=30))
+def test_pareto_front_property(pts: list[tuple[float, float]]) -> None:
+    """Front points are not dominated; every other point is dominated by a front point."""
+
+    def dominates(p: tuple[float, float], q: tuple[float, float]) -> bool:
+        return p[0] >= q[0] and p[1] >= q[1] and p != q
+
+    front = pareto_front(pts)
+    for i in front:
+        assert not any(dominates(q, pts[i]) for q in pts)
+    for i in set(range(len(pts))) - set(front):
+        assert any(dominates(pts[j], pts[i]) for j in front)
 
 
 # ------------------------------------------------------------------ Ray
