@@ -258,7 +258,10 @@ def _records(grid: Any, cfg: SweepConfig) -> list[TrialRecord]:
             rec.status = "not_run"
         else:
             rec.metrics = dict(res.metrics)
-            rec.artifacts = str(res.checkpoint.path) if res.checkpoint is not None else ""
+            # a trial resumed after its artifacts were persisted but before Tune recorded them
+            # re-reports without a checkpoint: its artifacts are still on the storage
+            found = _finished_artifacts(cfg.experiment_path, tid) if res.checkpoint is None else None
+            rec.artifacts = str(res.checkpoint.path) if res.checkpoint is not None else (found or "")
         out.append(rec)
     return sorted(out, key=lambda r: r.trial_id)
 
