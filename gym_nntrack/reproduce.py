@@ -20,11 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from gym_nntrack.certificate import Certificate, to_jsonable
+from gym_nntrack._atomic import save_figure, write_text
+from gym_nntrack.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certificate, to_jsonable
 from gym_nntrack.certify import certify
 from gym_nntrack.network import Network
 
-__all__ = ["reproduce", "governor_scenario", "format_table", "PAPER_D"]
+__all__ = ["reproduce", "governor_scenario", "format_table", "figure_title", "union_label", "PAPER_D"]
 
 #: the paper's first-layer box half-width (section 4)
 PAPER_D = 0.345
@@ -34,7 +35,7 @@ def _row(name: str, sectors: str, cert: Certificate, wall: float) -> dict[str, A
     """One table row (and ``results.json`` entry) of a certificate, as measured."""
     lo, hi = cert.reference_range
     # certified states: the Thm 2 ellipsoid, the union of the Thm 3 ellipses over the references
-    volume = cert.state_volume() if cert.certified and cert.theorem != "global" else None
+    volume = cert.state_volume() if cert.lmis_hold and cert.theorem != "global" else None
     d = None if cert.d is None else np.atleast_1d(cert.d).tolist()
     return {
         "theorem": name,
@@ -42,6 +43,7 @@ def _row(name: str, sectors: str, cert: Certificate, wall: float) -> dict[str, A
         "objective": cert.objective,
         "status": cert.status,
         "certified": bool(cert.certified),
+        "lmis_hold": bool(cert.lmis_hold),
         "reason": cert.reason,
         "d": d,
         "trace_P": float(np.trace(cert.P)) if cert.P is not None else None,
@@ -90,7 +92,7 @@ def governor_scenario(
     n_x = cert.plant.n_x
     env = gym.make("gym_nntrack/PendulumTracking-v0", max_episode_steps=steps)
     if governed:
-        env = ReferenceGovernorWrapper(env, cert)
+        env = ReferenceGovernorWrapper(env, cert, network=network)  # hash check
     obs, info = env.reset(
         seed=seed, options={"x0": xt0[:n_x], "xi0": xt0[n_x:], "reference": np.array([request])}
     )
@@ -142,27 +144,37 @@ def governor_scenario(
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    """The results table as fixed-width text."""
-    head = f"{'theorem':<24}{'sectors':<8}{'objective':<10}{'d':>10}  {'status':<14}"
+    """The results table as fixed-width text.
+
+    A row with the paper's (unsound) Thm 3 rule shows its status ``certified_paper_rule`` and
+    the values the rule claims, marked ``*``, with :data:`PAPER_RULE_WARNING` below the table.
+    """
+    head = f"{'theorem':<24}{'sectors':<8}{'objective':<10}{'d':>10}  {'status':<22}"
     head += f"{'trace P':>10}{'volume':>10}  {'reference range':<20}{'solve [s]':>10}"
     lines = [head, "-" * len(head)]
     for row in rows:
         d = row["d"]
         d_txt = "-" if d is None else (f"{d[0]:.3f}" if len(set(np.round(d, 6))) == 1 else "per-neuron")
-        tr = "-" if row["trace_P"] is None or not row["certified"] else f"{row['trace_P']:.4g}"
+        shown = row["certified"] or row.get("lmis_hold", False)
+        tr = "-" if row["trace_P"] is None or not shown else f"{row['trace_P']:.4g}"
         vol = "-" if row["volume"] is None else f"{row['volume']:.3g}"
         lo, hi = row["reference_range"]
-        if not row["certified"]:
+        paper = row["status"] == PAPER_RULE_STATUS
+        if not shown:
             rr = "-"
         elif np.isinf(lo[0]):
             rr = "all r"
         else:
             rr = f"[{lo[0]:+.3f}, {hi[0]:+.3f}]"
         lines.append(
-            f"{row['theorem']:<24}{row['sectors']:<8}{row['objective']:<10}{d_txt:>10}  {row['status']:<14}"
+            f"{row['theorem']:<24}{row['sectors'] + ('*' if paper else ''):<8}"
+            f"{row['objective']:<10}{d_txt:>10}"
+            f"  {row['status']:<22}"
             f"{tr:>10}{vol:>10}"
             f"  {rr:<20}{row['solve_time_s']:>10.4f}"
         )
+    if any(row["status"] == PAPER_RULE_STATUS for row in rows):
+        lines.append(f"* {PAPER_RULE_WARNING}")
     return "\n".join(lines)
 
 
@@ -207,7 +219,15 @@ def reproduce(
         ),
         ("Thm 3 (opt. d, union)", "sound", {"theorem": "reference-set", "optimize_d": "union"}),
     ]
-    bar = tqdm(total=len(jobs) + 2 * steps, desc="reproduce", disable=not progress, unit="step")
+    # one unit per task (7 certificates, 2 scenarios): tasks take from milliseconds to seconds,
+    # so the bar counts them and shows no ETA (a rate over such units would be meaningless)
+    bar = tqdm(
+        total=len(jobs) + 2,
+        desc="reproduce",
+        disable=not progress,
+        unit="task",
+        bar_format="{desc}: {n_fmt}/{total_fmt} tasks |{bar}| {elapsed}{postfix}",
+    )
     rows, certs = [], {}
     for name, sectors, kwargs in jobs:
         bar.set_postfix_str(f"{name} {sectors}")
@@ -230,15 +250,20 @@ def reproduce(
         "theorem3_union_optimized_d": rows[6],
     }
     if not thm3.certified:
+        bar.set_postfix_str("governor scenarios skipped")
+        bar.update(2)
         bar.close()
         results["governor"] = {"skipped": f"Thm 3 not certified: {thm3.reason}"}
         results["no_governor"] = {"skipped": "no Thm 3 certificate"}
         _write(out, results)
         return results
-    bar.set_postfix_str("governor")
-    gov = governor_scenario(thm3, net, steps=steps, seed=seed, governed=True, progress=bar.update)
-    bar.set_postfix_str("no governor")
-    free = governor_scenario(thm3, net, steps=steps, seed=seed, governed=False, progress=bar.update)
+    bar.set_postfix_str("governor on")
+    gov = governor_scenario(thm3, net, steps=steps, seed=seed, governed=True)
+    bar.update(1)
+    bar.set_postfix_str("governor off")
+    free = governor_scenario(thm3, net, steps=steps, seed=seed, governed=False)
+    bar.update(1)
+    bar.set_postfix_str("done")
     bar.close()
     scalars = ("final_reference", "final_offset", "max_level", "diverged", "converged", "terminated", "steps")
     results["governor"] = {k: gov[k] for k in (*scalars, "interventions", "initial_state")}
@@ -251,7 +276,26 @@ def reproduce(
 
 def _write(out: Path, results: dict[str, Any]) -> None:
     """Strict JSON (non-finite numbers as strings, like certificate files)."""
-    (out / "results.json").write_text(json.dumps(to_jsonable(results), indent=2, allow_nan=False))
+    write_text(out / "results.json", json.dumps(to_jsonable(results), indent=2, allow_nan=False))
+
+
+def figure_title(network: Network, thm3: Certificate, request: float) -> str:
+    """The figure's title: which network, which certificate, the request, governor on and off."""
+    acts = "/".join(sorted({a.spec for a in network.activations[:-1]} or {"-"}))
+    sizes = "x".join(str(n) for n in network.layer_sizes[:-1])
+    d = np.atleast_1d(thm3.d)
+    d_txt = f"d = {d[0]:.3g}" if np.allclose(d, d[0]) else "per-neuron d"
+    r_nom = float(np.ravel(thm3.r_nom)[0])
+    return (
+        f"network {network.sha256()[:12]} ({sizes} {acts}); Thm 3, {thm3.sectors} sectors, {d_txt}, "
+        f"r_nom = {r_nom:g}; request r = {request:g}: governor on (green), off (grey)"
+    )
+
+
+def union_label(thm3: Certificate) -> str:
+    """Legend entry of the Thm 3 ellipses, with the certificate's own reference range."""
+    lo, hi = thm3.reference_range
+    return rf"Thm 3: $\mathcal{{E}}_{{P,Q}}$ at r in [{lo[0]:+.3f}, {hi[0]:+.3f}]"
 
 
 def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: dict) -> None:
@@ -260,50 +304,72 @@ def _figure(path: Path, thm2: Certificate, thm3: Certificate, gov: dict, free: d
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    request = float(gov["requested"][0]) if len(gov["requested"]) else float("nan")
+    fig = plt.figure(figsize=(15, 5.2))
+    grid = fig.add_gridspec(2, 3)
+    axes = [fig.add_subplot(grid[:, 0]), fig.add_subplot(grid[:, 1])]
+    for ax, dims in zip(axes, ((0, 1), (0, 2)), strict=True):
+        _state_panel(ax, dims, thm2, thm3, gov, free)
+    axes[0].legend(loc="best", fontsize=7)
+    ax_y = fig.add_subplot(grid[0, 2])
+    ax_u = fig.add_subplot(grid[1, 2], sharex=ax_y)
+    _time_panels(ax_y, ax_u, thm3.plant.Ts, gov, free)
+    fig.suptitle(figure_title(thm3.network, thm3, request), fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=130)
+    plt.close(fig)
+
+
+def _state_panel(
+    ax: Any, dims: tuple[int, int], thm2: Certificate, thm3: Certificate, gov: dict, free: dict
+) -> None:
+    """Certified sets, steady states and both trajectories projected onto ``dims``."""
     from gym_nntrack import plotting
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.6))
-    for ax, dims in zip(axes[:2], ((0, 1), (0, 2)), strict=True):
-        plotting.plot_ellipse_union(thm3, dims=dims, ax=ax, label=r"$\mathcal{E}_{P,Q}(0)$ at several r")
-        if thm2.certified:
-            plotting.plot_certified_ellipse(
-                thm2, dims=dims, ax=ax, color="tab:blue", lw=1.8, label=r"$\mathcal{E}_P(\tilde x_*(0))$"
-            )
-        plotting.plot_manifold(thm3, dims=dims, ax=ax)
-        plotting.plot_trajectory(
-            gov["xts"], dims=dims, ax=ax, color="tab:green", label=r"$x_{RG}$ (governor)"
+    plotting.plot_ellipse_union(thm3, dims=dims, ax=ax, label=union_label(thm3))
+    if thm2.certified:
+        r2 = float(np.ravel(thm2.reference)[0])
+        plotting.plot_certified_ellipse(
+            thm2, dims=dims, ax=ax, color="tab:blue", lw=1.8, label=rf"Thm 2: $\mathcal{{E}}_P$ at r = {r2:g}"
         )
-        plotting.plot_trajectory(free["xts"], dims=dims, ax=ax, color="tab:gray", ls=":", label="no governor")
-        ax.set_xlabel(plotting.STATE_LABELS[dims[0]])
-        ax.set_ylabel(plotting.STATE_LABELS[dims[1]])
-        ax.set_title("projection onto " + ", ".join(plotting.STATE_LABELS[i].split(" ")[0] for i in dims))
-        # frame the certified sets and the governed run; the ungoverned one leaves the frame
-        box = np.vstack(
-            [
-                gov["xts"][:, list(dims)],
-                *(
-                    thm3.ellipse_slice(r, dims, kind="projection")
-                    for r in np.linspace(*thm3.reference_range, 13)[:, 0]
-                ),
-            ]
-        )
-        lo, hi = box.min(axis=0), box.max(axis=0)
-        pad = 0.15 * (hi - lo)
-        ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
-        ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
-    axes[0].legend(loc="best", fontsize=7)
-    t = np.arange(len(gov["y"])) * thm3.plant.Ts
-    ax = axes[2]
-    ax.plot(t, gov["y"], color="tab:green", label="y (governor)")
-    ax.plot(t, gov["applied"], color="tab:red", lw=1, label=r"applied $\hat r$")
-    ax.plot(t, gov["requested"], "k--", lw=1, label="requested r")
-    tf = np.arange(len(free["y"])) * thm3.plant.Ts
-    ax.plot(tf, free["y"], color="tab:gray", ls=":", label="y (no governor)")
-    ax.set_ylim(min(-1.2, float(np.min(gov["y"])) - 0.1), 0.3)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("angle [rad]")
-    ax.set_title("reference governor, request r = -1")
-    ax.legend(loc="best", fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
+    plotting.plot_manifold(thm3, dims=dims, ax=ax)
+    plotting.plot_trajectory(gov["xts"], dims=dims, ax=ax, color="tab:green", label="governor on")
+    plotting.plot_trajectory(free["xts"], dims=dims, ax=ax, color="tab:gray", ls=":", label="governor off")
+    ax.set_xlabel(plotting.STATE_LABELS[dims[0]])
+    ax.set_ylabel(plotting.STATE_LABELS[dims[1]])
+    ax.set_title("projection onto " + ", ".join(plotting.STATE_LABELS[i].split(" ")[0] for i in dims))
+    # frame the certified sets and the governed run; the ungoverned one leaves the frame
+    box = np.vstack(
+        [
+            gov["xts"][:, list(dims)],
+            *(
+                thm3.ellipse_slice(r, dims, kind="projection")
+                for r in np.linspace(*thm3.reference_range, 13)[:, 0]
+            ),
+        ]
+    )
+    lo, hi = box.min(axis=0), box.max(axis=0)
+    pad = 0.15 * (hi - lo)
+    ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+    ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+
+
+def _time_panels(ax_y: Any, ax_u: Any, Ts: float, gov: dict, free: dict) -> None:
+    """Output and references (top), the total plant input (bottom), governor on and off."""
+    from gym_nntrack import plotting
+
+    t = np.arange(len(gov["y"])) * Ts
+    tf = np.arange(len(free["y"])) * Ts
+    ax_y.plot(t, gov["y"], color="tab:green", label="y, governor on")
+    ax_y.plot(t, gov["applied"], color="tab:red", lw=1, label=r"applied $\hat r$")
+    ax_y.plot(t, gov["requested"], "k--", lw=1, label="requested r")
+    ax_y.plot(tf, free["y"], color="tab:gray", ls=":", label="y, governor off")
+    ax_y.set_ylim(min(-1.2, float(np.min(gov["y"])) - 0.1), 0.3)
+    ax_y.set_ylabel(plotting.OUTPUT_LABEL)
+    ax_y.set_title("output and references")
+    ax_y.legend(loc="best", fontsize=7)
+    ax_u.plot(t, gov["u"], color="tab:green", label="governor on")
+    ax_u.plot(tf, free["u"], color="tab:gray", ls=":", label="governor off")
+    ax_u.set_xlabel("time [s]")
+    ax_u.set_ylabel(plotting.INPUT_LABEL, fontsize=8)
+    ax_u.legend(loc="best", fontsize=7)

@@ -56,6 +56,8 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from gym_nntrack import limits
+
 __all__ = [
     "LMIBlock",
     "LMIProblem",
@@ -808,7 +810,7 @@ def _barrier_dimension(problem: LMIProblem) -> int:
     return int(sum(b.size for b in problem.blocks) + problem.nonneg.size)
 
 
-def solve_lowrank(
+def solve_lowrank(  # noqa: C901 -- one interior-point loop; its safeguards read best in sequence
     problem: LMIProblem,
     y0: ArrayLike | None = None,
     tol_gap_abs: float = 1e-8,
@@ -1260,6 +1262,9 @@ def solve_primal_dual(
         info.update(margin=margin, margin_updates=0)
     status, iters = "max_iterations", 0
     for it in range(1, max_iter + 1):
+        if limits.expired():  # certify(..., time_limit=...)
+            status = "max_time"
+            break
         iters = it
         AX = D.a_op(X)
         rp = c - AX
