@@ -271,7 +271,7 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
-def _coerce(value: Any, typ: Any, where: str) -> Any:
+def _coerce(value: Any, typ: Any, where: str) -> Any:  # noqa: C901 -- one flat case per annotated type
     """``value`` as the annotated type ``typ`` (a string annotation of this module)."""
     t = str(typ)
     if t == "int":

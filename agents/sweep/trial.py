@@ -112,21 +112,23 @@ def train_rl(cfg: TrialConfig, bc_policy: Any = None) -> Any:
     (issue 10: a configuration dataclass and ``train(config)``) is a change of this function
     only. Returns the trained SB3 model.
     """
-    from agents.rl import train
+    from agents.hyperparams import apply_overrides
+    from agents.rl import ENV_IDS, TrainConfig, train
 
     r = cfg.rl
-    return train(
-        cfg.algo,
-        r.timesteps,
-        cfg.observation,  # type: ignore[arg-type]
+    hp = apply_overrides(dict(r.hyperparams), {"policy_kwargs": {"net_arch": {"pi": list(cfg.net_arch)}}})
+    config = TrainConfig(
+        algo=cfg.algo,
+        env_id=ENV_IDS[cfg.observation],
+        total_timesteps=r.timesteps,
         seed=cfg.seed,
         n_envs=r.n_envs,
-        net_arch=cfg.net_arch,
+        hyperparams=hp,
+        env_kwargs=dict(r.env_kwargs),
         bc_policy=bc_policy,
-        env_kwargs=dict(r.env_kwargs) or None,
-        progress_bar=False,
-        algo_kwargs=dict(r.hyperparams) or None,
+        torch_threads=torch_threads(),
     )
+    return train(config)
 
 
 def _train(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
@@ -181,6 +183,13 @@ def evaluate_network(net: Any, cfg: TrialConfig, certificate: Any = None) -> dic
     return {"converged": res.converged_fraction, "mean_return": res.mean_return,
             "mean_offset": res.steady_state_offset, "mean_tracking_error": res.mean_tracking_error,
             "episodes": res.episodes}  # fmt: skip
+
+
+def torch_threads() -> int:
+    """The torch threads the trial set (:func:`_set_threads`), kept during RL training."""
+    import torch
+
+    return torch.get_num_threads()
 
 
 def _set_threads(cfg: TrialConfig, cpus: float) -> int:
