@@ -56,3 +56,76 @@ def test_no_torch_at_import() -> None:
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
+def test_train_rl_contract(algo: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``nntrack train rl --algo X --timesteps N --seed S -o MODEL.zip`` with no other flag,
+    then ``evaluate MODEL.zip --json`` with the contract's keys."""
+    import json
+
+    out = tmp_path / f"{algo}.zip"
+    steps = "512" if algo == "ppo" else "300"
+    assert (
+        main(
+            [
+                "train",
+                "rl",
+                "--algo",
+                algo,
+                "--timesteps",
+                steps,
+                "--seed",
+                "1",
+                "-o",
+                str(out),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    assert out.exists() and f"saved {out}" in capsys.readouterr().out
+    assert main(["evaluate", str(out), "--episodes", "2", "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    assert {"converged_fraction", "mean_offset", "mean_return"} <= set(rec)
+    assert rec["env"] == "gym_nntrack/PendulumTracking-v1"
+
+
+def test_train_rl_logs_and_overrides(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out, logs = tmp_path / "m.zip", tmp_path / "logs"
+    argv = ["train", "rl", "-o", str(out), "--timesteps", "256", "--n-envs", "2", "--log-dir", str(logs),
+            "--eval-freq", "128", "--eval-episodes", "1", "--checkpoint-freq", "256", "--no-progress",
+            "--hp", "n_steps=64", "batch_size=64", "--env-kwargs", "x0_range=0.05"]  # fmt: skip
+    assert main(argv) == 0
+    assert (logs / "monitor.csv").exists() and (logs / "best_model.zip").exists()
+    assert list((logs / "checkpoints").glob("*.zip"))
+    import json
+
+    rec = json.loads((logs / "config.json").read_text())
+    assert rec["env_kwargs"] == {"x0_range": 0.05} and rec["resolved_hyperparams"]["n_steps"] == 64
+
+
+@pytest.mark.parametrize(
+    ("extra", "msg"),
+    [
+        (["--hp", "n_stepz=64"], "unknown hyperparameter 'n_stepz'"),
+        (["--env-kwargs", "x0_rang=0.1"], "unknown env kwarg 'x0_rang'"),
+        (["--hp", "gamma"], "KEY=VALUE"),
+        (["--hyperparams", "missing.yml"], "cannot read hyperparameter file"),
+    ],
+)
+def test_train_rl_bad_input_one_line(
+    extra: list[str], msg: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "m.zip"
+    assert main(["train", "rl", "-o", str(out), "--timesteps", "64", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert msg in err and len(err.splitlines()) == 1 and not out.exists()
+
+
+def test_evaluate_baselines_json(capsys: pytest.CaptureFixture[str]) -> None:
+    import json
+
+    assert main(["evaluate", "lqr", "--episodes", "2", "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    assert rec["converged_fraction"] == 1.0 and rec["mean_offset"] < 1e-3
