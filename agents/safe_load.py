@@ -377,7 +377,10 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
         ("numpy.random._pickle", "__bit_generator_ctor"): _ignored,
         ("numpy.random._pickle", "__randomstate_ctor"): _ignored,
     }
-    from numpy._core import multiarray
+    try:
+        from numpy._core import multiarray
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray  # type: ignore[no-redef]
 
     for mod in ("numpy.core.multiarray", "numpy._core.multiarray"):
         allowed[(mod, "_reconstruct")] = multiarray._reconstruct

@@ -665,10 +665,10 @@ class Certificate:
         ``lambda``, ``d``, ``reference``, ``r_nom``, ``x_star``, ``rho``, ``sectors``, ``alpha``,
         ``beta``, ``boxes``. Derived fields, recomputed here and refused on a mismatch:
         ``certified``, ``reference_range``, ``network_sha256``, ``trace_P``, ``log_det_P``,
-        ``fingerprint_sha256`` and (when the matrices pass the checks) ``margins``, which are
-        then replaced by the recomputed values. Informational only (never trusted, never part
-        of a claim): ``reason``, ``objective``, ``q_weight``, ``eps``, ``solver``,
-        ``solve_time_s``, ``time_s``.
+        ``fingerprint_sha256`` and (when the matrices pass the checks) ``margins`` (all but the
+        error bounds compared), which are then replaced by the recomputed values.
+        Informational only (never trusted, never part of a claim): ``reason``, ``objective``,
+        ``q_weight``, ``eps``, ``solver``, ``solve_time_s``, ``time_s``.
 
         Raises
         ------
@@ -954,12 +954,15 @@ def _close(a: Any, b: Any) -> bool:
 
 
 def _same_margins(stored: dict[str, float], fresh: dict[str, float]) -> None:
-    """Stored margins must be the recomputed ones (up to rounding across platforms)."""
+    """Stored margins must be the recomputed ones (up to rounding across platforms).
+
+    Compared: every key both have except the floating-point error bounds (``*error_bound``),
+    whose formulas may be refined between versions; the loaded certificate then carries the
+    fresh values only (stored keys the checks do not compute are dropped).
+    """
     for key, val in stored.items():
-        if key not in fresh:
-            raise CertificateFormatError(
-                f"certificate field 'margins' has {key!r}, which the checks do not compute"
-            )
+        if key not in fresh or key.endswith("error_bound"):
+            continue
         ref = fresh[key]
         if not np.isclose(val, ref, rtol=1e-6, atol=1e-9 * max(1.0, abs(ref))):
             raise CertificateFormatError(
