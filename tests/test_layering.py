@@ -49,7 +49,7 @@ def _probe(modules: list[str]) -> dict[str, list[str]]:
 
 def test_every_submodule_is_found() -> None:
     mods = _modules()
-    for name in ("gym_nntrack.certify", "gym_nntrack.governor", "gym_nntrack.cli.agents", "gym_nntrack.envs"):
+    for name in ("gym_nntrack.certify", "gym_nntrack.governor", "gym_nntrack.cli.info", "gym_nntrack.envs"):
         assert name in mods
 
 
