@@ -718,8 +718,10 @@ class Certificate:
                 fresh = cert._check()
             except CertificateError:
                 raise
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-                raise CertificateError(f"the certificate cannot be checked: {exc}") from exc
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError, AssertionError, TypeError) as exc:
+                raise CertificateError(
+                    f"the certificate cannot be checked: {exc or type(exc).__name__}"
+                ) from exc
             _same_margins(cert.margins, fresh)
             cert.margins = fresh
         _check_derived(cert, data)
@@ -782,6 +784,10 @@ class Certificate:
             default = {"q_weight": 1.0, "eps": 0.0, "time_s": float("nan"), "rho": None}[name]
             val = data.get(name, default)
             fields[name] = None if val is None else _scalar(val, name)
+        needs = {"local": ("reference",), "reference-set": ("r_nom",)}.get(fields["theorem"], ())
+        for name in needs:
+            if fields[name] is None:
+                raise CertificateFormatError(f"a {fields['theorem']} certificate needs the field {name!r}")
         margins = _typed(data, "margins", dict, {})
         fields["margins"] = {str(k): _scalar(v, f"margins.{k}") for k, v in margins.items()}
         try:
@@ -918,6 +924,8 @@ def _dec(obj: Any, name: str = "value") -> Any:
 
 def _scalar(obj: Any, name: str) -> float:
     arr = _dec(obj, name)
+    if arr is None:
+        raise CertificateFormatError(f"certificate field {name!r} must be a number, got null")
     if arr.ndim != 0:
         raise CertificateFormatError(f"certificate field {name!r} must be one number, got shape {arr.shape}")
     return float(arr)

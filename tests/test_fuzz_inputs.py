@@ -224,6 +224,10 @@ def _bad_certificates(d: Path, good: dict[str, Any]) -> tuple[dict[str, Path], d
         ),
         "certified false": write("certfalse.json", _edit(good, setitem("certified", False))),
         "fake trace_P": write("trace.json", _edit(good, setitem("trace_P", 1.0))),
+        "Thm 3 without r_nom (forged)": write("nornom.json", _edit(good, setitem("r_nom", None), forge=True)),
+        "a margin null": write(
+            "marg_null.json", _edit(good, lambda x: x["margins"].__setitem__("P_min_eig", None))
+        ),
         "paper rule labelled certified": write(
             "paper.json", _edit(good, setitem("sectors", "paper"), forge=True)
         ),
