@@ -32,6 +32,17 @@ __all__ = ["DEFAULT_MAX_BYTES", "NpzFormatError", "read_npz"]
 DEFAULT_MAX_BYTES = 256 * 2**20
 
 _REAL_KINDS = "biuf"
+#: what zipfile / numpy raise on a corrupt archive (NotImplementedError: an unknown compression
+#: method or zip version in a damaged header; RuntimeError: a member marked encrypted)
+_READ_ERRORS = (
+    zipfile.BadZipFile,
+    zlib.error,
+    OSError,
+    ValueError,
+    EOFError,
+    NotImplementedError,
+    RuntimeError,
+)
 _NPY_MAGIC = b"\x93NUMPY"
 
 
@@ -97,7 +108,7 @@ def read_npz(
         )
     try:
         zf = zipfile.ZipFile(p)
-    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as exc:
+    except _READ_ERRORS as exc:
         raise NpzFormatError(f"cannot read {what} file {p!r}: not an .npz archive ({exc})") from exc
     with zf:
         members = _check_members(zf, p, what, limit, frozenset(text_arrays))
@@ -107,7 +118,7 @@ def read_npz(
             try:
                 with zf.open(info) as member:
                     out[key] = np.lib.format.read_array(member, allow_pickle=False)
-            except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as exc:
+            except _READ_ERRORS as exc:
                 raise NpzFormatError(f"{label}: cannot read it ({exc})") from exc
     return out
 
@@ -132,7 +143,7 @@ def _check_members(
                 offset = member.tell()
         except NpzFormatError:
             raise
-        except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, SyntaxError) as exc:
+        except (*_READ_ERRORS, SyntaxError) as exc:
             raise NpzFormatError(f"{label}: unreadable header ({exc})") from exc
         if not _dtype_ok(dtype, key in text):
             kind = "complex" if dtype.kind == "c" else "not real numbers"

@@ -90,6 +90,12 @@ def _bad_networks(d: Path) -> dict[str, Path]:
     crc[start] ^= 0xFF
     (d / "crc.npz").write_bytes(bytes(crc))
     out["crc corrupt"] = d / "crc.npz"
+    method = bytearray(blob)  # an unknown compression method (zipfile: NotImplementedError)
+    for sig, off in ((b"PK\x03\x04", 8), (b"PK\x01\x02", 10)):
+        at = blob.index(sig)
+        method[at + off : at + off + 2] = struct.pack("<H", 99)
+    (d / "method.npz").write_bytes(bytes(method))
+    out["unknown compression method"] = d / "method.npz"
     out["declares 16384x16384"] = _npz(
         d / "huge.npz", {"W0": _declared((16384, 16384)), "b0": _npy_bytes(np.zeros(1))}
     )
