@@ -13,7 +13,7 @@ Recipe (the paper's section 5: an NN that imitates an MPC, |u| <= 1, k_xi = 1):
 3. Network: SB3 ``ActorCriticPolicy``, actor ``net_arch`` [5, 5], tanh (torch seed
    ``seed = 5``, also the minibatch order).
 4. Behaviour cloning: MSE on the deterministic mean, 200 epochs of Adam (lr 1e-2, cosine
-   decay, batch 256) with two penalties that make the certificates hold (DESIGN.md
+   decay, batch 256) with two penalties that make the certificates hold (docs/design.md
    section 5): ``1e-3 ||W^1||_F^2`` (hidden-to-hidden weights; Thm 2) and
    ``1e-3 ||W^0 (Hx M + Hr)||_F^2`` (how far the first-layer steady state moves with the
    reference; the Thm 3 region row).

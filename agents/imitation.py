@@ -9,9 +9,9 @@ start PPO and is exported exactly by :mod:`agents.export`.
 What is imitated: the NN output is ``u~`` (the env adds ``k_xi xi``), trained as
 ``kappa(x, r) ~ u_mpc(x, r)`` on states visited by MPC closed loops (and, with DAgger, by the
 learner's own closed loops with the integrator). The integrator removes the residual
-steady-state offset of the fit (DESIGN.md section 2).
+steady-state offset of the fit (docs/design.md section 2).
 
-Certifiability is a training choice (DESIGN.md section 5): plain MSE fits grow the
+Certifiability is a training choice (docs/design.md section 5): plain MSE fits grow the
 hidden-to-hidden weights ``W^1 .. W^{l-1}`` and then Thm 2 fails; ``hidden_l2`` adds
 ``hidden_l2 * sum ||W^i||_F^2`` over those weights to the loss.
 """
@@ -228,7 +228,7 @@ def behaviour_cloning(
     epochs, batch_size, lr : Adam with a cosine-decayed learning rate; minibatches drawn with
         a seeded generator
     hidden_l2 : weight of ``sum_i ||W^i||_F^2`` over the hidden-to-hidden weights (keeps Thm 2
-        feasible, DESIGN.md section 5)
+        feasible, docs/design.md section 5)
     reference_l2, reference_direction : weight of ``||W^0 D||_F^2`` with
         ``D = Hx M + Hr`` (``reference_direction``, shape ``(n_obs, n_r)``): how far the
         first-layer steady state ``v^1*(r)`` moves with ``r``, which the Thm 3 region row

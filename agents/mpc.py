@@ -3,7 +3,7 @@
 The paper trains its NN by imitating "an MPC trained on the discretized and linearized
 dynamics of the inverted pendulum with input constraint |u| <= 1". This module builds that
 MPC for any :class:`gym_nntrack.Plant`: it steers ``x`` to ``x*(r) = M r`` and ``u`` to
-``u*(r) = M_u r`` (the steady state of DESIGN.md section 2, ``[x*; u*] = A_a^{-1} [0; r]``)
+``u*(r) = M_u r`` (the steady state of docs/design.md section 2, ``[x*; u*] = A_a^{-1} [0; r]``)
 with the finite-horizon problem
 
     min  sum_{k<N} |x_k - x*|_Q^2 + |u_k - u*|_R^2 + |x_N - x*|_P^2

@@ -22,7 +22,7 @@ end to end, i.e. with ``Certificate.verify``'s floating-point error bound on the
 (status column: the ladder attempt that certified, the margin used and that bound). The
 speed-up column is against cvxpy+clarabel, or cvxpy+cvxopt where cvxpy+clarabel is skipped
 (both: the straightforward cvxpy formulation, same run). Sizes
-where a dense-PSD-cone solver needs minutes or GBs (DESIGN.md section 6) are skipped with the
+where a dense-PSD-cone solver needs minutes or GBs (docs/design.md section 6) are skipped with the
 scaling-block size from the formula ``(N(N+1)/2)^2`` doubles, not timed.
 
 Run: ``python benchmarks/bench_scaling.py [--sizes 2x5,2x16] [--repeat 3]``. BLAS threads are
@@ -44,7 +44,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 METHODS = ("cvxpy+clarabel", "cvxpy+cvxopt", "clarabel", "lowrank", "lowrank-barrier", "certify-lowrank")
 DENSE_CONE_LIMIT_GB = 0.2  # skip dense-PSD-cone solvers whose scaling block exceeds this
-CVXOPT_MAX_N = 200  # DESIGN.md section 6: CVXOPT took 69 s at 2x128 (N = 259)
+CVXOPT_MAX_N = 200  # docs/design.md section 6: CVXOPT took 69 s at 2x128 (N = 259)
 
 
 def _rss_mb() -> float:
@@ -69,7 +69,7 @@ def skip_reason(name: str, method: str) -> str | None:
         except ImportError:
             return "skipped: cvxopt not installed"
         if N > CVXOPT_MAX_N:
-            return f"skipped: {N}x{N} LMI (DESIGN.md: 69 s at 259x259)"
+            return f"skipped: {N}x{N} LMI (docs/design.md: 69 s at 259x259)"
     return None
 
 

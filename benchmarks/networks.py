@@ -1,10 +1,10 @@
-"""Certifiable test networks for the scaling benchmark (issue 3 item 8, DESIGN.md section 5).
+"""Certifiable test networks for the scaling benchmark (issue 3 item 8, docs/design.md section 5).
 
 Each network is a tanh MLP ``kappa(x)`` (state feedback, ``w0 = x``) fitted to a saturated LQR
 of the pendulum with integrator: the LQR of ``[[A, 0], [-C, I]]`` gives ``u = -Kx x - K_xi xi``;
 the loop uses ``k_xi = -K_xi`` and the network imitates ``clip(-Kx x, -u_max, u_max)`` on
 ``x ~ U(-0.5, 0.5)^2``. A small L2 penalty on the hidden-to-hidden weights keeps the deeper
-interval boxes narrow so that Thm 2 is actually feasible (DESIGN.md section 5: plain MSE fits
+interval boxes narrow so that Thm 2 is actually feasible (docs/design.md section 5: plain MSE fits
 fail Thm 2 already at d = 0.1).
 
 ``d`` (a common first-layer half-width) is chosen at build time as the largest value of a

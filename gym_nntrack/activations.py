@@ -151,7 +151,7 @@ class Activation:
         """Range of every chord slope between two points of ``[lo, hi]`` (element-wise).
 
         Equals ``[inf phi', sup phi']`` over the interval; sound for every pair of points
-        in the box, hence for any steady state inside it (DESIGN.md section 3, sets of
+        in the box, hence for any steady state inside it (docs/design.md section 3, sets of
         references). For ``lo == hi`` it is the derivative there.
         """
         lo = np.asarray(lo, dtype=np.float64)

@@ -12,11 +12,11 @@ quadratic constraint of paper eq. ``QC_NN``. Three rules:
   ``sup phi'`` over the box, loose whenever ``v*`` is off the centre of its box); for a *set*
   of references (Thm 3) the sound rule is the slope range of ``phi`` over each box, valid for
   every chord between two points of the box, hence about every steady state ``v*(r)`` of the
-  certified set (DESIGN.md section 3);
+  certified set (docs/design.md section 3);
 * ``"paper"`` (Thm 3 only) -- chords about ``v*(r_nom)`` only, as printed; reproduction only;
 * ``"sound-tight"`` (Thm 3) -- chords between any point of the box and any steady state
   ``v*(r)`` of a given reference ball ``|r - r_nom| <= rho`` (the tighter sound variant of
-  DESIGN.md section 3; the certificate must then keep its references inside that ball).
+  docs/design.md section 3; the certificate must then keep its references inside that ball).
 
 Every bound comes from the activation's shape (:meth:`Activation.slope_range`,
 :meth:`Activation.chord_range`) and outward-rounded interval arithmetic, never from sampling.
@@ -111,7 +111,7 @@ def propagate_boxes(
     """Interval bound propagation from a box of first-layer pre-activations ``v^1``.
 
     ``w^i in [phi(lo^i), phi(hi^i)]`` (every activation here is non-decreasing) and
-    ``v^{i+1} in W^i c + b^i +- |W^i| rad`` with outward rounding (DESIGN.md section 3).
+    ``v^{i+1} in W^i c + b^i +- |W^i| rad`` with outward rounding (docs/design.md section 3).
 
     Returns
     -------
@@ -354,7 +354,7 @@ def box_sectors(network: Network, vstar1: ArrayLike, d: ArrayLike) -> Sectors:
     The boxes are those of :func:`chord_sectors` around the nominal first-layer steady state
     ``v^1*(r_nom)``; the bound is the slope range of ``phi`` over each box
     (:meth:`Activation.slope_range`), so it holds about every steady state ``v*(r)`` that lies
-    in the boxes -- which every reference of the certified set does (DESIGN.md section 3).
+    in the boxes -- which every reference of the certified set does (docs/design.md section 3).
     """
     lo1, hi1 = first_layer_box(vstar1, d)
     los, his = propagate_boxes(network, lo1, hi1)

@@ -4,7 +4,7 @@ A :class:`Certificate` holds everything needed to check it again without any sol
 plant, the integrator gain, the network (with its input maps and hash), ``d``, the sectors
 and boxes with the rule that produced them, ``P`` (and ``Q`` for Thm 3) and ``Lambda``.
 :meth:`Certificate.verify` rebuilds the steady state, the boxes, the sectors and the LMIs in
-numpy from the stored network and plant and checks them (DESIGN.md section 3, "Strictness").
+numpy from the stored network and plant and checks them (docs/design.md section 3, "Strictness").
 
 Certified sets (paper section 3):
 

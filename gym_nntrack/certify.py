@@ -1,6 +1,6 @@
 """``certify``: solve the LMIs of Thm 1/2/3 and return a verified :class:`Certificate`.
 
-The flow (DESIGN.md section 3): steady state -> boxes and sectors -> the parametrised SDP
+The flow (docs/design.md section 3): steady state -> boxes and sectors -> the parametrised SDP
 (built once per network, loop and backend, cached) solved with a margin (``<= -eps I``) -> the
 solver-independent checks of :meth:`Certificate.verify`. Only a solve with status ``optimal``
 whose matrices pass every check is ``"certified"``; ``"infeasible"`` only with a dual (Farkas)
@@ -237,7 +237,7 @@ def certify(
         ``trace`` P (+ ``q_weight`` trace Q): the paper's; ``logdet``: maximum volume (always
         on the cvxpy problem with Clarabel, whatever ``solver``: above :data:`AUTO_LOWRANK_ABOVE`
         LMI rows that means dense PSD cones, minutes and GBs);
-        ``range`` (Thm 3): favour the reference range (DESIGN.md section 5).
+        ``range`` (Thm 3): favour the reference range (docs/design.md section 5).
     plant : Plant, optional
         Default :func:`gym_nntrack.pendulum`.
     k_xi : float or (n_r, n_r) array

@@ -1,6 +1,6 @@
 """The LMIs of Thm 1, 2 and 3 (paper eqs. LMI, LMI_local, LMI_RoA, LMI_local_2, LMI_RoA_2).
 
-Notation of DESIGN.md section 3. Stacked neurons ``v = [v^1; ...; v^l]``, ``n`` in total;
+Notation of docs/design.md section 3. Stacked neurons ``v = [v^1; ...; v^l]``, ``n`` in total;
 ``N0`` (n x n_xt) has the rows ``[W^0 Hx, 0]`` for layer 1 and zeros below, ``N_mid`` (n x n)
 is block sub-diagonal with ``W^1 ... W^{l-1}``, ``N_l = [0 ... 0, W^l]``. With
 ``R_V = [[I, 0], [0, N_l]]`` and ``R_phi = [[N0, N_mid], [0, I]]`` the main LMI is::
@@ -277,7 +277,7 @@ class LMIProblem:
       majorisation-minimisation: each step minimises its linearisation
       ``trace(P_k^-1 P)`` (``W_P = P_k^-1``), which never increases ``log det P``;
     * ``"range"`` (Thm 3): ``W_Q = I``, ``W_P = p_weight I`` -- favour the reference range
-      over the ellipse (DESIGN.md section 5: ``trace P + trace Q`` is dominated by ``P``).
+      over the ellipse (docs/design.md section 5: ``trace P + trace Q`` is dominated by ``P``).
 
     Thm 1 is a feasibility problem normalised by ``P >= I``; its objective is ``trace P``.
 

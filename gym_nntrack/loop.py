@@ -291,7 +291,7 @@ class TrackingLoop:
         """``Hx M + Hr`` (n_in, n_r): the network input at the steady state, ``w0*(r) = (Hx M + Hr) r``.
 
         ``W^0 (Hx M + Hr)`` is the reference block of the corrected Thm 3 region row
-        (DESIGN.md section 3) and the slope of the first layer's steady state in ``r``.
+        (docs/design.md section 3) and the slope of the first layer's steady state in ``r``.
 
         Raises
         ------

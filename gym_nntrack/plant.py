@@ -1,7 +1,7 @@
 """Discrete-time LTI plants ``x+ = A x + B u, y = C x`` (the paper's system G).
 
 Includes the linearised inverted pendulum of the paper's numerical example with the
-errata of DESIGN.md section 1 applied (``C = [1 0]``, ``B_c = [0; 1/(m L^2)]``).
+errata of docs/design.md section 1 applied (``C = [1 0]``, ``B_c = [0; 1/(m L^2)]``).
 """
 
 from __future__ import annotations
@@ -312,7 +312,7 @@ def pendulum(
     """Linearised inverted pendulum of the paper's example, sampled with a zero-order hold.
 
     ``theta_ddot = (g/L) theta - mu/(m L^2) theta_dot + u/(m L^2)``, state
-    ``x = [theta, theta_dot]``, output the angle (DESIGN.md section 1).
+    ``x = [theta, theta_dot]``, output the angle (docs/design.md section 1).
 
     Parameters
     ----------

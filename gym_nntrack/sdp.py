@@ -7,7 +7,7 @@ Problem form (one sign convention throughout: every block is **positive semidefi
                 y_i >= 0                                   (i in ``nonneg``)
 
 A strict LMI such as the main LMI of Thm 1/2/3 (``M(P, Lam) < 0``) is posed with a margin,
-``-M(P, Lam) - eps I >= 0``; ``P > 0`` becomes ``P - eps I >= 0`` (DESIGN.md section 3,
+``-M(P, Lam) - eps I >= 0``; ``P > 0`` becomes ``P - eps I >= 0`` (docs/design.md section 3,
 "Strictness").
 
 Every block stores its coefficients in a factored, shared-basis form: a basis ``U_k``
@@ -25,7 +25,7 @@ Backends
     Python API directly (no cvxpy compilation). Clarabel's ``PSDTriangleConeT(m)`` takes
     the upper triangle in column-major order with off-diagonal entries scaled by
     ``sqrt(2)``. Fast for small blocks; Clarabel forms a dense ``(m(m+1)/2)^2`` scaling
-    block per PSD cone, which is what makes large LMIs slow (DESIGN.md section 6).
+    block per PSD cone, which is what makes large LMIs slow (docs/design.md section 6).
 :func:`solve_primal_dual` (the default of :func:`solve_lowrank`)
     An infeasible-start primal-dual interior-point method (Nesterov-Todd direction,
     Mehrotra predictor-corrector) whose Schur complement is formed from the same factored
@@ -1502,7 +1502,7 @@ def lmi_problem_thm2(
 ) -> LMIProblem:
     """The LMIs of Thm 1/2 (and Thm 3) in factored form, objective ``min trace P [+ w trace Q]``.
 
-    Main LMI (paper eq. LMI / LMI_local, DESIGN.md section 3), posed as
+    Main LMI (paper eq. LMI / LMI_local, docs/design.md section 3), posed as
     ``-M(P, Lam) - eps I >= 0`` with::
 
         M = G' P G - E' P E + R_phi' [[-2 diag(ab) Lam, diag(a+b) Lam], [., -2 Lam]] R_phi
@@ -1517,7 +1517,7 @@ def lmi_problem_thm2(
     nearly linear neurons, ``a_j ~ b_j``). Further blocks: ``P - p_min I >= 0``
     and, for each region row ``h_j``, ``[[d_j^2, h_j], [h_j', blkdiag(P, Q)]] >= 0``
     (eq. LMI_RoA; with rows wider than ``n_xt`` the extra columns belong to ``Q``, Thm 3's
-    eq. LMI_RoA_2 with the corrected row of DESIGN.md section 3, and ``Q - eps I >= 0`` is
+    eq. LMI_RoA_2 with the corrected row of docs/design.md section 3, and ``Q - eps I >= 0`` is
     added). Without ``region_rows`` this is Thm 1 (use global sectors and ``p_min = 1``,
     the normalisation of the homogeneous problem).
 
@@ -1751,7 +1751,7 @@ class _ConicForm:
 class StructureSDP:
     """The SDP of Thm 1/2/3 for one :class:`gym_nntrack.lmi.LMIStructure`, without cvxpy.
 
-    The same problem as :class:`gym_nntrack.lmi.LMIProblem` (DESIGN.md section 3; variables
+    The same problem as :class:`gym_nntrack.lmi.LMIProblem` (docs/design.md section 3; variables
     ``P``, ``Lambda`` (, ``Q``), main LMI ``<= -eps I``, ``P >= eps I`` (Thm 1: ``>= I``),
     ``Q >= q_min I``, region blocks ``[[d_j^2 / c, h_j], [h_j', blkdiag(P, Q)]] >= 0`` in the
     scaled variables ``c (P, Q, Lambda)``, ``c = min(d)^2``), with the same :meth:`solve`

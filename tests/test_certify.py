@@ -293,7 +293,7 @@ def test_sound_tight_thm3_is_sound_and_never_narrower() -> None:
 
 
 def test_paper_sectors_can_be_unsound_the_default_is_not() -> None:
-    """DESIGN.md 3: the printed Thm 3 sectors (about v*(r_nom) only) can certify a set in which
+    """docs/design.md 3: the printed Thm 3 sectors (about v*(r_nom) only) can certify a set in which
     the Lyapunov level increases; the sound rule's certificate never does (authors' network)."""
     net = Network.load(AUTHORS)
     d = [0.2196, 0.2196, 0.1819, 0.1653, 0.1653]

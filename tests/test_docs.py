@@ -1,6 +1,6 @@
 """docs/design.md: every "design.md section N" cited in the repository exists there.
 
-The code and the README cite the design document by section number ("DESIGN.md section 3",
+The code and the README cite the design document by section number ("docs/design.md section 3",
 "docs/design.md section 3.6"); ``docs/design.md`` keeps the numbers of the design notes the code
 was written against. This test reads every tracked text file and fails on a citation of a
 section the document does not have.
@@ -50,10 +50,10 @@ def test_every_citation_points_at_an_existing_section() -> None:
 
 def test_citation_pattern() -> None:
     cases = {
-        "(DESIGN.md section 3)": "3",
+        "(docs/design.md section 3)": "3",
         "docs/design.md section 3.6": "3.6",
-        "(DESIGN.md 3)": "3",
-        "DESIGN.md: 69 s": None,
+        "(docs/design.md 3)": "3",
+        "docs/design.md: 69 s": None,
     }
     for text, want in cases.items():
         m = CITATION.search(text)

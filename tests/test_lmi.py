@@ -62,7 +62,7 @@ def test_main_lmi_is_the_lyapunov_difference_plus_multiplier_terms(integrator: b
 
 
 def test_corrected_thm3_region_row() -> None:
-    """v1 - v1*(r_nom) = [W0 Hx, 0 | W0 (Hx M + Hr)] [xt - xt*(r); r - r_nom] (DESIGN.md 3)."""
+    """v1 - v1*(r_nom) = [W0 Hx, 0 | W0 (Hx M + Hr)] [xt - xt*(r); r - r_nom] (docs/design.md 3)."""
     rng = np.random.default_rng(5)
     _, kxi = lqr_gains()
     net = saturated_net(gamma=0.7)

@@ -55,7 +55,7 @@ def test_steady_state_maps(plant: Plant) -> None:
         x, u = loop.M @ r, loop.M_u @ r
         assert np.allclose(plant.A @ x + plant.B @ u, x, atol=1e-12)  # equilibrium of the plant
         assert np.allclose(plant.C @ x, r, atol=1e-12)  # offset-free
-    if plant.n_x == 2:  # the pendulum: x* = [r, 0] (DESIGN.md section 2)
+    if plant.n_x == 2:  # the pendulum: x* = [r, 0] (docs/design.md section 2)
         assert np.allclose(loop.M, [[1.0], [0.0]], atol=1e-12)
 
 

@@ -1,4 +1,4 @@
-"""Tests of gym_nntrack.plant: the pendulum of DESIGN.md section 1 and Plant validation."""
+"""Tests of gym_nntrack.plant: the pendulum of docs/design.md section 1 and Plant validation."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ def _zoh(Ac: np.ndarray, Bc: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndar
 
 def test_pendulum_matches_design_numbers() -> None:
     p = pendulum()
-    # DESIGN.md section 1, printed to 6 digits
+    # docs/design.md section 1, printed to 6 digits
     assert np.allclose(p.A, [[1.003600, 0.017578], [0.344887, 0.769222]], atol=5e-7)
     assert np.allclose(p.B, [[0.004892], [0.468755]], atol=5e-7)
     assert np.array_equal(p.C, [[1.0, 0.0]]) and p.Ts == 0.02

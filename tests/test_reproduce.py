@@ -61,7 +61,7 @@ def test_table_matches_fresh_certificates(run):
 
 
 def test_union_of_thm3_ellipses_is_larger_than_the_thm2_ellipse(run):
-    """DESIGN.md section 5: the union of the Thm 3 ellipses is notably larger than the Thm 2
+    """docs/design.md section 5: the union of the Thm 3 ellipses is notably larger than the Thm 2
     ellipse; the d search for the union keeps at least the start's union volume."""
     _, results = run
     thm2, thm3, opt = results["theorem2"], results["theorem3"], results["theorem3_union_optimized_d"]

@@ -28,7 +28,7 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
     ## Description
 
     A discrete-time LTI plant ``x+ = A x + B u, y = C x`` (default: the paper's linearised
-    inverted pendulum with the errata of DESIGN.md section 1, ``x = [theta, theta_dot]``,
+    inverted pendulum with the errata of docs/design.md section 1, ``x = [theta, theta_dot]``,
     ``y = theta``, Ts = 0.02 s) is driven by ``u = k_xi xi + u~``, where ``xi`` is the integrator
     ``xi+ = xi + r - y`` and ``u~`` is the agent's action (the paper's NN output ``kappa``).
     With the augmented state ``xt = [x; xi]`` one step is exactly the paper's loop

@@ -141,7 +141,7 @@ class ReferenceGovernor:
             raise ValueError(
                 "the certificate uses the paper's Thm 3 sectors (chords about v*(r_nom) only), which "
                 "are not sound for references r != r_nom; the governor needs sectors='sound' or "
-                "'sound-tight' (see DESIGN.md section 3)"
+                "'sound-tight' (see docs/design.md section 3)"
             )
         certificate.verify()  # never trust a status string: re-check from network and plant
         loop = certificate.loop

@@ -54,7 +54,7 @@ def test_positive_when_the_weights_break_the_lmis_and_descends() -> None:
     pen = CertificatePenalty(cert, net, PenaltyConfig(tau=0.0))
     assert pen.value() == 0.0
     with torch.no_grad():
-        lins[1].weight.mul_(3.0)  # hidden-to-hidden weights up: the main LMI fails (DESIGN.md section 5)
+        lins[1].weight.mul_(3.0)  # hidden-to-hidden weights up: the main LMI fails (docs/design.md section 5)
         lins[0].weight.mul_(2.0)  # first layer up: the region rows fail
     with torch.no_grad():
         main, region = pen.terms()
