@@ -327,6 +327,19 @@ class ReferenceGovernor:
         ValueError
             On wrong shapes or NaN/inf in ``xt``, ``r`` or ``previous``.
         """
+        if (  # the screen first, on float arrays of the right shapes (NaN/inf fail it)
+            self.theorem == "reference-set"
+            and type(xt) is np.ndarray
+            and type(r) is np.ndarray
+            and xt.shape == (self.n_xt,)
+            and r.shape == (self.n_r,)
+            and xt.dtype == np.float64
+            and r.dtype == np.float64
+        ):
+            with np.errstate(invalid="ignore", over="ignore"):
+                lev = self._request_level(xt, r)
+            if lev <= _SCREEN:
+                return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True)
         xt_a = self._check_xt(xt, batch=False)
         r_a = self._check_r(r, "reference r", batch=False)
         prev = None if previous is None else self._check_r(previous, "previous reference", batch=False)
