@@ -8,7 +8,11 @@ level
 core
     :class:`ReferenceGovernor` (single state or batch) and :class:`GovernorResult`.
 scalar
-    The exact scalar projection on a table of ``xt*(r)`` built once.
+    The table of ``xt*(r)`` built once, and the general (batched) exact scalar projection.
+hermite
+    The per-step fast path of one state: coarse scan, fine Hermite table, one level call.
+batch
+    The same fast path batched over states (the vector env).
 vector
     The projection for vector references.
 matching

@@ -1,5 +1,10 @@
 """Exact scalar projection (``n_r = 1``) of eq. (RG) on a table of ``xt*(r)`` built once.
 
+This module holds the table and the *general* projection, which settles every row; the
+per-step fast paths (:mod:`gym_nntrack.governor.hermite` for one state,
+:mod:`gym_nntrack.governor.batch` for many) run first and leave to it only what they cannot
+settle (:attr:`ReferenceGovernor.general_rows` counts those rows).
+
 ``xt*(r)`` depends on ``r`` only, so over the certified reference range ``[lo, hi]`` it is
 tabulated once, when the governor is built: grid points ``rho_j`` (plus ``r_nom``), ``xt*(rho_j)``
 and, per cell ``[rho_j, rho_{j+1}]``, a *sound* Lipschitz constant ``L_j`` of
