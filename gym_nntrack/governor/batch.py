@@ -203,6 +203,8 @@ def _newton(
             dv = dv * t + k * c[:, k]
         return (v * t + c[:, 1]) * t + c[:, 0], dv * t + c[:, 1]
 
+    h = ft.phi[i + 1] - ft.phi[i]
+    tol = 0.25 * _EPS * ft.table.scale / h  # a quarter ulp of rho on the reference's scale
     ta = np.where(adm_left, 0.0, 1.0)
     tb = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
     fa, fb = p(ta)[0], p(tb)[0]
@@ -221,7 +223,11 @@ def _newton(
             tn = t - v / dv
             sec = ta + (tb - ta) * fa / (fa - fb)
             tn = np.where((tn > lo_t) & (tn < hi_t), tn, sec)
-            t = np.where(done, t, np.where((tn > lo_t) & (tn < hi_t), tn, 0.5 * (ta + tb)))
+            tn = np.where(done, t, np.where((tn > lo_t) & (tn < hi_t), tn, 0.5 * (ta + tb)))
+            done |= np.abs(tn - t) <= tol
+            t = tn
+            if done.all():
+                break
     return np.where(ok, t, np.nan)
 
 
