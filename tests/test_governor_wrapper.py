@@ -320,3 +320,28 @@ def test_gymnasium_vector_envs_refused_with_a_clear_error(cert):
     obs, info = vec.reset(seed=0, options={"reference": np.array([-1.0])})
     assert info["governor"]["intervened"].all()
     vec.close()
+
+
+def test_vector_governor_never_leaves_the_certified_set(cert):
+    """64 sub-envs, 200 steps of the certified network with setpoint jumps to [-1, 1] and extra
+    requests through set_requested_reference: every (xt, r_applied) has the certificate's level
+    <= 1 after every step (states started inside the set)."""
+    n = 64
+    venv = VectorReferenceGovernorWrapper(
+        LinearTrackingVectorEnv(
+            num_envs=n, reference_range=(-1.0, 1.0), setpoint_change_prob=0.05, x0_range=0.01
+        ),
+        cert,
+        network=cert.network,
+    )
+    obs, info = venv.reset(seed=5, options={"reference": np.zeros(1)})
+    act = policy(cert)
+    rng = np.random.default_rng(5)
+    for k in range(200):
+        if k % 50 == 25:
+            obs = venv.set_requested_reference(rng.uniform(-2.0, 2.0, (n, 1)))
+        obs, _, term, trunc, info = venv.step(act(obs))
+        assert not term.any()
+        assert info["governor"]["certified"].all()
+        assert np.all(_levels(cert, venv) <= 1.0), k
+    assert info["governor"]["episode_interventions"].sum() > 0
