@@ -20,6 +20,8 @@ __all__ = ["project_batch"]
 
 FloatArray = NDArray[np.float64]
 _EPS = float(np.finfo(np.float64).eps)
+#: the first probes around a model root, in units of u = 2 eps s
+_NEAR = np.arange(-4.0, 5.0)
 
 
 def _last_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
@@ -91,31 +93,29 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     br_cell = np.concatenate([il[use_l], ir[use_r] - 1])
     br_dir = np.concatenate([np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)])
     ex_rows = np.flatnonzero(exact)
-    probes_rho, probes_row, probes_dir = _brackets_to_roots(ft, xt, r, rc, br_rows, br_cell, br_dir, target)
-    # one level-function call: the exact end points and every bracket's probes
+    rho_m, b_row, b_dir = _brackets_to_roots(ft, xt, r, rc, br_rows, br_cell, br_dir, target)
+    # one level-function call: the exact end points and every bracket's first probes (the model
+    # root -+ 4 u); the brackets these do not settle get the wide probe set in a second call
+    from gym_nntrack.governor.hermite import _OFFSETS
+
+    u = 2.0 * _EPS * tab.scale
+    pr = np.clip(rho_m[:, None] + b_dir[:, None] * u * _NEAR, tab.lo, tab.hi)
     n_ex = ex_rows.size
-    pts = np.concatenate([rc[ex_rows], probes_rho.ravel()])
-    rows_all = np.concatenate([ex_rows, np.repeat(probes_row, probes_rho.shape[1] if probes_rho.size else 0)])
+    pts = np.concatenate([rc[ex_rows], pr.ravel()])
     if pts.size:
-        f = tab.fn.level(xt[rows_all], pts[:, None]) - target
+        f = tab.fn.level(xt[np.concatenate([ex_rows, np.repeat(b_row, _NEAR.size)])], pts[:, None]) - target
         fe = f[:n_ex]
         ok = fe <= 0.0
         out[ex_rows[ok]], level[ex_rows[ok]], found[ex_rows[ok]] = rc[ex_rows[ok]], fe[ok] + target, True
         fail[ex_rows[~ok]] = True
-        if probes_rho.size:
-            _select(
-                ft,
-                probes_rho,
-                f[n_ex:].reshape(probes_rho.shape),
-                probes_row,
-                probes_dir,
-                r,
-                target,
-                out,
-                level,
-                found,
-                fail,
-            )
+        if b_row.size:
+            done = _select(ft, pr, f[n_ex:].reshape(pr.shape), b_row, r, target, out, level, found)
+            rest = np.flatnonzero(~done)
+            if rest.size:
+                pw = np.clip(rho_m[rest, None] + b_dir[rest, None] * u * _OFFSETS, tab.lo, tab.hi)
+                fw = tab.fn.level(xt[np.repeat(b_row[rest], _OFFSETS.size)], pw.reshape(-1, 1)) - target
+                done_w = _select(ft, pw, fw.reshape(pw.shape), b_row[rest], r, target, out, level, found)
+                fail[b_row[rest[~done_w]]] = True
     found &= ~fail
     return out, found, level
 
@@ -130,15 +130,13 @@ def _brackets_to_roots(
     direction: NDArray[np.int64],
     target: float,
 ) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]:
-    """Fine scan and model root per bracket; returns the probe points (nb, n_probe) of the
-    brackets it could solve, their rows and directions."""
-    from gym_nntrack.governor.hermite import _OFFSETS
-
+    """Fine scan and model root per bracket; returns the model roots of the brackets it could
+    solve, their rows and directions."""
     tab = ft.table
     F, phi = ft.F, ft.phi
     nb = rows.size
     if nb == 0:
-        return np.zeros((0, _OFFSETS.size)), rows, direction
+        return np.zeros(0), rows, direction
     # fine window: 2F + 1 points covering the bracket cell and its neighbour towards r
     start = np.where(direction > 0, cell * F, np.maximum(cell - 1, 0) * F)
     idx = np.minimum(start[:, None] + np.arange(2 * F + 1), phi.size - 1)  # (nb, 2F+1)
@@ -173,9 +171,7 @@ def _brackets_to_roots(
     t = _newton(ft, xt[rows], i, direction > 0, t_r, target, good)
     good &= np.isfinite(t)
     rho_m = phi[i] + np.where(good, t, 0.0) * h
-    u = 2.0 * _EPS * tab.scale
-    probes = np.clip(rho_m[:, None] + direction[:, None] * u * _OFFSETS, tab.lo, tab.hi)
-    return probes[good], rows[good], direction[good]
+    return rho_m[good], rows[good], direction[good]
 
 
 def _newton(
@@ -236,16 +232,14 @@ def _select(
     probes: FloatArray,
     f: FloatArray,
     rows: NDArray[np.int64],
-    direction: NDArray[np.int64],
     r: FloatArray,
     target: float,
     out: FloatArray,
     level: FloatArray,
     found: NDArray[np.bool_],
-    fail: NDArray[np.bool_],
-) -> None:
+) -> NDArray[np.bool_]:
     """Per bracket the admissible probe closest to r next to an inadmissible one (ulps apart);
-    the closer of a row's brackets wins; a row with an unsettled bracket fails."""
+    the closer of a row's brackets wins. Returns which brackets were settled."""
     scale = ft.table.scale
     nb, n = probes.shape
     adm = f <= 0.0
@@ -255,9 +249,16 @@ def _select(
     b = probes[np.arange(nb), kk + 1]
     tight = np.abs(b - a) <= 4 * _EPS * np.maximum(np.maximum(np.abs(a), np.abs(b)), scale)
     ok = (k >= 0) & (k < n - 1) & tight
-    fail[rows[~ok]] = True
-    fa = f[np.arange(nb), kk] + target
-    for j in np.flatnonzero(ok).tolist():
-        i = int(rows[j])
-        if not found[i] or abs(a[j] - r[i]) < abs(out[i] - r[i]):
-            out[i], level[i], found[i] = a[j], fa[j], True
+    j = np.flatnonzero(ok)
+    if j.size:  # per row the closest settled bracket, if closer than what the row has
+        rr, aa, ff = rows[j], a[j], f[j, kk[j]] + target
+        dd = np.abs(aa - r[rr])
+        order = np.lexsort((dd, rr))
+        rr, aa, ff, dd = rr[order], aa[order], ff[order], dd[order]
+        first = np.ones(rr.size, bool)
+        first[1:] = rr[1:] != rr[:-1]
+        rr, aa, ff, dd = rr[first], aa[first], ff[first], dd[first]
+        better = ~found[rr] | (dd < np.abs(out[rr] - r[rr]))
+        rr, aa, ff = rr[better], aa[better], ff[better]
+        out[rr], level[rr], found[rr] = aa, ff, True
+    return ok
