@@ -189,3 +189,28 @@ def test_matches_the_old_implementation(cert, gov, old_governor, seed, request):
         tol = 256 * EPS * gov.table.scale
         assert abs(new_res.applied[0] - request) <= abs(old_res.applied[0] - request) + tol
         assert abs(new_res.applied[0] - old_res.applied[0]) <= tol
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), shrink=st.sampled_from([0.5, 0.98, 1.5, 4.0]))
+def test_a_cleared_cell_holds_no_admissible_point(cert, gov, seed, shrink):
+    """Soundness of the clearing (all three tests): no sampled point of a cleared cell is admissible."""
+    from gym_nntrack.governor.batch import _cleared
+
+    ft, tab = gov.table.fine, gov.table
+    xt = state(cert, seed, shrink=min(shrink, 0.98)) * (shrink if shrink > 1 else 1.0)
+    xPx = xt @ tab.P @ xt
+    L = ft.C - ft.G2 @ xt + xPx
+    clear = ft._clearer(tab.rho, L, tab.qterm, tab.lip, ft.lipw, ft.thr2, xt, xPx)
+    e = np.sqrt(np.maximum(L - tab.qterm, 0.0))
+    simple = (e[:-1] + e[1:] - ft.lipw) > ft.thr2
+    K = tab.rho.size
+    cells = np.arange(K - 1)
+    batch = _cleared(ft, xt[None].repeat(K - 1, 0), np.full(K - 1, xPx), e[None].repeat(K - 1, 0),
+                     simple[None].repeat(K - 1, 0), cells, cells + 1)  # fmt: skip
+    t = np.linspace(0.0, 1.0, 65)
+    for c in cells:
+        if not (clear(int(c), int(c) + 1) or batch[c]):
+            continue
+        rho = tab.rho[c] + (tab.rho[c + 1] - tab.rho[c]) * t
+        assert np.all(cert.level(np.broadcast_to(xt, (t.size, xt.size)), rho[:, None]) > 1.0)

@@ -33,26 +33,52 @@ def _first_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
     return np.where(mask.any(1), np.argmax(mask, axis=1), mask.shape[1])
 
 
-def _cleared(
-    ft: Any, e: FloatArray, simple: NDArray[np.bool_], lo: NDArray[np.int64], hi: NDArray[np.int64]
+def _piece_test(
+    grid: FloatArray, lip: FloatArray, q: float, rn: float, e_a: FloatArray, e_b: FloatArray, cells: Any
 ) -> NDArray[np.bool_]:
-    """Per row: are the coarse cells ``lo..hi-1`` cleared (first test, then the piece test)?"""
+    """The piece test of :meth:`FineTable._clearer` for cells of ``grid`` (ends' ``e`` given)."""
     from gym_nntrack.governor.hermite import _PIECES
 
+    a, b = grid[cells][:, None], grid[cells + 1][:, None]
+    c0, c1 = a + (b - a) * _PIECES[:-1], a + (b - a) * _PIECES[1:]
+    Lc = lip[cells][:, None]
+    m = np.maximum(e_a[:, None] - Lc * (c1 - a), e_b[:, None] - Lc * (b - c0))
+    dq = np.maximum(0.0, np.maximum(c0 - rn, rn - c1))
+    return np.all(np.maximum(m, 0.0) ** 2 + q * dq**2 > 1.0 + 1e-9, axis=1)
+
+
+def _cleared(
+    ft: Any,
+    xt: FloatArray,
+    xPx: FloatArray,
+    e: FloatArray,
+    simple: NDArray[np.bool_],
+    lo: NDArray[np.int64],
+    hi: NDArray[np.int64],
+) -> NDArray[np.bool_]:
+    """Per row: are the coarse cells ``lo..hi-1`` cleared? (first test, piece test, then both
+    tests on the cell's fine cells, as :meth:`FineTable._clearer`)"""
     tab = ft.table
     t = np.arange(simple.shape[1])
     need = (t >= lo[:, None]) & (t < hi[:, None]) & ~simple
     rows, cells = np.nonzero(need)
     ok = np.ones(e.shape[0], bool)
-    if rows.size:
-        g = tab.rho
-        a, b = g[cells][:, None], g[cells + 1][:, None]
-        c0, c1 = a + (b - a) * _PIECES[:-1], a + (b - a) * _PIECES[1:]
-        Lc = tab.lip[cells][:, None]
-        m = np.maximum(e[rows, cells][:, None] - Lc * (c1 - a), e[rows, cells + 1][:, None] - Lc * (b - c0))
-        dq = np.maximum(0.0, np.maximum(c0 - tab.rn, tab.rn - c1))
-        good = np.all(np.maximum(m, 0.0) ** 2 + tab.q * dq**2 > 1.0 + 1e-9, axis=1)
-        ok[rows[~good]] = False
+    if rows.size == 0:
+        return ok
+    good = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e[rows, cells], e[rows, cells + 1], cells)
+    rows, cells = rows[~good], cells[~good]
+    if rows.size == 0:
+        return ok
+    F = ft.F
+    idx = cells[:, None] * F + np.arange(F + 1)  # fine points of each remaining coarse cell
+    Lf = ft.Cf[idx] - np.einsum("pkn,pn->pk", ft.G2f[idx], xt[rows]) + xPx[rows][:, None]
+    ef = np.sqrt(np.maximum(Lf - ft.qf[idx], 0.0))
+    fc = idx[:, :-1]  # fine cells
+    bad = (ef[:, :-1] + ef[:, 1:] - ft.lipw_f[fc]) <= ft.thr2_f[fc]
+    p, k = np.nonzero(bad)
+    if p.size:
+        fine_ok = _piece_test(ft.phi, ft.lip_f, tab.q, tab.rn, ef[p, k], ef[p, k + 1], fc[p, k])
+        ok[rows[p[~fine_ok]]] = False
     return ok
 
 
@@ -63,7 +89,8 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     m = xt.shape[0]
     g, K = tab.rho, tab.rho.size
     rc = np.minimum(np.maximum(r, tab.lo), tab.hi)
-    L = ft.C[None] - xt @ ft.G2.T + ((xt @ tab.P) * xt).sum(1)[:, None]
+    xPx = ((xt @ tab.P) * xt).sum(1)
+    L = ft.C[None] - xt @ ft.G2.T + xPx[:, None]
     feas = L <= target
     e = np.sqrt(np.maximum(L - tab.qterm, 0.0))
     simple = (e[:, :-1] + e[:, 1:] - tab.lip * np.diff(g)) > ft.thr2
@@ -84,8 +111,8 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
     use_l = ~exact & ~fail & (il >= 0) & (r - b_l < d_r)
     use_r = ~exact & ~fail & (ir < K) & (b_r - r < d_l)
-    fail |= use_l & ~_cleared(ft, e, simple, il + 2, nl)
-    fail |= use_r & ~_cleared(ft, e, simple, np.maximum(cr, 0), ir - 2)
+    fail |= use_l & ~_cleared(ft, xt, xPx, e, simple, il + 2, nl)
+    fail |= use_r & ~_cleared(ft, xt, xPx, e, simple, np.maximum(cr, 0), ir - 2)
     use_l &= ~fail
     use_r &= ~fail
     # brackets: (row, coarse cell, direction +1: r right of the admissible end)

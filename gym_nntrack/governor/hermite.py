@@ -111,7 +111,10 @@ class FineTable:
         L = self.C - self.G2 @ xt
         L += xPx  # the level at every coarse point
         coarse = self._brackets(
-            tab.rho, L <= target, self._clearer(tab.rho, L, tab.qterm, tab.lip, self.lipw, self.thr2), r
+            tab.rho,
+            L <= target,
+            self._clearer(tab.rho, L, tab.qterm, tab.lip, self.lipw, self.thr2, xt, xPx),
+            r,
         )
         if coarse is not None:
             if isinstance(coarse, float):
@@ -154,6 +157,8 @@ class FineTable:
         lip: FloatArray,
         lipw: FloatArray,
         thr2: FloatArray,
+        xt: FloatArray | None = None,
+        xPx: float = 0.0,
     ) -> Any:
         """``cleared(i, j)``: do cells ``i..j-1`` of ``grid`` provably hold no admissible point?
 
@@ -161,10 +166,11 @@ class FineTable:
         that fails it is split into 8 pieces: on a piece ``[c0, c1]``,
         ``e >= max(e_a - L_c (c1 - a), e_b - L_c (b - c0))`` and the Q term is at least
         ``Q dist(r_nom, piece)^2``; the cell is cleared when every piece's bound exceeds 1.
+        With ``xt`` (the coarse grid), a cell still not cleared is tested again on its fine
+        points (the same two tests on its ``F`` fine cells, with the coarse cell's ``L_c``).
         """
         e = np.sqrt(np.maximum(L - qterm, 0.0))
         simple = (e[:-1] + e[1:] - lipw) > thr2
-        q, rn = self.table.q, self.table.rn
 
         def cleared(i: int, j: int) -> bool:
             if j <= i:
@@ -172,15 +178,38 @@ class FineTable:
             bad = np.flatnonzero(~simple[i:j]) + i
             if bad.size == 0:
                 return True
-            a, b = grid[bad][:, None], grid[bad + 1][:, None]
-            c0 = a + (b - a) * _PIECES[:-1]
-            c1 = a + (b - a) * _PIECES[1:]
-            Lc = lip[bad][:, None]
-            m = np.maximum(e[bad][:, None] - Lc * (c1 - a), e[bad + 1][:, None] - Lc * (b - c0))
-            dq = np.maximum(0.0, np.maximum(c0 - rn, rn - c1))
-            return bool(np.all(np.maximum(m, 0.0) ** 2 + q * dq**2 > 1.0 + 1e-9))
+            bad = bad[~self._pieces(grid, e, lip, bad)]
+            if bad.size == 0:
+                return True
+            if xt is None:
+                return False
+            return all(self._fine_cleared(int(c), xt, xPx) for c in bad)
 
         return cleared
+
+    def _pieces(
+        self, grid: FloatArray, e: FloatArray, lip: FloatArray, cells: NDArray[np.int64]
+    ) -> NDArray[np.bool_]:
+        """The piece test (see :meth:`_clearer`) of ``cells``: True where cleared."""
+        a, b = grid[cells][:, None], grid[cells + 1][:, None]
+        c0 = a + (b - a) * _PIECES[:-1]
+        c1 = a + (b - a) * _PIECES[1:]
+        Lc = lip[cells][:, None]
+        m = np.maximum(e[cells][:, None] - Lc * (c1 - a), e[cells + 1][:, None] - Lc * (b - c0))
+        dq = np.maximum(0.0, np.maximum(c0 - self.table.rn, self.table.rn - c1))
+        return np.all(np.maximum(m, 0.0) ** 2 + self.table.q * dq**2 > 1.0 + 1e-9, axis=1)
+
+    def _fine_cleared(self, c: int, xt: FloatArray, xPx: float) -> bool:
+        """Coarse cell ``c`` cleared on its fine cells (first test, then the piece test)."""
+        lo, hi = c * self.F, (c + 1) * self.F + 1
+        Lf = self.Cf[lo:hi] - self.G2f[lo:hi] @ xt + xPx
+        ef = np.sqrt(np.maximum(Lf - self.qf[lo:hi], 0.0))
+        bad = np.flatnonzero((ef[:-1] + ef[1:] - self.lipw_f[lo : hi - 1]) <= self.thr2_f[lo : hi - 1])
+        if bad.size == 0:
+            return True
+        e = np.zeros(self.phi.size)
+        e[lo:hi] = ef
+        return bool(self._pieces(self.phi, e, self.lip_f, bad + lo).all())
 
     @staticmethod
     def _brackets(
