@@ -19,6 +19,7 @@ built once (:mod:`gym_nntrack.governor.scalar`), the vector one in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -340,14 +341,18 @@ class ReferenceGovernor:
                 lev = self._request_level(xt, r)
             if lev <= _SCREEN:
                 return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True)
-        xt_a = self._check_xt(xt, batch=False)
-        r_a = self._check_r(r, "reference r", batch=False)
+            screened = math.isfinite(lev)  # a finite level: xt and r are finite (P > 0)
+        else:
+            screened = False
+        xt_a = xt if screened else self._check_xt(xt, batch=False)
+        r_a = r if screened else self._check_r(r, "reference r", batch=False)
         prev = None if previous is None else self._check_r(previous, "previous reference", batch=False)
         if self.theorem == "global":
             lev = float(self.fn.level(xt_a[None], r_a[None])[0])
             return GovernorResult(r_a, r_a.copy(), False, lev, np.inf, True)
-        lev = np.inf
-        if self.theorem == "reference-set":
+        if not screened:
+            lev = np.inf
+        if self.theorem == "reference-set" and not screened:
             lev = self._request_level(xt_a, r_a)
             if lev <= _SCREEN:
                 return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)

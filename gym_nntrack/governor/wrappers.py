@@ -100,6 +100,7 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         _check_chain(env)
         check_certificate(certificate, base, network)
         self.governor = ReferenceGovernor(certificate, grid=grid)
+        self._base = base  # env.unwrapped, looked up once (it walks the wrapper chain)
         self._prev: FloatArray | None = None
         self._n_int = self._n_unc = self._n_steps = 0
         self.last_result: GovernorResult | None = None
@@ -107,7 +108,7 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _govern(self, info: dict[str, Any], obs: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
         """Govern from the env's current state; ``obs`` is the env's own observation, kept when
         the env already applies exactly ``r_hat``."""
-        base = self.env.unwrapped
+        base = self._base
         res = self.governor(base.xt, base.reference_requested, self._prev)
         if obs is None or res.applied.tolist() != base.reference_applied.tolist():
             obs = base.set_applied_reference(res.applied)
@@ -132,7 +133,7 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self, action: ArrayLike
     ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
         """Step with the applied ``r_hat_k``, then govern ``r_hat_{k+1}`` from the new state."""
-        base = self.env.unwrapped
+        base = self._base
         if self._prev is not None and base.reference_applied.tolist() != self._prev.tolist():
             base.set_applied_reference(self._prev)  # changed behind the wrapper: the observed r_hat
         obs, reward, terminated, truncated, info = self.env.step(action)
