@@ -20,6 +20,8 @@ __all__ = ["project_batch"]
 
 FloatArray = NDArray[np.float64]
 _EPS = float(np.finfo(np.float64).eps)
+#: the first probes around a model root, in units of u = 2 eps s
+_NEAR = np.arange(-4.0, 5.0)
 
 
 def _last_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
@@ -31,26 +33,52 @@ def _first_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
     return np.where(mask.any(1), np.argmax(mask, axis=1), mask.shape[1])
 
 
-def _cleared(
-    ft: Any, e: FloatArray, simple: NDArray[np.bool_], lo: NDArray[np.int64], hi: NDArray[np.int64]
+def _piece_test(
+    grid: FloatArray, lip: FloatArray, q: float, rn: float, e_a: FloatArray, e_b: FloatArray, cells: Any
 ) -> NDArray[np.bool_]:
-    """Per row: are the coarse cells ``lo..hi-1`` cleared (first test, then the piece test)?"""
+    """The piece test of :meth:`FineTable._clearer` for cells of ``grid`` (ends' ``e`` given)."""
     from gym_nntrack.governor.hermite import _PIECES
 
+    a, b = grid[cells][:, None], grid[cells + 1][:, None]
+    c0, c1 = a + (b - a) * _PIECES[:-1], a + (b - a) * _PIECES[1:]
+    Lc = lip[cells][:, None]
+    m = np.maximum(e_a[:, None] - Lc * (c1 - a), e_b[:, None] - Lc * (b - c0))
+    dq = np.maximum(0.0, np.maximum(c0 - rn, rn - c1))
+    return np.all(np.maximum(m, 0.0) ** 2 + q * dq**2 > 1.0 + 1e-9, axis=1)
+
+
+def _cleared(
+    ft: Any,
+    xt: FloatArray,
+    xPx: FloatArray,
+    e: FloatArray,
+    simple: NDArray[np.bool_],
+    lo: NDArray[np.int64],
+    hi: NDArray[np.int64],
+) -> NDArray[np.bool_]:
+    """Per row: are the coarse cells ``lo..hi-1`` cleared? (first test, piece test, then both
+    tests on the cell's fine cells, as :meth:`FineTable._clearer`)"""
     tab = ft.table
     t = np.arange(simple.shape[1])
     need = (t >= lo[:, None]) & (t < hi[:, None]) & ~simple
     rows, cells = np.nonzero(need)
     ok = np.ones(e.shape[0], bool)
-    if rows.size:
-        g = tab.rho
-        a, b = g[cells][:, None], g[cells + 1][:, None]
-        c0, c1 = a + (b - a) * _PIECES[:-1], a + (b - a) * _PIECES[1:]
-        Lc = tab.lip[cells][:, None]
-        m = np.maximum(e[rows, cells][:, None] - Lc * (c1 - a), e[rows, cells + 1][:, None] - Lc * (b - c0))
-        dq = np.maximum(0.0, np.maximum(c0 - tab.rn, tab.rn - c1))
-        good = np.all(np.maximum(m, 0.0) ** 2 + tab.q * dq**2 > 1.0 + 1e-9, axis=1)
-        ok[rows[~good]] = False
+    if rows.size == 0:
+        return ok
+    good = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e[rows, cells], e[rows, cells + 1], cells)
+    rows, cells = rows[~good], cells[~good]
+    if rows.size == 0:
+        return ok
+    F = ft.F
+    idx = cells[:, None] * F + np.arange(F + 1)  # fine points of each remaining coarse cell
+    Lf = ft.Cf[idx] - np.einsum("pkn,pn->pk", ft.G2f[idx], xt[rows]) + xPx[rows][:, None]
+    ef = np.sqrt(np.maximum(Lf - ft.qf[idx], 0.0))
+    fc = idx[:, :-1]  # fine cells
+    bad = (ef[:, :-1] + ef[:, 1:] - ft.lipw_f[fc]) <= ft.thr2_f[fc]
+    p, k = np.nonzero(bad)
+    if p.size:
+        fine_ok = _piece_test(ft.phi, ft.lip_f, tab.q, tab.rn, ef[p, k], ef[p, k + 1], fc[p, k])
+        ok[rows[p[~fine_ok]]] = False
     return ok
 
 
@@ -61,7 +89,8 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     m = xt.shape[0]
     g, K = tab.rho, tab.rho.size
     rc = np.minimum(np.maximum(r, tab.lo), tab.hi)
-    L = ft.C[None] - xt @ ft.G2.T + ((xt @ tab.P) * xt).sum(1)[:, None]
+    xPx = ((xt @ tab.P) * xt).sum(1)
+    L = ft.C[None] - xt @ ft.G2.T + xPx[:, None]
     feas = L <= target
     e = np.sqrt(np.maximum(L - tab.qterm, 0.0))
     simple = (e[:, :-1] + e[:, 1:] - tab.lip * np.diff(g)) > ft.thr2
@@ -82,8 +111,8 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
     use_l = ~exact & ~fail & (il >= 0) & (r - b_l < d_r)
     use_r = ~exact & ~fail & (ir < K) & (b_r - r < d_l)
-    fail |= use_l & ~_cleared(ft, e, simple, il + 2, nl)
-    fail |= use_r & ~_cleared(ft, e, simple, np.maximum(cr, 0), ir - 2)
+    fail |= use_l & ~_cleared(ft, xt, xPx, e, simple, il + 2, nl)
+    fail |= use_r & ~_cleared(ft, xt, xPx, e, simple, np.maximum(cr, 0), ir - 2)
     use_l &= ~fail
     use_r &= ~fail
     # brackets: (row, coarse cell, direction +1: r right of the admissible end)
@@ -91,31 +120,29 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     br_cell = np.concatenate([il[use_l], ir[use_r] - 1])
     br_dir = np.concatenate([np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)])
     ex_rows = np.flatnonzero(exact)
-    probes_rho, probes_row, probes_dir = _brackets_to_roots(ft, xt, r, rc, br_rows, br_cell, br_dir, target)
-    # one level-function call: the exact end points and every bracket's probes
+    rho_m, b_row, b_dir = _brackets_to_roots(ft, xt, r, rc, br_rows, br_cell, br_dir, target)
+    # one level-function call: the exact end points and every bracket's first probes (the model
+    # root -+ 4 u); the brackets these do not settle get the wide probe set in a second call
+    from gym_nntrack.governor.hermite import _OFFSETS
+
+    u = 2.0 * _EPS * tab.scale
+    pr = np.clip(rho_m[:, None] + b_dir[:, None] * u * _NEAR, tab.lo, tab.hi)
     n_ex = ex_rows.size
-    pts = np.concatenate([rc[ex_rows], probes_rho.ravel()])
-    rows_all = np.concatenate([ex_rows, np.repeat(probes_row, probes_rho.shape[1] if probes_rho.size else 0)])
+    pts = np.concatenate([rc[ex_rows], pr.ravel()])
     if pts.size:
-        f = tab.fn.level(xt[rows_all], pts[:, None]) - target
+        f = tab.fn.level(xt[np.concatenate([ex_rows, np.repeat(b_row, _NEAR.size)])], pts[:, None]) - target
         fe = f[:n_ex]
         ok = fe <= 0.0
         out[ex_rows[ok]], level[ex_rows[ok]], found[ex_rows[ok]] = rc[ex_rows[ok]], fe[ok] + target, True
         fail[ex_rows[~ok]] = True
-        if probes_rho.size:
-            _select(
-                ft,
-                probes_rho,
-                f[n_ex:].reshape(probes_rho.shape),
-                probes_row,
-                probes_dir,
-                r,
-                target,
-                out,
-                level,
-                found,
-                fail,
-            )
+        if b_row.size:
+            done = _select(ft, pr, f[n_ex:].reshape(pr.shape), b_row, r, target, out, level, found)
+            rest = np.flatnonzero(~done)
+            if rest.size:
+                pw = np.clip(rho_m[rest, None] + b_dir[rest, None] * u * _OFFSETS, tab.lo, tab.hi)
+                fw = tab.fn.level(xt[np.repeat(b_row[rest], _OFFSETS.size)], pw.reshape(-1, 1)) - target
+                done_w = _select(ft, pw, fw.reshape(pw.shape), b_row[rest], r, target, out, level, found)
+                fail[b_row[rest[~done_w]]] = True
     found &= ~fail
     return out, found, level
 
@@ -130,15 +157,13 @@ def _brackets_to_roots(
     direction: NDArray[np.int64],
     target: float,
 ) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]:
-    """Fine scan and model root per bracket; returns the probe points (nb, n_probe) of the
-    brackets it could solve, their rows and directions."""
-    from gym_nntrack.governor.hermite import _OFFSETS
-
+    """Fine scan and model root per bracket; returns the model roots of the brackets it could
+    solve, their rows and directions."""
     tab = ft.table
     F, phi = ft.F, ft.phi
     nb = rows.size
     if nb == 0:
-        return np.zeros((0, _OFFSETS.size)), rows, direction
+        return np.zeros(0), rows, direction
     # fine window: 2F + 1 points covering the bracket cell and its neighbour towards r
     start = np.where(direction > 0, cell * F, np.maximum(cell - 1, 0) * F)
     idx = np.minimum(start[:, None] + np.arange(2 * F + 1), phi.size - 1)  # (nb, 2F+1)
@@ -173,9 +198,7 @@ def _brackets_to_roots(
     t = _newton(ft, xt[rows], i, direction > 0, t_r, target, good)
     good &= np.isfinite(t)
     rho_m = phi[i] + np.where(good, t, 0.0) * h
-    u = 2.0 * _EPS * tab.scale
-    probes = np.clip(rho_m[:, None] + direction[:, None] * u * _OFFSETS, tab.lo, tab.hi)
-    return probes[good], rows[good], direction[good]
+    return rho_m[good], rows[good], direction[good]
 
 
 def _newton(
@@ -203,6 +226,8 @@ def _newton(
             dv = dv * t + k * c[:, k]
         return (v * t + c[:, 1]) * t + c[:, 0], dv * t + c[:, 1]
 
+    h = ft.phi[i + 1] - ft.phi[i]
+    tol = 0.25 * _EPS * ft.table.scale / h  # a quarter ulp of rho on the reference's scale
     ta = np.where(adm_left, 0.0, 1.0)
     tb = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
     fa, fb = p(ta)[0], p(tb)[0]
@@ -221,7 +246,11 @@ def _newton(
             tn = t - v / dv
             sec = ta + (tb - ta) * fa / (fa - fb)
             tn = np.where((tn > lo_t) & (tn < hi_t), tn, sec)
-            t = np.where(done, t, np.where((tn > lo_t) & (tn < hi_t), tn, 0.5 * (ta + tb)))
+            tn = np.where(done, t, np.where((tn > lo_t) & (tn < hi_t), tn, 0.5 * (ta + tb)))
+            done |= np.abs(tn - t) <= tol
+            t = tn
+            if done.all():
+                break
     return np.where(ok, t, np.nan)
 
 
@@ -230,16 +259,14 @@ def _select(
     probes: FloatArray,
     f: FloatArray,
     rows: NDArray[np.int64],
-    direction: NDArray[np.int64],
     r: FloatArray,
     target: float,
     out: FloatArray,
     level: FloatArray,
     found: NDArray[np.bool_],
-    fail: NDArray[np.bool_],
-) -> None:
+) -> NDArray[np.bool_]:
     """Per bracket the admissible probe closest to r next to an inadmissible one (ulps apart);
-    the closer of a row's brackets wins; a row with an unsettled bracket fails."""
+    the closer of a row's brackets wins. Returns which brackets were settled."""
     scale = ft.table.scale
     nb, n = probes.shape
     adm = f <= 0.0
@@ -249,9 +276,16 @@ def _select(
     b = probes[np.arange(nb), kk + 1]
     tight = np.abs(b - a) <= 4 * _EPS * np.maximum(np.maximum(np.abs(a), np.abs(b)), scale)
     ok = (k >= 0) & (k < n - 1) & tight
-    fail[rows[~ok]] = True
-    fa = f[np.arange(nb), kk] + target
-    for j in np.flatnonzero(ok).tolist():
-        i = int(rows[j])
-        if not found[i] or abs(a[j] - r[i]) < abs(out[i] - r[i]):
-            out[i], level[i], found[i] = a[j], fa[j], True
+    j = np.flatnonzero(ok)
+    if j.size:  # per row the closest settled bracket, if closer than what the row has
+        rr, aa, ff = rows[j], a[j], f[j, kk[j]] + target
+        dd = np.abs(aa - r[rr])
+        order = np.lexsort((dd, rr))
+        rr, aa, ff, dd = rr[order], aa[order], ff[order], dd[order]
+        first = np.ones(rr.size, bool)
+        first[1:] = rr[1:] != rr[:-1]
+        rr, aa, ff, dd = rr[first], aa[first], ff[first], dd[first]
+        better = ~found[rr] | (dd < np.abs(out[rr] - r[rr]))
+        rr, aa, ff = rr[better], aa[better], ff[better]
+        out[rr], level[rr], found[rr] = aa, ff, True
+    return ok
