@@ -159,8 +159,9 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
     Same semantics as :class:`ReferenceGovernorWrapper` for each sub-env, with one batched
     :meth:`ReferenceGovernor.batch` call per step (one level evaluation for all sub-envs, the
     projection only for the rows whose request is not admissible). Follows the env's
-    ``NEXT_STEP`` autoreset: a sub-env that is reset inside ``step`` starts without a previous
-    ``r_hat`` and with zero episode counters.
+    autoreset: a sub-env that is reset inside ``step`` (``NEXT_STEP``: the step after its end;
+    ``SAME_STEP``: the step that ends it) starts without a previous ``r_hat`` and with zero
+    episode counters.
 
     ``info["reference_applied"]`` is ``(num_envs, n_r)``; ``info["governor"]`` holds the
     :class:`GovernorResult` arrays plus ``episode_interventions``, ``episode_uncertified``
@@ -202,6 +203,7 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
         self._n_int = np.zeros(n, np.int64)
         self._n_unc = np.zeros(n, np.int64)
         self._n_steps = np.zeros(n, np.int64)
+        self._same_step = base.metadata.get("autoreset_mode") == gym.vector.AutoresetMode.SAME_STEP
         self.last_result: GovernorResult | None = None
 
     def _govern(self, info: dict[str, Any]) -> Any:
@@ -237,14 +239,16 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
         """Step all sub-envs, then govern from the new states (autoreset rows start afresh)."""
         self._restore()  # a reference changed behind the wrapper: the observed r_hat for this step
         _, reward, terminated, truncated, info = self.env.step(actions)
-        reset_rows = self._done  # NEXT_STEP autoreset: these rows were reset inside this step
+        ended = np.asarray(terminated, bool) | np.asarray(truncated, bool)
+        # the rows reset inside this step: NEXT_STEP those that ended before, SAME_STEP those ending now
+        reset_rows = ended if self._same_step else self._done
         self._prev[reset_rows] = np.nan
         self._n_int[reset_rows] = 0
         self._n_unc[reset_rows] = 0
         self._n_steps[reset_rows] = 0
         self._n_steps[~reset_rows] += 1
         obs = self._govern(info)
-        self._done = np.asarray(terminated, bool) | np.asarray(truncated, bool)
+        self._done = ended & (not self._same_step)
         return obs, reward, terminated, truncated, info
 
     # ----------------------------------------------------------- references

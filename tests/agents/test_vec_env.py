@@ -115,3 +115,36 @@ def test_ppo_trains_on_it() -> None:
     assert model.num_timesteps >= 256
     ref = make_vec_env(V1, n_envs=4, seed=0)
     assert ref.observation_space == venv.observation_space
+
+
+def test_vector_governor_over_the_adapter_equals_single_governed_envs() -> None:
+    """SAME_STEP resets inside the vector governor: the adapter over
+    ``VectorReferenceGovernorWrapper`` equals ``DummyVecEnv`` of single governed envs, step by
+    step, with requests outside the certified range and episodes that end."""
+    from gym_nntrack import ReferenceGovernorWrapper, VectorReferenceGovernorWrapper, certify, default_network
+
+    net = default_network()
+    cert = certify(net, theorem="reference-set", d=0.345)
+    kw = {"reference_range": (-0.6, 0.6), "x0_range": 0.02, "max_episode_steps": 15}
+    native = make_native_vec_env(
+        V1, 4, seed=5, env_kwargs=kw, wrapper=lambda v: VectorReferenceGovernorWrapper(v, cert, network=net)
+    )
+    dummy = DummyVecEnv([lambda: ReferenceGovernorWrapper(gym.make(V1, **kw), cert, network=net)] * 4)
+    dummy.seed(5)
+    o1, o2 = native.reset(), dummy.reset()
+    np.testing.assert_allclose(o1, o2, rtol=1e-6, atol=1e-7)
+    ends = 0
+    for _ in range(60):
+        a = net.forward(o1.astype(np.float64)).astype(np.float32)
+        native.step_async(a)
+        dummy.step_async(a)
+        o1, r1, d1, i1 = native.step_wait()
+        o2, r2, d2, i2 = dummy.step_wait()
+        np.testing.assert_allclose(o1, o2, rtol=1e-6, atol=1e-6)  # the governed r_hat is observed
+        np.testing.assert_array_equal(d1, d2)
+        np.testing.assert_allclose(r1, r2, rtol=1e-6, atol=1e-7)
+        ends += int(d1.sum())
+        res, base = native.venv.last_result, native.venv.unwrapped
+        for i in np.flatnonzero(res.certified):  # what the governor certifies is inside the set
+            assert cert.level(base.xt[i], base.reference_applied[i]) <= 1.0
+    assert ends >= 8 and res.certified.any()
