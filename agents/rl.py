@@ -74,8 +74,9 @@ class TrainConfig:
     progress_bar : SB3's progress bar
     torch_threads : torch threads during training (1: the networks are tiny; restored after)
     bc_policy : an ``ActorCriticPolicy`` to warm-start PPO from (its architecture is used)
-    certificate, governor_network : train inside the certified reference governor
-        (single-env wrappers under ``DummyVecEnv``; the network is hash-checked)
+    certificate, governor_network : train inside the certified reference governor (the
+        vector governor over the native env, single-env wrappers under ``DummyVecEnv``; the
+        network is hash-checked against the certificate)
     callbacks : extra SB3 callbacks (e.g. certified training)
     verbose : SB3 verbosity
     """
@@ -226,8 +227,15 @@ def make_vec_env(config: TrainConfig, n_envs: int, seed: int, monitor_file: str 
 
     kwargs = dict(config.env_kwargs)
     _check_env_kwargs(config.env_id, kwargs)
-    if config.vec_env == "native" and config.certificate is None:
-        venv = make_native_vec_env(config.env_id, n_envs, seed=seed, env_kwargs=kwargs)
+    if config.vec_env == "native":
+        wrapper = None
+        if config.certificate is not None:
+            from gym_nntrack.governor import VectorReferenceGovernorWrapper
+
+            def wrapper(v: Any) -> Any:
+                return VectorReferenceGovernorWrapper(v, config.certificate, network=config.governor_network)
+
+        venv = make_native_vec_env(config.env_id, n_envs, seed=seed, env_kwargs=kwargs, wrapper=wrapper)
     else:
 
         def factory() -> Any:
