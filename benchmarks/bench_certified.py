@@ -26,8 +26,12 @@ penalty) from scratch, through ``agents.rl.train(TrainConfig(...))`` (the issue-
 rows are skipped with a note when it is not there), ``--ppo-steps`` each: return and converged
 fraction (``agents.rl.evaluate``), Thm 3 range at d = 0.345 and at optimised d, wall time.
 
-Usage: ``python benchmarks/bench_certified.py [--seeds 0 1 2 3 4] [--epochs 200] [--ppo]
-[--ppo-steps 100000] [--json OUT.json]``.
+``--ppo-warm``: PPO (SB3 defaults, [5, 5] tanh actor) warm-started from the shipped certified
+network on the current ``agents.rl.make_env("state")`` task, plain vs certified: the same
+columns, with the certified-update counts.
+
+Usage: ``python benchmarks/bench_certified.py [--seeds 0 1 2 3 4] [--epochs 200] [--skip-bc]
+[--ppo] [--ppo-warm] [--ppo-steps 100000] [--json OUT.json]``.
 """
 
 from __future__ import annotations
@@ -169,12 +173,54 @@ def bench_ppo(seeds: list[int], steps: int) -> list[dict[str, Any]]:
     return rows
 
 
+def bench_ppo_warm(seeds: list[int], steps: int) -> list[dict[str, Any]]:
+    """PPO warm-started from the shipped (certified) network, SB3 defaults, plain vs certified."""
+    import stable_baselines3 as sb3
+    import torch
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents import rl
+    from agents.certified.callback import CertifiedCallback
+    from agents.certified.loss import PenaltyConfig
+    from agents.certified.updates import CertifyConfig, certify_network, half_range, load_network
+    from agents.export import export_policy
+    from gym_nntrack import certify, default_network
+
+    torch.set_num_threads(1)
+    rows = []
+    for seed in seeds:
+        for certified in (False, True):
+            env = DummyVecEnv([lambda: rl.make_env("state")])
+            model = sb3.PPO("MlpPolicy", env, seed=seed, device="cpu", policy_kwargs=rl.policy_kwargs("ppo"))
+            load_network(model.policy, default_network())
+            cb = CertifiedCallback(CertifyConfig(), penalty=PenaltyConfig()) if certified else None
+            t0 = time.perf_counter()
+            model.learn(steps, callback=cb)
+            wall = time.perf_counter() - t0
+            net = export_policy(model.policy, mode=MODE)
+            ev = rl.evaluate(model, 20, "state", seed=100 + seed)
+            c345 = certify_network(net, CertifyConfig())
+            copt = certify(net, theorem="reference-set", optimize_d=True)
+            row = {"seed": seed, "method": "cert-ppo-warm" if certified else "ppo-warm", "wall_s": wall,
+                   "return": float(ev.mean_return), "converged": float(ev.converged_fraction),
+                   "status_345": c345.status, "range_345": half_range(c345),
+                   "range_opt_d": half_range(copt)}  # fmt: skip
+            if cb is not None and cb.updater is not None:
+                row["stats"] = cb.updater.stats.as_dict()
+            rows.append(row)
+            print(row, flush=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--epochs", type=int, default=200)
     ap.add_argument("--skip-bc", action="store_true")
     ap.add_argument("--ppo", action="store_true")
+    ap.add_argument(
+        "--ppo-warm", action="store_true", help="PPO from the shipped network, plain vs certified"
+    )
     ap.add_argument("--ppo-steps", type=int, default=100_000)
     ap.add_argument("--json", metavar="OUT.json")
     args = ap.parse_args(argv)
@@ -188,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
         out["bc"] = rows
     if args.ppo:
         out["ppo"] = bench_ppo(args.seeds, args.ppo_steps)
+    if args.ppo_warm:
+        out["ppo_warm"] = bench_ppo_warm(args.seeds, args.ppo_steps)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(out, fh, indent=1, default=float)
