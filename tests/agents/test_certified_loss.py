@@ -117,3 +117,20 @@ def test_bad_inputs() -> None:
     for bad in ({"weight": -1.0}, {"tau": 1.0}, {"target_range": 0.0}):
         with pytest.raises(ValueError):
             PenaltyConfig(**bad)
+
+
+def test_relaxed_anchor_is_never_a_certificate() -> None:
+    from agents.certified.relaxed import relaxed_anchor
+
+    net = default_network()
+    broken = type(net)(
+        (net.weights[0], 10 * net.weights[1], *net.weights[2:]), net.biases, net.activations, net.Hx, net.Hr
+    )
+    assert not certify(broken, theorem="reference-set").certified
+    anchor = relaxed_anchor(broken)
+    assert anchor is not None and anchor.status == "not_certified" and "anchor" in anchor.reason
+    assert anchor.P is not None and np.linalg.eigvalsh(anchor.P).min() >= 1 - 1e-6  # P >= I
+    pen = CertificatePenalty(anchor, TorchNetwork(broken, []), PenaltyConfig(tau=0.0))
+    with torch.no_grad():
+        main, _ = pen.terms()
+    assert float(main) > 0  # the relaxation's t > 0 shows up as a violated main LMI
