@@ -24,7 +24,35 @@ import os
 
 from gym_nntrack.cli import UsageError
 
-__all__ = ["train_imitation_certified"]
+__all__ = ["train_imitation_certified", "rl_callback"]
+
+
+def rl_callback(
+    theorem: str = "reference-set",
+    d: float = 0.345,
+    objective: str = "trace",
+    target_range: float | None = None,
+    out_dir: str | None = None,
+    save_freq: int = 0,
+    penalty: bool = True,
+    mode: str = "state_reference",
+) -> object:
+    """The :class:`agents.certified.callback.CertifiedCallback` for ``nntrack train rl --certified``.
+
+    For the RL command's wiring: ``callbacks=[rl_callback(args.theorem, ..., out_dir=log_dir)]``
+    (add it before an ``EvalCallback``, so that every rollout starts certified). Bad settings
+    raise ``UsageError`` (exit 2).
+    """
+    from agents.certified.callback import CertifiedCallback
+    from agents.certified.loss import PenaltyConfig
+    from agents.certified.updates import CertifyConfig
+
+    try:
+        cfg = CertifyConfig(theorem=theorem, d=d, objective=objective, target_range=target_range, mode=mode)  # type: ignore[arg-type]
+        pen = PenaltyConfig(target_range=target_range) if penalty else None
+        return CertifiedCallback(cfg, out_dir=out_dir, save_freq=save_freq, penalty=pen)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
 
 
 def train_imitation_certified(args: argparse.Namespace) -> int:

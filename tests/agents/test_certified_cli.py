@@ -48,3 +48,16 @@ def test_bad_input_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
                  *SMALL]) == 2  # fmt: skip
     assert "target range" in capsys.readouterr().err
     assert not (tmp_path / "bc.zip").exists()
+
+
+def test_rl_callback_for_the_rl_command() -> None:
+    from agents.certified.callback import CertifiedCallback
+    from agents.certified.cli import rl_callback
+    from gym_nntrack.cli import UsageError
+
+    cb = rl_callback("reference-set", 0.345, "range", 1.0, save_freq=1000)
+    assert isinstance(cb, CertifiedCallback) and cb.cfg.target_range == 1.0 and cb.penalty_cfg is not None
+    with pytest.raises(UsageError, match="target range"):
+        rl_callback("local", target_range=1.0)
+    with pytest.raises(UsageError, match="does not exist"):
+        rl_callback(out_dir="/nonexistent/dir")
