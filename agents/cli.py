@@ -47,6 +47,14 @@ def _check_out(path: str | None, suffix: str) -> str:
     return path
 
 
+def _save_model(model: Any, path: str) -> None:
+    """``model.save`` to ``path`` atomically (an interrupted save leaves an old file intact)."""
+    from gym_nntrack._atomic import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        model.save(fh)
+
+
 def _threads(n: int) -> None:
     import torch
 
@@ -106,7 +114,7 @@ def train_imitation(args: argparse.Namespace) -> int:
     kwargs = policy_kwargs("ppo", args.net_arch)
     model = sb3.PPO("MlpPolicy", env, seed=args.seed, device="cpu", policy_kwargs=kwargs)
     model.policy.load_state_dict(policy.state_dict())
-    model.save(out)
+    _save_model(model, out)
     print(
         f"behaviour cloning: {len(data)} samples, MSE {res.initial_loss:.4g} -> {res.final_loss:.4g} "
         f"({len(res.dataset_sizes)} round(s)); saved {out}"
@@ -120,18 +128,19 @@ def train_imitation(args: argparse.Namespace) -> int:
     return 0
 
 
-def train_rl(args: argparse.Namespace) -> int:
-    """Train PPO / SAC / TD3 on the tracking env and save the model."""
-    from agents.rl import train
+def _rl_config(args: argparse.Namespace) -> Any:
+    """The :class:`agents.rl.TrainConfig` of ``nntrack train rl``'s arguments."""
+    from agents.hyperparams import apply_overrides, parse_assignments
+    from agents.rl import ENV_IDS, TrainConfig
 
-    out = _check_out(args.output, ".zip")
-    _threads(args.torch_threads)
-    bc_policy = None
+    hp = parse_assignments(args.hp, "--hp")
+    if args.net_arch:
+        hp = apply_overrides(hp, {"policy_kwargs": {"net_arch": {"pi": list(args.net_arch)}}})
+    bc_policy = cert = net = None
     if args.bc:
         from agents.export import load_model
 
-        bc_policy = load_model(args.bc).policy
-    cert = net = None
+        bc_policy = load_model(args.bc, trust=args.trust_model).policy
     if args.governor:
         from gym_nntrack.certificate import Certificate
 
@@ -140,22 +149,46 @@ def train_rl(args: argparse.Namespace) -> int:
         from gym_nntrack.network import Network
 
         net = Network.load(args.governor_network)
-    model = train(
-        args.algo,
-        args.timesteps,
-        args.observation,
+    return TrainConfig(
+        algo=args.algo,
+        env_id=args.env or ENV_IDS[args.observation],
+        total_timesteps=args.timesteps,
         seed=args.seed,
         n_envs=args.n_envs,
-        net_arch=args.net_arch,
+        hyperparams_file=args.hyperparams,
+        hyperparams=hp,
+        env_kwargs=parse_assignments(args.env_kwargs, "--env-kwargs"),
+        vec_env=args.vec_env,
+        log_dir=args.log_dir,
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        checkpoint_freq=args.checkpoint_freq,
+        progress_bar=not args.no_progress,
+        torch_threads=args.torch_threads,
         bc_policy=bc_policy,
         certificate=cert,
         governor_network=net,
-        checkpoint_dir=args.checkpoint_dir,
-        checkpoint_freq=args.checkpoint_freq,
-        progress_bar=not args.no_progress,
+        verbose=args.verbose,
     )
-    model.save(out)
-    print(f"trained {args.algo} for {args.timesteps} steps; saved {out}")
+
+
+def train_rl(args: argparse.Namespace) -> int:
+    """Train PPO / SAC / TD3 on the tracking env and save the model (atomically)."""
+    from agents.rl import resolve_hyperparams, train
+
+    out = _check_out(args.output, ".zip")
+    if args.torch_threads < 1:
+        raise UsageError("--torch-threads must be positive")
+    config = _rl_config(args)
+    config.validate()
+    hp = resolve_hyperparams(config)  # unknown keys fail here, before anything is built
+    model = train(config)
+    _save_model(model, out)
+    where = f"; logs in {config.log_dir}" if config.log_dir else ""
+    print(
+        f"trained {args.algo} on {config.env_id} for {hp['n_timesteps']} steps "
+        f"({hp['n_envs']} envs); saved {out}{where}"
+    )
     return 0
 
 
@@ -164,43 +197,60 @@ def export(args: argparse.Namespace) -> int:
     from agents.export import export_policy, load_model
 
     out = _check_out(args.output, ".npz")
-    model = load_model(args.model)
+    trust = bool(getattr(args, "trust_model", False))
+    model = load_model(args.model, trust=trust)
     obs = args.observation or observation_of(model)
     vn = None
     if args.vecnormalize:
         from agents.export import load_vecnormalize
 
-        vn = load_vecnormalize(args.vecnormalize)
+        vn = load_vecnormalize(args.vecnormalize, trust=trust)
     net = export_policy(model.policy, INPUT_MODE[obs], vecnormalize=vn)
     net.save(out)
-    print(f"exported {args.model} ({type(model).__name__}, observation {obs}) -> {out}: {net!r}")
+    kind = getattr(model, "algorithm", type(model).__name__).upper()
+    print(f"exported {args.model} ({kind}, observation {obs}) -> {out}: {net!r}")
     print(f"sha256 {net.sha256()}")
     return 0
 
 
-def evaluate(args: argparse.Namespace) -> int:
-    """Evaluate a model ``.zip``, a network ``.npz`` or the default network on the env."""
-    from agents.rl import evaluate as run_eval
+def _controller(target: str, observation: str | None, trust: bool = False) -> tuple[Any, str]:
+    """The controller named on the command line and its observation mode."""
+    from agents.baselines import BASELINES
     from gym_nntrack.network import Network, default_network
 
-    target = args.model
-    obs = args.observation
     if target == "default":
-        controller: Any = default_network()
-        obs = obs or "state"
-    elif target.endswith(".npz"):
-        controller = Network.load(target)
-        obs = obs or {3: "state", 1: "output_error"}.get(controller.n_in, "state")
-    else:
-        from agents.export import load_model
+        return default_network(), observation or "state"
+    if target in BASELINES:
+        if observation == "output_error":
+            raise UsageError(f"the {target} baseline needs the state observation")
+        return BASELINES[target](), "state"
+    if target.endswith(".npz"):
+        net = Network.load(target)
+        return net, observation or {3: "state", 1: "output_error"}.get(net.n_in, "state")
+    from agents.export import load_model
 
-        controller = load_model(target)
-        obs = obs or observation_of(controller)
+    model = load_model(target, trust=trust)
+    return model, observation or observation_of(model)
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    """Evaluate a model ``.zip``, a network ``.npz``, the default network or a baseline."""
+    import json
+
+    from agents.hyperparams import parse_assignments
+    from agents.rl import ENV_IDS
+    from agents.rl import evaluate as run_eval
+
     if args.episodes < 1:
         raise UsageError("--episodes must be positive")
-    kwargs = {}
+    kwargs = parse_assignments(args.env_kwargs, "--env-kwargs")
     if args.reference_range:
         kwargs["reference_range"] = (args.reference_range[0], args.reference_range[1])
-    res = run_eval(controller, args.episodes, obs, seed=args.seed, env_kwargs=kwargs)
-    print(res)
+    controller, obs = _controller(args.model, args.observation, args.trust_model)
+    env_id = args.env or ENV_IDS[obs]
+    res = run_eval(controller, args.episodes, env_id, seed=args.seed, env_kwargs=kwargs)
+    if args.json:
+        print(json.dumps({"model": args.model, "env": env_id, **res.to_dict()}))
+    else:
+        print(f"{args.model} on {env_id}: {res}")
     return 0

@@ -18,6 +18,7 @@ from _certify_nets import (
 )
 
 from gym_nntrack import Network, Plant, certify, input_maps, pendulum
+from gym_nntrack.certificate import CertificateError
 from gym_nntrack.lmi import LMISolution
 
 certify_mod = importlib.import_module("gym_nntrack.certify")  # the package exports the function
@@ -68,12 +69,18 @@ def test_thm3_reference_range_and_monte_carlo(sectors: str) -> None:
     _, kxi = lqr_gains()
     net = saturated_net(layer2=(0.8, 1.2), gamma=0.7)
     cert = certify(net, theorem="reference-set", d=0.345, k_xi=kxi, sectors=sectors, objective="range")
-    assert cert.certified, cert.reason
+    assert cert.lmis_hold, cert.reason
+    assert cert.certified == (sectors == "sound")  # the paper's rule is never "certified"
     assert cert.sectors == sectors and cert.Q is not None
     lo, hi = cert.reference_range
     assert lo[0] < 0.0 < hi[0] and hi[0] - lo[0] > 1e-3
     np.testing.assert_allclose(hi - 0.0, 1 / np.sqrt(cert.Q[0, 0]))
-    cert.verify()
+    if sectors == "paper":
+        assert cert.status == "certified_paper_rule" and "UNSOUND" in cert.reason
+        with pytest.raises(CertificateError, match="UNSOUND"):
+            cert.verify()
+    else:
+        cert.verify()
     _monte_carlo(cert, seed=2)
 
 
@@ -291,7 +298,7 @@ def test_paper_sectors_can_be_unsound_the_default_is_not() -> None:
     net = Network.load(AUTHORS)
     d = [0.2196, 0.2196, 0.1819, 0.1653, 0.1653]
     paper = certify(net, theorem="reference-set", d=d, sectors="paper", objective="range")
-    assert paper.certified and paper.sectors == "paper"
+    assert paper.status == "certified_paper_rule" and not paper.certified and paper.sectors == "paper"
     assert certify(net, theorem="reference-set", d=d, objective="range").status != "certified"
     xt0, r = boundary_points(paper, 3000, 0)
     xts, _ = paper.loop.simulate(paper.network, xt0, r, 400)
@@ -321,3 +328,36 @@ def test_optimize_d_union_score_and_bad_scores() -> None:
         certify(net, **kw, optimize_d="area")
     with pytest.raises(ValueError, match="Thm 1 has no d"):
         certify(net, theorem="global", k_xi=kxi, optimize_d="volume")
+
+
+def test_infeasible_only_with_a_verified_dual_certificate(tmp_path) -> None:
+    """Every "infeasible" carries a Farkas certificate that re-checks after a JSON round trip;
+    a tampered one does not (issue 12)."""
+    from gym_nntrack.certificate import Certificate, CertificateError
+
+    _, kxi = lqr_gains()
+    cert = certify(saturated_net(), theorem="global", k_xi=kxi)
+    assert cert.status == "infeasible" and "dual certificate verified" in cert.reason
+    assert cert.verify_infeasibility()["farkas_value"] < 0
+    path = tmp_path / "inf.json"
+    cert.save(path)
+    again = Certificate.load(path)
+    assert again.verify_infeasibility()["farkas_value"] < 0
+    data = again.to_dict()
+    data["solver"]["farkas"]["X"] = (-np.asarray(data["solver"]["farkas"]["X"])).tolist()
+    with pytest.raises(CertificateError, match="dual certificate does not verify"):
+        Certificate.from_dict(data).verify_infeasibility()
+    del data["solver"]["farkas"]
+    with pytest.raises(CertificateError, match="no dual certificate"):
+        Certificate.from_dict(data).verify_infeasibility()
+    with pytest.raises(CertificateError, match="not an infeasibility claim"):
+        certify(saturated_net(), theorem="local", d=0.4, k_xi=kxi).verify_infeasibility()
+
+
+def test_unverifiable_infeasibility_is_not_certified(monkeypatch) -> None:
+    """A solver that says "infeasible" without a dual the check accepts yields "not_certified"."""
+    _, kxi = lqr_gains()
+    monkeypatch.setattr(certify_mod, "farkas_dual", lambda problem: None)
+    cert = certify(saturated_net(), theorem="global", k_xi=kxi)
+    assert cert.status == "not_certified"
+    assert "no verified dual certificate" in cert.reason

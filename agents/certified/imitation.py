@@ -204,7 +204,7 @@ def _better(
     return mse < bm
 
 
-def certified_behaviour_cloning(
+def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split into BC, LMI and line-search steps
     policy: Any,
     data: Dataset,
     cert_cfg: CertifyConfig | None = None,

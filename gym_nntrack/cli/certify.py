@@ -1,7 +1,10 @@
 """``nntrack certify`` and ``nntrack verify``: certificates from the command line.
 
-Exit codes: ``certify`` 0 certified, 1 not certified (infeasible / failed), 2 bad input;
-``verify`` 0 verified, 1 verification failed, 2 unreadable file.
+Exit codes: ``certify`` 0 certified, 1 not certified (infeasible / failed / time limit / the
+paper's unsound rule, status ``certified_paper_rule``), 2 bad input; ``verify`` 0 verified, 1
+verification failed or not a certificate (including ``certified_paper_rule``), 2 unreadable or
+malformed file. A paper-rule result always prints :data:`gym_nntrack.certificate.PAPER_RULE_WARNING`
+to stderr.
 """
 
 from __future__ import annotations
@@ -24,7 +27,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "network", metavar="NETWORK", help="network .npz file, or 'default' for the shipped network"
     )
-    p.add_argument("--theorem", choices=("global", "local", "reference-set"), default="local")
+    p.add_argument(
+        "--theorem",
+        choices=("global", "local", "reference-set"),
+        default="local",
+        help="global (Thm 1), local (Thm 2, one reference; default) or reference-set (Thm 3)",
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--d", type=float, default=None, help="first-layer box half-width (default 0.345)")
     g.add_argument(
@@ -72,20 +80,60 @@ def register(sub: argparse._SubParsersAction) -> None:
         "primal-dual interior-point method); every result is verified independently",
     )
     p.add_argument("--plant", metavar="FILE.npz", default=None, help="plant arrays A, B, C, Ts")
+    p.add_argument(
+        "--max-input-mb",
+        type=float,
+        default=None,
+        metavar="MB",
+        help="size limit of the arrays of the network and plant files, checked from their headers "
+        "before reading (default 256 MiB)",
+    )
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        metavar="S",
+        help="wall-clock limit in seconds: when it passes the result is not_certified (reason 'time "
+        "limit'), exit 1",
+    )
+    p.add_argument(
+        "--memory-budget",
+        type=float,
+        default=None,
+        metavar="GB",
+        help="refuse (exit 2) before allocating when the estimated peak memory is above GB GiB (default 4)",
+    )
     p.add_argument("-o", "--output", metavar="CERT.json", default=None, help="write the certificate")
     p.add_argument("--json", action="store_true", help="print the certificate as one JSON object")
     p.set_defaults(func=run_certify)
 
     v = sub.add_parser("verify", help="check a certificate JSON file independently of any solver")
     v.add_argument("certificate", metavar="CERT.json")
+    v.add_argument(
+        "--max-input-mb", type=float, default=None, metavar="MB", help="file size limit (default 256 MiB)"
+    )
     v.add_argument("--json", action="store_true", help="print the result as one JSON object")
     v.set_defaults(func=run_verify)
 
 
-def _load_network(spec: str) -> Any:
+def _positive(value: float, flag: str) -> float:
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{flag} must be a positive number")
+    return float(value)
+
+
+def _max_bytes(mb: float | None) -> int | None:
+    if mb is None:
+        return None
+    if not (np.isfinite(mb) and mb > 0):
+        raise ValueError("--max-input-mb must be a positive number")
+    return int(mb * 2**20)
+
+
+def _load_network(spec: str, max_bytes: int | None = None) -> Any:
     from gym_nntrack.network import Network, default_network
 
-    return default_network() if spec == "default" else Network.load(spec)
+    return default_network() if spec == "default" else Network.load(spec, max_bytes=max_bytes)
 
 
 def _k_xi(values: list[float], n_r: int) -> Any:
@@ -103,26 +151,30 @@ def _k_xi(values: list[float], n_r: int) -> Any:
     raise ValueError(f"--k-xi takes {counts} for this plant (n_r = {n_r}), got {arr.size}")
 
 
-def _load_plant(path: str | None) -> Any:
+def _load_plant(path: str | None, max_bytes: int | None = None) -> Any:
     from gym_nntrack.plant import Plant, pendulum
 
-    return pendulum() if path is None else Plant.load(path)
+    return pendulum() if path is None else Plant.load(path, max_bytes=max_bytes)
 
 
 def run_certify(args: argparse.Namespace) -> int:
     """Certify; print a summary (or the JSON) and return the exit code."""
+    from gym_nntrack.certificate import PAPER_RULE_WARNING
     from gym_nntrack.certify import certify
 
     if args.d is not None and not (np.isfinite(args.d) and args.d > 0):
         raise ValueError("--d must be a positive number")
+    if args.time_limit is not None:
+        _positive(args.time_limit, "--time-limit")
     if args.sectors == "sound-tight" and args.theorem != "reference-set":
         raise ValueError("--sectors sound-tight applies to --theorem reference-set only")
     if args.objective == "range" and args.theorem != "reference-set":
         raise ValueError("--objective range applies to --theorem reference-set only")
     if args.no_integrator and args.theorem == "reference-set":
         raise ValueError("--theorem reference-set needs the integrator (drop --no-integrator)")
-    network = _load_network(args.network)
-    plant = _load_plant(args.plant)
+    limit = _max_bytes(args.max_input_mb)
+    network = _load_network(args.network, limit)
+    plant = _load_plant(args.plant, limit)
     k_xi = _k_xi(args.k_xi, plant.n_r)
     cert = certify(
         network,
@@ -137,9 +189,15 @@ def run_certify(args: argparse.Namespace) -> int:
         k_xi=k_xi,
         optimize_d=args.optimize_d,
         solver=args.solver,
+        time_limit=args.time_limit,
+        memory_budget=None
+        if args.memory_budget is None
+        else _positive(args.memory_budget, "--memory-budget") * 2**30,
     )
     if args.output:
         cert.save(args.output)
+    if cert.paper_rule and cert.lmis_hold:
+        print(PAPER_RULE_WARNING, file=sys.stderr)
     if args.json:
         sys.stdout.write(cert.to_json(indent=None) + "\n")
     else:
@@ -163,9 +221,10 @@ def run_certify(args: argparse.Namespace) -> int:
                 f"d search ({search['score']}): gain {gain} over the start d in {search['n_solves']} solves"
             )
         st = cert.solver.get("solve_time_s")
+        st_txt = f"{st:.3g} s" if isinstance(st, (int, float)) else "not reported"
         print(
             f"solver {cert.solver.get('name')} ({cert.solver.get('status')}), "
-            f"solve {st} s, total {cert.time_s:.3g} s"
+            f"solve {st_txt}, total {cert.time_s:.3g} s"
         )
         if args.output:
             print(f"written {args.output}")
@@ -174,11 +233,21 @@ def run_certify(args: argparse.Namespace) -> int:
 
 def run_verify(args: argparse.Namespace) -> int:
     """Verify a certificate file; 0 verified, 1 failed, 2 unreadable."""
-    from gym_nntrack.certificate import Certificate, CertificateError, CertificateFormatError
+    from gym_nntrack.certificate import (
+        PAPER_RULE_STATUS,
+        PAPER_RULE_WARNING,
+        Certificate,
+        CertificateError,
+        CertificateFormatError,
+    )
 
     try:
-        cert = Certificate.load(args.certificate)  # a "certified" file is verified while loading
-        margins = cert.verify()
+        # a "certified" file is verified while loading, and its derived fields recomputed
+        cert = Certificate.load(args.certificate, max_bytes=_max_bytes(args.max_input_mb))
+        if cert.status == PAPER_RULE_STATUS:
+            print(PAPER_RULE_WARNING, file=sys.stderr)
+        # an "infeasible" claim is checked through its stored dual (Farkas) certificate
+        margins = cert.verify_infeasibility() if cert.status == "infeasible" else cert.verify()
     except CertificateFormatError as exc:  # unreadable or malformed: bad input
         raise ValueError(str(exc)) from exc
     except CertificateError as exc:
@@ -191,7 +260,8 @@ def run_verify(args: argparse.Namespace) -> int:
         out = {"verified": True, "theorem": cert.theorem, "margins": margins}
         sys.stdout.write(json.dumps(out) + "\n")
     else:
-        print(f"verified: {cert.theorem} certificate of network {cert.network_sha256[:12]}")
+        what = "infeasibility claim" if cert.status == "infeasible" else "certificate"
+        print(f"verified: {cert.theorem} {what} of network {cert.network_sha256[:12]}")
         for k, val in margins.items():
             print(f"  {k} = {val:.6g}")
     return 0

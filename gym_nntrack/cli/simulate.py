@@ -11,13 +11,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add the ``simulate`` subcommand."""
     p = sub.add_parser("simulate", help="simulate a network in the pendulum tracking env and plot y, r, u")
     p.add_argument("--network", default="default", help="a .npz network or 'default' (the shipped one)")
-    p.add_argument("--certificate", help="a Thm 3 certificate JSON: run with the reference governor")
+    p.add_argument(
+        "--certificate",
+        help="a Thm 3 certificate JSON: run with the reference governor (default: no governor)",
+    )
     p.add_argument("--reference", type=float, required=True, help="requested reference angle [rad]")
-    p.add_argument("--x0", type=float, nargs=2, metavar=("THETA", "THETA_DOT"), default=(0.0, 0.0))
+    p.add_argument(
+        "--x0",
+        type=float,
+        nargs=2,
+        metavar=("THETA", "THETA_DOT"),
+        default=(0.0, 0.0),
+        help="initial angle [rad] and angular velocity [rad/s] (default 0 0)",
+    )
     p.add_argument("--xi0", type=float, default=None, help="initial integrator state (default 0)")
-    p.add_argument("--steps", type=int, default=500, help="number of steps (Ts = 0.02 s)")
-    p.add_argument("--observation", choices=("state", "output_error"), default="state")
-    p.add_argument("--plot", help="write the plot to this PNG file")
+    p.add_argument("--steps", type=int, default=500, help="number of steps, Ts = 0.02 s each (default 500)")
+    p.add_argument(
+        "--observation",
+        choices=("state", "output_error"),
+        default="state",
+        help="the network's input: state [x, r] (PendulumTracking-v0, default) or output_error "
+        "r - y (PendulumTrackingError-v0)",
+    )
+    p.add_argument("--plot", help="write the plot to this PNG file (default: no plot)")
     p.set_defaults(func=run)
 
 
@@ -44,9 +60,15 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.certificate:
         from gym_nntrack.certificate import Certificate
-        from gym_nntrack.governor import ReferenceGovernorWrapper
+        from gym_nntrack.governor import CertificateMismatchError, ReferenceGovernorWrapper
 
-        env = ReferenceGovernorWrapper(env, Certificate.load(args.certificate))
+        cert = Certificate.load(args.certificate)
+        try:  # the hash check: the certificate must be the simulated network's
+            env = ReferenceGovernorWrapper(env, cert, network=net)
+        except CertificateMismatchError as exc:
+            raise UsageError(
+                f"--certificate {args.certificate} does not match --network {args.network}: {exc}"
+            ) from None
     options = {"x0": np.array(args.x0), "reference": np.array([args.reference])}
     if args.xi0 is not None:
         options["xi0"] = np.array([args.xi0])
@@ -77,7 +99,9 @@ def run(args: argparse.Namespace) -> int:
         t = np.arange(1, len(ys) + 1) * 0.02
         axes = plot_time_series(t, ys, req, app, us)
         axes[0].figure.tight_layout()
-        axes[0].figure.savefig(args.plot, dpi=120)
+        from gym_nntrack._atomic import save_figure
+
+        save_figure(axes[0].figure, args.plot, dpi=120)
         plt.close(axes[0].figure)
         print(f"wrote {args.plot}")
     return 1 if terminated else 0
