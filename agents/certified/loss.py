@@ -12,7 +12,8 @@ and the paper's Thm 2 / Thm 3): solve the LMIs for the current network
   with the corrected row ``[W^0 Hx, 0 | W^0 (Hx M + Hr)]`` for Thm 3);
 - the sectors ``alpha(W), beta(W)``, recomputed from the weights: the steady state ``v*``
   (forward pass at ``w0* = (Hx M + Hr) r``), the boxes ``v^1* +- d`` propagated by interval
-  arithmetic, and the chord (Thm 2) or slope-range (Thm 3, sound) bounds of each activation.
+  arithmetic, and the chord (Thm 2: the tight chord sup of :func:`gym_nntrack.bounds.chord_sup`,
+  with the gradient of a grid estimate) or slope-range (Thm 3, sound) bounds of each activation.
 
 :class:`CertificatePenalty` evaluates, in torch and differentiably in the weights,
 
@@ -225,6 +226,26 @@ def _chord_range(kind: str, params: tuple[float, ...], vs: Any, lo: Any, hi: Any
     return torch.maximum(alpha, dmin), dmax
 
 
+def _chord_sup(act: Any, vs: Any, lo: Any, hi: Any, n_grid: int = 32) -> Any:
+    """Thm 2's upper sector: the value of :func:`gym_nntrack.bounds.chord_sup` (the tight sup of
+    the chords through ``vs``), with the gradient of its differentiable grid estimate
+    (the largest chord to ``n_grid`` points of each side, or ``phi'(vs)``)."""
+    import torch
+
+    from gym_nntrack.bounds import chord_sup
+
+    t = torch.linspace(0.0, 1.0, n_grid + 1, dtype=torch.float64)[1:, None]
+    pts = torch.cat([vs + t * (lo - vs), vs + t * (hi - vs)], 0)
+    gap = pts - vs
+    ok = gap.abs() > 1e-12
+    f = _phi(act.kind, act.params, vs)
+    chords = (_phi(act.kind, act.params, pts) - f) / torch.where(ok, gap, torch.ones_like(gap))
+    chords = torch.where(ok, chords, torch.full_like(chords, -torch.inf))
+    est = torch.maximum(chords.max(0).values, _dphi(act.kind, act.params, vs))
+    exact = chord_sup(act, vs.detach().numpy(), lo.detach().numpy(), hi.detach().numpy())
+    return est + (torch.as_tensor(exact, dtype=torch.float64) - est).detach()
+
+
 # ------------------------------------------------------------------ the penalty
 class CertificatePenalty:
     """The LMI violation of the current weights with a certificate's ``P, Q, Lambda`` fixed.
@@ -330,6 +351,7 @@ class CertificatePenalty:
                 lo, hi = mid - spread, mid + spread
             if self.chords:
                 a, bb = _chord_range(act.kind, act.params, vs[i], lo, hi)
+                bb = torch.maximum(_chord_sup(act, vs[i], lo, hi), a)
             else:
                 a, bb = _slope_range(act.kind, act.params, lo, hi)
             al.append(a)
