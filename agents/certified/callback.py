@@ -179,7 +179,7 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
                 f"the initial policy is not certified ({last}); "
                 + (why if governed else "require_certified_start=True")
             )
-        if self.penalty_cfg is not None:
+        if self.penalty_cfg is not None and self._hook is None:
             self._attach_penalty()
 
     def _on_rollout_start(self) -> None:
@@ -209,16 +209,20 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         )
 
     def _attach_penalty(self) -> None:
+        """Attach the penalty, anchored on the policy's certificate or, before it has one, on
+        the shipped network's (only when the structures match; otherwise it waits)."""
         assert self.updater is not None and self.penalty_cfg is not None
         anchor = self.updater.certificate
+        net = self.updater.export()
         if anchor is None:
             from agents.certified.imitation import default_anchor
 
             anchor = default_anchor(self.cfg, self.plant)
+            if anchor is not None and anchor.network.layer_sizes != net.layer_sizes:
+                anchor = None
         if anchor is None:
             return
-        net = TorchNetwork(self.updater.export(), self.updater.linears)
-        self.penalty = CertificatePenalty(anchor, net, self.penalty_cfg)
+        self.penalty = CertificatePenalty(anchor, TorchNetwork(net, self.updater.linears), self.penalty_cfg)
         self._hook = attach_to_optimizer(self._optimizer(), self.penalty)
 
     def _check(self) -> str:
@@ -235,6 +239,8 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         if cert is not None and status != "uncertified":
             if self.penalty is not None:
                 self.penalty.update(cert)
+            elif self.penalty_cfg is not None and self._hook is None and self.model is not None:
+                self._attach_penalty()  # the first own certificate: the penalty starts now
             self._switch_governors()
         if self.verbose:
             print(f"certified callback @ {self.num_timesteps}: {status} ({self.updater.stats.as_dict()})")

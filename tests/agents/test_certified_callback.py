@@ -130,3 +130,27 @@ def test_best_model_of_eval_callback_gets_its_certificate(tmp_path: os.PathLike[
     assert os.path.exists(best)
     cert = Certificate.load(certificate_path(best))
     assert cert.certified and export_model(best).sha256() == cert.network_sha256
+
+
+def test_penalty_waits_for_an_anchor_of_the_same_structure() -> None:
+    env = DummyVecEnv([lambda: make_env("state")])
+    kw = policy_kwargs("ppo", (16, 16))  # not the shipped network's [5, 5]: no borrowed anchor
+    model = sb3.PPO(
+        "MlpPolicy", env, seed=0, device="cpu", policy_kwargs=kw, n_steps=64, batch_size=32, n_epochs=1
+    )
+    cb = CertifiedCallback(CertifyConfig(), penalty=PenaltyConfig())
+    model.learn(64, callback=cb)
+    assert cb.updater is not None
+    assert (cb.penalty is None) == (cb.updater.certificate is None)
+    if cb.penalty is not None:  # attached once, at the first own certificate
+        assert cb.penalty.anchor_sha256 == cb.updater.certificate.network_sha256
+
+
+def test_penalty_hook_attached_once_from_a_certified_start() -> None:
+    model = _model(governed=False)
+    cb = CertifiedCallback(CertifyConfig(), penalty=PenaltyConfig())
+    model.learn(64, callback=cb)
+    assert cb.penalty is not None
+    opt = model.policy.optimizer
+    # the one handle kept is removed at the end: a second attached hook would still be there
+    assert len(opt._optimizer_step_pre_hooks) == 0
