@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from typing import Any
 
 import numpy as np
@@ -168,8 +169,42 @@ def _rl_config(args: argparse.Namespace) -> Any:
         bc_policy=bc_policy,
         certificate=cert,
         governor_network=net,
+        certified=_certified_callback(args),
         verbose=args.verbose,
     )
+
+
+def _save_certified(cb: Any, model: Any, out: str) -> bool:
+    """Save the certified final model with its network and certificate beside it (``OUT.npz``,
+    ``OUT.cert.json``); False (and nothing written) when no policy was ever certified."""
+    from agents.certified.updates import write_certified
+
+    up = cb.updater
+    if up is None or up.certificate is None or up.network is None:
+        print(
+            "train rl --certified: no policy of this run could be certified; nothing saved", file=sys.stderr
+        )
+        return False
+    stem = out[: -len(".zip")]
+    write_certified(up.network, up.certificate, stem + ".npz")
+    if up.export().sha256() == up.network.sha256():  # the model acts as the certified network
+        _save_model(model, out)
+    lo, hi = up.certificate.reference_range
+    print(
+        f"certified ({up.certificate.theorem}): reference range [{lo[0]:+.3f}, {hi[0]:+.3f}]; wrote "
+        f"{stem}.npz, {stem}.cert.json" + (f", {out}" if os.path.exists(out) else "")
+    )
+    return True
+
+
+def _certified_callback(args: argparse.Namespace) -> Any:
+    """``--certified``: the certified-training callback (None without the flag)."""
+    if not args.certified:
+        return None
+    from agents.certified.cli import rl_callback
+
+    mode = INPUT_MODE[args.observation]
+    return rl_callback(args.theorem, args.d, args.objective, args.target_range, mode=mode)
 
 
 def train_rl(args: argparse.Namespace) -> int:
@@ -183,7 +218,10 @@ def train_rl(args: argparse.Namespace) -> int:
     config.validate()
     hp = resolve_hyperparams(config)  # unknown keys fail here, before anything is built
     model = train(config)
-    _save_model(model, out)
+    if config.certified is not None and not _save_certified(config.certified, model, out):
+        return 1
+    if config.certified is None:
+        _save_model(model, out)
     where = f"; logs in {config.log_dir}" if config.log_dir else ""
     print(
         f"trained {args.algo} on {config.env_id} for {hp['n_timesteps']} steps "

@@ -162,6 +162,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     rl.add_argument("--trust-model", action="store_true", help="for --bc: " + _TRUST_HELP)
     rl.add_argument("--governor", metavar="CERT.json", help="train inside the certified reference governor")
     rl.add_argument("--governor-network", metavar="NET.npz", help="network checked against the certificate")
+    rl.add_argument(
+        "--certified",
+        action="store_true",
+        help="certified training: every rollout starts from a certified policy (line search on breaking "
+        "updates), and the final model, the checkpoints and the best model get a verified NET.npz and "
+        "NET.cert.json beside them; exit 1 when no policy could be certified",
+    )
+    rl.add_argument(
+        "--theorem",
+        choices=("local", "reference-set"),
+        default="reference-set",
+        help="--certified: Thm 2 (local, r = 0) or Thm 3 (reference-set, r_nom = 0) (default: reference-set)",
+    )
+    rl.add_argument(
+        "--d", type=float, default=0.345, help="--certified: first-layer box half-width (default 0.345)"
+    )
+    rl.add_argument(
+        "--objective",
+        choices=("trace", "range"),
+        default="trace",
+        help="--certified: objective (default trace)",
+    )
+    rl.add_argument(
+        "--target-range", type=float, default=None, help="--certified: Thm 3 half-range to steer to"
+    )
     rl.add_argument("--no-progress", action="store_true", help="no progress bar")
     rl.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: tiny networks)")
     rl.add_argument("--verbose", type=int, default=0, help="SB3 verbosity (default 0)")

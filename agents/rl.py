@@ -77,7 +77,11 @@ class TrainConfig:
     certificate, governor_network : train inside the certified reference governor (the
         vector governor over the native env, single-env wrappers under ``DummyVecEnv``; the
         network is hash-checked against the certificate)
-    callbacks : extra SB3 callbacks (e.g. certified training)
+    callbacks : extra SB3 callbacks, run before the checkpoint and evaluation callbacks
+    certified : an :class:`agents.certified.callback.CertifiedCallback` (certified training,
+        ``agents.certified.cli.rl_callback``): it runs first, writes the certified checkpoints
+        itself (``checkpoint_freq``, under ``log_dir/certified``) and the certificate of every
+        new best model; None: plain training
     verbose : SB3 verbosity
     """
 
@@ -100,6 +104,7 @@ class TrainConfig:
     certificate: Any = None
     governor_network: Any = None
     callbacks: Sequence[Any] = ()
+    certified: Any = None
     verbose: int = 0
 
     def validate(self) -> None:
@@ -263,8 +268,13 @@ def _callbacks(config: TrainConfig, n_envs: int) -> list[Any]:
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    out: list[Any] = list(config.callbacks)
-    if config.checkpoint_freq:
+    cert_cb = config.certified
+    out: list[Any] = ([cert_cb] if cert_cb is not None else []) + list(config.callbacks)
+    if cert_cb is not None and config.log_dir is not None:
+        cert_cb.out_dir = os.path.join(config.log_dir, "certified")
+        os.makedirs(cert_cb.out_dir, exist_ok=True)
+        cert_cb.save_freq = config.checkpoint_freq
+    if config.checkpoint_freq and cert_cb is None:
         assert config.log_dir is not None
         path = os.path.join(config.log_dir, "checkpoints")
         out.append(
@@ -280,6 +290,11 @@ def _callbacks(config: TrainConfig, n_envs: int) -> list[Any]:
 
         eval_env = VecMonitor(DummyVecEnv([factory]))  # same wrapper type as the training env
         eval_env.seed(config.seed + 10_000)
+        on_best = None
+        if cert_cb is not None:
+            from agents.certified.callback import CertifiedBestCallback
+
+            on_best = CertifiedBestCallback(cert_cb, os.path.join(config.log_dir, "best_model.zip"))
         out.append(
             EvalCallback(
                 eval_env,
@@ -288,6 +303,7 @@ def _callbacks(config: TrainConfig, n_envs: int) -> list[Any]:
                 best_model_save_path=config.log_dir,
                 log_path=config.log_dir,
                 deterministic=True,
+                callback_on_new_best=on_best,
                 verbose=config.verbose,
             )
         )
@@ -297,7 +313,7 @@ def _callbacks(config: TrainConfig, n_envs: int) -> list[Any]:
 def _write_config(config: TrainConfig, hp: dict[str, Any]) -> None:
     """``log_dir/config.json``: the resolved run (hyperparameters, env kwargs, seed)."""
     assert config.log_dir is not None
-    skip = {"bc_policy", "certificate", "governor_network", "callbacks"}
+    skip = {"bc_policy", "certificate", "governor_network", "callbacks", "certified"}
     record = {k: v for k, v in asdict(config).items() if k not in skip}
     record["resolved_hyperparams"] = hp
     record["warm_start"] = config.bc_policy is not None

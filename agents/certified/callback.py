@@ -188,7 +188,8 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
     def _on_step(self) -> bool:
         if self.save_freq and self.out_dir and self.num_timesteps - self._last_save >= self.save_freq:
             self._last_save = self.num_timesteps
-            self.save(os.path.join(self.out_dir, f"{self.prefix}_{self.num_timesteps}_steps"))
+            if self.updater is not None and self.updater.certificate is not None:  # certified only
+                self.save(os.path.join(self.out_dir, f"{self.prefix}_{self.num_timesteps}_steps"))
         return True
 
     def _on_training_end(self) -> None:

@@ -129,3 +129,27 @@ def test_evaluate_baselines_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["evaluate", "lqr", "--episodes", "2", "--json"]) == 0
     rec = json.loads(capsys.readouterr().out)
     assert rec["converged_fraction"] == 1.0 and rec["mean_offset"] < 1e-3
+
+
+def test_train_rl_certified_writes_verified_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``train rl --certified`` warm-started from a certified BC policy (Thm 2, certified BC
+    started at the shipped network): the final model comes with its network and a
+    certificate that verifies for it, and so does every certified checkpoint."""
+    from gym_nntrack import Network
+    from gym_nntrack.certificate import Certificate
+
+    bc = tmp_path / "bc.zip"
+    bc_argv = ["train", "imitation", "--certified", "--theorem", "local", "--init-network", "default",
+               "-o", str(bc), "--trajectories", "10", "--steps", "50", "--epochs", "5", "--no-progress"]  # fmt: skip
+    assert main(bc_argv) == 0
+    out, logs = tmp_path / "ppo.zip", tmp_path / "logs"
+    argv = ["train", "rl", "--certified", "--theorem", "local", "--bc", str(bc), "-o", str(out),
+            "--timesteps", "256", "--n-envs", "2", "--hp", "n_steps=64", "batch_size=64", "--no-progress",
+            "--log-dir", str(logs), "--checkpoint-freq", "128"]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+    cert = Certificate.load(tmp_path / "ppo.cert.json")
+    net = Network.load(tmp_path / "ppo.npz")
+    assert cert.certified and cert.network_sha256 == net.sha256()
+    cert.verify()
+    for c in (logs / "certified").glob("*.cert.json"):
+        assert Certificate.load(c).certified
