@@ -140,8 +140,8 @@ def test_train_rl_certified_writes_verified_files(tmp_path: Path, capsys: pytest
 
     bc = tmp_path / "bc.zip"
     bc_argv = ["train", "imitation", "--certified", "--theorem", "local", "--init-network", "default",
-               "-o", str(bc), "--trajectories", "10", "--steps", "50", "--epochs", "5", "--no-progress"]  # fmt: skip
-    assert main(bc_argv) == 0
+               "-o", str(bc), "--trajectories", "10", "--steps", "50", "--epochs", "5"]  # fmt: skip
+    assert main([*bc_argv, "--no-progress"]) == 0
     out, logs = tmp_path / "ppo.zip", tmp_path / "logs"
     argv = ["train", "rl", "--certified", "--theorem", "local", "--bc", str(bc), "-o", str(out),
             "--timesteps", "256", "--n-envs", "2", "--hp", "n_steps=64", "batch_size=64", "--no-progress",
