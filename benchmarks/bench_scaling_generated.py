@@ -206,7 +206,7 @@ def summarise(rows: list[Row]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--families", default=",".join(FAMILIES))
-    ap.add_argument("--widths", default="16,32,64", help="hidden-layer widths")
+    ap.add_argument("--widths", default="16,32", help="hidden-layer widths")
     ap.add_argument("--depths", default="2", help="numbers of hidden layers")
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--bisect", type=int, default=3, help="bisection steps at the feasibility edge")

@@ -312,8 +312,21 @@ def chord_sup(act: Activation, vstar: ArrayLike, lo: ArrayLike, hi: ArrayLike) -
     def dbounds_reflected(u: FloatArray) -> tuple[FloatArray, FloatArray]:
         return dbounds(-u)
 
-    right = _right_chord_sup(act, dbounds, act.mode, vs, hi_a)
-    left = _right_chord_sup(reflected, dbounds_reflected, -act.mode, -vs, -lo_a)
+    if act.kind in ("tanh", "sigmoid"):
+        # point-symmetric about (0, phi(0)): psi(u) = -phi(-u) = phi(u) - 2 phi(0) has the chords
+        # of phi itself, so both sides go through one vectorised call
+        k = vs.size
+        both = _right_chord_sup(
+            act,
+            dbounds,
+            act.mode,
+            np.concatenate([vs.ravel(), -vs.ravel()]),
+            np.concatenate([hi_a.ravel(), -lo_a.ravel()]),
+        )
+        right, left = both[:k].reshape(vs.shape), both[k:].reshape(vs.shape)
+    else:
+        right = _right_chord_sup(act, dbounds, act.mode, vs, hi_a)
+        left = _right_chord_sup(reflected, dbounds_reflected, -act.mode, -vs, -lo_a)
     _, d_max = act.slope_range(lo_a, hi_a)
     _, d_point = act.slope_range(vs, vs)
     beta = np.minimum(np.maximum(right, left), d_max)
