@@ -288,6 +288,11 @@ def test_chord_sup_is_tight(spec: str, x: float, width: float, s: float) -> None
     dense = _dense_max_chord(spec, vs, lo, hi)
     if not np.isfinite(dense):
         return
+    if 0 < min(vs - lo, hi - vs) < 1e-9:
+        # a side shorter than 1e-9: the chord's rounding bound (~eps / gap) exceeds the chord
+        # itself and the bound falls back, soundly, to sup phi' over the box
+        assert beta <= float(get_activation(spec).slope_range(lo, hi)[1])
+        return
     # smooth kinds: the maximum is flat (grid error ~ h^2); kinks: ~ h * jump / distance
     tol = 1e-6 if spec in ("tanh", "sigmoid") else 2e-3 * (1.0 + width)
     assert dense - 1e-9 <= beta <= dense + tol, (spec, lo, hi, vs, beta, dense)
@@ -328,3 +333,28 @@ def test_derivative_bounds_enclose_the_one_sided_derivatives(spec: str, x: float
     lo, hi = _derivative_bounds(act)(np.float64(x))
     dlo, dhi = act.slope_range(x, x)
     assert lo <= dlo and dhi <= hi
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(SPECS), finite, st.floats(0.0, 6.0), st.floats(0, 1), st.floats(0, 1), st.floats(0, 1))
+def test_set_chord_sup_bounds_chords_from_the_steady_state_set(
+    spec: str, lo: float, width: float, s1: float, s2: float, t: float
+) -> None:
+    """Sound-tight beta against 50+-digit chords: any box point to any point of the steady-state
+    set [s_lo, s_hi] (the set's ends, where the bound is built, included)."""
+    from gym_nntrack.bounds import _set_chord_sup
+
+    act = get_activation(spec)
+    hi = lo + width
+    a, b = sorted((lo + s1 * width, lo + s2 * width))
+    a, b = min(max(a, lo), hi), min(max(b, lo), hi)
+    arr = np.array
+    box_sup = act.slope_range(arr([lo]), arr([hi]))[1]
+    beta = float(_set_chord_sup(act, arr([a]), arr([b]), arr([lo]), arr([hi]), box_sup)[0])
+    assert beta <= float(box_sup[0])
+    v = min(max(lo + t * width, lo), hi)
+    for s in (a, b, 0.5 * (a + b)):
+        for w in (v, lo, hi):
+            if w != s:
+                c = chord(spec, s, w)
+                assert c <= mpmath.mpf(beta), (spec, lo, hi, a, b, s, w, float(c), beta)
