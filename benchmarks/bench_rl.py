@@ -82,19 +82,24 @@ def baselines(episodes: int) -> list[dict[str, Any]]:
     return out
 
 
-def speed(steps: int) -> dict[str, float]:
-    """PPO steps/s with 8 envs: the native adapter against DummyVecEnv, one process, same run."""
+def speed(steps: int, repeats: int = 3) -> dict[str, float]:
+    """PPO steps/s with 8 envs: the native adapter against DummyVecEnv, one process, same run,
+    alternating the two ``repeats`` times (load changes over a run) and taking medians."""
+    import numpy as np
     import torch
 
     from agents.rl import TrainConfig, train
 
     torch.set_num_threads(1)
-    out = {}
-    for vec in ("native", "dummy"):
-        t0 = time.perf_counter()
-        train(TrainConfig(total_timesteps=steps, n_envs=8, vec_env=vec, seed=0))
-        out[vec] = steps / (time.perf_counter() - t0)
+    rates: dict[str, list[float]] = {"native": [], "dummy": []}
+    for _ in range(repeats):
+        for vec in ("native", "dummy"):
+            t0 = time.perf_counter()
+            train(TrainConfig(total_timesteps=steps, n_envs=8, vec_env=vec, seed=0))
+            rates[vec].append(steps / (time.perf_counter() - t0))
+    out = {k: float(np.median(v)) for k, v in rates.items()}
     out["ratio"] = out["native"] / out["dummy"]
+    out["ratios_per_repeat"] = [a / b for a, b in zip(rates["native"], rates["dummy"], strict=True)]
     return out
 
 
@@ -125,7 +130,15 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--speed-steps", type=int, default=20_000)
     p.add_argument("--out", default="benchmarks/results_rl.json")
+    p.add_argument("--speed-only", action="store_true", help="only the native-vs-DummyVecEnv PPO speed")
     args = p.parse_args()
+    if args.speed_only:
+        s = speed(args.speed_steps)
+        print(
+            f"PPO, 8 envs: native {s['native']:.0f} steps/s, DummyVecEnv {s['dummy']:.0f} steps/s, "
+            f"ratio {s['ratio']:.2f} (per repeat: {', '.join(f'{r:.2f}' for r in s['ratios_per_repeat'])})"
+        )
+        return
     algos = [a for a in args.algos.split(",") if a]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
