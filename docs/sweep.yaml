@@ -11,7 +11,7 @@ trial:                       # the base trial; `space` overrides keys of it per 
   seed: 0
   net_arch: [5, 5]           # actor hidden sizes
   activation: tanh           # tanh | relu
-  observation: state         # state ([x, r]) | output_error (r - y)
+  observation: state         # state ([x, r]) | output_error (r - y): the v1 RL task of agents.rl.ENV_IDS
   torch_threads: 0           # 0 = the trial's CPUs (resources.cpus_per_trial)
   imitation:                 # bc, and the warm start of ppo with rl.bc_warm_start
     trajectories: 60         # closed-loop MPC trajectories of the data set
@@ -25,10 +25,11 @@ trial:                       # the base trial; `space` overrides keys of it per 
     dagger_rounds: 1         # 1 = plain behaviour cloning
     r_range: [-0.5, 0.5]
     x0_range: [-0.5, 0.5]
-  rl:                        # ppo | sac | td3
-    timesteps: 100000
-    n_envs: 1
-    hyperparams: {}          # keyword arguments of the SB3 algorithm, e.g. {n_steps: 1024, learning_rate: 3.0e-4}
+  rl:                        # ppo | sac | td3 (agents.rl.train with the tuned agents/hyperparams/{algo}.yml)
+    timesteps: 0             # 0 = the hyperparameter file's n_timesteps
+    n_envs: 0                # 0 = the file's n_envs
+    hyperparams_file: ""     # "" = the shipped file of the algorithm
+    hyperparams: {}          # overrides of the file, e.g. {n_steps: 1024, learning_rate: 3.0e-4}
     env_kwargs: {}           # keyword arguments of the env
     bc_warm_start: false     # ppo only: start from a behaviour-cloned policy
   certify:

@@ -93,15 +93,18 @@ class RLSettings:
 
     Attributes
     ----------
-    timesteps : total env steps
-    n_envs : parallel envs
-    hyperparams : keyword arguments of the SB3 algorithm (``learning_rate``, ``n_steps``, ...)
+    timesteps : total env steps; 0 = the hyperparameter file's ``n_timesteps``
+    n_envs : parallel envs; 0 = the file's ``n_envs``
+    hyperparams_file : rl-zoo style YAML; empty = the shipped ``agents/hyperparams/{algo}.yml``
+    hyperparams : overrides of the file's values (``learning_rate``, ``n_steps``, ...), merged
+        key by key (``policy_kwargs`` too; the trial's ``net_arch`` / ``activation`` set the actor)
     env_kwargs : keyword arguments of the env
     bc_warm_start : PPO only: start from a behaviour-cloned policy (the ``imitation`` settings)
     """
 
-    timesteps: int = 100_000
-    n_envs: int = 1
+    timesteps: int = 0
+    n_envs: int = 0
+    hyperparams_file: str = ""
     hyperparams: dict[str, Any] = field(default_factory=dict)
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     bc_warm_start: bool = False
@@ -271,41 +274,48 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+#: scalar annotation -> (check, conversion, what the error says it must be)
+_SCALARS: dict[str, tuple[Any, Any, str]] = {
+    "int": (_is_int, int, "an integer"),
+    "float": (_is_number, float, "a number"),
+    "str": (lambda v: isinstance(v, str), str, "a string"),
+    "bool": (lambda v: isinstance(v, bool), bool, "true or false"),
+    "bool | str": (lambda v: isinstance(v, (bool, str)), lambda v: v, "true, false or a score name"),
+}
+
+
+def _coerce_tuple(value: Any, t: str, where: str) -> tuple[Any, ...]:
+    if not isinstance(value, (list, tuple)):
+        raise SweepConfigError(f"{where} must be a list, got {value!r}")
+    item = "float" if "float" in t else "int" if "int" in t else "str"
+    out = tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value))
+    if "..." not in t and len(out) != t.count(",") + 1:
+        raise SweepConfigError(f"{where} must have {t.count(',') + 1} entries, got {len(out)}")
+    return out
+
+
 def _coerce(value: Any, typ: Any, where: str) -> Any:
     """``value`` as the annotated type ``typ`` (a string annotation of this module)."""
     t = str(typ)
-    if t == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise SweepConfigError(f"{where} must be an integer, got {value!r}")
-        return value
-    if t == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise SweepConfigError(f"{where} must be a number, got {value!r}")
-        return float(value)
-    if t == "str":
-        if not isinstance(value, str):
-            raise SweepConfigError(f"{where} must be a string, got {value!r}")
-        return value
-    if t == "bool":
-        if not isinstance(value, bool):
-            raise SweepConfigError(f"{where} must be true or false, got {value!r}")
-        return value
-    if t == "bool | str":
-        if not isinstance(value, (bool, str)):
-            raise SweepConfigError(f"{where} must be true, false or a score name, got {value!r}")
-        return value
+    if t in _SCALARS:
+        check, convert, what = _SCALARS[t]
+        if not check(value):
+            raise SweepConfigError(f"{where} must be {what}, got {value!r}")
+        return convert(value)
     if t.startswith("dict"):
         if not isinstance(value, Mapping):
             raise SweepConfigError(f"{where} must be a mapping, got {value!r}")
         return dict(value)
     if t.startswith("tuple"):
-        if not isinstance(value, (list, tuple)):
-            raise SweepConfigError(f"{where} must be a list, got {value!r}")
-        item = "float" if "float" in t else "int" if "int" in t else "str"
-        out = tuple(_coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value))
-        if "..." not in t and len(out) != t.count(",") + 1:
-            raise SweepConfigError(f"{where} must have {t.count(',') + 1} entries, got {len(out)}")
-        return out
+        return _coerce_tuple(value, t, where)
     raise AssertionError(f"unhandled annotation {t}")  # pragma: no cover
 
 
@@ -357,13 +367,14 @@ def _check_trial(t: TrialConfig) -> TrialConfig:
         "imitation.trajectories": t.imitation.trajectories,
         "imitation.steps": t.imitation.steps,
         "imitation.epochs": t.imitation.epochs,
-        "rl.timesteps": t.rl.timesteps,
-        "rl.n_envs": t.rl.n_envs,
         "evaluate.episodes": t.evaluate.episodes,
     }
     for name, v in positive.items():
         if v < 1:
             raise SweepConfigError(f"trial.{name} must be positive, got {v}")
+    for name, v in {"rl.timesteps": t.rl.timesteps, "rl.n_envs": t.rl.n_envs}.items():
+        if v < 0:
+            raise SweepConfigError(f"trial.{name} must be >= 0 (0: the hyperparameter file's), got {v}")
     if t.torch_threads < 0:
         raise SweepConfigError(f"trial.torch_threads must be >= 0, got {t.torch_threads}")
     return t

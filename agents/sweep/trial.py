@@ -39,6 +39,13 @@ __all__ = [
     "INPUT_MODE",
 ]
 
+#: metrics of :class:`agents.rl.EvalResult` reported per trial -> their names in the metrics
+EVAL_METRICS = {
+    "converged_fraction": "converged",
+    "mean_return": "mean_return",
+    "mean_offset": "mean_offset",
+    "terminated_fraction": "terminated",
+}
 #: env observation mode -> network input mode (:func:`gym_nntrack.loop.input_maps`)
 INPUT_MODE = {"state": "state_reference", "output_error": "output_error"}
 
@@ -77,13 +84,13 @@ def train_bc(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
 
     from agents import imitation as im
     from agents.mpc import TrackingMPC
-    from agents.rl import make_env, policy_kwargs
+    from agents.rl import ENV_IDS, make_env, policy_kwargs
     from gym_nntrack.plant import pendulum
 
     s = cfg.imitation
     plant = pendulum()
     mode = INPUT_MODE[cfg.observation]
-    env = make_env(cfg.observation)  # type: ignore[arg-type]
+    env = make_env(ENV_IDS[cfg.observation])
     policy = im.make_policy(
         env.observation_space, env.action_space, cfg.net_arch, cfg.activation, seed=cfg.seed
     )
@@ -106,27 +113,42 @@ def train_bc(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
 
 
 def train_rl(cfg: TrialConfig, bc_policy: Any = None) -> Any:
-    """The ONE adapter from a trial configuration to :func:`agents.rl.train`.
+    """The ONE adapter from a trial configuration to the RL API, :func:`agents.rl.train`.
 
-    Everything the sweep needs from the RL API goes through here, so a change of that API
-    (issue 10: a configuration dataclass and ``train(config)``) is a change of this function
-    only. Returns the trained SB3 model.
+    Everything the sweep needs from the RL API goes through here, so a change of that API is
+    a change of this function only. The algorithm's tuned hyperparameter file
+    (:mod:`agents.hyperparams`) is the base; ``rl.hyperparams`` overrides it key by key, the
+    trial's ``net_arch`` / ``activation`` set the actor (the critic keeps 64 x 64), and
+    ``rl.timesteps`` / ``rl.n_envs`` override the file's when non-zero. Returns the trained
+    SB3 model.
     """
-    from agents.rl import train
+    from agents.rl import ENV_IDS, TrainConfig, train
 
     r = cfg.rl
-    return train(
-        cfg.algo,
-        r.timesteps,
-        cfg.observation,  # type: ignore[arg-type]
+    hp = dict(r.hyperparams)
+    critic = "vf" if cfg.algo == "ppo" else "qf"
+    pk = {"net_arch": {"pi": list(cfg.net_arch), critic: [64, 64]}, "activation_fn": cfg.activation}
+    hp["policy_kwargs"] = {**pk, **dict(hp.get("policy_kwargs") or {})}
+    config = TrainConfig(
+        algo=cfg.algo,
+        env_id=ENV_IDS[cfg.observation],
+        total_timesteps=r.timesteps or None,
         seed=cfg.seed,
-        n_envs=r.n_envs,
-        net_arch=cfg.net_arch,
+        n_envs=r.n_envs or None,
+        hyperparams_file=r.hyperparams_file or None,
+        hyperparams=hp,
+        env_kwargs=dict(r.env_kwargs),
+        torch_threads=max(int(torch_threads()), 1),
         bc_policy=bc_policy,
-        env_kwargs=dict(r.env_kwargs) or None,
-        progress_bar=False,
-        algo_kwargs=dict(r.hyperparams) or None,
     )
+    return train(config)
+
+
+def torch_threads() -> int:
+    """Torch's current intra-op threads (set per trial by :func:`run_trial`)."""
+    import torch
+
+    return int(torch.get_num_threads())
 
 
 def _train(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
@@ -166,21 +188,18 @@ def _cert_metrics(cert: Any, prefix: str) -> dict[str, Any]:
 
 def evaluate_network(net: Any, cfg: TrialConfig, certificate: Any = None) -> dict[str, Any]:
     """:func:`agents.rl.evaluate` of the exported network, inside the governor if a certificate is given."""
-    from agents.rl import evaluate, make_env
+    from agents.rl import ENV_IDS, evaluate, make_env
 
     e = cfg.evaluate
-    env = None
-    if certificate is not None:
-        env = make_env(cfg.observation, certificate, net, dict(e.env_kwargs) or None)  # type: ignore[arg-type]
+    env_id = ENV_IDS[cfg.observation]
+    kwargs = dict(e.env_kwargs) or None
+    env = None if certificate is None else make_env(env_id, certificate, net, kwargs)
     try:
-        res = evaluate(net, e.episodes, cfg.observation, seed=e.seed, env=env,  # type: ignore[arg-type]
-                       env_kwargs=dict(e.env_kwargs) or None)  # fmt: skip
+        res = evaluate(net, n_episodes=e.episodes, env_id=env_id, seed=e.seed, env=env, env_kwargs=kwargs)
     finally:
         if env is not None:
             env.close()
-    return {"converged": res.converged_fraction, "mean_return": res.mean_return,
-            "mean_offset": res.steady_state_offset, "mean_tracking_error": res.mean_tracking_error,
-            "episodes": res.episodes}  # fmt: skip
+    return {"env_id": env_id, **res.to_dict()}
 
 
 def _set_threads(cfg: TrialConfig, cpus: float) -> int:
@@ -244,10 +263,10 @@ def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, An
         evaluation["governor"] = evaluate_network(net, cfg, thm3)
     write_json(os.path.join(trial_dir, "evaluation.json"), evaluation)
     m["evaluate_s"] = time.perf_counter() - t0
-    m.update({k: evaluation["plain"][k] for k in ("converged", "mean_return", "mean_offset")})
     gov = evaluation.get("governor", {})
-    for k in ("converged", "mean_return", "mean_offset"):
-        m[f"gov_{k}"] = gov.get(k, float("nan"))
+    for key, name in EVAL_METRICS.items():
+        m[name] = evaluation["plain"][key]
+        m[f"gov_{name}"] = gov.get(key, float("nan"))
     m["wall_s"] = time.time() - started
     write_json(os.path.join(trial_dir, "metrics.json"), m)
     return m

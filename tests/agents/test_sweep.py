@@ -121,14 +121,20 @@ def test_rl_trial_through_the_adapter(tmp_path: Path) -> None:
     from agents.sweep.trial import run_trial
 
     hp = {"n_steps": 128, "batch_size": 64, "n_epochs": 1}
-    cfg = trial_from_dict(
-        TINIER, {"algo": "ppo", "rl.timesteps": 256, "rl.hyperparams": hp, "rl.bc_warm_start": True}
-    )
+    over = {
+        "algo": "ppo",
+        "rl.timesteps": 256,
+        "rl.n_envs": 1,
+        "rl.hyperparams": hp,
+        "rl.bc_warm_start": True,
+    }
+    cfg = trial_from_dict(TINIER, over)
     m = run_trial(cfg, str(tmp_path / "t"))
     for name in ARTIFACTS:
         assert (tmp_path / "t" / name).is_file(), name
     model = PPO.load(tmp_path / "t" / "model.zip", device="cpu")
-    assert model.num_timesteps >= 256 and model.n_steps == 128
+    assert model.num_timesteps >= 256 and model.n_steps == 128 and model.n_envs == 1
+    assert list(model.policy.net_arch["pi"]) == [5, 5]  # the trial's net_arch, not the file's [16, 16]
     assert m["bc_samples"] == 4 * 20 and m["thm2_status"] in ("certified", "infeasible", "not_certified")
     assert json.loads((tmp_path / "t" / "trial.json").read_text())["algo"] == "ppo"
 
