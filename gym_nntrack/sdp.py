@@ -7,7 +7,7 @@ Problem form (one sign convention throughout: every block is **positive semidefi
                 y_i >= 0                                   (i in ``nonneg``)
 
 A strict LMI such as the main LMI of Thm 1/2/3 (``M(P, Lam) < 0``) is posed with a margin,
-``-M(P, Lam) - eps I >= 0``; ``P > 0`` becomes ``P - eps I >= 0`` (DESIGN.md section 3,
+``-M(P, Lam) - eps I >= 0``; ``P > 0`` becomes ``P - eps I >= 0`` (docs/design.md section 3,
 "Strictness").
 
 Every block stores its coefficients in a factored, shared-basis form: a basis ``U_k``
@@ -25,7 +25,7 @@ Backends
     Python API directly (no cvxpy compilation). Clarabel's ``PSDTriangleConeT(m)`` takes
     the upper triangle in column-major order with off-diagonal entries scaled by
     ``sqrt(2)``. Fast for small blocks; Clarabel forms a dense ``(m(m+1)/2)^2`` scaling
-    block per PSD cone, which is what makes large LMIs slow (DESIGN.md section 6).
+    block per PSD cone, which is what makes large LMIs slow (docs/design.md section 6).
 :func:`solve_primal_dual` (the default of :func:`solve_lowrank`)
     An infeasible-start primal-dual interior-point method (Nesterov-Todd direction,
     Mehrotra predictor-corrector) whose Schur complement is formed from the same factored
@@ -46,6 +46,7 @@ to use.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -70,11 +71,41 @@ __all__ = [
     "svec_upper_colmajor",
     "unpack_symmetric",
     "lmi_problem_from_structure",
+    "BLAS_THREADS",
+    "blas_limited",
+    "farkas_dual",
 ]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 _SQRT2 = float(np.sqrt(2.0))
+
+#: BLAS threads inside the solvers and the checks (issue 12). The factorisations here are of
+#: matrices with at most a few hundred rows: a second thread gains little even on an idle machine,
+#: and on a loaded one the threads wait for each other (measured: 29 iterations of a 67-row LMI took
+#: 8 s on the shared 2-core machine with OpenBLAS's default of 2 threads)
+BLAS_THREADS = 1
+_F = Callable[..., Any]
+
+
+@functools.cache
+def _threadpools() -> Any:
+    """One :class:`threadpoolctl.ThreadpoolController` (its construction scans the loaded
+    libraries, ~6 ms; a limit on it afterwards costs ~10 us)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def blas_limited(fn: _F) -> _F:
+    """Run ``fn`` with BLAS limited to :data:`BLAS_THREADS` threads (threadpoolctl), restored after."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        with _threadpools().limit(limits=BLAS_THREADS, user_api="blas"):
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 # --------------------------------------------------------------------------- data
@@ -317,6 +348,7 @@ _CLARABEL_STATUS = {
 }
 
 
+@blas_limited
 def solve_clarabel(problem: LMIProblem, settings: dict[str, Any] | None = None) -> SDPResult:
     """Solve with Clarabel's Python API, assembling ``A y + s = b, s in K`` directly.
 
@@ -810,6 +842,7 @@ def _barrier_dimension(problem: LMIProblem) -> int:
     return int(sum(b.size for b in problem.blocks) + problem.nonneg.size)
 
 
+@blas_limited
 def solve_lowrank(  # noqa: C901 -- one interior-point loop; its safeguards read best in sequence
     problem: LMIProblem,
     y0: ArrayLike | None = None,
@@ -1178,6 +1211,7 @@ _MARGIN_RULE_GAP = 1e-5
 _MARGIN_RULE_FACTOR = 1.5
 
 
+@blas_limited
 def solve_primal_dual(
     problem: LMIProblem,
     tol_gap_rel: float = 1e-6,
@@ -1186,6 +1220,7 @@ def solve_primal_dual(
     proof_radius: float = 1e8,
     multiplier_penalty: float = 1e-8,
     margin_rule: Callable[[FloatArray], float] | None = None,
+    keep_dual: bool = False,
 ) -> SDPResult:
     """Infeasible-start primal-dual interior-point method on the factored data (Nesterov-Todd
     direction, Mehrotra predictor-corrector).
@@ -1227,6 +1262,10 @@ def solve_primal_dual(
     infeasible-start iteration continues on the new data, so one run gives a point optimal for
     the final margin, reported as ``info["margin"]`` (``info["margin_updates"]`` the number of
     raises). The margin only grows: a solution is still feasible for every smaller one.
+
+    ``keep_dual``: on ``"infeasible"``, ``info["dual"]`` holds the dual iterate ``X / tr X`` per
+    block of the problem (a list in block order; the sign constraints as ``info["dual_sign"]``),
+    the raw material of a Farkas certificate (:func:`farkas_dual`).
     """
     if problem.logdet_blocks:
         raise ValueError("the primal-dual method does not handle log-det objectives")
@@ -1296,6 +1335,9 @@ def solve_primal_dual(
             status = "infeasible"  # X / tr X proves it for every |y| <= proof_radius
             info["infeasibility_radius"] = proof_radius
             info["infeasibility_bound"] = (-dobj + proof_radius * float(np.linalg.norm(AX))) / trX
+            if keep_dual:
+                info["dual"], info["dual_sign"] = _dual_blocks(D, [x / trX for x in X])
+                info["pd_data"] = D
             break
         try:
             scal = [
@@ -1329,6 +1371,93 @@ def solve_primal_dual(
     return SDPResult(
         y, status, iters, time.perf_counter() - t_start, 0.0, problem.objective(y), "primal-dual", info
     )
+
+
+def _project_ray(
+    D: _PDData, Xs: list[FloatArray], target: FloatArray | None = None, rounds: int = 30
+) -> list[FloatArray]:
+    """A point near the dual iterate ``Xs`` in the PSD cones with ``A(X)`` close to ``target``.
+
+    Alternating projections: onto the affine set ``A(X) = target`` (``X - A*(z)``,
+    ``A A* z = A(X) - target``: the Schur complement with identity scaling) and onto the cones
+    (negative eigenvalues clipped), ending in the cones. Nothing here is trusted: the independent
+    check decides whether the point proves infeasibility.
+    """
+    t = np.zeros(D.n) if target is None else target
+    ident = [
+        np.ones_like(x) if x.ndim == 1 else np.broadcast_to(np.eye(x.shape[-1]), x.shape).copy() for x in Xs
+    ]
+    try:
+        cf = sla.cho_factor(D.schur(ident), check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return Xs
+    out = Xs
+    for _ in range(rounds):
+        z = sla.cho_solve(cf, D.a_op(out) - t, check_finite=False)
+        out = [_clip_psd(x - c) for x, c in zip(out, D.astar(z, False), strict=True)]
+    return out
+
+
+def _clip_psd(x: FloatArray) -> FloatArray:
+    """Nearest point of the PSD cone (batched matrices) or of the non-negative orthant (vectors)."""
+    if x.ndim == 1:
+        return np.maximum(x, 0.0)
+    S = 0.5 * (x + np.swapaxes(x, -1, -2))
+    w, V = np.linalg.eigh(S)
+    return (V * np.maximum(w, 0.0)[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def _dual_blocks(D: _PDData, Xs: list[FloatArray]) -> tuple[list[FloatArray], FloatArray]:
+    """The dual iterate per block of the problem (undo the factored/grouped order of ``_PDData``)."""
+    out: list[FloatArray | None] = [None] * len(D.pb.blocks)
+    for k, x in zip(D.factored, Xs, strict=False):
+        out[k] = x
+    for gr, x in zip(D.groups, Xs[len(D.factored) :], strict=False):
+        for j, k in enumerate(gr.index):
+            out[k] = x[j]
+    return [np.asarray(x) for x in out], np.asarray(Xs[-1])
+
+
+def farkas_dual(
+    problem: LMIProblem, max_iter: int = 100, proof_radius: float = 1e10, delta: float = 1e-11
+) -> tuple[list[FloatArray], dict[str, Any]] | None:
+    """A candidate Farkas certificate of infeasibility of ``problem``'s constraints.
+
+    Runs :func:`solve_primal_dual` on the feasibility problem (objective dropped, no multiplier
+    penalty); when it detects infeasibility, returns the normalised dual iterate per block
+    (interior, so strictly positive definite) and the run's info, else ``None``. A candidate
+    only: the caller checks it independently (:func:`gym_nntrack.lmi.farkas_check`).
+    """
+    feas = dataclasses.replace(problem, c=np.zeros_like(problem.c))
+    res = solve_primal_dual(
+        feas, max_iter=max_iter, multiplier_penalty=0.0, keep_dual=True, proof_radius=proof_radius
+    )
+    if res.status != "infeasible" or "dual" not in res.info:
+        return None
+    D: _PDData = res.info.pop("pd_data")
+    # the ray's residual A(X) pushed to zero (the signs the Farkas argument needs then come from
+    # the interior duals of ``P >= p_min I`` and ``lambda >= 0``, where they are not too small)
+    Xs = _order_blocks(D, res.info["dual"], res.info["dual_sign"])
+    # target -delta (not 0) at the diagonal of P and at every multiplier: C_P <= -delta I and
+    # c_lam <= -delta even where those duals vanish, so rounding cannot flip the signs
+    target = np.zeros(D.n)
+    a_idx, b_idx = _sym_index(int(problem.meta["n_xt"]))
+    jP = np.arange(problem.slices["P"].start, problem.slices["P"].stop)
+    target[jP] = np.where(a_idx == b_idx, -delta, 0.0)
+    target[problem.nonneg] = -delta
+    duals, _ = _dual_blocks(D, _project_ray(D, Xs, target))
+    info = {k: v for k, v in res.info.items() if isinstance(v, (int, float, str, bool))}
+    info.update(iterations=res.iterations, solve_time_s=res.solve_time)
+    return duals, info
+
+
+def _order_blocks(D: _PDData, per_block: list[FloatArray], sign: FloatArray) -> list[FloatArray]:
+    """Inverse of :func:`_dual_blocks`: per-block matrices to ``_PDData``'s order."""
+    Xs: list[FloatArray] = [per_block[k] for k in D.factored]
+    for gr in D.groups:
+        Xs.append(np.stack([per_block[k] for k in gr.index]))
+    Xs.append(sign)
+    return Xs
 
 
 # ------------------------------------------------------- the paper's LMI (Thm 1/2/3)
@@ -1373,7 +1502,7 @@ def lmi_problem_thm2(
 ) -> LMIProblem:
     """The LMIs of Thm 1/2 (and Thm 3) in factored form, objective ``min trace P [+ w trace Q]``.
 
-    Main LMI (paper eq. LMI / LMI_local, DESIGN.md section 3), posed as
+    Main LMI (paper eq. LMI / LMI_local, docs/design.md section 3), posed as
     ``-M(P, Lam) - eps I >= 0`` with::
 
         M = G' P G - E' P E + R_phi' [[-2 diag(ab) Lam, diag(a+b) Lam], [., -2 Lam]] R_phi
@@ -1388,7 +1517,7 @@ def lmi_problem_thm2(
     nearly linear neurons, ``a_j ~ b_j``). Further blocks: ``P - p_min I >= 0``
     and, for each region row ``h_j``, ``[[d_j^2, h_j], [h_j', blkdiag(P, Q)]] >= 0``
     (eq. LMI_RoA; with rows wider than ``n_xt`` the extra columns belong to ``Q``, Thm 3's
-    eq. LMI_RoA_2 with the corrected row of DESIGN.md section 3, and ``Q - eps I >= 0`` is
+    eq. LMI_RoA_2 with the corrected row of docs/design.md section 3, and ``Q - eps I >= 0`` is
     added). Without ``region_rows`` this is Thm 1 (use global sectors and ``p_min = 1``,
     the normalisation of the homogeneous problem).
 
@@ -1622,7 +1751,7 @@ class _ConicForm:
 class StructureSDP:
     """The SDP of Thm 1/2/3 for one :class:`gym_nntrack.lmi.LMIStructure`, without cvxpy.
 
-    The same problem as :class:`gym_nntrack.lmi.LMIProblem` (DESIGN.md section 3; variables
+    The same problem as :class:`gym_nntrack.lmi.LMIProblem` (docs/design.md section 3; variables
     ``P``, ``Lambda`` (, ``Q``), main LMI ``<= -eps I``, ``P >= eps I`` (Thm 1: ``>= I``),
     ``Q >= q_min I``, region blocks ``[[d_j^2 / c, h_j], [h_j', blkdiag(P, Q)]] >= 0`` in the
     scaled variables ``c (P, Q, Lambda)``, ``c = min(d)^2``), with the same :meth:`solve`
@@ -1824,6 +1953,7 @@ class StructureSDP:
         )
 
     # ------------------------------------------------------------------ solve
+    @blas_limited
     def solve(
         self,
         sectors: Any,

@@ -19,6 +19,7 @@ built once (:mod:`gym_nntrack.governor.scalar`), the vector one in
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -141,7 +142,7 @@ class ReferenceGovernor:
             raise ValueError(
                 "the certificate uses the paper's Thm 3 sectors (chords about v*(r_nom) only), which "
                 "are not sound for references r != r_nom; the governor needs sectors='sound' or "
-                "'sound-tight' (see DESIGN.md section 3)"
+                "'sound-tight' (see docs/design.md section 3)"
             )
         certificate.verify()  # never trust a status string: re-check from network and plant
         loop = certificate.loop
@@ -327,14 +328,31 @@ class ReferenceGovernor:
         ValueError
             On wrong shapes or NaN/inf in ``xt``, ``r`` or ``previous``.
         """
-        xt_a = self._check_xt(xt, batch=False)
-        r_a = self._check_r(r, "reference r", batch=False)
+        if (  # the screen first, on float arrays of the right shapes (NaN/inf fail it)
+            self.theorem == "reference-set"
+            and type(xt) is np.ndarray
+            and type(r) is np.ndarray
+            and xt.shape == (self.n_xt,)
+            and r.shape == (self.n_r,)
+            and xt.dtype == np.float64
+            and r.dtype == np.float64
+        ):
+            with np.errstate(invalid="ignore", over="ignore"):
+                lev = self._request_level(xt, r)
+            if lev <= _SCREEN:
+                return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True)
+            screened = math.isfinite(lev)  # a finite level: xt and r are finite (P > 0)
+        else:
+            screened = False
+        xt_a = xt if screened else self._check_xt(xt, batch=False)
+        r_a = r if screened else self._check_r(r, "reference r", batch=False)
         prev = None if previous is None else self._check_r(previous, "previous reference", batch=False)
         if self.theorem == "global":
             lev = float(self.fn.level(xt_a[None], r_a[None])[0])
             return GovernorResult(r_a, r_a.copy(), False, lev, np.inf, True)
-        lev = np.inf
-        if self.theorem == "reference-set":
+        if not screened:
+            lev = np.inf
+        if self.theorem == "reference-set" and not screened:
             lev = self._request_level(xt_a, r_a)
             if lev <= _SCREEN:
                 return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
