@@ -100,6 +100,39 @@ def speed(steps: int, repeats: int = 3) -> dict[str, float]:
     out = {k: float(np.median(v)) for k, v in rates.items()}
     out["ratio"] = out["native"] / out["dummy"]
     out["ratios_per_repeat"] = [a / b for a, b in zip(rates["native"], rates["dummy"], strict=True)]
+    out.update(env_step_us(repeats))
+    return out
+
+
+def env_step_us(repeats: int) -> dict[str, float]:
+    """The vector step alone (zero actions, ``VecMonitor`` on both), median microseconds per
+    step of all envs, at 8 and 256 envs, alternating native and DummyVecEnv."""
+    import gymnasium as gym
+    import numpy as np
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+    from agents.rl import DEFAULT_ENV_ID
+    from agents.vec_env import make_native_vec_env
+
+    out: dict[str, float] = {}
+    for n_envs, steps in ((8, 2000), (256, 200)):
+        times: dict[str, list[float]] = {"native": [], "dummy": []}
+        for _ in range(repeats):
+            for vec in ("native", "dummy"):
+                if vec == "native":
+                    venv = VecMonitor(make_native_vec_env(DEFAULT_ENV_ID, n_envs, seed=0))
+                else:
+                    venv = VecMonitor(DummyVecEnv([lambda: gym.make(DEFAULT_ENV_ID)] * n_envs))
+                    venv.seed(0)
+                venv.reset()
+                a = np.zeros((n_envs, 1), np.float32)
+                t0 = time.perf_counter()
+                for _ in range(steps):
+                    venv.step_async(a)
+                    venv.step_wait()
+                times[vec].append((time.perf_counter() - t0) / steps * 1e6)
+        for vec, v in times.items():
+            out[f"env_step_us_{vec}_{n_envs}"] = float(np.median(v))
     return out
 
 
