@@ -44,7 +44,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     train = sub.add_parser("train", help="train an NN controller (imitation of the MPC, or RL)")
     tsub = train.add_subparsers(dest="train_command", metavar="KIND")
     train.set_defaults(func=lambda args: (train.print_help(), 2)[1])
+    _register_imitation(tsub)
+    _register_rl(tsub)
+    _register_export(sub)
+    _register_evaluate(sub)
 
+
+def _register_imitation(tsub: argparse._SubParsersAction) -> None:
+    """``train imitation``: behaviour cloning of the MPC, optionally certified."""
     im = tsub.add_parser("imitation", help="behaviour cloning (optionally DAgger) of the tracking MPC")
     _common(im)
     im.add_argument("-o", "--output", required=True, metavar="MODEL.zip", help="PPO model holding the policy")
@@ -83,6 +90,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     im.set_defaults(func=_lazy("train_imitation"))
 
+
+def _register_rl(tsub: argparse._SubParsersAction) -> None:
+    """``train rl``: SB3 with the tuned hyperparameter files, optionally certified."""
     rl = tsub.add_parser(
         "rl",
         help="reinforcement learning with Stable-Baselines3 (tuned defaults per algorithm)",
@@ -192,6 +202,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     rl.add_argument("--verbose", type=int, default=0, help="SB3 verbosity (default 0)")
     rl.set_defaults(func=_lazy("train_rl"))
 
+
+def _register_export(sub: argparse._SubParsersAction) -> None:
+    """``export``: an SB3 model to a network ``.npz``, exactly."""
     ex = sub.add_parser("export", help="export an SB3 model .zip exactly to a network .npz")
     ex.add_argument("model", metavar="MODEL.zip", help="saved PPO/A2C/SAC/TD3 model (algorithm detected)")
     ex.add_argument("-o", "--output", required=True, metavar="NET.npz")
@@ -202,6 +215,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("--trust-model", action="store_true", help=_TRUST_HELP)
     ex.set_defaults(func=_lazy("export"))
 
+
+def _register_evaluate(sub: argparse._SubParsersAction) -> None:
+    """``evaluate``: tracking metrics of a model, a network or a baseline."""
     ev = sub.add_parser(
         "evaluate",
         help="tracking metrics of a model .zip, a network .npz, 'default', 'mpc' or 'lqr'",
