@@ -4,7 +4,7 @@ A :class:`Certificate` holds everything needed to check it again without any sol
 plant, the integrator gain, the network (with its input maps and hash), ``d``, the sectors
 and boxes with the rule that produced them, ``P`` (and ``Q`` for Thm 3) and ``Lambda``.
 :meth:`Certificate.verify` rebuilds the steady state, the boxes, the sectors and the LMIs in
-numpy from the stored network and plant and checks them (DESIGN.md section 3, "Strictness").
+numpy from the stored network and plant and checks them (docs/design.md section 3, "Strictness").
 
 Certified sets (paper section 3):
 
@@ -736,10 +736,10 @@ class Certificate:
         ``lambda``, ``d``, ``reference``, ``r_nom``, ``x_star``, ``rho``, ``sectors``, ``alpha``,
         ``beta``, ``boxes``. Derived fields, recomputed here and refused on a mismatch:
         ``certified``, ``reference_range``, ``network_sha256``, ``trace_P``, ``log_det_P``,
-        ``fingerprint_sha256`` and (when the matrices pass the checks) ``margins``, which are
-        then replaced by the recomputed values. Informational only (never trusted, never part
-        of a claim): ``reason``, ``objective``, ``q_weight``, ``eps``, ``solver``,
-        ``solve_time_s``, ``time_s``.
+        ``fingerprint_sha256`` and (when the matrices pass the checks) ``margins`` (all but the
+        error bounds compared), which are then replaced by the recomputed values.
+        Informational only (never trusted, never part of a claim): ``reason``, ``objective``,
+        ``q_weight``, ``eps``, ``solver``, ``solve_time_s``, ``time_s``.
 
         Raises
         ------
@@ -780,8 +780,10 @@ class Certificate:
                 fresh = cert._check()
             except CertificateError:
                 raise
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-                raise CertificateError(f"the certificate cannot be checked: {exc}") from exc
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError, AssertionError, TypeError) as exc:
+                raise CertificateError(
+                    f"the certificate cannot be checked: {exc or type(exc).__name__}"
+                ) from exc
             _same_margins(cert.margins, fresh)
             cert.margins = fresh
         _check_derived(cert, data)
@@ -844,6 +846,10 @@ class Certificate:
             default = {"q_weight": 1.0, "eps": 0.0, "time_s": float("nan"), "rho": None}[name]
             val = data.get(name, default)
             fields[name] = None if val is None else _scalar(val, name)
+        needs = {"local": ("reference",), "reference-set": ("r_nom",)}.get(fields["theorem"], ())
+        for name in needs:
+            if fields[name] is None:
+                raise CertificateFormatError(f"a {fields['theorem']} certificate needs the field {name!r}")
         margins = _typed(data, "margins", dict, {})
         fields["margins"] = {str(k): _scalar(v, f"margins.{k}") for k, v in margins.items()}
         try:
@@ -989,6 +995,8 @@ def _dec(obj: Any, name: str = "value") -> Any:
 
 def _scalar(obj: Any, name: str) -> float:
     arr = _dec(obj, name)
+    if arr is None:
+        raise CertificateFormatError(f"certificate field {name!r} must be a number, got null")
     if arr.ndim != 0:
         raise CertificateFormatError(f"certificate field {name!r} must be one number, got shape {arr.shape}")
     return float(arr)
@@ -1034,12 +1042,15 @@ def _close(a: Any, b: Any) -> bool:
 
 
 def _same_margins(stored: dict[str, float], fresh: dict[str, float]) -> None:
-    """Stored margins must be the recomputed ones (up to rounding across platforms)."""
+    """Stored margins must be the recomputed ones (up to rounding across platforms).
+
+    Compared: every key both have except the floating-point error bounds (``*error_bound``),
+    whose formulas may be refined between versions; the loaded certificate then carries the
+    fresh values only (stored keys the checks do not compute are dropped).
+    """
     for key, val in stored.items():
-        if key not in fresh:
-            raise CertificateFormatError(
-                f"certificate field 'margins' has {key!r}, which the checks do not compute"
-            )
+        if key not in fresh or key.endswith("error_bound"):
+            continue
         ref = fresh[key]
         if not np.isclose(val, ref, rtol=1e-6, atol=1e-9 * max(1.0, abs(ref))):
             raise CertificateFormatError(
