@@ -154,3 +154,15 @@ def test_penalty_hook_attached_once_from_a_certified_start() -> None:
     opt = model.policy.optimizer
     # the one handle kept is removed at the end: a second attached hook would still be there
     assert len(opt._optimizer_step_pre_hooks) == 0
+
+
+def test_governor_inside_the_native_training_env_is_found() -> None:
+    from agents import rl
+
+    net = default_network()
+    cert = certify(net, theorem="reference-set")
+    venv = rl.make_vec_env(rl.TrainConfig(algo="ppo", certificate=cert, governor_network=net), 2, 0)
+    (gov,) = find_governors(venv)  # VecMonitor -> native adapter -> vector governor
+    other = Network(net.weights, (net.biases[0] + 0.01, *net.biases[1:]), net.activations, net.Hx, net.Hr)
+    with pytest.raises(CertificateMismatchError, match="hash"):
+        switch_governor(gov, certify(other, theorem="reference-set"), net)
