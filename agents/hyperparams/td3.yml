@@ -4,7 +4,8 @@
 # (Gaussian action noise std 0.1, learning_starts 1000, SB3's defaults otherwise: lr 1e-3,
 # batch 256, train_freq = gradient_steps = 1). Changed for this task: gamma 0.98 (as the PPO
 # and SAC files: a 1 s horizon), buffer 200000, a [64, 64] actor and [256, 256] critics.
-# Measured: benchmarks/bench_rl.py, benchmarks/results_rl.md.
+# NOT TUNED TO A TARGET: measured on the v1 task (seed 0, 20 evaluation episodes), 0 % converged
+# after 30k steps (return 88 of ~500); benchmarks/results_rl.md.
 gym_nntrack/PendulumTracking-v1: &tracking
   n_envs: 1
   n_timesteps: !!float 5e4
