@@ -92,6 +92,8 @@ def speed(steps: int, repeats: int = 3) -> dict[str, float]:
 
     torch.set_num_threads(1)
     rates: dict[str, list[float]] = {"native": [], "dummy": []}
+    for vec in ("native", "dummy"):  # warm-up, untimed (imports, first allocations)
+        train(TrainConfig(total_timesteps=2048, n_envs=8, vec_env=vec, seed=0))
     for _ in range(repeats):
         for vec in ("native", "dummy"):
             t0 = time.perf_counter()
@@ -155,6 +157,18 @@ def table(runs: list[dict[str, Any]], base: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def print_speed(s: dict[str, Any]) -> None:
+    """The speed section's lines."""
+    per = ", ".join(f"{r:.2f}" for r in s["ratios_per_repeat"])
+    print(
+        f"PPO, 8 envs: native {s['native']:.0f} steps/s, DummyVecEnv {s['dummy']:.0f} steps/s, "
+        f"ratio {s['ratio']:.2f} (per repeat: {per})"
+    )
+    for n in (8, 256):
+        nat, dum = s[f"env_step_us_native_{n}"], s[f"env_step_us_dummy_{n}"]
+        print(f"vector step alone, {n} envs: native {nat:.0f} us, DummyVecEnv {dum:.0f} us, {dum / nat:.1f}x")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--algos", default="ppo,sac")
@@ -166,11 +180,7 @@ def main() -> None:
     p.add_argument("--speed-only", action="store_true", help="only the native-vs-DummyVecEnv PPO speed")
     args = p.parse_args()
     if args.speed_only:
-        s = speed(args.speed_steps)
-        print(
-            f"PPO, 8 envs: native {s['native']:.0f} steps/s, DummyVecEnv {s['dummy']:.0f} steps/s, "
-            f"ratio {s['ratio']:.2f} (per repeat: {', '.join(f'{r:.2f}' for r in s['ratios_per_repeat'])})"
-        )
+        print_speed(speed(args.speed_steps))
         return
     algos = [a for a in args.algos.split(",") if a]
     t0 = time.perf_counter()
@@ -194,11 +204,7 @@ def main() -> None:
     for r in runs:
         print(r["algo"], r["seed"], " ".join(f"{c['steps']}:{100 * c['converged']:.0f}%" for c in r["curve"]))
     if "speed" in result:
-        s = result["speed"]
-        print(
-            f"PPO, 8 envs: native {s['native']:.0f} steps/s, DummyVecEnv {s['dummy']:.0f} steps/s, "
-            f"ratio {s['ratio']:.2f}"
-        )
+        print_speed(result["speed"])
 
 
 if __name__ == "__main__":
