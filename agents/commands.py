@@ -39,6 +39,26 @@ _TRUST_HELP = (
 )
 
 
+def _certificate_args(p: argparse.ArgumentParser) -> None:
+    """The certificate asked for by ``--certified`` (imitation and RL alike)."""
+    p.add_argument(
+        "--theorem",
+        choices=("local", "reference-set"),
+        default="reference-set",
+        help="--certified: Thm 2 (local, r = 0) or Thm 3 (reference-set, r_nom = 0) (default: reference-set)",
+    )
+    p.add_argument(
+        "--d", type=float, default=0.345, help="--certified: first-layer box half-width (default 0.345)"
+    )
+    p.add_argument(
+        "--objective",
+        choices=("trace", "range"),
+        default="trace",
+        help="--certified: objective (default trace)",
+    )
+    p.add_argument("--target-range", type=float, default=None, help="--certified: Thm 3 half-range to reach")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``train`` (with ``imitation`` and ``rl``), ``export`` and ``evaluate``."""
     train = sub.add_parser("train", help="train an NN controller (imitation of the MPC, or RL)")
@@ -68,22 +88,7 @@ def _register_imitation(tsub: argparse._SubParsersAction) -> None:
     im.add_argument("--no-progress", action="store_true", help="no progress bars")
     im.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: tiny networks)")
     im.add_argument("--certified", action="store_true", help="certified BC: every emitted policy certified")
-    im.add_argument(
-        "--theorem",
-        choices=("local", "reference-set"),
-        default="reference-set",
-        help="--certified: Thm 2 (local) or Thm 3 (reference-set) (default: reference-set)",
-    )
-    im.add_argument(
-        "--d", type=float, default=0.345, help="--certified: first-layer box half-width (default 0.345)"
-    )
-    im.add_argument(
-        "--objective",
-        choices=("trace", "range"),
-        default="trace",
-        help="--certified: objective (default trace)",
-    )
-    im.add_argument("--target-range", type=float, default=None, help="--certified: Thm 3 half-range to reach")
+    _certificate_args(im)
     im.add_argument("--checkpoint-dir", metavar="DIR", help="--certified: certified checkpoints, best, final")
     im.add_argument(
         "--init-network", metavar="NET.npz", help="--certified: start from this network ('default')"
@@ -179,24 +184,7 @@ def _register_rl(tsub: argparse._SubParsersAction) -> None:
         "updates), and the final model, the checkpoints and the best model get a verified NET.npz and "
         "NET.cert.json beside them; exit 1 when no policy could be certified",
     )
-    rl.add_argument(
-        "--theorem",
-        choices=("local", "reference-set"),
-        default="reference-set",
-        help="--certified: Thm 2 (local, r = 0) or Thm 3 (reference-set, r_nom = 0) (default: reference-set)",
-    )
-    rl.add_argument(
-        "--d", type=float, default=0.345, help="--certified: first-layer box half-width (default 0.345)"
-    )
-    rl.add_argument(
-        "--objective",
-        choices=("trace", "range"),
-        default="trace",
-        help="--certified: objective (default trace)",
-    )
-    rl.add_argument(
-        "--target-range", type=float, default=None, help="--certified: Thm 3 half-range to steer to"
-    )
+    _certificate_args(rl)
     rl.add_argument("--no-progress", action="store_true", help="no progress bar")
     rl.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: tiny networks)")
     rl.add_argument("--verbose", type=int, default=0, help="SB3 verbosity (default 0)")

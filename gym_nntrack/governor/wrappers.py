@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.governor.core import GovernorResult, ReferenceGovernor
-from gym_nntrack.governor.matching import check_certificate
+from gym_nntrack.governor.matching import _check_chain, check_certificate
 
 __all__ = ["ReferenceGovernorWrapper", "VectorReferenceGovernorWrapper"]
 
@@ -30,18 +30,6 @@ _HOOKS = (
     "set_applied_reference",
     "set_requested_reference",
 )
-
-
-def _check_chain(env: gym.Env) -> None:
-    """The governed observation comes from the unwrapped env: no observation wrapper below."""
-    e: Any = env
-    while isinstance(e, gym.Wrapper):
-        if isinstance(e, gym.ObservationWrapper):
-            raise ValueError(
-                f"{type(e).__name__} transforms observations below the governor; put observation "
-                "wrappers above ReferenceGovernorWrapper"
-            )
-        e = e.env
 
 
 def _check_hooks(base: Any) -> None:
