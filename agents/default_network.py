@@ -38,7 +38,7 @@ Clarabel, k_xi = 1, d = 0.345 unless said; ``--check`` re-certifies):
 Other seeds of the same recipe (0-5, measured with the solver settings of the time): Thm 2
 certified for 1, 2, 3, 5 and not for 0, 4 (the solver ended ``optimal_inaccurate``, which is
 not a certificate); with the ``range`` objective the certified Thm 3 ranges were 0.65-0.74.
-Re-measured with Clarabel at 1e-7 (``certify._LADDER``): seeds 0 and 4 certify Thm 2 at the
+Re-measured with Clarabel at 1e-7 (``certify.LADDER``): seeds 0 and 4 certify Thm 2 at the
 first attempt, but not Thm 3 at d = 0.345 (trace objective; seed 0 every solve inexact, seed 4
 numerical errors). Seed 5 is the one whose Thm 3
 certificate with the paper's trace objective also contains [-0.2, 0.2].

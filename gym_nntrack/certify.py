@@ -30,7 +30,8 @@ import dataclasses
 import functools
 import time
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -64,6 +65,8 @@ __all__ = [
     "SOLVERS",
     "DEFAULT_SOLVER",
     "AUTO_LOWRANK_ABOVE",
+    "Attempt",
+    "LADDER",
     "optimize_d_search",
     "D_SCORES",
 ]
@@ -92,18 +95,39 @@ _CACHE_SIZE = 16
 #: decided by the independent verification, never by this tolerance; a 1e-7 relative gap
 #: changes trace P by less than the digits reported
 _CLARABEL_TOLERANCES: dict[str, float] = {"tol_feas": 1e-7, "tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7}
-#: solve attempts (scaled variables?, margin factor, re-centring slack, extra Clarabel settings):
-#: numerically hard instances get shorter steps, a re-centred point (objective within 0.1 % of
-#: the optimum, largest extra margin), the other scaling and more head-room; every attempt is
-#: verified independently. ``solver_options`` of the caller override the settings of every rung
-_LADDER: tuple[tuple[bool, float, float | None, dict[str, float]], ...] = (
-    (True, 1.0, None, {}),
-    (False, 1.0, None, {}),
-    (True, 1.0, None, {"max_step_fraction": 0.95}),
-    (True, 1.0, 1e-3, {}),
-    (False, 1.0, 1e-3, {}),
-    (True, 30.0, 1e-3, {}),
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One rung of the retry ladder :data:`LADDER`: how a solve is attempted.
+
+    Attributes
+    ----------
+    scaled : solve in scaled variables (Clarabel's equilibration of the direct assembly)
+    margin : factor on the LMI margin ``eps`` (more head-room for the independent check)
+    recenter : re-centring slack (objective within this fraction of the optimum, largest extra
+        margin), or None
+    settings : extra Clarabel settings of this rung (the caller's ``solver_options`` override them)
+    """
+
+    scaled: bool
+    margin: float = 1.0
+    recenter: float | None = None
+    settings: Mapping[str, float] = field(default_factory=dict)
+
+
+#: solve attempts: numerically hard instances get shorter steps, a re-centred point, the other
+#: scaling and more head-room; every attempt is verified independently
+LADDER: tuple[Attempt, ...] = (
+    Attempt(scaled=True),
+    Attempt(scaled=False),
+    Attempt(scaled=True, settings={"max_step_fraction": 0.95}),
+    Attempt(scaled=True, recenter=1e-3),
+    Attempt(scaled=False, recenter=1e-3),
+    Attempt(scaled=True, margin=30.0, recenter=1e-3),
 )
+#: the extra rung of the lowrank backend (a larger margin, see :func:`_solve_once`)
+LOWRANK_EXTRA = Attempt(scaled=True, margin=300.0)
 _THEOREM_NAMES = {"global": "Thm 1", "local": "Thm 2", "reference-set": "Thm 3"}
 
 
@@ -486,13 +510,14 @@ def _solve_once(  # noqa: C901 -- temporary: issue 14 splits certify by theorem 
     last: Certificate | None = None
     tried: set[tuple[bool, float]] = set()
     farkas_tried = False
-    ladder = _LADDER
+    ladder = LADDER
     if isinstance(prob, StructureSDP) and not prob.recentres:
         # no re-centring step: instead, one more attempt with a larger margin (its multipliers,
         # and so the floating-point error bound of the check, are larger than Clarabel's)
-        ladder = _LADDER + ((True, 300.0, None, {}),)
+        ladder = LADDER + (LOWRANK_EXTRA,)
     lowrank = isinstance(prob, StructureSDP) and not prob.recentres
-    for attempt, (scaled, mult, recenter, settings) in enumerate(ladder):
+    for attempt, rung in enumerate(ladder):
+        scaled, mult, recenter, settings = rung.scaled, rung.margin, rung.recenter, dict(rung.settings)
         if limits.expired():
             failures.append(limits.TIME_LIMIT_REASON)
             last = last or Certificate(
