@@ -10,11 +10,13 @@ from gym_nntrack.certificate import Certificate, CertificateError
 from gym_nntrack.certify import certify
 from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
 from gym_nntrack.governor import ReferenceGovernor, ReferenceGovernorWrapper, VectorReferenceGovernorWrapper
+from gym_nntrack.lmi import Theorem
 from gym_nntrack.loop import SteadyState, TrackingLoop, input_maps, integral_lqr
 from gym_nntrack.network import Network, NetworkFormatError, default_network
 from gym_nntrack.plant import Plant, pendulum
 
 __all__ = [
+    "Theorem",
     "__version__",
     "Activation",
     "certify",

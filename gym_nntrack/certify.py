@@ -43,10 +43,10 @@ from gym_nntrack.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certi
 from gym_nntrack.lmi import (
     DEFAULT_EPS,
     OBJECTIVES,
-    THEOREMS,
     LMIProblem,
     LMISolution,
     LMIStructure,
+    Theorem,
     farkas_check,
     lmi_structure,
     region_error_bound,
@@ -128,7 +128,6 @@ LADDER: tuple[Attempt, ...] = (
 )
 #: the extra rung of the lowrank backend (a larger margin, see :func:`_solve_once`)
 LOWRANK_EXTRA = Attempt(scaled=True, margin=300.0)
-_THEOREM_NAMES = {"global": "Thm 1", "local": "Thm 2", "reference-set": "Thm 3"}
 
 
 @functools.cache
@@ -348,8 +347,7 @@ def _certify(  # noqa: C901 -- temporary: issue 14 splits it into per-theorem se
 ) -> Certificate:
     """:func:`certify` inside its deadline (arguments as there)."""
     t_start = time.perf_counter()
-    if theorem not in THEOREMS:
-        raise ValueError(f"unknown theorem {theorem!r}; use one of {', '.join(THEOREMS)}")
+    theorem = Theorem.parse(theorem)
     if sectors not in SECTOR_CHOICES:
         raise ValueError(f"unknown sectors {sectors!r}; use 'sound', 'paper' or 'sound-tight'")
     if sectors == "sound-tight" and theorem != "reference-set":
@@ -495,7 +493,7 @@ def _solve_once(  # noqa: C901 -- temporary: issue 14 splits certify by theorem 
     ``rho`` (sound-tight Thm 3 only): radius of the reference ball the sectors assume; the
     solve then imposes ``Q >= (1 + 1e-6) / rho^2 I``.
     """
-    name = _THEOREM_NAMES[base["theorem"]]
+    name = Theorem.parse(base["theorem"]).label
     cvxpy_solver = {"solver": "CLARABEL"} if isinstance(prob, LMIProblem) else {}
     if rho is not None:
         sec = make_sectors(d, rho)  # type: ignore[call-arg]

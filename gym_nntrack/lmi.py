@@ -26,6 +26,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Any, Literal
 
 import numpy as np
@@ -52,9 +53,53 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-Theorem = Literal["global", "local", "reference-set"]
 Objective = Literal["trace", "logdet", "range"]
-THEOREMS: tuple[str, ...] = ("global", "local", "reference-set")
+
+
+class Theorem(str, Enum):
+    """The paper's three certificates (a string type: ``Theorem.LOCAL == "local"``).
+
+    - ``GLOBAL``: Thm 1, global exponential stability (global sectors);
+    - ``LOCAL``: Thm 2, local stability of one reference's steady state, with an ellipsoidal
+      region of attraction (sectors over the first-layer box about ``v*``);
+    - ``REFERENCE_SET``: Thm 3, local stability for a set of references about ``r_nom``.
+
+    Members compare, hash, format and serialise as their values, so the strings used in the
+    JSON format, on the command line and in ``certify(theorem="local")`` stay valid.
+    """
+
+    GLOBAL = "global"
+    LOCAL = "local"
+    REFERENCE_SET = "reference-set"
+
+    __hash__ = str.__hash__
+
+    def __str__(self) -> str:
+        return str.__str__(self)
+
+    __format__ = str.__format__
+
+    @property
+    def label(self) -> str:
+        """``"Thm 1"``, ``"Thm 2"`` or ``"Thm 3"``."""
+        return {"global": "Thm 1", "local": "Thm 2", "reference-set": "Thm 3"}[self.value]
+
+    @classmethod
+    def parse(cls, value: str | Theorem) -> Theorem:
+        """``value`` as a :class:`Theorem`.
+
+        Raises
+        ------
+        ValueError
+            Naming the unknown value and the known ones.
+        """
+        try:
+            return cls(value)
+        except ValueError:
+            raise ValueError(f"unknown theorem {value!r}; use one of {', '.join(THEOREMS)}") from None
+
+
+THEOREMS: tuple[str, ...] = tuple(t.value for t in Theorem)
 OBJECTIVES: tuple[str, ...] = ("trace", "logdet", "range")
 
 #: default margin of the main LMI (``<= -eps I``) and of ``P >= p_min I``
