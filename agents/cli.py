@@ -209,23 +209,21 @@ def _certified_callback(args: argparse.Namespace) -> Any:
 
 def train_rl(args: argparse.Namespace) -> int:
     """Train PPO / SAC / TD3 on the tracking env and save the model (atomically)."""
-    from agents.rl import resolve_hyperparams, train
+    from agents.rl import train
 
     out = _check_out(args.output, ".zip")
     if args.torch_threads < 1:
         raise UsageError("--torch-threads must be positive")
     config = _rl_config(args)
-    config.validate()
-    hp = resolve_hyperparams(config)  # unknown keys fail here, before anything is built
-    model = train(config)
+    model = train(config)  # validates the config, the hyperparameters and env kwargs first
     if config.certified is not None and not _save_certified(config.certified, model, out):
         return 1
     if config.certified is None:
         _save_model(model, out)
     where = f"; logs in {config.log_dir}" if config.log_dir else ""
     print(
-        f"trained {args.algo} on {config.env_id} for {hp['n_timesteps']} steps "
-        f"({hp['n_envs']} envs); saved {out}{where}"
+        f"trained {args.algo} on {config.env_id} for {model.num_timesteps} steps "
+        f"({model.n_envs} envs); saved {out}{where}"
     )
     return 0
 

@@ -16,7 +16,7 @@ import contextlib
 import json
 import os
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
 import numpy as np
@@ -203,8 +203,7 @@ def resolve_hyperparams(config: TrainConfig) -> dict[str, Any]:
     ``n_timesteps`` / ``n_envs`` set from the config where it gives them (validated)."""
     from agents import hyperparams as hpm
 
-    base_id = config.env_id
-    hp = hpm.load(config.algo, base_id, config.hyperparams_file)
+    hp = hpm.load(config.algo, config.env_id, config.hyperparams_file)
     hp = hpm.apply_overrides(hp, config.hyperparams)
     if config.total_timesteps is not None:
         hp["n_timesteps"] = config.total_timesteps
@@ -313,18 +312,15 @@ def _callbacks(config: TrainConfig, n_envs: int) -> list[Any]:
 def _write_config(config: TrainConfig, hp: dict[str, Any]) -> None:
     """``log_dir/config.json``: the resolved run (hyperparameters, env kwargs, seed)."""
     assert config.log_dir is not None
+    from gym_nntrack._atomic import atomic_write
+
     skip = {"bc_policy", "certificate", "governor_network", "callbacks", "certified"}
-    record = {k: v for k, v in asdict(config).items() if k not in skip}
+    record = {f.name: getattr(config, f.name) for f in fields(config) if f.name not in skip}
     record["resolved_hyperparams"] = hp
     record["warm_start"] = config.bc_policy is not None
     record["governor"] = config.certificate is not None
-    path = os.path.join(config.log_dir, "config.json")
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
+    with atomic_write(os.path.join(config.log_dir, "config.json")) as fh:
         json.dump(record, fh, indent=2, default=str)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def train(config: TrainConfig) -> Any:

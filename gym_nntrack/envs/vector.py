@@ -280,7 +280,7 @@ class LinearTrackingVectorEnv(
         self._xt = xt_next
         self._u = u
         self._steps = steps
-        self._prev_done = done if not self._same_step else self._prev_done
+        self._prev_done = done  # all False in SAME_STEP mode (ended rows returned above)
         obs = task.observe(xt_next, self._r_app)
         return obs, rewards, terminated, truncated, self._infos(xt_next, saturated)
 
