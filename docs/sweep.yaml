@@ -53,7 +53,9 @@ space:                       # dotted trial keys -> a list, or one distribution 
 
 search:
   mode: grid                 # grid: lists are grid_search (the product), distributions are drawn num_samples
-                             # times per grid point; random: lists are choice, num_samples draws in all
+                             # times per grid point; random: lists are choice, num_samples draws in all;
+                             # optuna: as random, but Optuna's TPE draws them to optimise select.metric
+                             # (trials failing select.require_certified count as pruned)
   num_samples: 1
   seed: 0                    # the random draws
 

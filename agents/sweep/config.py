@@ -47,6 +47,7 @@ __all__ = [
     "trial_from_dict",
     "ALGOS",
     "DISTRIBUTIONS",
+    "SEARCH_MODES",
 ]
 
 #: trial algorithms: behaviour cloning of the MPC (``agents.imitation``) or RL (``agents.rl``)
@@ -54,6 +55,8 @@ ALGOS = ("bc", "ppo", "sac", "td3")
 #: distributions of the search space -> number of parameters
 DISTRIBUTIONS = {"uniform": 2, "loguniform": 2, "randint": 2, "choice": None}
 THEOREMS = ("local", "reference-set")
+#: ``search.mode`` values (:class:`SearchSettings`)
+SEARCH_MODES = ("grid", "random", "optuna")
 
 
 class SweepConfigError(ValueError):
@@ -181,13 +184,17 @@ class TrialConfig:
 
 @dataclass(frozen=True)
 class SearchSettings:
-    """How the space is searched (Ray Tune's ``BasicVariantGenerator``).
+    """How the space is searched.
 
     Attributes
     ----------
     mode : ``grid``: every list is a ``grid_search`` (the product), distributions are drawn
         ``num_samples`` times per grid point; ``random``: every list is a uniform ``choice``
-        and ``num_samples`` configurations are drawn
+        and ``num_samples`` configurations are drawn (both: Ray Tune's
+        ``BasicVariantGenerator``); ``optuna``: as ``random``, but the draws come from Optuna's
+        TPE sampler through Tune's ``OptunaSearch``, which optimises the ``select`` section's
+        metric (a trial that does not meet ``select.require_certified`` is told to Optuna as
+        pruned: it informs no later draw). Needs ``optuna`` (the ``sweep`` extra).
     num_samples : see ``mode``
     seed : seed of the random draws (reproducible sweeps)
     """
@@ -419,8 +426,8 @@ def _check_space(space: Mapping[str, Any], mode: str) -> None:
         n = DISTRIBUTIONS[dist]
         if not isinstance(args, list) or (n is not None and len(args) != n) or not args:
             raise SweepConfigError(f"space key {key!r}: {dist} takes a list of {n or 'one or more'} values")
-    if mode not in ("grid", "random"):
-        raise SweepConfigError(f"search.mode must be 'grid' or 'random', got {mode!r}")
+    if mode not in SEARCH_MODES:
+        raise SweepConfigError(f"search.mode must be one of {SEARCH_MODES}, got {mode!r}")
 
 
 def _dotted_keys(cls: type, prefix: str = "") -> set[str]:

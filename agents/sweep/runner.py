@@ -23,19 +23,32 @@ from __future__ import annotations
 
 import glob
 import json
+import math
 import os
 import shutil
 import tempfile
 from dataclasses import dataclass, field
 from typing import Any
 
-from agents.sweep.config import SweepConfig, SweepConfigError, trial_from_dict
+from agents.sweep.config import SelectSettings, SweepConfig, SweepConfigError, trial_from_dict
 from agents.sweep.trial import write_json
 
-__all__ = ["run", "SweepResult", "TrialRecord", "param_space", "connect", "expected_trials", "SNAPSHOT"]
+__all__ = [
+    "run",
+    "SweepResult",
+    "TrialRecord",
+    "param_space",
+    "connect",
+    "expected_trials",
+    "search_objective",
+    "SNAPSHOT",
+    "OBJECTIVE",
+]
 
 #: the trial and space sections as the sweep started (``--resume`` refuses a changed file)
 SNAPSHOT = "sweep_config.json"
+#: the metric the searcher optimises (``search.mode: optuna``): :func:`search_objective`
+OBJECTIVE = "search_objective"
 
 
 @dataclass
@@ -100,13 +113,13 @@ def expected_trials(cfg: SweepConfig) -> int:
 
 
 def param_space(cfg: SweepConfig) -> dict[str, Any]:
-    """Tune's ``param_space`` of the space keys (grid: lists -> ``grid_search``; random: ``choice``)."""
+    """Tune's ``param_space`` of the space keys (grid: lists -> ``grid_search``; else ``choice``)."""
     from ray import tune
 
     out: dict[str, Any] = {}
     for key, spec in cfg.space.items():
         if isinstance(spec, list):
-            out[key] = tune.grid_search(spec) if cfg.search.mode == "grid" else tune.choice(spec)
+            out[key] = tune.grid_search(spec) if cfg.search.mode == "grid" else tune.choice(list(spec))
             continue
         (dist, args), = spec.items()  # fmt: skip
         if dist == "choice":
@@ -133,7 +146,24 @@ def _finished_artifacts(experiment_path: str, trial_id: str) -> str | None:
     return os.path.dirname(hits[-1]) if hits else None
 
 
-def _tune_trial(params: dict[str, Any], base: dict[str, Any], experiment_path: str, cpus: float) -> None:
+def search_objective(metrics: dict[str, Any], select: SelectSettings) -> dict[str, float]:
+    """The searcher's objective :data:`OBJECTIVE`: ``select.metric``, when the trial qualifies.
+
+    A trial qualifies when it reported a finite ``select.metric`` and, with
+    ``select.require_certified``, every requested certificate holds. A trial that does not
+    qualify reports no objective, which Tune's ``OptunaSearch`` tells Optuna as *pruned*.
+    """
+    value = metrics.get(select.metric)
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        return {}
+    if select.require_certified and metrics.get("certified") is not True:
+        return {}
+    return {OBJECTIVE: float(value)}
+
+
+def _tune_trial(
+    params: dict[str, Any], base: dict[str, Any], experiment_path: str, cpus: float, select: SelectSettings
+) -> None:
     """The Tune function trainable: one :func:`agents.sweep.trial.run_trial`, reported once."""
     from ray import tune
 
@@ -148,13 +178,16 @@ def _tune_trial(params: dict[str, Any], base: dict[str, Any], experiment_path: s
                 metrics = _read_metrics(d)
         else:
             metrics = _read_metrics(previous)
-        tune.report({**metrics, "reused": True})
+        tune.report({**metrics, **search_objective(metrics, select), "reused": True})
         return
     cfg = trial_from_dict(base, params)
     scratch = tempfile.mkdtemp(prefix=f"nntrack-{trial_id}-")
     try:
         metrics = run_trial(cfg, scratch, cpus=cpus)
-        tune.report({**metrics, "reused": False}, checkpoint=tune.Checkpoint.from_directory(scratch))
+        tune.report(
+            {**metrics, **search_objective(metrics, select), "reused": False},
+            checkpoint=tune.Checkpoint.from_directory(scratch),
+        )
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
@@ -187,14 +220,42 @@ def connect(address: str | None = None, num_cpus: int = 0) -> bool:
     return True
 
 
+def _check_searcher(cfg: SweepConfig) -> None:
+    """Optuna is importable when the search needs it (checked before Ray starts)."""
+    if cfg.search.mode != "optuna":
+        return
+    try:
+        import optuna  # noqa: F401 - Tune's OptunaSearch needs it
+    except ImportError as exc:
+        raise SweepConfigError("search.mode 'optuna' needs optuna (pip install -e '.[sweep]')") from exc
+
+
+def _searcher(cfg: SweepConfig) -> Any:
+    """The search algorithm of ``cfg.search.mode``, limited to ``max_concurrent_trials``."""
+    s, limit = cfg.search, cfg.resources.max_concurrent_trials
+    if s.mode != "optuna":
+        from ray.tune.search.basic_variant import BasicVariantGenerator
+
+        # the generator's own limit: Tune ignores max_concurrent_trials with a SearchGenerator
+        return BasicVariantGenerator(random_state=s.seed, max_concurrent=limit)
+    from ray.tune.search import ConcurrencyLimiter
+    from ray.tune.search.optuna import OptunaSearch
+
+    searcher = OptunaSearch(metric=OBJECTIVE, mode=cfg.select.mode, seed=s.seed)
+    return ConcurrencyLimiter(searcher, max_concurrent=limit) if limit > 0 else searcher
+
+
 def _tuner(cfg: SweepConfig, resume: bool) -> Any:
     from ray import tune
-    from ray.tune.search.basic_variant import BasicVariantGenerator
 
     cpus = float(cfg.resources.cpus_per_trial)
     trainable = tune.with_resources(
         tune.with_parameters(
-            _tune_trial, base=cfg.trial.to_dict(), experiment_path=cfg.experiment_path, cpus=cpus
+            _tune_trial,
+            base=cfg.trial.to_dict(),
+            experiment_path=cfg.experiment_path,
+            cpus=cpus,
+            select=cfg.select,
         ),
         {"cpu": cpus},
     )
@@ -209,10 +270,7 @@ def _tuner(cfg: SweepConfig, resume: bool) -> Any:
     s, st = cfg.search, cfg.stop
     tune_config = tune.TuneConfig(
         num_samples=s.num_samples,
-        # the generator's own limit: Tune ignores max_concurrent_trials with a SearchGenerator
-        search_alg=BasicVariantGenerator(
-            random_state=s.seed, max_concurrent=cfg.resources.max_concurrent_trials
-        ),
+        search_alg=_searcher(cfg),
         time_budget_s=st.time_budget_s or None,
         trial_dirname_creator=_trial_dirname,
         reuse_actors=True,  # a worker imports torch, SB3 and cvxpy once, not once per trial
@@ -344,6 +402,7 @@ def run(
     os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
     if "://" not in cfg.storage:
         os.makedirs(cfg.storage, exist_ok=True)
+    _check_searcher(cfg)
     _check_storage(cfg, resume)  # before Ray starts: a bad request fails fast
     owned = connect(address, cfg.resources.num_cpus)
     try:

@@ -233,6 +233,38 @@ def test_failing_trial_is_reported_and_the_sweep_goes_on(
     assert (tmp_path / "fail" / ok[0] / "checkpoint_000000" / "network.npz").is_file()
 
 
+def test_search_objective_only_for_qualifying_trials() -> None:
+    from agents.sweep.config import SelectSettings
+    from agents.sweep.runner import OBJECTIVE, search_objective
+
+    sel = SelectSettings(metric="thm3_range", mode="max", require_certified=True)
+    assert search_objective({"thm3_range": 0.7, "certified": True}, sel) == {OBJECTIVE: 0.7}
+    assert search_objective({"thm3_range": 0.7, "certified": False}, sel) == {}
+    assert search_objective({"thm3_range": float("nan"), "certified": True}, sel) == {}
+    assert search_objective({"certified": True}, sel) == {}
+    loose = SelectSettings(metric="mean_return", require_certified=False)
+    assert search_objective({"mean_return": 12.0, "certified": False}, loose) == {OBJECTIVE: 12.0}
+    assert parse_config({"search": {"mode": "optuna", "num_samples": 3}}).search.mode == "optuna"
+
+
+def test_optuna_search(ray_address: str, tmp_path: Path) -> None:
+    pytest.importorskip("optuna")
+    from agents.sweep import run
+    from agents.sweep.runner import OBJECTIVE
+
+    space = {"imitation.lr": {"loguniform": [1e-3, 3e-2]}, "seed": [0, 1]}
+    cfg = _cfg(tmp_path, "optuna", TINIER, space, search={"mode": "optuna", "num_samples": 3, "seed": 1},
+               select={"require_certified": False},
+               resources={"cpus_per_trial": 1, "max_concurrent_trials": 1})  # fmt: skip
+    res = run(cfg, figure=False)
+    assert len(res.trials) == 3 and all(t.status == "ok" for t in res.trials), [t.error for t in res.trials]
+    lrs = [t.params["imitation.lr"] for t in res.trials]
+    assert all(1e-3 <= lr <= 3e-2 for lr in lrs) and len(set(lrs)) == 3
+    assert all(t.params["seed"] in (0, 1) for t in res.trials)
+    for t in res.trials:  # the searcher saw the selected metric of every trial
+        assert t.metrics[OBJECTIVE] == t.metrics["mean_return"]
+
+
 def test_cli_bad_input_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     pytest.importorskip("yaml")
     from agents.sweep.__main__ import main
