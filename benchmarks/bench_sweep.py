@@ -1,6 +1,7 @@
 """Sweep benchmarks (issue 15): Ray Tune against one process, and the largest sweep in 10 minutes.
 
-1. **8 BC trials on 2 cores**, same run: the 8 trials (seeds 0-7, the same trial settings)
+1. **8 BC trials on 2 cores**, same run: the 8 trials (seeds 0-7, the same trial settings,
+   of the size ``--trial``)
    one after another in this process (:func:`agents.sweep.trial.run_trial`, one torch
    thread), then as a sweep on a local Ray with ``num_cpus=2`` and 1 CPU per trial. The Ray
    start-up (``ray.init``) is timed apart from the sweep; the sweep time includes each Ray
@@ -11,7 +12,8 @@
 
 The machine's load average is printed before and after each part (the machine is shared).
 
-Usage: ``python benchmarks/bench_sweep.py [--skip-compare] [--skip-largest] [--budget S]``.
+Usage: ``python benchmarks/bench_sweep.py [--trial recipe|small] [--skip-compare] [--skip-largest]
+[--budget S]``.
 """
 
 from __future__ import annotations
@@ -23,10 +25,15 @@ import tempfile
 import time
 from typing import Any
 
-#: trial of part 1: BC on 20 MPC trajectories of 50 steps, 60 epochs, 20 evaluation episodes
-COMPARE_TRIAL: dict[str, Any] = {
-    "imitation": {"trajectories": 20, "steps": 50, "epochs": 60, "batch_size": 64},
-    "evaluate": {"episodes": 20},
+#: trials of part 1 (``--trial``): ``recipe`` is the shipped network's BC recipe size (60 MPC
+#: trajectories x 100 steps, 200 epochs; about 10 s on an idle core), ``small`` a trial of
+#: about 2 s (20 x 50, 60 epochs), where Tune's per-trial overhead dominates
+COMPARE_TRIALS: dict[str, dict[str, Any]] = {
+    "recipe": {"imitation": {"trajectories": 60, "steps": 100, "epochs": 200}, "evaluate": {"episodes": 20}},
+    "small": {
+        "imitation": {"trajectories": 20, "steps": 50, "epochs": 60, "batch_size": 64},
+        "evaluate": {"episodes": 20},
+    },
 }
 #: trial of part 2: the default BC recipe's size (60 x 100 samples, 200 epochs), d optimised
 LARGEST_TRIAL: dict[str, Any] = {
@@ -46,7 +53,7 @@ def _load() -> str:
     return f"load average {a:.2f} {b:.2f} {c:.2f} (2 cores)"
 
 
-def compare(n_trials: int) -> None:
+def compare(n_trials: int, trial: dict[str, Any]) -> None:
     """Part 1: sequential in one process vs Ray Tune on 2 CPUs."""
     import ray
     import torch
@@ -62,7 +69,7 @@ def compare(n_trials: int) -> None:
     try:
         t0 = time.perf_counter()
         for seed in range(n_trials):
-            run_trial(trial_from_dict(COMPARE_TRIAL, {"seed": seed}), os.path.join(tmp, f"seq{seed}"))
+            run_trial(trial_from_dict(trial, {"seed": seed}), os.path.join(tmp, f"seq{seed}"))
         seq = time.perf_counter() - t0
         print(f"sequential: {seq:.1f} s ({seq / n_trials:.2f} s per trial); {_load()}")
         t0 = time.perf_counter()
@@ -70,7 +77,7 @@ def compare(n_trials: int) -> None:
         start = time.perf_counter() - t0
         try:
             space = {"seed": list(range(n_trials))}
-            spec = {"name": "compare", "storage": tmp, "trial": COMPARE_TRIAL, "space": space}
+            spec = {"name": "compare", "storage": tmp, "trial": trial, "space": space}
             cfg = parse_config({**spec, "resources": {"cpus_per_trial": 1}})
             t0 = time.perf_counter()
             res = run(cfg, figure=False)
@@ -116,6 +123,7 @@ def largest(budget: float, figure: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=8, help="trials of part 1 (default 8)")
+    ap.add_argument("--trial", choices=sorted(COMPARE_TRIALS), default="recipe", help="trial size of part 1")
     ap.add_argument("--budget", type=float, default=600.0, help="time budget of part 2 in s (default 600)")
     ap.add_argument(
         "--figure", default=os.path.join(os.path.dirname(__file__), "..", "docs", "sweep_pareto.png")
@@ -126,7 +134,7 @@ def main() -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     if not args.skip_compare:
-        compare(args.trials)
+        compare(args.trials, COMPARE_TRIALS[args.trial])
     if not args.skip_largest:
         largest(args.budget, os.path.abspath(args.figure))
 
