@@ -15,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.model.plant import Plant, pendulum
 
 __all__ = ["mpc_expert", "lqr_controller", "BASELINES"]
 

@@ -24,7 +24,7 @@ from gym_nntrack.cli import UsageError
 
 __all__ = ["train_imitation", "train_rl", "export", "evaluate", "observation_of"]
 
-#: env observation mode -> network input mode (gym_nntrack.loop.input_maps)
+#: env observation mode -> network input mode (gym_nntrack.model.loop.input_maps)
 INPUT_MODE = {"state": "state_reference", "output_error": "output_error"}
 
 
@@ -75,7 +75,7 @@ def train_imitation(args: argparse.Namespace) -> int:
     from agents import imitation as im
     from agents.mpc import TrackingMPC
     from agents.rl import make_env, policy_kwargs
-    from gym_nntrack.plant import pendulum
+    from gym_nntrack.model.plant import pendulum
 
     out = _check_out(args.output, ".zip")
     _threads(args.torch_threads)
@@ -147,7 +147,7 @@ def _rl_config(args: argparse.Namespace) -> Any:
 
         cert = Certificate.load(args.governor)
     if args.governor_network:
-        from gym_nntrack.network import Network
+        from gym_nntrack.model.network import Network
 
         net = Network.load(args.governor_network)
     return TrainConfig(
@@ -252,7 +252,7 @@ def export(args: argparse.Namespace) -> int:
 def _controller(target: str, observation: str | None, trust: bool = False) -> tuple[Any, str]:
     """The controller named on the command line and its observation mode."""
     from agents.baselines import BASELINES
-    from gym_nntrack.network import Network, default_network
+    from gym_nntrack.model.network import Network, default_network
 
     if target == "default":
         return default_network(), observation or "state"

@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from gym_nntrack.network import Network
+from gym_nntrack.model.network import Network
 
 __all__ = ["RECIPE", "MEASURED", "SHIPPED_SHA256", "build", "certificates", "half_range", "main"]
 
@@ -93,7 +93,7 @@ def build(progress: bool = False, **overrides: Any) -> tuple[Network, dict[str, 
 
     from agents import imitation as im
     from agents.mpc import TrackingMPC
-    from gym_nntrack.plant import pendulum
+    from gym_nntrack.model.plant import pendulum
 
     cfg = {**RECIPE, **overrides}
     unknown = set(overrides) - set(RECIPE)
@@ -170,7 +170,7 @@ def certificates(net: Network, d: float = 0.345) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """Command line: build (and save) the default network; ``--check`` certifies it."""
-    from gym_nntrack.network import default_network_path
+    from gym_nntrack.model.network import default_network_path
 
     p = argparse.ArgumentParser(prog="python -m agents.default_network", description=__doc__.splitlines()[0])
     p.add_argument("-o", "--output", help="where to write the .npz (default: the package's data file)")

@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 
 from agents.safe_load import algorithm_of, load_model_safely, load_vecnormalize_safely, read_model_zip
-from gym_nntrack.loop import InputMode, input_maps
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.model.loop import InputMode, input_maps
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant, pendulum
 
 __all__ = [
     "export_policy",

@@ -26,9 +26,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.mpc import TrackingMPC, sample_initial_states
-from gym_nntrack.loop import InputMode, TrackingLoop, input_maps
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant
+from gym_nntrack.model.loop import InputMode, TrackingLoop, input_maps
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant
 
 __all__ = [
     "Dataset",

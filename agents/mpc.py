@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.loop import TrackingLoop
-from gym_nntrack.plant import Plant, as_matrix
+from gym_nntrack.model.loop import TrackingLoop
+from gym_nntrack.model.plant import Plant, as_matrix
 
 __all__ = ["TrackingMPC", "MPCSolveError", "MPCRollouts", "sample_initial_states"]
 
@@ -93,7 +93,7 @@ class TrackingMPC:
     ------
     ValueError
         For a non-positive horizon or bound, wrongly shaped or indefinite weights.
-    gym_nntrack.loop.SingularSteadyStateError
+    gym_nntrack.model.loop.SingularSteadyStateError
         When the plant has no offset-free steady state (``A_a`` singular).
     """
 

@@ -415,7 +415,7 @@ class EvalResult:
 
 
 def _action_fn(controller: Any) -> Callable[[NDArray[np.float32]], FloatArray]:
-    from gym_nntrack.network import Network
+    from gym_nntrack.model.network import Network
 
     if isinstance(controller, Network):
         return lambda obs: controller.forward(np.asarray(obs, dtype=np.float64))

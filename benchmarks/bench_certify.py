@@ -57,7 +57,7 @@ def cases() -> list[tuple[str, Network, dict[str, Any]]]:
         ),
     ]
     try:
-        from gym_nntrack.network import default_network
+        from gym_nntrack.model.network import default_network
 
         dn = default_network()
         out += [

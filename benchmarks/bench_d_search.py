@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from gym_nntrack import Certificate, certify
-from gym_nntrack.network import default_network
+from gym_nntrack.model.network import default_network
 
 D0 = 0.345
 NAMES = {"local": "Thm 2", "reference-set": "Thm 3"}

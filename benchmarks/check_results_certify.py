@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from gym_nntrack import Network, certify
-from gym_nntrack.network import default_network
+from gym_nntrack.model.network import default_network
 
 AUTHORS = Path(__file__).resolve().parents[1] / "tests" / "data" / "authors_2x5_tanh_biasfree.npz"
 REG: dict[str, Any] = {"integrator": False}

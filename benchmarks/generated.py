@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gym_nntrack import Network, Plant, input_maps, pendulum
-from gym_nntrack.loop import integral_lqr
+from gym_nntrack.model.loop import integral_lqr
 
 FAMILIES = ("lqr-pendulum", "lqr-cart", "random-tanh", "random-relu")
 N_SAMPLES = 2048

@@ -30,7 +30,7 @@ import numpy as np
 from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
 from gym_nntrack.bounds import chord_sectors
 from gym_nntrack.lmi import LMIStructure, lmi_structure, main_lmi, region_slack
-from gym_nntrack.loop import integral_lqr
+from gym_nntrack.model.loop import integral_lqr
 from gym_nntrack.sdp import (
     LMIProblem,
     lmi_problem_from_structure,

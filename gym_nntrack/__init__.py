@@ -5,15 +5,24 @@ Stable-Baselines3.
 """
 
 from gym_nntrack._version import __version__
-from gym_nntrack.activations import Activation, get_activation
 from gym_nntrack.certificate import Certificate, CertificateError
 from gym_nntrack.certify import certify
 from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
 from gym_nntrack.governor import ReferenceGovernor, ReferenceGovernorWrapper, VectorReferenceGovernorWrapper
 from gym_nntrack.lmi import Theorem
-from gym_nntrack.loop import SteadyState, TrackingLoop, input_maps, integral_lqr
-from gym_nntrack.network import Network, NetworkFormatError, default_network
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.model import (
+    Activation,
+    Network,
+    NetworkFormatError,
+    Plant,
+    SteadyState,
+    TrackingLoop,
+    default_network,
+    get_activation,
+    input_maps,
+    integral_lqr,
+    pendulum,
+)
 
 __all__ = [
     "Theorem",

@@ -31,8 +31,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.activations import Activation
-from gym_nntrack.network import Network
+from gym_nntrack.model.activations import Activation
+from gym_nntrack.model.network import Network
 
 __all__ = [
     "Sectors",

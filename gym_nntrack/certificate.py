@@ -39,9 +39,9 @@ from gym_nntrack.lmi import (
     region_error_bound,
     region_slack,
 )
-from gym_nntrack.loop import TrackingLoop
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant
+from gym_nntrack.model.loop import TrackingLoop
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant
 
 __all__ = [
     "Certificate",

@@ -52,9 +52,9 @@ from gym_nntrack.lmi import (
     region_error_bound,
     region_slack,
 )
-from gym_nntrack.loop import NoEquilibriumError, TrackingLoop, input_maps
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, as_plant, pendulum
+from gym_nntrack.model.loop import NoEquilibriumError, TrackingLoop, input_maps
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant, as_plant, pendulum
 from gym_nntrack.sdp import StructureSDP, blas_limited, farkas_dual
 
 __all__ = [
@@ -140,7 +140,7 @@ def infer_input_maps(network: Network, plant: Plant) -> Network:
     """Give ``network`` input maps from its input size when it has none.
 
     ``n_in == n_x``: state feedback ``w0 = x``; ``n_in == n_x + n_r``: ``w0 = [x; r]``;
-    ``n_in == n_r``: output error ``w0 = r - y`` (:func:`gym_nntrack.loop.input_maps`).
+    ``n_in == n_r``: output error ``w0 = r - y`` (:func:`gym_nntrack.model.loop.input_maps`).
 
     Raises
     ------

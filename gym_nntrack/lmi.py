@@ -33,8 +33,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.bounds import Sectors
-from gym_nntrack.loop import TrackingLoop
-from gym_nntrack.network import Network
+from gym_nntrack.model.loop import TrackingLoop
+from gym_nntrack.model.network import Network
 
 __all__ = [
     "Theorem",

@@ -23,7 +23,7 @@ import numpy as np
 from gym_nntrack._atomic import save_figure, write_text
 from gym_nntrack.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certificate, to_jsonable
 from gym_nntrack.certify import certify
-from gym_nntrack.network import Network
+from gym_nntrack.model.network import Network
 
 __all__ = ["reproduce", "governor_scenario", "format_table", "figure_title", "union_label", "PAPER_D"]
 
@@ -191,7 +191,7 @@ def reproduce(
     ----------
     out_dir : path
     network : Network, optional
-        Default: the shipped default network (:func:`gym_nntrack.network.default_network`).
+        Default: the shipped default network (:func:`gym_nntrack.model.network.default_network`).
     steps : int
         Length of the governor scenario (Ts = 0.02 s per step).
     seed : int
@@ -201,7 +201,7 @@ def reproduce(
     """
     from tqdm.auto import tqdm
 
-    from gym_nntrack.network import default_network
+    from gym_nntrack.model.network import default_network
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -11,8 +11,8 @@ from functools import cache
 import numpy as np
 
 from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
-from gym_nntrack.loop import integral_lqr
-from gym_nntrack.plant import Plant
+from gym_nntrack.model.loop import integral_lqr
+from gym_nntrack.model.plant import Plant
 
 
 @cache
@@ -25,7 +25,7 @@ def lqr_gains() -> tuple[np.ndarray, float]:
 @cache
 def coupled_pendulums() -> tuple[Plant, np.ndarray, np.ndarray]:
     """Two weakly coupled pendulums (2 inputs/outputs) and their LQR ``(plant, Kx, k_xi)``
-    (:func:`gym_nntrack.loop.integral_lqr`, Q = diag(10, 1, 10, 1, 1, 1), R = I; the loop is
+    (:func:`gym_nntrack.model.loop.integral_lqr`, Q = diag(10, 1, 10, 1, 1, 1), R = I; the loop is
     ``u = -Kx x + k_xi xi``)."""
     p = pendulum()
     A = np.block([[p.A, 0.01 * np.eye(2)], [0.01 * np.eye(2), p.A]])

@@ -9,7 +9,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from gym_nntrack import Plant
-from gym_nntrack.loop import integral_lqr
+from gym_nntrack.model.loop import integral_lqr
 
 
 def mimo_plant() -> Plant:
@@ -42,7 +42,7 @@ def independent_matrices(plant: Plant, k_xi: np.ndarray) -> tuple[np.ndarray, np
 
 
 def lqr_integral_gains(plant: Plant) -> tuple[np.ndarray, np.ndarray]:
-    """``(K_x, K_i)`` with ``u = -K_x x - K_i xi``: :func:`gym_nntrack.loop.integral_lqr` with
+    """``(K_x, K_i)`` with ``u = -K_x x - K_i xi``: :func:`gym_nntrack.model.loop.integral_lqr` with
     ``Q = diag(10 I, I)``, ``R = 0.1 I`` (``K_i = -k_xi``)."""
     Q = np.diag([10.0] * plant.n_x + [1.0] * plant.n_r)
     K_x, k_xi = integral_lqr(plant, Q, 0.1 * np.eye(plant.n_r))

@@ -15,8 +15,8 @@ import pytest
 
 from gym_nntrack import _atomic
 from gym_nntrack._atomic import atomic_write, save_figure, write_text
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant, pendulum
 
 
 def _net() -> Network:

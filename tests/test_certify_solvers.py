@@ -15,7 +15,7 @@ from _certify_nets import coupled_pendulums, lqr_gains, saturated_net, small_gai
 from gym_nntrack import Network, certify, pendulum
 from gym_nntrack.cli import main
 from gym_nntrack.lmi import LMIProblem, LMISolution
-from gym_nntrack.plant import Plant
+from gym_nntrack.model.plant import Plant
 from gym_nntrack.sdp import StructureSDP
 
 certify_mod = importlib.import_module("gym_nntrack.certify")
@@ -56,7 +56,7 @@ def _case(name: str) -> tuple[Network, dict]:
         net, plant, k = _mimo()
         return net, dict(theorem="local", d=0.3, plant=plant, k_xi=k, reference=[0.05, -0.05])
     if name == "default thm2":  # the shipped network: w0 = [x; r] and a clip layer
-        from gym_nntrack.network import default_network
+        from gym_nntrack.model.network import default_network
 
         return default_network(), dict(theorem="local")
     if name == "mimo thm3":
@@ -244,7 +244,7 @@ def test_lowrank_margin_follows_the_check_error_bound_in_one_attempt() -> None:
 def test_primal_dual_margin_rule_raises_only_the_main_block_of_a_copy() -> None:
     from gym_nntrack.bounds import chord_sectors
     from gym_nntrack.lmi import lmi_structure
-    from gym_nntrack.loop import TrackingLoop
+    from gym_nntrack.model.loop import TrackingLoop
     from gym_nntrack.sdp import lmi_problem_from_structure, solve_primal_dual
 
     net, meta = _bench_net("2x5")
@@ -270,7 +270,7 @@ def test_clarabel_tolerances_per_attempt_and_user_override(solver: str) -> None:
     them; the settings used are recorded in the certificate. (With Clarabel 0.11.1 at its own
     1e-8 the shipped network's first Thm 2 solve ends AlmostSolved and a later attempt
     certifies; that is solver-version behaviour, so only the certificate is compared here.)"""
-    from gym_nntrack.network import default_network
+    from gym_nntrack.model.network import default_network
 
     net = default_network()
     cert = certify(net, theorem="local", solver=solver)

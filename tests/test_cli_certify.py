@@ -11,7 +11,7 @@ from _certify_nets import coupled_pendulums, saturated_net
 
 from gym_nntrack import Network, certify
 from gym_nntrack.cli import main
-from gym_nntrack.plant import pendulum
+from gym_nntrack.model.plant import pendulum
 
 AUTHORS = str(Path(__file__).parent / "data" / "authors_2x5_tanh_biasfree.npz")
 
@@ -162,7 +162,7 @@ def test_default_network(capsys, monkeypatch) -> None:
     assert obj["status"] in ("certified", "infeasible", "not_certified")
     assert code == (0 if obj["status"] == "certified" else 1)
     # an installation without the shipped file says so in one line, exit 2
-    import gym_nntrack.network as network_module
+    import gym_nntrack.model.network as network_module
 
     def missing() -> str:
         raise FileNotFoundError("the default network is not shipped in this installation")

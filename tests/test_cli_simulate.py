@@ -4,7 +4,7 @@ import pytest
 
 import gym_nntrack
 from gym_nntrack.cli import main
-from gym_nntrack.network import default_network
+from gym_nntrack.model.network import default_network
 
 
 def test_simulate_plots(tmp_path, capsys):
@@ -38,7 +38,7 @@ def test_simulate_bad_input(tmp_path, capsys):
 
 def test_simulate_refuses_the_certificate_of_another_network(tmp_path, capsys):
     """Issue 13: governing network B with the certificate of network A exits 2 with one line."""
-    from gym_nntrack.network import Network
+    from gym_nntrack.model.network import Network
 
     net = default_network()
     cert = gym_nntrack.certify(net, theorem="reference-set", d=0.345)

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 import gym_nntrack
 from gym_nntrack import LinearTrackingEnv, Plant, TrackingLoop, input_maps, pendulum
 from gym_nntrack.envs import ENV_IDS
-from gym_nntrack.loop import SingularSteadyStateError
+from gym_nntrack.model.loop import SingularSteadyStateError
 
 IDS = list(ENV_IDS)
 

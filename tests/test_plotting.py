@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 import gym_nntrack
 from gym_nntrack import plotting
 from gym_nntrack.certificate import ellipse_points
-from gym_nntrack.network import default_network
+from gym_nntrack.model.network import default_network
 
 
 def _spd(seed: int, n: int = 3) -> np.ndarray:

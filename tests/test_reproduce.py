@@ -7,7 +7,7 @@ import pytest
 
 import gym_nntrack
 from gym_nntrack.cli import main
-from gym_nntrack.network import default_network
+from gym_nntrack.model.network import default_network
 from gym_nntrack.reproduce import PAPER_D, figure_title, format_table, reproduce, union_label
 
 REQUIRED = (

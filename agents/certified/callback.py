@@ -39,8 +39,8 @@ from typing import Any
 from agents.certified.loss import CertificatePenalty, PenaltyConfig, TorchNetwork, attach_to_optimizer
 from agents.certified.updates import CertifiedUpdater, CertifyConfig, half_range, write_certified
 from gym_nntrack.certificate import Certificate
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant
 
 __all__ = ["CertifiedCallback", "CertifiedBestCallback", "find_governors", "switch_governor"]
 

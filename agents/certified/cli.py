@@ -76,7 +76,7 @@ def train_imitation_certified(args: argparse.Namespace) -> int:
     from agents.cli import INPUT_MODE, _check_out, _threads
     from agents.mpc import TrackingMPC
     from agents.rl import make_env, policy_kwargs
-    from gym_nntrack.plant import pendulum
+    from gym_nntrack.model.plant import pendulum
 
     out = _check_out(args.output, ".zip")
     _threads(args.torch_threads)
@@ -102,7 +102,7 @@ def train_imitation_certified(args: argparse.Namespace) -> int:
     env = make_env(args.observation)
     policy = im.make_policy(env.observation_space, env.action_space, args.net_arch, seed=args.seed)
     if args.init_network:
-        from gym_nntrack.network import Network, default_network
+        from gym_nntrack.model.network import Network, default_network
 
         init = default_network() if args.init_network == "default" else Network.load(args.init_network)
         load_network(policy, init)

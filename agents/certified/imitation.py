@@ -44,8 +44,8 @@ from agents.certified.updates import (
 )
 from agents.imitation import Dataset, hidden_weights, reference_direction
 from gym_nntrack.certificate import Certificate
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant, pendulum
 
 __all__ = [
     "CertifiedBCConfig",
@@ -165,7 +165,7 @@ class CertifiedBCResult:
 
 def default_anchor(cfg: CertifyConfig, plant: Plant | None = None) -> Certificate | None:
     """The shipped network's certificate under ``cfg`` (a fallback anchor), or None."""
-    from gym_nntrack.network import default_network
+    from gym_nntrack.model.network import default_network
 
     if cfg.mode != "state_reference":
         return None

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gym_nntrack.certificate import Certificate
-from gym_nntrack.network import Network
+from gym_nntrack.model.network import Network
 
 __all__ = ["PenaltyConfig", "TorchNetwork", "CertificatePenalty", "actor_linears", "attach_to_optimizer"]
 

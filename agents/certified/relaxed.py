@@ -21,9 +21,9 @@ import numpy as np
 from gym_nntrack.bounds import certificate_sectors
 from gym_nntrack.certificate import Certificate
 from gym_nntrack.lmi import lmi_structure
-from gym_nntrack.loop import TrackingLoop
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.model.loop import TrackingLoop
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant, pendulum
 
 __all__ = ["relaxed_anchor"]
 

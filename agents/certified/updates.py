@@ -27,9 +27,9 @@ import numpy as np
 
 from gym_nntrack.certificate import Certificate
 from gym_nntrack.certify import DEFAULT_D, certify
-from gym_nntrack.loop import InputMode
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.model.loop import InputMode
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant, pendulum
 
 __all__ = [
     "CertifyConfig",

@@ -46,7 +46,7 @@ EVAL_METRICS = {
     "mean_offset": "mean_offset",
     "terminated_fraction": "terminated",
 }
-#: env observation mode -> network input mode (:func:`gym_nntrack.loop.input_maps`)
+#: env observation mode -> network input mode (:func:`gym_nntrack.model.loop.input_maps`)
 INPUT_MODE = {"state": "state_reference", "output_error": "output_error"}
 
 
@@ -85,7 +85,7 @@ def train_bc(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
     from agents import imitation as im
     from agents.mpc import TrackingMPC
     from agents.rl import ENV_IDS, make_env, policy_kwargs
-    from gym_nntrack.plant import pendulum
+    from gym_nntrack.model.plant import pendulum
 
     s = cfg.imitation
     plant = pendulum()
@@ -231,7 +231,7 @@ def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, An
         ``certified`` (every requested theorem certified) and the times of each stage.
     """
     from agents.export import export_policy
-    from gym_nntrack.plant import pendulum
+    from gym_nntrack.model.plant import pendulum
 
     os.makedirs(trial_dir, exist_ok=True)
     started = time.time()

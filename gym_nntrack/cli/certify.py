@@ -131,7 +131,7 @@ def _max_bytes(mb: float | None) -> int | None:
 
 
 def _load_network(spec: str, max_bytes: int | None = None) -> Any:
-    from gym_nntrack.network import Network, default_network
+    from gym_nntrack.model.network import Network, default_network
 
     return default_network() if spec == "default" else Network.load(spec, max_bytes=max_bytes)
 
@@ -152,7 +152,7 @@ def _k_xi(values: list[float], n_r: int) -> Any:
 
 
 def _load_plant(path: str | None, max_bytes: int | None = None) -> Any:
-    from gym_nntrack.plant import Plant, pendulum
+    from gym_nntrack.model.plant import Plant, pendulum
 
     return pendulum() if path is None else Plant.load(path, max_bytes=max_bytes)
 

@@ -26,8 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Print A, B, C, At, Bt, Br, A_a, M, M_u."""
-    from gym_nntrack.loop import TrackingLoop
-    from gym_nntrack.plant import pendulum
+    from gym_nntrack.model.loop import TrackingLoop
+    from gym_nntrack.model.plant import pendulum
 
     plant = pendulum(input_gain=args.input_gain)
     loop = TrackingLoop(plant, k_xi=args.k_xi)

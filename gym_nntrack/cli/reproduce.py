@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
 
     from gym_nntrack.certificate import to_jsonable
     from gym_nntrack.cli import UsageError
-    from gym_nntrack.network import Network
+    from gym_nntrack.model.network import Network
     from gym_nntrack.reproduce import format_table, reproduce
 
     if args.steps < 1:

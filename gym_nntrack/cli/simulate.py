@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     from gym_nntrack.cli import UsageError
-    from gym_nntrack.network import Network, default_network
+    from gym_nntrack.model.network import Network, default_network
 
     if args.steps < 1:
         raise UsageError("--steps must be positive")

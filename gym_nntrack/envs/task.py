@@ -16,8 +16,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.loop import TrackingLoop, input_maps
-from gym_nntrack.plant import Plant, as_plant, pendulum
+from gym_nntrack.model.loop import TrackingLoop, input_maps
+from gym_nntrack.model.plant import Plant, as_plant, pendulum
 
 __all__ = ["TrackingTask", "ObservationMode", "RewardKind", "X0Center", "REWARD_KINDS", "SETPOINT_CHUNK"]
 

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.envs.task import ObservationMode, RewardKind, TaskAttributes, TrackingTask, X0Center
-from gym_nntrack.plant import Plant
+from gym_nntrack.model.plant import Plant
 
 __all__ = ["LinearTrackingEnv"]
 

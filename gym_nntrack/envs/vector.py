@@ -26,7 +26,7 @@ from gym_nntrack.envs.task import (
     TrackingTask,
     X0Center,
 )
-from gym_nntrack.plant import Plant
+from gym_nntrack.model.plant import Plant
 
 __all__ = ["LinearTrackingVectorEnv"]
 

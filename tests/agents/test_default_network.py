@@ -17,7 +17,7 @@ import pytest
 
 from agents.default_network import SHIPPED_SHA256, build, certificates, half_range
 from gym_nntrack import input_maps, pendulum
-from gym_nntrack.network import default_network
+from gym_nntrack.model.network import default_network
 
 #: final behaviour-cloning MSE of the shipped network (``agents/default_network.py`` docstring)
 SHIPPED_FINAL_MSE = 5.623e-4

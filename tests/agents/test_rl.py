@@ -172,7 +172,7 @@ def test_baselines_converge_on_v1() -> None:
 def test_governed_env_and_training() -> None:
     """The governor option: the default network, certified by Thm 3, runs inside the wrapper."""
     from gym_nntrack import certify
-    from gym_nntrack.network import default_network
+    from gym_nntrack.model.network import default_network
 
     net = default_network()
     cert = certify(net, theorem="reference-set", d=0.345, objective="range")

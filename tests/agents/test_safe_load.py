@@ -128,7 +128,7 @@ def test_poisoned_model_never_executes_without_trust(models: dict[str, Path], tm
 
 
 def Network_equal(npz: Path, model: Path) -> bool:  # noqa: N802 - reads as a predicate
-    from gym_nntrack.network import Network
+    from gym_nntrack.model.network import Network
 
     return Network.load(npz) == export_model(model)
 

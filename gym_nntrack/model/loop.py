@@ -22,8 +22,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, as_matrix, as_plant
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant, as_matrix, as_plant
 
 __all__ = [
     "TrackingLoop",

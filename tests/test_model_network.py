@@ -1,4 +1,4 @@
-"""Tests of gym_nntrack.network: forward pass, .npz format, hashing, output clip, from_torch."""
+"""Tests of gym_nntrack.model.network: forward pass, .npz format, hashing, output clip, from_torch."""
 
 from __future__ import annotations
 

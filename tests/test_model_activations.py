@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from gym_nntrack.activations import Activation, get_activation
 from gym_nntrack.bounds import propagate_boxes
-from gym_nntrack.network import Network
+from gym_nntrack.model.activations import Activation, get_activation
+from gym_nntrack.model.network import Network
 
 
 @pytest.mark.parametrize(

@@ -21,8 +21,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack._atomic import atomic_write
 from gym_nntrack._npzio import NpzFormatError, read_npz
-from gym_nntrack.activations import Activation, get_activation
-from gym_nntrack.plant import as_matrix, real_array
+from gym_nntrack.model.activations import Activation, get_activation
+from gym_nntrack.model.plant import as_matrix, real_array
 
 __all__ = ["Network", "NetworkFormatError", "default_network", "default_network_path"]
 
@@ -48,7 +48,7 @@ class Network:
     Hx, Hr : arrays, optional
         Input maps, ``w0 = Hx x + Hr r`` (state feedback ``Hx = I, Hr = 0``; output error
         ``Hx = -C, Hr = I``). Both or neither; when absent the network is a plain map of its
-        input and a loop must supply them (:func:`gym_nntrack.loop.input_maps`).
+        input and a loop must supply them (:func:`gym_nntrack.model.loop.input_maps`).
 
     Raises
     ------

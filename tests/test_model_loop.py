@@ -1,4 +1,4 @@
-"""Tests of gym_nntrack.loop: augmented matrices, steady states, LQR tracking, regulation mode."""
+"""Tests of gym_nntrack.model.loop: augmented matrices, steady states, LQR tracking, regulation mode."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from _tracking_helpers import independent_matrices, lqr_integral_gains, mimo_plant
 
 from gym_nntrack import Network, Plant, TrackingLoop, input_maps, integral_lqr, pendulum
-from gym_nntrack.loop import NoEquilibriumError, SingularSteadyStateError
+from gym_nntrack.model.loop import NoEquilibriumError, SingularSteadyStateError
 
 CASES = [(pendulum(), 1.0), (pendulum(), 0.7), (mimo_plant(), np.array([[0.8, 0.1], [-0.2, 0.9]]))]
 

@@ -1,4 +1,4 @@
-"""Tests of gym_nntrack.plant: the pendulum of docs/design.md section 1 and Plant validation."""
+"""Tests of gym_nntrack.model.plant: the pendulum of docs/design.md section 1 and Plant validation."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from _tracking_helpers import mimo_plant
 from scipy.linalg import expm
 
 from gym_nntrack import Plant, pendulum
-from gym_nntrack.plant import PlantTypeError, as_plant
+from gym_nntrack.model.plant import PlantTypeError, as_plant
 
 
 def _zoh(Ac: np.ndarray, Bc: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:
