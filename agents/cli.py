@@ -143,7 +143,7 @@ def _rl_config(args: argparse.Namespace) -> Any:
 
         bc_policy = load_model(args.bc, trust=args.trust_model).policy
     if args.governor:
-        from gym_nntrack.certificate import Certificate
+        from gym_nntrack.certify.certificate import Certificate
 
         cert = Certificate.load(args.governor)
     if args.governor_network:

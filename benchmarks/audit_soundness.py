@@ -34,7 +34,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from gym_nntrack import Network, Plant, certify
-from gym_nntrack.certificate import Certificate
+from gym_nntrack.certify.certificate import Certificate
 
 # ------------------------------------------------------------ own plant and loop
 

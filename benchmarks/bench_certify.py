@@ -33,7 +33,7 @@ import numpy as np
 
 from gym_nntrack import Network, certify
 
-certify_mod = importlib.import_module("gym_nntrack.certify")
+certify_mod = importlib.import_module("gym_nntrack.certify.backends")
 ROOT = Path(__file__).resolve().parents[1]
 AUTHORS = ROOT / "tests" / "data" / "authors_2x5_tanh_biasfree.npz"
 

@@ -79,8 +79,8 @@ def run_one(name: str, method: str, repeat: int) -> dict:
     from networks import DATA, thm2_instance, unpack, verify
 
     from gym_nntrack import Network, certify
-    from gym_nntrack.bounds import chord_sectors
-    from gym_nntrack.lmi import LMIProblem as CvxpyProblem
+    from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
+    from gym_nntrack.certify.sectors import chord_sectors
     from gym_nntrack.sdp import solve_clarabel, solve_lowrank
 
     meta = json.loads((DATA / "networks.json").read_text())[name]

@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
-from gym_nntrack.bounds import chord_sectors
-from gym_nntrack.lmi import LMIStructure, lmi_structure, main_lmi, region_slack
+from gym_nntrack.certify.lmi import LMIStructure, lmi_structure, main_lmi, region_slack
+from gym_nntrack.certify.sectors import chord_sectors
 from gym_nntrack.model.loop import integral_lqr
 from gym_nntrack.sdp import (
     LMIProblem,

@@ -5,11 +5,11 @@ Stable-Baselines3.
 """
 
 from gym_nntrack._version import __version__
-from gym_nntrack.certificate import Certificate, CertificateError
 from gym_nntrack.certify import certify
+from gym_nntrack.certify.certificate import Certificate, CertificateError
+from gym_nntrack.certify.theorems import Theorem
 from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
 from gym_nntrack.governor import ReferenceGovernor, ReferenceGovernorWrapper, VectorReferenceGovernorWrapper
-from gym_nntrack.lmi import Theorem
 from gym_nntrack.model import (
     Activation,
     Network,

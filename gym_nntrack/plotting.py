@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-    from gym_nntrack.certificate import Certificate
+    from gym_nntrack.certify.certificate import Certificate
 
 __all__ = [
     "plot_certified_ellipse",

@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from gym_nntrack._atomic import save_figure, write_text
-from gym_nntrack.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certificate, to_jsonable
 from gym_nntrack.certify import certify
+from gym_nntrack.certify.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certificate, to_jsonable
 from gym_nntrack.model.network import Network
 
 __all__ = ["reproduce", "governor_scenario", "format_table", "figure_title", "union_label", "PAPER_D"]

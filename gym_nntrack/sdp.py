@@ -2118,7 +2118,7 @@ class StructureSDP:
         variables is the margin the scaled main LMI needs; :func:`solve_primal_dual` raises the
         margin above it before converging. The check itself is unchanged.
         """
-        from gym_nntrack.lmi import main_lmi_error_bound
+        from gym_nntrack.certify.lmi import main_lmi_error_bound
 
         s = self.structure
         nxt, n, nP = int(s.n_xt), int(s.n), self.nP
@@ -2139,7 +2139,7 @@ class StructureSDP:
         w_p: float,
         w_q: float,
     ) -> Any:
-        from gym_nntrack.lmi import LMISolution
+        from gym_nntrack.certify.lmi import LMISolution
 
         info["wall_time_s"] = time.perf_counter() - t0
         ok = status in ("optimal", "optimal_inaccurate") and x is not None

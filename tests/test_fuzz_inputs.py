@@ -24,7 +24,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from gym_nntrack import Network, certify, default_network
-from gym_nntrack.certificate import Certificate, CertificateError, CertificateFormatError
+from gym_nntrack.certify.certificate import Certificate, CertificateError, CertificateFormatError
 from gym_nntrack.cli import main
 from gym_nntrack.model.network import NetworkFormatError
 from gym_nntrack.model.plant import Plant, pendulum

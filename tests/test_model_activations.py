@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gym_nntrack.bounds import propagate_boxes
+from gym_nntrack.certify.sectors import propagate_boxes
 from gym_nntrack.model.activations import Activation, get_activation
 from gym_nntrack.model.network import Network
 

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 import gym_nntrack
 from gym_nntrack import plotting
-from gym_nntrack.certificate import ellipse_points
+from gym_nntrack.certify.certificate import ellipse_points
 from gym_nntrack.model.network import default_network
 
 

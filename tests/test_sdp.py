@@ -12,9 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
-from gym_nntrack.bounds import chord_sectors
-from gym_nntrack.lmi import LMIProblem as CvxpyLMIProblem
-from gym_nntrack.lmi import lmi_structure, main_lmi, region_slack
+from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
+from gym_nntrack.certify.lmi import lmi_structure, main_lmi, region_slack
+from gym_nntrack.certify.sectors import chord_sectors
 from gym_nntrack.sdp import (
     LMIBlock,
     LMIProblem,
@@ -223,7 +223,7 @@ def test_builder_from_matrices_equals_builder_from_structure() -> None:
 def test_thm2_backends_agree_with_cvxpy() -> None:
     """Both backends reach the cvxpy + Clarabel optimum of Thm 2 and pass the dense checks."""
     net, loop, s, sec, pb = _thm2()
-    ref = CvxpyLMIProblem(s).solve(sec, 0.3, eps=1e-6)
+    ref = CvxpyProblem(s).solve(sec, 0.3, eps=1e-6)
     assert ref.status == "optimal"
     for solve in BACKENDS:
         res = solve(pb)

@@ -38,7 +38,7 @@ from typing import Any
 
 from agents.certified.loss import CertificatePenalty, PenaltyConfig, TorchNetwork, attach_to_optimizer
 from agents.certified.updates import CertifiedUpdater, CertifyConfig, half_range, write_certified
-from gym_nntrack.certificate import Certificate
+from gym_nntrack.certify.certificate import Certificate
 from gym_nntrack.model.network import Network
 from gym_nntrack.model.plant import Plant
 

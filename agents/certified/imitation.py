@@ -43,7 +43,7 @@ from agents.certified.updates import (
     write_certified,
 )
 from agents.imitation import Dataset, hidden_weights, reference_direction
-from gym_nntrack.certificate import Certificate
+from gym_nntrack.certify.certificate import Certificate
 from gym_nntrack.model.network import Network
 from gym_nntrack.model.plant import Plant, pendulum
 

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gym_nntrack.certificate import Certificate
+from gym_nntrack.certify.certificate import Certificate
 from gym_nntrack.model.network import Network
 
 __all__ = ["PenaltyConfig", "TorchNetwork", "CertificatePenalty", "actor_linears", "attach_to_optimizer"]
@@ -232,7 +232,7 @@ def _chord_sup(act: Any, vs: Any, lo: Any, hi: Any, n_grid: int = 32) -> Any:
     (the largest chord to ``n_grid`` points of each side, or ``phi'(vs)``)."""
     import torch
 
-    from gym_nntrack.bounds import chord_sup
+    from gym_nntrack.certify.sectors import chord_sup
 
     t = torch.linspace(0.0, 1.0, n_grid + 1, dtype=torch.float64)[1:, None]
     pts = torch.cat([vs + t * (lo - vs), vs + t * (hi - vs)], 0)

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from gym_nntrack.bounds import certificate_sectors
-from gym_nntrack.certificate import Certificate
-from gym_nntrack.lmi import lmi_structure
+from gym_nntrack.certify.certificate import Certificate
+from gym_nntrack.certify.lmi import lmi_structure
+from gym_nntrack.certify.sectors import certificate_sectors
 from gym_nntrack.model.loop import TrackingLoop
 from gym_nntrack.model.network import Network
 from gym_nntrack.model.plant import Plant, pendulum

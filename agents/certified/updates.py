@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from gym_nntrack.certificate import Certificate
 from gym_nntrack.certify import DEFAULT_D, certify
+from gym_nntrack.certify.certificate import Certificate
 from gym_nntrack.model.loop import InputMode
 from gym_nntrack.model.network import Network
 from gym_nntrack.model.plant import Plant, pendulum

@@ -3,7 +3,7 @@
 Exit codes: ``certify`` 0 certified, 1 not certified (infeasible / failed / time limit / the
 paper's unsound rule, status ``certified_paper_rule``), 2 bad input; ``verify`` 0 verified, 1
 verification failed or not a certificate (including ``certified_paper_rule``), 2 unreadable or
-malformed file. A paper-rule result always prints :data:`gym_nntrack.certificate.PAPER_RULE_WARNING`
+malformed file. A paper-rule result always prints :data:`gym_nntrack.certify.certificate.PAPER_RULE_WARNING`
 to stderr.
 """
 
@@ -159,8 +159,8 @@ def _load_plant(path: str | None, max_bytes: int | None = None) -> Any:
 
 def run_certify(args: argparse.Namespace) -> int:
     """Certify; print a summary (or the JSON) and return the exit code."""
-    from gym_nntrack.certificate import PAPER_RULE_WARNING
     from gym_nntrack.certify import certify
+    from gym_nntrack.certify.certificate import PAPER_RULE_WARNING
 
     if args.d is not None and not (np.isfinite(args.d) and args.d > 0):
         raise ValueError("--d must be a positive number")
@@ -233,7 +233,7 @@ def run_certify(args: argparse.Namespace) -> int:
 
 def run_verify(args: argparse.Namespace) -> int:
     """Verify a certificate file; 0 verified, 1 failed, 2 unreadable."""
-    from gym_nntrack.certificate import (
+    from gym_nntrack.certify.certificate import (
         PAPER_RULE_STATUS,
         PAPER_RULE_WARNING,
         Certificate,

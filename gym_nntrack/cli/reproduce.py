@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     """Run :func:`gym_nntrack.reproduce.reproduce` and print the table."""
     from pathlib import Path
 
-    from gym_nntrack.certificate import to_jsonable
+    from gym_nntrack.certify.certificate import to_jsonable
     from gym_nntrack.cli import UsageError
     from gym_nntrack.model.network import Network
     from gym_nntrack.reproduce import format_table, reproduce

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
             f"{env.observation_space.shape[0]}"
         )
     if args.certificate:
-        from gym_nntrack.certificate import Certificate
+        from gym_nntrack.certify.certificate import Certificate
         from gym_nntrack.governor import CertificateMismatchError, ReferenceGovernorWrapper
 
         cert = Certificate.load(args.certificate)

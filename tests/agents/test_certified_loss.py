@@ -16,7 +16,7 @@ from agents.certified.loss import (
 )
 from agents.certified.updates import load_network
 from gym_nntrack import certify, default_network, pendulum
-from gym_nntrack.lmi import lmi_structure, main_lmi, region_slack
+from gym_nntrack.certify.lmi import lmi_structure, main_lmi, region_slack
 
 MODE = "state_reference"
 

@@ -136,7 +136,7 @@ def test_train_rl_certified_writes_verified_files(tmp_path: Path, capsys: pytest
     started at the shipped network): the final model comes with its network and a
     certificate that verifies for it, and so does every certified checkpoint."""
     from gym_nntrack import Network
-    from gym_nntrack.certificate import Certificate
+    from gym_nntrack.certify.certificate import Certificate
 
     bc = tmp_path / "bc.zip"
     bc_argv = ["train", "imitation", "--certified", "--theorem", "local", "--init-network", "default",

@@ -11,15 +11,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gym_nntrack import TrackingLoop, pendulum
-from gym_nntrack.bounds import chord_sectors, global_sectors
-from gym_nntrack.lmi import (
-    LMIProblem,
+from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
+from gym_nntrack.certify.lmi import (
     lmi_structure,
     main_lmi,
     region_block,
     region_error_bound,
     region_slack,
 )
+from gym_nntrack.certify.sectors import chord_sectors, global_sectors
 
 
 def _random_spd(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -167,19 +167,19 @@ def test_compiled_problem_resolves_like_a_fresh_one() -> None:
     loop = TrackingLoop(pendulum(), kxi)
     ss = loop.steady_state(np.zeros(1), net)
     s = lmi_structure(net, loop, "local")
-    shared = LMIProblem(s)
+    shared = CvxpyProblem(s)
     compiled = shared.problem
     for d in (0.3, 0.6, 1.0):
         sec = chord_sectors(net, ss.v, d)
         a = shared.solve(sec, d)
-        b = LMIProblem(s).solve(sec, d)
+        b = CvxpyProblem(s).solve(sec, d)
         assert a.status == b.status == "optimal"
         assert np.trace(a.P) == pytest.approx(np.trace(b.P), rel=1e-5)
         F = main_lmi(s, a.P, np.maximum(a.lam, 0), sec.alpha, sec.beta)
         assert np.linalg.eigvalsh(F).max() < 0
     assert shared.problem is compiled and shared.n_solves == 3
     # global sectors: Thm 1 fails for this saturating controller of an unstable plant
-    g = LMIProblem(lmi_structure(net, loop, "global")).solve(global_sectors(net))
+    g = CvxpyProblem(lmi_structure(net, loop, "global")).solve(global_sectors(net))
     assert g.status == "infeasible"
 
 
@@ -188,7 +188,7 @@ def test_logdet_majorisation_never_worse_than_trace() -> None:
     net = saturated_net()
     loop = TrackingLoop(pendulum(), kxi)
     ss = loop.steady_state(np.zeros(1), net)
-    prob = LMIProblem(lmi_structure(net, loop, "local"))
+    prob = CvxpyProblem(lmi_structure(net, loop, "local"))
     sec = chord_sectors(net, ss.v, 0.5)
     tr = prob.solve(sec, 0.5, objective="trace")
     ld = prob.solve(sec, 0.5, objective="logdet")
@@ -204,7 +204,7 @@ def test_recentring_and_scaling_and_history_independence() -> None:
     loop = TrackingLoop(pendulum(), kxi)
     ss = loop.steady_state(np.zeros(1), net)
     s = lmi_structure(net, loop, "local")
-    prob = LMIProblem(s)
+    prob = CvxpyProblem(s)
     sec = chord_sectors(net, ss.v, 0.4)
     first = prob.solve(sec, 0.4)
     prob.solve(chord_sectors(net, ss.v, 0.8), 0.8)  # another solve in between
@@ -232,7 +232,7 @@ def _thm1_infeasible():
 
 
 def test_farkas_check_accepts_the_stored_dual_and_rejects_edits() -> None:
-    from gym_nntrack.lmi import farkas_check
+    from gym_nntrack.certify.lmi import farkas_check
 
     cert = _thm1_infeasible()
     ev = cert.solver["farkas"]
@@ -258,7 +258,7 @@ def test_farkas_check_never_accepts_a_dual_of_a_feasible_problem(seed: int, mix:
     """A certified Thm 2 instance is feasible, so no dual point may pass: random PSD duals, and a
     mix with the dual of the infeasible Thm 1 instance, are all rejected."""
     from gym_nntrack import certify
-    from gym_nntrack.lmi import farkas_check
+    from gym_nntrack.certify.lmi import farkas_check
 
     _, kxi = lqr_gains()
     cert = certify(saturated_net(), theorem="local", d=0.4, k_xi=kxi)

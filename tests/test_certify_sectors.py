@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gym_nntrack import Network, get_activation
-from gym_nntrack.bounds import (
+from gym_nntrack.certify.sectors import (
     _derivative_bounds,
     box_sectors,
     chord_sectors,
@@ -342,7 +342,7 @@ def test_set_chord_sup_bounds_chords_from_the_steady_state_set(
 ) -> None:
     """Sound-tight beta against 50+-digit chords: any box point to any point of the steady-state
     set [s_lo, s_hi] (the set's ends, where the bound is built, included)."""
-    from gym_nntrack.bounds import _set_chord_sup
+    from gym_nntrack.certify.sectors import _set_chord_sup
 
     act = get_activation(spec)
     hi = lo + width

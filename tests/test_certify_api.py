@@ -18,8 +18,13 @@ from _certify_nets import (
 )
 
 from gym_nntrack import Network, Plant, certify, input_maps, pendulum
-from gym_nntrack.certificate import CertificateError
-from gym_nntrack.lmi import LMISolution
+from gym_nntrack.certify.backends import problem
+from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
+from gym_nntrack.certify.certificate import CertificateError
+from gym_nntrack.certify.lmi import LMISolution
+from gym_nntrack.sdp import StructureSDP
+
+verify_module = importlib.import_module("gym_nntrack.certify.verify")
 
 certify_mod = importlib.import_module("gym_nntrack.certify")  # the package exports the function
 
@@ -189,11 +194,11 @@ def test_optimize_d_reuses_the_compiled_problem_and_gains() -> None:
     _, kxi = lqr_gains()
     net = saturated_net(layer2=(0.8, 1.2))
     fixed = certify(net, theorem="local", d=0.345, k_xi=kxi)
-    prob = certify_mod._problem(net, fixed.loop, "local")
+    prob = problem(net, fixed.loop, "local", "clarabel")
     before = prob.n_solves
     opt = certify(net, theorem="local", d=0.345, k_xi=kxi, optimize_d=True)
     rep = opt.solver["d_search"]
-    assert opt.certified and certify_mod._problem(net, fixed.loop, "local") is prob
+    assert opt.certified and problem(net, fixed.loop, "local", "clarabel") is prob
     assert prob.n_solves - before >= rep["n_solves"]
     assert rep["gain"] >= 1.0
     vol = lambda c: -0.5 * np.linalg.slogdet(c.P)[1]  # noqa: E731
@@ -264,8 +269,8 @@ def test_failing_solves_are_never_certified(monkeypatch, status: str, corrupt: b
         return LMISolution(status, P, None, good.lam, 1.0, {"name": "fake", "status": status})
 
     # every backend: the cvxpy problem and the direct Clarabel assembly
-    monkeypatch.setattr(certify_mod.LMIProblem, "solve", fake_solve)
-    monkeypatch.setattr(certify_mod.StructureSDP, "solve", fake_solve)
+    monkeypatch.setattr(CvxpyProblem, "solve", fake_solve)
+    monkeypatch.setattr(StructureSDP, "solve", fake_solve)
     for solver in ("cvxpy", "clarabel"):
         cert = certify(net, theorem="local", d=0.4, k_xi=kxi, solver=solver)
         assert cert.status == "not_certified" and not cert.certified, solver
@@ -333,7 +338,7 @@ def test_optimize_d_union_score_and_bad_scores() -> None:
 def test_infeasible_only_with_a_verified_dual_certificate(tmp_path) -> None:
     """Every "infeasible" carries a Farkas certificate that re-checks after a JSON round trip;
     a tampered one does not (issue 12)."""
-    from gym_nntrack.certificate import Certificate, CertificateError
+    from gym_nntrack.certify.certificate import Certificate, CertificateError
 
     _, kxi = lqr_gains()
     cert = certify(saturated_net(), theorem="global", k_xi=kxi)
@@ -357,7 +362,7 @@ def test_infeasible_only_with_a_verified_dual_certificate(tmp_path) -> None:
 def test_unverifiable_infeasibility_is_not_certified(monkeypatch) -> None:
     """A solver that says "infeasible" without a dual the check accepts yields "not_certified"."""
     _, kxi = lqr_gains()
-    monkeypatch.setattr(certify_mod, "farkas_dual", lambda problem: None)
+    monkeypatch.setattr(verify_module, "farkas_dual_blocks", lambda *args: None)
     cert = certify(saturated_net(), theorem="global", k_xi=kxi)
     assert cert.status == "not_certified"
     assert "no verified dual certificate" in cert.reason

@@ -11,7 +11,7 @@ import pytest
 from _certify_nets import lqr_gains, saturated_net
 
 from gym_nntrack import Certificate, CertificateError, Network, Plant, TrackingLoop, certify, pendulum
-from gym_nntrack.certificate import CertificateFormatError
+from gym_nntrack.certify.certificate import CertificateFormatError
 
 
 @cache

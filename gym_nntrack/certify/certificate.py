@@ -29,8 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack._atomic import write_text
-from gym_nntrack.bounds import Sectors, certificate_sectors
-from gym_nntrack.lmi import (
+from gym_nntrack.certify.lmi import (
     THEOREMS,
     farkas_check,
     lmi_structure,
@@ -39,6 +38,7 @@ from gym_nntrack.lmi import (
     region_error_bound,
     region_slack,
 )
+from gym_nntrack.certify.sectors import Sectors, certificate_sectors
 from gym_nntrack.model.loop import TrackingLoop
 from gym_nntrack.model.network import Network
 from gym_nntrack.model.plant import Plant
@@ -121,7 +121,7 @@ class Certificate:
         ``"sound-tight"`` Thm 3 only: radius of the reference ball the sectors were computed
         for; the certificate then has ``Q >= I / rho^2``.
     sectors : {"global", "sound", "paper", "sound-tight"}
-        Rule of the sectors (see :mod:`gym_nntrack.bounds`).
+        Rule of the sectors (see :mod:`gym_nntrack.certify.sectors`).
     alpha, beta, v_lo, v_hi : (n,) arrays
         Sectors and the boxes of the pre-activations.
     objective : str
@@ -638,7 +638,7 @@ class Certificate:
         Rebuilds the LMI structure and the sectors from the stored network, plant, ``d`` and
         reference (they must match the stored ones exactly: a claim of infeasibility for other
         sectors says nothing about these), then checks the stored dual point
-        (``solver["farkas"]``) with :func:`gym_nntrack.lmi.farkas_check` (floating-point error
+        (``solver["farkas"]``) with :func:`gym_nntrack.certify.lmi.farkas_check` (floating-point error
         bounds). Returns its margins.
 
         Raises

@@ -13,8 +13,10 @@ import pytest
 from _certify_nets import coupled_pendulums, lqr_gains, saturated_net, small_gain_net, stable_plant
 
 from gym_nntrack import Network, certify, pendulum
+from gym_nntrack.certify.backends import problem
+from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
+from gym_nntrack.certify.lmi import LMISolution, lmi_structure
 from gym_nntrack.cli import main
-from gym_nntrack.lmi import LMIProblem, LMISolution
 from gym_nntrack.model.plant import Plant
 from gym_nntrack.sdp import StructureSDP
 
@@ -137,11 +139,11 @@ def test_default_is_the_direct_assembly_and_reuses_one_structure_across_the_d_se
     net, kw = _case("regulation thm2")
     cert = certify(net, **kw)
     assert cert.solver["backend"] == "clarabel"
-    prob = certify_mod._problem(cert.network, cert.loop, "local", "clarabel")
+    prob = problem(cert.network, cert.loop, "local", "clarabel")
     assert isinstance(prob, StructureSDP)
     before_solves, before_builds = prob.n_solves, prob.n_assemblies
     opt = certify(net, optimize_d=True, **kw)
-    assert opt.certified and certify_mod._problem(cert.network, cert.loop, "local", "clarabel") is prob
+    assert opt.certified and problem(cert.network, cert.loop, "local", "clarabel") is prob
     assert prob.n_solves - before_solves >= opt.solver["d_search"]["n_solves"] > 10
     assert prob.n_assemblies - before_builds <= 1  # at most the re-centring form, built once
     ref = certify(net, optimize_d=True, solver="cvxpy", **kw)
@@ -185,7 +187,7 @@ def test_no_backend_is_certified_on_its_status_alone(
         P = good.P * (np.diag([1.0, 1.0, 0.01]) if corrupt else 1.0)
         return LMISolution(status, P, None, good.lam, 1.0, {"status": status})
 
-    monkeypatch.setattr(LMIProblem if solver == "cvxpy" else StructureSDP, "solve", fake_solve)
+    monkeypatch.setattr(CvxpyProblem if solver == "cvxpy" else StructureSDP, "solve", fake_solve)
     cert = certify(net, solver=solver, **kw)
     assert cert.status == "not_certified" and expect in cert.reason
 
@@ -193,7 +195,7 @@ def test_no_backend_is_certified_on_its_status_alone(
 def test_structure_sdp_refuses_what_it_does_not_solve() -> None:
     net, kw = _case("thm2")
     cert = certify(net, **kw)
-    prob = StructureSDP(certify_mod.lmi_structure(cert.network, cert.loop, "local"))
+    prob = StructureSDP(lmi_structure(cert.network, cert.loop, "local"))
     with pytest.raises(ValueError, match="logdet"):
         prob.solve(cert, cert.d, objective="logdet")
     with pytest.raises(ValueError, match="need d"):
@@ -242,8 +244,8 @@ def test_lowrank_margin_follows_the_check_error_bound_in_one_attempt() -> None:
 
 
 def test_primal_dual_margin_rule_raises_only_the_main_block_of_a_copy() -> None:
-    from gym_nntrack.bounds import chord_sectors
-    from gym_nntrack.lmi import lmi_structure
+    from gym_nntrack.certify.lmi import lmi_structure
+    from gym_nntrack.certify.sectors import chord_sectors
     from gym_nntrack.model.loop import TrackingLoop
     from gym_nntrack.sdp import lmi_problem_from_structure, solve_primal_dual
 

@@ -1,0 +1,64 @@
+"""The ``"lowrank"`` backend and the dual point of an infeasibility claim: the calls into
+:mod:`gym_nntrack.sdp`.
+
+:func:`build` and :func:`farkas_dual_blocks` are the only places where :mod:`gym_nntrack.certify`
+calls the generic solvers of :mod:`gym_nntrack.sdp` (besides the Clarabel assembly of
+:mod:`~gym_nntrack.certify.backends.clarabel`): the interior-point method on the factored LMI
+data (large networks, above :data:`gym_nntrack.certify.api.AUTO_LOWRANK_ABOVE` rows), and the
+primal-dual method's Farkas ray, which :func:`gym_nntrack.certify.lmi.farkas_check` then checks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from gym_nntrack.certify.backends.base import Backend, Problem
+from gym_nntrack.certify.lmi import FloatArray, LMIStructure
+
+__all__ = ["BACKEND", "farkas_dual_blocks"]
+
+
+def build(structure: LMIStructure) -> Problem:
+    """-- the call into :mod:`gym_nntrack.sdp` (lowrank backend) --"""
+    from gym_nntrack.sdp import StructureSDP
+
+    return StructureSDP(structure, "lowrank")
+
+
+def lowrank_options(rung: Any, opts: Mapping[str, Any]) -> dict[str, Any]:
+    """:func:`gym_nntrack.sdp.solve_lowrank` keywords of one rung: the caller's (no re-centring
+    step and no Clarabel settings)."""
+    return dict(opts)
+
+
+def farkas_dual_blocks(
+    structure: LMIStructure,
+    alpha: FloatArray,
+    beta: FloatArray,
+    rows: FloatArray | None,
+    d: FloatArray | None,
+    eps: float,
+    p_min: float,
+) -> tuple[FloatArray, list[FloatArray] | None, dict[str, Any]] | None:
+    """-- the call into :mod:`gym_nntrack.sdp` (infeasibility) --
+
+    A candidate dual (Farkas) point of the feasibility problem ``P >= p_min I``, ``Lambda >= 0``,
+    main LMI ``<= -eps I`` (and the region blocks of ``rows``, ``d``): the main block, the region
+    blocks (None for Thm 1) and the run's info; None when the primal-dual method finds no ray.
+    A candidate only (:func:`gym_nntrack.certify.verify.farkas_evidence` checks it).
+    """
+    from gym_nntrack.sdp import _factored_problem, farkas_dual
+
+    pb = _factored_problem(structure.G, structure.Rv, alpha, beta, rows, d, eps, p_min, 1.0, 1.0)
+    found = farkas_dual(pb)
+    if found is None:
+        return None
+    duals, run = found
+    regions = None if rows is None else [np.asarray(duals[k]) for k in pb.meta["region_blocks"]]
+    return np.asarray(duals[0]), regions, run
+
+
+BACKEND = Backend("lowrank", "lowrank", build, lowrank_options, recentres=False)
