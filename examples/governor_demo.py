@@ -18,7 +18,7 @@ import argparse
 import numpy as np
 
 from gym_nntrack import certify, default_network
-from gym_nntrack.reproduce import governor_scenario
+from gym_nntrack.paper.reproduce import governor_scenario
 
 
 def certified() -> object:

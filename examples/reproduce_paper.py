@@ -9,7 +9,7 @@ table and writes ``figure.png`` and ``results.json``. The same as ``nntrack repr
 
 import sys
 
-from gym_nntrack.reproduce import format_table, reproduce
+from gym_nntrack.paper.reproduce import format_table, reproduce
 
 out = sys.argv[1] if len(sys.argv) > 1 else "out"
 steps = int(sys.argv[2]) if len(sys.argv) > 2 else 750

@@ -26,13 +26,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run :func:`gym_nntrack.reproduce.reproduce` and print the table."""
+    """Run :func:`gym_nntrack.paper.reproduce.reproduce` and print the table."""
     from pathlib import Path
 
     from gym_nntrack.certify.certificate import to_jsonable
     from gym_nntrack.cli import UsageError
     from gym_nntrack.model.network import Network
-    from gym_nntrack.reproduce import format_table, reproduce
+    from gym_nntrack.paper.reproduce import format_table, reproduce
 
     if args.steps < 1:
         raise UsageError("--steps must be positive")

@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from gym_nntrack.plotting import plot_time_series
+        from gym_nntrack.paper.plotting import plot_time_series
 
         t = np.arange(1, len(ys) + 1) * 0.02
         axes = plot_time_series(t, ys, req, app, us)

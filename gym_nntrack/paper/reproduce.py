@@ -324,7 +324,7 @@ def _state_panel(
     ax: Any, dims: tuple[int, int], thm2: Certificate, thm3: Certificate, gov: dict, free: dict
 ) -> None:
     """Certified sets, steady states and both trajectories projected onto ``dims``."""
-    from gym_nntrack import plotting
+    from gym_nntrack.paper import plotting
 
     plotting.plot_ellipse_union(thm3, dims=dims, ax=ax, label=union_label(thm3))
     if thm2.certified:
@@ -356,7 +356,7 @@ def _state_panel(
 
 def _time_panels(ax_y: Any, ax_u: Any, Ts: float, gov: dict, free: dict) -> None:
     """Output and references (top), the total plant input (bottom), governor on and off."""
-    from gym_nntrack import plotting
+    from gym_nntrack.paper import plotting
 
     t = np.arange(len(gov["y"])) * Ts
     tf = np.arange(len(free["y"])) * Ts

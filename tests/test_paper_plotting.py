@@ -11,9 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import gym_nntrack
-from gym_nntrack import plotting
 from gym_nntrack.certify.certificate import ellipse_points
 from gym_nntrack.model.network import default_network
+from gym_nntrack.paper import plotting
 
 
 def _spd(seed: int, n: int = 3) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The main job: ``gym_nntrack.reproduce`` and ``nntrack reproduce`` (paper section 4)."""
+"""The main job: ``gym_nntrack.paper.reproduce`` and ``nntrack reproduce`` (paper section 4)."""
 
 import json
 
@@ -8,7 +8,7 @@ import pytest
 import gym_nntrack
 from gym_nntrack.cli import main
 from gym_nntrack.model.network import default_network
-from gym_nntrack.reproduce import PAPER_D, figure_title, format_table, reproduce, union_label
+from gym_nntrack.paper.reproduce import PAPER_D, figure_title, format_table, reproduce, union_label
 
 REQUIRED = (
     ("theorem1", "status"),
