@@ -58,3 +58,24 @@ def test_citation_pattern() -> None:
     for text, want in cases.items():
         m = CITATION.search(text)
         assert (m.group(1) if m else None) == want, text
+
+
+_CODE_PATH = re.compile(r"`((?:gym_nntrack/|agents/|tests/|benchmarks/)?[\w/]+\.py)`")
+
+
+def test_code_paths_cited_in_the_docs_exist() -> None:
+    """Every ``*.py`` path the design doc and the README name exists (relative to the repository
+    or to ``gym_nntrack/``), so a module move cannot leave the docs pointing at nothing."""
+    bad = []
+    for doc in (DOC, ROOT / "README.md"):
+        for path in _CODE_PATH.findall(doc.read_text()):
+            if not ((ROOT / path).is_file() or (ROOT / "gym_nntrack" / path).is_file()):
+                bad.append(f"{doc.name}: {path}")
+    assert not bad, "cited files that do not exist:\n" + "\n".join(bad)
+
+
+def test_code_path_pattern_sees_moved_modules() -> None:
+    assert _CODE_PATH.findall("`certify/lmi.py` and `gym_nntrack/model/plant.py`") == [
+        "certify/lmi.py",
+        "gym_nntrack/model/plant.py",
+    ]

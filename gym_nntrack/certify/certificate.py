@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack._atomic import write_text
 from gym_nntrack.certify.lmi import (
-    THEOREMS,
+    LMIStructure,
     farkas_check,
     lmi_structure,
     main_lmi,
@@ -39,6 +39,7 @@ from gym_nntrack.certify.lmi import (
     region_slack,
 )
 from gym_nntrack.certify.sectors import Sectors, certificate_sectors
+from gym_nntrack.certify.theorems import THEOREMS
 from gym_nntrack.model.loop import TrackingLoop
 from gym_nntrack.model.network import Network
 from gym_nntrack.model.plant import Plant
@@ -530,8 +531,28 @@ class Certificate:
         assert self.beta is not None
         return dataclasses.replace(sec, beta=np.maximum(self.beta, sec.beta))
 
-    def _check(self) -> dict[str, float]:  # noqa: C901 -- a flat list of independent checks, each raising
-        """The solver-independent checks (any status); raises :class:`CertificateError`."""
+    def _check(self) -> dict[str, float]:
+        """The solver-independent checks (any status); raises :class:`CertificateError`.
+
+        In order: the stored matrices (:meth:`_check_matrices`), the recomputed sectors, ``P > 0``
+        and ``Lambda >= 0``, the main LMI with its error bound (:meth:`_check_main_lmi`), then
+        for Thm 2/3 ``Q`` and the region blocks (:meth:`_check_regions`); docs/design.md 3.8.
+        """
+        s = self._check_matrices()
+        try:
+            sec = self.recompute_sectors()
+        except ValueError as exc:
+            raise CertificateError(f"cannot recompute the sectors: {exc}") from exc
+        sec = self._sectors_to_check(sec)
+        if np.any(sec.alpha > sec.beta):
+            raise CertificateError("recomputed sectors have alpha > beta")
+        margins = self._check_main_lmi(s, sec)
+        if s.H is not None:
+            margins.update(self._check_regions(s))
+        return margins
+
+    def _check_matrices(self) -> LMIStructure:
+        """Matrices present, unmodified (fingerprint), of the loop's sizes, finite, ``P`` symmetric."""
         if self.P is None or self.lam is None:
             raise CertificateError(f"the certificate holds no matrices (status {self.status})")
         if self.fingerprint != self._compute_fingerprint():
@@ -550,13 +571,12 @@ class Certificate:
             raise CertificateError("P or lambda contains NaN or inf")
         if np.max(np.abs(P - P.T)) > 1e-12 * max(1.0, float(np.max(np.abs(P)))):
             raise CertificateError("P is not symmetric")
-        try:
-            sec = self.recompute_sectors()
-        except ValueError as exc:
-            raise CertificateError(f"cannot recompute the sectors: {exc}") from exc
-        sec = self._sectors_to_check(sec)
-        if np.any(sec.alpha > sec.beta):
-            raise CertificateError("recomputed sectors have alpha > beta")
+        return s
+
+    def _check_main_lmi(self, s: LMIStructure, sec: Sectors) -> dict[str, float]:
+        """``P > 0``, ``Lambda >= 0`` and the main LMI: largest eigenvalue + error bound ``< 0``."""
+        P, lam = self.P, self.lam
+        assert P is not None and lam is not None
         margins: dict[str, float] = {}
         p_min = float(np.linalg.eigvalsh(P).min())
         margins["P_min_eig"] = p_min
@@ -575,37 +595,42 @@ class Certificate:
                 f"the main LMI is not negative definite (largest eigenvalue {f_max:.3g}, "
                 f"float error bound {err:.2g})"
             )
-        if s.H is not None:
-            if self.theorem == "reference-set":
-                if self.Q is None or self.Q.shape != (s.n_r, s.n_r) or not np.all(np.isfinite(self.Q)):
-                    raise CertificateError("Thm 3 certificate without a valid Q")
-                q_min = float(np.linalg.eigvalsh(0.5 * (self.Q + self.Q.T)).min())
-                margins["Q_min_eig"] = q_min
-                if not q_min > 0 or np.max(np.abs(self.Q - self.Q.T)) > 1e-12 * np.max(np.abs(self.Q)):
-                    raise CertificateError(
-                        f"Q is not symmetric positive definite (smallest eigenvalue {q_min:.3g})"
-                    )
-                if self.sectors == "sound-tight":
-                    assert self.rho is not None
-                    margins["Q_ball_ratio"] = q_min * self.rho**2
-                    if not q_min * self.rho**2 >= 1.0:
-                        raise CertificateError(
-                            f"the certified references leave the ball |r - r_nom| <= rho = {self.rho:.6g} "
-                            "the sound-tight sectors were computed for"
-                        )
-            try:
-                ratio = region_slack(s, P, self.Q, self.d)
-            except np.linalg.LinAlgError as exc:
-                raise CertificateError("region matrix is not positive definite") from exc
-            r_err = region_error_bound(s, P, self.Q)
-            margins["region_max_ratio"] = float(ratio.max())
-            margins["region_error_bound"] = r_err
-            if not np.all(ratio * (1.0 + r_err) <= 1.0):
-                j = int(np.argmax(ratio))
+        return margins
+
+    def _check_q(self, s: LMIStructure) -> dict[str, float]:
+        """Thm 3: ``Q`` symmetric positive definite; sound-tight: the references inside the ball."""
+        if self.Q is None or self.Q.shape != (s.n_r, s.n_r) or not np.all(np.isfinite(self.Q)):
+            raise CertificateError("Thm 3 certificate without a valid Q")
+        q_min = float(np.linalg.eigvalsh(0.5 * (self.Q + self.Q.T)).min())
+        margins = {"Q_min_eig": q_min}
+        if not q_min > 0 or np.max(np.abs(self.Q - self.Q.T)) > 1e-12 * np.max(np.abs(self.Q)):
+            raise CertificateError(f"Q is not symmetric positive definite (smallest eigenvalue {q_min:.3g})")
+        if self.sectors == "sound-tight":
+            assert self.rho is not None
+            margins["Q_ball_ratio"] = q_min * self.rho**2
+            if not q_min * self.rho**2 >= 1.0:
                 raise CertificateError(
-                    f"region LMI of first-layer neuron {j} fails: the ellipsoid leaves the box "
-                    f"(h P^-1 h' / d^2 = {ratio[j]:.12g}, float error bound {r_err:.2g}, > 1)"
+                    f"the certified references leave the ball |r - r_nom| <= rho = {self.rho:.6g} "
+                    "the sound-tight sectors were computed for"
                 )
+        return margins
+
+    def _check_regions(self, s: LMIStructure) -> dict[str, float]:
+        """Thm 2/3: every region block PSD, ``h_j Z^-1 h_j' / d_j^2 (1 + error bound) <= 1``."""
+        margins = self._check_q(s) if self.theorem == "reference-set" else {}
+        try:
+            ratio = region_slack(s, self.P, self.Q, self.d)  # type: ignore[arg-type]
+        except np.linalg.LinAlgError as exc:
+            raise CertificateError("region matrix is not positive definite") from exc
+        r_err = region_error_bound(s, self.P, self.Q)  # type: ignore[arg-type]
+        margins["region_max_ratio"] = float(ratio.max())
+        margins["region_error_bound"] = r_err
+        if not np.all(ratio * (1.0 + r_err) <= 1.0):
+            j = int(np.argmax(ratio))
+            raise CertificateError(
+                f"region LMI of first-layer neuron {j} fails: the ellipsoid leaves the box "
+                f"(h P^-1 h' / d^2 = {ratio[j]:.12g}, float error bound {r_err:.2g}, > 1)"
+            )
         return margins
 
     def verify(self) -> dict[str, float]:
