@@ -306,3 +306,22 @@ def test_auto_solver_picks_lowrank_for_large_networks() -> None:
         certify(net, **kw, solver_options={"max_iter": 10})
     with pytest.raises(ValueError, match="unknown Clarabel setting 'max_iters'"):
         certify(*_bench_net("2x5")[:1], theorem="local", solver="clarabel", solver_options={"max_iters": 10})
+
+
+def test_cvxpy_problem_uses_the_one_main_lmi_assembly() -> None:
+    """The cvxpy constraint's expression evaluates to the numpy matrix of the verification
+    (both come from ``lmi.assemble_main_lmi``) at random ``P``, ``Lambda`` and sectors."""
+    from gym_nntrack import TrackingLoop
+    from gym_nntrack.certify.lmi import main_lmi
+
+    _, kxi = lqr_gains()
+    s = lmi_structure(saturated_net(), TrackingLoop(pendulum(), kxi), "local")
+    prob = CvxpyProblem(s)
+    rng = np.random.default_rng(3)
+    L = rng.normal(size=(s.n_xt, s.n_xt))
+    P, lam = L @ L.T + np.eye(s.n_xt), rng.uniform(0.1, 2.0, s.n)
+    a, b = rng.uniform(0.0, 0.5, s.n), rng.uniform(0.5, 1.0, s.n)
+    prob.P.value, prob.lam.value = P, lam
+    prob.ab.value, prob.apb.value = a * b, a + b
+    np.testing.assert_allclose(prob._F.value, main_lmi(s, P, lam, a, b), rtol=1e-12, atol=1e-12)
+    assert not np.allclose(main_lmi(s, P, lam, a, b), main_lmi(s, P, lam, a, b + 0.1))  # sectors matter

@@ -24,6 +24,7 @@ independent of any solver); :func:`farkas_check` checks a dual certificate of in
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -39,6 +40,7 @@ __all__ = [
     "OBJECTIVES",
     "LMIStructure",
     "lmi_structure",
+    "assemble_main_lmi",
     "main_lmi",
     "region_slack",
     "region_error_bound",
@@ -145,21 +147,46 @@ def lmi_structure(network: Network, loop: TrackingLoop, theorem: str) -> LMIStru
 
 
 # ----------------------------------------------------------------------------- numeric assembly
+def assemble_main_lmi(
+    s: LMIStructure,
+    P: Any,
+    c_vv: Any,
+    c_vw: Any,
+    c_ww: Any,
+    scale_rows: Callable[[Any, FloatArray], Any],
+) -> Any:
+    """The main LMI ``F(P, Lambda)`` (paper eq. LMI / LMI_local), the one assembly every user shares.
+
+    ``F = G' P G - E' P E + Rv' diag(c_vv) Rv + Rv' diag(c_vw) Rw + Rw' diag(c_vw) Rv
+    + Rw' diag(c_ww) Rw``, symmetrised, with the multiplier terms ``c_vv = -2 alpha beta Lam``,
+    ``c_vw = (alpha + beta) Lam``, ``c_ww = -2 Lam`` (docs/design.md section 3.2).
+    ``scale_rows(c, R)`` is ``diag(c) R``: numpy arrays give the matrix (:func:`main_lmi`, the
+    verification), cvxpy expressions give the constraint's expression
+    (:class:`gym_nntrack.certify.backends.cvxpy.CvxpyProblem`).
+    """
+    F = s.G.T @ P @ s.G - s.E.T @ P @ s.E
+    F = F + s.Rv.T @ scale_rows(c_vv, s.Rv)
+    cross = s.Rv.T @ scale_rows(c_vw, s.Rw)
+    F = F + (cross + cross.T)
+    F = F + s.Rw.T @ scale_rows(c_ww, s.Rw)
+    return 0.5 * (F + F.T)
+
+
+def _scale_rows(c: FloatArray, R: FloatArray) -> FloatArray:
+    return c[:, None] * R
+
+
 def main_lmi(s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, beta: ArrayLike) -> FloatArray:
     """The main LMI matrix (paper eq. LMI / LMI_local) for given ``P``, ``Lambda``, sectors.
 
-    Returns the symmetric ``(n_xt + n)`` square matrix that must be negative definite.
+    Returns the symmetric ``(n_xt + n)`` square matrix that must be negative definite
+    (:func:`assemble_main_lmi` in numpy; its rounding is bounded by :func:`main_lmi_error_bound`).
     """
     P = np.asarray(P, dtype=np.float64)
     lam = np.asarray(lam, dtype=np.float64)
     a = np.asarray(alpha, dtype=np.float64)
     b = np.asarray(beta, dtype=np.float64)
-    F = s.G.T @ P @ s.G - s.E.T @ P @ s.E
-    F += s.Rv.T @ ((-2.0 * a * b * lam)[:, None] * s.Rv)
-    cross = s.Rv.T @ (((a + b) * lam)[:, None] * s.Rw)
-    F += cross + cross.T
-    F += s.Rw.T @ ((-2.0 * lam)[:, None] * s.Rw)
-    return 0.5 * (F + F.T)
+    return assemble_main_lmi(s, P, -2.0 * a * b * lam, (a + b) * lam, -2.0 * lam, _scale_rows)
 
 
 def main_lmi_error_bound(

@@ -18,7 +18,14 @@ from numpy.typing import ArrayLike
 
 from gym_nntrack.certify.backends.base import Backend
 from gym_nntrack.certify.backends.clarabel import clarabel_options
-from gym_nntrack.certify.lmi import DEFAULT_EPS, OBJECTIVES, FloatArray, LMISolution, LMIStructure
+from gym_nntrack.certify.lmi import (
+    DEFAULT_EPS,
+    OBJECTIVES,
+    FloatArray,
+    LMISolution,
+    LMIStructure,
+    assemble_main_lmi,
+)
 from gym_nntrack.certify.sectors import Sectors
 
 __all__ = ["CvxpyProblem"]
@@ -71,11 +78,9 @@ class CvxpyProblem:
         self.W_P = cp.Parameter((s.n_xt, s.n_xt), name="W_P", value=np.eye(s.n_xt))
         P, lam = self.P, self.lam
         N = s.size
-        F = s.G.T @ P @ s.G - s.E.T @ P @ s.E
-        F = F + s.Rv.T @ cp.diag(-2.0 * cp.multiply(self.ab, lam)) @ s.Rv
-        cross = s.Rv.T @ cp.diag(cp.multiply(self.apb, lam)) @ s.Rw
-        F = F + cross + cross.T + s.Rw.T @ cp.diag(-2.0 * lam) @ s.Rw
-        F = 0.5 * (F + F.T)
+        F = assemble_main_lmi(
+            s, P, -2.0 * cp.multiply(self.ab, lam), cp.multiply(self.apb, lam), -2.0 * lam, _scale_rows
+        )
         self._F = F
         self._main_con = F << -self.eps * np.eye(N)
         cons = [self._main_con]
@@ -289,6 +294,13 @@ def _logdet(P: FloatArray | None, Q: FloatArray | None) -> float:
             sign, val = np.linalg.slogdet(M)
             total += val if sign > 0 else np.inf
     return float(total)
+
+
+def _scale_rows(c: Any, R: FloatArray) -> Any:
+    """``diag(c) R`` for a cvxpy vector expression ``c``."""
+    import cvxpy as cp
+
+    return cp.diag(c) @ R
 
 
 def build(structure: LMIStructure) -> CvxpyProblem:
