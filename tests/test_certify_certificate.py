@@ -12,6 +12,7 @@ from _certify_nets import lqr_gains, saturated_net
 
 from gym_nntrack import Certificate, CertificateError, Network, Plant, TrackingLoop, certify, pendulum
 from gym_nntrack.certify.certificate import CertificateFormatError
+from gym_nntrack.certify.verify import sectors_to_check
 
 
 @cache
@@ -318,7 +319,7 @@ def test_verify_widens_beta_to_a_looser_stored_rule_never_tightens() -> None:
     cert = thm2()
     fresh = cert.recompute_sectors()
     looser = forge(cert, beta=cert.beta + 0.1)
-    assert np.array_equal(looser._sectors_to_check(fresh).beta, cert.beta + 0.1)
-    assert np.array_equal(cert._sectors_to_check(fresh).beta, fresh.beta)
+    assert np.array_equal(sectors_to_check(looser, fresh).beta, cert.beta + 0.1)
+    assert np.array_equal(sectors_to_check(cert, fresh).beta, fresh.beta)
     with pytest.raises(CertificateError, match="beta"):
         forge(cert, beta=cert.beta - 1e-3).verify()

@@ -10,8 +10,9 @@ Read in this order (docs/design.md section 3):
 - :mod:`~gym_nntrack.certify.backends`: the solvers (Clarabel, cvxpy, lowrank), one protocol;
 - :mod:`~gym_nntrack.certify.attempts`: the retry ladder; :mod:`~gym_nntrack.certify.search`:
   the searches over ``d`` and the reference ball;
-- :mod:`~gym_nntrack.certify.certificate`: the :class:`Certificate` record, its independent check
-  and JSON v1; :mod:`~gym_nntrack.certify.verify`: the check of an infeasibility claim.
+- :mod:`~gym_nntrack.certify.certificate`: the :class:`Certificate` record and JSON v1;
+  :mod:`~gym_nntrack.certify.verify`: its independent check (:meth:`Certificate.verify`) and the
+  check of an infeasibility claim.
 
 Note: ``gym_nntrack.certify`` (the attribute of the top-level package) is the function
 :func:`certify`; import the modules with ``from gym_nntrack.certify.<module> import ...``.

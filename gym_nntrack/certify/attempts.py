@@ -2,7 +2,7 @@
 
 Numerically hard instances get shorter steps, a re-centred point, the other scaling and more
 head-room (:data:`LADDER`). A rung's solve is repaired (:func:`repair`) and checked by the
-independent verification (:meth:`gym_nntrack.Certificate.verify`, docs/design.md section 3.8):
+independent verification (:func:`gym_nntrack.certify.verify.check`, docs/design.md section 3.8):
 only an ``optimal`` solve that passes is ``"certified"``; ``"infeasible"`` only with a dual
 certificate that :func:`gym_nntrack.certify.verify.farkas_evidence` checked; otherwise
 ``"not_certified"`` with every rung's outcome in the reason.
@@ -28,6 +28,7 @@ from gym_nntrack.certify.certificate import (
 from gym_nntrack.certify.lmi import LMISolution, region_error_bound, region_slack
 from gym_nntrack.certify.sectors import Sectors
 from gym_nntrack.certify.theorems import Theorem
+from gym_nntrack.certify.verify import check, farkas_evidence
 
 __all__ = ["Attempt", "LADDER", "LOWRANK_EXTRA", "ladder", "solve_once", "repair"]
 
@@ -181,7 +182,7 @@ def _rung(
     )
     run.last = draft
     try:
-        margins = draft._check()
+        margins = check(draft)
     except CertificateError as exc:
         run.failures.append(f"{how}, verification failed: {exc}")
         return None
@@ -216,8 +217,6 @@ def _infeasible(
     """A solver's "infeasible": ``"infeasible"`` only with a dual (Farkas) certificate that the
     independent check accepts (tried once per :func:`solve_once`); otherwise the solver's word is
     just "not certified" (after the other attempts)."""
-    from gym_nntrack.certify.verify import farkas_evidence
-
     if not run.farkas_tried:
         run.farkas_tried = True
         evidence = farkas_evidence(prob.structure, sec, d, float(eps))

@@ -16,7 +16,6 @@ Certified sets (paper section 3):
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import math
@@ -29,16 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack._atomic import write_text
-from gym_nntrack.certify.lmi import (
-    LMIStructure,
-    farkas_check,
-    lmi_structure,
-    main_lmi,
-    main_lmi_error_bound,
-    region_error_bound,
-    region_slack,
-)
-from gym_nntrack.certify.sectors import Sectors, certificate_sectors
+from gym_nntrack.certify.sectors import Sectors
 from gym_nntrack.certify.theorems import THEOREMS
 from gym_nntrack.model.loop import TrackingLoop
 from gym_nntrack.model.network import Network
@@ -473,165 +463,18 @@ class Certificate:
         return h.hexdigest()
 
     def recompute_sectors(self) -> Sectors:
-        """Sectors and boxes from the stored network, plant, ``d`` and reference(s)."""
-        net, loop = self.network, TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
-        if self.theorem == "global":
-            return certificate_sectors(net, "global", "global", None, None)
-        if self.d is None:
-            raise CertificateError("a local certificate needs d")
-        if self.theorem == "local":
-            assert self.reference is not None
-            if self.integrator:
-                v = loop.steady_state(self.reference, net).v
-            else:
-                if self.x_star is None:
-                    raise CertificateError("a regulation certificate needs its equilibrium x_star")
-                res = (self.plant.A - np.eye(self.plant.n_x)) @ self.x_star + self.plant.B @ net.controller(
-                    self.x_star, self.reference
-                )
-                if np.max(np.abs(res)) > 1e-9 * (1.0 + np.max(np.abs(self.x_star))):
-                    worst = float(np.max(np.abs(res)))
-                    raise CertificateError(
-                        f"x_star is not an equilibrium of the regulation loop (residual {worst:.3g})"
-                    )
-                vs, _ = net.forward_layers(net.input(self.x_star, self.reference))
-                v = np.concatenate(vs)
-            return certificate_sectors(net, self.theorem, "sound", v, self.d)
-        assert self.r_nom is not None
-        ss = loop.steady_state(self.r_nom, net)
-        G_r = None
-        if self.sectors == "sound-tight":
-            if self.rho is None or not self.rho > 0:
-                raise CertificateError("a sound-tight certificate needs its reference radius rho")
-            G_r = net.weights[0] @ loop.steady_input_map(net)
-        return certificate_sectors(net, self.theorem, self.sectors, ss.v, self.d, G_r, self.rho or 0.0)
+        """Sectors and boxes from the stored network, plant, ``d`` and reference(s)
+        (:func:`gym_nntrack.certify.verify.recompute_sectors`)."""
+        from gym_nntrack.certify.verify import recompute_sectors
 
-    def _sectors_to_check(self, sec: Sectors) -> Sectors:
-        """The sectors the main LMI is checked with (recomputed ones, ``beta`` widened to the stored).
-
-        Boxes and ``alpha`` must match the recomputed ones. The stored ``beta`` may be larger
-        than the recomputed tight one (a certificate issued before issue 12, when ``beta`` was
-        ``sup phi'`` over the box), never smaller beyond rounding: the quadratic constraint of a
-        sector ``[a, b]`` holds for every ``b' >= b``, so checking the main LMI with
-        ``max(stored, recomputed)`` is sound whichever rule issued the certificate.
-        """
-        for name in ("alpha", "beta", "v_lo", "v_hi"):
-            stored, fresh = getattr(self, name), getattr(sec, name)
-            if stored is None or stored.shape != fresh.shape:
-                raise CertificateError(f"stored {name} do not fit the network ({self.sectors} rule)")
-            if name == "beta":
-                ok = bool(np.all(stored >= fresh - (_EQ_TOL * np.abs(fresh) + 1e-12)))
-            else:
-                ok = bool(np.allclose(stored, fresh, rtol=_EQ_TOL, atol=1e-12))
-            if not ok:
-                raise CertificateError(
-                    f"stored {name} do not match the sectors recomputed from the network, plant, d and "
-                    f"reference ({self.sectors} rule)"
-                )
-        assert self.beta is not None
-        return dataclasses.replace(sec, beta=np.maximum(self.beta, sec.beta))
+        return recompute_sectors(self)
 
     def _check(self) -> dict[str, float]:
-        """The solver-independent checks (any status); raises :class:`CertificateError`.
+        """The solver-independent checks, any status (:func:`gym_nntrack.certify.verify.check`);
+        raises :class:`CertificateError`."""
+        from gym_nntrack.certify.verify import check
 
-        In order: the stored matrices (:meth:`_check_matrices`), the recomputed sectors, ``P > 0``
-        and ``Lambda >= 0``, the main LMI with its error bound (:meth:`_check_main_lmi`), then
-        for Thm 2/3 ``Q`` and the region blocks (:meth:`_check_regions`); docs/design.md 3.8.
-        """
-        s = self._check_matrices()
-        try:
-            sec = self.recompute_sectors()
-        except ValueError as exc:
-            raise CertificateError(f"cannot recompute the sectors: {exc}") from exc
-        sec = self._sectors_to_check(sec)
-        if np.any(sec.alpha > sec.beta):
-            raise CertificateError("recomputed sectors have alpha > beta")
-        margins = self._check_main_lmi(s, sec)
-        if s.H is not None:
-            margins.update(self._check_regions(s))
-        return margins
-
-    def _check_matrices(self) -> LMIStructure:
-        """Matrices present, unmodified (fingerprint), of the loop's sizes, finite, ``P`` symmetric."""
-        if self.P is None or self.lam is None:
-            raise CertificateError(f"the certificate holds no matrices (status {self.status})")
-        if self.fingerprint != self._compute_fingerprint():
-            raise CertificateError("the certificate was modified after it was issued (fingerprint mismatch)")
-        try:
-            loop = TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
-            s = lmi_structure(self.network, loop, self.theorem)
-        except ValueError as exc:
-            raise CertificateError(f"cannot rebuild the LMI: {exc}") from exc
-        P, lam = self.P, self.lam
-        if P.shape != (s.n_xt, s.n_xt) or lam.shape != (s.n,):
-            raise CertificateError(
-                f"P {P.shape} / lambda {lam.shape} do not fit the loop and network ({s.n_xt}, {s.n})"
-            )
-        if not (np.all(np.isfinite(P)) and np.all(np.isfinite(lam))):
-            raise CertificateError("P or lambda contains NaN or inf")
-        if np.max(np.abs(P - P.T)) > 1e-12 * max(1.0, float(np.max(np.abs(P)))):
-            raise CertificateError("P is not symmetric")
-        return s
-
-    def _check_main_lmi(self, s: LMIStructure, sec: Sectors) -> dict[str, float]:
-        """``P > 0``, ``Lambda >= 0`` and the main LMI: largest eigenvalue + error bound ``< 0``."""
-        P, lam = self.P, self.lam
-        assert P is not None and lam is not None
-        margins: dict[str, float] = {}
-        p_min = float(np.linalg.eigvalsh(P).min())
-        margins["P_min_eig"] = p_min
-        if not p_min > 1e-12 * max(1.0, float(np.max(np.abs(P)))):
-            raise CertificateError(f"P is not positive definite (smallest eigenvalue {p_min:.3g})")
-        margins["lambda_min"] = float(lam.min()) if lam.size else 0.0
-        if np.any(lam < 0):
-            raise CertificateError(f"Lambda has a negative entry ({lam.min():.3g})")
-        F = main_lmi(s, P, lam, sec.alpha, sec.beta)
-        f_max = float(np.linalg.eigvalsh(F).max())
-        err = main_lmi_error_bound(s, P, lam, sec.alpha, sec.beta)
-        margins["main_lmi_max_eig"] = f_max
-        margins["main_lmi_error_bound"] = err
-        if not f_max + err < 0:
-            raise CertificateError(
-                f"the main LMI is not negative definite (largest eigenvalue {f_max:.3g}, "
-                f"float error bound {err:.2g})"
-            )
-        return margins
-
-    def _check_q(self, s: LMIStructure) -> dict[str, float]:
-        """Thm 3: ``Q`` symmetric positive definite; sound-tight: the references inside the ball."""
-        if self.Q is None or self.Q.shape != (s.n_r, s.n_r) or not np.all(np.isfinite(self.Q)):
-            raise CertificateError("Thm 3 certificate without a valid Q")
-        q_min = float(np.linalg.eigvalsh(0.5 * (self.Q + self.Q.T)).min())
-        margins = {"Q_min_eig": q_min}
-        if not q_min > 0 or np.max(np.abs(self.Q - self.Q.T)) > 1e-12 * np.max(np.abs(self.Q)):
-            raise CertificateError(f"Q is not symmetric positive definite (smallest eigenvalue {q_min:.3g})")
-        if self.sectors == "sound-tight":
-            assert self.rho is not None
-            margins["Q_ball_ratio"] = q_min * self.rho**2
-            if not q_min * self.rho**2 >= 1.0:
-                raise CertificateError(
-                    f"the certified references leave the ball |r - r_nom| <= rho = {self.rho:.6g} "
-                    "the sound-tight sectors were computed for"
-                )
-        return margins
-
-    def _check_regions(self, s: LMIStructure) -> dict[str, float]:
-        """Thm 2/3: every region block PSD, ``h_j Z^-1 h_j' / d_j^2 (1 + error bound) <= 1``."""
-        margins = self._check_q(s) if self.theorem == "reference-set" else {}
-        try:
-            ratio = region_slack(s, self.P, self.Q, self.d)  # type: ignore[arg-type]
-        except np.linalg.LinAlgError as exc:
-            raise CertificateError("region matrix is not positive definite") from exc
-        r_err = region_error_bound(s, self.P, self.Q)  # type: ignore[arg-type]
-        margins["region_max_ratio"] = float(ratio.max())
-        margins["region_error_bound"] = r_err
-        if not np.all(ratio * (1.0 + r_err) <= 1.0):
-            j = int(np.argmax(ratio))
-            raise CertificateError(
-                f"region LMI of first-layer neuron {j} fails: the ellipsoid leaves the box "
-                f"(h P^-1 h' / d^2 = {ratio[j]:.12g}, float error bound {r_err:.2g}, > 1)"
-            )
-        return margins
+        return check(self)
 
     def verify(self) -> dict[str, float]:
         """Check the certificate independently of any solver; return the margins.
@@ -671,36 +514,10 @@ class Certificate:
         CertificateError
             If the status is not ``"infeasible"``, no dual certificate is stored, or a check fails.
         """
-        if self.status != "infeasible":
-            raise CertificateError(f"not an infeasibility claim: status {self.status}")
-        ev = self.solver.get("farkas")
-        if not isinstance(ev, dict) or "X" not in ev:
-            raise CertificateError("the infeasibility claim carries no dual certificate (solver's word only)")
-        try:
-            loop = TrackingLoop(self.plant, self.k_xi, integrator=self.integrator)
-            s = lmi_structure(self.network, loop, self.theorem)
-            sec = self.recompute_sectors()
-        except ValueError as exc:
-            raise CertificateError(f"cannot rebuild the LMI: {exc}") from exc
-        for name in ("alpha", "beta", "v_lo", "v_hi"):
-            stored, fresh = getattr(self, name), getattr(sec, name)
-            if stored is None or stored.shape != fresh.shape or not np.allclose(stored, fresh, rtol=_EQ_TOL):
-                raise CertificateError(
-                    f"stored {name} do not match the sectors recomputed ({self.sectors} rule)"
-                )
-        try:
-            scale = float(_dec(ev["scale"]))
-            eps, p_min = float(_dec(ev["eps"])), float(_dec(ev["p_min"]))
-            if not (scale > 0 and np.isfinite(scale)):
-                raise ValueError("bad scale")
-            X = np.asarray(_dec(ev["X"]), dtype=np.float64)
-            T = None if ev.get("T") is None else np.asarray(_dec(ev["T"]), dtype=np.float64)
-            d = None if self.d is None or s.H is None else self.d / np.sqrt(scale)
-            margins = farkas_check(s, sec.alpha, sec.beta, d, eps, p_min, X, T)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CertificateError(f"the dual certificate does not verify: {exc}") from exc
-        self.margins = margins
-        return margins
+        from gym_nntrack.certify.verify import check_infeasibility
+
+        self.margins = check_infeasibility(self)
+        return self.margins
 
     # ------------------------------------------------------------------ JSON
     def to_dict(self) -> dict[str, Any]:
