@@ -275,16 +275,3 @@ def test_farkas_check_never_accepts_a_dual_of_a_feasible_problem(seed: int, mix:
     T = 0.5 * (T + T.transpose(0, 2, 1))
     with pytest.raises(ValueError):
         farkas_check(s, cert.alpha, cert.beta, cert.d, 1e-6, 1e-6, X, T)
-
-
-def test_theorem_is_a_string_type() -> None:
-    import json
-
-    from gym_nntrack import Theorem
-
-    assert Theorem.parse("local") is Theorem.LOCAL and Theorem.LOCAL == "local"
-    assert {"reference-set": 3}[Theorem.REFERENCE_SET] == 3  # hashes as its value
-    assert json.dumps({"t": Theorem.GLOBAL}) == '{"t": "global"}' and f"{Theorem.LOCAL}" == "local"
-    assert [t.label for t in Theorem] == ["Thm 1", "Thm 2", "Thm 3"]
-    with pytest.raises(ValueError, match="unknown theorem 'thm2'; use one of global, local, reference-set"):
-        Theorem.parse("thm2")

@@ -31,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.certify.theorems import THEOREMS
+from gym_nntrack.certify.theorems import THEOREMS, Theorem, region_rows
 from gym_nntrack.model.loop import TrackingLoop
 from gym_nntrack.model.network import Network
 
@@ -95,7 +95,8 @@ class LMIStructure:
 
 
 def lmi_structure(network: Network, loop: TrackingLoop, theorem: str) -> LMIStructure:
-    """Assemble ``R_V``, ``R_phi``, ``N0`` and the region rows (paper eq. basis_transformations).
+    """Assemble ``R_V``, ``R_phi``, ``N0`` (paper eq. basis_transformations) and the region rows
+    of the theorem (:func:`gym_nntrack.certify.theorems.region_rows`).
 
     Raises
     ------
@@ -133,14 +134,7 @@ def lmi_structure(network: Network, loop: TrackingLoop, theorem: str) -> LMIStru
     E = np.hstack([np.eye(n_xt), np.zeros((n_xt, n))])
     Rv = np.hstack([N0, Nmid])
     Rw = np.hstack([np.zeros((n, n_xt)), np.eye(n)])
-    H: FloatArray | None = None
-    if theorem == "local":
-        H = N0[:n1].copy()
-    elif theorem == "reference-set":
-        if not loop.integrator or loop.M is None:
-            raise ValueError("Thm 3 (reference-set) needs the integrator (tracking mode)")
-        Hr_row = network.weights[0] @ loop.steady_input_map(network)
-        H = np.hstack([N0[:n1], Hr_row])
+    H = region_rows(Theorem.parse(theorem), N0[:n1], network, loop)
     for arr in (G, E, Rv, Rw) + ((H,) if H is not None else ()):
         arr.setflags(write=False)
     return LMIStructure(theorem, G, E, Rv, Rw, H, n_xt, n_r, n, n1)

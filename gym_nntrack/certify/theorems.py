@@ -17,7 +17,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Theorem", "THEOREMS", "DEFAULT_D", "TheoremSetup", "setup", "check_choices", "as_vector"]
+__all__ = [
+    "Theorem",
+    "THEOREMS",
+    "DEFAULT_D",
+    "TheoremSetup",
+    "setup",
+    "check_choices",
+    "region_rows",
+    "reference_row",
+    "as_vector",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -81,6 +91,33 @@ def check_choices(theorem: Theorem, sectors: str, objective: str, integrator: bo
         raise ValueError(
             "Thm 3 (reference-set) needs the integrator; regulation mode supports global and local"
         )
+
+
+def region_rows(theorem: Theorem, first_rows: FloatArray, network: Any, loop: Any) -> FloatArray | None:
+    """The region rows ``h_j`` of ``theorem`` (paper eqs. LMI_RoA, LMI_RoA_2; docs/design.md 3.4, 3.5).
+
+    ``first_rows`` are the first-layer rows of ``N0``, ``[W^0 Hx, 0]`` (``n_1 x n_xt``). Thm 1 has
+    none (None); Thm 2 takes them against ``P``; Thm 3 the corrected rows
+    ``[W^0 Hx, 0 | W^0 (Hx M + Hr)]`` against ``blkdiag(P, Q)``.
+
+    Raises
+    ------
+    ValueError
+        Thm 3 without the integrator (it needs the steady-state map ``x* = M r``).
+    """
+    if theorem == Theorem.GLOBAL:
+        return None
+    if theorem == Theorem.LOCAL:
+        return np.array(first_rows, dtype=np.float64, copy=True)
+    if not loop.integrator or loop.M is None:
+        raise ValueError("Thm 3 (reference-set) needs the integrator (tracking mode)")
+    return np.hstack([first_rows, reference_row(network, loop)])
+
+
+def reference_row(network: Any, loop: Any) -> FloatArray:
+    """``G_r = W^0 (Hx M + Hr)`` (``n_1 x n_r``): the first layer's steady state is
+    ``v*^1(r) = G_r r + b^0``; the reference block of the corrected Thm 3 region rows."""
+    return network.weights[0] @ loop.steady_input_map(network)
 
 
 def as_vector(value: ArrayLike | None, n: int, name: str) -> FloatArray | None:
@@ -166,7 +203,7 @@ def setup(
         return TheoremSetup(theorem, "sound", d_vec, reference=ref, x_star=ss.x, v_star=ss.v)
     rnom = _reference(loop, r_nom, n_r, "r_nom")
     ss = loop.steady_state(rnom, network)
-    G_r = network.weights[0] @ loop.steady_input_map(network)
+    G_r = reference_row(network, loop)
     return TheoremSetup(theorem, sectors, d_vec, r_nom=rnom, x_star=ss.x, v_star=ss.v, G_r=G_r)
 
 

@@ -34,7 +34,7 @@ from gym_nntrack.certify.lmi import (
     region_slack,
 )
 from gym_nntrack.certify.sectors import Sectors, certificate_sectors
-from gym_nntrack.certify.theorems import Theorem
+from gym_nntrack.certify.theorems import Theorem, reference_row
 from gym_nntrack.model.loop import TrackingLoop
 
 __all__ = ["check", "recompute_sectors", "sectors_to_check", "check_infeasibility", "farkas_evidence"]
@@ -71,7 +71,7 @@ def recompute_sectors(cert: Certificate) -> Sectors:
     if cert.sectors == "sound-tight":
         if cert.rho is None or not cert.rho > 0:
             raise CertificateError("a sound-tight certificate needs its reference radius rho")
-        G_r = net.weights[0] @ loop.steady_input_map(net)
+        G_r = reference_row(net, loop)
     return certificate_sectors(net, cert.theorem, cert.sectors, ss.v, cert.d, G_r, cert.rho or 0.0)
 
 
