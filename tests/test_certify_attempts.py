@@ -1,0 +1,30 @@
+"""The retry ladder (gym_nntrack/certify/attempts.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+from _certify_nets import lqr_gains, saturated_net
+
+from gym_nntrack import certify
+from gym_nntrack.certify.attempts import LADDER, LOWRANK_EXTRA, Attempt, ladder
+from gym_nntrack.certify.backends import get_backend
+
+
+def test_each_backend_runs_its_rungs_once() -> None:
+    assert ladder(get_backend("clarabel")) == LADDER == ladder(get_backend("cvxpy"))
+    low = ladder(get_backend("lowrank"))  # no re-centring, no settings: one solve per (scaled, margin)
+    assert [(a.scaled, a.margin) for a in low] == [(True, 1.0), (False, 1.0), (True, 30.0), (True, 300.0)]
+    assert low[-1] is LOWRANK_EXTRA
+
+
+def test_a_rung_reads_as_it_is_solved() -> None:
+    rung = Attempt(scaled=False, recenter=1e-3, settings={"max_step_fraction": 0.95})
+    assert rung.describe(3e-5) == "unscaled eps=3e-05 re-centred max_step_fraction=0.95"
+    assert Attempt(scaled=True).describe(1e-6) == "scaled eps=1e-06"
+
+
+def test_the_first_rung_certifies_an_easy_instance_and_records_it() -> None:
+    cert = certify(saturated_net(), theorem="local", d=0.4, k_xi=lqr_gains()[1], solver="clarabel")
+    assert cert.certified and cert.solver["attempt"] == 1 and cert.solver["backend"] == "clarabel"
+    assert cert.solver["settings"]["tol_feas"] == 1e-7  # the ladder's Clarabel tolerances
+    assert np.all(cert.lam >= 0)  # repaired: no negative multiplier
