@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 
 from gym_nntrack._atomic import save_figure, write_text
-from gym_nntrack.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certificate, to_jsonable
 from gym_nntrack.certify import certify
-from gym_nntrack.network import Network
+from gym_nntrack.certify.certificate import PAPER_RULE_STATUS, PAPER_RULE_WARNING, Certificate, to_jsonable
+from gym_nntrack.model.network import Network
 
 __all__ = ["reproduce", "governor_scenario", "format_table", "figure_title", "union_label", "PAPER_D"]
 
@@ -191,7 +191,7 @@ def reproduce(
     ----------
     out_dir : path
     network : Network, optional
-        Default: the shipped default network (:func:`gym_nntrack.network.default_network`).
+        Default: the shipped default network (:func:`gym_nntrack.model.network.default_network`).
     steps : int
         Length of the governor scenario (Ts = 0.02 s per step).
     seed : int
@@ -201,7 +201,7 @@ def reproduce(
     """
     from tqdm.auto import tqdm
 
-    from gym_nntrack.network import default_network
+    from gym_nntrack.model.network import default_network
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -324,7 +324,7 @@ def _state_panel(
     ax: Any, dims: tuple[int, int], thm2: Certificate, thm3: Certificate, gov: dict, free: dict
 ) -> None:
     """Certified sets, steady states and both trajectories projected onto ``dims``."""
-    from gym_nntrack import plotting
+    from gym_nntrack.paper import plotting
 
     plotting.plot_ellipse_union(thm3, dims=dims, ax=ax, label=union_label(thm3))
     if thm2.certified:
@@ -356,7 +356,7 @@ def _state_panel(
 
 def _time_panels(ax_y: Any, ax_u: Any, Ts: float, gov: dict, free: dict) -> None:
     """Output and references (top), the total plant input (bottom), governor on and off."""
-    from gym_nntrack import plotting
+    from gym_nntrack.paper import plotting
 
     t = np.arange(len(gov["y"])) * Ts
     tf = np.arange(len(free["y"])) * Ts

@@ -13,9 +13,11 @@ import pytest
 from _certify_nets import coupled_pendulums, lqr_gains, saturated_net, small_gain_net, stable_plant
 
 from gym_nntrack import Network, certify, pendulum
+from gym_nntrack.certify.backends import problem
+from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
+from gym_nntrack.certify.lmi import LMISolution, lmi_structure
 from gym_nntrack.cli import main
-from gym_nntrack.lmi import LMIProblem, LMISolution
-from gym_nntrack.plant import Plant
+from gym_nntrack.model.plant import Plant
 from gym_nntrack.sdp import StructureSDP
 
 certify_mod = importlib.import_module("gym_nntrack.certify")
@@ -56,7 +58,7 @@ def _case(name: str) -> tuple[Network, dict]:
         net, plant, k = _mimo()
         return net, dict(theorem="local", d=0.3, plant=plant, k_xi=k, reference=[0.05, -0.05])
     if name == "default thm2":  # the shipped network: w0 = [x; r] and a clip layer
-        from gym_nntrack.network import default_network
+        from gym_nntrack.model.network import default_network
 
         return default_network(), dict(theorem="local")
     if name == "mimo thm3":
@@ -137,11 +139,11 @@ def test_default_is_the_direct_assembly_and_reuses_one_structure_across_the_d_se
     net, kw = _case("regulation thm2")
     cert = certify(net, **kw)
     assert cert.solver["backend"] == "clarabel"
-    prob = certify_mod._problem(cert.network, cert.loop, "local", "clarabel")
+    prob = problem(cert.network, cert.loop, "local", "clarabel")
     assert isinstance(prob, StructureSDP)
     before_solves, before_builds = prob.n_solves, prob.n_assemblies
     opt = certify(net, optimize_d=True, **kw)
-    assert opt.certified and certify_mod._problem(cert.network, cert.loop, "local", "clarabel") is prob
+    assert opt.certified and problem(cert.network, cert.loop, "local", "clarabel") is prob
     assert prob.n_solves - before_solves >= opt.solver["d_search"]["n_solves"] > 10
     assert prob.n_assemblies - before_builds <= 1  # at most the re-centring form, built once
     ref = certify(net, optimize_d=True, solver="cvxpy", **kw)
@@ -185,7 +187,7 @@ def test_no_backend_is_certified_on_its_status_alone(
         P = good.P * (np.diag([1.0, 1.0, 0.01]) if corrupt else 1.0)
         return LMISolution(status, P, None, good.lam, 1.0, {"status": status})
 
-    monkeypatch.setattr(LMIProblem if solver == "cvxpy" else StructureSDP, "solve", fake_solve)
+    monkeypatch.setattr(CvxpyProblem if solver == "cvxpy" else StructureSDP, "solve", fake_solve)
     cert = certify(net, solver=solver, **kw)
     assert cert.status == "not_certified" and expect in cert.reason
 
@@ -193,7 +195,7 @@ def test_no_backend_is_certified_on_its_status_alone(
 def test_structure_sdp_refuses_what_it_does_not_solve() -> None:
     net, kw = _case("thm2")
     cert = certify(net, **kw)
-    prob = StructureSDP(certify_mod.lmi_structure(cert.network, cert.loop, "local"))
+    prob = StructureSDP(lmi_structure(cert.network, cert.loop, "local"))
     with pytest.raises(ValueError, match="logdet"):
         prob.solve(cert, cert.d, objective="logdet")
     with pytest.raises(ValueError, match="need d"):
@@ -242,9 +244,9 @@ def test_lowrank_margin_follows_the_check_error_bound_in_one_attempt() -> None:
 
 
 def test_primal_dual_margin_rule_raises_only_the_main_block_of_a_copy() -> None:
-    from gym_nntrack.bounds import chord_sectors
-    from gym_nntrack.lmi import lmi_structure
-    from gym_nntrack.loop import TrackingLoop
+    from gym_nntrack.certify.lmi import lmi_structure
+    from gym_nntrack.certify.sectors import chord_sectors
+    from gym_nntrack.model.loop import TrackingLoop
     from gym_nntrack.sdp import lmi_problem_from_structure, solve_primal_dual
 
     net, meta = _bench_net("2x5")
@@ -270,7 +272,7 @@ def test_clarabel_tolerances_per_attempt_and_user_override(solver: str) -> None:
     them; the settings used are recorded in the certificate. (With Clarabel 0.11.1 at its own
     1e-8 the shipped network's first Thm 2 solve ends AlmostSolved and a later attempt
     certifies; that is solver-version behaviour, so only the certificate is compared here.)"""
-    from gym_nntrack.network import default_network
+    from gym_nntrack.model.network import default_network
 
     net = default_network()
     cert = certify(net, theorem="local", solver=solver)
@@ -304,3 +306,22 @@ def test_auto_solver_picks_lowrank_for_large_networks() -> None:
         certify(net, **kw, solver_options={"max_iter": 10})
     with pytest.raises(ValueError, match="unknown Clarabel setting 'max_iters'"):
         certify(*_bench_net("2x5")[:1], theorem="local", solver="clarabel", solver_options={"max_iters": 10})
+
+
+def test_cvxpy_problem_uses_the_one_main_lmi_assembly() -> None:
+    """The cvxpy constraint's expression evaluates to the numpy matrix of the verification
+    (both come from ``lmi.assemble_main_lmi``) at random ``P``, ``Lambda`` and sectors."""
+    from gym_nntrack import TrackingLoop
+    from gym_nntrack.certify.lmi import main_lmi
+
+    _, kxi = lqr_gains()
+    s = lmi_structure(saturated_net(), TrackingLoop(pendulum(), kxi), "local")
+    prob = CvxpyProblem(s)
+    rng = np.random.default_rng(3)
+    L = rng.normal(size=(s.n_xt, s.n_xt))
+    P, lam = L @ L.T + np.eye(s.n_xt), rng.uniform(0.1, 2.0, s.n)
+    a, b = rng.uniform(0.0, 0.5, s.n), rng.uniform(0.5, 1.0, s.n)
+    prob.P.value, prob.lam.value = P, lam
+    prob.ab.value, prob.apb.value = a * b, a + b
+    np.testing.assert_allclose(prob._F.value, main_lmi(s, P, lam, a, b), rtol=1e-12, atol=1e-12)
+    assert not np.allclose(main_lmi(s, P, lam, a, b), main_lmi(s, P, lam, a, b + 0.1))  # sectors matter

@@ -1,0 +1,427 @@
+"""The LMIs of Thm 1, 2 and 3 (paper eqs. LMI, LMI_local, LMI_RoA, LMI_local_2, LMI_RoA_2).
+
+Notation of docs/design.md section 3. Stacked neurons ``v = [v^1; ...; v^l]``, ``n`` in total;
+``N0`` (n x n_xt) has the rows ``[W^0 Hx, 0]`` for layer 1 and zeros below, ``N_mid`` (n x n)
+is block sub-diagonal with ``W^1 ... W^{l-1}``, ``N_l = [0 ... 0, W^l]``. With
+``R_V = [[I, 0], [0, N_l]]`` and ``R_phi = [[N0, N_mid], [0, I]]`` the main LMI is::
+
+    R_V' [[At'P At - P, At'P Bt], [Bt'P At, Bt'P Bt]] R_V
+      + R_phi' [[-2 diag(alpha beta) Lam, diag(alpha + beta) Lam],
+                [diag(alpha + beta) Lam, -2 Lam]] R_phi  < 0.
+
+Region rows (one per first-layer neuron ``j``) against ``P`` (Thm 2) or ``blkdiag(P, Q)``
+(Thm 3, with the corrected row ``[W^0 Hx, 0 | W^0 (Hx M + Hr)]``)::
+
+    [[d_j^2, h_j], [h_j', Z]] >= 0.
+
+Every backend and the verification share :class:`LMIStructure` (:func:`lmi_structure`, the
+constant matrices, built once per network and loop): :func:`main_lmi` / :func:`region_slack`
+evaluate the conditions in numpy for given matrices, with floating-point error bounds
+(:func:`main_lmi_error_bound`, :func:`region_error_bound`; used by :meth:`Certificate.verify`,
+independent of any solver); :func:`farkas_check` checks a dual certificate of infeasibility;
+:class:`LMISolution` is what a backend (:mod:`gym_nntrack.certify.backends`) returns.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from gym_nntrack.certify.theorems import THEOREMS, Theorem, region_rows
+from gym_nntrack.model.loop import TrackingLoop
+from gym_nntrack.model.network import Network
+
+__all__ = [
+    "Objective",
+    "OBJECTIVES",
+    "LMIStructure",
+    "lmi_structure",
+    "assemble_main_lmi",
+    "main_lmi",
+    "region_slack",
+    "region_error_bound",
+    "region_block",
+    "LMISolution",
+    "farkas_check",
+]
+
+FloatArray = NDArray[np.float64]
+Objective = Literal["trace", "logdet", "range"]
+
+
+OBJECTIVES: tuple[str, ...] = ("trace", "logdet", "range")
+
+#: default margin of the main LMI (``<= -eps I``) and of ``P >= p_min I``
+DEFAULT_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class LMIStructure:
+    """The constant matrices of the LMIs for one network and loop.
+
+    Attributes
+    ----------
+    theorem : str
+    G : (n_xt, n_xt + n) array
+        ``[At, Bt N_l]`` -- the closed-loop increment ``xt+ - xt*+ = G [xt - xt*; w - w*]``.
+    E : (n_xt, n_xt + n) array
+        ``[I, 0]``.
+    Rv, Rw : (n, n_xt + n) arrays
+        The two block rows of ``R_phi``: ``v - v* = Rv z``, ``w - w* = Rw z``.
+    H : (n_1, n_z) array or None
+        Region rows (``n_z = n_xt`` for Thm 2, ``n_xt + n_r`` for Thm 3), None for Thm 1.
+    n_xt, n_r, n, n1 : int
+    """
+
+    theorem: str
+    G: FloatArray
+    E: FloatArray
+    Rv: FloatArray
+    Rw: FloatArray
+    H: FloatArray | None
+    n_xt: int
+    n_r: int
+    n: int
+    n1: int
+
+    @property
+    def size(self) -> int:
+        """Side of the main LMI (``n_xt + n``)."""
+        return self.n_xt + self.n
+
+
+def lmi_structure(network: Network, loop: TrackingLoop, theorem: str) -> LMIStructure:
+    """Assemble ``R_V``, ``R_phi``, ``N0`` (paper eq. basis_transformations) and the region rows
+    of the theorem (:func:`gym_nntrack.certify.theorems.region_rows`).
+
+    Raises
+    ------
+    ValueError
+        Unknown theorem, a network without hidden layers or input maps, sizes that do not fit
+        the loop, or Thm 3 without integrator (it needs the steady-state map ``x* = M r``).
+    """
+    if theorem not in THEOREMS:
+        raise ValueError(f"unknown theorem {theorem!r}; use one of {', '.join(THEOREMS)}")
+    if not network.has_input_maps:
+        raise ValueError("the network needs input maps Hx, Hr")
+    if network.n_hidden_layers < 1:
+        raise ValueError("the network has no hidden layer: there is nothing to certify with sectors")
+    n_x, n_r, n_xt = loop.n_x, loop.n_r, loop.n_xt
+    assert network.Hx is not None and network.Hr is not None
+    if network.Hx.shape[1] != n_x or network.Hr.shape[1] != n_r:
+        raise ValueError(
+            f"input maps Hx {network.Hx.shape}, Hr {network.Hr.shape} do not fit the plant "
+            f"(n_x = {n_x}, n_r = {n_r})"
+        )
+    if network.n_out != loop.plant.n_u:
+        raise ValueError(f"the network has {network.n_out} outputs, the plant {loop.plant.n_u} inputs")
+    sizes = network.layer_sizes
+    n, n1 = int(sum(sizes)), sizes[0]
+    offs = np.concatenate([[0], np.cumsum(sizes)])
+    W0Hx = network.weights[0] @ network.Hx
+    N0 = np.zeros((n, n_xt))
+    N0[:n1, :n_x] = W0Hx
+    Nmid = np.zeros((n, n))
+    for i in range(1, network.n_hidden_layers):
+        Nmid[offs[i] : offs[i + 1], offs[i - 1] : offs[i]] = network.weights[i]
+    Nl = np.zeros((network.n_out, n))
+    Nl[:, offs[-2] : offs[-1]] = network.weights[-1]
+    G = np.hstack([loop.At, loop.Bt @ Nl])
+    E = np.hstack([np.eye(n_xt), np.zeros((n_xt, n))])
+    Rv = np.hstack([N0, Nmid])
+    Rw = np.hstack([np.zeros((n, n_xt)), np.eye(n)])
+    H = region_rows(Theorem.parse(theorem), N0[:n1], network, loop)
+    for arr in (G, E, Rv, Rw) + ((H,) if H is not None else ()):
+        arr.setflags(write=False)
+    return LMIStructure(theorem, G, E, Rv, Rw, H, n_xt, n_r, n, n1)
+
+
+# ----------------------------------------------------------------------------- numeric assembly
+def assemble_main_lmi(
+    s: LMIStructure,
+    P: Any,
+    c_vv: Any,
+    c_vw: Any,
+    c_ww: Any,
+    scale_rows: Callable[[Any, FloatArray], Any],
+) -> Any:
+    """The main LMI ``F(P, Lambda)`` (paper eq. LMI / LMI_local), the one assembly every user shares.
+
+    ``F = G' P G - E' P E + Rv' diag(c_vv) Rv + Rv' diag(c_vw) Rw + Rw' diag(c_vw) Rv
+    + Rw' diag(c_ww) Rw``, symmetrised, with the multiplier terms ``c_vv = -2 alpha beta Lam``,
+    ``c_vw = (alpha + beta) Lam``, ``c_ww = -2 Lam`` (docs/design.md section 3.2).
+    ``scale_rows(c, R)`` is ``diag(c) R``: numpy arrays give the matrix (:func:`main_lmi`, the
+    verification), cvxpy expressions give the constraint's expression
+    (:class:`gym_nntrack.certify.backends.cvxpy.CvxpyProblem`).
+    """
+    F = s.G.T @ P @ s.G - s.E.T @ P @ s.E
+    F = F + s.Rv.T @ scale_rows(c_vv, s.Rv)
+    cross = s.Rv.T @ scale_rows(c_vw, s.Rw)
+    F = F + (cross + cross.T)
+    F = F + s.Rw.T @ scale_rows(c_ww, s.Rw)
+    return 0.5 * (F + F.T)
+
+
+def _scale_rows(c: FloatArray, R: FloatArray) -> FloatArray:
+    return c[:, None] * R
+
+
+def main_lmi(s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, beta: ArrayLike) -> FloatArray:
+    """The main LMI matrix (paper eq. LMI / LMI_local) for given ``P``, ``Lambda``, sectors.
+
+    Returns the symmetric ``(n_xt + n)`` square matrix that must be negative definite
+    (:func:`assemble_main_lmi` in numpy; its rounding is bounded by :func:`main_lmi_error_bound`).
+    """
+    P = np.asarray(P, dtype=np.float64)
+    lam = np.asarray(lam, dtype=np.float64)
+    a = np.asarray(alpha, dtype=np.float64)
+    b = np.asarray(beta, dtype=np.float64)
+    return assemble_main_lmi(s, P, -2.0 * a * b * lam, (a + b) * lam, -2.0 * lam, _scale_rows)
+
+
+def main_lmi_error_bound(
+    s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, beta: ArrayLike
+) -> float:
+    """A bound on the floating-point error (spectral norm) of :func:`main_lmi`'s result."""
+    P = np.abs(np.asarray(P, dtype=np.float64))
+    lam = np.abs(np.asarray(lam, dtype=np.float64))
+    a = np.abs(np.asarray(alpha, dtype=np.float64))
+    b = np.abs(np.asarray(beta, dtype=np.float64))
+    G, Rv = np.abs(s.G), np.abs(s.Rv)
+    mag = (
+        G.T @ P @ G
+        + P.sum()
+        + Rv.T @ ((2 * a * b * lam)[:, None] * Rv)
+        + 2 * Rv.sum() * np.max((a + b) * lam, initial=0.0)
+    )
+    mag_norm = float(np.linalg.norm(mag)) + 2.0 * float(np.max(lam, initial=0.0))
+    eps = float(np.finfo(np.float64).eps)
+    return 8.0 * (s.size + 4) * eps * mag_norm
+
+
+def region_block(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None, d: ArrayLike, j: int) -> FloatArray:
+    """The region block ``[[d_j^2, h_j], [h_j', Z]]`` of neuron ``j`` (eq. LMI_RoA / LMI_RoA_2)."""
+    if s.H is None:
+        raise ValueError("Thm 1 has no region blocks")
+    Z = _region_matrix(s, P, Q)
+    dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
+    h = s.H[j]
+    return np.block([[np.array([[dd[j] ** 2]]), h[None, :]], [h[:, None], Z]])
+
+
+def _region_matrix(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None) -> FloatArray:
+    P = np.asarray(P, dtype=np.float64)
+    if s.theorem != "reference-set":
+        return P
+    if Q is None:
+        raise ValueError("Thm 3 needs Q")
+    Q = np.asarray(Q, dtype=np.float64)
+    return np.block([[P, np.zeros((s.n_xt, s.n_r))], [np.zeros((s.n_r, s.n_xt)), Q]])
+
+
+def region_slack(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None, d: ArrayLike) -> FloatArray:
+    """``h_j Z^{-1} h_j' / d_j^2`` per first-layer neuron (the region LMI holds iff ``<= 1``).
+
+    For ``Z > 0`` the block ``[[d_j^2, h_j], [h_j', Z]]`` is PSD exactly when this ratio is at
+    most one (Schur complement; paper eq. Schur). Raises ``numpy.linalg.LinAlgError`` when
+    ``Z`` is not positive definite.
+    """
+    if s.H is None:
+        raise ValueError("Thm 1 has no region blocks")
+    Z = _region_matrix(s, P, Q)
+    L = np.linalg.cholesky(0.5 * (Z + Z.T))
+    y = np.linalg.solve(L, s.H.T)
+    dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
+    return np.sum(y * y, axis=0) / dd**2
+
+
+def region_error_bound(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None) -> float:
+    """A relative bound on the floating-point error of :func:`region_slack`.
+
+    With ``Z = blkdiag(P, Q)`` of size ``m``, unit roundoff ``u`` and ``gamma_k = k u / (1 - k u)``,
+    the computed Cholesky factor satisfies ``L L' = Z + dZ`` with
+    ``||dZ|| <= m gamma_{m+1} ||Z||`` and the triangular solve ``(L + dL) y = h'`` with
+    ``|dL| <= gamma_m |L|`` (Higham, *Accuracy and Stability of Numerical Algorithms*, Thms 10.3
+    and 8.5), so ``|y|^2 = h (Z + E)^-1 h'`` with ``||E|| <= e = (m gamma_{m+1} + 2 sqrt(m)
+    gamma_m + m gamma_m^2) ||Z||`` (doubled below). From ``Z >= (Z + E)(1 - e / lambda_min(Z + E))`` the exact
+    ratio is at most the computed one times ``(1 + 2 m u) / (1 - delta)``, ``delta = e /
+    (lambda_min(Z) - e)`` (the ``2 m u`` covers the sum of squares and the division by
+    ``d^2``). Returns ``(1 + 2 m u) / (1 - delta) - 1``, or ``inf`` when ``delta >= 1``; the
+    eigenvalue estimate is itself lowered by ``m u ||Z||``.
+    """
+    Z = _region_matrix(s, P, Q)
+    m = Z.shape[0]
+    u = float(np.finfo(np.float64).eps) / 2
+    gamma = lambda k: k * u / (1 - k * u)  # noqa: E731
+    ev = np.linalg.eigvalsh(0.5 * (Z + Z.T))
+    z_norm = float(np.max(np.abs(ev)))
+    # doubled: ||L||^2 = ||Z + dZ|| exceeds ||Z|| by at most ||dZ||, and for head-room
+    e = 2.0 * (m * gamma(m + 1) + 2 * np.sqrt(m) * gamma(m) + m * gamma(m) ** 2) * z_norm
+    lam_min = float(ev[0]) - m * u * z_norm
+    if not lam_min > e:
+        return float("inf")
+    delta = e / (lam_min - e)
+    return (1 + 2 * m * u) / (1 - delta) - 1 if delta < 1 else float("inf")
+
+
+# ----------------------------------------------------------------------------- solver results
+@dataclass
+class LMISolution:
+    """What a solve returned (not yet a certificate: see :meth:`Certificate.verify`)."""
+
+    status: str
+    P: FloatArray | None
+    Q: FloatArray | None
+    lam: FloatArray | None
+    value: float
+    solver: dict[str, Any] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- infeasibility
+def _gamma(k: int) -> float:
+    """``gamma_k = k u / (1 - k u)`` (Higham's bound for ``k`` floating-point operations)."""
+    u = float(np.finfo(np.float64).eps) / 2
+    return k * u / (1 - k * u)
+
+
+def _eig_error(M: FloatArray) -> float:
+    """Bound on the error of ``eigvalsh``'s eigenvalues of ``M`` (backward stable: a small
+    multiple of ``m u ||M||``; taken 4x)."""
+    m = M.shape[-1]
+    return 4.0 * m * float(np.finfo(np.float64).eps) * float(np.linalg.norm(M))
+
+
+def farkas_check(
+    s: LMIStructure,
+    alpha: ArrayLike,
+    beta: ArrayLike,
+    d: ArrayLike | None,
+    eps: float,
+    p_min: float,
+    X: ArrayLike,
+    T: ArrayLike | None,
+) -> dict[str, float]:
+    """Check a dual (Farkas) certificate that the LMIs of ``s`` have no solution.
+
+    The claim: no ``P >= p_min I``, ``Lambda >= 0`` (and, Thm 3, no ``Q``) with
+    ``-M(P, Lambda) - eps I >= 0`` (:func:`main_lmi`) and every region block
+    ``[[d_j^2, h_j], [h_j', Z]] >= 0``. Evidence: ``X >= 0`` (size of the main LMI) and, for the
+    local theorems, ``T_j >= 0`` of size ``1 + n_xt`` (the ``[1, P]`` principal part of the region
+    blocks; ``Q`` only loosens a region block, so it takes no part). For a solution, the sum
+    ``<-M - eps I, X> + sum_j <[[d_j^2, h_j], [h_j', P]], T_j>`` is non-negative; it equals
+    ``<P, C_P> + c_lam' Lambda + k`` with
+
+        C_P = E X E' - G X G' + sum_j T_j[P, P],
+        c_lam_i = 2 a_i b_i (Rv X Rv')_ii - 2 (a_i + b_i) (Rv X Rw')_ii + 2 (Rw X Rw')_ii,
+        k = -eps tr X + sum_j (d_j^2 T_j[0, 0] + 2 h_j T_j[P, 0]).
+
+    If ``C_P <= 0`` then ``<P, C_P> <= p_min tr C_P`` for ``P >= p_min I``; with ``c_lam <= 0``
+    the sum is at most ``k + p_min tr C_P``, so ``k + p_min tr C_P < 0`` contradicts the
+    solution: the LMIs are infeasible (a theorem of alternatives, e.g. Boyd & Vandenberghe,
+    *Convex Optimization*, section 5.9.4). Every inequality is checked with a floating-point
+    error bound (``gamma_k`` sums of absolute values, eigenvalue backward error).
+
+    Returns
+    -------
+    dict
+        ``farkas_value`` (the bound ``k + p_min tr C_P`` plus its error bound, < 0),
+        ``farkas_C_P_max_eig``, ``farkas_lambda_max``, ``farkas_X_min_eig``.
+
+    Raises
+    ------
+    ValueError
+        Naming the condition that fails.
+    """
+    N = s.n_xt + s.n
+    X = np.asarray(X, dtype=np.float64)
+    a = np.asarray(alpha, dtype=np.float64)
+    b = np.asarray(beta, dtype=np.float64)
+    if X.shape != (N, N) or not np.all(np.isfinite(X)) or not np.array_equal(X, X.T):
+        raise ValueError(f"the dual main block must be a finite symmetric {N}x{N} matrix")
+    if a.shape != (s.n,) or b.shape != (s.n,):
+        raise ValueError(f"sectors must have {s.n} entries")
+    if not (eps > 0 and p_min > 0):
+        raise ValueError("eps and p_min must be positive")
+    margins: dict[str, float] = {}
+    x_min = float(np.linalg.eigvalsh(X)[0])
+    margins["farkas_X_min_eig"] = x_min
+    if not x_min - _eig_error(X) >= 0:
+        raise ValueError(
+            f"the dual main block is not positive semidefinite (smallest eigenvalue {x_min:.3g})"
+        )
+    C = s.E @ X @ s.E.T - s.G @ X @ s.G.T
+    Xa = np.abs(X)
+    mag = np.abs(s.E) @ Xa @ np.abs(s.E).T + np.abs(s.G) @ Xa @ np.abs(s.G).T
+    kappa = -eps * float(np.trace(X))
+    kmag = eps * float(np.trace(Xa))
+    n_ops = N + 4
+    if s.H is not None:
+        if T is None or d is None:
+            raise ValueError("the local theorems need the region duals T and d")
+        T = np.asarray(T, dtype=np.float64)
+        m = 1 + s.n_xt
+        if (
+            T.shape != (s.n1, m, m)
+            or not np.all(np.isfinite(T))
+            or not np.array_equal(T, T.transpose(0, 2, 1))
+        ):
+            raise ValueError(f"the region duals must be {s.n1} finite symmetric {m}x{m} matrices")
+        t_min = np.linalg.eigvalsh(T)[:, 0]
+        t_err = np.array([_eig_error(t) for t in T])
+        margins["farkas_T_min_eig"] = float(t_min.min())
+        if not np.all(t_min - t_err >= 0):
+            raise ValueError("a region dual is not positive semidefinite")
+        dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
+        hP = s.H[:, : s.n_xt]
+        C = C + T[:, 1:, 1:].sum(axis=0)
+        mag = mag + np.abs(T[:, 1:, 1:]).sum(axis=0)
+        terms = dd**2 * T[:, 0, 0] + 2.0 * np.sum(hP * T[:, 1:, 0], axis=1)
+        kappa += float(np.sum(terms))
+        kmag += float(np.sum(dd**2 * np.abs(T[:, 0, 0]) + 2.0 * np.sum(np.abs(hP * T[:, 1:, 0]), axis=1)))
+        n_ops += s.n1 + s.n_xt
+    C = 0.5 * (C + C.T)
+    e_C = 2.0 * _gamma(n_ops) * float(np.linalg.norm(mag)) + _eig_error(C)
+    c_max = float(np.linalg.eigvalsh(C)[-1])
+    margins["farkas_C_P_max_eig"] = c_max
+    if not c_max + e_C <= 0:
+        raise ValueError(
+            f"the dual does not bound P: C_P has eigenvalue {c_max:.3g} "
+            f"(float error bound {e_C:.2g}), not <= 0"
+        )
+    V = s.Rv @ X
+    nx = s.n_xt
+    idx = np.arange(s.n)
+    rvr = np.sum(V * s.Rv, axis=1)
+    rvw = V[idx, nx + idx]
+    rww = X[nx + idx, nx + idx]
+    c_lam = 2.0 * a * b * rvr - 2.0 * (a + b) * rvw + 2.0 * rww
+    Va = np.abs(s.Rv) @ Xa
+    e_lam = (
+        4.0
+        * _gamma(N + 4)
+        * (
+            np.abs(2.0 * a * b) * np.sum(Va * np.abs(s.Rv), axis=1)
+            + 2.0 * np.abs(a + b) * Va[idx, nx + idx]
+            + 2.0 * np.abs(rww)
+        )
+    )
+    margins["farkas_lambda_max"] = float(np.max(c_lam + e_lam, initial=-np.inf))
+    if not np.all(c_lam + e_lam <= 0):
+        i = int(np.argmax(c_lam + e_lam))
+        raise ValueError(
+            f"the dual does not bound multiplier {i}: coefficient {c_lam[i]:.3g} > 0 within rounding"
+        )
+    tr_C = float(np.trace(C))
+    value = kappa + p_min * tr_C
+    err = 2.0 * _gamma(n_ops + s.n1 + N) * (kmag + p_min * abs(tr_C)) + p_min * s.n_xt * e_C
+    margins["farkas_value"] = value + err
+    if not value + err < 0:
+        raise ValueError(
+            f"the dual does not separate: k + p_min tr C_P = {value:.3g} "
+            f"(float error bound {err:.2g}), not < 0"
+        )
+    return margins
