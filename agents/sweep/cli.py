@@ -35,15 +35,20 @@ def sweep(args: argparse.Namespace) -> int:
     from agents.sweep.config import SweepConfigError, load_config
 
     try:
-        import ray  # noqa: F401
         import yaml  # noqa: F401
+    except ImportError as exc:
+        raise SweepConfigError(
+            f"nntrack sweep needs the sweep extra: pip install -e '.[sweep]' ({exc})"
+        ) from exc
+    cfg = load_config(args.config)  # a bad file is reported before Ray is needed
+    try:
+        import ray  # noqa: F401
     except ImportError as exc:
         raise SweepConfigError(
             f"nntrack sweep needs the sweep extra: pip install -e '.[sweep]' ({exc})"
         ) from exc
     from agents.sweep.runner import run
 
-    cfg = load_config(args.config)
     changes = {}
     if args.storage:
         changes["storage"] = os.path.abspath(args.storage) if "://" not in args.storage else args.storage
