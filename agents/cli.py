@@ -29,8 +29,10 @@ INPUT_MODE = {"state": "state_reference", "output_error": "output_error"}
 
 
 def observation_of(model: Any) -> str:
-    """Env observation mode of a model from its observation size (3: ``[x, r]``, 1: ``r - y``)."""
-    n = int(np.prod(model.observation_space.shape))
+    """Env observation mode of a model from its observation size (3: ``[x, r]``, 1: ``r - y``);
+    a privileged-critic policy's actor input (``agents.policies``) is what counts."""
+    space = getattr(getattr(model, "policy", None), "actor_observation_space", model.observation_space)
+    n = int(np.prod(space.shape))
     modes = {3: "state", 1: "output_error"}
     if n not in modes:
         raise UsageError(f"cannot infer the observation mode of a policy seeing {n} values (--observation)")

@@ -13,6 +13,10 @@ the paper's NN form (section 2.1), so the certificate of Thm 1-3 covers the depl
   the output layer.
 - **Loading** never runs code from the file unless ``trust=True`` (``--trust-model``):
   :mod:`agents.safe_load` rebuilds standard policies from the JSON data and the weights.
+- **Privileged critics** (:mod:`agents.policies`): the actor reads the first
+  ``actor_obs_dim`` entries of the privileged observation (``[x, r]`` of ``[x, r, xi]``)
+  through a slicing extractor without parameters, so the exported network takes exactly the
+  controller input ``[x, r]``: it is the actor, ``kappa(x, r)``, and ignores ``xi``.
 - **VecNormalize**: ``clip((obs - mean) / sqrt(var + eps), -c, c)`` is an affine first layer
   with a ``hardtanh(-c, c)`` activation (exact everywhere); with ``clip_obs = inf`` the
   affine map is folded into ``W0``.
@@ -47,8 +51,9 @@ __all__ = [
 ALGORITHMS = ("ppo", "a2c", "sac", "td3")
 
 
-def _obs_normalizer_modules(vecnormalize: Any, n_obs: int) -> list[Any]:
-    """``[Linear, Hardtanh]`` (float64) for VecNormalize's observation normalisation."""
+def _obs_normalizer_modules(vecnormalize: Any, n_obs: int, n_full: int | None = None) -> list[Any]:
+    """``[Linear, Hardtanh]`` (float64) for VecNormalize's observation normalisation of the
+    first ``n_obs`` of ``n_full`` observation entries (it is elementwise, so slicing is exact)."""
     import torch
     import torch.nn as nn
 
@@ -57,6 +62,8 @@ def _obs_normalizer_modules(vecnormalize: Any, n_obs: int) -> list[Any]:
     rms = vecnormalize.obs_rms
     mean = np.asarray(rms.mean, dtype=np.float64).reshape(-1)
     std = np.sqrt(np.asarray(rms.var, dtype=np.float64).reshape(-1) + float(vecnormalize.epsilon))
+    if n_full is not None and mean.shape == (n_full,):
+        mean, std = mean[:n_obs], std[:n_obs]
     if mean.shape != (n_obs,):
         raise ValueError(f"VecNormalize statistics have {mean.shape[0]} entries, the policy expects {n_obs}")
     lin = nn.Linear(n_obs, n_obs).double()
@@ -132,7 +139,9 @@ def export_policy(
 
     Parameters
     ----------
-    policy : ActorCriticPolicy, SACPolicy or TD3Policy (``model.policy``)
+    policy : ActorCriticPolicy, SACPolicy or TD3Policy (``model.policy``), including the
+        privileged-critic ones of :mod:`agents.policies` (the network then takes the actor's
+        ``actor_obs_dim`` inputs)
     mode : {"state_reference", "output_error", "state"}
         Observation mode of the env the policy acts in (sets ``Hx``, ``Hr``).
     plant : Plant, optional
@@ -157,6 +166,8 @@ def export_policy(
     from stable_baselines3.common.torch_layers import FlattenExtractor
     from stable_baselines3.sac.policies import SACPolicy
     from stable_baselines3.td3.policies import TD3Policy
+
+    from agents.policies import ActorObservation
 
     plant = pendulum() if plant is None else plant
     action_space = policy.action_space
@@ -186,9 +197,12 @@ def export_policy(
         squash = True
     else:
         raise ValueError(f"cannot export a {type(policy).__name__} (PPO/A2C, SAC and TD3 policies only)")
-    if not isinstance(extractor, FlattenExtractor):
+    n_full = n_obs
+    if isinstance(extractor, ActorObservation):  # privileged critics: the actor reads w0 only
+        n_obs = extractor.n_obs
+    elif not isinstance(extractor, FlattenExtractor):
         raise ValueError(f"only FlattenExtractor features can be exported, got {type(extractor).__name__}")
-    mods = _obs_normalizer_modules(vecnormalize, n_obs) + body
+    mods = _obs_normalizer_modules(vecnormalize, n_obs, n_full) + body
     if squash:
         mods += [nn.Tanh(), _rescale_module(low, high)]
     mods = _separate_activations(mods)

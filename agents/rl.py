@@ -8,6 +8,11 @@ the algorithm with the tuned hyperparameters of :mod:`agents.hyperparams` (rl-zo
 overridable key by key), and the callbacks (``EvalCallback`` with a best model, checkpoints,
 Monitor CSV and TensorBoard logs under ``log_dir``). :func:`evaluate` measures tracking
 quality over deterministic episodes.
+
+SAC and TD3 train as an asymmetric actor-critic (``privileged_critic: true`` in their files):
+the env is wrapped in :class:`gym_nntrack.envs.privileged.PrivilegedObservation`, the critics
+see ``[x, r, xi]`` and the actor (:mod:`agents.policies`) only ``[x, r]``, so the trained actor
+is still the paper's ``kappa(x, r)``. PPO is unchanged.
 """
 
 from __future__ import annotations
@@ -156,6 +161,7 @@ def make_env(
     certificate: Any = None,
     network: Any = None,
     env_kwargs: dict[str, Any] | None = None,
+    privileged: bool = False,
 ) -> Any:
     """The tracking env ``gym.make(env_id, **env_kwargs)``, optionally inside the governor.
 
@@ -169,6 +175,9 @@ def make_env(
         Passed to the governor wrapper (hash check against the certificate).
     env_kwargs : dict, optional
         Keyword arguments of the env (an unknown one is a ``ValueError`` naming it).
+    privileged : bool
+        Wrap the result in :class:`gym_nntrack.envs.privileged.PrivilegedObservation` (the
+        observation of a privileged-critic SAC/TD3).
     """
     import gymnasium as gym
 
@@ -180,6 +189,10 @@ def make_env(
         from gym_nntrack.governor import ReferenceGovernorWrapper
 
         env = ReferenceGovernorWrapper(env, certificate, network=network)
+    if privileged:
+        from gym_nntrack.envs.privileged import PrivilegedObservation
+
+        env = PrivilegedObservation(env)
     return env
 
 
@@ -223,8 +236,11 @@ def resolve_hyperparams(config: TrainConfig) -> dict[str, Any]:
     return hp
 
 
-def make_vec_env(config: TrainConfig, n_envs: int, seed: int, monitor_file: str | None = None) -> Any:
-    """The training ``VecEnv`` of ``config`` (native or dummy), wrapped in ``VecMonitor``."""
+def make_vec_env(
+    config: TrainConfig, n_envs: int, seed: int, monitor_file: str | None = None, privileged: bool = False
+) -> Any:
+    """The training ``VecEnv`` of ``config`` (native or dummy), wrapped in ``VecMonitor``;
+    ``privileged``: with the integrator appended to the observation (privileged critics)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
     from agents.vec_env import make_native_vec_env
@@ -232,18 +248,23 @@ def make_vec_env(config: TrainConfig, n_envs: int, seed: int, monitor_file: str 
     kwargs = dict(config.env_kwargs)
     _check_env_kwargs(config.env_id, kwargs)
     if config.vec_env == "native":
-        wrapper = None
-        if config.certificate is not None:
-            from gym_nntrack.governor import VectorReferenceGovernorWrapper
 
-            def wrapper(v: Any) -> Any:
-                return VectorReferenceGovernorWrapper(v, config.certificate, network=config.governor_network)
+        def wrapper(v: Any) -> Any:
+            if config.certificate is not None:
+                from gym_nntrack.governor import VectorReferenceGovernorWrapper
+
+                v = VectorReferenceGovernorWrapper(v, config.certificate, network=config.governor_network)
+            if privileged:
+                from gym_nntrack.envs.privileged import PrivilegedVectorObservation
+
+                v = PrivilegedVectorObservation(v)
+            return v
 
         venv = make_native_vec_env(config.env_id, n_envs, seed=seed, env_kwargs=kwargs, wrapper=wrapper)
     else:
 
         def factory() -> Any:
-            return make_env(config.env_id, config.certificate, config.governor_network, kwargs)
+            return make_env(config.env_id, config.certificate, config.governor_network, kwargs, privileged)
 
         venv = DummyVecEnv([factory] * n_envs)
         venv.seed(seed)
@@ -262,7 +283,7 @@ def _torch_threads(n: int) -> Iterator[None]:
         torch.set_num_threads(old)
 
 
-def _callbacks(config: TrainConfig, n_envs: int) -> list[Any]:
+def _callbacks(config: TrainConfig, n_envs: int, privileged: bool = False) -> list[Any]:
     from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
@@ -284,7 +305,9 @@ def _callbacks(config: TrainConfig, n_envs: int) -> list[Any]:
 
         def factory() -> Any:
             return Monitor(
-                make_env(config.env_id, config.certificate, config.governor_network, config.env_kwargs)
+                make_env(
+                    config.env_id, config.certificate, config.governor_network, config.env_kwargs, privileged
+                )
             )
 
         eval_env = VecMonitor(DummyVecEnv([factory]))  # same wrapper type as the training env
@@ -323,6 +346,18 @@ def _write_config(config: TrainConfig, hp: dict[str, Any]) -> None:
         json.dump(record, fh, indent=2, default=str)
 
 
+def _privileged_policy(algo: str, venv: Any, kwargs: dict[str, Any]) -> type:
+    """The asymmetric policy class of ``algo``; sets ``policy_kwargs["actor_obs_dim"]`` (the
+    size of the env's own observation, before :class:`PrivilegedObservation` appended ``xi``)."""
+    from agents.policies import PRIVILEGED_POLICIES
+
+    n_obs = venv.get_attr("n_obs")[0] if hasattr(venv, "get_attr") else None
+    if not isinstance(n_obs, int):
+        raise ValueError("privileged_critic needs the PrivilegedObservation wrapper on the training env")
+    kwargs["policy_kwargs"] = {**(kwargs.get("policy_kwargs") or {}), "actor_obs_dim": n_obs}
+    return PRIVILEGED_POLICIES[algo]
+
+
 def train(config: TrainConfig) -> Any:
     """Train an SB3 agent as ``config`` says and return the model.
 
@@ -339,6 +374,7 @@ def train(config: TrainConfig) -> Any:
     config.validate()
     hp = resolve_hyperparams(config)
     n_envs = int(hp["n_envs"])
+    privileged = bool(hp.get("privileged_critic", False))
     tb = None
     monitor = None
     if config.log_dir is not None:
@@ -347,12 +383,15 @@ def train(config: TrainConfig) -> Any:
         tb = os.path.join(config.log_dir, "tb")
         _write_config(config, hp)
     with _torch_threads(config.torch_threads):
-        venv = make_vec_env(config, n_envs, config.seed, monitor)
+        venv = make_vec_env(config, n_envs, config.seed, monitor, privileged)
         kwargs = hpm.build_kwargs(config.algo, hp, int(np.prod(venv.action_space.shape)))
+        policy = hp.get("policy", "MlpPolicy")
+        if privileged:
+            policy = _privileged_policy(config.algo, venv, kwargs)
         cls = getattr(sb3, config.algo.upper())
         try:
             model = cls(
-                hp.get("policy", "MlpPolicy"),
+                policy,
                 venv,
                 seed=config.seed,
                 device="cpu",
@@ -369,7 +408,7 @@ def train(config: TrainConfig) -> Any:
                 raise ValueError(f"the BC policy does not match PPO's policy architecture: {exc}") from exc
         model.learn(
             total_timesteps=int(hp["n_timesteps"]),
-            callback=_callbacks(config, n_envs) or None,
+            callback=_callbacks(config, n_envs, privileged) or None,
             progress_bar=config.progress_bar,
             tb_log_name=config.algo,
         )

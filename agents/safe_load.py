@@ -11,7 +11,9 @@ By default this module never unpickles:
   ``torch.load(weights_only=True)``; the architecture is rebuilt from the state dict's
   shapes (``net_arch``, ``n_critics``) as a standard SB3 policy (``ActorCriticPolicy``,
   ``SACPolicy``, ``TD3Policy``) and the weights are loaded with ``strict=True``, so every
-  parameter must fit.
+  parameter must fit. The privileged-critic policies of :mod:`agents.policies` (this
+  project's, not the file's, code) are rebuilt the same way, their ``actor_obs_dim`` read as
+  a plain integer from the JSON.
 - **VecNormalize** (:func:`load_vecnormalize_safely`): a restricted unpickler that resolves
   only numpy arrays/dtypes and record stand-ins for ``VecNormalize``, ``RunningMeanStd`` and
   gymnasium ``Box``; any other global (``os.system``, ``builtins.exec``, ...) is refused
@@ -59,6 +61,10 @@ _POLICY_MODULES = {
     "stable_baselines3.td3.policies": ("TD3Policy", ("td3",)),
 }
 
+#: this project's privileged-critic policies (``agents.policies``) and their algorithms
+_PRIVILEGED_MODULE = "agents.policies"
+_PRIVILEGED_CLASSES = {"PrivilegedSACPolicy": "sac", "PrivilegedTD3Policy": "td3"}
+
 _ACTIVATIONS = ("Tanh", "ReLU", "Sigmoid", "LeakyReLU", "ReLU6", "Hardtanh", "ELU", "SiLU", "GELU")
 
 #: policy keywords whose JSON values are used; the optimiser ones are irrelevant for inference
@@ -75,6 +81,7 @@ _KWARGS_USED = {
     "share_features_extractor",
     "normalize_images",
     "use_sde",
+    "actor_obs_dim",
 }
 _KWARGS_IGNORED = {"optimizer_class", "optimizer_kwargs"}
 
@@ -99,8 +106,9 @@ class LoadedModel:
 
     @property
     def observation_space(self) -> Any:
-        """The policy's observation space (rebuilt from the file's JSON)."""
-        return self.policy.observation_space
+        """The policy's observation space (rebuilt from the file's JSON); for a privileged-critic
+        policy the actor's (``[x, r]``: what the exported controller observes)."""
+        return getattr(self.policy, "actor_observation_space", self.policy.observation_space)
 
     @property
     def action_space(self) -> Any:
@@ -154,12 +162,20 @@ def algorithm_of(data: dict[str, Any], where: str) -> str:
     if not isinstance(pc, dict):
         raise ValueError(f"{where}: no policy class stored (not an SB3 model?)")
     module = pc.get("__module__")
+    init = str(pc.get("__init__", ""))
+    if module == _PRIVILEGED_MODULE:
+        match = re.match(r"<function (\w+)\.__init__ at ", init)
+        if not match or match.group(1) not in _PRIVILEGED_CLASSES:
+            raise UntrustedModelError(
+                f"{where}: policy class from {module!r} is not one of {sorted(_PRIVILEGED_CLASSES)}; "
+                + _TRUST_HINT
+            )
+        return _PRIVILEGED_CLASSES[match.group(1)]
     if module not in _POLICY_MODULES:
         raise UntrustedModelError(
             f"{where}: policy class from module {module!r} is not a standard SB3 policy; " + _TRUST_HINT
         )
     cls_name, algos = _POLICY_MODULES[module]
-    init = str(pc.get("__init__", ""))
     if not re.match(rf"<function {cls_name}\.__init__ at ", init):
         raise UntrustedModelError(
             f"{where}: policy class is not SB3's {cls_name} (a subclass?); " + _TRUST_HINT
@@ -288,7 +304,12 @@ def _build_policy(
     from stable_baselines3.sac.policies import SACPolicy
     from stable_baselines3.td3.policies import TD3Policy
 
+    from agents.policies import PRIVILEGED_POLICIES
+
     kwargs = _policy_kwargs(data, where)
+    privileged = _is_privileged(data)
+    if privileged != ("actor_obs_dim" in kwargs):
+        raise UntrustedModelError(f"{where}: actor_obs_dim does not match the policy class; " + _TRUST_HINT)
     use_sde = kwargs.pop("use_sde", data.get("use_sde", False))
     if not isinstance(use_sde, bool):
         raise ValueError(f"{where}: use_sde is not a boolean")
@@ -311,11 +332,20 @@ def _build_policy(
         kwargs.pop(key, None)
     if algo == "sac":
         arch = {"pi": _linear_sizes(state, "actor.latent_pi.", where), "qf": qf}
-        return SACPolicy(obs, act, schedule, net_arch=arch, use_sde=use_sde, **kwargs)
+        sac_cls = PRIVILEGED_POLICIES["sac"] if privileged else SACPolicy
+        return sac_cls(obs, act, schedule, net_arch=arch, use_sde=use_sde, **kwargs)
     for key in ("log_std_init", "use_expln", "clip_mean"):
         kwargs.pop(key, None)
     arch = {"pi": _linear_sizes(state, "actor.mu.", where)[:-1], "qf": qf}
-    return TD3Policy(obs, act, schedule, net_arch=arch, **kwargs)
+    td3_cls = PRIVILEGED_POLICIES["td3"] if privileged else TD3Policy
+    return td3_cls(obs, act, schedule, net_arch=arch, **kwargs)
+
+
+def _is_privileged(data: dict[str, Any]) -> bool:
+    """Whether the stored policy class is one of :mod:`agents.policies` (checked by
+    :func:`algorithm_of` before)."""
+    pc = data.get("policy_class")
+    return isinstance(pc, dict) and pc.get("__module__") == _PRIVILEGED_MODULE
 
 
 def load_model_safely(path: str | os.PathLike[str]) -> LoadedModel:

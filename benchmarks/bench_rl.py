@@ -1,11 +1,13 @@
-"""RL from scratch on the v1 task: PPO and SAC over seeds, against the LQR and MPC rows.
+"""RL from scratch on the v1 task: PPO, SAC and TD3 over seeds, against the LQR and MPC rows.
 
 Every run trains with the shipped hyperparameters (``agents/hyperparams``), nothing else set,
 and is evaluated at checkpoints on the same 50 seeded episodes as the baselines. Runs go to a
 process pool (one torch and BLAS thread each); the speed section times PPO with 8 envs on the
-native adapter against ``DummyVecEnv`` in the same run.
+native adapter against ``DummyVecEnv`` in the same run. SAC and TD3 train with their files'
+privileged critics (``agents/policies.py``) and are evaluated, like PPO, on the plain v1 env,
+where the actor sees ``[x, r]`` only. ``--budget td3=20000`` cuts an algorithm's steps.
 
-    python benchmarks/bench_rl.py [--algos ppo,sac] [--seeds 5] [--workers 2] [--out FILE.json]
+    python benchmarks/bench_rl.py [--algos ppo,sac,td3] [--seeds 5] [--workers 2] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -22,7 +24,11 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 EVAL_SEED = 10_000
 BUDGET = {"ppo": 200_000, "sac": 50_000, "td3": 50_000}
-MARKS = {"ppo": (50_000, 100_000, 150_000, 200_000), "sac": (10_000, 20_000, 30_000, 40_000, 50_000)}
+MARKS = {
+    "ppo": (50_000, 100_000, 150_000, 200_000),
+    "sac": (10_000, 20_000, 30_000, 40_000, 50_000),
+    "td3": (10_000, 20_000, 30_000, 40_000, 50_000),
+}
 
 
 def _row(res: Any) -> dict[str, float]:
@@ -178,7 +184,14 @@ def main() -> None:
     p.add_argument("--speed-steps", type=int, default=20_000)
     p.add_argument("--out", default="benchmarks/results_rl.json")
     p.add_argument("--speed-only", action="store_true", help="only the native-vs-DummyVecEnv PPO speed")
+    p.add_argument("--budget", action="append", default=[], metavar="ALGO=STEPS", help="steps of ALGO")
     args = p.parse_args()
+    budget = dict(BUDGET)
+    for item in args.budget:
+        algo, _, steps = item.partition("=")
+        if algo not in budget or not steps.isdigit():
+            p.error(f"--budget {item!r} must be ALGO=STEPS with ALGO in {sorted(budget)}")
+        budget[algo] = int(steps)
     if args.speed_only:
         print_speed(speed(args.speed_steps))
         return
@@ -187,7 +200,7 @@ def main() -> None:
     with ProcessPoolExecutor(args.workers) as pool:
         base_f = pool.submit(baselines, args.episodes)
         futs = [
-            pool.submit(run_one, a, s, args.episodes, BUDGET[a], MARKS.get(a, (BUDGET[a],)))
+            pool.submit(run_one, a, s, args.episodes, budget[a], MARKS.get(a, (budget[a],)))
             for a in algos
             for s in range(args.seeds)
         ]

@@ -4,7 +4,11 @@
 arguments of the SB3 algorithm plus the zoo's special keys: ``n_timesteps``, ``n_envs``,
 ``policy``, ``policy_kwargs`` (a YAML mapping here, never a Python string to ``eval``; an
 ``activation_fn`` is a name: ``tanh``, ``relu``, ...), ``learning_rate: lin_X`` (a linear
-schedule from ``X`` to 0), and for TD3 ``noise_type: normal`` with ``noise_std``. Every
+schedule from ``X`` to 0), and for TD3 ``noise_type: normal`` with ``noise_std``. SAC and
+TD3 take ``privileged_critic: true`` (this project's key, in the role of the zoo's
+``env_wrapper`` but naming no code): the env is wrapped in
+:class:`gym_nntrack.envs.privileged.PrivilegedObservation` and the policy is
+:mod:`agents.policies`' asymmetric one (critics see ``xi``, the actor ``kappa(x, r)``). Every
 file says where its values come from. ``load`` reads a file and validates every key against
 the algorithm's signature; ``apply_overrides`` merges ``key=value`` overrides (values
 parsed as YAML; a string that is a float literal, such as YAML 1.1's ``3e-4``, is a float).
@@ -21,7 +25,7 @@ from typing import Any
 __all__ = ["load", "apply_overrides", "parse_assignments", "build_kwargs", "SPECIAL_KEYS", "ACTIVATIONS"]
 
 #: keys that are not keyword arguments of the algorithm (rl-baselines3-zoo's names)
-SPECIAL_KEYS = ("n_timesteps", "n_envs", "policy", "noise_type", "noise_std")
+SPECIAL_KEYS = ("n_timesteps", "n_envs", "policy", "noise_type", "noise_std", "privileged_critic")
 #: activation names allowed in ``policy_kwargs.activation_fn``
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu", "sigmoid")
 _ALGOS = ("ppo", "sac", "td3")
@@ -90,6 +94,11 @@ def validate(algo: str, hp: Mapping[str, Any]) -> None:
             raise ValueError(f"unknown hyperparameter {key!r} for {algo.upper()}")
     if "noise_type" in hp and (algo != "td3" or hp["noise_type"] != "normal"):
         raise ValueError(f"noise_type must be 'normal' (TD3 only), got {hp['noise_type']!r} for {algo}")
+    if "privileged_critic" in hp:
+        if not isinstance(hp["privileged_critic"], bool):
+            raise ValueError(f"privileged_critic must be true or false, got {hp['privileged_critic']!r}")
+        if hp["privileged_critic"] and algo not in ("sac", "td3"):
+            raise ValueError(f"privileged_critic needs SAC or TD3, got {algo}")
     pk = hp.get("policy_kwargs", {}) or {}
     if not isinstance(pk, dict):
         raise ValueError("policy_kwargs must be a mapping")

@@ -4,12 +4,14 @@
 # (Gaussian action noise std 0.1, learning_starts 1000, SB3's defaults otherwise: lr 1e-3,
 # batch 256, train_freq = gradient_steps = 1). Changed for this task: gamma 0.98 (as the PPO
 # and SAC files: a 1 s horizon), buffer 200000, a [64, 64] actor and [256, 256] critics.
-# NOT TUNED TO A TARGET: measured on the v1 task (seed 0, 20 evaluation episodes), 0 % converged
-# after 30k steps (return 88 of ~500); benchmarks/results_rl.md.
+# privileged_critic: true -- the asymmetric actor-critic of sac.yml (critics see [x, r, xi],
+# the actor kappa(x, r)); without it these values gave 0 % converged after 30k steps (seed 0,
+# 20 evaluation episodes, return 88 of ~500); benchmarks/results_rl.md.
 gym_nntrack/PendulumTracking-v1: &tracking
   n_envs: 1
   n_timesteps: !!float 5e4
   policy: MlpPolicy
+  privileged_critic: true
   learning_rate: !!float 1e-3
   buffer_size: 200000
   batch_size: 256

@@ -9,6 +9,10 @@
   integrator ``xi`` (hence a bounded observation space). See ``LinearTrackingEnv``'s
   docstring, section Version History.
 
+:class:`PrivilegedObservation` / :class:`PrivilegedVectorObservation` append the integrator
+``xi`` to the observation (the input of privileged critics; the controller still sees only
+its own observation).
+
 All truncate after 500 steps and have a native ``vector_entry_point``
 (``gym.make_vec(id, num_envs=1024, vectorization_mode="vector_entry_point")``).
 """
@@ -17,11 +21,20 @@ from __future__ import annotations
 
 from gymnasium.envs.registration import register, registry
 
+from gym_nntrack.envs.privileged import PrivilegedObservation, PrivilegedVectorObservation
 from gym_nntrack.envs.task import TrackingTask
 from gym_nntrack.envs.tracking import LinearTrackingEnv
 from gym_nntrack.envs.vector import LinearTrackingVectorEnv
 
-__all__ = ["LinearTrackingEnv", "LinearTrackingVectorEnv", "TrackingTask", "ENV_IDS", "V1_KWARGS"]
+__all__ = [
+    "LinearTrackingEnv",
+    "LinearTrackingVectorEnv",
+    "TrackingTask",
+    "ENV_IDS",
+    "V1_KWARGS",
+    "PrivilegedObservation",
+    "PrivilegedVectorObservation",
+]
 
 #: The v1 task's keyword arguments (on top of the env's defaults); how each was chosen is in
 #: ``LinearTrackingEnv``'s docstring (Version History) and ``benchmarks/results_rl.md``.

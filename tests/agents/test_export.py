@@ -116,3 +116,77 @@ def test_export_errors(tmp_path: Any) -> None:
         detect_algorithm(bad)
     with pytest.raises(FileNotFoundError):
         detect_algorithm(tmp_path / "missing.zip")
+
+
+class PrivilegedBoxEnv(BoxEnv):
+    """:class:`BoxEnv` with one privileged entry (a stand-in for ``xi``) after ``[x, r]``."""
+
+    def __init__(self, low: float = -1.0, high: float = 1.0) -> None:
+        super().__init__(low, high)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(4,), dtype=np.float32)
+
+    def reset(self, *, seed: int | None = None, options: Any = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        return self.np_random.normal(size=4).astype(np.float32), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        return self.np_random.normal(size=4).astype(np.float32), 0.0, False, False, {}
+
+
+def _privileged_model(algo: str, low: float, high: float) -> Any:
+    import stable_baselines3 as sb3
+
+    from agents.policies import PRIVILEGED_POLICIES
+    from agents.rl import policy_kwargs
+
+    model = getattr(sb3, algo.upper())(
+        PRIVILEGED_POLICIES[algo],
+        PrivilegedBoxEnv(low, high),
+        seed=0,
+        device="cpu",
+        learning_starts=10**9,
+        policy_kwargs={**policy_kwargs(algo), "actor_obs_dim": 3},
+    )
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for name, p in model.policy.named_parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) * (0.8 if "weight" in name else 0.1))
+    return model
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+@pytest.mark.parametrize("normalize", [None, 1.5])
+def test_privileged_export_is_the_actor(algo: str, normalize: float | None, tmp_path: Any) -> None:
+    """A privileged-critic model exports to a 3-input network equal to ``model.actor`` on
+    random ``(x, r)`` (any value of the privileged entry), also from the saved file."""
+    low, high = (-0.5, 2.0) if algo == "sac" else (-1.0, 1.0)
+    model = _privileged_model(algo, low, high)
+    obs = _observations()
+    vn = None
+    if normalize is not None:
+        from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+        vn = VecNormalize(
+            DummyVecEnv([PrivilegedBoxEnv]), norm_obs=True, norm_reward=False, clip_obs=normalize
+        )
+        rng = np.random.default_rng(2)
+        vn.obs_rms.mean, vn.obs_rms.var = rng.normal(size=4), rng.uniform(0.1, 3.0, size=4)
+    net = export_policy(model.policy, "state_reference", pendulum(), vecnormalize=vn)
+    assert net.n_in == 3
+    xi = np.random.default_rng(3).normal(size=(N_OBS, 1)).astype(np.float32) * 5
+    full = np.concatenate([obs, xi], axis=1)
+    pin = full if vn is None else vn.normalize_obs(full)
+    with torch.no_grad():
+        actor = model.policy.actor(torch.as_tensor(pin), deterministic=True) if algo == "sac" else None
+        if actor is None:
+            actor = model.policy.actor(torch.as_tensor(pin))
+    expected = model.policy.unscale_action(actor.numpy())
+    got = net.forward(obs)
+    np.testing.assert_allclose(got, expected, atol=1e-6, rtol=0)
+    assert np.ptp(got) > 0.5
+    if vn is None:
+        path = tmp_path / f"{algo}.zip"
+        model.save(path)
+        assert detect_algorithm(path) == algo
+        for trust in (False, True):
+            assert export_model(path, trust=trust) == net

@@ -203,3 +203,80 @@ def test_ppo_from_scratch_learns() -> None:
     after = evaluate(train(cfg), n_episodes=10, seed=500)
     assert before.terminated_fraction == 1.0
     assert after.terminated_fraction < 0.5 and after.mean_return > before.mean_return + 150
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+@pytest.mark.parametrize("vec_env", ["native", "dummy"])
+def test_sac_td3_train_with_privileged_critics_by_default(algo: str, vec_env: str) -> None:
+    """The shipped files select the asymmetric policies: the critics see ``[x, r, xi]``, the
+    actor ``[x, r]`` only, so changing ``xi`` never changes the action; PPO is unchanged."""
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from agents.policies import PRIVILEGED_POLICIES, ActorObservation
+
+    model = train(
+        TrainConfig(algo=algo, total_timesteps=1, vec_env=vec_env, hyperparams={"learning_starts": 0})
+    )
+    policy = model.policy
+    assert type(policy) is PRIVILEGED_POLICIES[algo]
+    assert model.observation_space.shape == (4,) and policy.actor_obs_dim == 3
+    assert isinstance(policy.actor.features_extractor, ActorObservation)
+    assert policy.critic.qf0[0].in_features == 4 + 1  # [x, r, xi] and the action
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(200, 4)).astype(np.float32)
+    other = obs.copy()
+    other[:, 3] = rng.normal(size=200) * 5.0
+    a = model.predict(obs, deterministic=True)[0]
+    np.testing.assert_array_equal(a, model.predict(other, deterministic=True)[0])
+    np.testing.assert_array_equal(a, model.predict(obs[:, :3], deterministic=True)[0])  # the plain env's obs
+    obs_t = policy.obs_to_tensor(obs)[0]
+    q = policy.critic(obs_t, policy.actor(obs_t))[0]
+    q_other = policy.critic(policy.obs_to_tensor(other)[0], policy.actor(obs_t))[0]
+    assert not np.allclose(q.detach().numpy(), q_other.detach().numpy())  # the critics do read xi
+    ppo = train(TrainConfig(total_timesteps=64, n_envs=1, hyperparams=TINY_PPO))
+    assert type(ppo.policy) is ActorCriticPolicy and ppo.observation_space.shape == (3,)
+
+
+def test_privileged_critic_config_errors() -> None:
+    with pytest.raises(ValueError, match="privileged_critic needs SAC or TD3"):
+        resolve_hyperparams(TrainConfig(algo="ppo", hyperparams={"privileged_critic": True}))
+    with pytest.raises(ValueError, match="privileged_critic must be true or false"):
+        resolve_hyperparams(TrainConfig(algo="sac", hyperparams={"privileged_critic": "yes"}))
+
+
+def test_train_evaluate_cli_privileged_sac(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``nntrack train rl --algo sac`` (no other flag) and ``nntrack evaluate --json`` on the
+    plain v1 env, whose observation is the actor's ``[x, r]``; the export takes 3 inputs."""
+    from gym_nntrack.cli import main
+    from gym_nntrack.network import Network
+
+    path = tmp_path / "sac.zip"
+    assert main(["train", "rl", "--algo", "sac", "--timesteps", "300", "--seed", "1", "-o", str(path)]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(path), "--json", "--episodes", "2"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["env"] == "gym_nntrack/PendulumTracking-v1" and res["episodes"] == 2
+    assert {"converged_fraction", "mean_offset", "mean_return"} <= set(res)
+    net_path = tmp_path / "sac.npz"
+    assert main(["export", str(path), "-o", str(net_path)]) == 0
+    assert Network.load(net_path).n_in == 3
+
+
+def test_sac_from_scratch_learns() -> None:
+    """Seeded SAC with the shipped (privileged-critic) hyperparameters and a CI-sized budget
+    (4000 steps, about 25 s on a quiet core): the untrained actor falls in every episode, the
+    trained one earns far more. Measured here (seed 0, episodes 500-504): return 21 untrained,
+    62 after 2000 steps, 140 after 3000, 498 after 4000 (every episode converged)."""
+    from stable_baselines3 import SAC
+
+    from agents.policies import PrivilegedSACPolicy
+
+    cfg = TrainConfig(algo="sac", total_timesteps=4000, seed=0)
+    hp = resolve_hyperparams(cfg)
+    kwargs = hpm.build_kwargs("sac", hp, 1)
+    kwargs["policy_kwargs"] = {**kwargs.get("policy_kwargs", {}), "actor_obs_dim": 3}
+    untrained = SAC(PrivilegedSACPolicy, make_env(privileged=True), seed=0, device="cpu", **kwargs)
+    before = evaluate(untrained, n_episodes=5, seed=500)
+    after = evaluate(train(cfg), n_episodes=5, seed=500)
+    assert before.terminated_fraction == 1.0
+    assert after.mean_return > before.mean_return + 100

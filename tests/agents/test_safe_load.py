@@ -176,3 +176,48 @@ def test_trust_model_in_help(capsys: pytest.CaptureFixture[str]) -> None:
         with pytest.raises(SystemExit):
             main([cmd, "--help"])
         assert "--trust-model" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def privileged_sac(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from agents.rl import TrainConfig, train
+
+    model = train(TrainConfig(algo="sac", total_timesteps=50, hyperparams={"learning_starts": 10}))
+    path = tmp_path_factory.mktemp("priv") / "sac.zip"
+    model.save(path)
+    return path
+
+
+def test_privileged_model_loads_without_trust_and_matches_sb3(privileged_sac: Path) -> None:
+    """The privileged-critic SAC (agents.policies) is rebuilt without unpickling; its actor
+    acts on ``[x, r]`` and equals SB3's trusted load on full and actor-only observations."""
+    from agents.policies import PrivilegedSACPolicy
+
+    safe = load_model(privileged_sac)
+    trusted = load_model(privileged_sac, trust=True)
+    assert isinstance(safe, LoadedModel) and isinstance(safe.policy, PrivilegedSACPolicy)
+    assert safe.observation_space.shape == (3,) and trusted.observation_space.shape == (4,)
+    obs = np.random.default_rng(0).normal(size=(50, 4)).astype(np.float32)
+    for o in (obs, obs[:, :3]):
+        np.testing.assert_array_equal(
+            safe.predict(o, deterministic=True)[0], trusted.predict(o, deterministic=True)[0]
+        )
+    assert export_model(privileged_sac) == export_model(privileged_sac, trust=True)
+
+
+def test_privileged_model_tampered_is_refused(
+    privileged_sac: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    def other_class(data: dict[str, Any]) -> None:  # same module, a class that is not ours
+        data["policy_class"]["__init__"] = "<function Evil.__init__ at 0x0>"
+
+    def no_dim(data: dict[str, Any]) -> None:  # our class without its actor input size
+        del data["policy_kwargs"]["actor_obs_dim"]
+
+    for edit in (other_class, no_dim):
+        bad = _with_data(privileged_sac, tmp_path / f"{edit.__name__}.zip", edit)
+        with pytest.raises(UntrustedModelError):
+            load_model(bad)
+        assert main(["evaluate", str(bad), "--episodes", "1"]) == 2
+        err = capsys.readouterr().err
+        assert "--trust-model" in err and len(err.strip().splitlines()) == 1
