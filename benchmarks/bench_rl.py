@@ -16,7 +16,7 @@ import argparse
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
 for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -175,6 +175,13 @@ def print_speed(s: dict[str, Any]) -> None:
         print(f"vector step alone, {n} envs: native {nat:.0f} us, DummyVecEnv {dum:.0f} us, {dum / nat:.1f}x")
 
 
+def _write(path: str, result: dict[str, Any]) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(result, fh, indent=2)
+    os.replace(tmp, path)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--algos", default="ppo,sac")
@@ -185,6 +192,7 @@ def main() -> None:
     p.add_argument("--out", default="benchmarks/results_rl.json")
     p.add_argument("--speed-only", action="store_true", help="only the native-vs-DummyVecEnv PPO speed")
     p.add_argument("--budget", action="append", default=[], metavar="ALGO=STEPS", help="steps of ALGO")
+    p.add_argument("--marks", action="append", default=[], metavar="ALGO=S1,S2", help="evaluation marks")
     args = p.parse_args()
     budget = dict(BUDGET)
     for item in args.budget:
@@ -192,27 +200,42 @@ def main() -> None:
         if algo not in budget or not steps.isdigit():
             p.error(f"--budget {item!r} must be ALGO=STEPS with ALGO in {sorted(budget)}")
         budget[algo] = int(steps)
+    marks = dict(MARKS)
+    for item in args.marks:
+        algo, _, steps = item.partition("=")
+        marks[algo] = tuple(int(x) for x in steps.split(","))
     if args.speed_only:
         print_speed(speed(args.speed_steps))
         return
     algos = [a for a in args.algos.split(",") if a]
     t0 = time.perf_counter()
+    runs: list[dict[str, Any]] = []
+    base: list[dict[str, Any]] = []
+    result: dict[str, Any] = {}
     with ProcessPoolExecutor(args.workers) as pool:
         base_f = pool.submit(baselines, args.episodes)
         futs = [
-            pool.submit(run_one, a, s, args.episodes, budget[a], MARKS.get(a, (budget[a],)))
+            pool.submit(run_one, a, s, args.episodes, budget[a], marks.get(a, (budget[a],)))
             for a in algos
             for s in range(args.seeds)
         ]
-        runs = [f.result() for f in futs]
-        base = base_f.result()
-    result = {"runs": runs, "baselines": base, "wall_seconds": time.perf_counter() - t0}
+        for f in as_completed([base_f, *futs]):  # every result on disk as soon as it is in
+            if f is base_f:
+                base = f.result()
+            else:
+                runs.append(f.result())
+                r = runs[-1]
+                print(
+                    f"done {r['algo']} seed {r['seed']}: {100 * r['converged']:.0f} % converged, "
+                    f"{r['train_seconds']:.0f} s",
+                    flush=True,
+                )
+            runs.sort(key=lambda r: (algos.index(r["algo"]), r["seed"]))
+            result = {"runs": runs, "baselines": base, "wall_seconds": time.perf_counter() - t0}
+            _write(args.out, result)
     if args.speed_steps:
         result["speed"] = speed(args.speed_steps)
-    tmp = args.out + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(result, fh, indent=2)
-    os.replace(tmp, args.out)
+        _write(args.out, result)
     print(table(runs, base))
     for r in runs:
         print(r["algo"], r["seed"], " ".join(f"{c['steps']}:{100 * c['converged']:.0f}%" for c in r["curve"]))

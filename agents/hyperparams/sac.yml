@@ -17,7 +17,7 @@
 # lr 3e-4; ent_coef auto_0.1.
 gym_nntrack/PendulumTracking-v1: &tracking
   n_envs: 1
-  n_timesteps: !!float 5e4
+  n_timesteps: !!float 2e4
   policy: MlpPolicy
   privileged_critic: true
   learning_rate: !!float 1e-3

@@ -9,7 +9,7 @@
 # 20 evaluation episodes, return 88 of ~500); benchmarks/results_rl.md.
 gym_nntrack/PendulumTracking-v1: &tracking
   n_envs: 1
-  n_timesteps: !!float 5e4
+  n_timesteps: !!float 1e4
   policy: MlpPolicy
   privileged_critic: true
   learning_rate: !!float 1e-3

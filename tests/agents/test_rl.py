@@ -280,3 +280,20 @@ def test_sac_from_scratch_learns() -> None:
     after = evaluate(train(cfg), n_episodes=5, seed=500)
     assert before.terminated_fraction == 1.0
     assert after.mean_return > before.mean_return + 100
+
+
+def test_privileged_sac_output_error_exports_kappa_of_the_error() -> None:
+    """On the output-error task the critics see ``[r - y, x, xi]``, the actor ``r - y`` only."""
+    model = train(
+        TrainConfig(
+            algo="sac",
+            env_id="gym_nntrack/PendulumTrackingError-v1",
+            total_timesteps=1,
+            vec_env="dummy",
+            hyperparams={"learning_starts": 0},
+        )
+    )
+    assert model.observation_space.shape == (4,) and model.policy.actor_obs_dim == 1
+    net = export_policy(model.policy, "output_error", pendulum())
+    e = np.random.default_rng(0).normal(size=(100, 1)).astype(np.float32)
+    np.testing.assert_allclose(net.forward(e), model.predict(e, deterministic=True)[0], atol=1e-6)
