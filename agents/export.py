@@ -22,7 +22,7 @@ the paper's NN form (section 2.1), so the certificate of Thm 1-3 covers the depl
   affine map is folded into ``W0``.
 
 The network input is the env observation; ``Hx``, ``Hr`` are set from the observation mode
-(:func:`gym_nntrack.loop.input_maps`): ``"state_reference"`` for ``[x, r]``,
+(:func:`gym_nntrack.model.loop.input_maps`): ``"state_reference"`` for ``[x, r]``,
 ``"output_error"`` for ``r - y``.
 """
 

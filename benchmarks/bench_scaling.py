@@ -4,15 +4,15 @@ For each network of :mod:`networks` (tanh nets fitted to a saturated LQR, Thm 2 
 network's cached d) and each method, one fresh subprocess measures (best of ``--repeat``):
 
 * ``wall``: end to end from (network, loop, d) to a verified answer -- steady state, sound
-  sectors (gym_nntrack.bounds), LMI structure (gym_nntrack.lmi), problem build, solve and the
-  independent check (dense main LMI of gym_nntrack.lmi, eigenvalues);
+  sectors (gym_nntrack.certify.sectors), LMI structure (gym_nntrack.certify.lmi), problem build, solve and the
+  independent check (dense main LMI of gym_nntrack.certify.lmi, eigenvalues);
 * ``solver``: time inside the solver (Clarabel's own timer; the whole barrier method for
   ``lowrank``; cvxpy's ``solver_stats.solve_time``, not reported for CVXOPT);
 * iterations, status, peak RSS of the subprocess (``ru_maxrss``) and its RSS after imports;
 * verification: max eigenvalue of the assembled main LMI (< 0), min eigenvalue of P (> 0), the
   largest region ratio ``h_j P^-1 h_j' / d_j^2`` (<= 1).
 
-Methods: ``cvxpy+clarabel`` (gym_nntrack.lmi.LMIProblem, the straightforward formulation),
+Methods: ``cvxpy+clarabel`` (gym_nntrack.certify.lmi.LMIProblem, the straightforward formulation),
 ``cvxpy+cvxopt`` (same problem, CVXOPT, if installed), ``clarabel`` (gym_nntrack.sdp direct
 conic assembly), ``lowrank`` (``gym_nntrack.sdp.solve_lowrank`` with its default, the
 primal-dual NT predictor-corrector method on the factored data, ``solve_primal_dual``) and

@@ -8,7 +8,7 @@ interval boxes narrow so that Thm 2 is actually feasible (docs/design.md section
 fail Thm 2 already at d = 0.1).
 
 ``d`` (a common first-layer half-width) is chosen at build time as the largest value of a
-fixed list for which Thm 2 (r = 0, sound chord sectors of :mod:`gym_nntrack.bounds`) solves
+fixed list for which Thm 2 (r = 0, sound chord sectors of :mod:`gym_nntrack.certify.sectors`) solves
 as a feasibility problem (the low-rank solver's phase 1) and passes the independent checks
 (``main LMI < 0``, ``P > 0``, region blocks); the benchmark then solves the trace objective.
 Networks are cached as ``benchmarks/data/net_<name>.npz`` (the
@@ -107,7 +107,7 @@ class Instance:
 
 
 def thm2_instance(name: str, network: Network, k_xi: float, d: float, eps: float = 1e-6) -> Instance:
-    """Thm 2 at ``r = 0`` with sound chord sectors (gym_nntrack.bounds) and common half-width ``d``."""
+    """Thm 2 at ``r = 0``, sound chord sectors (gym_nntrack.certify.sectors), common half-width ``d``."""
     loop = TrackingLoop(pendulum(), k_xi)
     ss = loop.steady_state(np.zeros(1), network)
     sec = chord_sectors(network, ss.v, d)
@@ -117,7 +117,7 @@ def thm2_instance(name: str, network: Network, k_xi: float, d: float, eps: float
 
 
 def verify(inst: Instance, P: np.ndarray, lam: np.ndarray) -> dict[str, float | bool]:
-    """Independent checks with :mod:`gym_nntrack.lmi`'s dense assembly (not the factored form).
+    """Independent checks with :mod:`gym_nntrack.certify.lmi`'s dense assembly (not the factored form).
 
     A region ratio ``c = max_j h_j P^-1 h_j' / d_j^2`` in ``(1, 1.01]`` (solver round-off) is
     absorbed by the exact rescaling ``(P, Lam) -> c (P, Lam)`` (the main LMI is homogeneous, the

@@ -248,7 +248,7 @@ def test_train_evaluate_cli_privileged_sac(tmp_path: Path, capsys: pytest.Captur
     """``nntrack train rl --algo sac`` (no other flag) and ``nntrack evaluate --json`` on the
     plain v1 env, whose observation is the actor's ``[x, r]``; the export takes 3 inputs."""
     from gym_nntrack.cli import main
-    from gym_nntrack.network import Network
+    from gym_nntrack.model.network import Network
 
     path = tmp_path / "sac.zip"
     assert main(["train", "rl", "--algo", "sac", "--timesteps", "300", "--seed", "1", "-o", str(path)]) == 0
