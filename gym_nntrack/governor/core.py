@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import mul, sub
 from typing import Any
 
 import numpy as np
@@ -29,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from gym_nntrack.governor.batch import project_batch
 from gym_nntrack.governor.level import LevelFunction
 from gym_nntrack.governor.scalar import ScalarTable
+from gym_nntrack.governor.step import StepProjector
 from gym_nntrack.governor.vector import project_vector
 
 __all__ = ["GovernorResult", "ReferenceGovernor"]
@@ -175,8 +177,11 @@ class ReferenceGovernor:
         self._accept = self._target = np.inf
         if theorem != "global":
             self._setup_headroom()
+        self._P_rows = np.asarray(certificate.P, dtype=np.float64).tolist()
         if theorem == "reference-set" and self.n_r == 1:
             self.table = ScalarTable(self, self.grid, self.max_refine)
+            #: the lean per-step projection of one state on the fine grid
+            self.step = StepProjector(self.table.fine)
 
     @property
     def unresolved_cells(self) -> int:
@@ -271,15 +276,39 @@ class ReferenceGovernor:
         return lev
 
     def _request_level(self, xt: FloatArray, r: FloatArray) -> float:
-        """Level of one request with ``xt*(r)`` and its Q term cached per request (Thm 3)."""
-        key = r.tobytes()
+        """Level of one request with ``xt*(r)`` and its Q term cached per request (Thm 3).
+
+        Python floats (no floating-point warnings for a non-finite ``xt``: the level is then
+        NaN or inf and the caller validates); only a screen far from the boundary (``<= 1 - 1e-9``)
+        trusts this arithmetic, the boundary layer is decided by the level function.
+        """
+        key = r.tolist()
         c = self._cache
         if c is None or c[0] != key:
-            star = self.fn.xt_star(r[None])[0]
-            d = r - self._r_nom
-            c = self._cache = (key, star, float(d @ self.fn.Q @ d))
-        e = xt - c[1]
-        return float(e @ self.fn.P @ e) + c[2]
+            with np.errstate(invalid="ignore", over="ignore"):
+                star = self.fn.xt_star(r[None])[0]
+                d = r - self._r_nom
+                c = self._cache = (key, star.tolist(), float(d @ self.fn.Q @ d))
+        e = list(map(sub, xt.tolist(), c[1]))
+        return sum([ei * sum(map(mul, row, e)) for ei, row in zip(e, self._P_rows, strict=True)]) + c[2]
+
+    def _xPx(self, xt: FloatArray) -> float:
+        """``xt' P xt`` in Python floats."""
+        x = xt.tolist()
+        return sum([xi * sum(map(mul, row, x)) for xi, row in zip(x, self._P_rows, strict=True)])
+
+    def _previous(self, previous: ArrayLike | None) -> FloatArray | None:
+        """The validated previous reference (the governor's own last answer passes at once)."""
+        if previous is None:
+            return None
+        if (
+            type(previous) is np.ndarray
+            and previous.shape == (self.n_r,)
+            and previous.dtype == np.float64
+            and all(map(math.isfinite, previous.tolist()))
+        ):
+            return previous
+        return self._check_r(previous, "previous reference", batch=False)
 
     # ------------------------------------------------------------ validation
     def _check_xt(self, xt: ArrayLike, batch: bool) -> FloatArray:
@@ -337,8 +366,7 @@ class ReferenceGovernor:
             and xt.dtype == np.float64
             and r.dtype == np.float64
         ):
-            with np.errstate(invalid="ignore", over="ignore"):
-                lev = self._request_level(xt, r)
+            lev = self._request_level(xt, r)
             if lev <= _SCREEN:
                 return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True)
             screened = math.isfinite(lev)  # a finite level: xt and r are finite (P > 0)
@@ -346,7 +374,7 @@ class ReferenceGovernor:
             screened = False
         xt_a = xt if screened else self._check_xt(xt, batch=False)
         r_a = r if screened else self._check_r(r, "reference r", batch=False)
-        prev = None if previous is None else self._check_r(previous, "previous reference", batch=False)
+        prev = self._previous(previous)
         if self.theorem == "global":
             lev = float(self.fn.level(xt_a[None], r_a[None])[0])
             return GovernorResult(r_a, r_a.copy(), False, lev, np.inf, True)
@@ -360,8 +388,10 @@ class ReferenceGovernor:
             lev = float(self._levels(xt_a[None], r_a[None])[0])
         if lev <= self._accept:
             return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
-        if self.table is not None:  # the per-step fast path of one state
-            got = self.table.fine.project(xt_a, float(r_a[0]), lev)
+        if self.table is not None:  # the per-step fast paths of one state
+            got = self.step.project(xt_a, float(r_a[0]), self._xPx(xt_a))
+            if got is None:
+                got = self.table.fine.project(xt_a, float(r_a[0]), lev)
             if got is not None:
                 return GovernorResult(r_a, np.array([got[0]]), got[0] != r_a[0], got[1], 1.0 - got[1], True)
             self.general_rows += 1

@@ -117,6 +117,30 @@ class LevelFunction:
         self.P = None if P is None else np.asarray(P, dtype=np.float64)
         self.Q = None if Q is None else np.asarray(Q, dtype=np.float64)
         self.r_nom = None if r_nom is None else np.asarray(r_nom, dtype=np.float64).reshape(n_r)
+        self._setup_fast()
+
+    def _setup_fast(self) -> None:
+        """Contiguous transposes and the output layer folded into ``T`` (fewer array operations).
+
+        ``xt*(r) = r S0' + w (T W_out)' + T b_out`` with ``w`` the last hidden layer's output:
+        the same map as ``r S0' + kappa(r) T'``, evaluated in one product less.
+        """
+        self._fast = [(np.ascontiguousarray(L.W.T), L.b, L.act) for L in self._layers]
+        W, b = self._out
+        self._S0T = np.ascontiguousarray(self.S0.T)
+        self._TWT = np.ascontiguousarray((self.T @ W).T)  # (n_last, n_xt)
+        self._Tb = self.T @ b  # (n_xt,)
+        self._ones = np.ones(self.n_xt)
+        if self.P is not None and self.Q is not None and self.r_nom is not None:
+            # the level as one quadratic form in z = [xt - xt*(r); r_nom - r] (eq. RG):
+            # z = xt E - (r A + w B + c), V = z' blkdiag(P, Q) z
+            n, n_r = self.n_xt, self.n_r
+            self._E = np.hstack([np.eye(n), np.zeros((n, n_r))])
+            self._A = np.hstack([self._S0T, np.eye(n_r)])
+            self._B = np.hstack([self._TWT, np.zeros((self._TWT.shape[0], n_r))])
+            self._c = np.concatenate([self._Tb, -self.r_nom])
+            self._PQ = np.block([[self.P, np.zeros((n, n_r))], [np.zeros((n_r, n)), self.Q]])
+            self._ones_z = np.ones(n + n_r)
 
     # ------------------------------------------------------------ steady state
     def kappa(self, r: FloatArray) -> FloatArray:
@@ -129,9 +153,18 @@ class LevelFunction:
 
     def xt_star(self, r: FloatArray) -> FloatArray:
         """``xt*(r)`` for ``r`` of shape ``(..., n_r)`` -> ``(..., n_xt)``."""
-        r2 = r.reshape(-1, self.n_r)
-        out = r2 @ self.S0.T + self.kappa(r2) @ self.T.T
-        return out.reshape(*r.shape[:-1], self.n_xt)
+        if r.ndim == 2:
+            return self._xt_star2(r)
+        return self._xt_star2(r.reshape(-1, self.n_r)).reshape(*r.shape[:-1], self.n_xt)
+
+    def _xt_star2(self, r: FloatArray) -> FloatArray:
+        """``xt*(r)`` for 2-D ``r`` (m, n_r): the one evaluation behind :meth:`xt_star` and :meth:`level`."""
+        w = r
+        for WT, b, act in self._fast:
+            w = act(w @ WT + b)
+        out = r @ self._S0T + w @ self._TWT
+        out += self._Tb
+        return out
 
     def xt_star_derivative(self, r: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``xt*(r)`` and ``d xt*/dr`` for ``r`` (m, n_r): shapes (m, n_xt), (m, n_xt, n_r).
@@ -191,9 +224,17 @@ class LevelFunction:
         ``(xt - xt*(r))' P (xt - xt*(r))`` plus, when ``Q`` is set, ``(r - r_nom)' Q (r - r_nom)``.
         """
         assert self.P is not None
-        e = xt - self.xt_star(r)
-        V = ((e @ self.P) * e).sum(-1)
-        if self.Q is not None:
-            d = r - self.r_nom
-            V = V + ((d @ self.Q) * d).sum(-1)
-        return V
+        if self.Q is None:
+            e = xt - (self._xt_star2(r) if r.ndim == 2 else self.xt_star(r))
+            return (e @ self.P * e) @ self._ones
+        if r.ndim != 2:
+            lead = r.shape[:-1]
+            V = self.level(xt.reshape(-1, self.n_xt), r.reshape(-1, self.n_r))
+            return V.reshape(lead) if lead else V[0]
+        w = r
+        for WT, b, act in self._fast:
+            w = act(w @ WT + b)
+        zs = r @ self._A + w @ self._B
+        zs += self._c
+        z = xt @ self._E - zs
+        return (z @ self._PQ * z) @ self._ones_z

@@ -1,0 +1,219 @@
+"""The per-step projection of one state (``n_r = 1``) on the flat fine table: the lean fast path.
+
+:class:`StepProjector` runs the scalar projection of eq. (RG) for one state whose request is
+not admissible, directly on the fine grid ``phi`` of :class:`~gym_nntrack.governor.hermite.FineTable`
+(``F`` points per coarse cell), with as few array operations as the problem allows:
+
+1. the level at every fine point, ``xt' P xt - (2 P xt*_j)' xt + c_j`` (one matrix-vector
+   product with the tabulated coefficients; no network): ``xt*(r)`` depends on ``r`` only, so
+   ``2 P xt*_j`` and ``c_j = xt*_j' P xt*_j + Q (phi_j - r_nom)^2`` are tabulated once;
+2. the bracket facing the request: the admissible fine point closest to ``r`` and its
+   inadmissible neighbour towards ``r``; every fine cell between them and ``r`` except the one
+   touching the bracket's inadmissible end is *cleared* by the sound bound of
+   :meth:`FineTable._clearer` (the Lipschitz constant of ``P^{1/2} xt*`` on the cell, from an
+   interval enclosure of ``d kappa / dr``; cells the first test leaves go to the piece test);
+3. the root of the Hermite model of the level on the bracket cell (a polynomial of degree 6 in
+   the cell's coordinate, Newton on Python floats);
+4. **one** call of the certificate's level function on probes ``rho_m -+ k u`` (``u = 2 eps s``)
+   around that root: the answer is the admissible probe next to an inadmissible one at most
+   ``4 eps max(|rho|, s)`` away, exactly the acceptance rule of the other paths.
+
+The answer's level is therefore the certificate's own, ``<= 1 - h``; what is not excluded is
+the same as in :mod:`gym_nntrack.governor.scalar` (an admissible island inside the one fine
+cell next to the bracket, or inside the bracket cell beyond the model's root), now on the scale
+of one fine cell instead of one coarse cell. Anything the path cannot settle returns None and
+goes to the other paths.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gym_nntrack.governor.batch import _piece_test
+from gym_nntrack.governor.hermite import _OFFSETS
+
+__all__ = ["StepProjector"]
+
+FloatArray = NDArray[np.float64]
+_EPS = float(np.finfo(np.float64).eps)
+
+
+class StepProjector:
+    """The lean single-state scalar projection on the fine grid of a :class:`FineTable`.
+
+    Parameters
+    ----------
+    fine : FineTable
+        The fine Hermite table (grid, tabulated level coefficients, cell bounds).
+    """
+
+    def __init__(self, fine: Any) -> None:
+        tab = fine.table
+        self.fine, self.fn = fine, tab.fn
+        self.P = tab.P
+        self.phi = fine.phi
+        self.K = int(fine.phi.size)
+        self.lo, self.hi = float(fine.phi[0]), float(fine.phi[-1])
+        self.G2, self.C = fine.G2f, fine.Cf
+        self.qf, self.lip, self.lipw, self.thr2 = fine.qf, fine.lip_f, fine.lipw_f, fine.thr2_f
+        self.q, self.rn = tab.q, tab.rn
+        self.Sf, self.Pa, self.coef = fine.Sf, fine.Pa, fine.coef
+        self.h = np.diff(fine.phi)
+        self.scale = tab.scale
+        self.u = 2.0 * _EPS * tab.scale
+        self.gap = 4.0 * _EPS * tab.scale
+        self.target = float(tab.gov._target)
+        self._up = (self.u * _OFFSETS)[:, None]  # probe offsets, as a column of references
+        self._down = -self._up
+        self._span = float(self.u * np.max(np.abs(_OFFSETS)))
+
+    # ------------------------------------------------------------------ step
+    def project(self, xt: FloatArray, r: float, xPx: float) -> tuple[float, float] | None:
+        """``(r_hat, level)`` for state ``xt`` (``xPx = xt' P xt``) and a request ``r`` out of reach.
+
+        None when this path cannot settle the state (the caller's other paths then decide).
+        """
+        L = self.C - self.G2 @ xt  # level - xPx at every fine point
+        feas = L <= self.target - xPx
+        K = self.K
+        if r <= self.lo:
+            i = int(feas.argmax())
+            if not feas[i]:
+                return None
+            if i == 0:
+                return self._point(xt, self.lo)
+            if i > 2 and not self._cleared(L, xPx, 0, i - 2):
+                return None
+            return self._solve(xt, i - 1, -1, r)
+        if r >= self.hi:
+            i = K - 1 - int(feas[::-1].argmax())
+            if not feas[i]:
+                return None
+            if i == K - 1:
+                return self._point(xt, self.hi)
+            if i < K - 3 and not self._cleared(L, xPx, i + 2, K - 1):
+                return None
+            return self._solve(xt, i, 1, r)
+        return self._inside(xt, r, xPx, L, feas)
+
+    def _inside(
+        self, xt: FloatArray, r: float, xPx: float, L: FloatArray, feas: NDArray[np.bool_]
+    ) -> tuple[float, float] | None:
+        """A request inside the range: the closer of the brackets on both sides of ``r``."""
+        phi, K = self.phi, self.K
+        j = int(np.searchsorted(phi, r))  # phi[j-1] < r <= phi[j]
+        fl, fr = feas[:j], feas[j:]
+        il = j - 1 - int(fl[::-1].argmax()) if fl.any() else -1
+        ir = j + int(fr.argmax()) if fr.any() else K
+        if il < 0 and ir >= K:
+            return None
+        d_l = r - phi[il] if il >= 0 else np.inf
+        d_r = phi[ir] - r if ir < K else np.inf
+        best: tuple[float, float] | None = None
+        if il >= 0 and r - (phi[il + 1] if il + 1 <= j - 1 else r) < d_r:  # the left side can win
+            if il + 2 < j and not self._cleared(L, xPx, il + 2, j):
+                return None
+            best = self._solve(xt, il, 1, r)
+            if best is None:
+                return None
+        if ir < K and (phi[ir - 1] if ir - 1 >= j else r) - r < d_l:
+            if j - 1 < ir - 2 and not self._cleared(L, xPx, j - 1, ir - 2):
+                return None
+            got = self._solve(xt, ir - 1, -1, r)
+            if got is None:
+                return None
+            if best is None or abs(got[0] - r) < abs(best[0] - r):
+                best = got
+        return best
+
+    # -------------------------------------------------------------- bounds
+    def _cleared(self, L: FloatArray, xPx: float, a: int, b: int) -> bool:
+        """Do fine cells ``a .. b-1`` provably hold no admissible reference? (see the module notes)"""
+        e = np.sqrt(np.maximum(L[a : b + 1] + (xPx - self.qf[a : b + 1]), 0.0))
+        ok = (e[:-1] + e[1:] - self.lipw[a:b]) > self.thr2[a:b]
+        if ok.all():
+            return True
+        bad = np.flatnonzero(~ok)
+        good = _piece_test(self.phi, self.lip, self.q, self.rn, e[bad], e[bad + 1], bad + a)
+        return bool(good.all())
+
+    # ---------------------------------------------------------------- root
+    def _solve(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
+        """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end."""
+        phi = self.phi
+        a, b = float(phi[i]), float(phi[i + 1])
+        t_r = (r - a) / (b - a) if a < r < b else None
+        rho_m = self._root(xt, i, direction > 0, t_r)
+        return None if rho_m is None else self._probe(xt, rho_m, direction)
+
+    def _root(self, xt: FloatArray, i: int, adm_left: bool, t_r: float | None) -> float | None:
+        """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton).
+
+        ``p(t) = d' P d - 2 sum_k t^k d' P a_k + sum_k c_k t^k`` with ``d = xt - xt*_i`` (the
+        tabulated coefficients ``c_k`` of :class:`FineTable`); ``adm_left``: ``p(0) <= target``.
+        """
+        d = xt - self.Sf[i]
+        Pd = self.P @ d
+        pa = (self.Pa[i] @ d).tolist()  # a_k' P d
+        c0, c1, c2, c3, c4, c5, c6 = self.coef[i].tolist()
+        c0 += float(d @ Pd) - self.target
+        c1 -= 2.0 * pa[0]
+        c2 -= 2.0 * pa[1]
+        c3 -= 2.0 * pa[2]
+        ta, tb = (0.0, 1.0) if adm_left else (1.0, 0.0)
+        if t_r is not None:
+            tb = t_r
+        fa = ((((((c6 * ta + c5) * ta + c4) * ta + c3) * ta + c2) * ta + c1) * ta) + c0
+        fb = ((((((c6 * tb + c5) * tb + c4) * tb + c3) * tb + c2) * tb + c1) * tb) + c0
+        if not (fa <= 0.0 < fb):
+            return None
+        h = float(self.h[i])
+        tol = 0.25 * _EPS * self.scale / h  # a quarter ulp of rho on the reference's scale
+        t = ta + (tb - ta) * fa / (fa - fb)
+        for _ in range(30):
+            v = ((((((c6 * t + c5) * t + c4) * t + c3) * t + c2) * t + c1) * t) + c0
+            if v == 0.0:
+                break
+            if v < 0.0:  # Illinois: halve the value kept at the end that did not move
+                ta, fa, fb = t, v, 0.5 * fb
+            else:
+                tb, fb, fa = t, v, 0.5 * fa
+            dv = (((((6.0 * c6 * t + 5.0 * c5) * t + 4.0 * c4) * t + 3.0 * c3) * t + 2.0 * c2) * t) + c1
+            lo_t, hi_t = (ta, tb) if ta < tb else (tb, ta)
+            tn = t - v / dv if dv != 0.0 else ta
+            if not (lo_t < tn < hi_t):
+                tn = ta + (tb - ta) * fa / (fa - fb) if fa != fb else 0.5 * (ta + tb)
+                if not (lo_t < tn < hi_t):
+                    tn = 0.5 * (ta + tb)
+            done = abs(tn - t) <= tol
+            t = tn
+            if done:
+                break
+        return float(self.phi[i]) + t * h
+
+    # --------------------------------------------------------------- check
+    def _probe(self, xt: FloatArray, rho_m: float, direction: int) -> tuple[float, float] | None:
+        """One call of the level function on ``rho_m -+ k u``: the admissible probe next to the boundary."""
+        off = self._up if direction > 0 else self._down  # increasing towards r
+        probes = rho_m + off
+        if not (self.lo <= rho_m - self._span and rho_m + self._span <= self.hi):
+            probes = np.minimum(np.maximum(probes, self.lo), self.hi)
+        lev = self.fn.level(xt[None], probes).tolist()  # the certificate's level function
+        target = self.target
+        k = len(lev) - 1
+        while k >= 0 and not lev[k] <= target:  # the admissible probe closest to the request
+            k -= 1
+        if k < 0 or k + 1 >= len(lev):
+            return None
+        a, b = float(probes[k, 0]), float(probes[k + 1, 0])
+        if abs(b - a) > 4 * _EPS * max(abs(a), abs(b), self.scale):
+            return None
+        return a, lev[k]
+
+    def _point(self, xt: FloatArray, rho: float) -> tuple[float, float] | None:
+        """An end of the range admissible on the table: checked by the level function."""
+        lev = float(self.fn.level(xt[None], np.array([[rho]]))[0])
+        return (rho, lev) if lev <= self.target else None
