@@ -245,6 +245,13 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
 
     def _reference(self, r: ArrayLike) -> FloatArray:
         """A validated copy of one reference ``(n_r,)`` (``TrackingLoop.reference`` plus no batch)."""
+        if (  # a finite float64 (n_r,) array (a governor's r_hat): the same checks, without array calls
+            type(r) is np.ndarray
+            and r.dtype == np.float64
+            and r.shape == (self._n_r,)
+            and all(map(isfinite, r.tolist()))
+        ):
+            return r.copy()
         arr = self.task.loop.reference(r)
         if arr.ndim != 1:
             raise ValueError(f"reference must have shape ({self.task.n_r},), got {arr.shape}")

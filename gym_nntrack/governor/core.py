@@ -163,6 +163,7 @@ class ReferenceGovernor:
         #: the certificate's level function (shared with Certificate.level)
         self.fn: LevelFunction = certificate._level_function
         self.table: ScalarTable | None = None
+        self.step: StepProjector | None = None
         #: rows the per-step fast path left to the general scalar projection (cumulative)
         self.general_rows = 0
         self._cache: tuple[Any, FloatArray, float] | None = None  # (r key, xt*(r), Q term)
@@ -370,8 +371,16 @@ class ReferenceGovernor:
             if lev <= _SCREEN:
                 return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True)
             screened = math.isfinite(lev)  # a finite level: xt and r are finite (P > 0)
+            lane = screened and lev > 1.0 + 1e-9 and self.step is not None
+            if lane:  # the lean lane: the per-step projection of one state
+                prev = self._previous(previous)  # validated (the contract), used by the slow path only
+                r0 = r.item()
+                got = self.step.project(xt, r0, self._xPx(xt))
+                if got is not None:
+                    a, lv = got
+                    return GovernorResult(r, np.array([a]), a != r0, lv, 1.0 - lv, True)
         else:
-            screened = False
+            screened = lane = False
         xt_a = xt if screened else self._check_xt(xt, batch=False)
         r_a = r if screened else self._check_r(r, "reference r", batch=False)
         prev = self._previous(previous)
@@ -389,7 +398,9 @@ class ReferenceGovernor:
         if lev <= self._accept:
             return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
         if self.table is not None:  # the per-step fast paths of one state
-            got = self.step.project(xt_a, float(r_a[0]), self._xPx(xt_a))
+            got = (
+                None if lane or self.step is None else self.step.project(xt_a, float(r_a[0]), self._xPx(xt_a))
+            )
             if got is None:
                 got = self.table.fine.project(xt_a, float(r_a[0]), lev)
             if got is not None:

@@ -71,12 +71,14 @@ class FineTable:
         a2 = 3.0 * dS - h * (2.0 * ds[:-1] + ds[1:])
         a3 = -2.0 * dS + h * (ds[:-1] + ds[1:])
         self.Pa = np.stack([a1 @ P, a2 @ P, a3 @ P], axis=1)  # (Kf-1, 3, n)
-        # the fine grid as a scan grid (when no coarse point is admissible); the bound of a
-        # fine cell is that of its coarse cell
+        # the fine grid as a scan grid (the per-step path of one state, and the fallback when
+        # no coarse point is admissible)
         self.G2f = 2.0 * (s @ P)
         self.Cf = (s @ P * s).sum(1) + self.qf
+        # the bound of a fine cell: the Lipschitz constant from the enclosure on the fine cell
+        # itself (sound, and tighter than its coarse cell's, which also holds)
         coarse_of = np.minimum(np.arange(phi.size - 1) // self.F, rho.size - 2)
-        self.lip_f = table.lip[coarse_of]
+        self.lip_f = np.minimum(table._cell_lipschitz(phi), table.lip[coarse_of])
         self.lipw_f = self.lip_f * np.diff(phi)
         dq = np.maximum(0.0, np.maximum(phi[:-1] - table.rn, table.rn - phi[1:]))
         self.thr2_f = (

@@ -62,6 +62,8 @@ class StepProjector:
         self.q, self.rn = tab.q, tab.rn
         self.Sf, self.Pa, self.coef = fine.Sf, fine.Pa, fine.coef
         self.h = np.diff(fine.phi)
+        self._phi_l = fine.phi.tolist()
+        self.F = int(fine.F)
         self.scale = tab.scale
         self.u = 2.0 * _EPS * tab.scale
         self.gap = 4.0 * _EPS * tab.scale
@@ -85,7 +87,7 @@ class StepProjector:
                 return None
             if i == 0:
                 return self._point(xt, self.lo)
-            if i > 2 and not self._cleared(L, xPx, 0, i - 2):
+            if i > 1 and not self._cleared(L, xPx, 0, i - 1, i - 1):
                 return None
             return self._solve(xt, i - 1, -1, r)
         if r >= self.hi:
@@ -94,7 +96,7 @@ class StepProjector:
                 return None
             if i == K - 1:
                 return self._point(xt, self.hi)
-            if i < K - 3 and not self._cleared(L, xPx, i + 2, K - 1):
+            if i < K - 2 and not self._cleared(L, xPx, i + 1, K - 1, i):
                 return None
             return self._solve(xt, i, 1, r)
         return self._inside(xt, r, xPx, L, feas)
@@ -112,49 +114,63 @@ class StepProjector:
             return None
         d_l = r - phi[il] if il >= 0 else np.inf
         d_r = phi[ir] - r if ir < K else np.inf
-        best: tuple[float, float] | None = None
+        roots: list[tuple[float, int]] = []
         if il >= 0 and r - (phi[il + 1] if il + 1 <= j - 1 else r) < d_r:  # the left side can win
-            if il + 2 < j and not self._cleared(L, xPx, il + 2, j):
+            if il + 1 < j and not self._cleared(L, xPx, il + 1, j, il):
                 return None
-            best = self._solve(xt, il, 1, r)
-            if best is None:
+            rho = self._root(xt, il, 1, r)
+            if rho is None:
                 return None
+            roots.append((rho, 1))
         if ir < K and (phi[ir - 1] if ir - 1 >= j else r) - r < d_l:
-            if j - 1 < ir - 2 and not self._cleared(L, xPx, j - 1, ir - 2):
+            if j - 1 < ir - 1 and not self._cleared(L, xPx, j - 1, ir - 1, ir - 1):
                 return None
-            got = self._solve(xt, ir - 1, -1, r)
-            if got is None:
+            rho = self._root(xt, ir - 1, -1, r)
+            if rho is None:
                 return None
-            if best is None or abs(got[0] - r) < abs(best[0] - r):
-                best = got
-        return best
+            roots.append((rho, -1))
+        if not roots:
+            return None
+        if len(roots) == 1:
+            return self._probe(xt, *roots[0])
+        return self._probe_two(xt, r, roots)
 
     # -------------------------------------------------------------- bounds
-    def _cleared(self, L: FloatArray, xPx: float, a: int, b: int) -> bool:
-        """Do fine cells ``a .. b-1`` provably hold no admissible reference? (see the module notes)"""
+    def _cleared(self, L: FloatArray, xPx: float, a: int, b: int, near: int) -> bool:
+        """Fine cells ``a .. b-1`` hold no admissible reference, except possibly within ``F``
+        cells of cell ``near`` (the bracket cell), which the table checks at the fine points only.
+
+        First test per cell: ``e_a + e_b - L_c w > 2 sqrt(1 - Q dist(r_nom, cell)^2)``
+        (``e = ||xt - xt*||_P`` at the cell's ends, ``L_c`` the cell's sound Lipschitz constant);
+        the cells it leaves outside that zone get the piece test of :meth:`FineTable._clearer`.
+        """
         e = np.sqrt(np.maximum(L[a : b + 1] + (xPx - self.qf[a : b + 1]), 0.0))
         ok = (e[:-1] + e[1:] - self.lipw[a:b]) > self.thr2[a:b]
         if ok.all():
             return True
         bad = np.flatnonzero(~ok)
+        bad = bad[np.abs(bad + (a - near)) > self.F]
+        if bad.size == 0:
+            return True
         good = _piece_test(self.phi, self.lip, self.q, self.rn, e[bad], e[bad + 1], bad + a)
         return bool(good.all())
 
     # ---------------------------------------------------------------- root
     def _solve(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
         """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end."""
-        phi = self.phi
-        a, b = float(phi[i]), float(phi[i + 1])
-        t_r = (r - a) / (b - a) if a < r < b else None
-        rho_m = self._root(xt, i, direction > 0, t_r)
+        rho_m = self._root(xt, i, direction, r)
         return None if rho_m is None else self._probe(xt, rho_m, direction)
 
-    def _root(self, xt: FloatArray, i: int, adm_left: bool, t_r: float | None) -> float | None:
+    def _root(self, xt: FloatArray, i: int, direction: int, r: float) -> float | None:
         """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton).
 
         ``p(t) = d' P d - 2 sum_k t^k d' P a_k + sum_k c_k t^k`` with ``d = xt - xt*_i`` (the
-        tabulated coefficients ``c_k`` of :class:`FineTable`); ``adm_left``: ``p(0) <= target``.
+        tabulated coefficients ``c_k`` of :class:`FineTable`); ``direction`` +1: the admissible
+        end is ``t = 0``; a request inside the cell is its inadmissible end.
         """
+        a_i, b_i = self._phi_l[i], self._phi_l[i + 1]
+        t_r = (r - a_i) / (b_i - a_i) if a_i < r < b_i else None
+        adm_left = direction > 0
         d = xt - self.Sf[i]
         Pd = self.P @ d
         pa = (self.Pa[i] @ d).tolist()  # a_k' P d
@@ -170,7 +186,7 @@ class StepProjector:
         fb = ((((((c6 * tb + c5) * tb + c4) * tb + c3) * tb + c2) * tb + c1) * tb) + c0
         if not (fa <= 0.0 < fb):
             return None
-        h = float(self.h[i])
+        h = b_i - a_i
         tol = 0.25 * _EPS * self.scale / h  # a quarter ulp of rho on the reference's scale
         t = ta + (tb - ta) * fa / (fa - fb)
         for _ in range(30):
@@ -192,7 +208,7 @@ class StepProjector:
             t = tn
             if done:
                 break
-        return float(self.phi[i]) + t * h
+        return a_i + t * h
 
     # --------------------------------------------------------------- check
     def _probe(self, xt: FloatArray, rho_m: float, direction: int) -> tuple[float, float] | None:
@@ -202,13 +218,37 @@ class StepProjector:
         if not (self.lo <= rho_m - self._span and rho_m + self._span <= self.hi):
             probes = np.minimum(np.maximum(probes, self.lo), self.hi)
         lev = self.fn.level(xt[None], probes).tolist()  # the certificate's level function
+        return self._select(probes[:, 0].tolist(), lev)
+
+    def _probe_two(
+        self, xt: FloatArray, r: float, roots: list[tuple[float, int]]
+    ) -> tuple[float, float] | None:
+        """:meth:`_probe` of two brackets in one call of the level function; the closer answer."""
+        (ra, da), (rb, db) = roots
+        probes = np.concatenate(
+            [ra + (self._up if da > 0 else self._down), rb + (self._up if db > 0 else self._down)]
+        )
+        probes = np.minimum(np.maximum(probes, self.lo), self.hi)
+        lev = self.fn.level(xt[None], probes).tolist()  # the certificate's level function
+        n = _OFFSETS.size
+        best: tuple[float, float] | None = None
+        for part in (0, 1):
+            got = self._select(probes[part * n : (part + 1) * n, 0].tolist(), lev[part * n : (part + 1) * n])
+            if got is None:
+                return None
+            if best is None or abs(got[0] - r) < abs(best[0] - r):
+                best = got
+        return best
+
+    def _select(self, probes: list[float], lev: list[float]) -> tuple[float, float] | None:
+        """The admissible probe closest to the request next to an inadmissible one (ulps apart)."""
         target = self.target
         k = len(lev) - 1
-        while k >= 0 and not lev[k] <= target:  # the admissible probe closest to the request
+        while k >= 0 and not lev[k] <= target:
             k -= 1
         if k < 0 or k + 1 >= len(lev):
             return None
-        a, b = float(probes[k, 0]), float(probes[k + 1, 0])
+        a, b = probes[k], probes[k + 1]
         if abs(b - a) > 4 * _EPS * max(abs(a), abs(b), self.scale):
             return None
         return a, lev[k]
