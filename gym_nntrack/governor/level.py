@@ -125,7 +125,13 @@ class LevelFunction:
         ``xt*(r) = r S0' + w (T W_out)' + T b_out`` with ``w`` the last hidden layer's output:
         the same map as ``r S0' + kappa(r) T'``, evaluated in one product less.
         """
-        self._fast = [(np.ascontiguousarray(L.W.T), L.b, L.act) for L in self._layers]
+        #: (W', b, activation or None, hardtanh bounds): hardtanh is applied inline
+        self._fast = [
+            (np.ascontiguousarray(L.W.T), L.b, None, (float(L.spec.params[0]), float(L.spec.params[1])))
+            if L.spec.kind == "hardtanh"
+            else (np.ascontiguousarray(L.W.T), L.b, L.act, None)
+            for L in self._layers
+        ]
         W, b = self._out
         self._S0T = np.ascontiguousarray(self.S0.T)
         self._TWT = np.ascontiguousarray((self.T @ W).T)  # (n_last, n_xt)
@@ -159,12 +165,23 @@ class LevelFunction:
 
     def _xt_star2(self, r: FloatArray) -> FloatArray:
         """``xt*(r)`` for 2-D ``r`` (m, n_r): the one evaluation behind :meth:`xt_star` and :meth:`level`."""
-        w = r
-        for WT, b, act in self._fast:
-            w = act(w @ WT + b)
-        out = r @ self._S0T + w @ self._TWT
+        out = np.dot(r, self._S0T)
+        out += np.dot(self._hidden(r), self._TWT)
         out += self._Tb
         return out
+
+    def _hidden(self, r: FloatArray) -> FloatArray:
+        """The last hidden layer's output at the steady-state inputs of ``r`` (m, n_r)."""
+        w = r
+        for WT, b, act, clip in self._fast:
+            w = np.dot(w, WT)
+            w += b
+            if clip is None:
+                w = act(w)
+            else:
+                np.maximum(w, clip[0], out=w)
+                np.minimum(w, clip[1], out=w)
+        return w
 
     def xt_star_derivative(self, r: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``xt*(r)`` and ``d xt*/dr`` for ``r`` (m, n_r): shapes (m, n_xt), (m, n_xt, n_r).
@@ -226,15 +243,17 @@ class LevelFunction:
         assert self.P is not None
         if self.Q is None:
             e = xt - (self._xt_star2(r) if r.ndim == 2 else self.xt_star(r))
-            return (e @ self.P * e) @ self._ones
+            y = np.dot(e, self.P)
+            y *= e
+            return np.dot(y, self._ones)
         if r.ndim != 2:
             lead = r.shape[:-1]
             V = self.level(xt.reshape(-1, self.n_xt), r.reshape(-1, self.n_r))
             return V.reshape(lead) if lead else V[0]
-        w = r
-        for WT, b, act in self._fast:
-            w = act(w @ WT + b)
-        zs = r @ self._A + w @ self._B
+        zs = np.dot(r, self._A)
+        zs += np.dot(self._hidden(r), self._B)
         zs += self._c
-        z = xt @ self._E - zs
-        return (z @ self._PQ * z) @ self._ones_z
+        z = np.dot(xt, self._E) - zs
+        y = np.dot(z, self._PQ)
+        y *= z
+        return np.dot(y, self._ones_z)

@@ -144,14 +144,17 @@ class StepProjector:
         (``e = ||xt - xt*||_P`` at the cell's ends, ``L_c`` the cell's sound Lipschitz constant);
         the cells it leaves outside that zone get the piece test of :meth:`FineTable._clearer`.
         """
+        if near < a:  # only the cells outside the zone are tested
+            a = max(a, near + self.F + 1)
+        else:
+            b = min(b, near - self.F)
+        if a >= b:
+            return True
         e = np.sqrt(np.maximum(L[a : b + 1] + (xPx - self.qf[a : b + 1]), 0.0))
         ok = (e[:-1] + e[1:] - self.lipw[a:b]) > self.thr2[a:b]
         if ok.all():
             return True
         bad = np.flatnonzero(~ok)
-        bad = bad[np.abs(bad + (a - near)) > self.F]
-        if bad.size == 0:
-            return True
         good = _piece_test(self.phi, self.lip, self.q, self.rn, e[bad], e[bad + 1], bad + a)
         return bool(good.all())
 
