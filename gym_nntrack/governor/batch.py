@@ -24,15 +24,6 @@ _EPS = float(np.finfo(np.float64).eps)
 _NEAR = np.arange(-4.0, 5.0)
 
 
-def _last_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
-    k = mask.shape[1]
-    return np.where(mask.any(1), k - 1 - np.argmax(mask[:, ::-1], axis=1), -1)
-
-
-def _first_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
-    return np.where(mask.any(1), np.argmax(mask, axis=1), mask.shape[1])
-
-
 def _piece_test(
     grid: FloatArray, lip: FloatArray, q: float, rn: float, e_a: FloatArray, e_b: FloatArray, cells: Any
 ) -> NDArray[np.bool_]:
@@ -98,13 +89,18 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     level = np.full(m, np.nan)
     found = np.zeros(m, bool)
     fail = ~feas.any(1)
+    rows = np.arange(m)
+    nl = np.searchsorted(g, rc, side="left")  # table points < rc
+    cr = np.searchsorted(g, rc, side="right") - 1  # the last table point <= rc
     # the clipped request itself, a table point admissible on the table: the range's ends
-    at = feas & (g[None] == rc[:, None])
-    exact = at.any(1) & ~fail
-    il = _last_true(feas & (g[None] < rc[:, None]))
-    ir = _first_true(feas & (g[None] > rc[:, None]))
-    nl = np.count_nonzero(g[None] < rc[:, None], axis=1)
-    cr = np.count_nonzero(g[None] <= rc[:, None], axis=1) - 1
+    at = np.minimum(nl, K - 1)
+    exact = (g[at] == rc) & feas[rows, at] & ~fail
+    # nearest admissible table point left of rc (index < nl) and right of it (index > cr)
+    idx = np.arange(K)
+    last = np.maximum.accumulate(np.where(feas, idx, -1), axis=1)
+    il = np.where(nl > 0, last[rows, np.maximum(nl - 1, 0)], -1)
+    first = np.minimum.accumulate(np.where(feas, idx, K)[:, ::-1], axis=1)[:, ::-1]
+    ir = np.where(cr + 1 < K, first[rows, np.minimum(cr + 1, K - 1)], K)
     d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
     d_r = np.where(ir < K, g[np.minimum(ir, K - 1)] - r, np.inf)
     b_l = np.where(il >= 0, np.minimum(g[np.minimum(il + 1, K - 1)], rc), np.nan)
@@ -167,8 +163,9 @@ def _brackets_to_roots(
     # fine window: 2F + 1 points covering the bracket cell and its neighbour towards r
     start = np.where(direction > 0, cell * F, np.maximum(cell - 1, 0) * F)
     idx = np.minimum(start[:, None] + np.arange(2 * F + 1), phi.size - 1)  # (nb, 2F+1)
-    d = xt[rows][:, None, :] - ft.Sf[idx]
-    lev = ((d @ tab.P) * d).sum(-1) + ft.qf[idx]
+    # the expanded form of the table's level (only to locate the crossing fine cell)
+    xr = xt[rows]
+    lev = ft.Cf[idx] - np.einsum("pkn,pn->pk", ft.G2f[idx], xr) + ((xr @ tab.P) * xr).sum(1)[:, None]
     pos = phi[idx]
     rr = r[rows][:, None]
     side = np.where(direction[:, None] > 0, pos < rr, pos > rr)  # the admissible side of r
@@ -192,7 +189,7 @@ def _brackets_to_roots(
     good &= ~(at_r & ~inside)
     i = np.where(direction > 0, a_f, a_f - 1)
     good &= (i >= 0) & (i < phi.size - 1)
-    i = np.clip(i, 0, phi.size - 2)
+    i = np.minimum(np.maximum(i, 0), phi.size - 2)
     h = phi[i + 1] - phi[i]
     t_r = np.where(at_r, (r[rows] - phi[i]) / h, np.nan)
     t = _newton(ft, xt[rows], i, direction > 0, t_r, target, good)
@@ -218,13 +215,26 @@ def _newton(
     c[:, 0] += ((d @ P) * d).sum(1) - target
     c[:, 1:4] -= 2.0 * pa
 
+    c0, c1, c2, c3, c4, c5, c6 = (np.ascontiguousarray(c[:, k]) for k in range(7))
+    d6, d5, d4, d3, d2 = 6.0 * c6, 5.0 * c5, 4.0 * c4, 3.0 * c3, 2.0 * c2
+
     def p(t: FloatArray) -> tuple[FloatArray, FloatArray]:
-        v = c[:, 6] * t + c[:, 5]
-        dv = 6.0 * c[:, 6] * t + 5.0 * c[:, 5]
-        for k in (4, 3, 2):
-            v = v * t + c[:, k]
-            dv = dv * t + k * c[:, k]
-        return (v * t + c[:, 1]) * t + c[:, 0], dv * t + c[:, 1]
+        v = c6 * t
+        v += c5
+        dv = d6 * t
+        dv += d5
+        for ck, dk in ((c4, d4), (c3, d3), (c2, d2)):
+            v *= t
+            v += ck
+            dv *= t
+            dv += dk
+        v *= t
+        v += c1
+        v *= t
+        v += c0
+        dv *= t
+        dv += c1
+        return v, dv
 
     h = ft.phi[i + 1] - ft.phi[i]
     tol = 0.25 * _EPS * ft.table.scale / h  # a quarter ulp of rho on the reference's scale
