@@ -79,6 +79,10 @@ class FineTable:
         # itself (sound, and tighter than its coarse cell's, which also holds)
         coarse_of = np.minimum(np.arange(phi.size - 1) // self.F, rho.size - 2)
         self.lip_f = np.minimum(table._cell_lipschitz(phi), table.lip[coarse_of])
+        # a coarse cell's constant: the largest of its fine cells' (a path across the cell
+        # crosses them in turn), when that is tighter
+        table.lip = np.minimum(table.lip, self.lip_f.reshape(rho.size - 1, self.F).max(axis=1))
+        self.lipw = table.lip * w
         self.lipw_f = self.lip_f * np.diff(phi)
         dq = np.maximum(0.0, np.maximum(phi[:-1] - table.rn, table.rn - phi[1:]))
         self.thr2_f = (
