@@ -179,6 +179,11 @@ class ReferenceGovernor:
         if theorem != "global":
             self._setup_headroom()
         self._P_rows = np.asarray(certificate.P, dtype=np.float64).tolist()
+        #: requests outside this interval have Q (r - r_nom)^2 > 1 + 1e-6 (n_r = 1, Thm 3)
+        self._far = (-np.inf, np.inf)
+        if theorem == "reference-set" and self.n_r == 1:
+            half = math.sqrt((1.0 + 1e-6) / float(certificate.Q[0, 0]))
+            self._far = (float(self._r_nom[0]) - half, float(self._r_nom[0]) + half)
         if theorem == "reference-set" and self.n_r == 1:
             self.table = ScalarTable(self, self.grid, self.max_refine)
             #: the lean per-step projection of one state on the fine grid
@@ -367,20 +372,13 @@ class ReferenceGovernor:
             and xt.dtype == np.float64
             and r.dtype == np.float64
         ):
-            lev = self._request_level(xt, r)
-            if lev <= _SCREEN:
-                return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True)
+            res, lev = self._screen(xt, r, previous)
+            if res is not None:
+                return res
             screened = math.isfinite(lev)  # a finite level: xt and r are finite (P > 0)
-            lane = screened and lev > 1.0 + 1e-9 and self.step is not None
-            if lane:  # the lean lane: the per-step projection of one state
-                prev = self._previous(previous)  # validated (the contract), used by the slow path only
-                r0 = r.item()
-                got = self.step.project(xt, r0, self._xPx(xt))
-                if got is not None:
-                    a, lv = got
-                    return GovernorResult(r, np.array([a]), a != r0, lv, 1.0 - lv, True)
         else:
-            screened = lane = False
+            screened = False
+        tried = screened and lev > 1.0 + 1e-9  # the screen ran the lean lane already
         xt_a = xt if screened else self._check_xt(xt, batch=False)
         r_a = r if screened else self._check_r(r, "reference r", batch=False)
         prev = self._previous(previous)
@@ -398,9 +396,9 @@ class ReferenceGovernor:
         if lev <= self._accept:
             return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
         if self.table is not None:  # the per-step fast paths of one state
-            got = (
-                None if lane or self.step is None else self.step.project(xt_a, float(r_a[0]), self._xPx(xt_a))
-            )
+            got = None
+            if self.step is not None and not tried:
+                got = self.step.project(xt_a, float(r_a[0]), self._xPx(xt_a))
             if got is None:
                 got = self.table.fine.project(xt_a, float(r_a[0]), lev)
             if got is not None:
@@ -419,6 +417,35 @@ class ReferenceGovernor:
             float(res.margin[0]),
             bool(res.certified[0]),
         )
+
+    def _screen(
+        self, xt: FloatArray, r: FloatArray, previous: ArrayLike | None
+    ) -> tuple[GovernorResult | None, float]:
+        """Thm 3, float64 inputs of the right shapes: the admissible request, then the lean lane.
+
+        Returns the result when settled, else ``(None, level of the request)`` (NaN or inf when
+        ``xt`` or ``r`` is not finite: the caller validates).
+        """
+        r0 = r.item() if self.n_r == 1 else 0.0
+        if self.step is not None and not (self._far[0] <= r0 <= self._far[1]):
+            # Q (r - r_nom)^2 > 1 + 1e-6: the request's level exceeds 1 whatever the state
+            xPx = self._xPx(xt)
+            if not math.isfinite(xPx):  # xt not finite (P > 0): the caller raises
+                return None, xPx
+            lev = np.inf
+        else:
+            lev = self._request_level(xt, r)
+            if lev <= _SCREEN:
+                return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True), lev
+            if not (math.isfinite(lev) and lev > 1.0 + 1e-9 and self.step is not None):
+                return None, lev
+            xPx = self._xPx(xt)
+        self._previous(previous)  # validated (the contract); only the slow path uses it
+        got = self.step.project(xt, r0, xPx)
+        if got is not None:
+            a, lv = got
+            return GovernorResult(r, np.array([a]), a != r0, lv, 1.0 - lv, True), lev
+        return None, self._request_level(xt, r) if math.isinf(lev) else lev
 
     def batch(self, xt: ArrayLike, r: ArrayLike, previous: ArrayLike | None = None) -> GovernorResult:
         """``r_hat`` for a batch of states (rows); all fields are arrays along axis 0.
