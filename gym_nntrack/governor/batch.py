@@ -73,6 +73,30 @@ def _cleared(
     return ok
 
 
+def _cleared_rows(
+    ft: Any,
+    xt: FloatArray,
+    xPx: FloatArray,
+    e: FloatArray,
+    simple: NDArray[np.bool_],
+    bad: NDArray[np.int64],
+    lo: NDArray[np.int64],
+    hi: NDArray[np.int64],
+    use: NDArray[np.bool_],
+) -> NDArray[np.bool_]:
+    """:func:`_cleared` for the rows in ``use``, run only where the first test leaves a cell of
+    ``lo..hi-1`` (``bad``: the running count of such cells per row)."""
+    m, K = bad.shape
+    rows = np.arange(m)
+    a = np.minimum(np.maximum(lo, 0), K - 1)
+    b = np.maximum(np.minimum(np.maximum(hi, 0), K - 1), a)
+    ok = np.ones(m, bool)
+    need = np.flatnonzero(use & (bad[rows, b] > bad[rows, a]))
+    if need.size:
+        ok[need] = _cleared(ft, xt[need], xPx[need], e[need], simple[need], lo[need], hi[need])
+    return ok
+
+
 def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
     """``(r_hat, found, level)`` for rows ``xt`` (m, n) whose requests ``r`` (m,) are not admissible."""
     tab = ft.table
@@ -107,8 +131,10 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
     use_l = ~exact & ~fail & (il >= 0) & (r - b_l < d_r)
     use_r = ~exact & ~fail & (ir < K) & (b_r - r < d_l)
-    fail |= use_l & ~_cleared(ft, xt, xPx, e, simple, il + 2, nl)
-    fail |= use_r & ~_cleared(ft, xt, xPx, e, simple, np.maximum(cr, 0), ir - 2)
+    bad = np.zeros((m, K), np.int64)  # bad[:, k]: cells < k the first test leaves
+    np.cumsum(~simple, axis=1, out=bad[:, 1:])
+    fail |= use_l & ~_cleared_rows(ft, xt, xPx, e, simple, bad, il + 2, nl, use_l)
+    fail |= use_r & ~_cleared_rows(ft, xt, xPx, e, simple, bad, np.maximum(cr, 0), ir - 2, use_r)
     use_l &= ~fail
     use_r &= ~fail
     # brackets: (row, coarse cell, direction +1: r right of the admissible end)
