@@ -10,7 +10,10 @@ core
 scalar
     The table of ``xt*(r)`` built once, and the general (batched) exact scalar projection.
 hermite
-    The per-step fast path of one state: coarse scan, fine Hermite table, one level call.
+    The fine Hermite table (and the earlier per-step path: coarse scan, fine window, one level call).
+step
+    :class:`~gym_nntrack.governor.step.StepProjector`, the per-step projection of one state
+    that the governor runs first: the flat fine table, one Newton root, one level call.
 batch
     The same fast path batched over states (the vector env).
 vector
