@@ -167,3 +167,35 @@ def test_governor_uses_the_lane_along_the_paper_scenario(cert):
         prev = res.applied
         xt = loop.step(xt, net.controller(xt[: loop.n_x], prev), prev)
     assert calls["n"] == 40 and gov.general_rows == 0
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_batched_lane_is_sound_and_matches_the_other_paths(cert, gov, seed):
+    """40 states, requests in [-2, 2]: every row the batched lane settles is admissible by the
+    certificate's 1-D level, equals the batched fast path of batch.py where that settles it too,
+    and is as close to the request as the general projection (to a few ulps)."""
+    from gym_nntrack.governor.batch import project_batch
+
+    rng = np.random.default_rng(seed)
+    xt = np.stack([state(cert, int(s)) for s in rng.integers(0, 2**31, 40)])
+    r = np.where(rng.random(40) < 0.5, rng.uniform(-2.0, 2.0, 40), rng.uniform(-0.25, 0.25, 40))
+    lev = cert.level(xt, r[:, None])
+    out = lev > gov.accepted_level
+    if not out.any():
+        return
+    xt, r, lev = xt[out], r[out], lev[out]
+    c, found, level = gov.step.project_rows(xt, r)
+    b, b_found, _ = project_batch(gov.table.fine, xt, r)
+    g, g_found, _ = gov.table.project(xt, r, lev)
+    tol = 256 * EPS * gov.table.scale
+    for i in np.flatnonzero(found):
+        assert level[i] <= gov.accepted_level
+        assert cert.level(xt[i], np.array([c[i]])) <= 1.0
+        assert g_found[i] and abs(abs(c[i] - r[i]) - abs(g[i] - r[i])) <= tol
+        if b_found[i]:
+            assert abs(c[i] - b[i]) <= tol
+    assert found.mean() >= 0.8  # the lane settles most rows (the rest: the batched fast path)
+    res = gov.batch(xt, r)
+    assert res.certified.all()
+    assert all(cert.level(xt[i], res.applied[i]) <= 1.0 for i in range(r.size))

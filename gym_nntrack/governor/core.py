@@ -504,8 +504,12 @@ class ReferenceGovernor:
             if got is not None:
                 cand[0, 0], level[0], found[0] = got[0], got[1], True
         else:
-            c, found, level = project_batch(fine, xt, r[:, 0])
+            c, found, level = self.step.project_rows(xt, r[:, 0])  # type: ignore[union-attr]
             cand[:, 0] = c
+            more = np.flatnonzero(~found)
+            if more.size:  # the rows the lane leaves: the batched fast path of hermite/batch
+                c, f, lv = project_batch(fine, xt[more], r[more, 0])
+                cand[more, 0], found[more], level[more] = c, f, lv
         rest = np.flatnonzero(~found)
         if rest.size:
             self.general_rows += rest.size
