@@ -199,3 +199,17 @@ def test_batched_lane_is_sound_and_matches_the_other_paths(cert, gov, seed):
     res = gov.batch(xt, r)
     assert res.certified.all()
     assert all(cert.level(xt[i], res.applied[i]) <= 1.0 for i in range(r.size))
+
+
+@pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])
+def test_non_finite_requests_and_states_are_refused_on_the_lane(cert, gov, bad):
+    """The lane's shortcuts never answer a non-finite request or state: one-line ValueError."""
+    xt = state(cert, 3)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        gov(xt, np.array([bad]))
+    broken = xt.copy()
+    broken[0] = bad
+    with pytest.raises(ValueError, match="NaN or inf"):
+        gov(broken, np.array([-1.0]))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        gov(xt, np.array([-1.0]), previous=np.array([bad]))

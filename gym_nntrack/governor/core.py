@@ -427,6 +427,8 @@ class ReferenceGovernor:
         ``xt`` or ``r`` is not finite: the caller validates).
         """
         r0 = r.item() if self.n_r == 1 else 0.0
+        if not math.isfinite(r0):  # NaN or inf: the caller raises
+            return None, math.nan
         if self.step is not None and not (self._far[0] <= r0 <= self._far[1]):
             # Q (r - r_nom)^2 > 1 + 1e-6: the request's level exceeds 1 whatever the state
             xPx = self._xPx(xt)
