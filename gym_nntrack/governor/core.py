@@ -115,9 +115,13 @@ class ReferenceGovernor:
     no second implementation of the network.
 
     **Fast path.** The steady state ``xt*(r)`` of the last request is cached, so while the
-    request stays the same a step costs one small quadratic form. A request with level
-    ``<= 1 - 1e-9`` is applied as is; one in the boundary layer above is accepted when its
-    level is ``<= 1 - h``.
+    request stays the same a step costs one small quadratic form (Python floats). A request
+    with level ``<= 1 - 1e-9`` is applied as is; one in the boundary layer above is accepted
+    when its level is ``<= 1 - h``. A request out of reach (scalar references) goes to the lane
+    of :class:`~gym_nntrack.governor.step.StepProjector` (one state: :meth:`__call__`; many:
+    :meth:`batch`), then to the earlier fast paths of ``hermite`` / ``batch`` for what the lane
+    leaves, then to the general projection of ``scalar``; a request with
+    ``Q (r - r_nom)^2 > 1 + 1e-6`` cannot be admissible and skips its level.
 
     **Numerical safety.** A new reference is accepted only at a level ``<= 1 - h``, the
     head-room ``h = max(16 eps, 16 eps S)`` with ``S`` the size of the level's floating-point
