@@ -213,3 +213,18 @@ def test_non_finite_requests_and_states_are_refused_on_the_lane(cert, gov, bad):
         gov(broken, np.array([-1.0]))
     with pytest.raises(ValueError, match="NaN or inf"):
         gov(xt, np.array([-1.0]), previous=np.array([bad]))
+
+
+@SETTINGS
+@given(cell=st.integers(0, 10**6), u=st.floats(0.0, 1.0), v=st.floats(0.0, 1.0))
+def test_fine_cell_lipschitz_bound_is_sound(gov, cell, u, v):
+    """|P^1/2 (xt*(a) - xt*(b))| <= L_j |a - b| for a, b in fine cell j (the lane's clearing bound)."""
+    sp = gov.step
+    j = cell % (sp.K - 1)
+    a0, a1 = sp.phi[j], sp.phi[j + 1]
+    a, b = a0 + u * (a1 - a0), a0 + v * (a1 - a0)
+    if a == b:
+        return
+    s = gov.fn.xt_star(np.array([[a], [b]]))
+    d = s[0] - s[1]
+    assert np.sqrt(d @ gov.fn.P @ d) <= sp.lip[j] * abs(a - b) + 1e-12
