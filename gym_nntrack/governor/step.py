@@ -8,21 +8,29 @@ not admissible, directly on the fine grid ``phi`` of :class:`~gym_nntrack.govern
    product with the tabulated coefficients; no network): ``xt*(r)`` depends on ``r`` only, so
    ``2 P xt*_j`` and ``c_j = xt*_j' P xt*_j + Q (phi_j - r_nom)^2`` are tabulated once;
 2. the bracket facing the request: the admissible fine point closest to ``r`` and its
-   inadmissible neighbour towards ``r``; every fine cell between them and ``r`` except the one
-   touching the bracket's inadmissible end is *cleared* by the sound bound of
-   :meth:`FineTable._clearer` (the Lipschitz constant of ``P^{1/2} xt*`` on the cell, from an
-   interval enclosure of ``d kappa / dr``; cells the first test leaves go to the piece test);
+   inadmissible neighbour towards ``r``; every fine cell between them and ``r`` farther than
+   ``F`` fine cells (one coarse cell) from the bracket is *cleared* by the sound bound of
+   :meth:`FineTable._clearer` (the Lipschitz constant of ``P^{1/2} xt*`` on the fine cell, from
+   an interval enclosure of ``d kappa / dr`` on it; the cells the first test leaves get the
+   piece test); the ``F`` cells next to the bracket are checked at their fine points only (by
+   the table: all inadmissible), since next to a boundary crossing no zeroth-order bound clears
+   a cell;
 3. the root of the Hermite model of the level on the bracket cell (a polynomial of degree 6 in
    the cell's coordinate, Newton on Python floats);
 4. **one** call of the certificate's level function on probes ``rho_m -+ k u`` (``u = 2 eps s``)
    around that root: the answer is the admissible probe next to an inadmissible one at most
    ``4 eps max(|rho|, s)`` away, exactly the acceptance rule of the other paths.
 
-The answer's level is therefore the certificate's own, ``<= 1 - h``; what is not excluded is
-the same as in :mod:`gym_nntrack.governor.scalar` (an admissible island inside the one fine
-cell next to the bracket, or inside the bracket cell beyond the model's root), now on the scale
-of one fine cell instead of one coarse cell. Anything the path cannot settle returns None and
-goes to the other paths.
+The answer's level is therefore the certificate's own, ``<= 1 - h``. What is not excluded is
+what the earlier fast path of :mod:`gym_nntrack.governor.hermite` left too: an admissible
+island narrower than a fine cell (2e-4 on the shipped range) between the fine points of the
+coarse cell next to the bracket, or inside the bracket cell beyond the model's root (the tests
+compare with a dense grid of the certificate's level and find none). Anything the path cannot
+settle returns None and goes to the other paths.
+
+:meth:`StepProjector.project_rows` is the same lane batched over states (the vector governor),
+with the brackets located on the coarse table and the fine points of the bracket's coarse cell
+and of the one next to it scanned (the semantics of :mod:`gym_nntrack.governor.batch`).
 """
 
 from __future__ import annotations
