@@ -142,7 +142,8 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     br_cell = np.concatenate([il[use_l], ir[use_r] - 1])
     br_dir = np.concatenate([np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)])
     ex_rows = np.flatnonzero(exact)
-    rho_m, b_row, b_dir = _brackets_to_roots(ft, xt, r, rc, br_rows, br_cell, br_dir, target)
+    rho_m, b_row, b_dir, dropped = _brackets_to_roots(ft, xt, r, rc, br_rows, br_cell, br_dir, target)
+    fail[dropped] = True  # a bracket without a root: its side is undecided, so is the row
     # one level-function call: the exact end points and every bracket's first probes (the model
     # root -+ 4 u); the brackets these do not settle get the wide probe set in a second call
     from gym_nntrack.governor.hermite import _OFFSETS
@@ -178,14 +179,14 @@ def _brackets_to_roots(
     cell: NDArray[np.int64],
     direction: NDArray[np.int64],
     target: float,
-) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]:
+) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """Fine scan and model root per bracket; returns the model roots of the brackets it could
-    solve, their rows and directions."""
+    solve, their rows and directions, and the rows of the brackets it could not."""
     tab = ft.table
     F, phi = ft.F, ft.phi
     nb = rows.size
     if nb == 0:
-        return np.zeros(0), rows, direction
+        return np.zeros(0), rows, direction, rows
     # fine window: 2F + 1 points covering the bracket cell and its neighbour towards r
     start = np.where(direction > 0, cell * F, np.maximum(cell - 1, 0) * F)
     idx = np.minimum(start[:, None] + np.arange(2 * F + 1), phi.size - 1)  # (nb, 2F+1)
@@ -221,7 +222,7 @@ def _brackets_to_roots(
     t = _newton(ft, xt[rows], i, direction > 0, t_r, target, good)
     good &= np.isfinite(t)
     rho_m = phi[i] + np.where(good, t, 0.0) * h
-    return rho_m[good], rows[good], direction[good]
+    return rho_m[good], rows[good], direction[good], rows[~good]
 
 
 def _newton(
