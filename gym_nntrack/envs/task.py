@@ -72,7 +72,7 @@ class TrackingTask:
 
     Raises
     ------
-    gym_nntrack.loop.SingularSteadyStateError
+    gym_nntrack.model.loop.SingularSteadyStateError
         When the plant's steady-state matrix ``A_a`` is singular.
     ValueError
         On any malformed argument (shape, non-finite, sign, unknown observation mode).

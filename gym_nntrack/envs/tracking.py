@@ -35,7 +35,7 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
 
         xt+ = At xt + Bt u~ + Br r,  At = [[A, B k_xi], [-C, I]], Bt = [[B], [0]], Br = [[0], [I]]
 
-    (``gym_nntrack.loop.TrackingLoop.step``). A controller that keeps the loop stable tracks any
+    (``gym_nntrack.model.loop.TrackingLoop.step``). A controller that keeps the loop stable tracks any
     constant reference without offset (the integrator removes it), which is what the paper's
     LMI certificates prove for an NN policy.
 
@@ -56,7 +56,7 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
     ## Observation Space
 
     Exactly the controller input ``w0 = Hx x + Hr r_applied`` (float32), with ``Hx, Hr`` on the
-    unwrapped env (``gym_nntrack.loop.input_maps``). The Box is unbounded, except where the
+    unwrapped env (``gym_nntrack.model.loop.input_maps``). The Box is unbounded, except where the
     termination bounds imply a bound: with finite ``state_bound`` and ``integrator_bound`` (v1),
     the ``x`` entries of the ``"state"`` observation lie within ``TrackingTask.state_reach()``
     (one step from the bounds with any clipped action; the terminal observation included).

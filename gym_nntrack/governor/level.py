@@ -48,7 +48,7 @@ def _identity(v: FloatArray) -> FloatArray:
 
 
 def _act(act: Any) -> Any:
-    """A bare (picklable) numpy function for an :class:`~gym_nntrack.activations.Activation`."""
+    """A bare (picklable) numpy function for an :class:`~gym_nntrack.model.activations.Activation`."""
     k, p = act.kind, act.params
     if k == "tanh":
         return np.tanh
@@ -207,7 +207,7 @@ class LevelFunction:
 
         ``lo``, ``hi`` (m, n_r): m boxes. Interval arithmetic: pre-activation boxes of every
         layer (``W`` split into its positive and negative parts), the activation's
-        :meth:`~gym_nntrack.activations.Activation.slope_range` on each box (rounded outwards),
+        :meth:`~gym_nntrack.model.activations.Activation.slope_range` on each box (rounded outwards),
         and the interval products of the chain rule. Returns ``(dk_lo, dk_hi)`` of shape
         (m, n_u, n_r), widened by a relative ``1e-9`` plus ``1e-12`` for the rounding of these
         interval operations themselves.
