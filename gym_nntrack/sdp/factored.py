@@ -1,0 +1,119 @@
+"""Evaluation helpers on the factored data shared by the interior-point methods."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+from gym_nntrack.sdp.problem import FloatArray, IntArray, LMIBlock, LMIProblem
+
+
+# ---------------------------------------------------------- low-rank barrier
+@dataclass
+class _BlockEval:
+    L: FloatArray  # Cholesky factor (lower) of S = F(y) [- s I]
+    logdet: float
+
+
+def _eval_block(block: LMIBlock, y: FloatArray, s: float | None) -> _BlockEval | None:
+    """Factor ``S = F(y) - s I``; ``None`` when ``S`` is not positive definite."""
+    S = block.value(y)
+    if s is not None:
+        S = S - s * np.eye(block.size)
+    fact = _cholesky_logdet(S)
+    return None if fact is None else _BlockEval(fact[0], float(fact[1]))
+
+
+def _cholesky_logdet(S: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+    """Cholesky factor(s) and ``log det`` of a (stack of) matrices; ``None`` unless all are
+    numerically positive definite."""
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(L)):
+        return None
+    return L, 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+
+
+def _block_derivative_data(
+    block: LMIBlock, e: _BlockEval, phase1: bool
+) -> tuple[FloatArray, FloatArray | None, float, float]:
+    """``W = U' S^-1 U`` and, in phase 1, ``V = U' S^-2 U``, ``tr S^-1``, ``tr S^-2``."""
+    Z = sla.solve_triangular(e.L, block.U, lower=True, check_finite=False)
+    W = Z.T @ Z
+    if not phase1:
+        return W, None, 0.0, 0.0
+    Li = sla.solve_triangular(e.L, np.eye(block.size), lower=True, check_finite=False)
+    Sinv = Li.T @ Li
+    SU = Li.T @ Z
+    return W, SU.T @ SU, float(np.sum(Li * Li)), float(np.sum(Sinv * Sinv))
+
+
+def _pair_traces(b: LMIBlock, W: FloatArray, pair_index: IntArray, n: int) -> FloatArray:
+    """``T_ij = tr(X F_i X F_j)`` for the block's coefficients, given ``W = U' X U`` (``X`` symmetric).
+
+    ``tr(X sym(u_p u_q') X sym(u_r u_s')) = (W_pr W_qs + W_ps W_qr) / 2``; with ``X = S^-1``
+    this is the barrier Hessian, with ``X = I`` the Gram matrix of the coefficients.
+    ``pair_index`` is ``(var[:, None] * n + var[None, :]).ravel()``.
+    """
+    Wpp = W[np.ix_(b.p, b.p)]
+    Wqq = W[np.ix_(b.q, b.q)]
+    Wpq = W[np.ix_(b.p, b.q)]
+    h = 0.5 * (Wpp * Wqq + Wpq * Wpq.T) * np.outer(b.val, b.val)
+    return np.bincount(pair_index, weights=h.ravel(), minlength=n * n).reshape(n, n)
+
+
+_DENSE_GROUP_MAX = 16  # blocks with U = I up to this size are evaluated in batches
+
+
+@dataclass
+class _DenseGroup:
+    """Blocks of one size ``m`` with ``U = I``, evaluated together (batched Cholesky)."""
+
+    index: list[int]  # block indices
+    F0: FloatArray  # (B, m, m)
+    act: IntArray  # variables appearing in the group
+    A: FloatArray  # (B, m, m, len(act)) dense coefficients
+
+
+def _dense_groups(problem: LMIProblem) -> tuple[list[int], list[_DenseGroup]]:
+    """Split the blocks into factored ones (returned by index) and batched dense groups."""
+    by_size: dict[int, list[int]] = {}
+    factored: list[int] = []
+    for k, b in enumerate(problem.blocks):
+        if (
+            b.size <= _DENSE_GROUP_MAX
+            and b.U.shape == (b.size, b.size)
+            and np.array_equal(b.U, np.eye(b.size))
+        ):
+            by_size.setdefault(b.size, []).append(k)
+        else:
+            factored.append(k)
+    groups = []
+    for m, idx in by_size.items():
+        blocks = [problem.blocks[k] for k in idx]
+        act = np.unique(np.concatenate([b.var for b in blocks] + [np.zeros(0, np.int64)])).astype(np.int64)
+        pos = {int(v): j for j, v in enumerate(act)}
+        A = np.zeros((len(idx), m, m, act.size))
+        for bi, b in enumerate(blocks):
+            cols = np.array([pos[int(v)] for v in b.var], dtype=np.int64)
+            np.add.at(A, (bi, b.p, b.q, cols), 0.5 * b.val)
+            np.add.at(A, (bi, b.q, b.p, cols), 0.5 * b.val)
+        groups.append(_DenseGroup(idx, np.stack([b.F0 for b in blocks]), act, A))
+    return factored, groups
+
+
+@dataclass
+class _Eval:
+    """Factorisations at one point: factored blocks and dense groups."""
+
+    fact: list[_BlockEval]
+    groups: list[tuple[FloatArray, FloatArray]]  # (L (B, m, m), logdet (B,)) per group
+
+
+def _barrier_dimension(problem: LMIProblem) -> int:
+    """Barrier parameter ``nu = sum_k m_k + |nonneg|`` (bounds the duality gap by ``nu / t``)."""
+    return int(sum(b.size for b in problem.blocks) + problem.nonneg.size)

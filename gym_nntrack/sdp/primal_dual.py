@@ -1,0 +1,367 @@
+"""The primal-dual interior-point method on the factored data."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+
+from gym_nntrack import limits
+from gym_nntrack.sdp._threads import blas_limited
+from gym_nntrack.sdp.factored import (
+    _barrier_dimension,
+    _dense_groups,
+    _pair_traces,
+)
+from gym_nntrack.sdp.problem import FloatArray, LMIProblem, SDPResult
+
+
+# ------------------------------------------------- primal-dual (NT, Mehrotra-like) method
+def _nt_scaling(X: FloatArray, S: FloatArray) -> tuple[FloatArray, ...]:
+    """Nesterov-Todd scaling of (batches of) PD matrices ``X``, ``S`` (shape ``(..., m, m)``).
+
+    With ``Ls' Lx = U diag(sig) V'`` (Cholesky factors, SVD): ``G = Ls^-T U diag(sig)^1/2``,
+    ``W = G G'`` (``W S W = X``), and ``G^-1 X G^-T = G' S G = diag(sig)``. Returns
+    ``(W, S^-1, G, G^-1, sig, Lx, Ls)``.
+    """
+    Lx = np.linalg.cholesky(X)
+    Ls = np.linalg.cholesky(S)
+    Ui, sig, _ = np.linalg.svd(np.swapaxes(Ls, -1, -2) @ Lx)
+    Lsi = np.linalg.inv(Ls)
+    LsiT = np.swapaxes(Lsi, -1, -2)
+    rt = np.sqrt(sig)
+    G = (LsiT @ Ui) * rt[..., None, :]
+    Ginv = (np.swapaxes(Ui, -1, -2) / rt[..., :, None]) @ np.swapaxes(Ls, -1, -2)
+    W = G @ np.swapaxes(G, -1, -2)
+    Sinv = LsiT @ Lsi
+    return 0.5 * (W + np.swapaxes(W, -1, -2)), 0.5 * (Sinv + np.swapaxes(Sinv, -1, -2)), G, Ginv, sig, Lx, Ls
+
+
+def _max_step(L: FloatArray, D: FloatArray) -> float:
+    """Largest ``a`` with ``L L' + a D >= 0`` (``inf`` if every ``a >= 0`` is), batched."""
+    if L.ndim == 2:
+        T = sla.solve_triangular(L, D, lower=True, check_finite=False)
+        E = sla.solve_triangular(L, T.T, lower=True, check_finite=False)
+    else:
+        Li = np.linalg.inv(L)
+        E = Li @ D @ np.swapaxes(Li, -1, -2)
+    lo = float(np.min(np.linalg.eigvalsh(0.5 * (E + np.swapaxes(E, -1, -2)))))
+    return np.inf if lo >= 0 else -1.0 / lo
+
+
+class _PDData:
+    """The blocks of an :class:`LMIProblem` as the primal-dual method uses them: factored blocks
+    (one dense ``m x m`` matrix each, coefficients through ``U``), batched groups of small dense
+    blocks and the sign constraints (as a diagonal block)."""
+
+    def __init__(self, problem: LMIProblem) -> None:
+        self.pb = problem
+        self.n = n = problem.n_vars
+        self.factored, self.groups = _dense_groups(problem)
+        self.fblocks = [problem.blocks[k] for k in self.factored]
+        self.pairs = [(b.var[:, None] * n + b.var[None, :]).ravel() for b in self.fblocks]
+        self.nn = problem.nonneg
+        self.nu = _barrier_dimension(problem)
+
+    def astar(self, y: FloatArray, with_f0: bool) -> list[FloatArray]:
+        """``F_k(y)`` (``with_f0``) or ``sum_i y_i F_ki`` for every block (groups batched; sign
+        constraints last)."""
+        out: list[FloatArray] = []
+        for b in self.fblocks:
+            # sum_e y_var val sym(u_p u_q') without forming the r x r core
+            V = (b.U[:, b.p] * (0.5 * b.val * y[b.var])) @ b.U[:, b.q].T
+            out.append(V + V.T + (b.F0 if with_f0 else 0.0))
+        for gr in self.groups:
+            out.append(gr.A @ y[gr.act] + (gr.F0 if with_f0 else 0.0))
+        out.append(y[self.nn].copy())
+        return out
+
+    def _xu(self, Xs: list[FloatArray]) -> list[FloatArray]:
+        return [X @ b.U for b, X in zip(self.fblocks, Xs, strict=False)]
+
+    def a_op(self, Xs: list[FloatArray]) -> FloatArray:
+        """``(<F_i, X>)_i`` summed over the blocks."""
+        n = self.n
+        r = np.zeros(n)
+        for b, XU in zip(self.fblocks, self._xu(Xs), strict=False):
+            if b.var.size:  # u_p' X u_q for the stored entries only
+                w = np.einsum("ie,ie->e", b.U[:, b.p], XU[:, b.q])
+                r += np.bincount(b.var, weights=b.val * w, minlength=n)
+        k = len(self.fblocks)
+        for gr, X in zip(self.groups, Xs[k:], strict=False):
+            r[gr.act] += np.einsum("bkl,bkli->i", X, gr.A)
+        if self.nn.size:
+            r[self.nn] += Xs[-1]
+        return r
+
+    def schur(self, Ws: list[FloatArray]) -> FloatArray:
+        """``M_ij = sum_k tr(W_k F_ki W_k F_kj)`` (NT scaling ``W_k``) from the factored data."""
+        n = self.n
+        M = np.zeros((n, n))
+        for b, W, pairs in zip(self.fblocks, Ws, self.pairs, strict=False):
+            if b.var.size:
+                M += _pair_traces(b, b.U.T @ W @ b.U, pairs, n)
+        k = len(self.fblocks)
+        for gr, W in zip(self.groups, Ws[k:], strict=False):
+            T = np.einsum("bkl,blmj,bmn->bknj", W, gr.A, W)
+            M[np.ix_(gr.act, gr.act)] += np.einsum("bkli,bklj->ij", gr.A, T)
+        if self.nn.size:
+            M[self.nn, self.nn] += Ws[-1] ** 2
+        return 0.5 * (M + M.T)
+
+
+def _inner(As: list[FloatArray], Bs: list[FloatArray]) -> float:
+    return float(sum(np.sum(a * b) for a, b in zip(As, Bs, strict=True)))
+
+
+#: fraction of the step to the boundary of the cones (primal and dual separately)
+_PD_STEP = 0.9
+
+
+def _pd_mul(W: FloatArray, A: FloatArray) -> FloatArray:
+    """``W A W`` for a matrix block, ``W^2 A`` (elementwise) for the sign constraints."""
+    return W * A * W if W.ndim == 1 else W @ A @ W
+
+
+def _pd_step(
+    X: list[FloatArray],
+    S: list[FloatArray],
+    dX: list[FloatArray],
+    dS: list[FloatArray],
+    scal: list[tuple[Any, ...]],
+) -> tuple[float, float]:
+    """Primal and dual step lengths: ``_PD_STEP`` of the way to the cone boundary, at most 1
+    (``scal``: :func:`_nt_scaling` of ``X``, ``S``, which holds their Cholesky factors)."""
+    ap, ad = np.inf, np.inf
+    for x, s, dx, ds, sc in zip(X, S, dX, dS, scal, strict=True):
+        if x.ndim == 1:
+            neg = dx < 0
+            ap = min(ap, float(np.min(-x[neg] / dx[neg])) if neg.any() else np.inf)
+            neg = ds < 0
+            ad = min(ad, float(np.min(-s[neg] / ds[neg])) if neg.any() else np.inf)
+        else:
+            ap = min(ap, _max_step(sc[5], dx))
+            ad = min(ad, _max_step(sc[6], ds))
+    return min(1.0, _PD_STEP * ap), min(1.0, _PD_STEP * ad)
+
+
+def _pd_direction(
+    D: _PDData,
+    W: list[FloatArray],
+    chol: tuple[Any, FloatArray],
+    rp: FloatArray,
+    rd: list[FloatArray],
+    Rc: list[FloatArray],
+) -> tuple[FloatArray, list[FloatArray], list[FloatArray]]:
+    """Solve ``A(dX) = rp``, ``dS - A*(dy) = rd``, ``dX + W dS W = Rc`` through the Schur
+    complement ``M dy = A(Rc - W rd W) - rp`` (``chol``: Jacobi-scaled Cholesky of ``M``)."""
+    cf, dg = chol
+    rhs = D.a_op([r - _pd_mul(w, d) for r, w, d in zip(Rc, W, rd, strict=True)]) - rp
+    dy = sla.cho_solve(cf, rhs / dg, check_finite=False) / dg
+    dS = [r + a for r, a in zip(rd, D.astar(dy, False), strict=True)]
+    dX = [r - _pd_mul(w, d) for r, w, d in zip(Rc, W, dS, strict=True)]
+    dX = [0.5 * (x + np.swapaxes(x, -1, -2)) if x.ndim > 1 else x for x in dX]
+    return dy, dX, dS
+
+
+def _pd_corrector(
+    X: list[FloatArray], scal: list[tuple[Any, ...]], dX: list[FloatArray], dS: list[FloatArray], sm: float
+) -> list[FloatArray]:
+    """Right-hand side ``sigma mu S^-1 - X - G H G'`` of the corrector: centring and Mehrotra's
+    second-order term, formed in the NT-scaled space where ``X`` and ``S`` are both
+    ``diag(sig)``: ``H_ij = 2 sym(dX~ dS~)_ij / (sig_i + sig_j)``, ``dX~ = G^-1 dX G^-T``,
+    ``dS~ = G' dS G`` (``dX``, ``dS``: the predictor)."""
+    Rc = []
+    for x, sc, dx, ds in zip(X, scal, dX, dS, strict=True):
+        si = sc[1]
+        if x.ndim == 1:
+            Rc.append(sm * si - x - dx * ds * si)
+            continue
+        G, Gi, sg = sc[2], sc[3], sc[4]
+        T = (Gi @ dx @ np.swapaxes(Gi, -1, -2)) @ (np.swapaxes(G, -1, -2) @ ds @ G)
+        H = (T + np.swapaxes(T, -1, -2)) / (sg[..., :, None] + sg[..., None, :])
+        Rc.append(sm * si - x - G @ H @ np.swapaxes(G, -1, -2))
+    return Rc
+
+
+#: relative duality gap below which :func:`solve_primal_dual` evaluates its ``margin_rule``
+_MARGIN_RULE_GAP = 1e-5
+#: the margin is raised to this multiple of the rule's value (head-room for the last iterations)
+_MARGIN_RULE_FACTOR = 1.5
+
+
+@blas_limited
+def solve_primal_dual(
+    problem: LMIProblem,
+    tol_gap_rel: float = 1e-6,
+    tol_feas: float = 1e-6,
+    max_iter: int = 100,
+    proof_radius: float = 1e8,
+    multiplier_penalty: float = 1e-8,
+    margin_rule: Callable[[FloatArray], float] | None = None,
+    keep_dual: bool = False,
+) -> SDPResult:
+    """Infeasible-start primal-dual interior-point method on the factored data (Nesterov-Todd
+    direction, Mehrotra predictor-corrector).
+
+    Pairs ``min c'y`` s.t. ``S_k = F_k(y) >= 0`` (the sign constraints as one diagonal block)
+    with its dual ``max -sum_k <F_k0, X_k>`` s.t. ``sum_k <F_ki, X_k> = c_i``, ``X_k >= 0``,
+    from ``X = S = s0 I``, ``y = 0``. Each iteration forms the Schur complement
+    ``M_ij = sum_k tr(W_k F_ki W_k F_kj)`` (``W_k`` the NT scaling, ``W S W = X``) from
+    ``U_k' W_k U_k`` with :func:`_pair_traces`, as the barrier method forms its Hessian, factors
+    it once, and solves it for the predictor (affine) and the corrector (centring
+    ``sigma = (mu_aff / mu)^3`` and the second-order term, :func:`_pd_corrector`); primal and
+    dual steps go :data:`_PD_STEP` of the way to the cone boundary.
+
+    Statuses: ``"optimal"`` when the relative residuals ``|c - A(X)| / (1 + |c|)`` and
+    ``|F(y) - S| / (1 + |F_0|)`` are below ``tol_feas`` and the relative gap
+    ``|c'y + <F_0, X>| / (1 + |c'y| + |<F_0, X>|)`` below ``tol_gap_rel``; ``"infeasible"``
+    when the dual iterate ``X^ = X / tr X`` proves ``<F_0, X^> + R |A(X^)| < 0`` for
+    ``R = proof_radius``, i.e. no feasible ``y`` with ``|y| <= R`` (weak duality:
+    ``0 <= <F(y), X^> = <F_0, X^> + y'A(X^)``; ``info["infeasibility_radius"]``);
+    ``"max_iterations"``, ``"numerical_error"`` otherwise. ``y`` is not forced to be strictly
+    feasible (``F(y) = S`` up to ``tol_feas``): the caller verifies it, as for every backend.
+    No log-det objectives (:func:`solve_lowrank` uses the barrier method for those).
+
+    ``multiplier_penalty``: the sign-constrained variables without an objective weight (the
+    multipliers ``lambda`` of the paper's LMIs) get the weight ``multiplier_penalty * max|c|``.
+    Multipliers of nearly linear or nearly dead neurons have huge or unbounded optimal values,
+    so the dual has no strictly feasible point and the primal residual stalls (measured: the
+    2x128 Thm 2 instance stops at ``|c - A(X)| ~ 5e-6`` after 108 iterations without it, and
+    converges in 55 with it). The point returned is then optimal for ``c'y + penalty``; the
+    penalty's value is ``info["penalty_term"]`` (``c'y`` is larger than the unpenalised optimum
+    by at most that). ``0`` disables it.
+
+    ``margin_rule`` (optional): ``y -> m``, the margin that block 0 (``F0 = -eps I``, the main
+    LMI of :func:`lmi_problem_from_structure`) needs at ``y`` -- e.g. the floating-point error
+    bound of the caller's independent check. Once the relative gap is below
+    :data:`_MARGIN_RULE_GAP` (the multipliers near their final values), whenever ``m`` exceeds
+    the block's current margin ``eps`` it is raised to ``f m`` (``F0 = -f m I``,
+    ``f =`` :data:`_MARGIN_RULE_FACTOR`; the caller's problem is not modified) and the
+    infeasible-start iteration continues on the new data, so one run gives a point optimal for
+    the final margin, reported as ``info["margin"]`` (``info["margin_updates"]`` the number of
+    raises). The margin only grows: a solution is still feasible for every smaller one.
+
+    ``keep_dual``: on ``"infeasible"``, ``info["dual"]`` holds the dual iterate ``X / tr X`` per
+    block of the problem (a list in block order; the sign constraints as ``info["dual_sign"]``),
+    the raw material of a Farkas certificate (:func:`farkas_dual`).
+    """
+    if problem.logdet_blocks:
+        raise ValueError("the primal-dual method does not handle log-det objectives")
+    t_start = time.perf_counter()
+    D = _PDData(problem)
+    n, nu = D.n, D.nu
+    c = problem.c.copy()
+    free = problem.nonneg[c[problem.nonneg] == 0]
+    weight = float(multiplier_penalty) * float(np.max(np.abs(c), initial=0.0))
+    c[free] = weight
+    F0 = D.astar(np.zeros(n), True)
+    norm_c = 1.0 + float(np.linalg.norm(c))
+    norm_f0 = 1.0 + float(np.sqrt(_inner(F0, F0)))
+    m_max = max(F.shape[-1] if F.ndim > 1 else 1 for F in F0)
+    s0 = 10.0 * max(1.0, np.sqrt(m_max), norm_f0 / np.sqrt(nu), norm_c / np.sqrt(nu))
+    X = [
+        s0 * (np.ones_like(F) if F.ndim == 1 else np.broadcast_to(np.eye(F.shape[-1]), F.shape).copy())
+        for F in F0
+    ]
+    S = [x.copy() for x in X]
+    y = np.zeros(n)
+    info: dict[str, Any] = {
+        "nu": nu,
+        "method": "primal-dual",
+        "multiplier_penalty": float(multiplier_penalty),
+    }
+    margin_k = -1
+    if margin_rule is not None:
+        if 0 not in D.factored:
+            raise ValueError("margin_rule: block 0 of the problem must be a factored (main LMI) block")
+        margin_k = D.factored.index(0)
+        margin = float(problem.meta.get("eps", 0.0))
+        info.update(margin=margin, margin_updates=0)
+    status, iters = "max_iterations", 0
+    for it in range(1, max_iter + 1):
+        if limits.expired():  # certify(..., time_limit=...)
+            status = "max_time"
+            break
+        iters = it
+        AX = D.a_op(X)
+        rp = c - AX
+        rd = [f - s for f, s in zip(D.astar(y, True), S, strict=True)]
+        mu = _inner(X, S) / nu
+        pobj, dobj = float(c @ y), -_inner(F0, X)
+        pinf = float(np.linalg.norm(rp)) / norm_c
+        dinf = float(np.sqrt(_inner(rd, rd))) / norm_f0
+        relgap = abs(pobj - dobj) / (1.0 + abs(pobj) + abs(dobj))
+        info.update(pinf=pinf, dinf=dinf, relgap=relgap, mu=mu)
+        if margin_rule is not None and relgap <= _MARGIN_RULE_GAP:
+            need = float(margin_rule(y))
+            if need > margin:
+                # raise the main block's margin above need and go on from the current iterate
+                new = _MARGIN_RULE_FACTOR * need
+                blk = D.fblocks[margin_k]
+                D.fblocks[margin_k] = dataclasses.replace(
+                    blk, F0=blk.F0 - (new - margin) * np.eye(blk.F0.shape[0])
+                )
+                margin = new
+                info.update(margin=margin, margin_updates=info["margin_updates"] + 1)
+                F0 = D.astar(np.zeros(n), True)
+                continue
+        if pinf <= tol_feas and dinf <= tol_feas and relgap <= tol_gap_rel:
+            status = "optimal"
+            break
+        trX = sum(float(np.trace(x, axis1=-2, axis2=-1).sum()) if x.ndim > 1 else float(x.sum()) for x in X)
+        if -dobj < 0 and -dobj + proof_radius * float(np.linalg.norm(AX)) < 0:
+            status = "infeasible"  # X / tr X proves it for every |y| <= proof_radius
+            info["infeasibility_radius"] = proof_radius
+            info["infeasibility_bound"] = (-dobj + proof_radius * float(np.linalg.norm(AX))) / trX
+            if keep_dual:
+                info["dual"], info["dual_sign"] = _dual_blocks(D, [x / trX for x in X])
+                info["pd_data"] = D
+            break
+        try:
+            scal = [
+                _nt_scaling(x, s)
+                if x.ndim > 1
+                else (np.sqrt(x / s), 1.0 / s, None, None, np.sqrt(x * s), None, None)
+                for x, s in zip(X, S, strict=True)
+            ]
+            W = [sc[0] for sc in scal]
+            M = D.schur(W)
+            dg = np.sqrt(np.maximum(np.diag(M), 1e-300))
+            cf = sla.cho_factor(M / dg[:, None] / dg[None, :] + 1e-14 * np.eye(n), check_finite=False)
+            dy, dX, dS = _pd_direction(D, W, (cf, dg), rp, rd, [-x for x in X])  # predictor
+            ap, ad = _pd_step(X, S, dX, dS, scal)
+            Xa = [x + ap * d for x, d in zip(X, dX, strict=True)]
+            Sa = [s + ad * d for s, d in zip(S, dS, strict=True)]
+            sigma = float(np.clip((_inner(Xa, Sa) / nu / mu) ** 3, 0.0, 1.0))
+            Rc = _pd_corrector(X, scal, dX, dS, sigma * mu)
+            dy, dX, dS = _pd_direction(D, W, (cf, dg), rp, rd, Rc)
+            ap, ad = _pd_step(X, S, dX, dS, scal)
+        except (np.linalg.LinAlgError, ValueError):
+            status = "numerical_error"
+            break
+        X = [x + ap * d for x, d in zip(X, dX, strict=True)]
+        S = [s + ad * d for s, d in zip(S, dS, strict=True)]
+        y = y + ad * dy
+        if max(ap, ad) < 1e-10:
+            status = "numerical_error"
+            break
+    info["penalty_term"] = weight * float(np.sum(y[free]))
+    return SDPResult(
+        y, status, iters, time.perf_counter() - t_start, 0.0, problem.objective(y), "primal-dual", info
+    )
+
+
+def _dual_blocks(D: _PDData, Xs: list[FloatArray]) -> tuple[list[FloatArray], FloatArray]:
+    """The dual iterate per block of the problem (undo the factored/grouped order of ``_PDData``)."""
+    out: list[FloatArray | None] = [None] * len(D.pb.blocks)
+    for k, x in zip(D.factored, Xs, strict=False):
+        out[k] = x
+    for gr, x in zip(D.groups, Xs[len(D.factored) :], strict=False):
+        for j, k in enumerate(gr.index):
+            out[k] = x[j]
+    return [np.asarray(x) for x in out], np.asarray(Xs[-1])

@@ -1,0 +1,695 @@
+"""The paper's LMIs (Thm 1/2/3) in factored form and :class:`StructureSDP`, certify's backends."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike
+
+from gym_nntrack.sdp._threads import blas_limited
+from gym_nntrack.sdp.barrier import solve_lowrank
+from gym_nntrack.sdp.conic import _run_clarabel, svec_upper_colmajor
+from gym_nntrack.sdp.problem import FloatArray, IntArray, LMIBlock, LMIProblem, _sym_index, unpack_symmetric
+
+
+def _check(name: str, arr: ArrayLike, shape: tuple[int, ...]) -> FloatArray:
+    out = np.asarray(arr, dtype=np.float64)
+    if out.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {out.shape}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return out
+
+
+def lmi_problem_thm2(
+    At: ArrayLike,
+    Bt: ArrayLike,
+    N0: ArrayLike,
+    N: ArrayLike,
+    N_l: ArrayLike,
+    alpha: ArrayLike,
+    beta: ArrayLike,
+    region_rows: ArrayLike | None = None,
+    d: ArrayLike | None = None,
+    eps: float = 1e-6,
+    p_min: float | None = None,
+    p_weight: float = 1.0,
+    q_weight: float = 1.0,
+) -> LMIProblem:
+    """The LMIs of Thm 1/2 (and Thm 3) in factored form, objective ``min trace P [+ w trace Q]``.
+
+    Main LMI (paper eq. LMI / LMI_local, docs/design.md section 3), posed as
+    ``-M(P, Lam) - eps I >= 0`` with::
+
+        M = G' P G - E' P E + R_phi' [[-2 diag(ab) Lam, diag(a+b) Lam], [., -2 Lam]] R_phi
+        G = [At, Bt N_l],  E = [I, 0],  R_phi = [[N0, N], [0, I]]
+
+    in the basis ``U = [(G - E)' | (G + E)' | e_j - a_j p_j | e_j - b_j p_j]``: the coefficient
+    of ``P_ab`` is ``-sym(g_a g_b' - e_a e_b') = -(sym(d_a s_b') + sym(s_a d_b')) / 2`` (times
+    2 off the diagonal; ``d = g - e``, ``s = g + e``) and that of ``lambda_j`` is
+    ``2 a_j b_j p_j p_j' - 2 (a_j + b_j) sym(p_j e_j') + 2 e_j e_j'
+    = 2 sym((e_j - a_j p_j)(e_j - b_j p_j)')`` with ``p_j`` row ``j`` of ``[N0, N]`` and
+    ``e_j`` the unit vector of neuron ``j`` (one rank-2 term each, and no cancellation for
+    nearly linear neurons, ``a_j ~ b_j``). Further blocks: ``P - p_min I >= 0``
+    and, for each region row ``h_j``, ``[[d_j^2, h_j], [h_j', blkdiag(P, Q)]] >= 0``
+    (eq. LMI_RoA; with rows wider than ``n_xt`` the extra columns belong to ``Q``, Thm 3's
+    eq. LMI_RoA_2 with the corrected row of docs/design.md section 3, and ``Q - eps I >= 0`` is
+    added). Without ``region_rows`` this is Thm 1 (use global sectors and ``p_min = 1``,
+    the normalisation of the homogeneous problem).
+
+    Parameters
+    ----------
+    At, Bt : (n_xt, n_xt), (n_xt, n_u) arrays
+        Augmented loop matrices.
+    N0 : (n, n_xt) array
+        ``[W^0 Hx, 0]`` in the rows of layer 1, zero below.
+    N : (n, n) array
+        ``N_{1:l-1}`` (block sub-diagonal ``W^1 .. W^{l-1}``).
+    N_l : (n_u, n) array
+        ``[0 .. 0, W^l]``.
+    alpha, beta : (n,) arrays
+        Sector bounds per neuron.
+    region_rows : (n_1, n_xt [+ n_q]) array, optional
+        Rows ``h_j`` of the region LMIs.
+    d : (n_1,) array or float, optional
+        Box half-widths (``d_j > 0``), required with ``region_rows``.
+    eps : float
+        Strictness margin of the main LMI (and of ``Q``).
+    p_min : float, optional
+        Lower bound ``P >= p_min I`` (default ``eps``).
+    p_weight, q_weight : float
+        Objective ``p_weight trace P + q_weight trace Q`` (``q_weight`` for Thm 3 only).
+
+    Returns
+    -------
+    LMIProblem
+        Variables ``y = [svec P, lambda (, svec Q)]`` with slices ``"P"``, ``"lambda"``
+        (``"Q"``); unpack with :func:`unpack_symmetric`. Block 0 is the main LMI, block 1
+        ``P - p_min I``, then ``Q - eps I`` (Thm 3) and the region blocks
+        (``meta["region_blocks"]``).
+    """
+    At = np.asarray(At, dtype=np.float64)
+    nxt = At.shape[0] if At.ndim == 2 else -1
+    At = _check("At", At, (nxt, nxt))
+    Bt = np.asarray(Bt, dtype=np.float64)
+    nu = Bt.shape[1] if Bt.ndim == 2 else -1
+    Bt = _check("Bt", Bt, (nxt, nu))
+    N0 = np.asarray(N0, dtype=np.float64)
+    n = N0.shape[0] if N0.ndim == 2 else -1
+    N0 = _check("N0", N0, (n, nxt))
+    N = _check("N", N, (n, n))
+    N_l = _check("N_l", N_l, (nu, n))
+    G = np.hstack([At, Bt @ N_l])
+    Rv = np.hstack([N0, N])
+    return _factored_problem(G, Rv, alpha, beta, region_rows, d, eps, p_min, p_weight, q_weight)
+
+
+def _standard_structure(s: Any) -> Any:
+    """``s`` if it has ``E = [I, 0]`` and ``Rw = [0, I]`` (as :func:`gym_nntrack.lmi.lmi_structure`
+    builds them), which the factored and the direct forms assume; else ValueError."""
+    nxt, n = int(s.n_xt), int(s.n)
+    E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
+    Rw = np.hstack([np.zeros((n, nxt)), np.eye(n)])
+    if not (np.array_equal(s.E, E) and np.array_equal(s.Rw, Rw)):
+        raise ValueError("structure must have E = [I, 0] and Rw = [0, I]")
+    return s
+
+
+def lmi_problem_from_structure(
+    structure: Any,
+    alpha: ArrayLike,
+    beta: ArrayLike,
+    d: ArrayLike | None = None,
+    eps: float = 1e-6,
+    p_min: float | None = None,
+    p_weight: float = 1.0,
+    q_weight: float = 1.0,
+    q_min: float | None = None,
+) -> LMIProblem:
+    """:func:`lmi_problem_thm2` for a :class:`gym_nntrack.lmi.LMIStructure` (Thm 1/2/3).
+
+    Uses its ``G = [At, Bt N_l]``, ``Rv = [N0, N_{1:l-1}]`` and region rows ``H``; requires
+    ``E = [I, 0]`` and ``Rw = [0, I]`` (as :func:`gym_nntrack.lmi.lmi_structure` builds them).
+    ``q_min`` (Thm 3): ``Q - q_min I >= 0`` instead of ``Q - eps I >= 0``.
+    """
+    s = _standard_structure(structure)
+    return _factored_problem(s.G, s.Rv, alpha, beta, s.H, d, eps, p_min, p_weight, q_weight, q_min)
+
+
+def _factored_problem(
+    G: FloatArray,
+    Rv: FloatArray,
+    alpha: ArrayLike,
+    beta: ArrayLike,
+    region_rows: ArrayLike | None,
+    d: ArrayLike | None,
+    eps: float,
+    p_min: float | None,
+    p_weight: float,
+    q_weight: float,
+    q_min: float | None = None,
+) -> LMIProblem:
+    G = np.asarray(G, dtype=np.float64)
+    Rv = np.asarray(Rv, dtype=np.float64)
+    nxt, Nm = G.shape
+    n = Nm - nxt
+    if Rv.shape != (n, Nm):
+        raise ValueError(f"Rv must have shape {(n, Nm)}, got {Rv.shape}")
+    alpha = _check("alpha", np.ravel(alpha), (n,))
+    beta = _check("beta", np.ravel(beta), (n,))
+    if np.any(alpha > beta):
+        raise ValueError("sector bounds need alpha <= beta for every neuron")
+    if not eps > 0:
+        raise ValueError("eps must be positive")
+    p_min = eps if p_min is None else float(p_min)
+    if not p_min > 0:
+        raise ValueError("p_min must be positive")
+    nP = nxt * (nxt + 1) // 2
+    a_idx, b_idx = _sym_index(nxt)
+    offdiag = np.where(a_idx == b_idx, 1.0, 2.0)
+    # Basis chosen so that no coefficient is a difference of nearly equal terms:
+    #   g_a g_b' - e_a e_b' = (d_a s_b' + s_a d_b') / 2,  d = g - e, s = g + e
+    #   lambda_j: 2ab p p' - 2(a+b) sym(p e') + 2 e e' = 2 sym((e - a p)(e - b p)')
+    # (the at-integrator row of At is close to e, and nearly linear neurons have a ~ b).
+    E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
+    Ew = np.vstack([np.zeros((nxt, n)), np.eye(n)])
+    U = np.hstack([(G - E).T, (G + E).T, Ew - Rv.T * alpha[None, :], Ew - Rv.T * beta[None, :]])
+    colS, colU, colV = nxt, 2 * nxt, 2 * nxt + n
+    jP = np.arange(nP)
+    jL = nP + np.arange(n)
+    # P_ab enters -M with -(g_a g_b' - e_a e_b') (times 2 off the diagonal)
+    var = np.concatenate([jP, jP, jL])
+    p = np.concatenate([a_idx, colS + a_idx, colU + np.arange(n)])
+    q = np.concatenate([colS + b_idx, b_idx, colV + np.arange(n)])
+    val = np.concatenate([-0.5 * offdiag, -0.5 * offdiag, 2.0 * np.ones(n)])
+    main = LMIBlock(-eps * np.eye(Nm), U, var, p, q, val, "main")
+    nvars = nP + n
+    n_q = 0
+    rows: FloatArray | None = None
+    dd = np.zeros(0)
+    if region_rows is not None:
+        rows = np.asarray(region_rows, dtype=np.float64)
+        if rows.ndim != 2 or rows.shape[1] < nxt:
+            raise ValueError(f"region_rows must have at least {nxt} columns, got shape {rows.shape}")
+        rows = _check("region_rows", rows, rows.shape)
+        n_q = rows.shape[1] - nxt
+        if d is None:
+            raise ValueError("region_rows need the box half-widths d")
+        dd = _check("d", np.broadcast_to(np.asarray(d, dtype=np.float64), (rows.shape[0],)), (rows.shape[0],))
+        if np.any(dd <= 0):
+            raise ValueError("box half-widths d must be positive")
+    elif d is not None:
+        raise ValueError("d given without region_rows")
+    nQ = n_q * (n_q + 1) // 2
+    jQ = nvars + np.arange(nQ)
+    nvars += nQ
+    c = np.zeros(nvars)
+    c[jP[a_idx == b_idx]] = p_weight
+    blocks = [main, _sym_block(nxt, jP, 0, -p_min * np.eye(nxt), "P > 0")]
+    slices = {"P": slice(0, nP), "lambda": slice(nP, nP + n)}
+    aq, bq = _sym_index(n_q)
+    if n_q:
+        c[jQ[aq == bq]] = q_weight
+        q_lo = eps if q_min is None else float(q_min)
+        blocks.append(_sym_block(n_q, jQ, 0, -q_lo * np.eye(n_q), "Q > 0"))
+        slices["Q"] = slice(nP + n, nvars)
+    region_blocks = []
+    if rows is not None:
+        m = 1 + rows.shape[1]
+        oq = np.where(aq == bq, 1.0, 2.0)
+        for j, (h, dj) in enumerate(zip(rows, dd, strict=True)):
+            F0 = np.zeros((m, m))
+            F0[0, 0] = dj**2
+            F0[0, 1:] = F0[1:, 0] = h
+            region_blocks.append(len(blocks))
+            blocks.append(
+                LMIBlock(
+                    F0,
+                    np.eye(m),
+                    np.concatenate([jP, jQ]),
+                    np.concatenate([1 + a_idx, 1 + nxt + aq]),
+                    np.concatenate([1 + b_idx, 1 + nxt + bq]),
+                    np.concatenate([offdiag, oq]),
+                    f"region {j}",
+                )
+            )
+    return LMIProblem(
+        c=c,
+        blocks=blocks,
+        nonneg=jL,
+        slices=slices,
+        meta={"n_xt": nxt, "n": n, "n_q": n_q, "eps": eps, "p_min": p_min, "region_blocks": region_blocks},
+    )
+
+
+def _sym_block(m: int, jvars: IntArray, offset: int, F0: FloatArray, name: str) -> LMIBlock:
+    """Dense block ``F0 + [0 at offset; X]`` where ``X`` is the symmetric unknown ``jvars``."""
+    a, b = _sym_index(m)
+    val = np.where(a == b, 1.0, 2.0)
+    return LMIBlock(F0, np.eye(F0.shape[0]), jvars, offset + a, offset + b, val, name)
+
+
+# -------------------------------------- the parametrised SDP of Thm 1/2/3 (certify's backends)
+#: backends of :class:`StructureSDP`
+STRUCTURE_BACKENDS: tuple[str, ...] = ("clarabel", "lowrank")
+
+
+@dataclass
+class _ConicForm:
+    """Clarabel's ``b - A x in K`` for one structure, with a fixed sparsity pattern.
+
+    ``A.data = data0 + apb[lam_of] * data_apb + ab[lam_of] * data_ab`` (entries of multiplier
+    columns; ``lam_of`` indexes the multiplier of each such entry in ``lam_pos``), the
+    objective-cap row (re-centring form) at ``cap_pos`` holds the objective weights of the
+    variables ``cap_var``. ``b`` is ``b0`` with the margins and ``d^2`` written at the
+    recorded rows.
+    """
+
+    indptr: IntArray
+    indices: IntArray
+    data0: FloatArray
+    lam_pos: IntArray
+    lam_of: IntArray
+    data_apb: FloatArray
+    data_ab: FloatArray
+    cap_pos: IntArray
+    cap_var: IntArray
+    b0: FloatArray
+    rows_main_diag: IntArray
+    rows_p_diag: IntArray
+    rows_q_diag: IntArray
+    rows_d2: IntArray
+    row_cap: int
+    cones: list[Any]
+    shape: tuple[int, int]
+
+
+class StructureSDP:
+    """The SDP of Thm 1/2/3 for one :class:`gym_nntrack.lmi.LMIStructure`, without cvxpy.
+
+    The same problem as :class:`gym_nntrack.lmi.LMIProblem` (docs/design.md section 3; variables
+    ``P``, ``Lambda`` (, ``Q``), main LMI ``<= -eps I``, ``P >= eps I`` (Thm 1: ``>= I``),
+    ``Q >= q_min I``, region blocks ``[[d_j^2 / c, h_j], [h_j', blkdiag(P, Q)]] >= 0`` in the
+    scaled variables ``c (P, Q, Lambda)``, ``c = min(d)^2``), with the same :meth:`solve`
+    signature and :class:`gym_nntrack.lmi.LMISolution` result, and two backends:
+
+    * ``"clarabel"``: the conic form ``b - A x in K`` is assembled **once** (at construction)
+      with a fixed sparsity pattern; a solve writes only the numbers that change -- the
+      multiplier columns (linear in ``alpha beta`` and ``alpha + beta``), the margins and
+      ``d^2`` in ``b``, the objective -- and calls Clarabel (:func:`_run_clarabel`). The
+      re-centring problem (maximise an extra margin ``t`` with the objective capped, as
+      :meth:`gym_nntrack.lmi.LMIProblem._recentred`) is a second form, built on first use.
+    * ``"lowrank"``: :func:`solve_lowrank` on :func:`lmi_problem_from_structure` (factored
+      data; its basis depends on the sectors, so the block list is rebuilt per solve). Its
+      status is ``"optimal"`` only when it converged to its tolerances; it takes no
+      re-centring step (the certificate's independent verification decides, as always).
+
+    The ``"logdet"`` objective (majorisation-minimisation) is not implemented here:
+    :func:`gym_nntrack.certify.certify` routes it to the cvxpy problem.
+
+    Parameters
+    ----------
+    structure : gym_nntrack.lmi.LMIStructure
+    backend : {"clarabel", "lowrank"}
+    """
+
+    def __init__(self, structure: Any, backend: str = "clarabel") -> None:
+        if backend not in STRUCTURE_BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; use one of {', '.join(STRUCTURE_BACKENDS)}")
+        t0 = time.perf_counter()
+        s = _standard_structure(structure)
+        nxt, n = int(s.n_xt), int(s.n)
+        self.structure = s
+        self.backend = backend
+        self.n_r = int(s.n_r) if s.theorem == "reference-set" else 0
+        self.nP = nxt * (nxt + 1) // 2
+        self.nQ = self.n_r * (self.n_r + 1) // 2
+        self.n_vars = self.nP + n + self.nQ
+        self._forms: dict[bool, _ConicForm] = {}
+        self.n_assemblies = 0
+        if backend == "clarabel":
+            self._form(False)
+        self.build_time_s = time.perf_counter() - t0
+        self.n_solves = 0
+
+    @property
+    def recentres(self) -> bool:
+        """Whether ``solve(..., recenter=...)`` takes a re-centring step (Clarabel backend only)."""
+        return self.backend == "clarabel"
+
+    # ------------------------------------------------------------------ assembly
+    def _form(self, recentre: bool) -> _ConicForm:
+        form = self._forms.get(recentre)
+        if form is None:
+            form = self._forms[recentre] = self._assemble(recentre)
+            self.n_assemblies += 1
+        return form
+
+    def _assemble(self, recentre: bool) -> _ConicForm:
+        import clarabel
+
+        s = self.structure
+        nxt, n, nr, nP, nQ = int(s.n_xt), int(s.n), self.n_r, self.nP, self.nQ
+        N = nxt + n
+        nv = self.n_vars + (1 if recentre else 0)
+        aP, bP = _sym_index(nxt)
+        aQ, bQ = _sym_index(nr)
+        jL = nP + np.arange(n)
+        blocks_A0: list[FloatArray] = []
+        blocks_apb: list[FloatArray] = []
+        blocks_ab: list[FloatArray] = []
+        b_parts: list[FloatArray] = []
+        cones: list[Any] = []
+        row = 0
+        rec: dict[str, list[int]] = {"main": [], "p": [], "q": [], "d2": []}
+
+        def sym_coeffs(m: int, offset: int, a: IntArray, b: IntArray) -> FloatArray:
+            # svec rows of -E_ab embedded at ``offset`` (s = svec(X) needs A = -svec)
+            r, c, sc = svec_upper_colmajor(m)
+            out = np.zeros((r.size, a.size))
+            pos = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(r, c, strict=True))}
+            for k, (i, j) in enumerate(zip(a + offset, b + offset, strict=True)):
+                t = pos[(int(min(i, j)), int(max(i, j)))]
+                out[t, k] = -sc[t]
+            return out
+
+        # main LMI: s = svec(-F(P, Lam) - (eps [+ t]) I), so A = svec(coefficients of F)
+        r, c, sc = svec_upper_colmajor(N)
+        T = r.size
+        A0 = np.zeros((T, nv))
+        GR, GC, ER, EC = s.G[:, r], s.G[:, c], s.E[:, r], s.E[:, c]
+        half = np.where(aP == bP, 0.5, 1.0)
+        A0[:, :nP] = (
+            sc[:, None]
+            * half[None, :]
+            * (GR[aP].T * GC[bP].T + GR[bP].T * GC[aP].T - ER[aP].T * EC[bP].T - ER[bP].T * EC[aP].T)
+        )
+        VR, VC = s.Rv[:, r], s.Rv[:, c]
+        WR, WC = s.Rw[:, r], s.Rw[:, c]
+        A0[:, jL] = sc[:, None] * (-2.0 * WR.T * WC.T)
+        Aapb = np.zeros((T, nv))
+        Aab = np.zeros((T, nv))
+        Aapb[:, jL] = sc[:, None] * (VR.T * WC.T + WR.T * VC.T)
+        Aab[:, jL] = sc[:, None] * (-2.0 * VR.T * VC.T)
+        diag = np.flatnonzero(r == c)
+        if recentre:
+            A0[diag, nv - 1] = 1.0
+        blocks_A0.append(A0)
+        blocks_apb.append(Aapb)
+        blocks_ab.append(Aab)
+        b_parts.append(np.zeros(T))
+        rec["main"] = list(row + diag)
+        cones.append(clarabel.PSDTriangleConeT(N))
+        row += T
+        # P - p_min I >= 0 and Q - q_min I >= 0
+        for m, off, a, b, key in ((nxt, 0, aP, bP, "p"), (nr, nP + n, aQ, bQ, "q")):
+            if m == 0:
+                continue
+            rr, cc, _ = svec_upper_colmajor(m)
+            blk = np.zeros((rr.size, nv))
+            blk[:, off : off + a.size] = sym_coeffs(m, 0, a, b)
+            blocks_A0.append(blk)
+            b_parts.append(np.zeros(rr.size))
+            rec[key] = list(row + np.flatnonzero(rr == cc))
+            cones.append(clarabel.PSDTriangleConeT(m))
+            row += rr.size
+        # region blocks [[d_j^2, h_j], [h_j', blkdiag(P, Q)]] >= 0
+        if s.H is not None:
+            m = 1 + nxt + nr
+            rr, cc, sc_r = svec_upper_colmajor(m)
+            blk = np.zeros((rr.size, nv))
+            blk[:, :nP] = sym_coeffs(m, 1, aP, bP)
+            if nr:
+                blk[:, nP + n : nP + n + nQ] = sym_coeffs(m, 1 + nxt, aQ, bQ)
+            hrow = np.flatnonzero((rr == 0) & (cc > 0))
+            for h in s.H:
+                bj = np.zeros(rr.size)
+                bj[hrow] = sc_r[hrow] * h[cc[hrow] - 1]
+                blocks_A0.append(blk)
+                b_parts.append(bj)
+                rec["d2"].append(row)  # svec position 0 is (0, 0)
+                cones.append(clarabel.PSDTriangleConeT(m))
+                row += rr.size
+        # Lambda >= 0 [, t >= 0, 1e6 - t >= 0, cap - w'x >= 0]
+        k = n + (3 if recentre else 0)
+        blk = np.zeros((k, nv))
+        blk[np.arange(n), jL] = -1.0
+        bk = np.zeros(k)
+        if recentre:
+            blk[n, nv - 1] = -1.0
+            blk[n + 1, nv - 1] = 1.0
+            bk[n + 1] = 1e6
+        row_cap = row + n + 2 if recentre else -1
+        blocks_A0.append(blk)
+        b_parts.append(bk)
+        cones.append(clarabel.NonnegativeConeT(k))
+        A0 = np.vstack(blocks_A0)
+        pad = A0.shape[0] - T
+        Aapb = np.vstack([blocks_apb[0], np.zeros((pad, nv))])
+        Aab = np.vstack([blocks_ab[0], np.zeros((pad, nv))])
+        b0 = np.concatenate(b_parts)
+        # the sign cone first, as cvxpy orders Clarabel's cones: the same order gives the same
+        # iterates (and statuses) as cvxpy+Clarabel on the borderline instances of the tests
+        nrow = A0.shape[0]
+        perm = np.concatenate([np.arange(nrow - k, nrow), np.arange(nrow - k)])
+        inv = np.empty(nrow, np.int64)
+        inv[perm] = np.arange(nrow)
+        A0, Aapb, Aab, b0 = A0[perm], Aapb[perm], Aab[perm], b0[perm]
+        cones = cones[-1:] + cones[:-1]
+        rec = {key: [int(inv[i]) for i in val] for key, val in rec.items()}
+        row_cap = int(inv[row_cap]) if recentre else -1
+        mask = (A0 != 0) | (Aapb != 0) | (Aab != 0)
+        cap_var = np.concatenate([np.flatnonzero(aP == bP), nP + n + np.flatnonzero(aQ == bQ)]).astype(
+            np.int64
+        )
+        if recentre:
+            mask[row_cap, cap_var] = True
+        cols, rows = np.nonzero(mask.T)  # column-major order (CSC)
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=nv))]).astype(np.int64)
+        lam_pos = np.flatnonzero((cols >= nP) & (cols < nP + n))
+        cap_pos = np.flatnonzero(rows == row_cap) if recentre else np.zeros(0, np.int64)
+        return _ConicForm(
+            indptr=indptr,
+            indices=rows.astype(np.int64),
+            data0=A0[rows, cols],
+            lam_pos=lam_pos,
+            lam_of=(cols[lam_pos] - nP).astype(np.int64),
+            data_apb=Aapb[rows[lam_pos], cols[lam_pos]],
+            data_ab=Aab[rows[lam_pos], cols[lam_pos]],
+            cap_pos=cap_pos,
+            cap_var=cols[cap_pos].astype(np.int64),
+            b0=b0,
+            rows_main_diag=np.asarray(rec["main"], np.int64),
+            rows_p_diag=np.asarray(rec["p"], np.int64),
+            rows_q_diag=np.asarray(rec["q"], np.int64),
+            rows_d2=np.asarray(rec["d2"], np.int64),
+            row_cap=row_cap,
+            cones=cones,
+            shape=(A0.shape[0], nv),
+        )
+
+    # ------------------------------------------------------------------ solve
+    @blas_limited
+    def solve(
+        self,
+        sectors: Any,
+        d: ArrayLike | None = None,
+        *,
+        objective: str = "trace",
+        eps: float = 1e-6,
+        q_weight: float = 1.0,
+        p_weight: float = 1e-4,
+        q_min: float | None = None,
+        scale: bool = True,
+        recenter: float | None = None,
+        **options: Any,
+    ) -> Any:
+        """Set the numbers and solve; never raises on solver failure (the status says it).
+
+        Arguments as :meth:`gym_nntrack.lmi.LMIProblem.solve` (objectives ``"trace"`` and
+        ``"range"``); ``options`` are Clarabel settings or :func:`solve_lowrank` keywords.
+        """
+
+        s = self.structure
+        if objective not in ("trace", "range"):
+            raise ValueError(f"objective {objective!r} is not supported here (use 'trace' or 'range')")
+        if objective == "range" and s.theorem != "reference-set":
+            raise ValueError("objective 'range' is for the reference-set theorem (Thm 3)")
+        a = np.asarray(sectors.alpha, dtype=np.float64)
+        b = np.asarray(sectors.beta, dtype=np.float64)
+        if a.shape != (s.n,) or b.shape != (s.n,):
+            raise ValueError(f"sectors must have {s.n} entries")
+        c = 1.0
+        d2 = None
+        if s.H is not None:
+            if d is None:
+                raise ValueError("local theorems need d")
+            dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
+            c = float(np.min(dd) ** 2) if scale else 1.0
+            d2 = dd**2 / c
+        p_min = 1.0 if s.theorem == "global" else float(eps)
+        q_lo = float(eps if q_min is None else max(q_min * c, eps))
+        w_p, w_q = (p_weight, 1.0) if objective == "range" else (1.0, q_weight)
+        t0 = time.perf_counter()
+        if self.backend == "lowrank":
+            status, x, info = self._solve_lowrank(a, b, d2, eps, p_min, q_lo, w_p, w_q, options)
+        else:
+            q = self._weights(w_p, w_q, self.n_vars)
+            status, x, info = self._solve_clarabel(False, a, b, d2, eps, p_min, q_lo, q, 0.0, options)
+        info.update(name=self.backend, scale=c)
+        sol = self._solution(status, x, c, info, t0, w_p, w_q)
+        if recenter is None or self.backend != "clarabel" or sol.P is None:
+            return sol
+        # re-centring: objective within (1 + recenter) of the optimum, maximise the margin t
+        q = np.zeros(self.n_vars + 1)
+        q[-1] = -1.0
+        cap = sol.value * (1.0 + recenter) + 1e-12
+        t1 = time.perf_counter()
+        status2, x2, info2 = self._solve_clarabel(
+            True, a, b, d2, eps, p_min, q_lo, q, cap, options, self._weights(w_p, w_q, self.n_vars)
+        )
+        merged = dict(sol.solver)
+        for key in ("solve_time_s", "iterations"):
+            merged[key] = merged.get(key, 0) + info2[key]
+        merged.update(status=status2, recentred=True, primary_status=sol.status, recenter=recenter)
+        merged["wall_time_s"] = sol.solver["wall_time_s"]
+        out = self._solution(status2, None if x2 is None else x2[:-1], c, merged, t1, w_p, w_q)
+        out.solver["wall_time_s"] += sol.solver["wall_time_s"]
+        return out if out.P is not None else sol
+
+    def _weights(self, w_p: float, w_q: float, size: int) -> FloatArray:
+        q = np.zeros(size)
+        aP, bP = _sym_index(int(self.structure.n_xt))
+        q[np.flatnonzero(aP == bP)] = w_p
+        if self.nQ:
+            aQ, bQ = _sym_index(self.n_r)
+            q[self.nP + int(self.structure.n) + np.flatnonzero(aQ == bQ)] = w_q
+        return q
+
+    def _solve_clarabel(
+        self,
+        recentre: bool,
+        a: FloatArray,
+        b: FloatArray,
+        d2: FloatArray | None,
+        eps: float,
+        p_min: float,
+        q_lo: float,
+        q: FloatArray,
+        cap: float,
+        options: dict[str, Any],
+        cap_weights: FloatArray | None = None,
+    ) -> tuple[str, FloatArray | None, dict[str, Any]]:
+        f = self._form(recentre)
+        data = f.data0.copy()
+        ab, apb = (a * b)[f.lam_of], (a + b)[f.lam_of]
+        data[f.lam_pos] += apb * f.data_apb + ab * f.data_ab
+        if recentre:
+            assert cap_weights is not None
+            data[f.cap_pos] = cap_weights[f.cap_var]
+        bb = f.b0.copy()
+        bb[f.rows_main_diag] = -eps
+        bb[f.rows_p_diag] = -p_min
+        bb[f.rows_q_diag] = -q_lo
+        if d2 is not None:
+            bb[f.rows_d2] = d2
+        if recentre:
+            bb[f.row_cap] = cap
+        A = sp.csc_matrix((data, f.indices, f.indptr), shape=f.shape)
+        status, x, iters, solve_time, raw = _run_clarabel(q, A, bb, f.cones, options)
+        self.n_solves += 1
+        ok = x.size == f.shape[1] and np.all(np.isfinite(x))
+        info = {"status": status, "solve_time_s": solve_time, "iterations": iters, "clarabel_status": raw}
+        return status, x if ok else None, info
+
+    def _solve_lowrank(
+        self,
+        a: FloatArray,
+        b: FloatArray,
+        d2: FloatArray | None,
+        eps: float,
+        p_min: float,
+        q_lo: float,
+        w_p: float,
+        w_q: float,
+        options: dict[str, Any],
+    ) -> tuple[str, FloatArray | None, dict[str, Any]]:
+        s = self.structure
+        pb = lmi_problem_from_structure(
+            s,
+            a,
+            b,
+            None if d2 is None else np.sqrt(d2),
+            eps=eps,
+            p_min=p_min,
+            p_weight=w_p,
+            q_weight=w_q,
+            q_min=q_lo if self.nQ else None,
+        )
+        options = dict(options)
+        if options.pop("adaptive_margin", True) and options.get("method", "primal-dual") == "primal-dual":
+            options.setdefault("margin_rule", self._margin_rule(a, b))
+        res = solve_lowrank(pb, **options)
+        self.n_solves += 1
+        penalty = options.get("multiplier_penalty", 1e-8)
+        if res.status in ("numerical_error", "max_iterations") and penalty < 1e-6 and "method" not in options:
+            # the dual residual stalled (huge multipliers): once more with a 100x larger penalty
+            # on the multipliers (primal-dual method, solve_primal_dual's multiplier_penalty)
+            first = res
+            res = solve_lowrank(pb, **dict(options, multiplier_penalty=1e-6))
+            res.solve_time += first.solve_time
+            res.iterations += first.iterations
+            res.info["first_status"] = first.status
+            self.n_solves += 1
+        info = {"status": res.status, "solve_time_s": res.solve_time, "iterations": res.iterations}
+        info.update({k: v for k, v in res.info.items() if isinstance(v, (int, float, bool, str))})
+        return res.status, res.y, info
+
+    def _margin_rule(self, a: FloatArray, b: FloatArray) -> Callable[[FloatArray], float]:
+        """``y -> `` the floating-point error bound of the check of the main LMI at ``y``.
+
+        :meth:`gym_nntrack.certificate.Certificate.verify` accepts the main LMI when its largest
+        eigenvalue plus :func:`gym_nntrack.lmi.main_lmi_error_bound` is below zero. Both are
+        homogeneous of degree one in ``(P, Lambda)``, so the bound at the solver's (scaled)
+        variables is the margin the scaled main LMI needs; :func:`solve_primal_dual` raises the
+        margin above it before converging. The check itself is unchanged.
+        """
+        from gym_nntrack.lmi import main_lmi_error_bound
+
+        s = self.structure
+        nxt, n, nP = int(s.n_xt), int(s.n), self.nP
+
+        def rule(y: FloatArray) -> float:
+            P = unpack_symmetric(y, slice(0, nP), nxt)
+            return main_lmi_error_bound(s, P, np.maximum(y[nP : nP + n], 0.0), a, b)
+
+        return rule
+
+    def _solution(
+        self,
+        status: str,
+        x: FloatArray | None,
+        c: float,
+        info: dict[str, Any],
+        t0: float,
+        w_p: float,
+        w_q: float,
+    ) -> Any:
+        from gym_nntrack.lmi import LMISolution
+
+        info["wall_time_s"] = time.perf_counter() - t0
+        ok = status in ("optimal", "optimal_inaccurate") and x is not None
+        if not ok:
+            return LMISolution(status, None, None, None, float("nan"), info)
+        assert x is not None
+        nxt, n = int(self.structure.n_xt), int(self.structure.n)
+        P = unpack_symmetric(x, slice(0, self.nP), nxt) / c
+        lam = x[self.nP : self.nP + n] / c
+        Q = unpack_symmetric(x, slice(self.nP + n, self.n_vars), self.n_r) / c if self.nQ else None
+        value = float(self._weights(w_p, w_q, self.n_vars) @ x[: self.n_vars])
+        return LMISolution(status, P, Q, lam, value, info)
