@@ -304,3 +304,27 @@ def test_auto_solver_picks_lowrank_for_large_networks() -> None:
         certify(net, **kw, solver_options={"max_iter": 10})
     with pytest.raises(ValueError, match="unknown Clarabel setting 'max_iters'"):
         certify(*_bench_net("2x5")[:1], theorem="local", solver="clarabel", solver_options={"max_iters": 10})
+
+
+@pytest.mark.parametrize(("seed", "d"), [(1, 0.3), (3, 0.05), (5, 0.1), (2, 2.0)])
+def test_lowrank_and_clarabel_certify_generated_networks_alike(seed: int, d: float) -> None:
+    """End to end on seeded random tanh networks (tests/test_sdp.random_tanh_net, 2x6): the low-rank
+    path and the direct Clarabel assembly give the same status, the same trace P (1e-4) when both
+    certify at their first attempt (a later Clarabel attempt is a re-centred point, up to 1e-3 above
+    the optimum), and an ``infeasible`` of either carries a dual certificate that re-verifies."""
+    from test_sdp import random_tanh_net
+
+    net, loop = random_tanh_net(seed, (6, 6))
+    kw = dict(theorem="local", d=d, reference=0.0, k_xi=loop.k_xi)
+    low = certify(net, **kw, solver="lowrank")
+    ref = certify(net, **kw, solver="clarabel")
+    assert low.status == ref.status, (low.reason, ref.reason)
+    if low.certified:
+        assert low.solver["attempt"] == 1 and low.solver["iterations"] <= 60
+        if ref.solver["attempt"] == 1:
+            assert low.trace_P == pytest.approx(ref.trace_P, rel=1e-4)
+        assert low.trace_P <= ref.trace_P * (1 + 1e-4)
+    if low.status == "infeasible":
+        assert low.verify_infeasibility()["farkas_value"] < 0
+        assert ref.verify_infeasibility()["farkas_value"] < 0
+    assert low.status in ("certified", "infeasible")

@@ -248,3 +248,72 @@ def test_thm2_builder_validates_input() -> None:
     with pytest.raises(ValueError, match="shape"):
         z = np.zeros
         lmi_problem_thm2(loop.At, loop.Bt, z((3, 3)), z((10, 10)), z((1, 10)), [0] * 10, [1] * 10)
+
+
+# ------------------------------------------------- generated instances (issue 12)
+def random_tanh_net(seed: int, widths: tuple[int, ...]) -> tuple[Network, TrackingLoop]:
+    """A random tanh state-feedback network of the pendulum whose linearisation at x = 0 is the LQR
+    gain (minimum-norm output layer), random input scale and biases: no constant tuned on it."""
+    rng = np.random.default_rng(seed)
+    plant = pendulum()
+    Kx, k_xi = lqr_gains()
+    Ws, bs, fan = [], [], plant.n_x
+    for i, w in enumerate(widths):
+        scale = rng.uniform(0.5, 2.0) if i == 0 else rng.uniform(0.5, 1.0) / np.sqrt(fan)
+        Ws.append(scale * rng.standard_normal((w, fan)))
+        bs.append(0.3 * rng.standard_normal(w))
+        fan = w
+    h, J = np.zeros(plant.n_x), np.eye(plant.n_x)
+    for W, b in zip(Ws, bs, strict=True):
+        v = W @ h + b
+        J = (1.0 - np.tanh(v) ** 2)[:, None] * (W @ J)
+        h = np.tanh(v)
+    W_out = -Kx @ np.linalg.pinv(J)
+    Hx, Hr = input_maps(plant, "state")
+    net = Network((*Ws, W_out), (*bs, np.atleast_1d(-W_out @ h)), ("tanh",) * len(widths), Hx, Hr)
+    return net, TrackingLoop(plant, k_xi)
+
+
+def _generated_thm2(seed: int, widths: tuple[int, ...], d: float) -> LMIProblem:
+    """Thm 2 at r = 0 in the scaled variables certify solves first (region rows ``d_s = 1``)."""
+    net, loop = random_tanh_net(seed, widths)
+    sec = chord_sectors(net, loop.steady_state(np.zeros(1), net).v, d)
+    s = lmi_structure(net, loop, "local")
+    return lmi_problem_from_structure(s, sec.alpha, sec.beta, d=1.0, eps=1e-6)
+
+
+_CLARABEL_TIGHT = {"tol_feas": 1e-8, "tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8}
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_primal_dual_agrees_with_clarabel_on_generated_instances(seed: int) -> None:
+    """Seeded random tanh networks (widths 3-8, d from 0.02 to 1): wherever Clarabel ends
+    ``optimal`` the primal-dual method does too, in tens of iterations, with the same objective
+    (1e-4 relative) at a point whose blocks are PSD; it never claims ``optimal`` where Clarabel
+    proves infeasibility (and vice versa)."""
+    rng = np.random.default_rng(1000 + seed)
+    w = int(rng.integers(3, 9))
+    d = float(rng.choice([0.02, 0.05, 0.1, 0.3, 1.0]))
+    pb = _generated_thm2(seed, (w, w), d)
+    res = solve_primal_dual(pb)
+    ref = solve_clarabel(pb, _CLARABEL_TIGHT)
+    if ref.status == "optimal":
+        assert res.status == "optimal", (res.status, res.info.get("relgap"))
+        assert res.objective == pytest.approx(ref.objective, rel=1e-4)
+    if res.status == "optimal":
+        assert res.iterations <= 60
+        assert np.min(pb.min_eigenvalues(res.y)) >= -1e-7
+        assert ref.status != "infeasible"
+    if ref.status == "infeasible":
+        assert res.status != "optimal"
+
+
+def test_primal_dual_proves_infeasibility_of_generated_instances_quickly() -> None:
+    """Large boxes (d = 2, 5): Clarabel and the primal-dual method both say infeasible, the latter
+    in under 30 iterations with a dual ray ``X / tr X`` whose bound is negative."""
+    for seed, d in ((0, 2.0), (1, 5.0), (2, 2.0)):
+        pb = _generated_thm2(seed, (5, 5), d)
+        res = solve_primal_dual(pb)
+        assert solve_clarabel(pb).status == "infeasible"
+        assert res.status == "infeasible" and res.iterations <= 30
+        assert res.info["infeasibility_bound"] < 0
