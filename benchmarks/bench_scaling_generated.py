@@ -10,34 +10,44 @@ tuned on them. For each network:
 2. end-to-end ``certify`` (default solver, verification included) at ``d_in = edge / 2`` (well
    inside) and ``d_edge = edge`` (the edge), Thm 2 and (``--thm3``) Thm 3 at ``d_in``:
    wall time, interior-point iterations, status;
-3. the same instances through the reference solver (``solver="cvxpy"``: cvxpy + Clarabel, dense
-   PSD cones) where the main LMI has at most ``--reference-rows`` rows; statuses compared;
+3. the same instances through the reference solver in the same run (``--reference clarabel``, the
+   default: the direct Clarabel assembly, ``solver="clarabel"``; ``--reference cvxpy``: cvxpy +
+   Clarabel), dense PSD cones, where the main LMI has at most ``--reference-rows`` rows; statuses
+   compared, the time ratio fast / reference and the relative trace P difference printed;
 4. with ``--old-sectors``: the edge again with the earlier Thm 2 sector rule (``beta = sup phi'``
    over each box instead of the tight chord bound through ``v*``), and ``log det P`` of both
    rules at the old edge (the Thm 2 volume of ``E_P`` is ``-log det P / 2`` up to a constant).
 
-Per size it prints median and max time, median iterations and the status agreement. BLAS is
-limited to one thread inside ``certify`` (gym_nntrack.sdp.BLAS_THREADS), whatever the
-environment says.
+Per size it prints median and max time, median and max iterations, the status agreement and the
+median time ratio against the reference. BLAS and OpenMP (numpy, scipy, torch if loaded) are
+pinned to one thread for the whole run (environment variables set before numpy is imported, and
+threadpoolctl), and the 1-minute load average is printed at the start and the end (the machine
+is shared).
 
 Run (default ~10 min on the shared 2-core machine)::
 
     python benchmarks/bench_scaling_generated.py
     python benchmarks/bench_scaling_generated.py --widths 16,32,64,128,256 --depths 2,4 --seeds 3
+    python benchmarks/bench_scaling_generated.py --widths 64,128,256 --fixed-d 0.02,0.05  # no edge search
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import statistics
-import sys
-import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
-from pathlib import Path
+import os
 
-import numpy as np
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy is imported
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -62,6 +72,8 @@ class Row:
     time_s: float
     iterations: int | None
     reference: str | None = None
+    ref_time_s: float | None = None
+    trace_rel: float | None = None
     extra: dict = field(default_factory=dict)
 
 
@@ -78,6 +90,15 @@ def old_sector_rule() -> Iterator[None]:
         yield
     finally:
         bounds.chord_sup = saved
+
+
+def _pin_threads() -> None:
+    """One BLAS/OpenMP thread for the whole run (threadpoolctl; torch too when it is loaded)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
 
 
 def run_certify(g: Generated, d: float, theorem: str = "local", solver: str = "auto"):  # type: ignore[no-untyped-def]
@@ -143,7 +164,18 @@ def bench_one(g: Generated, args: argparse.Namespace, rows: list[Row], gains: li
     size = "x".join(str(w) for w in g.widths)
     n_rows = 3 + sum(g.widths)
     t0 = time.perf_counter()
-    d_edge, n_solves = edge(g, args.bisect)
+    if args.fixed_d:
+        d_edge, n_solves = None, 0
+        cases = [(f"thm2 d={d:g}", "local", d) for d in args.fixed_d]
+        if args.thm3:
+            cases += [(f"thm3 d={d:g}", "reference-set", d) for d in args.fixed_d]
+    else:
+        d_edge, n_solves = edge(g, args.bisect)
+        cases = []
+        if d_edge is not None:
+            cases = [("thm2 inside", "local", 0.5 * d_edge), ("thm2 edge", "local", d_edge)]
+            if args.thm3:
+                cases.append(("thm3 inside", "reference-set", 0.5 * d_edge))
     t_edge = time.perf_counter() - t0
     if args.old_sectors:
         with old_sector_rule():
@@ -154,51 +186,67 @@ def bench_one(g: Generated, args: argparse.Namespace, rows: list[Row], gains: li
                 gain["logdetP_old"] = log_det_P(g, d_old)
             gain["logdetP_new"] = log_det_P(g, d_old)
         gains.append(gain)
-    print(
-        f"  {g.family} {size} seed {g.seed}: edge d = {d_edge} ({n_solves} solves, {t_edge:.1f} s)",
-        flush=True,
-    )
-    if d_edge is None:
-        return
-    cases = [("thm2 inside", "local", 0.5 * d_edge), ("thm2 edge", "local", d_edge)]
-    if args.thm3:
-        cases.append(("thm3 inside", "reference-set", 0.5 * d_edge))
+    if not args.fixed_d:
+        print(
+            f"  {g.family} {size} seed {g.seed}: edge d = {d_edge} ({n_solves} solves, {t_edge:.1f} s)",
+            flush=True,
+        )
     for case, theorem, d in cases:
-        cert, t = run_certify(g, d, theorem)
-        ref = None
+        cert, t = run_certify(g, d, theorem, solver=args.solver)
+        row = Row(size, g.family, g.seed, case, d, cert.status, t, cert.solver.get("iterations"))
         if n_rows <= args.reference_rows:
-            ref = run_certify(g, d, theorem, solver="cvxpy")[0].status
-        its = cert.solver.get("iterations")
-        rows.append(Row(size, g.family, g.seed, case, d, cert.status, t, its, ref))
-        note = "" if ref in (None, cert.status) else f"  REFERENCE: {ref}"
-        print(f"    {case} d = {d:.4g}: {cert.status}, {t:.3f} s, {its} iterations{note}", flush=True)
+            ref, row.ref_time_s = run_certify(g, d, theorem, solver=args.reference)
+            row.reference = ref.status
+            if cert.certified and ref.certified:
+                row.trace_rel = (cert.trace_P - ref.trace_P) / ref.trace_P
+        rows.append(row)
+        note = "" if row.reference in (None, cert.status) else f"  REFERENCE: {row.reference}"
+        if row.ref_time_s is not None:
+            note += f"  (reference {row.ref_time_s:.3f} s"
+            note += "" if row.trace_rel is None else f", trace P rel. diff {row.trace_rel:+.1e}"
+            note += ")"
+        print(
+            f"    {g.family} {size} {case} d = {d:.4g}: {cert.status}, {t:.3f} s, {row.iterations} "
+            f"iterations (attempt {cert.solver.get('attempt')}){note}",
+            flush=True,
+        )
+
+
+def _agreement(sel: list[Row]) -> str:
+    # the reference is conclusive when it certifies or proves infeasibility (a Clarabel solution
+    # that fails the independent check, "not_certified", decides nothing)
+    refd = [r for r in sel if r.reference is not None and r.reference != "not_certified"]
+    inconclusive = sum(r.reference == "not_certified" for r in sel)
+    if not refd and not inconclusive:
+        return "not run"
+    agree = f"{sum(r.reference == r.status for r in refd)}/{len(refd)}" if refd else "-"
+    return agree + (f" ({inconclusive} reference not_certified)" if inconclusive else "")
 
 
 def summarise(rows: list[Row]) -> list[str]:
     head = (
-        "| size | case | n | median time s | max time s | median iterations | statuses "
-        "| agrees with reference |"
+        "| size | case | n | median time s | max time s | median / max iterations | statuses "
+        "| agrees with reference | median time ratio fast / reference | max trace P rel. diff |"
     )
-    lines = [head, "|---|---|---|---|---|---|---|---|"]
-    keys = sorted({(r.size, r.case) for r in rows}, key=lambda k: (int(k[0].split("x")[0]), len(k[0]), k[1]))
+    lines = [head, "|---|---|---|---|---|---|---|---|---|---|"]
+    keys = sorted(
+        {(r.size, r.case) for r in rows},
+        key=lambda k: (len(k[0].split("x")), int(k[0].split("x")[0]), k[1]),
+    )
     for size, case in keys:
         sel = [r for r in rows if r.size == size and r.case == case]
         times = [r.time_s for r in sel]
         its = [r.iterations for r in sel if r.iterations is not None]
         stats = ", ".join(f"{s} {sum(r.status == s for r in sel)}" for s in sorted({r.status for r in sel}))
-        # the reference is conclusive when it certifies or proves infeasibility (a Clarabel solution
-        # that fails the independent check, "not_certified", decides nothing)
-        refd = [r for r in sel if r.reference is not None and r.reference != "not_certified"]
-        inconclusive = sum(r.reference == "not_certified" for r in sel)
-        agree = f"{sum(r.reference == r.status for r in refd)}/{len(refd)}" if refd else "-"
-        if inconclusive:
-            agree += f" ({inconclusive} reference not_certified)"
-        if not refd and not inconclusive:
-            agree = "not run"
-        med_it = statistics.median(its) if its else "-"
+        ratios = [r.time_s / r.ref_time_s for r in sel if r.ref_time_s]
+        rels = [abs(r.trace_rel) for r in sel if r.trace_rel is not None]
+        med_it = f"{statistics.median(its):g} / {max(its)}" if its else "-"
+        ratio = f"{statistics.median(ratios):.3f}" if ratios else "-"
+        rel = f"{max(rels):.1e}" if rels else "-"
         lines.append(
             f"| {size} | {case} | {len(sel)} | {statistics.median(times):.3f} | {max(times):.3f} | "
-            f"{med_it} | {stats} | {agree} |"
+            f"{med_it} | {stats} | {_agreement(sel)} | "
+            f"{ratio} | {rel} |"
         )
     return lines
 
@@ -210,12 +258,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--depths", default="2", help="numbers of hidden layers")
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--bisect", type=int, default=3, help="bisection steps at the feasibility edge")
-    ap.add_argument("--reference-rows", type=int, default=40, help="largest LMI for the cvxpy reference")
+    ap.add_argument("--reference-rows", type=int, default=40, help="largest LMI for the reference solver")
+    ap.add_argument("--solver", default="auto", help="solver under test (auto: lowrank above 24 rows)")
+    ap.add_argument("--reference", default="clarabel", choices=("clarabel", "cvxpy"), help="reference solver")
+    ap.add_argument(
+        "--fixed-d",
+        type=lambda s: [float(x) for x in s.split(",")],
+        default=None,
+        help="comma-separated d values instead of the edge search",
+    )
     ap.add_argument("--thm3", action="store_true", help="also time Thm 3 at d_in")
     ap.add_argument("--old-sectors", action="store_true", help="measure the edge with the earlier beta rule")
     args = ap.parse_args(argv)
+    _pin_threads()
     rows: list[Row] = []
     gains: list[dict] = []
+    load0 = os.getloadavg()
+    print(f"load average at start: {load0[0]:.2f} (1 min), {load0[1]:.2f} (5 min)", flush=True)
     t0 = time.perf_counter()
     for depth in (int(x) for x in args.depths.split(",")):
         for width in (int(x) for x in args.widths.split(",")):
@@ -239,7 +298,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(f"| {g['family']} {g['size']} | {g['seed']} | {g['edge_old']} | {g['edge_new']} | {ld} |")
     print(f"\nedge-search solves: {OUTCOMES}")
-    print(f"total {time.perf_counter() - t0:.0f} s")
+    load1 = os.getloadavg()
+    print(f"total {time.perf_counter() - t0:.0f} s; load average at the end: {load1[0]:.2f} (1 min)")
     return 0
 
 
