@@ -181,22 +181,49 @@ def _pd_direction(
     WrdW: list[FloatArray],
     rd: list[FloatArray],
     Rt: list[FloatArray],
-) -> tuple[FloatArray, list[FloatArray], list[FloatArray], list[tuple[FloatArray, FloatArray]]]:
+    Rc: list[FloatArray] | None = None,
+) -> tuple[FloatArray, list[FloatArray] | None, list[FloatArray], list[tuple[FloatArray, FloatArray]]]:
     """Solve ``A(dX) = rp``, ``dS - A*(dy) = rd`` and, in the NT-scaled space,
     ``dX~ + dS~ = Rt`` (``dX~ = G^-1 dX G^-T``, ``dS~ = G' dS G``) through the Schur complement
     ``M dy = A(G Rt G' - W rd W) - rp`` (``chol``: Jacobi-scaled Cholesky of ``M``;
-    ``WrdW``: ``W rd W`` per block). Returns ``dy, dX, dS`` and the scaled ``(dX~, dS~)``."""
+    ``WrdW``: ``W rd W`` per block). ``Rc``: ``G Rt G'`` when the caller knows it (the predictor's
+    is ``-X``); then ``dX`` is not formed (``None``: the predictor needs only the scaled steps).
+    Returns ``dy, dX, dS`` and the scaled ``(dX~, dS~)``."""
     cf, dg = chol
-    rhs = D.a_op([sc.unscale(r) - w for sc, r, w in zip(scal, Rt, WrdW, strict=True)]) - rp
+    want_dx = Rc is None
+    if Rc is None:
+        Rc = [sc.unscale(r) for sc, r in zip(scal, Rt, strict=True)]
+    rhs = D.a_op([r - w for r, w in zip(Rc, WrdW, strict=True)]) - rp
     dy = sla.cho_solve(cf, rhs / dg, check_finite=False) / dg
     dS = [r + a for r, a in zip(rd, D.astar(dy, False), strict=True)]
-    dX, tilde = [], []
+    dX: list[FloatArray] = []
+    tilde = []
     for sc, r, ds in zip(scal, Rt, dS, strict=True):
         dst = ds * sc.W if ds.ndim == 1 else _t(sc.G) @ ds @ sc.G
         dxt = r - dst
-        dX.append(sc.unscale(dxt))
+        if want_dx:
+            dX.append(sc.unscale(dxt))
         tilde.append((dxt, dst))
-    return dy, dX, dS, tilde
+    return dy, dX if want_dx else None, dS, tilde
+
+
+def _scaled_gap(
+    scal: list[_Scaling], tilde: list[tuple[FloatArray, FloatArray]], ap: float, ad: float
+) -> float:
+    """``<X + ap dX, S + ad dS>`` from the scaled quantities:
+    ``<diag(sig) + ap dX~, diag(sig) + ad dS~>``."""
+    total = 0.0
+    for sc, (dxt, dst) in zip(scal, tilde, strict=True):
+        if dxt.ndim == 1:
+            total += float(np.sum((sc.sig + ap * dxt) * (sc.sig + ad * dst)))
+            continue
+        idx = np.arange(sc.sig.shape[-1])
+        A = ap * dxt
+        B = ad * dst
+        A[..., idx, idx] += sc.sig
+        B[..., idx, idx] += sc.sig
+        total += float(np.sum(A * B))
+    return total
 
 
 def _pd_step(scal: list[_Scaling], tilde: list[tuple[FloatArray, FloatArray]]) -> tuple[float, float]:
@@ -394,12 +421,12 @@ def solve_primal_dual(
             cf = sla.cho_factor(M / dg[:, None] / dg[None, :] + 1e-14 * np.eye(n), check_finite=False)
             WrdW = [_pd_mul(w, r) for w, r in zip(W, rd, strict=True)]
             args = (D, scal, (cf, dg), rp, WrdW, rd)
-            dy, dX, dS, tilde = _pd_direction(*args, _predictor_rhs(scal))  # predictor
+            _, _, _, tilde = _pd_direction(*args, _predictor_rhs(scal), [-x for x in X])  # predictor
             ap, ad = _pd_step(scal, tilde)
-            Xa = [x + ap * d for x, d in zip(X, dX, strict=True)]
-            Sa = [s + ad * d for s, d in zip(S, dS, strict=True)]
-            sigma = float(np.clip((_inner(Xa, Sa) / nu / mu) ** 3, 0.0, 1.0))
-            dy, dX, dS, tilde = _pd_direction(*args, _pd_corrector(scal, tilde, sigma * mu))
+            sigma = float(np.clip((_scaled_gap(scal, tilde, ap, ad) / nu / mu) ** 3, 0.0, 1.0))
+            dy, dXc, dS, tilde = _pd_direction(*args, _pd_corrector(scal, tilde, sigma * mu))
+            assert dXc is not None
+            dX = dXc
             ap, ad = _pd_step(scal, tilde)
         except (np.linalg.LinAlgError, ValueError):
             status = "numerical_error"
