@@ -10,8 +10,8 @@ single-threaded inside (:func:`gym_nntrack.sdp.blas_limited`). Backends (``solve
 (default: ``"clarabel"`` up to :data:`AUTO_LOWRANK_ABOVE` LMI rows, ``"lowrank"`` above),
 ``"clarabel"`` (:class:`gym_nntrack.sdp.StructureSDP`, Clarabel's conic form assembled once,
 no cvxpy), ``"cvxpy"`` (:class:`gym_nntrack.lmi.LMIProblem`, compiled by cvxpy, Clarabel) and
-``"lowrank"`` (:func:`gym_nntrack.sdp.solve_lowrank`); ``objective="logdet"`` always uses the
-cvxpy problem's majorisation-minimisation.
+``"lowrank"`` (:func:`gym_nntrack.sdp.solve_lowrank`); ``objective="logdet"`` runs the
+majorisation-minimisation on the cvxpy problem, except on ``"lowrank"`` (the fast path's own).
 
 Region-of-attraction optimisation (the paper's future work): with ``optimize_d`` a search over
 ``d`` -- a common scale first, then per first-layer neuron -- re-solves the same compiled
@@ -257,9 +257,9 @@ def certify(
         tighter; several solves). Thm 2 chords about its own steady state are sound either way
         (labelled ``"sound"``).
     objective : {"trace", "logdet", "range"}
-        ``trace`` P (+ ``q_weight`` trace Q): the paper's; ``logdet``: maximum volume (always
-        on the cvxpy problem with Clarabel, whatever ``solver``: above :data:`AUTO_LOWRANK_ABOVE`
-        LMI rows that means dense PSD cones, minutes and GBs);
+        ``trace`` P (+ ``q_weight`` trace Q): the paper's; ``logdet``: maximum volume (on the
+        cvxpy problem with Clarabel unless the solver is ``"lowrank"``, which "auto" picks above
+        :data:`AUTO_LOWRANK_ABOVE` LMI rows);
         ``range`` (Thm 3): favour the reference range (docs/design.md section 5).
     plant : Plant, optional
         Default :func:`gym_nntrack.pendulum`.
@@ -283,8 +283,8 @@ def certify(
         (:class:`gym_nntrack.sdp.StructureSDP`, no cvxpy); ``"cvxpy"``: the cvxpy problem
         :class:`gym_nntrack.lmi.LMIProblem` solved by Clarabel; ``"lowrank"``: the barrier
         method on the factored data (:func:`gym_nntrack.sdp.solve_lowrank`). The ``logdet``
-        objective (majorisation-minimisation) always runs on the cvxpy problem
-        (``solver["routed"]`` says so). Every result goes through the same independent
+        objective (majorisation-minimisation) runs on the cvxpy problem for ``"clarabel"`` and
+        ``"cvxpy"`` and on the factored data for ``"lowrank"``. Every result goes through the same independent
         verification; only an ``optimal`` (lowrank: converged) solve that verifies is certified.
     solver_options : dict, optional
         Clarabel settings (``"clarabel"``), ``cvxpy.Problem.solve`` keywords (``"cvxpy"``) or
@@ -380,7 +380,7 @@ def _certify(  # noqa: C901 -- temporary: issue 14 splits it into per-theorem se
     auto = solver == "auto"
     if auto:
         solver = DEFAULT_SOLVER if loop.n_xt + net.n_neurons <= AUTO_LOWRANK_ABOVE else "lowrank"
-    backend = "cvxpy" if objective == "logdet" else solver
+    backend = "cvxpy" if objective == "logdet" and solver != "lowrank" else solver
     limits.check_memory(loop.n_xt, net.n_neurons, plant.n_r, theorem, backend, memory_budget)
     structure_problem = _problem(net, loop, theorem, backend)
     n_r = plant.n_r

@@ -328,3 +328,20 @@ def test_lowrank_and_clarabel_certify_generated_networks_alike(seed: int, d: flo
         assert low.verify_infeasibility()["farkas_value"] < 0
         assert ref.verify_infeasibility()["farkas_value"] < 0
     assert low.status in ("certified", "infeasible")
+
+
+def test_logdet_runs_on_the_fast_path_above_the_clarabel_size() -> None:
+    """2x16 benchmark net (35 rows): objective="logdet" with the default solver is the lowrank
+    majorisation-minimisation (no cvxpy), certified, and reaches the cvxpy problem's log det P
+    (the two stop on the same 1e-4 improvement rule, so within a few 1e-3) with a larger
+    ellipsoid than the trace-optimal certificate's."""
+    net, meta = _bench_net("2x16")
+    kw = dict(theorem="local", d=meta["d"], k_xi=meta["k_xi"])
+    fast = certify(net, **kw, objective="logdet")
+    assert fast.certified, fast.reason
+    assert fast.solver["backend"] == "lowrank" and fast.solver["mm_steps"] >= 2
+    ref = certify(net, **kw, objective="logdet", solver="cvxpy")
+    assert ref.certified
+    assert abs(fast.log_det_P - ref.log_det_P) <= 1e-2
+    trace = certify(net, **kw)
+    assert fast.log_det_P < trace.log_det_P - 1e-3

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -309,8 +310,9 @@ class StructureSDP:
       status is ``"optimal"`` only when it converged to its tolerances; it takes no
       re-centring step (the certificate's independent verification decides, as always).
 
-    The ``"logdet"`` objective (majorisation-minimisation) is not implemented here:
-    :func:`gym_nntrack.certify.certify` routes it to the cvxpy problem.
+    The ``"logdet"`` objective (majorisation-minimisation, :meth:`_solve_logdet`) runs on the
+    ``"lowrank"`` backend only; :func:`gym_nntrack.certify.certify` routes it to the cvxpy problem
+    for the other solvers.
 
     Parameters
     ----------
@@ -507,17 +509,21 @@ class StructureSDP:
         q_min: float | None = None,
         scale: bool = True,
         recenter: float | None = None,
+        logdet_steps: int = 8,
         **options: Any,
     ) -> Any:
         """Set the numbers and solve; never raises on solver failure (the status says it).
 
         Arguments as :meth:`gym_nntrack.lmi.LMIProblem.solve` (objectives ``"trace"`` and
-        ``"range"``); ``options`` are Clarabel settings or :func:`solve_lowrank` keywords.
+        ``"range"``, and ``"logdet"`` on the ``"lowrank"`` backend: :meth:`_solve_logdet`);
+        ``options`` are Clarabel settings or :func:`solve_lowrank` keywords.
         """
 
         s = self.structure
-        if objective not in ("trace", "range"):
+        if objective not in ("trace", "range", "logdet"):
             raise ValueError(f"objective {objective!r} is not supported here (use 'trace' or 'range')")
+        if objective == "logdet" and self.backend != "lowrank":
+            raise ValueError("objective 'logdet' needs the 'lowrank' backend here")
         if objective == "range" and s.theorem != "reference-set":
             raise ValueError("objective 'range' is for the reference-set theorem (Thm 3)")
         a = np.asarray(sectors.alpha, dtype=np.float64)
@@ -536,6 +542,8 @@ class StructureSDP:
         q_lo = float(eps if q_min is None else max(q_min * c, eps))
         w_p, w_q = (p_weight, 1.0) if objective == "range" else (1.0, q_weight)
         t0 = time.perf_counter()
+        if objective == "logdet" and s.theorem != "global":
+            return self._solve_logdet((a, b, d2, eps, p_min, q_lo), c, t0, options, logdet_steps)
         if self.backend == "lowrank":
             status, x, info = self._solve_lowrank(a, b, d2, eps, p_min, q_lo, w_p, w_q, options)
         else:
@@ -618,6 +626,7 @@ class StructureSDP:
         w_p: float,
         w_q: float,
         options: dict[str, Any],
+        weights: FloatArray | None = None,
     ) -> tuple[str, FloatArray | None, dict[str, Any]]:
         s = self.structure
         pb = lmi_problem_from_structure(
@@ -631,6 +640,8 @@ class StructureSDP:
             q_weight=w_q,
             q_min=q_lo if self.nQ else None,
         )
+        if weights is not None:
+            pb = dataclasses.replace(pb, c=weights)
         options = dict(options)
         if options.pop("adaptive_margin", True) and options.get("method", "primal-dual") == "primal-dual":
             options.setdefault("margin_rule", self._margin_rule(a, b))
@@ -649,6 +660,62 @@ class StructureSDP:
         info = {"status": res.status, "solve_time_s": res.solve_time, "iterations": res.iterations}
         info.update({k: v for k, v in res.info.items() if isinstance(v, (int, float, bool, str))})
         return res.status, res.y, info
+
+    def _matrix_weights(self, WP: FloatArray, WQ: FloatArray | None) -> FloatArray:
+        """The objective vector of ``tr(W_P P) + tr(W_Q Q)`` over ``[svec P, lambda, svec Q]``."""
+        q = np.zeros(self.n_vars)
+        aP, bP = _sym_index(int(self.structure.n_xt))
+        q[: self.nP] = WP[aP, bP] * np.where(aP == bP, 1.0, 2.0)
+        if self.nQ and WQ is not None:
+            aQ, bQ = _sym_index(self.n_r)
+            q[self.nP + int(self.structure.n) :] = WQ[aQ, bQ] * np.where(aQ == bQ, 1.0, 2.0)
+        return q
+
+    def _solve_logdet(
+        self, data: tuple[Any, ...], c: float, t0: float, options: dict[str, Any], steps: int
+    ) -> Any:
+        """``min log det P [+ log det Q]`` (the largest ellipsoid) by majorisation-minimisation, as
+        :meth:`gym_nntrack.lmi.LMIProblem.solve`: ``log det`` is concave, so its tangent at the
+        current ``P_k`` (``tr(P_k^-1 P)`` up to a constant) majorises it, and each step solves the
+        weighted-trace SDP ``min tr(P_k^-1 P) [+ tr(Q_k^-1 Q)]`` on the fast path, from ``W = I``;
+        up to ``steps`` steps, stopping when ``log det`` improves by less than 1e-4. The best
+        point is returned, with ``mm_steps`` and the summed iterations and times."""
+        nxt = int(self.structure.n_xt)
+        WP: FloatArray = np.eye(nxt)
+        WQ: FloatArray | None = np.eye(self.n_r) if self.nQ else None
+        best: tuple[str, FloatArray, dict[str, Any], FloatArray] | None = None
+        best_ld = np.inf
+        total = {"solve_time_s": 0.0, "iterations": 0}
+        first: tuple[str, FloatArray | None, dict[str, Any]] | None = None
+        k = 0
+        for k in range(1, steps + 1):
+            q = self._matrix_weights(WP, WQ)
+            status, x, info = self._solve_lowrank(*data, 1.0, 1.0, options, weights=q)
+            total["solve_time_s"] += info["solve_time_s"]
+            total["iterations"] += info["iterations"]
+            first = first or (status, x, info)
+            if status != "optimal" or x is None:
+                break
+            P = unpack_symmetric(x, slice(0, self.nP), nxt)
+            Q = unpack_symmetric(x, slice(self.nP + int(self.structure.n), self.n_vars), self.n_r)
+            ld = _logdet_pd(P) + (_logdet_pd(Q) if self.nQ else 0.0)
+            improved = best_ld - ld
+            if ld < best_ld:
+                best, best_ld = (status, x, info, q), ld
+            if k > 1 and improved < 1e-4:
+                break
+            WP = _sym_inv(P)
+            WQ = _sym_inv(Q) if self.nQ else None
+        if best is None:
+            assert first is not None
+            status, x, info = first
+            info.update(total, name=self.backend, scale=c, mm_steps=k)
+            return self._solution(status, x, c, info, t0, 1.0, 1.0)
+        status, x, info, q = best
+        info = dict(info, **total, name=self.backend, scale=c, mm_steps=k, status=status)
+        sol = self._solution(status, x, c, info, t0, 1.0, 1.0)
+        sol.value = float(q @ x[: self.n_vars])
+        return sol
 
     def _margin_rule(self, a: FloatArray, b: FloatArray) -> Callable[[FloatArray], float]:
         """``y -> `` the floating-point error bound of the check of the main LMI at ``y``.
@@ -693,3 +760,13 @@ class StructureSDP:
         Q = unpack_symmetric(x, slice(self.nP + n, self.n_vars), self.n_r) / c if self.nQ else None
         value = float(self._weights(w_p, w_q, self.n_vars) @ x[: self.n_vars])
         return LMISolution(status, P, Q, lam, value, info)
+
+
+def _sym_inv(M: FloatArray) -> FloatArray:
+    inv = np.linalg.inv(0.5 * (M + M.T))
+    return 0.5 * (inv + inv.T)
+
+
+def _logdet_pd(M: FloatArray) -> float:
+    sign, val = np.linalg.slogdet(M)
+    return float(val) if sign > 0 else np.inf
