@@ -48,23 +48,18 @@ Modules
 ``conic`` (Clarabel), ``factored`` (evaluation helpers shared by the interior-point methods),
 ``primal_dual`` and ``barrier`` (the interior-point methods), ``farkas`` (candidate dual
 certificates of infeasibility), ``_threads`` (BLAS limits): none imports the certification
-modules. ``structure`` holds the paper-specific part (the LMIs of Thm 1/2/3 in factored form
-and :class:`StructureSDP`, certify's backends).
+modules. ``paper_lmi`` (the LMIs of Thm 1/2/3 in factored form) and ``structure``
+(:class:`StructureSDP`, certify's backends) hold the paper-specific part.
 """
 
 from gym_nntrack.sdp._threads import BLAS_THREADS, blas_limited
 from gym_nntrack.sdp.barrier import solve_lowrank
 from gym_nntrack.sdp.conic import solve_clarabel, svec_upper_colmajor
 from gym_nntrack.sdp.farkas import farkas_dual
+from gym_nntrack.sdp.paper_lmi import _factored_problem, lmi_problem_from_structure, lmi_problem_thm2
 from gym_nntrack.sdp.primal_dual import solve_primal_dual
 from gym_nntrack.sdp.problem import LMIBlock, LMIProblem, SDPResult, unpack_symmetric
-from gym_nntrack.sdp.structure import (
-    STRUCTURE_BACKENDS,
-    StructureSDP,
-    _factored_problem,
-    lmi_problem_from_structure,
-    lmi_problem_thm2,
-)
+from gym_nntrack.sdp.structure import STRUCTURE_BACKENDS, StructureSDP
 
 __all__ = [
     "LMIBlock",
