@@ -202,7 +202,7 @@ def bench_one(g: Generated, args: argparse.Namespace, rows: list[Row], gains: li
         rows.append(row)
         note = "" if row.reference in (None, cert.status) else f"  REFERENCE: {row.reference}"
         if row.ref_time_s is not None:
-            note += f"  (reference {row.ref_time_s:.3f} s"
+            note += f"  (reference {row.ref_time_s:.3f} s, attempt {ref.solver.get('attempt')}"
             note += "" if row.trace_rel is None else f", trace P rel. diff {row.trace_rel:+.1e}"
             note += ")"
         print(
