@@ -33,7 +33,7 @@ import numpy as np
 
 from gym_nntrack import Network, certify
 
-certify_mod = importlib.import_module("gym_nntrack.certify")
+certify_mod = importlib.import_module("gym_nntrack.certify.backends")
 ROOT = Path(__file__).resolve().parents[1]
 AUTHORS = ROOT / "tests" / "data" / "authors_2x5_tanh_biasfree.npz"
 
@@ -57,7 +57,7 @@ def cases() -> list[tuple[str, Network, dict[str, Any]]]:
         ),
     ]
     try:
-        from gym_nntrack.network import default_network
+        from gym_nntrack.model.network import default_network
 
         dn = default_network()
         out += [

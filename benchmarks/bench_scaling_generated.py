@@ -53,7 +53,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from generated import FAMILIES, Generated, generate  # noqa: E402
 
-from gym_nntrack import bounds, certify  # noqa: E402
+from gym_nntrack import certify  # noqa: E402
+from gym_nntrack.certify import sectors as bounds  # noqa: E402
 
 D_START = 0.05
 D_MIN, D_MAX = 1e-3, 2.0

@@ -5,7 +5,7 @@ with numpy only (no torch, a few milliseconds), so the benchmark sees networks n
 constant on. Families:
 
 * ``lqr-pendulum`` -- imitation of a discrete LQR with integral action of the pendulum
-  (:func:`gym_nntrack.loop.integral_lqr`, state weights drawn per seed): random tanh hidden
+  (:func:`gym_nntrack.model.loop.integral_lqr`, state weights drawn per seed): random tanh hidden
   layers (input scale, biases and depth-wise gains drawn per seed), the output layer fitted by
   ridge regression to ``-Kx x`` on ``x ~ U(-0.5, 0.5)^2``; the loop uses the LQR's ``k_xi``.
   Biased random features put the steady state ``v*`` off the centre of its boxes, the case
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gym_nntrack import Network, Plant, input_maps, pendulum
-from gym_nntrack.loop import integral_lqr
+from gym_nntrack.model.loop import integral_lqr
 
 FAMILIES = ("lqr-pendulum", "lqr-cart", "random-tanh", "random-relu")
 N_SAMPLES = 2048

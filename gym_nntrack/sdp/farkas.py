@@ -54,7 +54,7 @@ def farkas_dual(
     Runs :func:`solve_primal_dual` on the feasibility problem (objective dropped, no multiplier
     penalty); when it detects infeasibility, returns the normalised dual iterate per block
     (interior, so strictly positive definite) and the run's info, else ``None``. A candidate
-    only: the caller checks it independently (:func:`gym_nntrack.lmi.farkas_check`).
+    only: the caller checks it independently (:func:`gym_nntrack.certify.lmi.farkas_check`).
     """
     feas = dataclasses.replace(problem, c=np.zeros_like(problem.c))
     res = solve_primal_dual(

@@ -103,7 +103,7 @@ def lmi_problem_thm2(
 
 
 def _standard_structure(s: Any) -> Any:
-    """``s`` if it has ``E = [I, 0]`` and ``Rw = [0, I]`` (as :func:`gym_nntrack.lmi.lmi_structure`
+    """``s`` if it has ``E = [I, 0]`` and ``Rw = [0, I]`` (as :func:`gym_nntrack.certify.lmi.lmi_structure`
     builds them), which the factored and the direct forms assume; else ValueError."""
     nxt, n = int(s.n_xt), int(s.n)
     E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
@@ -124,10 +124,10 @@ def lmi_problem_from_structure(
     q_weight: float = 1.0,
     q_min: float | None = None,
 ) -> LMIProblem:
-    """:func:`lmi_problem_thm2` for a :class:`gym_nntrack.lmi.LMIStructure` (Thm 1/2/3).
+    """:func:`lmi_problem_thm2` for a :class:`gym_nntrack.certify.lmi.LMIStructure` (Thm 1/2/3).
 
     Uses its ``G = [At, Bt N_l]``, ``Rv = [N0, N_{1:l-1}]`` and region rows ``H``; requires
-    ``E = [I, 0]`` and ``Rw = [0, I]`` (as :func:`gym_nntrack.lmi.lmi_structure` builds them).
+    ``E = [I, 0]`` and ``Rw = [0, I]`` (as :func:`gym_nntrack.certify.lmi.lmi_structure` builds them).
     ``q_min`` (Thm 3): ``Q - q_min I >= 0`` instead of ``Q - eps I >= 0``.
     """
     s = _standard_structure(structure)

@@ -54,20 +54,22 @@ class _ConicForm:
 
 
 class StructureSDP:
-    """The SDP of Thm 1/2/3 for one :class:`gym_nntrack.lmi.LMIStructure`, without cvxpy.
+    """The SDP of Thm 1/2/3 for one :class:`gym_nntrack.certify.lmi.LMIStructure`, without cvxpy.
 
-    The same problem as :class:`gym_nntrack.lmi.LMIProblem` (docs/design.md section 3; variables
-    ``P``, ``Lambda`` (, ``Q``), main LMI ``<= -eps I``, ``P >= eps I`` (Thm 1: ``>= I``),
-    ``Q >= q_min I``, region blocks ``[[d_j^2 / c, h_j], [h_j', blkdiag(P, Q)]] >= 0`` in the
-    scaled variables ``c (P, Q, Lambda)``, ``c = min(d)^2``), with the same :meth:`solve`
-    signature and :class:`gym_nntrack.lmi.LMISolution` result, and two backends:
+    The same problem as :class:`gym_nntrack.certify.backends.cvxpy.CvxpyProblem` (docs/design.md
+    section 3; variables ``P``, ``Lambda`` (, ``Q``), main LMI ``<= -eps I``, ``P >= eps I``
+    (Thm 1: ``>= I``), ``Q >= q_min I``, region blocks
+    ``[[d_j^2 / c, h_j], [h_j', blkdiag(P, Q)]] >= 0`` in the scaled variables
+    ``c (P, Q, Lambda)``, ``c = min(d)^2``), with the same :meth:`solve` signature and
+    :class:`gym_nntrack.certify.lmi.LMISolution` result, and two backends:
 
     * ``"clarabel"``: the conic form ``b - A x in K`` is assembled **once** (at construction)
       with a fixed sparsity pattern; a solve writes only the numbers that change -- the
       multiplier columns (linear in ``alpha beta`` and ``alpha + beta``), the margins and
       ``d^2`` in ``b``, the objective -- and calls Clarabel (:func:`_run_clarabel`). The
       re-centring problem (maximise an extra margin ``t`` with the objective capped, as
-      :meth:`gym_nntrack.lmi.LMIProblem._recentred`) is a second form, built on first use.
+      :meth:`gym_nntrack.certify.backends.cvxpy.CvxpyProblem._recentred`) is a second form,
+      built on first use.
     * ``"lowrank"``: :func:`solve_lowrank` on :func:`lmi_problem_from_structure` (factored
       data; its basis depends on the sectors, so the block list is rebuilt per solve). Its
       status is ``"optimal"`` only when it converged to its tolerances; it takes no
@@ -79,7 +81,7 @@ class StructureSDP:
 
     Parameters
     ----------
-    structure : gym_nntrack.lmi.LMIStructure
+    structure : gym_nntrack.certify.lmi.LMIStructure
     backend : {"clarabel", "lowrank"}
     """
 
@@ -277,7 +279,7 @@ class StructureSDP:
     ) -> Any:
         """Set the numbers and solve; never raises on solver failure (the status says it).
 
-        Arguments as :meth:`gym_nntrack.lmi.LMIProblem.solve` (objectives ``"trace"`` and
+        Arguments as :meth:`gym_nntrack.certify.backends.cvxpy.CvxpyProblem.solve` (objectives ``"trace"`` and
         ``"range"``, and ``"logdet"`` on the ``"lowrank"`` backend: :meth:`_solve_logdet`);
         ``options`` are Clarabel settings or :func:`solve_lowrank` keywords.
         """
@@ -437,12 +439,12 @@ class StructureSDP:
     def _solve_logdet(
         self, data: tuple[Any, ...], c: float, t0: float, options: dict[str, Any], steps: int
     ) -> Any:
-        """``min log det P [+ log det Q]`` (the largest ellipsoid) by majorisation-minimisation, as
-        :meth:`gym_nntrack.lmi.LMIProblem.solve`: ``log det`` is concave, so its tangent at the
-        current ``P_k`` (``tr(P_k^-1 P)`` up to a constant) majorises it, and each step solves the
-        weighted-trace SDP ``min tr(P_k^-1 P) [+ tr(Q_k^-1 Q)]`` on the fast path, from ``W = I``;
-        up to ``steps`` steps, stopping when ``log det`` improves by less than 1e-4. The best
-        point is returned, with ``mm_steps`` and the summed iterations and times."""
+        """``min log det P [+ log det Q]`` (the largest ellipsoid) by majorisation-minimisation,
+        as :meth:`gym_nntrack.certify.backends.cvxpy.CvxpyProblem.solve`: ``log det`` is concave,
+        so its tangent at the current ``P_k`` (``tr(P_k^-1 P)`` up to a constant) majorises it, and
+        each step solves the weighted-trace SDP ``min tr(P_k^-1 P) [+ tr(Q_k^-1 Q)]`` on the fast
+        path, from ``W = I``; up to ``steps`` steps, stopping when ``log det`` improves by less
+        than 1e-4. The best point is returned, with ``mm_steps`` and the summed iterations and times."""
         nxt = int(self.structure.n_xt)
         WP: FloatArray = np.eye(nxt)
         WQ: FloatArray | None = np.eye(self.n_r) if self.nQ else None
@@ -484,12 +486,12 @@ class StructureSDP:
         """``y -> `` the floating-point error bound of the check of the main LMI at ``y``.
 
         :meth:`gym_nntrack.certificate.Certificate.verify` accepts the main LMI when its largest
-        eigenvalue plus :func:`gym_nntrack.lmi.main_lmi_error_bound` is below zero. Both are
+        eigenvalue plus :func:`gym_nntrack.certify.lmi.main_lmi_error_bound` is below zero. Both are
         homogeneous of degree one in ``(P, Lambda)``, so the bound at the solver's (scaled)
         variables is the margin the scaled main LMI needs; :func:`solve_primal_dual` raises the
         margin above it before converging. The check itself is unchanged.
         """
-        from gym_nntrack.lmi import main_lmi_error_bound
+        from gym_nntrack.certify.lmi import main_lmi_error_bound
 
         s = self.structure
         nxt, n, nP = int(s.n_xt), int(s.n), self.nP
@@ -510,7 +512,7 @@ class StructureSDP:
         w_p: float,
         w_q: float,
     ) -> Any:
-        from gym_nntrack.lmi import LMISolution
+        from gym_nntrack.certify.lmi import LMISolution
 
         info["wall_time_s"] = time.perf_counter() - t0
         ok = status in ("optimal", "optimal_inaccurate") and x is not None
