@@ -325,3 +325,44 @@ def test_cvxpy_problem_uses_the_one_main_lmi_assembly() -> None:
     prob.ab.value, prob.apb.value = a * b, a + b
     np.testing.assert_allclose(prob._F.value, main_lmi(s, P, lam, a, b), rtol=1e-12, atol=1e-12)
     assert not np.allclose(main_lmi(s, P, lam, a, b), main_lmi(s, P, lam, a, b + 0.1))  # sectors matter
+
+
+@pytest.mark.parametrize(("seed", "d"), [(1, 0.3), (3, 0.05), (5, 0.1), (2, 2.0)])
+def test_lowrank_and_clarabel_certify_generated_networks_alike(seed: int, d: float) -> None:
+    """End to end on seeded random tanh networks (tests/test_sdp.random_tanh_net, 2x6): the low-rank
+    path and the direct Clarabel assembly give the same status, the same trace P (1e-4) when both
+    certify at their first attempt (a later Clarabel attempt is a re-centred point, up to 1e-3 above
+    the optimum), and an ``infeasible`` of either carries a dual certificate that re-verifies."""
+    from test_sdp import random_tanh_net
+
+    net, loop = random_tanh_net(seed, (6, 6))
+    kw = dict(theorem="local", d=d, reference=0.0, k_xi=loop.k_xi)
+    low = certify(net, **kw, solver="lowrank")
+    ref = certify(net, **kw, solver="clarabel")
+    assert low.status == ref.status, (low.reason, ref.reason)
+    if low.certified:
+        assert low.solver["attempt"] == 1 and low.solver["iterations"] <= 60
+        if ref.solver["attempt"] == 1:
+            assert low.trace_P == pytest.approx(ref.trace_P, rel=1e-4)
+        assert low.trace_P <= ref.trace_P * (1 + 1e-4)
+    if low.status == "infeasible":
+        assert low.verify_infeasibility()["farkas_value"] < 0
+        assert ref.verify_infeasibility()["farkas_value"] < 0
+    assert low.status in ("certified", "infeasible")
+
+
+def test_logdet_runs_on_the_fast_path_above_the_clarabel_size() -> None:
+    """2x16 benchmark net (35 rows): objective="logdet" with the default solver is the lowrank
+    majorisation-minimisation (no cvxpy), certified, and reaches the cvxpy problem's log det P
+    (the two stop on the same 1e-4 improvement rule, so within a few 1e-3) with a larger
+    ellipsoid than the trace-optimal certificate's."""
+    net, meta = _bench_net("2x16")
+    kw = dict(theorem="local", d=meta["d"], k_xi=meta["k_xi"])
+    fast = certify(net, **kw, objective="logdet")
+    assert fast.certified, fast.reason
+    assert fast.solver["backend"] == "lowrank" and fast.solver["mm_steps"] >= 2
+    ref = certify(net, **kw, objective="logdet", solver="cvxpy")
+    assert ref.certified
+    assert abs(fast.log_det_P - ref.log_det_P) <= 1e-2
+    trace = certify(net, **kw)
+    assert fast.log_det_P < trace.log_det_P - 1e-3

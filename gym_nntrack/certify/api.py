@@ -15,8 +15,9 @@ The flow (docs/design.md section 3), one module per step:
 
 Backends (``solver=``): ``"auto"`` (default: ``"clarabel"`` up to :data:`AUTO_LOWRANK_ABOVE`
 LMI rows, ``"lowrank"`` above), ``"clarabel"``, ``"cvxpy"`` and ``"lowrank"``
-(:mod:`gym_nntrack.certify.backends`); ``objective="logdet"`` always uses the cvxpy problem's
-majorisation-minimisation. BLAS runs single-threaded inside (:func:`gym_nntrack.sdp.blas_limited`).
+(:mod:`gym_nntrack.certify.backends`); ``objective="logdet"`` uses the cvxpy problem's
+majorisation-minimisation, except on ``"lowrank"`` (its own, on the factored data). BLAS runs
+single-threaded inside (:func:`gym_nntrack.sdp.blas_limited`).
 """
 
 from __future__ import annotations
@@ -289,11 +290,12 @@ def _certify(network: Network, theorem: Theorem, opts: CertifyOptions) -> Certif
 
 def _backend(opts: CertifyOptions, n_rows: int) -> tuple[Backend, str]:
     """The backend of ``opts.solver`` (``"auto"``: by the main LMI's ``n_rows``) and its label;
-    ``objective="logdet"`` runs on the cvxpy problem whatever the choice (the label says so)."""
+    ``objective="logdet"`` runs on the cvxpy problem unless the choice is cvxpy or lowrank
+    (the fast path's own majorisation-minimisation; the label says so)."""
     name = opts.solver
     if name == "auto":
         name = DEFAULT_SOLVER if n_rows <= AUTO_LOWRANK_ABOVE else "lowrank"
-    if opts.objective == "logdet" and name != "cvxpy":
+    if opts.objective == "logdet" and name not in ("cvxpy", "lowrank"):
         backend = get_backend("cvxpy")
         return backend, f"{backend.label} (logdet routed from {name})"
     backend = get_backend(name)
