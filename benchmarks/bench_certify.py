@@ -3,9 +3,9 @@
 Measures ``gym_nntrack.certify`` (steady state, sectors, solve, independent verification) with
 each ``solver=`` in the same run, interleaved:
 
-* ``cvxpy``    -- :class:`gym_nntrack.certify.lmi.LMIProblem` compiled by cvxpy, solved by Clarabel (the
-  baseline of the ratio columns);
-* ``clarabel`` -- :class:`gym_nntrack.sdp.StructureSDP`, Clarabel's conic form assembled directly
+* ``cvxpy``    -- :class:`~gym_nntrack.certify.backends.cvxpy.CvxpyProblem` compiled by cvxpy, solved by
+  Clarabel (the baseline of the ratio columns);
+* ``clarabel`` -- :class:`~gym_nntrack.certify.backends.structure.StructureSDP`, conic form built directly
   (chosen by ``solver="auto"``, the default, up to ``AUTO_LOWRANK_ABOVE`` LMI rows);
 * ``lowrank``  -- the factored barrier method :func:`gym_nntrack.sdp.solve_lowrank`.
 

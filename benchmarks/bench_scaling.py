@@ -12,8 +12,8 @@ network's cached d) and each method, one fresh subprocess measures (best of ``--
 * verification: max eigenvalue of the assembled main LMI (< 0), min eigenvalue of P (> 0), the
   largest region ratio ``h_j P^-1 h_j' / d_j^2`` (<= 1).
 
-Methods: ``cvxpy+clarabel`` (gym_nntrack.certify.lmi.LMIProblem, the straightforward formulation),
-``cvxpy+cvxopt`` (same problem, CVXOPT, if installed), ``clarabel`` (gym_nntrack.sdp direct
+Methods: ``cvxpy+clarabel`` (gym_nntrack.certify.backends.cvxpy.CvxpyProblem, the plain formulation),
+``cvxpy+cvxopt`` (same problem, CVXOPT, if installed), ``clarabel`` (StructureSDP's direct
 conic assembly), ``lowrank`` (``gym_nntrack.sdp.solve_lowrank`` with its default, the
 primal-dual NT predictor-corrector method on the factored data, ``solve_primal_dual``) and
 ``lowrank-barrier`` (the same function's primal barrier method, 500 Newton steps), and

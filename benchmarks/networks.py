@@ -28,15 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
+from gym_nntrack.certify.backends.factored_lmi import lmi_problem_from_structure
 from gym_nntrack.certify.lmi import LMIStructure, lmi_structure, main_lmi, region_slack
 from gym_nntrack.certify.sectors import chord_sectors
 from gym_nntrack.model.loop import integral_lqr
-from gym_nntrack.sdp import (
-    LMIProblem,
-    lmi_problem_from_structure,
-    solve_lowrank,
-    unpack_symmetric,
-)
+from gym_nntrack.sdp import LMIProblem, solve_lowrank, unpack_symmetric
 
 DATA = Path(__file__).resolve().parent / "data"
 SIZES: dict[str, tuple[int, ...]] = {

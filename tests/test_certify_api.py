@@ -20,9 +20,9 @@ from _certify_nets import (
 from gym_nntrack import Network, Plant, certify, input_maps, pendulum
 from gym_nntrack.certify.backends import problem
 from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
+from gym_nntrack.certify.backends.structure import StructureSDP
 from gym_nntrack.certify.certificate import CertificateError
 from gym_nntrack.certify.lmi import LMISolution
-from gym_nntrack.sdp import StructureSDP
 
 verify_module = importlib.import_module("gym_nntrack.certify.verify")
 

@@ -15,10 +15,10 @@ from _certify_nets import coupled_pendulums, lqr_gains, saturated_net, small_gai
 from gym_nntrack import Network, certify, pendulum
 from gym_nntrack.certify.backends import problem
 from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
+from gym_nntrack.certify.backends.structure import StructureSDP
 from gym_nntrack.certify.lmi import LMISolution, lmi_structure
 from gym_nntrack.cli import main
 from gym_nntrack.model.plant import Plant
-from gym_nntrack.sdp import StructureSDP
 
 certify_mod = importlib.import_module("gym_nntrack.certify")
 AUTHORS = Path(__file__).parent / "data" / "authors_2x5_tanh_biasfree.npz"
@@ -244,10 +244,11 @@ def test_lowrank_margin_follows_the_check_error_bound_in_one_attempt() -> None:
 
 
 def test_primal_dual_margin_rule_raises_only_the_main_block_of_a_copy() -> None:
+    from gym_nntrack.certify.backends.factored_lmi import lmi_problem_from_structure
     from gym_nntrack.certify.lmi import lmi_structure
     from gym_nntrack.certify.sectors import chord_sectors
     from gym_nntrack.model.loop import TrackingLoop
-    from gym_nntrack.sdp import lmi_problem_from_structure, solve_primal_dual
+    from gym_nntrack.sdp import solve_primal_dual
 
     net, meta = _bench_net("2x5")
     loop = TrackingLoop(pendulum(), meta["k_xi"])

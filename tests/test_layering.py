@@ -8,10 +8,12 @@ for torch; ``agents`` sits above ``gym_nntrack``, never below it.)
 
 from __future__ import annotations
 
+import ast
 import json
 import pkgutil
 import subprocess
 import sys
+from pathlib import Path
 
 import gym_nntrack
 
@@ -62,3 +64,25 @@ def test_the_probe_detects_a_forbidden_import() -> None:
     """The probe itself: a module that imports ``agents`` is reported (so the test can fail)."""
     found = _probe(["gym_nntrack", "agents.default_network"])
     assert found == {"agents.default_network": ["agents"]}
+
+
+def _imported_modules(path: Path) -> set[str]:
+    """Every module an ``import`` statement of ``path`` names, lazy imports inside functions too."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.add(node.module)
+    return out
+
+
+def test_the_generic_solver_imports_no_certification_module() -> None:
+    """``gym_nntrack.sdp`` is the generic solver: the certification modules build on it, not the reverse."""
+    sdp_dir = Path(gym_nntrack.__file__).parent / "sdp"
+    files = sorted(sdp_dir.glob("*.py"))
+    assert len(files) >= 5
+    upward = ("gym_nntrack.certify", "gym_nntrack.governor", "gym_nntrack.envs", "gym_nntrack.cli")
+    bad = {f.name: sorted(m for m in _imported_modules(f) if m.startswith(upward)) for f in files}
+    assert {k: v for k, v in bad.items() if v} == {}

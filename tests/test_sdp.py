@@ -13,13 +13,12 @@ from hypothesis import strategies as st
 
 from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
 from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
+from gym_nntrack.certify.backends.factored_lmi import lmi_problem_from_structure, lmi_problem_thm2
 from gym_nntrack.certify.lmi import lmi_structure, main_lmi, region_slack
 from gym_nntrack.certify.sectors import chord_sectors
 from gym_nntrack.sdp import (
     LMIBlock,
     LMIProblem,
-    lmi_problem_from_structure,
-    lmi_problem_thm2,
     solve_clarabel,
     solve_lowrank,
     solve_primal_dual,

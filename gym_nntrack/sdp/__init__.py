@@ -48,18 +48,17 @@ Modules
 ``conic`` (Clarabel), ``factored`` (evaluation helpers shared by the interior-point methods),
 ``primal_dual`` and ``barrier`` (the interior-point methods), ``farkas`` (candidate dual
 certificates of infeasibility), ``_threads`` (BLAS limits): none imports the certification
-modules. ``paper_lmi`` (the LMIs of Thm 1/2/3 in factored form) and ``structure``
-(:class:`StructureSDP`, certify's backends) hold the paper-specific part.
+modules. The paper-specific part, the LMIs of Thm 1/2/3 in this factored form and
+:class:`StructureSDP`, is certify's (``gym_nntrack.certify.backends.factored_lmi`` and
+``.structure``).
 """
 
 from gym_nntrack.sdp._threads import BLAS_THREADS, blas_limited
 from gym_nntrack.sdp.barrier import solve_lowrank
 from gym_nntrack.sdp.conic import solve_clarabel, svec_upper_colmajor
 from gym_nntrack.sdp.farkas import farkas_dual
-from gym_nntrack.sdp.paper_lmi import _factored_problem, lmi_problem_from_structure, lmi_problem_thm2
 from gym_nntrack.sdp.primal_dual import solve_primal_dual
 from gym_nntrack.sdp.problem import LMIBlock, LMIProblem, SDPResult, unpack_symmetric
-from gym_nntrack.sdp.structure import STRUCTURE_BACKENDS, StructureSDP
 
 __all__ = [
     "LMIBlock",
@@ -68,14 +67,9 @@ __all__ = [
     "solve_clarabel",
     "solve_lowrank",
     "solve_primal_dual",
-    "StructureSDP",
-    "STRUCTURE_BACKENDS",
-    "lmi_problem_thm2",
     "svec_upper_colmajor",
     "unpack_symmetric",
-    "lmi_problem_from_structure",
     "BLAS_THREADS",
     "blas_limited",
     "farkas_dual",
-    "_factored_problem",
 ]

@@ -14,7 +14,7 @@ __all__ = ["Problem", "Backend"]
 
 class Problem(Protocol):
     """A compiled SDP of Thm 1/2/3 (:class:`~gym_nntrack.certify.backends.cvxpy.CvxpyProblem`,
-    :class:`gym_nntrack.sdp.StructureSDP`)."""
+    :class:`gym_nntrack.certify.backends.structure.StructureSDP`)."""
 
     structure: LMIStructure
     build_time_s: float

@@ -1,6 +1,6 @@
 """The ``"clarabel"`` backend: the conic form of the LMIs assembled once, solved by Clarabel.
 
-The assembly is :class:`gym_nntrack.sdp.StructureSDP` (no cvxpy): a solve writes only the
+The assembly is :class:`~.structure.StructureSDP` (no cvxpy): a solve writes only the
 numbers that change and calls Clarabel; the default backend for every network of the paper's
 size (:data:`gym_nntrack.certify.api.AUTO_LOWRANK_ABOVE`).
 """
@@ -26,7 +26,7 @@ CLARABEL_TOLERANCES: Mapping[str, float] = {"tol_feas": 1e-7, "tol_gap_abs": 1e-
 
 def build(structure: LMIStructure) -> Problem:
     """-- the call into :mod:`gym_nntrack.sdp` (Clarabel backend) --"""
-    from gym_nntrack.sdp import StructureSDP
+    from gym_nntrack.certify.backends.structure import StructureSDP
 
     return StructureSDP(structure, "clarabel")
 

@@ -23,7 +23,7 @@ __all__ = ["BACKEND", "farkas_dual_blocks"]
 
 def build(structure: LMIStructure) -> Problem:
     """-- the call into :mod:`gym_nntrack.sdp` (lowrank backend) --"""
-    from gym_nntrack.sdp import StructureSDP
+    from gym_nntrack.certify.backends.structure import StructureSDP
 
     return StructureSDP(structure, "lowrank")
 
@@ -50,7 +50,8 @@ def farkas_dual_blocks(
     blocks (None for Thm 1) and the run's info; None when the primal-dual method finds no ray.
     A candidate only (:func:`gym_nntrack.certify.verify.farkas_evidence` checks it).
     """
-    from gym_nntrack.sdp import _factored_problem, farkas_dual
+    from gym_nntrack.certify.backends.factored_lmi import _factored_problem
+    from gym_nntrack.sdp import farkas_dual
 
     pb = _factored_problem(structure.G, structure.Rv, alpha, beta, rows, d, eps, p_min, 1.0, 1.0)
     found = farkas_dual(pb)

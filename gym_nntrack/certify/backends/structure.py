@@ -12,10 +12,10 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
+from gym_nntrack.certify.backends.factored_lmi import _standard_structure, lmi_problem_from_structure
 from gym_nntrack.sdp._threads import blas_limited
 from gym_nntrack.sdp.barrier import solve_lowrank
 from gym_nntrack.sdp.conic import _run_clarabel, svec_upper_colmajor
-from gym_nntrack.sdp.paper_lmi import _standard_structure, lmi_problem_from_structure
 from gym_nntrack.sdp.problem import FloatArray, IntArray, _sym_index, unpack_symmetric
 
 # -------------------------------------- the parametrised SDP of Thm 1/2/3 (certify's backends)
