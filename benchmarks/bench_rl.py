@@ -23,11 +23,12 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
 EVAL_SEED = 10_000
-BUDGET = {"ppo": 200_000, "sac": 50_000, "td3": 50_000}
+#: the shipped files' n_timesteps (the targets: PPO within 300k, SAC within 50k steps)
+BUDGET = {"ppo": 200_000, "sac": 10_000, "td3": 10_000}
 MARKS = {
     "ppo": (50_000, 100_000, 150_000, 200_000),
-    "sac": (10_000, 20_000, 30_000, 40_000, 50_000),
-    "td3": (10_000, 20_000, 30_000, 40_000, 50_000),
+    "sac": (5_000, 10_000),
+    "td3": (5_000, 10_000),
 }
 
 
