@@ -6,7 +6,10 @@
 # and SAC files: a 1 s horizon), buffer 200000, a [64, 64] actor and [256, 256] critics.
 # privileged_critic: true -- the asymmetric actor-critic of sac.yml (critics see [x, r, xi],
 # the actor kappa(x, r)); without it these values gave 0 % converged after 30k steps (seed 0,
-# 20 evaluation episodes, return 88 of ~500); benchmarks/results_rl.md.
+# 20 evaluation episodes, return 88 of ~500). With it (benchmarks/results_rl.md, 5 seeds, 50
+# episodes): 2-44 % converged at 5k steps, 100 % at 10k in every seed (mean |offset| <= 9.1e-5,
+# return 497.9-498.6, MPC 498.1). n_timesteps 1e4: the budget that was measured (machine time),
+# not tuned; longer runs were not measured. No other value was changed or tried.
 gym_nntrack/PendulumTracking-v1: &tracking
   n_envs: 1
   n_timesteps: !!float 1e4
