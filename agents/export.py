@@ -22,7 +22,7 @@ the paper's NN form (section 2.1), so the certificate of Thm 1-3 covers the depl
   affine map is folded into ``W0``.
 
 The network input is the env observation; ``Hx``, ``Hr`` are set from the observation mode
-(:func:`gym_nntrack.loop.input_maps`): ``"state_reference"`` for ``[x, r]``,
+(:func:`gym_nntrack.model.loop.input_maps`): ``"state_reference"`` for ``[x, r]``,
 ``"output_error"`` for ``r - y``.
 """
 
@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 
 from agents.safe_load import algorithm_of, load_model_safely, load_vecnormalize_safely, read_model_zip
-from gym_nntrack.loop import InputMode, input_maps
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.model.loop import InputMode, input_maps
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant, pendulum
 
 __all__ = [
     "export_policy",

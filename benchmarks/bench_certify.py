@@ -3,7 +3,7 @@
 Measures ``gym_nntrack.certify`` (steady state, sectors, solve, independent verification) with
 each ``solver=`` in the same run, interleaved:
 
-* ``cvxpy``    -- :class:`gym_nntrack.lmi.LMIProblem` compiled by cvxpy, solved by Clarabel (the
+* ``cvxpy``    -- :class:`gym_nntrack.certify.lmi.LMIProblem` compiled by cvxpy, solved by Clarabel (the
   baseline of the ratio columns);
 * ``clarabel`` -- :class:`gym_nntrack.sdp.StructureSDP`, Clarabel's conic form assembled directly
   (chosen by ``solver="auto"``, the default, up to ``AUTO_LOWRANK_ABOVE`` LMI rows);
@@ -33,7 +33,7 @@ import numpy as np
 
 from gym_nntrack import Network, certify
 
-certify_mod = importlib.import_module("gym_nntrack.certify")
+certify_mod = importlib.import_module("gym_nntrack.certify.backends")
 ROOT = Path(__file__).resolve().parents[1]
 AUTHORS = ROOT / "tests" / "data" / "authors_2x5_tanh_biasfree.npz"
 
@@ -57,7 +57,7 @@ def cases() -> list[tuple[str, Network, dict[str, Any]]]:
         ),
     ]
     try:
-        from gym_nntrack.network import default_network
+        from gym_nntrack.model.network import default_network
 
         dn = default_network()
         out += [

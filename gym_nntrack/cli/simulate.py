@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     from gym_nntrack.cli import UsageError
-    from gym_nntrack.network import Network, default_network
+    from gym_nntrack.model.network import Network, default_network
 
     if args.steps < 1:
         raise UsageError("--steps must be positive")
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
             f"{env.observation_space.shape[0]}"
         )
     if args.certificate:
-        from gym_nntrack.certificate import Certificate
+        from gym_nntrack.certify.certificate import Certificate
         from gym_nntrack.governor import CertificateMismatchError, ReferenceGovernorWrapper
 
         cert = Certificate.load(args.certificate)
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        from gym_nntrack.plotting import plot_time_series
+        from gym_nntrack.paper.plotting import plot_time_series
 
         t = np.arange(1, len(ys) + 1) * 0.02
         axes = plot_time_series(t, ys, req, app, us)

@@ -16,8 +16,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
-from gym_nntrack.loop import TrackingLoop, input_maps
-from gym_nntrack.plant import Plant, as_plant, pendulum
+from gym_nntrack.model.loop import TrackingLoop, input_maps
+from gym_nntrack.model.plant import Plant, as_plant, pendulum
 
 __all__ = ["TrackingTask", "ObservationMode", "RewardKind", "X0Center", "REWARD_KINDS", "SETPOINT_CHUNK"]
 
@@ -72,7 +72,7 @@ class TrackingTask:
 
     Raises
     ------
-    gym_nntrack.loop.SingularSteadyStateError
+    gym_nntrack.model.loop.SingularSteadyStateError
         When the plant's steady-state matrix ``A_a`` is singular.
     ValueError
         On any malformed argument (shape, non-finite, sign, unknown observation mode).

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.envs.task import ObservationMode, RewardKind, TaskAttributes, TrackingTask, X0Center
-from gym_nntrack.plant import Plant
+from gym_nntrack.model.plant import Plant
 
 __all__ = ["LinearTrackingEnv"]
 
@@ -35,7 +35,7 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
 
         xt+ = At xt + Bt u~ + Br r,  At = [[A, B k_xi], [-C, I]], Bt = [[B], [0]], Br = [[0], [I]]
 
-    (``gym_nntrack.loop.TrackingLoop.step``). A controller that keeps the loop stable tracks any
+    (``gym_nntrack.model.loop.TrackingLoop.step``). A controller that keeps the loop stable tracks any
     constant reference without offset (the integrator removes it), which is what the paper's
     LMI certificates prove for an NN policy.
 
@@ -56,7 +56,7 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
     ## Observation Space
 
     Exactly the controller input ``w0 = Hx x + Hr r_applied`` (float32), with ``Hx, Hr`` on the
-    unwrapped env (``gym_nntrack.loop.input_maps``). The Box is unbounded, except where the
+    unwrapped env (``gym_nntrack.model.loop.input_maps``). The Box is unbounded, except where the
     termination bounds imply a bound: with finite ``state_bound`` and ``integrator_bound`` (v1),
     the ``x`` entries of the ``"state"`` observation lie within ``TrackingTask.state_reach()``
     (one step from the bounds with any clipped action; the terminal observation included).
@@ -245,6 +245,13 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
 
     def _reference(self, r: ArrayLike) -> FloatArray:
         """A validated copy of one reference ``(n_r,)`` (``TrackingLoop.reference`` plus no batch)."""
+        if (  # a finite float64 (n_r,) array (a governor's r_hat): the same checks, without array calls
+            type(r) is np.ndarray
+            and r.dtype == np.float64
+            and r.shape == (self._n_r,)
+            and all(map(isfinite, r.tolist()))
+        ):
+            return r.copy()
         arr = self.task.loop.reference(r)
         if arr.ndim != 1:
             raise ValueError(f"reference must have shape ({self.task.n_r},), got {arr.shape}")

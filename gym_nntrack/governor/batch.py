@@ -24,15 +24,6 @@ _EPS = float(np.finfo(np.float64).eps)
 _NEAR = np.arange(-4.0, 5.0)
 
 
-def _last_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
-    k = mask.shape[1]
-    return np.where(mask.any(1), k - 1 - np.argmax(mask[:, ::-1], axis=1), -1)
-
-
-def _first_true(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
-    return np.where(mask.any(1), np.argmax(mask, axis=1), mask.shape[1])
-
-
 def _piece_test(
     grid: FloatArray, lip: FloatArray, q: float, rn: float, e_a: FloatArray, e_b: FloatArray, cells: Any
 ) -> NDArray[np.bool_]:
@@ -82,6 +73,30 @@ def _cleared(
     return ok
 
 
+def _cleared_rows(
+    ft: Any,
+    xt: FloatArray,
+    xPx: FloatArray,
+    e: FloatArray,
+    simple: NDArray[np.bool_],
+    bad: NDArray[np.int64],
+    lo: NDArray[np.int64],
+    hi: NDArray[np.int64],
+    use: NDArray[np.bool_],
+) -> NDArray[np.bool_]:
+    """:func:`_cleared` for the rows in ``use``, run only where the first test leaves a cell of
+    ``lo..hi-1`` (``bad``: the running count of such cells per row)."""
+    m, K = bad.shape
+    rows = np.arange(m)
+    a = np.minimum(np.maximum(lo, 0), K - 1)
+    b = np.maximum(np.minimum(np.maximum(hi, 0), K - 1), a)
+    ok = np.ones(m, bool)
+    need = np.flatnonzero(use & (bad[rows, b] > bad[rows, a]))
+    if need.size:
+        ok[need] = _cleared(ft, xt[need], xPx[need], e[need], simple[need], lo[need], hi[need])
+    return ok
+
+
 def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
     """``(r_hat, found, level)`` for rows ``xt`` (m, n) whose requests ``r`` (m,) are not admissible."""
     tab = ft.table
@@ -98,21 +113,28 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     level = np.full(m, np.nan)
     found = np.zeros(m, bool)
     fail = ~feas.any(1)
+    rows = np.arange(m)
+    nl = np.searchsorted(g, rc, side="left")  # table points < rc
+    cr = np.searchsorted(g, rc, side="right") - 1  # the last table point <= rc
     # the clipped request itself, a table point admissible on the table: the range's ends
-    at = feas & (g[None] == rc[:, None])
-    exact = at.any(1) & ~fail
-    il = _last_true(feas & (g[None] < rc[:, None]))
-    ir = _first_true(feas & (g[None] > rc[:, None]))
-    nl = np.count_nonzero(g[None] < rc[:, None], axis=1)
-    cr = np.count_nonzero(g[None] <= rc[:, None], axis=1) - 1
+    at = np.minimum(nl, K - 1)
+    exact = (g[at] == rc) & feas[rows, at] & ~fail
+    # nearest admissible table point left of rc (index < nl) and right of it (index > cr)
+    idx = np.arange(K)
+    last = np.maximum.accumulate(np.where(feas, idx, -1), axis=1)
+    il = np.where(nl > 0, last[rows, np.maximum(nl - 1, 0)], -1)
+    first = np.minimum.accumulate(np.where(feas, idx, K)[:, ::-1], axis=1)[:, ::-1]
+    ir = np.where(cr + 1 < K, first[rows, np.minimum(cr + 1, K - 1)], K)
     d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
     d_r = np.where(ir < K, g[np.minimum(ir, K - 1)] - r, np.inf)
     b_l = np.where(il >= 0, np.minimum(g[np.minimum(il + 1, K - 1)], rc), np.nan)
     b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
     use_l = ~exact & ~fail & (il >= 0) & (r - b_l < d_r)
     use_r = ~exact & ~fail & (ir < K) & (b_r - r < d_l)
-    fail |= use_l & ~_cleared(ft, xt, xPx, e, simple, il + 2, nl)
-    fail |= use_r & ~_cleared(ft, xt, xPx, e, simple, np.maximum(cr, 0), ir - 2)
+    bad = np.zeros((m, K), np.int64)  # bad[:, k]: cells < k the first test leaves
+    np.cumsum(~simple, axis=1, out=bad[:, 1:])
+    fail |= use_l & ~_cleared_rows(ft, xt, xPx, e, simple, bad, il + 2, nl, use_l)
+    fail |= use_r & ~_cleared_rows(ft, xt, xPx, e, simple, bad, np.maximum(cr, 0), ir - 2, use_r)
     use_l &= ~fail
     use_r &= ~fail
     # brackets: (row, coarse cell, direction +1: r right of the admissible end)
@@ -120,7 +142,8 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     br_cell = np.concatenate([il[use_l], ir[use_r] - 1])
     br_dir = np.concatenate([np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)])
     ex_rows = np.flatnonzero(exact)
-    rho_m, b_row, b_dir = _brackets_to_roots(ft, xt, r, rc, br_rows, br_cell, br_dir, target)
+    rho_m, b_row, b_dir, dropped = _brackets_to_roots(ft, xt, r, rc, br_rows, br_cell, br_dir, target)
+    fail[dropped] = True  # a bracket without a root: its side is undecided, so is the row
     # one level-function call: the exact end points and every bracket's first probes (the model
     # root -+ 4 u); the brackets these do not settle get the wide probe set in a second call
     from gym_nntrack.governor.hermite import _OFFSETS
@@ -156,19 +179,20 @@ def _brackets_to_roots(
     cell: NDArray[np.int64],
     direction: NDArray[np.int64],
     target: float,
-) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64]]:
+) -> tuple[FloatArray, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """Fine scan and model root per bracket; returns the model roots of the brackets it could
-    solve, their rows and directions."""
+    solve, their rows and directions, and the rows of the brackets it could not."""
     tab = ft.table
     F, phi = ft.F, ft.phi
     nb = rows.size
     if nb == 0:
-        return np.zeros(0), rows, direction
+        return np.zeros(0), rows, direction, rows
     # fine window: 2F + 1 points covering the bracket cell and its neighbour towards r
     start = np.where(direction > 0, cell * F, np.maximum(cell - 1, 0) * F)
     idx = np.minimum(start[:, None] + np.arange(2 * F + 1), phi.size - 1)  # (nb, 2F+1)
-    d = xt[rows][:, None, :] - ft.Sf[idx]
-    lev = ((d @ tab.P) * d).sum(-1) + ft.qf[idx]
+    # the expanded form of the table's level (only to locate the crossing fine cell)
+    xr = xt[rows]
+    lev = ft.Cf[idx] - np.einsum("pkn,pn->pk", ft.G2f[idx], xr) + ((xr @ tab.P) * xr).sum(1)[:, None]
     pos = phi[idx]
     rr = r[rows][:, None]
     side = np.where(direction[:, None] > 0, pos < rr, pos > rr)  # the admissible side of r
@@ -192,13 +216,13 @@ def _brackets_to_roots(
     good &= ~(at_r & ~inside)
     i = np.where(direction > 0, a_f, a_f - 1)
     good &= (i >= 0) & (i < phi.size - 1)
-    i = np.clip(i, 0, phi.size - 2)
+    i = np.minimum(np.maximum(i, 0), phi.size - 2)
     h = phi[i + 1] - phi[i]
     t_r = np.where(at_r, (r[rows] - phi[i]) / h, np.nan)
     t = _newton(ft, xt[rows], i, direction > 0, t_r, target, good)
     good &= np.isfinite(t)
     rho_m = phi[i] + np.where(good, t, 0.0) * h
-    return rho_m[good], rows[good], direction[good]
+    return rho_m[good], rows[good], direction[good], rows[~good]
 
 
 def _newton(
@@ -218,13 +242,26 @@ def _newton(
     c[:, 0] += ((d @ P) * d).sum(1) - target
     c[:, 1:4] -= 2.0 * pa
 
+    c0, c1, c2, c3, c4, c5, c6 = (np.ascontiguousarray(c[:, k]) for k in range(7))
+    d6, d5, d4, d3, d2 = 6.0 * c6, 5.0 * c5, 4.0 * c4, 3.0 * c3, 2.0 * c2
+
     def p(t: FloatArray) -> tuple[FloatArray, FloatArray]:
-        v = c[:, 6] * t + c[:, 5]
-        dv = 6.0 * c[:, 6] * t + 5.0 * c[:, 5]
-        for k in (4, 3, 2):
-            v = v * t + c[:, k]
-            dv = dv * t + k * c[:, k]
-        return (v * t + c[:, 1]) * t + c[:, 0], dv * t + c[:, 1]
+        v = c6 * t
+        v += c5
+        dv = d6 * t
+        dv += d5
+        for ck, dk in ((c4, d4), (c3, d3), (c2, d2)):
+            v *= t
+            v += ck
+            dv *= t
+            dv += dk
+        v *= t
+        v += c1
+        v *= t
+        v += c0
+        dv *= t
+        dv += c1
+        return v, dv
 
     h = ft.phi[i + 1] - ft.phi[i]
     tol = 0.25 * _EPS * ft.table.scale / h  # a quarter ulp of rho on the reference's scale

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from operator import mul, sub
 from typing import Any
 
 import numpy as np
@@ -29,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from gym_nntrack.governor.batch import project_batch
 from gym_nntrack.governor.level import LevelFunction
 from gym_nntrack.governor.scalar import ScalarTable
+from gym_nntrack.governor.step import StepProjector
 from gym_nntrack.governor.vector import project_vector
 
 __all__ = ["GovernorResult", "ReferenceGovernor"]
@@ -113,9 +115,13 @@ class ReferenceGovernor:
     no second implementation of the network.
 
     **Fast path.** The steady state ``xt*(r)`` of the last request is cached, so while the
-    request stays the same a step costs one small quadratic form. A request with level
-    ``<= 1 - 1e-9`` is applied as is; one in the boundary layer above is accepted when its
-    level is ``<= 1 - h``.
+    request stays the same a step costs one small quadratic form (Python floats). A request
+    with level ``<= 1 - 1e-9`` is applied as is; one in the boundary layer above is accepted
+    when its level is ``<= 1 - h``. A request out of reach (scalar references) goes to the lane
+    of :class:`~gym_nntrack.governor.step.StepProjector` (one state: :meth:`__call__`; many:
+    :meth:`batch`), then to the earlier fast paths of ``hermite`` / ``batch`` for what the lane
+    leaves, then to the general projection of ``scalar``; a request with
+    ``Q (r - r_nom)^2 > 1 + 1e-6`` cannot be admissible and skips its level.
 
     **Numerical safety.** A new reference is accepted only at a level ``<= 1 - h``, the
     head-room ``h = max(16 eps, 16 eps S)`` with ``S`` the size of the level's floating-point
@@ -161,6 +167,7 @@ class ReferenceGovernor:
         #: the certificate's level function (shared with Certificate.level)
         self.fn: LevelFunction = certificate._level_function
         self.table: ScalarTable | None = None
+        self.step: StepProjector | None = None
         #: rows the per-step fast path left to the general scalar projection (cumulative)
         self.general_rows = 0
         self._cache: tuple[Any, FloatArray, float] | None = None  # (r key, xt*(r), Q term)
@@ -175,8 +182,16 @@ class ReferenceGovernor:
         self._accept = self._target = np.inf
         if theorem != "global":
             self._setup_headroom()
+        self._P_rows = np.asarray(certificate.P, dtype=np.float64).tolist()
+        #: requests outside this interval have Q (r - r_nom)^2 > 1 + 1e-6 (n_r = 1, Thm 3)
+        self._far = (-np.inf, np.inf)
+        if theorem == "reference-set" and self.n_r == 1:
+            half = math.sqrt((1.0 + 1e-6) / float(certificate.Q[0, 0]))
+            self._far = (float(self._r_nom[0]) - half, float(self._r_nom[0]) + half)
         if theorem == "reference-set" and self.n_r == 1:
             self.table = ScalarTable(self, self.grid, self.max_refine)
+            #: the lean per-step projection of one state on the fine grid
+            self.step = StepProjector(self.table.fine)
 
     @property
     def unresolved_cells(self) -> int:
@@ -271,15 +286,39 @@ class ReferenceGovernor:
         return lev
 
     def _request_level(self, xt: FloatArray, r: FloatArray) -> float:
-        """Level of one request with ``xt*(r)`` and its Q term cached per request (Thm 3)."""
-        key = r.tobytes()
+        """Level of one request with ``xt*(r)`` and its Q term cached per request (Thm 3).
+
+        Python floats (no floating-point warnings for a non-finite ``xt``: the level is then
+        NaN or inf and the caller validates); only a screen far from the boundary (``<= 1 - 1e-9``)
+        trusts this arithmetic, the boundary layer is decided by the level function.
+        """
+        key = r.tolist()
         c = self._cache
         if c is None or c[0] != key:
-            star = self.fn.xt_star(r[None])[0]
-            d = r - self._r_nom
-            c = self._cache = (key, star, float(d @ self.fn.Q @ d))
-        e = xt - c[1]
-        return float(e @ self.fn.P @ e) + c[2]
+            with np.errstate(invalid="ignore", over="ignore"):
+                star = self.fn.xt_star(r[None])[0]
+                d = r - self._r_nom
+                c = self._cache = (key, star.tolist(), float(d @ self.fn.Q @ d))
+        e = list(map(sub, xt.tolist(), c[1]))
+        return sum([ei * sum(map(mul, row, e)) for ei, row in zip(e, self._P_rows, strict=True)]) + c[2]
+
+    def _xPx(self, xt: FloatArray) -> float:
+        """``xt' P xt`` in Python floats."""
+        x = xt.tolist()
+        return sum([xi * sum(map(mul, row, x)) for xi, row in zip(x, self._P_rows, strict=True)])
+
+    def _previous(self, previous: ArrayLike | None) -> FloatArray | None:
+        """The validated previous reference (the governor's own last answer passes at once)."""
+        if previous is None:
+            return None
+        if (
+            type(previous) is np.ndarray
+            and previous.shape == (self.n_r,)
+            and previous.dtype == np.float64
+            and all(map(math.isfinite, previous.tolist()))
+        ):
+            return previous
+        return self._check_r(previous, "previous reference", batch=False)
 
     # ------------------------------------------------------------ validation
     def _check_xt(self, xt: ArrayLike, batch: bool) -> FloatArray:
@@ -337,16 +376,16 @@ class ReferenceGovernor:
             and xt.dtype == np.float64
             and r.dtype == np.float64
         ):
-            with np.errstate(invalid="ignore", over="ignore"):
-                lev = self._request_level(xt, r)
-            if lev <= _SCREEN:
-                return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True)
+            res, lev = self._screen(xt, r, previous)
+            if res is not None:
+                return res
             screened = math.isfinite(lev)  # a finite level: xt and r are finite (P > 0)
         else:
             screened = False
+        tried = screened and lev > 1.0 + 1e-9  # the screen ran the lean lane already
         xt_a = xt if screened else self._check_xt(xt, batch=False)
         r_a = r if screened else self._check_r(r, "reference r", batch=False)
-        prev = None if previous is None else self._check_r(previous, "previous reference", batch=False)
+        prev = self._previous(previous)
         if self.theorem == "global":
             lev = float(self.fn.level(xt_a[None], r_a[None])[0])
             return GovernorResult(r_a, r_a.copy(), False, lev, np.inf, True)
@@ -360,8 +399,12 @@ class ReferenceGovernor:
             lev = float(self._levels(xt_a[None], r_a[None])[0])
         if lev <= self._accept:
             return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
-        if self.table is not None:  # the per-step fast path of one state
-            got = self.table.fine.project(xt_a, float(r_a[0]), lev)
+        if self.table is not None:  # the per-step fast paths of one state
+            got = None
+            if self.step is not None and not tried:
+                got = self.step.project(xt_a, float(r_a[0]), self._xPx(xt_a))
+            if got is None:
+                got = self.table.fine.project(xt_a, float(r_a[0]), lev)
             if got is not None:
                 return GovernorResult(r_a, np.array([got[0]]), got[0] != r_a[0], got[1], 1.0 - got[1], True)
             self.general_rows += 1
@@ -378,6 +421,37 @@ class ReferenceGovernor:
             float(res.margin[0]),
             bool(res.certified[0]),
         )
+
+    def _screen(
+        self, xt: FloatArray, r: FloatArray, previous: ArrayLike | None
+    ) -> tuple[GovernorResult | None, float]:
+        """Thm 3, float64 inputs of the right shapes: the admissible request, then the lean lane.
+
+        Returns the result when settled, else ``(None, level of the request)`` (NaN or inf when
+        ``xt`` or ``r`` is not finite: the caller validates).
+        """
+        r0 = r.item() if self.n_r == 1 else 0.0
+        if not math.isfinite(r0):  # NaN or inf: the caller raises
+            return None, math.nan
+        if self.step is not None and not (self._far[0] <= r0 <= self._far[1]):
+            # Q (r - r_nom)^2 > 1 + 1e-6: the request's level exceeds 1 whatever the state
+            xPx = self._xPx(xt)
+            if not math.isfinite(xPx):  # xt not finite (P > 0): the caller raises
+                return None, xPx
+            lev = np.inf
+        else:
+            lev = self._request_level(xt, r)
+            if lev <= _SCREEN:
+                return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True), lev
+            if not (math.isfinite(lev) and lev > 1.0 + 1e-9 and self.step is not None):
+                return None, lev
+            xPx = self._xPx(xt)
+        self._previous(previous)  # validated (the contract); only the slow path uses it
+        got = self.step.project(xt, r0, xPx)
+        if got is not None:
+            a, lv = got
+            return GovernorResult(r, np.array([a]), a != r0, lv, 1.0 - lv, True), lev
+        return None, self._request_level(xt, r) if math.isinf(lev) else lev
 
     def batch(self, xt: ArrayLike, r: ArrayLike, previous: ArrayLike | None = None) -> GovernorResult:
         """``r_hat`` for a batch of states (rows); all fields are arrays along axis 0.
@@ -436,8 +510,12 @@ class ReferenceGovernor:
             if got is not None:
                 cand[0, 0], level[0], found[0] = got[0], got[1], True
         else:
-            c, found, level = project_batch(fine, xt, r[:, 0])
+            c, found, level = self.step.project_rows(xt, r[:, 0])  # type: ignore[union-attr]
             cand[:, 0] = c
+            more = np.flatnonzero(~found)
+            if more.size:  # the rows the lane leaves: the batched fast path of hermite/batch
+                c, f, lv = project_batch(fine, xt[more], r[more, 0])
+                cand[more, 0], found[more], level[more] = c, f, lv
         rest = np.flatnonzero(~found)
         if rest.size:
             self.general_rows += rest.size

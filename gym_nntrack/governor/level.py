@@ -48,7 +48,7 @@ def _identity(v: FloatArray) -> FloatArray:
 
 
 def _act(act: Any) -> Any:
-    """A bare (picklable) numpy function for an :class:`~gym_nntrack.activations.Activation`."""
+    """A bare (picklable) numpy function for an :class:`~gym_nntrack.model.activations.Activation`."""
     k, p = act.kind, act.params
     if k == "tanh":
         return np.tanh
@@ -117,6 +117,36 @@ class LevelFunction:
         self.P = None if P is None else np.asarray(P, dtype=np.float64)
         self.Q = None if Q is None else np.asarray(Q, dtype=np.float64)
         self.r_nom = None if r_nom is None else np.asarray(r_nom, dtype=np.float64).reshape(n_r)
+        self._setup_fast()
+
+    def _setup_fast(self) -> None:
+        """Contiguous transposes and the output layer folded into ``T`` (fewer array operations).
+
+        ``xt*(r) = r S0' + w (T W_out)' + T b_out`` with ``w`` the last hidden layer's output:
+        the same map as ``r S0' + kappa(r) T'``, evaluated in one product less.
+        """
+        #: (W', b, activation or None, hardtanh bounds): hardtanh is applied inline
+        self._fast = [
+            (np.ascontiguousarray(L.W.T), L.b, None, (float(L.spec.params[0]), float(L.spec.params[1])))
+            if L.spec.kind == "hardtanh"
+            else (np.ascontiguousarray(L.W.T), L.b, L.act, None)
+            for L in self._layers
+        ]
+        W, b = self._out
+        self._S0T = np.ascontiguousarray(self.S0.T)
+        self._TWT = np.ascontiguousarray((self.T @ W).T)  # (n_last, n_xt)
+        self._Tb = self.T @ b  # (n_xt,)
+        self._ones = np.ones(self.n_xt)
+        if self.P is not None and self.Q is not None and self.r_nom is not None:
+            # the level as one quadratic form in z = [xt - xt*(r); r_nom - r] (eq. RG):
+            # z = xt E - (r A + w B + c), V = z' blkdiag(P, Q) z
+            n, n_r = self.n_xt, self.n_r
+            self._E = np.hstack([np.eye(n), np.zeros((n, n_r))])
+            self._A = np.hstack([self._S0T, np.eye(n_r)])
+            self._B = np.hstack([self._TWT, np.zeros((self._TWT.shape[0], n_r))])
+            self._c = np.concatenate([self._Tb, -self.r_nom])
+            self._PQ = np.block([[self.P, np.zeros((n, n_r))], [np.zeros((n_r, n)), self.Q]])
+            self._ones_z = np.ones(n + n_r)
 
     # ------------------------------------------------------------ steady state
     def kappa(self, r: FloatArray) -> FloatArray:
@@ -129,9 +159,29 @@ class LevelFunction:
 
     def xt_star(self, r: FloatArray) -> FloatArray:
         """``xt*(r)`` for ``r`` of shape ``(..., n_r)`` -> ``(..., n_xt)``."""
-        r2 = r.reshape(-1, self.n_r)
-        out = r2 @ self.S0.T + self.kappa(r2) @ self.T.T
-        return out.reshape(*r.shape[:-1], self.n_xt)
+        if r.ndim == 2:
+            return self._xt_star2(r)
+        return self._xt_star2(r.reshape(-1, self.n_r)).reshape(*r.shape[:-1], self.n_xt)
+
+    def _xt_star2(self, r: FloatArray) -> FloatArray:
+        """``xt*(r)`` for 2-D ``r`` (m, n_r): the one evaluation behind :meth:`xt_star` and :meth:`level`."""
+        out = np.dot(r, self._S0T)
+        out += np.dot(self._hidden(r), self._TWT)
+        out += self._Tb
+        return out
+
+    def _hidden(self, r: FloatArray) -> FloatArray:
+        """The last hidden layer's output at the steady-state inputs of ``r`` (m, n_r)."""
+        w = r
+        for WT, b, act, clip in self._fast:
+            w = np.dot(w, WT)
+            w += b
+            if clip is None:
+                w = act(w)
+            else:
+                np.maximum(w, clip[0], out=w)
+                np.minimum(w, clip[1], out=w)
+        return w
 
     def xt_star_derivative(self, r: FloatArray) -> tuple[FloatArray, FloatArray]:
         """``xt*(r)`` and ``d xt*/dr`` for ``r`` (m, n_r): shapes (m, n_xt), (m, n_xt, n_r).
@@ -157,7 +207,7 @@ class LevelFunction:
 
         ``lo``, ``hi`` (m, n_r): m boxes. Interval arithmetic: pre-activation boxes of every
         layer (``W`` split into its positive and negative parts), the activation's
-        :meth:`~gym_nntrack.activations.Activation.slope_range` on each box (rounded outwards),
+        :meth:`~gym_nntrack.model.activations.Activation.slope_range` on each box (rounded outwards),
         and the interval products of the chain rule. Returns ``(dk_lo, dk_hi)`` of shape
         (m, n_u, n_r), widened by a relative ``1e-9`` plus ``1e-12`` for the rounding of these
         interval operations themselves.
@@ -191,9 +241,19 @@ class LevelFunction:
         ``(xt - xt*(r))' P (xt - xt*(r))`` plus, when ``Q`` is set, ``(r - r_nom)' Q (r - r_nom)``.
         """
         assert self.P is not None
-        e = xt - self.xt_star(r)
-        V = ((e @ self.P) * e).sum(-1)
-        if self.Q is not None:
-            d = r - self.r_nom
-            V = V + ((d @ self.Q) * d).sum(-1)
-        return V
+        if self.Q is None:
+            e = xt - (self._xt_star2(r) if r.ndim == 2 else self.xt_star(r))
+            y = np.dot(e, self.P)
+            y *= e
+            return np.dot(y, self._ones)
+        if r.ndim != 2:
+            lead = r.shape[:-1]
+            V = self.level(xt.reshape(-1, self.n_xt), r.reshape(-1, self.n_r))
+            return V.reshape(lead) if lead else V[0]
+        zs = np.dot(r, self._A)
+        zs += np.dot(self._hidden(r), self._B)
+        zs += self._c
+        z = np.dot(xt, self._E) - zs
+        y = np.dot(z, self._PQ)
+        y *= z
+        return np.dot(y, self._ones_z)

@@ -1,0 +1,404 @@
+"""The per-step projection of one state (``n_r = 1``) on the flat fine table: the lean fast path.
+
+:class:`StepProjector` runs the scalar projection of eq. (RG) for one state whose request is
+not admissible, directly on the fine grid ``phi`` of :class:`~gym_nntrack.governor.hermite.FineTable`
+(``F`` points per coarse cell), with as few array operations as the problem allows:
+
+1. the level at every fine point, ``xt' P xt - (2 P xt*_j)' xt + c_j`` (one matrix-vector
+   product with the tabulated coefficients; no network): ``xt*(r)`` depends on ``r`` only, so
+   ``2 P xt*_j`` and ``c_j = xt*_j' P xt*_j + Q (phi_j - r_nom)^2`` are tabulated once;
+2. the bracket facing the request: the admissible fine point closest to ``r`` and its
+   inadmissible neighbour towards ``r``; every fine cell between them and ``r`` farther than
+   ``F`` fine cells (one coarse cell) from the bracket is *cleared* by the sound bound of
+   :meth:`FineTable._clearer` (the Lipschitz constant of ``P^{1/2} xt*`` on the fine cell, from
+   an interval enclosure of ``d kappa / dr`` on it; the cells the first test leaves get the
+   piece test); the ``F`` cells next to the bracket are checked at their fine points only (by
+   the table: all inadmissible), since next to a boundary crossing no zeroth-order bound clears
+   a cell;
+3. the root of the Hermite model of the level on the bracket cell (a polynomial of degree 6 in
+   the cell's coordinate, Newton on Python floats);
+4. **one** call of the certificate's level function on probes ``rho_m -+ k u`` (``u = 2 eps s``)
+   around that root: the answer is the admissible probe next to an inadmissible one at most
+   ``4 eps max(|rho|, s)`` away, exactly the acceptance rule of the other paths.
+
+The answer's level is therefore the certificate's own, ``<= 1 - h``. What is not excluded is
+what the earlier fast path of :mod:`gym_nntrack.governor.hermite` left too: an admissible
+island narrower than a fine cell (2e-4 on the shipped range) between the fine points of the
+coarse cell next to the bracket, or inside the bracket cell beyond the model's root (the tests
+compare with a dense grid of the certificate's level and find none). Anything the path cannot
+settle returns None and goes to the other paths.
+
+:meth:`StepProjector.project_rows` is the same lane batched over states (the vector governor),
+with the brackets located on the coarse table and the fine points of the bracket's coarse cell
+and of the one next to it scanned (the semantics of :mod:`gym_nntrack.governor.batch`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _newton, _piece_test, _select
+from gym_nntrack.governor.hermite import _OFFSETS
+
+__all__ = ["StepProjector"]
+
+FloatArray = NDArray[np.float64]
+_EPS = float(np.finfo(np.float64).eps)
+
+
+class StepProjector:
+    """The lean single-state scalar projection on the fine grid of a :class:`FineTable`.
+
+    Parameters
+    ----------
+    fine : FineTable
+        The fine Hermite table (grid, tabulated level coefficients, cell bounds).
+    """
+
+    def __init__(self, fine: Any) -> None:
+        tab = fine.table
+        self.fine, self.fn = fine, tab.fn
+        self.P = tab.P
+        self.phi = fine.phi
+        self.K = int(fine.phi.size)
+        self.lo, self.hi = float(fine.phi[0]), float(fine.phi[-1])
+        self.G2, self.C = fine.G2f, fine.Cf
+        self.qf, self.lip, self.lipw, self.thr2 = fine.qf, fine.lip_f, fine.lipw_f, fine.thr2_f
+        self.q, self.rn = tab.q, tab.rn
+        self.Sf, self.Pa, self.coef = fine.Sf, fine.Pa, fine.coef
+        self.h = np.diff(fine.phi)
+        self._phi_l = fine.phi.tolist()
+        self.F = int(fine.F)
+        self.scale = tab.scale
+        self.u = 2.0 * _EPS * tab.scale
+        self.gap = 4.0 * _EPS * tab.scale
+        self.target = float(tab.gov._target)
+        # the coarse table (the batched lane locates the brackets on it first)
+        self.g = tab.rho
+        self.Kc = int(tab.rho.size)
+        self.Cc, self.G2cT = fine.C, np.ascontiguousarray(fine.G2.T)
+        self.qc = tab.qterm
+        self.lipwc, self.thr2c = fine.lipw, fine.thr2
+        self._window = np.arange(2 * self.F + 1)
+        self._up = (self.u * _OFFSETS)[:, None]  # probe offsets, as a column of references
+        self._down = -self._up
+        self._span = float(self.u * np.max(np.abs(_OFFSETS)))
+
+    # ------------------------------------------------------------------ step
+    def project(self, xt: FloatArray, r: float, xPx: float) -> tuple[float, float] | None:
+        """``(r_hat, level)`` for state ``xt`` (``xPx = xt' P xt``) and a request ``r`` out of reach.
+
+        None when this path cannot settle the state (the caller's other paths then decide).
+        """
+        L = self.C - self.G2 @ xt  # level - xPx at every fine point
+        feas = L <= self.target - xPx
+        K = self.K
+        if r <= self.lo:
+            i = int(feas.argmax())
+            if not feas[i]:
+                return None
+            if i == 0:
+                return self._point(xt, self.lo)
+            if i > 1 and not self._cleared(L, xPx, 0, i - 1, i - 1):
+                return None
+            return self._solve(xt, i - 1, -1, r)
+        if r >= self.hi:
+            i = K - 1 - int(feas[::-1].argmax())
+            if not feas[i]:
+                return None
+            if i == K - 1:
+                return self._point(xt, self.hi)
+            if i < K - 2 and not self._cleared(L, xPx, i + 1, K - 1, i):
+                return None
+            return self._solve(xt, i, 1, r)
+        return self._inside(xt, r, xPx, L, feas)
+
+    def _inside(
+        self, xt: FloatArray, r: float, xPx: float, L: FloatArray, feas: NDArray[np.bool_]
+    ) -> tuple[float, float] | None:
+        """A request inside the range: the closer of the brackets on both sides of ``r``."""
+        phi, K = self.phi, self.K
+        j = int(np.searchsorted(phi, r))  # phi[j-1] < r <= phi[j]
+        fl, fr = feas[:j], feas[j:]
+        il = j - 1 - int(fl[::-1].argmax()) if fl.any() else -1
+        ir = j + int(fr.argmax()) if fr.any() else K
+        if il < 0 and ir >= K:
+            return None
+        d_l = r - phi[il] if il >= 0 else np.inf
+        d_r = phi[ir] - r if ir < K else np.inf
+        roots: list[tuple[float, int]] = []
+        if il >= 0 and r - (phi[il + 1] if il + 1 <= j - 1 else r) < d_r:  # the left side can win
+            if il + 1 < j and not self._cleared(L, xPx, il + 1, j, il):
+                return None
+            rho = self._root(xt, il, 1, r)
+            if rho is None:
+                return None
+            roots.append((rho, 1))
+        if ir < K and (phi[ir - 1] if ir - 1 >= j else r) - r < d_l:
+            if j - 1 < ir - 1 and not self._cleared(L, xPx, j - 1, ir - 1, ir - 1):
+                return None
+            rho = self._root(xt, ir - 1, -1, r)
+            if rho is None:
+                return None
+            roots.append((rho, -1))
+        if not roots:
+            return None
+        if len(roots) == 1:
+            return self._probe(xt, *roots[0])
+        return self._probe_two(xt, r, roots)
+
+    # -------------------------------------------------------------- bounds
+    def _cleared(self, L: FloatArray, xPx: float, a: int, b: int, near: int) -> bool:
+        """Fine cells ``a .. b-1`` hold no admissible reference, except possibly within ``F``
+        cells of cell ``near`` (the bracket cell), which the table checks at the fine points only.
+
+        First test per cell: ``e_a + e_b - L_c w > 2 sqrt(1 - Q dist(r_nom, cell)^2)``
+        (``e = ||xt - xt*||_P`` at the cell's ends, ``L_c`` the cell's sound Lipschitz constant);
+        the cells it leaves outside that zone get the piece test of :meth:`FineTable._clearer`.
+        """
+        if near < a:  # only the cells outside the zone are tested
+            a = max(a, near + self.F + 1)
+        else:
+            b = min(b, near - self.F)
+        if a >= b:
+            return True
+        e = np.sqrt(np.maximum(L[a : b + 1] + (xPx - self.qf[a : b + 1]), 0.0))
+        ok = (e[:-1] + e[1:] - self.lipw[a:b]) > self.thr2[a:b]
+        if ok.all():
+            return True
+        bad = np.flatnonzero(~ok)
+        good = _piece_test(self.phi, self.lip, self.q, self.rn, e[bad], e[bad + 1], bad + a)
+        return bool(good.all())
+
+    # ---------------------------------------------------------------- root
+    def _solve(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
+        """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end."""
+        rho_m = self._root(xt, i, direction, r)
+        return None if rho_m is None else self._probe(xt, rho_m, direction)
+
+    def _root(self, xt: FloatArray, i: int, direction: int, r: float) -> float | None:
+        """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton).
+
+        ``p(t) = d' P d - 2 sum_k t^k d' P a_k + sum_k c_k t^k`` with ``d = xt - xt*_i`` (the
+        tabulated coefficients ``c_k`` of :class:`FineTable`); ``direction`` +1: the admissible
+        end is ``t = 0``; a request inside the cell is its inadmissible end.
+        """
+        a_i, b_i = self._phi_l[i], self._phi_l[i + 1]
+        t_r = (r - a_i) / (b_i - a_i) if a_i < r < b_i else None
+        adm_left = direction > 0
+        d = xt - self.Sf[i]
+        Pd = self.P @ d
+        pa = (self.Pa[i] @ d).tolist()  # a_k' P d
+        c0, c1, c2, c3, c4, c5, c6 = self.coef[i].tolist()
+        c0 += float(d @ Pd) - self.target
+        c1 -= 2.0 * pa[0]
+        c2 -= 2.0 * pa[1]
+        c3 -= 2.0 * pa[2]
+        ta, tb = (0.0, 1.0) if adm_left else (1.0, 0.0)
+        if t_r is not None:
+            tb = t_r
+        fa = ((((((c6 * ta + c5) * ta + c4) * ta + c3) * ta + c2) * ta + c1) * ta) + c0
+        fb = ((((((c6 * tb + c5) * tb + c4) * tb + c3) * tb + c2) * tb + c1) * tb) + c0
+        if not (fa <= 0.0 < fb):
+            return None
+        h = b_i - a_i
+        tol = 0.25 * _EPS * self.scale / h  # a quarter ulp of rho on the reference's scale
+        t = ta + (tb - ta) * fa / (fa - fb)
+        for _ in range(30):
+            v = ((((((c6 * t + c5) * t + c4) * t + c3) * t + c2) * t + c1) * t) + c0
+            if v == 0.0:
+                break
+            if v < 0.0:  # Illinois: halve the value kept at the end that did not move
+                ta, fa, fb = t, v, 0.5 * fb
+            else:
+                tb, fb, fa = t, v, 0.5 * fa
+            dv = (((((6.0 * c6 * t + 5.0 * c5) * t + 4.0 * c4) * t + 3.0 * c3) * t + 2.0 * c2) * t) + c1
+            lo_t, hi_t = (ta, tb) if ta < tb else (tb, ta)
+            tn = t - v / dv if dv != 0.0 else ta
+            if not (lo_t < tn < hi_t):
+                tn = ta + (tb - ta) * fa / (fa - fb) if fa != fb else 0.5 * (ta + tb)
+                if not (lo_t < tn < hi_t):
+                    tn = 0.5 * (ta + tb)
+            done = abs(tn - t) <= tol
+            t = tn
+            if done:
+                break
+        return a_i + t * h
+
+    # ----------------------------------------------------------------- rows
+    def project_rows(self, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
+        """The lane for rows ``xt`` (m, n), requests ``r`` (m,) out of reach: ``(r_hat, found, level)``.
+
+        The same rule as :meth:`project`, batched: the brackets on the coarse table (the nearest
+        admissible table point on each side of ``r``), every coarse cell between them and ``r``
+        cleared by the first bound test except the one next to the bracket, whose fine points
+        (and the bracket cell's) are scanned; the Hermite root per bracket and one level call on
+        the probes around the roots (a second, wider one for the brackets the first leaves).
+        Rows it does not settle (``found`` False) go to :func:`~gym_nntrack.governor.batch.project_batch`.
+        """
+        m = r.size
+        K, g, F = self.Kc, self.g, self.F
+        rows = np.arange(m)
+        xPx = (np.dot(xt, self.P) * xt).sum(1)
+        L = np.dot(xt, self.G2cT)
+        np.subtract(self.Cc, L, out=L)
+        L += xPx[:, None]  # the level at every coarse point
+        feas = L <= self.target
+        rc = np.minimum(np.maximum(r, self.lo), self.hi)
+        nl = np.searchsorted(g, rc, side="left")  # coarse points < rc
+        cr = np.searchsorted(g, rc, side="right") - 1  # the last coarse point <= rc
+        idx = np.arange(K)
+        last = np.maximum.accumulate(np.where(feas, idx, -1), axis=1)
+        first = np.minimum.accumulate(np.where(feas, idx, K)[:, ::-1], axis=1)[:, ::-1]
+        il = np.where(nl > 0, last[rows, np.maximum(nl - 1, 0)], -1)
+        ir = np.where(cr + 1 < K, first[rows, np.minimum(cr + 1, K - 1)], K)
+        at = np.minimum(nl, K - 1)
+        fail = (il < 0) & (ir >= K)  # no admissible coarse point
+        fail |= (g[at] == rc) & feas[rows, at]  # the range's end itself: the batched path
+        d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
+        d_r = np.where(ir < K, g[np.minimum(ir, K - 1)] - r, np.inf)
+        b_l = np.where(il >= 0, np.minimum(g[np.minimum(il + 1, K - 1)], rc), np.nan)
+        b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
+        use_l = ~fail & (il >= 0) & (r - b_l < d_r)
+        use_r = ~fail & (ir < K) & (b_r - r < d_l)
+        # the coarse cells between: il+2 .. nl-1 (left bracket), cr .. ir-3 (right bracket)
+        e = np.sqrt(np.maximum(L - self.qc, 0.0))
+        simple = (e[:, :-1] + e[:, 1:] - self.lipwc) > self.thr2c
+        bad = np.zeros((m, K), np.int64)  # bad[:, k]: cells < k the first test leaves
+        np.cumsum(~simple, axis=1, out=bad[:, 1:])
+        fine = self.fine
+        fail |= use_l & ~_cleared_rows(fine, xt, xPx, e, simple, bad, il + 2, nl, use_l)
+        fail |= use_r & ~_cleared_rows(fine, xt, xPx, e, simple, bad, np.maximum(cr, 0), ir - 2, use_r)
+        use_l &= ~fail
+        use_r &= ~fail
+        br = np.concatenate([np.flatnonzero(use_l), np.flatnonzero(use_r)])
+        direction = np.concatenate(
+            [np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)]
+        )
+        # the fine window: the bracket's coarse cell and the one next to it, from r's side
+        start = np.concatenate([(il[use_l] + 2) * F, (ir[use_r] - 2) * F])
+        out, level, found = np.full(m, np.nan), np.full(m, np.nan), np.zeros(m, bool)
+        if br.size == 0:
+            return out, found, level
+        rho_m, ok = self._window_roots(xt[br], xPx[br], r[br], start, direction)
+        fail[br[~ok]] = True
+        br, rho_m, direction = br[ok], rho_m[ok], direction[ok]
+        self._check_rows(xt, r, br, rho_m, direction, out, level, found, fail)
+        found &= ~fail
+        return out, found, level
+
+    def _window_roots(
+        self,
+        xt: FloatArray,
+        xPx: FloatArray,
+        r: FloatArray,
+        start: NDArray[np.int64],
+        direction: NDArray[np.int64],
+    ) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """Per bracket: the first admissible fine point of its window seen from ``r``, the crossing
+        fine cell next to it, and the Hermite root there; ``ok`` False where that fails."""
+        phi, K = self.phi, self.K
+        nb = r.size
+        # window positions in the order seen from r: +1 brackets (r to the right) walk left
+        pos = np.where(direction[:, None] > 0, start[:, None] - self._window, start[:, None] + self._window)
+        valid = (pos >= 0) & (pos < K)
+        pos = np.minimum(np.maximum(pos, 0), K - 1)
+        at = phi[pos]
+        side = valid & np.where(direction[:, None] > 0, at < r[:, None], at > r[:, None])
+        Lw = self.C[pos] - np.einsum("pkn,pn->pk", self.G2[pos], xt)
+        adm = side & (Lw <= (self.target - xPx)[:, None])
+        k = np.argmax(adm, axis=1)
+        rows = np.arange(nb)
+        ok = adm[rows, k]
+        a_f = pos[rows, k]
+        # the predecessor towards r: an inadmissible fine point, or r itself (then r bounds the cell)
+        kp = np.maximum(k - 1, 0)
+        at_r = (k == 0) | ~side[rows, kp]
+        i = np.where(direction > 0, a_f, a_f - 1)
+        ok &= (i >= 0) & (i < K - 1)
+        i = np.minimum(np.maximum(i, 0), K - 2)
+        h = phi[i + 1] - phi[i]
+        inside = (phi[i] < r) & (r < phi[i + 1])
+        ok &= ~at_r | inside  # r bounds the crossing only from inside that cell
+        t_r = np.where(at_r, (r - phi[i]) / h, np.nan)
+        t = _newton(self.fine, xt, i, direction > 0, t_r, self.target, ok)
+        ok &= np.isfinite(t)
+        return phi[i] + np.where(ok, t, 0.0) * h, ok
+
+    def _check_rows(
+        self,
+        xt: FloatArray,
+        r: FloatArray,
+        br: NDArray[np.int64],
+        rho_m: FloatArray,
+        direction: NDArray[np.int64],
+        out: FloatArray,
+        level: FloatArray,
+        found: NDArray[np.bool_],
+        fail: NDArray[np.bool_],
+    ) -> None:
+        """The level calls on the probes around the roots (near ones, then wide ones for the rest)."""
+        if br.size == 0:
+            return
+        lo, hi = self.lo, self.hi
+        step = direction[:, None] * self.u
+        pr = np.minimum(np.maximum(rho_m[:, None] + step * _NEAR, lo), hi)
+        f = self.fn.level(xt[np.repeat(br, _NEAR.size)], pr.reshape(-1, 1)) - self.target
+        done = _select(self.fine, pr, f.reshape(pr.shape), br, r, self.target, out, level, found)
+        rest = np.flatnonzero(~done)
+        if rest.size:
+            pw = np.minimum(np.maximum(rho_m[rest, None] + step[rest] * _OFFSETS, lo), hi)
+            fw = self.fn.level(xt[np.repeat(br[rest], _OFFSETS.size)], pw.reshape(-1, 1)) - self.target
+            done_w = _select(self.fine, pw, fw.reshape(pw.shape), br[rest], r, self.target, out, level, found)
+            fail[br[rest[~done_w]]] = True
+
+    # --------------------------------------------------------------- check
+    def _probe(self, xt: FloatArray, rho_m: float, direction: int) -> tuple[float, float] | None:
+        """One call of the level function on ``rho_m -+ k u``: the admissible probe next to the boundary."""
+        off = self._up if direction > 0 else self._down  # increasing towards r
+        probes = rho_m + off
+        if not (self.lo <= rho_m - self._span and rho_m + self._span <= self.hi):
+            probes = np.minimum(np.maximum(probes, self.lo), self.hi)
+        lev = self.fn.level(xt[None], probes).tolist()  # the certificate's level function
+        return self._select(probes[:, 0].tolist(), lev)
+
+    def _probe_two(
+        self, xt: FloatArray, r: float, roots: list[tuple[float, int]]
+    ) -> tuple[float, float] | None:
+        """:meth:`_probe` of two brackets in one call of the level function; the closer answer."""
+        (ra, da), (rb, db) = roots
+        probes = np.concatenate(
+            [ra + (self._up if da > 0 else self._down), rb + (self._up if db > 0 else self._down)]
+        )
+        probes = np.minimum(np.maximum(probes, self.lo), self.hi)
+        lev = self.fn.level(xt[None], probes).tolist()  # the certificate's level function
+        n = _OFFSETS.size
+        best: tuple[float, float] | None = None
+        for part in (0, 1):
+            got = self._select(probes[part * n : (part + 1) * n, 0].tolist(), lev[part * n : (part + 1) * n])
+            if got is None:
+                return None
+            if best is None or abs(got[0] - r) < abs(best[0] - r):
+                best = got
+        return best
+
+    def _select(self, probes: list[float], lev: list[float]) -> tuple[float, float] | None:
+        """The admissible probe closest to the request next to an inadmissible one (ulps apart)."""
+        target = self.target
+        k = len(lev) - 1
+        while k >= 0 and not lev[k] <= target:
+            k -= 1
+        if k < 0 or k + 1 >= len(lev):
+            return None
+        a, b = probes[k], probes[k + 1]
+        if abs(b - a) > 4 * _EPS * max(abs(a), abs(b), self.scale):
+            return None
+        return a, lev[k]
+
+    def _point(self, xt: FloatArray, rho: float) -> tuple[float, float] | None:
+        """An end of the range admissible on the table: checked by the level function."""
+        lev = float(self.fn.level(xt[None], np.array([[rho]]))[0])
+        return (rho, lev) if lev <= self.target else None
