@@ -485,7 +485,7 @@ class StructureSDP:
     def _margin_rule(self, a: FloatArray, b: FloatArray) -> Callable[[FloatArray], float]:
         """``y -> `` the floating-point error bound of the check of the main LMI at ``y``.
 
-        :meth:`gym_nntrack.certificate.Certificate.verify` accepts the main LMI when its largest
+        :meth:`gym_nntrack.certify.certificate.Certificate.verify` accepts the main LMI when its largest
         eigenvalue plus :func:`gym_nntrack.certify.lmi.main_lmi_error_bound` is below zero. Both are
         homogeneous of degree one in ``(P, Lambda)``, so the bound at the solver's (scaled)
         variables is the margin the scaled main LMI needs; :func:`solve_primal_dual` raises the
