@@ -174,27 +174,32 @@ def _rl_config(args: argparse.Namespace) -> Any:
     )
 
 
-def _save_certified(cb: Any, model: Any, out: str) -> bool:
-    """Save the certified final model with its network and certificate beside it (``OUT.npz``,
-    ``OUT.cert.json``); False (and nothing written) when no policy was ever certified."""
+def _save_certified(cb: Any, model: Any, out: str) -> int:
+    """Save the certified policy with its network and certificate beside it (``OUT.npz``,
+    ``OUT.cert.json``, and ``OUT.zip`` when the model acts as that network). Exit code: 0
+    certified (and the target, if any, met), 1 target not met (the widest certified policy is
+    written) or nothing certified (nothing written)."""
     from agents.certified.updates import write_certified
 
-    up = cb.updater
-    if up is None or up.certificate is None or up.network is None:
+    if cb.init_message:
+        print(cb.init_message)
+    res = cb.result()
+    if res is None:
         print(
             "train rl --certified: no policy of this run could be certified; nothing saved", file=sys.stderr
         )
-        return False
+        return 1
+    net, cert, verdict = res
     stem = out[: -len(".zip")]
-    write_certified(up.network, up.certificate, stem + ".npz")
-    if up.export().sha256() == up.network.sha256():  # the model acts as the certified network
+    write_certified(net, cert, stem + ".npz")
+    if cb.updater.export().sha256() == net.sha256():  # the model acts as the certified network
         _save_model(model, out)
-    lo, hi = up.certificate.reference_range
+    lo, hi = cert.reference_range
     print(
-        f"certified ({up.certificate.theorem}): reference range [{lo[0]:+.3f}, {hi[0]:+.3f}]; wrote "
+        f"{verdict} ({cert.theorem}): reference range [{lo[0]:+.3f}, {hi[0]:+.3f}]; wrote "
         f"{stem}.npz, {stem}.cert.json" + (f", {out}" if os.path.exists(out) else "")
     )
-    return True
+    return 1 if cb.target_met is False else 0
 
 
 def _certified_callback(args: argparse.Namespace) -> Any:
@@ -204,7 +209,8 @@ def _certified_callback(args: argparse.Namespace) -> Any:
     from agents.certified.cli import rl_callback
 
     mode = INPUT_MODE[args.observation]
-    return rl_callback(args.theorem, args.d, args.objective, args.target_range, mode=mode)
+    init = getattr(args, "certified_init", "model") == "model" and not args.bc
+    return rl_callback(args.theorem, args.d, args.objective, args.target_range, mode=mode, init=init)
 
 
 def train_rl(args: argparse.Namespace) -> int:
@@ -216,16 +222,20 @@ def train_rl(args: argparse.Namespace) -> int:
         raise UsageError("--torch-threads must be positive")
     config = _rl_config(args)
     model = train(config)  # validates the config, the hyperparameters and env kwargs first
-    if config.certified is not None and not _save_certified(config.certified, model, out):
-        return 1
-    if config.certified is None:
+    code = 0
+    if config.certified is not None:
+        code = _save_certified(config.certified, model, out)
+        if config.certified.result() is None:
+            return 1
+    else:
         _save_model(model, out)
     where = f"; logs in {config.log_dir}" if config.log_dir else ""
+    saved = f"; saved {out}" if os.path.exists(out) else ""
     print(
         f"trained {args.algo} on {config.env_id} for {model.num_timesteps} steps "
-        f"({model.n_envs} envs); saved {out}{where}"
+        f"({model.n_envs} envs){saved}{where}"
     )
-    return 0
+    return code
 
 
 def export(args: argparse.Namespace) -> int:

@@ -185,6 +185,13 @@ def _register_rl(tsub: argparse._SubParsersAction) -> None:
         "NET.cert.json beside them; exit 1 when no policy could be certified",
     )
     _certificate_args(rl)
+    rl.add_argument(
+        "--certified-init",
+        choices=("model", "none"),
+        default="model",
+        help="--certified: when the initial policy is not certified, start from the plant model's LQR law "
+        "carried by the network (model, default; state observation, not with --bc) or not (none)",
+    )
     rl.add_argument("--no-progress", action="store_true", help="no progress bar")
     rl.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: tiny networks)")
     rl.add_argument("--verbose", type=int, default=0, help="SB3 verbosity (default 0)")

@@ -44,6 +44,9 @@ from typing import Any
 import numpy as np
 
 MODE = "state_reference"
+#: wall-clock limit of the d search of one reported policy (an uncertifiable network runs the
+#: whole ladder for minutes); when it passes the row says "-" (not certified within the limit)
+OPT_D_LIMIT_S = 120.0
 
 
 def _ranges(net: Any) -> tuple[float, float]:
@@ -139,38 +142,153 @@ def print_bc(rows: list[dict[str, Any]]) -> None:
         )
 
 
-def bench_ppo(seeds: list[int], steps: int) -> list[dict[str, Any]]:
-    """Plain vs certified PPO from scratch through ``agents.rl.train(TrainConfig)``."""
-    from agents import rl
-    from agents.certified.callback import CertifiedCallback
-    from agents.certified.loss import PenaltyConfig
+class _Curve:
+    """SB3 callback: per rollout, the mean return of the last training episodes (stochastic
+    policy, ``ep_info_buffer``) and, every ``snap_every`` steps, a copy of the actor's weights
+    (certified after training, so that the plain run's wall time holds no certification)."""
+
+    def __new__(cls, snap_every: int) -> Any:
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class Curve(BaseCallback):  # type: ignore[misc]
+            def __init__(self) -> None:
+                super().__init__(0)
+                self.returns: list[tuple[int, float]] = []
+                self.snaps: list[tuple[int, Any]] = []
+
+            def _snap(self) -> None:
+                import copy
+
+                self.snaps.append((int(self.num_timesteps), copy.deepcopy(self.model.policy.state_dict())))
+
+            def _on_training_start(self) -> None:
+                self._snap()
+
+            def _on_step(self) -> bool:
+                return True
+
+            def _on_rollout_end(self) -> None:
+                buf = [ep["r"] for ep in self.model.ep_info_buffer]
+                if buf:
+                    self.returns.append((int(self.num_timesteps), float(np.mean(buf))))
+                if self.num_timesteps - self.snaps[-1][0] >= snap_every:
+                    self._snap()
+
+            def _on_training_end(self) -> None:
+                self._snap()
+
+        return Curve()
+
+
+def _range_curve(model: Any, snaps: list[tuple[int, Any]]) -> list[tuple[int, float]]:
+    """Thm 3 half-range at d = 0.345 of each snapshot's deterministic policy (NaN: not certified)."""
     from agents.certified.updates import CertifyConfig, certify_network, half_range
+    from agents.export import export_policy
+
+    keep = model.policy.state_dict()
+    out = []
+    for steps, sd in snaps:
+        model.policy.load_state_dict(sd)
+        out.append(
+            (steps, half_range(certify_network(export_policy(model.policy, mode=MODE), CertifyConfig())))
+        )
+    model.policy.load_state_dict(keep)
+    return out
+
+
+def bench_ppo_run(seed: int, method: str, steps: int, save_dir: str | None = None) -> dict[str, Any]:
+    """One row: plain PPO (``ppo``) or certified PPO from scratch (``cert-ppo``) on the v1 task.
+
+    Both through ``agents.rl.train(TrainConfig(...))`` with the shipped ``ppo.yml``; the
+    certified run adds exactly what ``nntrack train rl --certified`` adds
+    (:func:`agents.certified.cli.rl_callback` with its defaults: Thm 3, d = 0.345, trace
+    objective, the model-based certified start, the penalty). The reported policy is the
+    certified one of the callback (the model's own when the last update was certified).
+    """
+    from agents import rl
+    from agents.certified.cli import rl_callback
+    from agents.certified.updates import CertifyConfig, certify_network, half_range, write_certified
     from agents.export import export_policy
     from gym_nntrack import certify
 
-    if not hasattr(rl, "TrainConfig"):
-        print("PPO rows skipped: agents.rl has no TrainConfig (the issue-10 training API) on this branch")
-        return []
+    cb = rl_callback() if method == "cert-ppo" else None
+    curve = _Curve(20_000)
+    cfg = rl.TrainConfig(algo="ppo", total_timesteps=steps, seed=seed, certified=cb, callbacks=[curve])
+    t0 = time.perf_counter()
+    model = rl.train(cfg)
+    wall = time.perf_counter() - t0
+    net = export_policy(model.policy, mode=MODE)
+    row: dict[str, Any] = {"seed": seed, "method": method, "steps": steps, "wall_s": wall}
+    if cb is not None:
+        up = cb.updater
+        row["stats"] = up.stats.as_dict()
+        row["init"] = cb.init_message
+        row["range_curve"] = [(h["timesteps"], h["half_range"]) for h in cb.history]
+        if up.certificate is None:
+            row.update(status_345="none certified", range_345=float("nan"), range_opt_d=float("nan"))
+            return row
+        net = up.network
+    else:
+        row["range_curve"] = _range_curve(model, curve.snaps)
+    row["return_curve"] = curve.returns
+    ev = rl.evaluate(net, 50, "state", seed=10_000)
+    c345 = certify_network(net, CertifyConfig())
+    copt = certify(net, theorem="reference-set", optimize_d=True, time_limit=OPT_D_LIMIT_S)
+    row.update(return_=float(ev.mean_return), converged=float(ev.converged_fraction),
+               offset=float(ev.mean_offset), status_345=c345.status, range_345=half_range(c345),
+               range_opt_d=half_range(copt), d_opt=float(np.min(copt.d)) if copt.d is not None else None,
+               sha256=net.sha256())  # fmt: skip
+    row["return"] = row.pop("return_")
+    if save_dir is not None:
+        import os
+
+        stem = os.path.join(save_dir, f"{method}_seed{seed}")
+        if cb is not None:
+            write_certified(net, cb.updater.certificate, stem + ".npz")
+        else:
+            net.save(stem + ".npz")
+        if net.sha256() == export_policy(model.policy, mode=MODE).sha256():
+            model.save(stem + ".zip")
+    return row
+
+
+def bench_ppo(seeds: list[int], steps: int, methods: list[str], save_dir: str | None) -> list[dict[str, Any]]:
+    """Plain vs certified PPO from scratch, one row per (seed, method)."""
     rows = []
     for seed in seeds:
-        for certified in (False, True):
-            cb = CertifiedCallback(CertifyConfig(), penalty=PenaltyConfig()) if certified else None
-            t0 = time.perf_counter()
-            model = rl.train(rl.TrainConfig(algo="ppo", total_timesteps=steps, seed=seed,
-                                            callbacks=[cb] if cb else []))  # fmt: skip
-            wall = time.perf_counter() - t0
-            net = export_policy(model.policy, mode=MODE)
-            ev = rl.evaluate(model, 50, "state", seed=1000 + seed)
-            c345 = certify_network(net, CertifyConfig())
-            copt = certify(net, theorem="reference-set", optimize_d=True)
-            row = {"seed": seed, "method": "cert-ppo" if certified else "ppo", "wall_s": wall,
-                   "return": float(ev.mean_return), "converged": float(ev.converged_fraction),
-                   "range_345": half_range(c345), "range_opt_d": half_range(copt)}  # fmt: skip
-            if cb is not None and cb.updater is not None:
-                row["stats"] = cb.updater.stats.as_dict()
+        for method in methods:
+            row = bench_ppo_run(seed, method, steps, save_dir)
             rows.append(row)
-            print(row, flush=True)
+            print(
+                json.dumps({k: v for k, v in row.items() if not k.endswith("curve")}, default=float),
+                flush=True,
+            )
     return rows
+
+
+def ppo_table(rows: list[dict[str, Any]]) -> str:
+    """The markdown table of the PPO rows (overhead against the plain run of the same seed)."""
+    plain = {r["seed"]: r["wall_s"] for r in rows if r["method"] == "ppo"}
+    lines = [
+        "| seed | method | return | converged | offset | Thm 3 at d = 0.345 | range at optimised d (d) "
+        "| wall [s] (of which certify) | overhead vs PPO | checks: accepted/shortened/rejected |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: (r["seed"], r["method"] != "ppo")):
+        st = r.get("stats")
+        cert_s = f" ({st['certify_time_s']:.1f})" if st else ""
+        over = ""
+        if st and r["seed"] in plain:
+            over = f"{100 * (r['wall_s'] / plain[r['seed']] - 1):+.0f} %"
+        counts = f"{st['checks']}: {st['accepted']}/{st['shortened']}/{st['rejected']}" if st else ""
+        s345 = r["status_345"] if not np.isfinite(r["range_345"]) else f"certified, {r['range_345']:.3f}"
+        dopt = f" ({r['d_opt']:.3f})" if r.get("d_opt") is not None else ""
+        lines.append(
+            f"| {r['seed']} | {r['method']} | {_fmt(r.get('return'), '.2f')} | "
+            f"{100 * r.get('converged', float('nan')):.0f} % | {_fmt(r.get('offset'), '.2e')} | {s345} | "
+            f"{_fmt(r['range_opt_d'])}{dopt} | {r['wall_s']:.1f}{cert_s} | {over} | {counts} |"
+        )
+    return "\n".join(lines)
 
 
 def bench_ppo_warm(seeds: list[int], steps: int) -> list[dict[str, Any]]:
@@ -221,10 +339,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--ppo-warm", action="store_true", help="PPO from the shipped network, plain vs certified"
     )
-    ap.add_argument("--ppo-steps", type=int, default=100_000)
+    ap.add_argument("--ppo-steps", type=int, default=200_000)
+    ap.add_argument("--methods", nargs="+", choices=("ppo", "cert-ppo"), default=["ppo", "cert-ppo"])
+    ap.add_argument(
+        "--save-dir", metavar="DIR", help="--ppo: write each run's policy (NET.npz, MODEL.zip) here"
+    )
+    ap.add_argument(
+        "--report", nargs="+", metavar="ROWS.json", help="print the PPO table of these JSON files"
+    )
     ap.add_argument("--json", metavar="OUT.json")
     args = ap.parse_args(argv)
     out: dict[str, Any] = {}
+    if args.report:
+        rows = [r for path in args.report for r in json.load(open(path, encoding="utf-8")).get("ppo", [])]
+        print(ppo_table(rows))
+        return 0
     if not args.skip_bc:
         rows = []
         for seed in args.seeds:
@@ -233,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         print_bc(rows)
         out["bc"] = rows
     if args.ppo:
-        out["ppo"] = bench_ppo(args.seeds, args.ppo_steps)
+        out["ppo"] = bench_ppo(args.seeds, args.ppo_steps, args.methods, args.save_dir)
     if args.ppo_warm:
         out["ppo_warm"] = bench_ppo_warm(args.seeds, args.ppo_steps)
     if args.json:

@@ -16,6 +16,13 @@ exported exactly by :func:`agents.export.export_policy`):
   certificate whenever the certified network changes, through
   :func:`gym_nntrack.governor.check_certificate` with the new network (hash check): the
   governor never runs with another network's certificate;
+- **a certified start from scratch** -- with ``init=InitConfig()`` an uncertified initial
+  policy (SB3's random initialisation) is replaced, before the first rollout, by the plant
+  model's LQR law carried by the network (:func:`agents.certified.init.model_based_init`, no
+  expert data, no pre-trained network), certified, and training goes on from there;
+- **a range floor** -- with a ``target_range``, once the certified policy reaches it an update
+  that certifies a narrower range counts as breaking (line search / rollback), so the range
+  never falls back below the target;
 - **the loss** -- with ``penalty=PenaltyConfig(...)`` the certificate penalty
   (:mod:`agents.certified.loss`, anchored on the current certificate) is added to the actor's
   gradient at every optimiser step (:func:`agents.certified.loss.attach_to_optimizer`).
@@ -36,6 +43,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from agents.certified.init import InitConfig, InitError, model_based_init
 from agents.certified.loss import CertificatePenalty, PenaltyConfig, TorchNetwork, attach_to_optimizer
 from agents.certified.updates import CertifiedUpdater, CertifyConfig, half_range, write_certified
 from gym_nntrack.certificate import Certificate
@@ -117,6 +125,8 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         Line-search steps.
     vecnormalize : VecNormalize, optional
         Folded into the exported network.
+    init : InitConfig, optional
+        Replace an uncertified initial policy by the model-based certified initialisation.
     require_certified_start : bool
         Raise at the start when the initial policy is not certified (always, when the env is
         governed: a governor needs the certificate of the acting network).
@@ -128,6 +138,10 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
     history : list of dict
         ``timesteps``, ``status``, ``half_range`` per check.
     files : list of str
+    best : (Network, Certificate) or None
+        The widest certified policy of the run (Thm 3 half-range; Thm 2: the first).
+    init_message : str
+        What the model-based initialisation did (empty when it did not run).
     """
 
     def __init__(
@@ -142,6 +156,7 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         vecnormalize: Any = None,
         require_certified_start: bool = False,
         verbose: int = 0,
+        init: InitConfig | None = None,
     ) -> None:
         super().__init__(verbose)
         if save_freq < 0:
@@ -157,6 +172,9 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         self.halvings = halvings
         self.vecnormalize = vecnormalize
         self.require_certified_start = require_certified_start
+        self.init = init
+        self.init_message = ""
+        self.best: tuple[Network, Certificate] | None = None
         self.updater: CertifiedUpdater | None = None
         self.penalty: CertificatePenalty | None = None
         self._hook: Any = None
@@ -168,9 +186,16 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
     # ----------------------------------------------------------- SB3 hooks
     def _on_training_start(self) -> None:
         self.updater = CertifiedUpdater(
-            self.model.policy, self.cfg, self.plant, halvings=self.halvings, vecnormalize=self.vecnormalize
+            self.model.policy,
+            self.cfg,
+            self.plant,
+            halvings=self.halvings,
+            vecnormalize=self.vecnormalize,
+            range_floor=self.cfg.target_range,
         )
         status = self._check()
+        if status == "uncertified" and self.init is not None:
+            status = self._initialise()
         governed = find_governors(self.training_env)
         if status == "uncertified" and (governed or self.require_certified_start):
             why = "the training env is governed, and a governor needs the acting network's certificate"
@@ -201,6 +226,55 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
             self.save(os.path.join(self.out_dir, f"{self.prefix}_final"))
 
     # ----------------------------------------------------------- pieces
+    def _initialise(self) -> str:
+        """The model-based certified start (``init``); ``"uncertified"`` when it fails."""
+        assert self.updater is not None and self.init is not None
+        try:
+            net, cert = model_based_init(
+                self.model.policy, self.cfg, self.plant, self.init, self.vecnormalize
+            )
+        except InitError as exc:
+            self.init_message = f"model-based initialisation failed: {exc}"
+            return "uncertified"
+        self.updater.adopt(net, cert)
+        self.best = (net, cert)
+        self.init_message = f"model-based initialisation (LQR law), certified: +-{half_range(cert):.3f}"
+        self.history.append({"timesteps": 0, "status": "init", "half_range": half_range(cert)})
+        return "accepted"
+
+    @property
+    def target_met(self) -> bool | None:
+        """Whether the certified policy reaches ``cfg.target_range`` (None: no target or none)."""
+        up = self.updater
+        if self.cfg.target_range is None or up is None or up.certificate is None:
+            return None
+        return bool(half_range(up.certificate) >= self.cfg.target_range)
+
+    def result(self) -> tuple[Network, Certificate, str] | None:
+        """The policy the run hands out and a one-line verdict; None when none was certified.
+
+        The last certified policy; when a target range was asked and it does not reach it, the
+        widest certified one of the run (``best``) instead, and the verdict says so.
+        """
+        up = self.updater
+        if up is None or up.certificate is None or up.network is None:
+            return None
+        net, cert = up.network, up.certificate
+        target = self.cfg.target_range
+        if target is None or half_range(cert) >= target:
+            met = "" if target is None else f" (target +-{target:g} met)"
+            return net, cert, f"certified{met}"
+        assert self.best is not None
+        net, cert = self.best
+        return (
+            net,
+            cert,
+            (
+                f"target range +-{target:g} NOT met: the widest certified policy of the run, "
+                f"+-{half_range(cert):.3f}, is kept"
+            ),
+        )
+
     def _optimizer(self) -> Any:
         pol = self.model.policy
         return (
@@ -238,6 +312,9 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
             }
         )
         if cert is not None and status != "uncertified":
+            assert self.updater.network is not None
+            if self.best is None or half_range(cert) > half_range(self.best[1]):
+                self.best = (self.updater.network, cert)
             if self.penalty is not None:
                 self.penalty.update(cert)
             elif self.penalty_cfg is not None and self._hook is None and self.model is not None:

@@ -24,7 +24,13 @@ import os
 
 from gym_nntrack.cli import UsageError
 
-__all__ = ["train_imitation_certified", "rl_callback"]
+__all__ = ["train_imitation_certified", "rl_callback", "RL_TAU", "RL_HALVINGS"]
+
+#: margin asked by the RL penalty (``PenaltyConfig.tau``): 0.05 cut the rejected PPO updates
+#: from 5 to 1 of 10 against 1e-3 (seed 0, 20k steps, benchmarks/results_certified.md)
+RL_TAU = 0.05
+#: line-search steps of certified RL (a rejected update costs 1 + RL_HALVINGS solves)
+RL_HALVINGS = 3
 
 
 def rl_callback(
@@ -36,21 +42,28 @@ def rl_callback(
     save_freq: int = 0,
     penalty: bool = True,
     mode: str = "state_reference",
+    init: bool = True,
 ) -> object:
     """The :class:`agents.certified.callback.CertifiedCallback` for ``nntrack train rl --certified``.
 
     For the RL command's wiring: ``callbacks=[rl_callback(args.theorem, ..., out_dir=log_dir)]``
-    (add it before an ``EvalCallback``, so that every rollout starts certified). Bad settings
-    raise ``UsageError`` (exit 2).
+    (add it before an ``EvalCallback``, so that every rollout starts certified). With ``init``
+    (default) an uncertified start is replaced by the model-based certified initialisation
+    (:mod:`agents.certified.init`; state observation only): certified RL from scratch. Bad
+    settings raise ``UsageError`` (exit 2).
     """
     from agents.certified.callback import CertifiedCallback
+    from agents.certified.init import InitConfig
     from agents.certified.loss import PenaltyConfig
     from agents.certified.updates import CertifyConfig
 
     try:
         cfg = CertifyConfig(theorem=theorem, d=d, objective=objective, target_range=target_range, mode=mode)  # type: ignore[arg-type]
-        pen = PenaltyConfig(target_range=target_range) if penalty else None
-        return CertifiedCallback(cfg, out_dir=out_dir, save_freq=save_freq, penalty=pen)
+        pen = PenaltyConfig(tau=RL_TAU, target_range=target_range) if penalty else None
+        start = InitConfig() if init and mode == "state_reference" else None
+        return CertifiedCallback(
+            cfg, out_dir=out_dir, save_freq=save_freq, penalty=pen, init=start, halvings=RL_HALVINGS
+        )
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
 

@@ -162,6 +162,9 @@ class CertifiedUpdater:
         Line-search steps tried: ``t = 2^-1 .. 2^-halvings`` after ``t = 1`` failed.
     vecnormalize : VecNormalize, optional
         Folded into the exported network (:func:`agents.export.export_policy`).
+    range_floor : float, optional
+        Thm 3: once the certified policy's half-range reaches this value, a new certificate
+        with a narrower range counts as breaking (line search / rollback).
 
     Attributes
     ----------
@@ -182,6 +185,7 @@ class CertifiedUpdater:
         plant: Plant | None = None,
         halvings: int = 4,
         vecnormalize: Any = None,
+        range_floor: float | None = None,
     ) -> None:
         from agents.certified.loss import actor_linears
 
@@ -192,6 +196,7 @@ class CertifiedUpdater:
         self.plant = plant or pendulum()
         self.halvings = int(halvings)
         self.vecnormalize = vecnormalize
+        self.range_floor = range_floor
         self.linears = actor_linears(policy)
         self.certificate: Certificate | None = None
         self.network: Network | None = None
@@ -272,9 +277,18 @@ class CertifiedUpdater:
         finally:
             self._checked = self._fingerprint()
 
+    def _acceptable(self, cert: Certificate) -> bool:
+        """Certified, and not below the range floor once the floor was reached."""
+        if not cert.certified:
+            return False
+        floor, cur = self.range_floor, self.certificate
+        if floor is None or cur is None or not half_range(cur) >= floor:
+            return True
+        return bool(half_range(cert) >= floor)
+
     def _check_changed(self) -> str:
         net, cert = self._certify_current()
-        if cert.certified:
+        if self._acceptable(cert):
             self.stats.accepted += 1
             self._accept(net, cert)
             return "accepted"
@@ -287,7 +301,7 @@ class CertifiedUpdater:
             t *= 0.5
             self._set([c + t * (n - c) for c, n in zip(self._theta_c, new, strict=True)])
             net, cert = self._certify_current()
-            if cert.certified:
+            if self._acceptable(cert):
                 self.stats.shortened += 1
                 self.stats.steps.append(t)
                 self._accept(net, cert)
@@ -308,6 +322,7 @@ class CertifiedUpdater:
         if self.export().sha256() != cert.network_sha256 or net.sha256() != cert.network_sha256:
             raise ValueError("the certificate is not for the policy's current network (hash mismatch)")
         self._accept(net, cert)
+        self._checked = self._fingerprint()
 
     # ----------------------------------------------------------- files
     def emit(self, path: str | os.PathLike[str]) -> tuple[str, str]:
