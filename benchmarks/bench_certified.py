@@ -214,11 +214,11 @@ def bench_ppo_run(seed: int, method: str, steps: int, save_dir: str | None = Non
     cb = rl_callback() if method == "cert-ppo" else None
     curve = _Curve(20_000)
     cfg = rl.TrainConfig(algo="ppo", total_timesteps=steps, seed=seed, certified=cb, callbacks=[curve])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     model = rl.train(cfg)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     net = export_policy(model.policy, mode=MODE)
-    row: dict[str, Any] = {"seed": seed, "method": method, "steps": steps, "wall_s": wall}
+    row: dict[str, Any] = {"seed": seed, "method": method, "steps": steps, "wall_s": wall, "cpu_s": cpu}
     if cb is not None:
         up = cb.updater
         row["stats"] = up.stats.as_dict()
@@ -330,6 +330,39 @@ def bench_ppo_warm(seeds: list[int], steps: int) -> list[dict[str, Any]]:
     return rows
 
 
+def ppo_figure(rows: list[dict[str, Any]], path: str) -> None:
+    """Training return and certified Thm 3 half-range (d = 0.345) against steps, per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_r, ax_c) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    colour = {"ppo": "tab:grey", "cert-ppo": "tab:blue"}
+    name = {"ppo": "PPO", "cert-ppo": "certified PPO"}
+    seen: set[str] = set()
+    for r in sorted(rows, key=lambda r: r["method"]):
+        m = r["method"]
+        label = None if m in seen else name[m]
+        seen.add(m)
+        if r.get("return_curve"):
+            t, v = np.array(r["return_curve"]).T
+            ax_r.plot(t, v, color=colour[m], alpha=0.7, label=label)
+        t, h = np.array(r["range_curve"], dtype=float).T
+        ok = np.isfinite(h)
+        ax_c.plot(t[ok], h[ok], ".-", color=colour[m], alpha=0.7, label=label)
+        ax_c.plot(t[~ok], np.full((~ok).sum(), 0.02), "x", color=colour[m], alpha=0.7)
+    ax_r.set_ylabel("training return (last episodes)")
+    ax_r.legend()
+    ax_c.set_yscale("log")
+    ax_c.axhline(0.5, color="k", lw=0.8, ls="--")
+    ax_c.set_ylabel("Thm 3 half-range, d = 0.345\n(x at 0.02: not certified)")
+    ax_c.set_xlabel("environment steps")
+    fig.suptitle("Certified vs plain PPO on the v1 task (one line per seed)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
@@ -347,12 +380,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--report", nargs="+", metavar="ROWS.json", help="print the PPO table of these JSON files"
     )
+    ap.add_argument("--figure", metavar="OUT.png", help="with --report: the curves figure")
     ap.add_argument("--json", metavar="OUT.json")
     args = ap.parse_args(argv)
     out: dict[str, Any] = {}
     if args.report:
         rows = [r for path in args.report for r in json.load(open(path, encoding="utf-8")).get("ppo", [])]
         print(ppo_table(rows))
+        if args.figure:
+            ppo_figure(rows, args.figure)
         return 0
     if not args.skip_bc:
         rows = []
