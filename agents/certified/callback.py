@@ -237,6 +237,7 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
             self.init_message = f"model-based initialisation failed: {exc}"
             return "uncertified"
         self.updater.adopt(net, cert)
+        self._switch_governors()  # a governed env now runs with the new network's certificate
         self.best = (net, cert)
         self.init_message = f"model-based initialisation (LQR law), certified: +-{half_range(cert):.3f}"
         self.history.append({"timesteps": 0, "status": "init", "half_range": half_range(cert)})

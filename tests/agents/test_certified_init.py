@@ -132,3 +132,22 @@ def test_cli_without_the_start_writes_nothing(tmp_path: Path, capsys: pytest.Cap
     assert rc == 1
     assert "nothing saved" in capsys.readouterr().err
     assert os.listdir(tmp_path) == []
+
+
+def test_governed_env_switches_to_the_initialised_network() -> None:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.certified.callback import CertifiedCallback, find_governors
+    from agents.rl import make_env, policy_kwargs
+    from gym_nntrack import certify, default_network
+
+    shipped = default_network()
+    cert = certify(shipped, theorem="reference-set")
+    env = DummyVecEnv([lambda: make_env("state", certificate=cert, network=shipped)])
+    model = sb3.PPO("MlpPolicy", env, seed=0, device="cpu", policy_kwargs=policy_kwargs("ppo"), n_steps=64,
+                    batch_size=32, n_epochs=1)  # fmt: skip
+    cb = CertifiedCallback(CertifyConfig(), init=InitConfig())
+    model.learn(64, callback=cb)  # SB3's random start: uncertified, replaced by the model-based one
+    assert cb.history[1]["status"] == "init"
+    (gov,) = find_governors(model.get_env())
+    assert gov.governor.certificate.network_sha256 == cb.updater.network.sha256() != shipped.sha256()
