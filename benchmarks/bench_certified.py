@@ -21,17 +21,29 @@ with the trace and with the range objective (``-`` = not certified), wall time (
 certification) and the overhead against ``today``'s wall time on the same seed, and the
 certified-update counts.
 
-``--ppo``: plain PPO vs PPO with :class:`agents.certified.callback.CertifiedCallback` (and its
-penalty) from scratch, through ``agents.rl.train(TrainConfig(...))`` (the issue-10 API; the
-rows are skipped with a note when it is not there), ``--ppo-steps`` each: return and converged
-fraction (``agents.rl.evaluate``), Thm 3 range at d = 0.345 and at optimised d, wall time.
+``--ppo``: plain PPO vs certified PPO **from scratch** on the v1 task, one row per (seed,
+method), both through ``agents.rl.train(TrainConfig(...))`` with the shipped ``ppo.yml`` and
+``--ppo-steps`` steps; the certified run adds exactly what ``nntrack train rl --certified`` adds
+(:func:`agents.certified.cli.rl_callback` with its defaults: Thm 3, d = 0.345, trace objective,
+the model-based certified start of :mod:`agents.certified.init`, the penalty). Columns: return,
+converged fraction and offset of the reported policy (the certified one for ``cert-ppo``; 50
+episodes from seed 10000), Thm 3 range at d = 0.345 and at optimised d (search cut at
+``OPT_D_LIMIT_S``), wall and CPU time of the training (certification included), the overhead
+against the plain run of the same seed, the certified-update counts; the curves (training
+return per rollout, certified range per check; for plain PPO the range of weight snapshots
+every 20k steps, certified after training) go to the JSON for ``--figure``. ``--methods`` picks
+one of the two (to run them as separate processes), ``--save-dir`` keeps each run's policy
+(``METHOD_seedS.npz``, ``.cert.json``, ``.zip``; ``benchmarks/bench_agents_table.py`` loads them),
+``--report ROWS.json ... [--figure OUT.png]`` prints the table of saved rows.
 
 ``--ppo-warm``: PPO (SB3 defaults, [5, 5] tanh actor) warm-started from the shipped certified
 network on the current ``agents.rl.make_env("state")`` task, plain vs certified: the same
 columns, with the certified-update counts.
 
 Usage: ``python benchmarks/bench_certified.py [--seeds 0 1 2 3 4] [--epochs 200] [--skip-bc]
-[--ppo] [--ppo-warm] [--ppo-steps 100000] [--json OUT.json]``.
+[--ppo [--methods ppo cert-ppo] [--save-dir DIR]] [--ppo-warm] [--ppo-steps 200000]
+[--json OUT.json]``, ``python benchmarks/bench_certified.py --report ROWS.json ... [--figure
+OUT.png]``.
 """
 
 from __future__ import annotations
