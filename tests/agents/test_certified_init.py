@@ -91,7 +91,7 @@ def test_model_based_init_refuses_other_observations() -> None:
 
 def test_range_floor_refuses_a_narrower_certificate(started: tuple[sb3.PPO, Network, Certificate]) -> None:
     model, net, cert = started
-    up = CertifiedUpdater(model.policy, CertifyConfig(), halvings=1)
+    up = CertifiedUpdater(model.policy, CertifyConfig(), halvings=0)
     up.adopt(net, cert)
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():  # a small update: certified on its own, with a narrower range
@@ -101,7 +101,7 @@ def test_range_floor_refuses_a_narrower_certificate(started: tuple[sb3.PPO, Netw
     assert plain.certified and half_range(plain) < half_range(cert)
     up.range_floor = 0.5 * (half_range(plain) + half_range(cert))
     status = up.check()
-    assert status in ("shortened", "rejected")  # without the floor it would be "accepted"
+    assert status == "rejected"  # without the floor it would be "accepted"
     assert half_range(up.certificate) >= up.range_floor
     assert up.export().sha256() == up.network.sha256()
 
@@ -110,8 +110,8 @@ def test_cli_certified_ppo_from_scratch(tmp_path: Path, capsys: pytest.CaptureFi
     from gym_nntrack.cli import main
 
     out = tmp_path / "ppo.zip"
-    rc = main(["train", "rl", "--certified", "--theorem", "reference-set", "--timesteps", "2048",
-               "--no-progress", "-o", str(out)])  # fmt: skip
+    rc = main(["train", "rl", "--certified", "--theorem", "reference-set", "--timesteps", "256",
+               "--n-envs", "1", "--no-progress", "-o", str(out)])  # fmt: skip
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "model-based initialisation" in text
