@@ -182,7 +182,9 @@ def _register_rl(tsub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="certified training: every rollout starts from a certified policy (line search on breaking "
         "updates), and the final model, the checkpoints and the best model get a verified NET.npz and "
-        "NET.cert.json beside them; exit 1 when no policy could be certified",
+        "NET.cert.json beside them; an uncertified start is replaced by the plant model's certified LQR law "
+        "(--certified-init); exit 1 when no policy could be certified or a --target-range was not met "
+        "(the widest certified policy is then written)",
     )
     _certificate_args(rl)
     rl.add_argument(
