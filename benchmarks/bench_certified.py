@@ -280,25 +280,30 @@ def bench_ppo(seeds: list[int], steps: int, methods: list[str], save_dir: str | 
 
 def ppo_table(rows: list[dict[str, Any]]) -> str:
     """The markdown table of the PPO rows (overhead against the plain run of the same seed)."""
-    plain = {r["seed"]: r["wall_s"] for r in rows if r["method"] == "ppo"}
+    plain = {r["seed"]: r for r in rows if r["method"] == "ppo"}
     lines = [
         "| seed | method | return | converged | offset | Thm 3 at d = 0.345 | range at optimised d (d) "
-        "| wall [s] (of which certify) | overhead vs PPO | checks: accepted/shortened/rejected |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| wall [s] (of which certify) | CPU [s] | overhead vs PPO: wall, CPU "
+        "| checks: accepted/shortened/rejected |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(rows, key=lambda r: (r["seed"], r["method"] != "ppo")):
         st = r.get("stats")
         cert_s = f" ({st['certify_time_s']:.1f})" if st else ""
         over = ""
         if st and r["seed"] in plain:
-            over = f"{100 * (r['wall_s'] / plain[r['seed']] - 1):+.0f} %"
+            p = plain[r["seed"]]
+            over = f"{100 * (r['wall_s'] / p['wall_s'] - 1):+.0f} %"
+            if "cpu_s" in r and "cpu_s" in p:
+                over += f", {100 * (r['cpu_s'] / p['cpu_s'] - 1):+.0f} %"
         counts = f"{st['checks']}: {st['accepted']}/{st['shortened']}/{st['rejected']}" if st else ""
         s345 = r["status_345"] if not np.isfinite(r["range_345"]) else f"certified, {r['range_345']:.3f}"
         dopt = f" ({r['d_opt']:.3f})" if r.get("d_opt") is not None else ""
         lines.append(
             f"| {r['seed']} | {r['method']} | {_fmt(r.get('return'), '.2f')} | "
             f"{100 * r.get('converged', float('nan')):.0f} % | {_fmt(r.get('offset'), '.2e')} | {s345} | "
-            f"{_fmt(r['range_opt_d'])}{dopt} | {r['wall_s']:.1f}{cert_s} | {over} | {counts} |"
+            f"{_fmt(r['range_opt_d'])}{dopt} | {r['wall_s']:.1f}{cert_s} | {_fmt(r.get('cpu_s'), '.1f')} "
+            f"| {over} | {counts} |"
         )
     return "\n".join(lines)
 
