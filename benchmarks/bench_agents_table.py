@@ -1,7 +1,10 @@
 """The evaluation table of issue 11 (item 4): LQR, MPC, BC, certified BC, PPO, certified PPO, SAC.
 
-``python benchmarks/bench_agents_table.py [--seed 0] [--work-dir DIR] [--episodes 50]
-[--sac-timesteps N] [--out benchmarks/results_agents.md]``
+``python benchmarks/bench_agents_table.py [--seed 1] [--work-dir DIR] [--episodes 50]
+[--ppo-timesteps 100000] [--sac-timesteps 20000] [--out benchmarks/results_agents.md]``
+(about 17 min on the loaded 2-core machine; the budgets are cut below the hyperparameter files'
+200k / 50k to keep it under 20 min: the PPO budget is the one of the 5-seed certified PPO
+benchmark, ``results_certified.md``)
 
 Every agent is trained (or, when ``WORK_DIR/AGENT_seedS.npz`` exists already, loaded: e.g. the
 PPO runs that ``benchmarks/bench_certified.py --ppo --save-dir DIR`` wrote) through the CLI,
@@ -60,18 +63,19 @@ def _cli(argv: list[str]) -> tuple[int, str]:
     return int(code), buf.getvalue()
 
 
-def _train(agent: str, seed: int, stem: str, sac_timesteps: int | None) -> dict[str, Any]:
+def _train(agent: str, seed: int, stem: str, timesteps: dict[str, int | None]) -> dict[str, Any]:
     """Train ``agent`` through the CLI; write ``STEM.npz``. Returns the run's note."""
     common = ["--seed", str(seed), "--no-progress", "-o", stem + ".zip"]
     if agent == "bc":
         argv = ["train", "imitation", "--network", stem + ".npz", *common]
     elif agent == "cert-bc":
         argv = ["train", "imitation", "--certified", *common]
-    elif agent == "cert-ppo":
-        argv = ["train", "rl", "--certified", "--theorem", "reference-set", "--algo", "ppo", *common]
     else:
-        steps = ["--timesteps", str(sac_timesteps)] if agent == "sac" and sac_timesteps else []
-        argv = ["train", "rl", "--algo", agent, *steps, *common]
+        n = timesteps.get("sac" if agent == "sac" else "ppo")
+        steps = ["--timesteps", str(n)] if n else []
+        algo = "sac" if agent == "sac" else "ppo"
+        cert = ["--certified", "--theorem", "reference-set"] if agent == "cert-ppo" else []
+        argv = ["train", "rl", *cert, "--algo", algo, *steps, *common]
     t0 = time.perf_counter()
     code, out = _cli(argv)
     wall = time.perf_counter() - t0
@@ -136,7 +140,8 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
             if os.path.exists(stem + ".npz"):
                 row["run"] = {"loaded": stem + ".npz"}
             else:
-                row["run"] = _train(agent, args.seed, stem, args.sac_timesteps)
+                steps = {"ppo": args.ppo_timesteps, "sac": args.sac_timesteps}
+                row["run"] = _train(agent, args.seed, stem, steps)
             if not os.path.exists(stem + ".npz"):
                 row["eval"] = None  # e.g. certified training that certified nothing (exit 1)
             else:
@@ -194,15 +199,21 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seed", type=int, default=0, help="training seed of every agent (default 0)")
+    ap.add_argument("--seed", type=int, default=1, help="training seed of every agent (default 1)")
     ap.add_argument("--agents", nargs="+", choices=AGENTS, default=list(AGENTS))
     ap.add_argument(
         "--work-dir", default="/tmp/bench_agents_table", help="trained agents (reused if present)"
     )
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--eval-seed", type=int, default=10_000)
-    ap.add_argument("--sac-timesteps", type=int, default=None, help="default: the sac.yml n_timesteps")
-    ap.add_argument("--time-limit", type=float, default=120.0, help="seconds per d search (default 120)")
+    ap.add_argument(
+        "--ppo-timesteps",
+        type=int,
+        default=100_000,
+        help="PPO and certified PPO (default 100k; 0: ppo.yml's)",
+    )
+    ap.add_argument("--sac-timesteps", type=int, default=20_000, help="SAC (default 20k; 0: sac.yml's)")
+    ap.add_argument("--time-limit", type=float, default=60.0, help="seconds per d search (default 60)")
     ap.add_argument("--out", default=None, help="write the table into this markdown file")
     ap.add_argument("--json", default=None, help="raw rows")
     args = ap.parse_args(argv)
@@ -230,8 +241,10 @@ def _report(args: argparse.Namespace, rows: list[dict[str, Any]], text: str, wal
     runs = "\n".join(f"- {LABEL[r['agent']]}: {_run_note(r['run'])}" for r in rows if "run" in r)
     return (
         "# Agents on the v1 task: tracking and certificates (issue 11, item 4)\n\n"
-        f"Written by `python benchmarks/bench_agents_table.py --seed {args.seed} --work-dir {args.work_dir} "
-        f"--out {args.out}` (total {wall:.0f} s on the shared 2-core machine). "
+        f"Written by `python benchmarks/bench_agents_table.py --seed {args.seed} --ppo-timesteps "
+        f"{args.ppo_timesteps} --sac-timesteps {args.sac_timesteps} --work-dir {args.work_dir} "
+        f"--time-limit {args.time_limit:g} --out {args.out}` "
+        f"(total {wall:.0f} s on the shared 2-core machine). "
         f"{args.episodes} episodes `reset(seed={args.eval_seed} + i)` through `nntrack evaluate NET --json`; "
         "certificates of the evaluated network (`.npz`, action clip included), sound sectors, trace "
         f"objective; d searches cut at {args.time_limit:g} s. Governor: the paper's scenario, request "
