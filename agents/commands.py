@@ -182,9 +182,18 @@ def _register_rl(tsub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="certified training: every rollout starts from a certified policy (line search on breaking "
         "updates), and the final model, the checkpoints and the best model get a verified NET.npz and "
-        "NET.cert.json beside them; exit 1 when no policy could be certified",
+        "NET.cert.json beside them; an uncertified start is replaced by the plant model's certified LQR law "
+        "(--certified-init); exit 1 when no policy could be certified or a --target-range was not met "
+        "(the widest certified policy is then written)",
     )
     _certificate_args(rl)
+    rl.add_argument(
+        "--certified-init",
+        choices=("model", "none"),
+        default="model",
+        help="--certified: when the initial policy is not certified, start from the plant model's LQR law "
+        "carried by the network (model, default; state observation, not with --bc) or not (none)",
+    )
     rl.add_argument("--no-progress", action="store_true", help="no progress bar")
     rl.add_argument("--torch-threads", type=int, default=1, help="torch threads (default 1: tiny networks)")
     rl.add_argument("--verbose", type=int, default=0, help="SB3 verbosity (default 0)")
