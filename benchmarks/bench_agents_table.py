@@ -20,7 +20,7 @@ episodes), return; Thm 2 state volume (:meth:`Certificate.state_volume`) at opti
 Thm 3 sound half-range at ``d = 0.345`` and at optimised ``d`` (trace objective, ``-`` = not
 certified; a d search is cut at ``--time-limit`` seconds, an uncertifiable network otherwise
 runs the whole ladder for minutes); the paper's governor scenario
-(:func:`gym_nntrack.reproduce.governor_scenario`, request ``r = -1``, 750 steps, governed with
+(:func:`gym_nntrack.paper.reproduce.governor_scenario`, request ``r = -1``, 750 steps, governed with
 the agent's Thm 3 certificate at d = 0.345, else at optimised d): the final applied reference
 and the number of interventions.
 """
@@ -101,7 +101,7 @@ def _half(cert: Any) -> float:
 def _certificates(path: str, limit: float) -> dict[str, Any]:
     """Thm 2 volume at optimised d, Thm 3 ranges at d = 0.345 and optimised d, the governor."""
     from gym_nntrack import Network, certify
-    from gym_nntrack.reproduce import governor_scenario
+    from gym_nntrack.paper.reproduce import governor_scenario
 
     net = Network.load(path)
     t2 = certify(net, theorem="local", optimize_d=True, time_limit=limit)
@@ -248,7 +248,7 @@ def _report(args: argparse.Namespace, rows: list[dict[str, Any]], text: str, wal
         f"{args.episodes} episodes `reset(seed={args.eval_seed} + i)` through `nntrack evaluate NET --json`; "
         "certificates of the evaluated network (`.npz`, action clip included), sound sectors, trace "
         f"objective; d searches cut at {args.time_limit:g} s. Governor: the paper's scenario, request "
-        "r = -1, 750 steps (`gym_nntrack.reproduce.governor_scenario`).\n\n"
+        "r = -1, 750 steps (`gym_nntrack.paper.reproduce.governor_scenario`).\n\n"
         f"{text}\n\nAgents:\n\n{runs}\n"
     )
 

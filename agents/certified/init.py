@@ -37,10 +37,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.certified.updates import CertifyConfig, certify_network
-from gym_nntrack.certificate import Certificate
-from gym_nntrack.loop import TrackingLoop
-from gym_nntrack.network import Network
-from gym_nntrack.plant import Plant, pendulum
+from gym_nntrack.certify.certificate import Certificate
+from gym_nntrack.model.loop import TrackingLoop
+from gym_nntrack.model.network import Network
+from gym_nntrack.model.plant import Plant, pendulum
 
 __all__ = ["InitConfig", "linear_law", "model_based_init", "InitError"]
 

@@ -12,7 +12,7 @@ and the paper's Thm 2 / Thm 3): solve the LMIs for the current network
   with the corrected row ``[W^0 Hx, 0 | W^0 (Hx M + Hr)]`` for Thm 3);
 - the sectors ``alpha(W), beta(W)``, recomputed from the weights: the steady state ``v*``
   (forward pass at ``w0* = (Hx M + Hr) r``), the boxes ``v^1* +- d`` propagated by interval
-  arithmetic, and the chord (Thm 2: the tight chord sup of :func:`gym_nntrack.bounds.chord_sup`,
+  arithmetic, and the chord (Thm 2: the tight chord sup of :func:`gym_nntrack.certify.sectors.chord_sup`,
   with the gradient of a grid estimate) or slope-range (Thm 3, sound) bounds of each activation.
 
 :class:`CertificatePenalty` evaluates, in torch and differentiably in the weights,
@@ -24,7 +24,7 @@ and the paper's Thm 2 / Thm 3): solve the LMIs for the current network
 so that the next solve has room). It only steers training; whether a network is certified is decided by
 :func:`gym_nntrack.certify` and the independent numpy check of :meth:`Certificate.verify`,
 never by this value. The interval and sector formulas here are the plain (not outward-rounded)
-versions of :mod:`gym_nntrack.bounds` and :mod:`gym_nntrack.activations`.
+versions of :mod:`gym_nntrack.certify.sectors` and :mod:`gym_nntrack.model.activations`.
 """
 
 from __future__ import annotations
@@ -227,7 +227,7 @@ def _chord_range(kind: str, params: tuple[float, ...], vs: Any, lo: Any, hi: Any
 
 
 def _chord_sup(act: Any, vs: Any, lo: Any, hi: Any, n_grid: int = 32) -> Any:
-    """Thm 2's upper sector: the value of :func:`gym_nntrack.bounds.chord_sup` (the tight sup of
+    """Thm 2's upper sector: the value of :func:`gym_nntrack.certify.sectors.chord_sup` (the tight sup of
     the chords through ``vs``), with the gradient of its differentiable grid estimate
     (the largest chord to ``n_grid`` points of each side, or ``phi'(vs)``)."""
     import torch

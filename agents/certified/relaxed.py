@@ -2,7 +2,7 @@
 
 When :func:`gym_nntrack.certify` finds no certificate there are no multipliers to anchor the
 penalty on. This solves the relaxed problem (same matrices as Thm 2 / Thm 3,
-:func:`gym_nntrack.lmi.lmi_structure`, same sound sectors)::
+:func:`gym_nntrack.certify.lmi.lmi_structure`, same sound sectors)::
 
     min t   s.t.   F(P, Lambda) <= t I,   [[d_j^2, h_j], [h_j', Z]] >= 0,
                    P >= I,   trace P <= p_max,   Q >= q_min I,   Lambda >= 0

@@ -60,7 +60,7 @@ class CertifyConfig:
     target_range : float or None
         Thm 3: the reference half-range the run should reach; reported, used for the "best"
         policy and to steer the penalty.
-    mode : observation mode of the policy (:func:`gym_nntrack.loop.input_maps`)
+    mode : observation mode of the policy (:func:`gym_nntrack.model.loop.input_maps`)
     k_xi : float
         Integrator gain of the loop.
     """

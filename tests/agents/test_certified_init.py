@@ -17,8 +17,8 @@ from agents.certified.updates import CertifiedUpdater, CertifyConfig, certify_ne
 from agents.export import export_policy
 from agents.rl import TrainConfig, make_vec_env, resolve_hyperparams
 from gym_nntrack import Certificate, Network
-from gym_nntrack.loop import TrackingLoop
-from gym_nntrack.plant import pendulum
+from gym_nntrack.model.loop import TrackingLoop
+from gym_nntrack.model.plant import pendulum
 
 
 def _ppo(seed: int = 0) -> sb3.PPO:
