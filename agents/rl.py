@@ -316,6 +316,8 @@ def _callbacks(config: TrainConfig, n_envs: int, privileged: bool = False) -> li
         if cert_cb is not None:
             from agents.certified.callback import CertifiedBestCallback
 
+            cert_cb.governed_envs.append(eval_env)  # its governor follows the acting policy too
+
             on_best = CertifiedBestCallback(cert_cb, os.path.join(config.log_dir, "best_model.zip"))
         out.append(
             EvalCallback(

@@ -142,6 +142,10 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         The widest certified policy of the run (Thm 3 half-range; Thm 2: the first).
     init_message : str
         What the model-based initialisation did (empty when it did not run).
+    governed_envs : list
+        Envs besides the training env whose governors follow the acting policy (e.g. the
+        evaluation env of ``EvalCallback``, :func:`agents.rl.train` adds it): every governor in
+        them is switched with the training env's, so none runs with another network's certificate.
     """
 
     def __init__(
@@ -179,6 +183,7 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         self.penalty: CertificatePenalty | None = None
         self._hook: Any = None
         self._governed_sha: str | None = None
+        self.governed_envs: list[Any] = []
         self._last_save = 0
         self.history: list[dict[str, Any]] = []
         self.files: list[str] = []
@@ -196,7 +201,7 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         status = self._check()
         if status == "uncertified" and self.init is not None:
             status = self._initialise()
-        governed = find_governors(self.training_env)
+        governed = self._governors()
         if status == "uncertified" and (governed or self.require_certified_start):
             why = "the training env is governed, and a governor needs the acting network's certificate"
             last = self.updater.last.status if self.updater.last else "?"
@@ -331,9 +336,13 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         assert net is not None
         if net.sha256() == self._governed_sha:
             return
-        for wrapper in find_governors(self.training_env):
+        for wrapper in self._governors():
             switch_governor(wrapper, cert, net)
         self._governed_sha = net.sha256()
+
+    def _governors(self) -> list[Any]:
+        """The governor wrappers of the training env and of :attr:`governed_envs`."""
+        return [w for env in (self.training_env, *self.governed_envs) for w in find_governors(env)]
 
     def save(self, stem: str) -> list[str]:
         """Write ``STEM.zip`` (the model), ``STEM.npz`` and ``STEM.cert.json`` (certified only).

@@ -151,3 +151,26 @@ def test_governed_env_switches_to_the_initialised_network() -> None:
     assert cb.history[1]["status"] == "init"
     (gov,) = find_governors(model.get_env())
     assert gov.governor.certificate.network_sha256 == cb.updater.network.sha256() != shipped.sha256()
+
+
+def test_the_evaluation_env_governor_follows_the_acting_policy(tmp_path: Path) -> None:
+    """``train(eval_freq=...)`` with a governor: the evaluation env's governor is switched with the
+    training env's, so the evaluations never run behind another network's certificate."""
+    from agents.certified.callback import CertifiedCallback, find_governors
+    from agents.rl import train
+    from gym_nntrack import certify, default_network
+
+    shipped = default_network()
+    cert = certify(shipped, theorem="reference-set")
+    cb = CertifiedCallback(CertifyConfig(), init=InitConfig())
+    cfg = TrainConfig(algo="ppo", total_timesteps=128, n_envs=1, seed=0, certificate=cert,
+                      governor_network=shipped, certified=cb, log_dir=str(tmp_path), eval_freq=64,
+                      eval_episodes=1, vec_env="dummy", progress_bar=False,
+                      hyperparams={"n_steps": 64, "batch_size": 32, "n_epochs": 1})  # fmt: skip
+    model = train(cfg)
+    acting = cb.updater.network.sha256()
+    assert acting != shipped.sha256()  # the random start was replaced: the certificate had to change
+    (train_gov,) = find_governors(model.get_env())
+    (eval_gov,) = [g for env in cb.governed_envs for g in find_governors(env)]
+    assert train_gov.governor.certificate.network_sha256 == acting
+    assert eval_gov.governor.certificate.network_sha256 == acting
