@@ -176,11 +176,15 @@ def _rl_config(args: argparse.Namespace) -> Any:
     )
 
 
-def _save_certified(cb: Any, model: Any, out: str) -> int:
+def _save_certified(cb: Any, model: Any, out: str) -> tuple[int, bool]:
     """Save the certified policy with its network and certificate beside it (``OUT.npz``,
-    ``OUT.cert.json``, and ``OUT.zip`` when the model acts as that network). Exit code: 0
-    certified (and the target, if any, met), 1 target not met (the widest certified policy is
-    written) or nothing certified (nothing written)."""
+    ``OUT.cert.json``, and ``OUT.zip`` when the model acts as that network).
+
+    Returns the exit code (0 certified and the target, if any, met; 1 target not met: the
+    widest certified policy is written; 1 nothing certified: nothing written) and whether
+    ``OUT.zip`` was written by this call. An ``OUT.zip`` left from an earlier run is kept but
+    named as not this run's certified policy.
+    """
     from agents.certified.updates import write_certified
 
     if cb.init_message:
@@ -190,18 +194,24 @@ def _save_certified(cb: Any, model: Any, out: str) -> int:
         print(
             "train rl --certified: no policy of this run could be certified; nothing saved", file=sys.stderr
         )
-        return 1
+        return 1, False
     net, cert, verdict = res
     stem = out[: -len(".zip")]
     write_certified(net, cert, stem + ".npz")
-    if cb.updater.export().sha256() == net.sha256():  # the model acts as the certified network
+    wrote = cb.updater.export().sha256() == net.sha256()  # the model acts as the certified network
+    if wrote:
         _save_model(model, out)
     lo, hi = cert.reference_range
     print(
         f"{verdict} ({cert.theorem}): reference range [{lo[0]:+.3f}, {hi[0]:+.3f}]; wrote "
-        f"{stem}.npz, {stem}.cert.json" + (f", {out}" if os.path.exists(out) else "")
+        f"{stem}.npz, {stem}.cert.json" + (f", {out}" if wrote else "")
     )
-    return 1 if cb.target_met is False else 0
+    if not wrote and os.path.exists(out):
+        print(
+            f"note: {out} is from an earlier run, not this run's certified policy ({stem}.npz)",
+            file=sys.stderr,
+        )
+    return (1 if cb.target_met is False else 0), wrote
 
 
 def _certified_callback(args: argparse.Namespace) -> Any:
@@ -224,15 +234,15 @@ def train_rl(args: argparse.Namespace) -> int:
         raise UsageError("--torch-threads must be positive")
     config = _rl_config(args)
     model = train(config)  # validates the config, the hyperparameters and env kwargs first
-    code = 0
+    code, wrote = 0, True
     if config.certified is not None:
-        code = _save_certified(config.certified, model, out)
+        code, wrote = _save_certified(config.certified, model, out)
         if config.certified.result() is None:
             return 1
     else:
         _save_model(model, out)
     where = f"; logs in {config.log_dir}" if config.log_dir else ""
-    saved = f"; saved {out}" if os.path.exists(out) else ""
+    saved = f"; saved {out}" if wrote else ""
     print(
         f"trained {args.algo} on {config.env_id} for {model.num_timesteps} steps "
         f"({model.n_envs} envs){saved}{where}"

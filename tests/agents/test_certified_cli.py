@@ -61,3 +61,28 @@ def test_rl_callback_for_the_rl_command() -> None:
         rl_callback("local", target_range=1.0)
     with pytest.raises(UsageError, match="does not exist"):
         rl_callback(out_dir="/nonexistent/dir")
+
+
+def test_a_stale_model_zip_is_never_claimed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """When the certified (best) policy is not the model's final one, ``OUT.zip`` is not this run's:
+    an old file there is kept, but not reported as written, and named as not the certified policy."""
+    from types import SimpleNamespace
+
+    from agents.cli import _save_certified
+    from gym_nntrack import certify, default_network
+
+    best = default_network()
+    cert = certify(best, theorem="reference-set")
+    final = Network(weights=[w * 0.5 for w in best.weights], biases=best.biases, activations=best.activations,
+                    Hx=best.Hx, Hr=best.Hr)  # fmt: skip
+    cb = SimpleNamespace(init_message="", result=lambda: (best, cert, "target NOT met: best kept"),
+                         updater=SimpleNamespace(export=lambda: final), target_met=False)  # fmt: skip
+    out = tmp_path / "m.zip"
+    out.write_text("an earlier run")
+    capsys.readouterr()
+    assert _save_certified(cb, None, str(out)) == (1, False)
+    printed = capsys.readouterr()
+    assert str(out) not in printed.out and "earlier run" in printed.err
+    assert out.read_text() == "an earlier run"
+    written = Certificate.load(tmp_path / "m.cert.json")
+    assert written.network_sha256 == Network.load(tmp_path / "m.npz").sha256() == best.sha256()
