@@ -344,3 +344,13 @@ def test_requests_and_previous_references_at_the_rounding_boundary(cert, gov):
         rows = gov.batch(np.stack([xt] * 3), np.full((3, 1), hi[0] + 1.0), np.stack([r] * 3))
         assert rows.certified.all() and np.all(rows.applied == far.applied)  # single == batch
         assert np.all(cert.level(np.stack([xt] * 3), rows.applied) <= 1.0)
+
+
+@pytest.mark.parametrize("bad", [np.inf, -np.inf, np.nan])
+def test_a_non_finite_previous_reference_is_refused_on_every_path(cert, gov, bad: float) -> None:
+    """The fast admissible-request screen validates ``previous`` too (float64 arrays and lists alike)."""
+    xt = cert.xt_star(np.array([0.0]))
+    for r in (np.array([0.0]), np.array([-1.0])):  # admissible; out of reach (the lean lane)
+        for previous in (np.array([bad]), [bad]):
+            with pytest.raises(ValueError, match="previous reference"):
+                gov(xt, r, previous)

@@ -433,6 +433,7 @@ class ReferenceGovernor:
         r0 = r.item() if self.n_r == 1 else 0.0
         if not math.isfinite(r0):  # NaN or inf: the caller raises
             return None, math.nan
+        self._previous(previous)  # validated on every path (the contract); only the slow path uses it
         if self.step is not None and not (self._far[0] <= r0 <= self._far[1]):
             # Q (r - r_nom)^2 > 1 + 1e-6: the request's level exceeds 1 whatever the state
             xPx = self._xPx(xt)
@@ -446,7 +447,6 @@ class ReferenceGovernor:
             if not (math.isfinite(lev) and lev > 1.0 + 1e-9 and self.step is not None):
                 return None, lev
             xPx = self._xPx(xt)
-        self._previous(previous)  # validated (the contract); only the slow path uses it
         got = self.step.project(xt, r0, xPx)
         if got is not None:
             a, lv = got
