@@ -60,7 +60,8 @@ class TrainConfig:
     Attributes
     ----------
     algo : {"ppo", "sac", "td3"}
-    env_id : a registered ``gym_nntrack`` id (default the v1 RL task, state observation)
+    env_id : a registered ``gym_nntrack`` id (default the v1 RL task, state observation), or an
+        observation mode of :data:`ENV_IDS` (``"state"``, ``"output_error"``), resolved to its id
     total_timesteps : env steps; None: the hyperparameter file's ``n_timesteps``
     seed : seeds the algorithm and the envs (``seed + i`` for env ``i``)
     n_envs : parallel envs; None: the file's ``n_envs`` (default 1)
@@ -111,6 +112,9 @@ class TrainConfig:
     callbacks: Sequence[Any] = ()
     certified: Any = None
     verbose: int = 0
+
+    def __post_init__(self) -> None:
+        self.env_id = ENV_IDS.get(self.env_id, self.env_id)  # the same aliases as make_env
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field (before anything is built)."""

@@ -297,3 +297,12 @@ def test_privileged_sac_output_error_exports_kappa_of_the_error() -> None:
     net = export_policy(model.policy, "output_error", pendulum())
     e = np.random.default_rng(0).normal(size=(100, 1)).astype(np.float32)
     np.testing.assert_allclose(net.forward(e), model.predict(e, deterministic=True)[0], atol=1e-6)
+
+
+def test_train_config_takes_the_observation_mode_aliases_of_make_env() -> None:
+    from agents.rl import ENV_IDS
+
+    for mode, env_id in ENV_IDS.items():
+        cfg = TrainConfig(algo="ppo", env_id=mode)
+        assert cfg.env_id == env_id
+        assert resolve_hyperparams(cfg)["n_steps"] == resolve_hyperparams(TrainConfig(algo="ppo"))["n_steps"]
