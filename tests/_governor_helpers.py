@@ -11,7 +11,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from gym_nntrack import Network, TrackingLoop, input_maps, pendulum
+from gym_nntrack import Network, TrackingLoop, certify, default_network, input_maps, pendulum
 
 K_STATE = np.array([[7.0, 0.5]])  # u = xi - K x stabilises the pendulum loop (k_xi = 1)
 
@@ -69,3 +69,34 @@ def coupled_pendulums_certificate(linear: bool):
     cert = certify(net, theorem="reference-set", d=0.3, plant=plant, k_xi=kxi, objective="range")
     assert cert.certified, cert.reason
     return cert
+
+
+@lru_cache(maxsize=2)
+def table_certificate(kind: str):
+    """The two Thm 3 certificates the table tests run on: ``"test"`` (:func:`pendulum_certificate`)
+    and ``"shipped"`` (the shipped network at the paper's ``d = 0.345``)."""
+    if kind == "test":
+        return pendulum_certificate()
+    cert = certify(default_network(), theorem="reference-set", d=0.345, r_nom=0.0, plant=pendulum())
+    assert cert.certified, cert.reason
+    return cert
+
+
+def state_in_set(cert, rng: np.random.Generator, shrink: float = 0.98) -> tuple[np.ndarray, np.ndarray]:
+    """A random ``(xt, r0)`` with ``level(xt, r0) <= shrink`` at a certified reference ``r0``."""
+    lo, hi = cert.reference_range
+    r0 = rng.uniform(0.95 * lo, 0.95 * hi)
+    rho = 1.0 - float((r0 - cert.r_nom) @ cert.Q @ (r0 - cert.r_nom))
+    direction = rng.standard_normal(cert.P.shape[0])
+    direction /= np.sqrt(direction @ cert.P @ direction)
+    xt = cert.xt_star(r0) + np.sqrt(shrink * rho * rng.uniform()) * direction
+    assert cert.level(xt, r0) <= 1.0
+    return xt, r0
+
+
+def dense_closest(cert, xt: np.ndarray, request: float, n: int = 100_001) -> tuple[float, float]:
+    """The closest admissible point of a dense grid (the certificate's own level), and the spacing."""
+    lo, hi = cert.reference_range
+    g = np.linspace(lo[0], hi[0], n)
+    adm = g[cert.level(np.broadcast_to(xt, (n, xt.size)), g[:, None]) <= 1.0]
+    return float(adm[np.argmin(np.abs(adm - request))]), float(g[1] - g[0])

@@ -6,7 +6,12 @@ import dataclasses
 
 import numpy as np
 import pytest
-from _governor_helpers import coupled_pendulums_certificate, pendulum_certificate, pendulum_network
+from _governor_helpers import (
+    coupled_pendulums_certificate,
+    pendulum_certificate,
+    pendulum_network,
+    state_in_set,
+)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -25,18 +30,6 @@ def cert():
 @pytest.fixture(scope="module")
 def gov(cert):
     return ReferenceGovernor(cert)
-
-
-def state_in_set(cert, rng: np.random.Generator, shrink: float = 0.98) -> tuple[np.ndarray, np.ndarray]:
-    """A random ``(xt, r0)`` with ``level(xt, r0) <= shrink``."""
-    lo, hi = cert.reference_range
-    r0 = rng.uniform(0.95 * lo, 0.95 * hi)
-    rho = 1.0 - float((r0 - cert.r_nom) @ cert.Q @ (r0 - cert.r_nom))
-    direction = rng.standard_normal(cert.P.shape[0])
-    direction /= np.sqrt(direction @ cert.P @ direction)
-    xt = cert.xt_star(r0) + np.sqrt(shrink * rho * rng.uniform()) * direction
-    assert cert.level(xt, r0) <= 1.0
-    return xt, r0
 
 
 def admissible_grid(cert, xt: np.ndarray, n: int = 40001) -> np.ndarray:

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _governor_helpers import pendulum_certificate
+from _governor_helpers import dense_closest, state_in_set, table_certificate
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gym_nntrack import certify, default_network, pendulum
 from gym_nntrack.governor import ReferenceGovernor
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -17,11 +16,7 @@ EPS = np.finfo(float).eps
 
 @pytest.fixture(scope="module", params=["test", "shipped"])
 def cert(request):
-    if request.param == "test":
-        return pendulum_certificate()
-    c = certify(default_network(), theorem="reference-set", d=0.345, r_nom=0.0, plant=pendulum())
-    assert c.certified, c.reason
-    return c
+    return table_certificate(request.param)
 
 
 @pytest.fixture(scope="module")
@@ -30,21 +25,8 @@ def gov(cert):
 
 
 def state(cert, seed: int, shrink: float = 0.98) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    lo, hi = cert.reference_range
-    r0 = rng.uniform(0.95 * lo, 0.95 * hi)
-    rho = 1.0 - float((r0 - cert.r_nom) @ cert.Q @ (r0 - cert.r_nom))
-    d = rng.standard_normal(cert.P.shape[0])
-    d /= np.sqrt(d @ cert.P @ d)
-    return cert.xt_star(r0) + np.sqrt(shrink * rho * rng.uniform()) * d
-
-
-def brute_force(cert, xt: np.ndarray, request: float, n: int = 100_001) -> tuple[float, float]:
-    """The closest admissible point of a dense grid, and the grid spacing."""
-    lo, hi = cert.reference_range
-    g = np.linspace(lo[0], hi[0], n)
-    adm = g[cert.level(np.broadcast_to(xt, (n, xt.size)), g[:, None]) <= 1.0]
-    return float(adm[np.argmin(np.abs(adm - request))]), float(g[1] - g[0])
+    """A state inside the certified set: level <= shrink at a random certified reference."""
+    return state_in_set(cert, np.random.default_rng(seed), shrink)[0]
 
 
 @SETTINGS
@@ -94,7 +76,7 @@ def test_projection_matches_a_dense_grid(cert, gov, seed):
     for request in (-1.0, 1.0, float(rng.uniform(-0.3, 0.3))):
         res = gov(xt, request)
         assert res.certified and cert.level(xt, res.applied) <= 1.0
-        best, h = brute_force(cert, xt, request)
+        best, h = dense_closest(cert, xt, request)
         d_hat, d_grid = abs(res.applied[0] - request), abs(best - request)
         assert d_hat <= d_grid + 1e-15
         assert d_grid - d_hat <= h
