@@ -501,13 +501,8 @@ class Certificate:
         return margins
 
     def verify_infeasibility(self) -> dict[str, float]:
-        """Re-check the dual (Farkas) certificate of an ``"infeasible"`` certificate.
-
-        Rebuilds the LMI structure and the sectors from the stored network, plant, ``d`` and
-        reference (they must match the stored ones exactly: a claim of infeasibility for other
-        sectors says nothing about these), then checks the stored dual point
-        (``solver["farkas"]``) with :func:`gym_nntrack.certify.lmi.farkas_check` (floating-point error
-        bounds). Returns its margins.
+        """Re-check the stored dual (Farkas) certificate of an ``"infeasible"`` certificate and
+        return its margins (:func:`gym_nntrack.certify.verify.check_infeasibility`).
 
         Raises
         ------
