@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from typing import Any
 
@@ -51,17 +50,10 @@ INPUT_MODE = {"state": "state_reference", "output_error": "output_error"}
 
 
 def write_json(path: str, obj: Any) -> None:
-    """Write JSON atomically (a temporary file in the same directory, then ``os.replace``)."""
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(obj, fh, indent=1, default=_jsonable)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write JSON atomically (:func:`gym_nntrack._atomic.write_text`: temporary file, fsync, rename)."""
+    from gym_nntrack._atomic import write_text
+
+    write_text(path, json.dumps(obj, indent=1, default=_jsonable))
 
 
 def _jsonable(obj: Any) -> Any:
