@@ -28,25 +28,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=sweep)
 
 
+def _require(module: str) -> None:
+    """Import ``module`` of the sweep extra, or raise the one-line error that names the extra."""
+    import importlib
+
+    from agents.sweep.config import SweepConfigError
+
+    try:
+        importlib.import_module(module)
+    except ImportError as exc:
+        msg = f"nntrack sweep needs the sweep extra: pip install -e '.[sweep]' ({exc})"
+        raise SweepConfigError(msg) from exc
+
+
 def sweep(args: argparse.Namespace) -> int:
     """Run the sweep of ``args.config`` and print its table."""
     import dataclasses
 
-    from agents.sweep.config import SweepConfigError, load_config
+    from agents.sweep.config import load_config
 
-    try:
-        import yaml  # noqa: F401
-    except ImportError as exc:
-        raise SweepConfigError(
-            f"nntrack sweep needs the sweep extra: pip install -e '.[sweep]' ({exc})"
-        ) from exc
+    _require("yaml")
     cfg = load_config(args.config)  # a bad file is reported before Ray is needed
-    try:
-        import ray  # noqa: F401
-    except ImportError as exc:
-        raise SweepConfigError(
-            f"nntrack sweep needs the sweep extra: pip install -e '.[sweep]' ({exc})"
-        ) from exc
+    _require("ray")
     from agents.sweep.runner import run
 
     changes = {}
