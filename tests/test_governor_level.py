@@ -31,15 +31,16 @@ def test_certificate_level_is_the_level_function(cert):
     assert np.array_equal(cert.xt_star(r), fn.xt_star(r))
 
 
-def test_steady_state_equals_the_loops(cert):
-    """The folded first layer gives the loop's xt*(r) (paper eq. steady_state) up to rounding."""
+def test_steady_state_is_the_loops(cert):
+    """One xt*(r) (issue 13 item 2): the loop's xt_star and steady_state for the certified network
+    are bit for bit the level function's; the loop's black-box formula agrees up to rounding."""
     r = np.linspace(-0.5, 0.5, 101)[:, None]
     ours = cert._level_function.xt_star(r)
-    loops = cert.loop.xt_star(r, cert.network)
-    assert np.allclose(ours, loops, rtol=1e-13, atol=1e-15)
-    for ri in (-0.3, 0.0, 0.2):  # and the scalar steady-state solver
+    assert np.array_equal(ours, cert.loop.xt_star(r, cert.network))
+    assert np.allclose(ours, cert.loop.xt_star(r, cert.network.controller), rtol=1e-13, atol=1e-15)
+    for ri in (-0.3, 0.0, 0.2):  # and the scalar steady state
         ss = cert.loop.steady_state(np.array([ri]), cert.network)
-        assert np.allclose(cert._level_function.xt_star(np.array([[ri]]))[0], ss.xt, rtol=1e-13, atol=1e-15)
+        assert np.array_equal(cert._level_function.xt_star(np.array([[ri]]))[0], ss.xt)
 
 
 def test_level_matches_its_formula(cert):
@@ -55,8 +56,9 @@ def test_level_matches_its_formula(cert):
 def test_vector_reference_steady_state():
     cert = coupled_pendulums_certificate(linear=False)
     r = np.random.default_rng(2).uniform(-0.2, 0.2, (30, 2))
+    assert np.array_equal(cert._level_function.xt_star(r), cert.loop.xt_star(r, cert.network))
     assert np.allclose(
-        cert._level_function.xt_star(r), cert.loop.xt_star(r, cert.network), rtol=1e-13, atol=1e-15
+        cert._level_function.xt_star(r), cert.loop.xt_star(r, cert.network.controller), rtol=1e-13, atol=1e-15
     )
 
 
@@ -95,3 +97,17 @@ def test_derivative_enclosure_contains_every_chord_slope(cert, a, width, u, v, w
     # the rounding of the two network outputs, divided by the step
     tol = 1e-9 * max(1.0, abs(slope)) + 64 * np.finfo(float).eps * max(1.0, abs(kq), abs(kp)) / abs(q - p)
     assert k_lo[0, 0, 0] - tol <= slope <= k_hi[0, 0, 0] + tol
+
+
+def test_level_is_the_quadratic_form_of_z_bit_for_bit(cert):
+    """The evaluator forms -z in place; its value is bit for bit z' blkdiag(P, Q) z with
+    z = [xt - xt*(r); r_nom - r] formed as xt E - (r A + w B + c), one row or a broadcast state."""
+    fn = cert._level_function
+    rng = np.random.default_rng(7)
+    for m in (1, 9, 23, 300):
+        r = rng.uniform(-0.3, 0.3, (m, 1))
+        for xt in (fn.xt_star(r) + rng.normal(0.0, 1e-3, (m, fn.n_xt)), rng.normal(0.0, 0.3, (1, fn.n_xt))):
+            zs = np.dot(r, fn._A) + np.dot(fn._hidden(r), fn._B) + fn._c
+            z = np.dot(xt, fn._E) - zs
+            want = np.dot(np.dot(z, fn._PQ) * z, fn._ones_z)
+            assert np.array_equal(fn.level(xt, r), want)

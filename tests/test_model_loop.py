@@ -177,6 +177,46 @@ def test_batched_xt_star_and_steady_input_map() -> None:
         TrackingLoop(plant, integrator=False).steady_input_map(net)
 
 
+@pytest.mark.parametrize("plant", [pendulum(), mimo_plant()])
+def test_one_steady_state_for_a_network(plant: Plant) -> None:
+    """Issue 13 item 2: the loop's xt_star, its steady_state and the certificate's level
+    evaluator are one evaluation (SteadyStateMap), bit for bit; it agrees with the steady-state
+    equations evaluated with the network as a black-box controller up to rounding."""
+    from gym_nntrack.governor.level import LevelFunction
+
+    net = _tanh_network(plant)
+    loop = TrackingLoop(plant, 0.9)
+    refs = np.random.default_rng(5).uniform(-0.5, 0.5, (40, plant.n_r))
+    ours = loop.xt_star(refs, net)
+    fn = LevelFunction(loop, net, np.eye(loop.n_xt))
+    assert np.array_equal(ours, loop.steady_state_map(net).xt_star(refs))
+    assert np.array_equal(ours, fn.xt_star(refs))
+    # the black-box formula xi* = k_xi^-1 (M_u r - kappa(M r, r)) (a different evaluation order)
+    blackbox = loop.xt_star(refs, net.controller)
+    np.testing.assert_allclose(ours, blackbox, rtol=1e-12, atol=1e-14)
+    assert not np.array_equal(ours[:, plant.n_x :], 0.0 * ours[:, plant.n_x :])  # not trivially zero
+    for r, xt in zip(refs[:5], ours[:5], strict=True):
+        ss = loop.steady_state(r, net)
+        # the same evaluation in the same batch shape (BLAS may round a 1-row product differently)
+        assert np.array_equal(ss.xt, fn.xt_star(r[None])[0]) and np.array_equal(ss.xt, loop.xt_star(r, net))
+        assert np.array_equal(ss.xt, np.concatenate([ss.x, ss.xi]))
+        np.testing.assert_allclose(ss.xt, xt, rtol=1e-14, atol=1e-16)
+        assert np.array_equal(ss.kappa, fn.kappa(r[None])[0])
+        vs, ws = net.forward_layers(net.input(ss.x, r))
+        np.testing.assert_allclose(ss.v, np.concatenate(vs), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(ss.w, np.concatenate(ws[:-1]), rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(ss.u, r @ loop.M_u.T, rtol=0, atol=0)
+
+
+def test_steady_state_map_needs_the_integrator_and_input_maps() -> None:
+    plant = pendulum()
+    net = _tanh_network(plant)
+    with pytest.raises(ValueError, match="integrator"):
+        TrackingLoop(plant, integrator=False).steady_state_map(net)
+    with pytest.raises(ValueError, match="input maps"):
+        TrackingLoop(plant).steady_state_map(Network(net.weights, net.biases))
+
+
 def test_integral_lqr_stabilises_the_augmented_loop_with_zero_offset() -> None:
     """integral_lqr: u = -Kx x + k_xi xi makes At - Bt Kx-feedback Schur stable (SISO and MIMO),
     and the loop with kappa = -Kx (x - M r) tracks r without offset."""
