@@ -18,7 +18,10 @@ the certificate covers), as an RL or evaluation loop runs:
    :class:`VectorReferenceGovernorWrapper` (target <= 3x), with requests in ``[-0.1, 0.1]`` and
    setpoint jumps, and as well with every sub-env asking for ``r = -1``;
 5. the construction of :class:`ReferenceGovernor` (its table included; target <= 50 ms), and
-   separately the certificate re-verification it runs.
+   separately the certificate re-verification it runs;
+6. the floor of an exact intervening step, as fractions of the bare step of the same repeat:
+   the policy's forward pass alone, and one call of the certificate's level function on the
+   23 probes the lane checks (rows marked "(floor)").
 
 ``--compare-with OLD.py`` times an earlier single-file governor module in the same run (its
 ``ReferenceGovernorWrapper`` / ``VectorReferenceGovernorWrapper``), e.g. the governor before
@@ -145,6 +148,29 @@ def run_vector(env: Any, net: Any, steps: int, request: float | None) -> Timing:
     return _clocked(loop, steps)
 
 
+def run_parts(cert: Any, steps: int, seed: int) -> tuple[Timing, Timing]:
+    """The floor of an exact intervening step, per call: the policy's forward pass alone, and one
+    call of the certificate's level function on 23 probes (what the lane runs once per step)."""
+    rng = np.random.default_rng(seed)
+    opts = start_in_set(cert, rng, -1.0)
+    xt = np.concatenate([opts["x0"], opts["xi0"]])[None]
+    obs = np.concatenate([opts["x0"], opts["reference"]])
+    probes = (float(cert.reference_range[0][0]) + 1e-3 + 1e-16 * np.arange(23.0))[:, None]
+    net, fn = cert.network, cert._level_function
+
+    def fwd() -> tuple[float, int]:
+        for _ in range(steps):
+            net.forward(obs)
+        return 0.0, 0
+
+    def lev() -> tuple[float, int]:
+        for _ in range(steps):
+            fn.level(xt, probes)
+        return 0.0, 0
+
+    return _clocked(fwd, steps), _clocked(lev, steps)
+
+
 def load_old(path: str) -> Any:
     """An earlier single-file governor module, imported from a file."""
     import importlib.util
@@ -170,9 +196,16 @@ def single_env(cert: Any, steps: int, repeats: int, old: Any = None) -> list[Row
     if old is not None:
         prev = old.ReferenceGovernorWrapper(gym.make(ID), cert, network=cert.network)
         rows += [Row("old governor, r = 0.1", ""), Row("old governor, r = -1", "")]
+    parts = [
+        Row("  (floor) the policy's forward pass alone", "", note="part of every step"),
+        Row("  (floor) one level() call on 23 probes", "", note="the exact check of an intervening step"),
+    ]
     for rep in range(repeats):  # interleaved
         b = run_single(bare, cert, steps, rep, 0.1)
         runs = [b, run_single(governed, cert, steps, rep, 0.1), run_single(governed, cert, steps, rep, -1.0)]
+        for row, t in zip(parts, run_parts(cert, steps, rep), strict=True):
+            row.runs.append(t)
+            row.base.append(b)
         if prev is not None:
             runs += [run_single(prev, cert, steps, rep, 0.1), run_single(prev, cert, steps, rep, -1.0)]
         for row, t in zip(rows, runs, strict=True):
@@ -180,7 +213,7 @@ def single_env(cert: Any, steps: int, repeats: int, old: Any = None) -> list[Row
             row.base.append(b)
     for row in rows[1:]:
         row.note = f"interventions {statistics.median(t.interventions for t in row.runs):.0f}/{steps}"
-    return rows
+    return rows[:3] + parts + rows[3:]
 
 
 def vector_env(cert: Any, n: int, steps: int, repeats: int, old: Any = None) -> list[Row]:
