@@ -215,6 +215,8 @@ def test_steady_state_map_needs_the_integrator_and_input_maps() -> None:
         TrackingLoop(plant, integrator=False).steady_state_map(net)
     with pytest.raises(ValueError, match="input maps"):
         TrackingLoop(plant).steady_state_map(Network(net.weights, net.biases))
+    with pytest.raises(ValueError, match="one reference"):
+        TrackingLoop(plant).steady_state(np.zeros((3, plant.n_r)), net)
 
 
 def test_integral_lqr_stabilises_the_augmented_loop_with_zero_offset() -> None:

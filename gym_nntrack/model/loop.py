@@ -259,10 +259,17 @@ class TrackingLoop:
         ------
         NoEquilibriumError
             Regulation mode only, when the fixed-point iteration finds no equilibrium.
+        ValueError
+            A network controller and a batch of references (:meth:`xt_star` takes batches).
         """
         r = self.reference(r)
         kappa = _as_controller(controller)
         if self.integrator and isinstance(controller, Network):
+            if r.ndim != 1:
+                raise ValueError(
+                    f"steady_state takes one reference of shape ({self.n_r},), got {r.shape}; "
+                    "xt_star takes a batch"
+                )
             return self.steady_state_map(controller).steady_state(r)
         if self.integrator:
             x, u, k, xi = self._integrator_steady_state(r, kappa)
