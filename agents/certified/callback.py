@@ -45,12 +45,25 @@ from typing import Any
 
 from agents.certified.init import InitConfig, InitError, model_based_init
 from agents.certified.loss import CertificatePenalty, PenaltyConfig, TorchNetwork, attach_to_optimizer
-from agents.certified.updates import CertifiedUpdater, CertifyConfig, half_range, write_certified
+from agents.certified.updates import (
+    NO_CARRY,
+    CarryConfig,
+    CertifiedUpdater,
+    CertifyConfig,
+    half_range,
+    write_certified,
+)
 from gym_nntrack.certify.certificate import Certificate
 from gym_nntrack.model.network import Network
 from gym_nntrack.model.plant import Plant
 
-__all__ = ["CertifiedCallback", "CertifiedBestCallback", "find_governors", "switch_governor"]
+__all__ = [
+    "CertifiedCallback",
+    "CertifiedBestCallback",
+    "find_governors",
+    "switch_governor",
+    "governed_states_inside",
+]
 
 
 def find_governors(env: Any) -> list[Any]:
@@ -99,6 +112,32 @@ def switch_governor(wrapper: Any, certificate: Certificate, network: Network) ->
     wrapper.governor = ReferenceGovernor(certificate, grid=getattr(wrapper.governor, "grid", 129))
 
 
+def governed_states_inside(wrappers: list[Any], certificate: Certificate) -> bool:
+    """Whether every governed env's current state and applied reference lie in ``certificate``'s set.
+
+    The pair the next step starts from is ``(xt, r_hat)``: the env's state and the ``r_hat`` of
+    the last observation the wrapper returned (``last_result.applied``; the env's applied
+    reference before the first one). A governor switched to ``certificate`` keeps the
+    invariance argument only from a pair inside the new certified set; a pair admissible for
+    the previous certificate alone is not covered (issue 11, the switch gap). Envs not reset
+    yet hold no state and impose nothing.
+    """
+    import numpy as np
+
+    for w in wrappers:
+        base = w.env.unwrapped
+        try:
+            xt = np.atleast_2d(np.asarray(base.xt, dtype=np.float64))
+        except RuntimeError:  # not reset yet
+            continue
+        res = getattr(w, "last_result", None)
+        r = base.reference_applied if res is None else res.applied
+        r = np.asarray(r, dtype=np.float64).reshape(xt.shape[0], -1)
+        if not bool(np.all(certificate.contains(xt, r))):
+            return False
+    return True
+
+
 def _sb3_callback_base() -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -127,6 +166,9 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         Folded into the exported network.
     init : InitConfig, optional
         Replace an uncertified initial policy by the model-based certified initialisation.
+    carry : CarryConfig
+        Carried checks before the solves (:class:`agents.certified.updates.CarryConfig`;
+        default: every check solves).
     require_certified_start : bool
         Raise at the start when the initial policy is not certified (always, when the env is
         governed: a governor needs the certificate of the acting network).
@@ -161,6 +203,7 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         require_certified_start: bool = False,
         verbose: int = 0,
         init: InitConfig | None = None,
+        carry: CarryConfig = NO_CARRY,
     ) -> None:
         super().__init__(verbose)
         if save_freq < 0:
@@ -177,6 +220,7 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         self.vecnormalize = vecnormalize
         self.require_certified_start = require_certified_start
         self.init = init
+        self.carry = carry
         self.init_message = ""
         self.best: tuple[Network, Certificate] | None = None
         self.updater: CertifiedUpdater | None = None
@@ -197,6 +241,8 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
             halvings=self.halvings,
             vecnormalize=self.vecnormalize,
             range_floor=self.cfg.target_range,
+            carry=self.carry,
+            admissible=self._admissible,
         )
         status = self._check()
         if status == "uncertified" and self.init is not None:
@@ -231,6 +277,10 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
             self.save(os.path.join(self.out_dir, f"{self.prefix}_final"))
 
     # ----------------------------------------------------------- pieces
+    def _admissible(self, cert: Certificate) -> bool:
+        """A new certificate must hold every governed env's current pair (switch gap)."""
+        return governed_states_inside(self._governors(), cert)
+
     def _initialise(self) -> str:
         """The model-based certified start (``init``); ``"uncertified"`` when it fails."""
         assert self.updater is not None and self.init is not None
@@ -240,6 +290,11 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
             )
         except InitError as exc:
             self.init_message = f"model-based initialisation failed: {exc}"
+            return "uncertified"
+        if not self._admissible(cert):
+            self.init_message = (
+                "model-based initialisation: a governed env's current state lies outside its certified set"
+            )
             return "uncertified"
         self.updater.adopt(net, cert)
         self._switch_governors()  # a governed env now runs with the new network's certificate

@@ -20,6 +20,7 @@ back (:meth:`Certificate.load` re-verifies a certified file) before the call ret
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,12 +28,15 @@ import numpy as np
 
 from gym_nntrack.certify import DEFAULT_D, certify
 from gym_nntrack.certify.certificate import Certificate
+from gym_nntrack.certify.lmi import DEFAULT_EPS
 from gym_nntrack.model.loop import InputMode
 from gym_nntrack.model.network import Network
 from gym_nntrack.model.plant import Plant, pendulum
 
 __all__ = [
     "CertifyConfig",
+    "CarryConfig",
+    "NO_CARRY",
     "UpdateStats",
     "CertifiedUpdater",
     "certify_network",
@@ -63,6 +67,10 @@ class CertifyConfig:
     mode : observation mode of the policy (:func:`gym_nntrack.model.loop.input_maps`)
     k_xi : float
         Integrator gain of the loop.
+    eps : float
+        Margin of the strict LMIs in the solves (:func:`gym_nntrack.certify`). A larger margin
+        leaves room for the next update to pass with the same multipliers (:mod:`carry
+        <agents.certified.carry>`).
     """
 
     theorem: str = "reference-set"
@@ -72,8 +80,11 @@ class CertifyConfig:
     target_range: float | None = None
     mode: InputMode = "state_reference"
     k_xi: float = 1.0
+    eps: float = DEFAULT_EPS
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.eps) and self.eps > 0):
+            raise ValueError(f"eps must be positive, got {self.eps}")
         if self.theorem not in ("local", "reference-set"):
             raise ValueError(f"theorem must be 'local' or 'reference-set', got {self.theorem!r}")
         if self.objective not in ("trace", "range"):
@@ -99,6 +110,7 @@ def certify_network(net: Network, cfg: CertifyConfig, plant: Plant | None = None
         optimize_d=cfg.optimize_d,
         plant=plant,
         k_xi=cfg.k_xi,
+        eps=cfg.eps,
     )
 
 
@@ -126,7 +138,10 @@ class UpdateStats:
         a line-search step ``t < 1``; rejected : no step certified, last certified kept;
         uncertified_start : checks before any certified policy existed (nothing to fall back
         to, nothing emitted); certify_time_s : wall time in certification and line search;
-        steps : the accepted ``t`` of every shortened update
+        steps : the accepted ``t`` of every shortened update; solves : SDP solves
+        (:func:`gym_nntrack.certify` calls); carried : accepted or shortened updates certified
+        with the anchor's multipliers (:func:`agents.certified.carry.carry_certificate`, no
+        solve); carry_tries : carried checks run
     """
 
     checks: int = 0
@@ -136,6 +151,9 @@ class UpdateStats:
     uncertified_start: int = 0
     certify_time_s: float = 0.0
     steps: list[float] = field(default_factory=list)
+    solves: int = 0
+    carried: int = 0
+    carry_tries: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly copy."""
@@ -146,8 +164,52 @@ class UpdateStats:
             "rejected": self.rejected,
             "uncertified_start": self.uncertified_start,
             "certify_time_s": round(self.certify_time_s, 3),
+            "solves": self.solves,
+            "carried": self.carried,
+            "carry_tries": self.carry_tries,
             "shortened_steps": [round(t, 4) for t in self.steps],
         }
+
+
+@dataclass(frozen=True)
+class CarryConfig:
+    """When :class:`CertifiedUpdater` certifies an update without a solve.
+
+    A *carried* check verifies the new network with the multipliers ``P, Q, Lambda`` of the last
+    solved certificate (the *anchor*), the sectors recomputed from the new weights
+    (:func:`agents.certified.carry.carry_certificate`: the independent numpy check, milliseconds).
+
+    Attributes
+    ----------
+    enabled : bool
+        Try the carried check before any solve (False: every check solves, the old behaviour).
+    resolve_every : int
+        After this many carried acceptances in a row, solve again (a fresh anchor for the
+        current network, usually a wider range); 0: only when carrying fails.
+    max_scale : float
+        A carried certificate may scale the anchor's matrices by at most this (its set shrinks
+        by ``sqrt(scale)``); above it, solve.
+    ladder : tuple of float
+        Steps ``t`` of the carried line search, tried in order before any solved line-search
+        step (cheap, so finer than the solved halvings).
+    """
+
+    enabled: bool = True
+    resolve_every: int = 0
+    max_scale: float = 4.0
+    ladder: tuple[float, ...] = (0.75, 0.5, 0.35, 0.25, 0.125, 0.0625, 0.03125, 0.015625)
+
+    def __post_init__(self) -> None:
+        if self.resolve_every < 0:
+            raise ValueError(f"resolve_every must be >= 0, got {self.resolve_every}")
+        if not self.max_scale >= 1:
+            raise ValueError(f"max_scale must be >= 1, got {self.max_scale}")
+        if any(not 0 < t < 1 for t in self.ladder):
+            raise ValueError(f"line-search steps must lie in (0, 1), got {self.ladder}")
+
+
+#: every check solves (the behaviour before carried checks)
+NO_CARRY = CarryConfig(enabled=False)
 
 
 class CertifiedUpdater:
@@ -165,6 +227,12 @@ class CertifiedUpdater:
     range_floor : float, optional
         Thm 3: once the certified policy's half-range reaches this value, a new certificate
         with a narrower range counts as breaking (line search / rollback).
+    carry : CarryConfig
+        Carried checks (no solve) before the solves; default :data:`NO_CARRY`.
+    admissible : callable, optional
+        ``admissible(cert) -> bool``: an extra condition a new certificate must meet to be
+        taken (the callback's: every governed env's current state and applied reference lie in
+        its certified set); a certificate failing it counts as breaking.
 
     Attributes
     ----------
@@ -175,6 +243,8 @@ class CertifiedUpdater:
     last : Certificate or None
         Result of the latest solve (certified or not; its matrices, if any, can anchor a
         penalty).
+    anchor : Certificate or None
+        The last solved certified certificate taken (carried checks use its multipliers).
     stats : UpdateStats
     """
 
@@ -186,6 +256,8 @@ class CertifiedUpdater:
         halvings: int = 4,
         vecnormalize: Any = None,
         range_floor: float | None = None,
+        carry: CarryConfig = NO_CARRY,
+        admissible: Callable[[Certificate], bool] | None = None,
     ) -> None:
         from agents.certified.loss import actor_linears
 
@@ -197,6 +269,10 @@ class CertifiedUpdater:
         self.halvings = int(halvings)
         self.vecnormalize = vecnormalize
         self.range_floor = range_floor
+        self.carry = carry
+        self.admissible = admissible
+        self.anchor: Certificate | None = None
+        self._carried_in_row = 0
         self.linears = actor_linears(policy)
         self.certificate: Certificate | None = None
         self.network: Network | None = None
@@ -228,10 +304,24 @@ class CertifiedUpdater:
         )
 
     def _certify_current(self) -> tuple[Network, Certificate]:
+        """Solve for the current parameters (:func:`certify_network`)."""
         net = self.export()
         cert = certify_network(net, self.cfg, self.plant)
+        self.stats.solves += 1
         self.last = cert
+        if cert.certified and self._acceptable(cert):
+            self.anchor = cert
         return net, cert
+
+    def _carry_current(self) -> tuple[Network, Certificate] | None:
+        """Carried check of the current parameters; None when carrying is off or has no anchor."""
+        if not self.carry.enabled or self.anchor is None:
+            return None
+        from agents.certified.carry import carry_certificate
+
+        net = self.export()
+        self.stats.carry_tries += 1
+        return net, carry_certificate(self.anchor, net, self.carry.max_scale)
 
     def _accept(self, net: Network, cert: Certificate) -> None:
         self.network, self.certificate = net, cert
@@ -278,34 +368,61 @@ class CertifiedUpdater:
             self._checked = self._fingerprint()
 
     def _acceptable(self, cert: Certificate) -> bool:
-        """Certified, and not below the range floor once the floor was reached."""
+        """Certified, not below the range floor once the floor was reached, and admissible."""
         if not cert.certified:
+            return False
+        if self.admissible is not None and not self.admissible(cert):
             return False
         floor, cur = self.range_floor, self.certificate
         if floor is None or cur is None or not half_range(cur) >= floor:
             return True
         return bool(half_range(cert) >= floor)
 
+    def _take(self, found: tuple[Network, Certificate] | None) -> bool:
+        """Accept ``found`` when it is acceptable; a carried one counts in ``stats.carried``."""
+        if found is None or not self._acceptable(found[1]):
+            return False
+        net, cert = found
+        carried = cert.solver.get("name") == "carried"
+        self.stats.carried += int(carried)
+        self._carried_in_row = self._carried_in_row + 1 if carried else 0
+        self._accept(net, cert)
+        return True
+
+    def _full_step(self) -> bool:
+        """Certify the full update: carried first (unless a re-solve is due), then a solve."""
+        due = 0 < self.carry.resolve_every <= self._carried_in_row
+        carried = None if due else self._carry_current()
+        if self._take(carried):
+            return True
+        if self._take(self._certify_current()):
+            return True
+        return due and self._take(self._carry_current())  # the re-solve failed: the cheap check
+
+    def _line_search(self, new: list[Any]) -> float | None:
+        """The largest certified step ``t < 1`` (carried ladder, then solved halvings), or None."""
+        assert self._theta_c is not None
+        theta_c = self._theta_c
+        steps = [(t, self._carry_current) for t in self.carry.ladder] if self.carry.enabled else []
+        steps += [(0.5**k, self._certify_current) for k in range(1, self.halvings + 1)]
+        for t, how in steps:
+            self._set([c + t * (n - c) for c, n in zip(theta_c, new, strict=True)])
+            if self._take(how()):
+                return t
+        return None
+
     def _check_changed(self) -> str:
-        net, cert = self._certify_current()
-        if self._acceptable(cert):
+        if self._full_step():
             self.stats.accepted += 1
-            self._accept(net, cert)
             return "accepted"
         if self._theta_c is None:
             self.stats.uncertified_start += 1
             return "uncertified"
-        new = self._get()
-        t = 1.0
-        for _ in range(self.halvings):
-            t *= 0.5
-            self._set([c + t * (n - c) for c, n in zip(self._theta_c, new, strict=True)])
-            net, cert = self._certify_current()
-            if self._acceptable(cert):
-                self.stats.shortened += 1
-                self.stats.steps.append(t)
-                self._accept(net, cert)
-                return "shortened"
+        t = self._line_search(self._get())
+        if t is not None:
+            self.stats.shortened += 1
+            self.stats.steps.append(t)
+            return "shortened"
         self._set(self._theta_c)
         self.stats.rejected += 1
         assert self.network is not None
@@ -322,6 +439,7 @@ class CertifiedUpdater:
         if self.export().sha256() != cert.network_sha256 or net.sha256() != cert.network_sha256:
             raise ValueError("the certificate is not for the policy's current network (hash mismatch)")
         self._accept(net, cert)
+        self.anchor = cert
         self._checked = self._fingerprint()
 
     # ----------------------------------------------------------- files

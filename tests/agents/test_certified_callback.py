@@ -166,3 +166,47 @@ def test_governor_inside_the_native_training_env_is_found() -> None:
     other = Network(net.weights, (net.biases[0] + 0.01, *net.biases[1:]), net.activations, net.Hx, net.Hr)
     with pytest.raises(CertificateMismatchError, match="hash"):
         switch_governor(gov, certify(other, theorem="reference-set"), net)
+
+
+def _outside_point(old: Certificate, new: Certificate) -> tuple[object, object]:
+    """A state inside ``old``'s set at r = r_nom whose level under ``new`` is above one."""
+    import numpy as np
+
+    r = old.r_nom
+    x0 = old.xt_star(r)
+    L = np.linalg.cholesky(np.linalg.inv(old.P))
+    for a in np.linspace(0.0, 2 * np.pi, 721):
+        xt = x0 + 0.97 * L @ np.array([np.cos(a), np.sin(a), 0.3 * np.sin(2 * a)]) / np.sqrt(1.09)
+        if old.level(xt, r) < 1 and new.level(xt, r) > 1:
+            return xt, r
+    raise AssertionError("no state inside the old set and outside the new one")
+
+
+def test_switch_never_leaves_the_applied_pair_outside_the_new_certificate() -> None:
+    """The switch gap: after an update, the pair (xt, r_hat) the next step starts from was only
+    checked against the previous certificate. The callback must not switch to a certificate
+    whose set excludes it (without the check, the governor switches and the pair is outside)."""
+    import numpy as np
+
+    model = _model(governed=True)
+    cb = CertifiedCallback(CertifyConfig())
+    cb.init_callback(model)
+    cb.on_training_start({}, {})
+    (wrapper,) = find_governors(model.get_env())
+    old = cb.updater.certificate
+    net = default_network()
+    other = Network(
+        (net.weights[0] * 1.08, *net.weights[1:]), net.biases, net.activations, net.Hx, net.Hr
+    )
+    new = certify(other, theorem="reference-set")
+    assert new.certified  # the update certifies on its own ...
+    xt, r = _outside_point(old, new)  # ... but its set excludes a pair the old one holds
+    x0, xi0 = xt[:2], xt[2:]
+    wrapper.reset(options={"x0": x0, "xi0": xi0, "reference": r})
+    assert np.allclose(wrapper.env.unwrapped.xt, xt) and wrapper.last_result.applied.tolist() == r.tolist()
+    load_network(model.policy, other)
+    status = cb._check()
+    gov = wrapper.governor.certificate
+    assert gov.network_sha256 == cb.updater.network.sha256()
+    assert bool(gov.contains(wrapper.env.unwrapped.xt, wrapper.last_result.applied)[()])
+    assert status in ("shortened", "rejected")  # the full update was not taken
