@@ -192,16 +192,23 @@ class CarryConfig:
     ladder : tuple of float
         Steps ``t`` of the carried line search, tried in order before any solved line-search
         step (cheap, so finer than the solved halvings).
+    solve_gap : int
+        Solve only when at least this many checks passed since the last solve (0: whenever
+        the carried check fails); in between, a failed carried check goes straight to the
+        carried line search.
     """
 
     enabled: bool = True
     resolve_every: int = 0
     max_scale: float = 4.0
+    solve_gap: int = 0
     ladder: tuple[float, ...] = (0.75, 0.5, 0.35, 0.25, 0.125, 0.0625, 0.03125, 0.015625)
 
     def __post_init__(self) -> None:
-        if self.resolve_every < 0:
-            raise ValueError(f"resolve_every must be >= 0, got {self.resolve_every}")
+        if self.resolve_every < 0 or self.solve_gap < 0:
+            raise ValueError(
+                f"resolve_every and solve_gap must be >= 0, got {self.resolve_every}, {self.solve_gap}"
+            )
         if not self.max_scale >= 1:
             raise ValueError(f"max_scale must be >= 1, got {self.max_scale}")
         if any(not 0 < t < 1 for t in self.ladder):
@@ -273,6 +280,7 @@ class CertifiedUpdater:
         self.admissible = admissible
         self.anchor: Certificate | None = None
         self._carried_in_row = 0
+        self._last_solve_check = -(10**9)
         self.linears = actor_linears(policy)
         self.certificate: Certificate | None = None
         self.network: Network | None = None
@@ -308,6 +316,7 @@ class CertifiedUpdater:
         net = self.export()
         cert = certify_network(net, self.cfg, self.plant)
         self.stats.solves += 1
+        self._last_solve_check = self.stats.checks
         self.last = cert
         if cert.certified and self._acceptable(cert):
             self.anchor = cert
@@ -389,13 +398,19 @@ class CertifiedUpdater:
         self._accept(net, cert)
         return True
 
+    def _may_solve(self) -> bool:
+        """A solve is allowed: no anchor yet, carrying off, or ``solve_gap`` checks since the last."""
+        if self.anchor is None or not self.carry.enabled:
+            return True
+        return self.stats.checks - self._last_solve_check >= self.carry.solve_gap
+
     def _full_step(self) -> bool:
         """Certify the full update: carried first (unless a re-solve is due), then a solve."""
         due = 0 < self.carry.resolve_every <= self._carried_in_row
         carried = None if due else self._carry_current()
         if self._take(carried):
             return True
-        if self._take(self._certify_current()):
+        if self._may_solve() and self._take(self._certify_current()):
             return True
         return due and self._take(self._carry_current())  # the re-solve failed: the cheap check
 
@@ -404,7 +419,8 @@ class CertifiedUpdater:
         assert self._theta_c is not None
         theta_c = self._theta_c
         steps = [(t, self._carry_current) for t in self.carry.ladder] if self.carry.enabled else []
-        steps += [(0.5**k, self._certify_current) for k in range(1, self.halvings + 1)]
+        if self._may_solve():
+            steps += [(0.5**k, self._certify_current) for k in range(1, self.halvings + 1)]
         for t, how in steps:
             self._set([c + t * (n - c) for c, n in zip(theta_c, new, strict=True)])
             if self._take(how()):
