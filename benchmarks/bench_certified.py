@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from typing import Any
 
@@ -208,7 +209,9 @@ def _range_curve(model: Any, snaps: list[tuple[int, Any]]) -> list[tuple[int, fl
     return out
 
 
-def bench_ppo_run(seed: int, method: str, steps: int, save_dir: str | None = None) -> dict[str, Any]:
+def bench_ppo_run(
+    seed: int, method: str, steps: int, save_dir: str | None = None, opt_d_limit: float = OPT_D_LIMIT_S
+) -> dict[str, Any]:
     """One row: plain PPO (``ppo``) or certified PPO from scratch (``cert-ppo``) on the v1 task.
 
     Both through ``agents.rl.train(TrainConfig(...))`` with the shipped ``ppo.yml``; the
@@ -226,11 +229,13 @@ def bench_ppo_run(seed: int, method: str, steps: int, save_dir: str | None = Non
     cb = rl_callback() if method == "cert-ppo" else None
     curve = _Curve(20_000)
     cfg = rl.TrainConfig(algo="ppo", total_timesteps=steps, seed=seed, certified=cb, callbacks=[curve])
+    load0 = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), time.process_time()
     model = rl.train(cfg)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     net = export_policy(model.policy, mode=MODE)
-    row: dict[str, Any] = {"seed": seed, "method": method, "steps": steps, "wall_s": wall, "cpu_s": cpu}
+    row: dict[str, Any] = {"seed": seed, "method": method, "steps": steps, "wall_s": wall, "cpu_s": cpu,
+                           "load_avg": (load0, os.getloadavg()[0])}  # fmt: skip
     if cb is not None:
         up = cb.updater
         row["stats"] = up.stats.as_dict()
@@ -245,15 +250,17 @@ def bench_ppo_run(seed: int, method: str, steps: int, save_dir: str | None = Non
     row["return_curve"] = curve.returns
     ev = rl.evaluate(net, 50, "state", seed=10_000)
     c345 = certify_network(net, CertifyConfig())
-    copt = certify(net, theorem="reference-set", optimize_d=True, time_limit=OPT_D_LIMIT_S)
+    copt = (
+        certify(net, theorem="reference-set", optimize_d=True, time_limit=opt_d_limit)
+        if opt_d_limit > 0
+        else c345
+    )
     row.update(return_=float(ev.mean_return), converged=float(ev.converged_fraction),
                offset=float(ev.mean_offset), status_345=c345.status, range_345=half_range(c345),
                range_opt_d=half_range(copt), d_opt=float(np.min(copt.d)) if copt.d is not None else None,
                sha256=net.sha256())  # fmt: skip
     row["return"] = row.pop("return_")
     if save_dir is not None:
-        import os
-
         stem = os.path.join(save_dir, f"{method}_seed{seed}")
         if cb is not None:
             write_certified(net, cb.updater.certificate, stem + ".npz")
@@ -264,12 +271,14 @@ def bench_ppo_run(seed: int, method: str, steps: int, save_dir: str | None = Non
     return row
 
 
-def bench_ppo(seeds: list[int], steps: int, methods: list[str], save_dir: str | None) -> list[dict[str, Any]]:
+def bench_ppo(
+    seeds: list[int], steps: int, methods: list[str], save_dir: str | None, opt_d_limit: float = OPT_D_LIMIT_S
+) -> list[dict[str, Any]]:
     """Plain vs certified PPO from scratch, one row per (seed, method)."""
     rows = []
     for seed in seeds:
         for method in methods:
-            row = bench_ppo_run(seed, method, steps, save_dir)
+            row = bench_ppo_run(seed, method, steps, save_dir, opt_d_limit)
             rows.append(row)
             print(
                 json.dumps({k: v for k, v in row.items() if not k.endswith("curve")}, default=float),
@@ -398,6 +407,10 @@ def main(argv: list[str] | None = None) -> int:
         "--report", nargs="+", metavar="ROWS.json", help="print the PPO table of these JSON files"
     )
     ap.add_argument("--figure", metavar="OUT.png", help="with --report: the curves figure")
+    ap.add_argument(
+        "--opt-d-limit", type=float, default=OPT_D_LIMIT_S,
+        help="--ppo: time limit of the optimised-d search after each run (0: skip it, report d = 0.345)",
+    )  # fmt: skip
     ap.add_argument("--json", metavar="OUT.json")
     args = ap.parse_args(argv)
     out: dict[str, Any] = {}
@@ -415,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
         print_bc(rows)
         out["bc"] = rows
     if args.ppo:
-        out["ppo"] = bench_ppo(args.seeds, args.ppo_steps, args.methods, args.save_dir)
+        out["ppo"] = bench_ppo(args.seeds, args.ppo_steps, args.methods, args.save_dir, args.opt_d_limit)
     if args.ppo_warm:
         out["ppo_warm"] = bench_ppo_warm(args.seeds, args.ppo_steps)
     if args.json:

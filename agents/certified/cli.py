@@ -24,13 +24,20 @@ import os
 
 from gym_nntrack.cli import UsageError
 
-__all__ = ["train_imitation_certified", "rl_callback", "RL_TAU", "RL_HALVINGS"]
+__all__ = ["train_imitation_certified", "rl_callback", "RL_TAU", "RL_HALVINGS", "RL_EPS", "RL_SOLVE_GAP"]
 
 #: margin asked by the RL penalty (``PenaltyConfig.tau``): 0.05 cut the rejected PPO updates
 #: from 5 to 1 of 10 against 1e-3 (seed 0, 20k steps, benchmarks/results_certified.md)
 RL_TAU = 0.05
-#: line-search steps of certified RL (a rejected update costs 1 + RL_HALVINGS solves)
+#: solved line-search steps of certified RL (only when a solve is allowed, see RL_SOLVE_GAP)
 RL_HALVINGS = 3
+#: margin of the solves in certified RL (``CertifyConfig.eps``): with 1e-6 no PPO update passed
+#: the carried check (the main LMI is tight at the solve), with 1e-2 most do, at a range of
+#: +-3.45 instead of +-3.66 for the model-based start (benchmarks/results_certified.md)
+RL_EPS = 1e-2
+#: at most one solve per this many checks (``CarryConfig.solve_gap``); in between, carried checks
+#: and the carried line search only (seed 0, 20k steps: 3 solves instead of 7, same counts)
+RL_SOLVE_GAP = 3
 
 
 def rl_callback(
@@ -40,7 +47,7 @@ def rl_callback(
     target_range: float | None = None,
     out_dir: str | None = None,
     save_freq: int = 0,
-    penalty: bool = True,
+    penalty: bool = False,
     mode: str = "state_reference",
     init: bool = True,
 ) -> object:
@@ -49,20 +56,32 @@ def rl_callback(
     For the RL command's wiring: ``callbacks=[rl_callback(args.theorem, ..., out_dir=log_dir)]``
     (add it before an ``EvalCallback``, so that every rollout starts certified). With ``init``
     (default) an uncertified start is replaced by the model-based certified initialisation
-    (:mod:`agents.certified.init`; state observation only): certified RL from scratch. Bad
-    settings raise ``UsageError`` (exit 2).
+    (:mod:`agents.certified.init`; state observation only): certified RL from scratch. Every
+    update is checked with the last solve's multipliers first (carried, no solve;
+    :class:`agents.certified.updates.CarryConfig` with ``solve_gap = RL_SOLVE_GAP``), the solves
+    use the margin ``RL_EPS``. The certificate penalty is off by default (``penalty=True``
+    adds it; measured: more CPU and more rejected updates, benchmarks/results_certified.md).
+    Bad settings raise ``UsageError`` (exit 2).
     """
     from agents.certified.callback import CertifiedCallback
     from agents.certified.init import InitConfig
     from agents.certified.loss import PenaltyConfig
-    from agents.certified.updates import CertifyConfig
+    from agents.certified.updates import CarryConfig, CertifyConfig
 
     try:
-        cfg = CertifyConfig(theorem=theorem, d=d, objective=objective, target_range=target_range, mode=mode)  # type: ignore[arg-type]
+        cfg = CertifyConfig(
+            theorem=theorem, d=d, objective=objective, target_range=target_range, mode=mode, eps=RL_EPS  # type: ignore[arg-type]
+        )
         pen = PenaltyConfig(tau=RL_TAU, target_range=target_range) if penalty else None
         start = InitConfig() if init and mode == "state_reference" else None
         return CertifiedCallback(
-            cfg, out_dir=out_dir, save_freq=save_freq, penalty=pen, init=start, halvings=RL_HALVINGS
+            cfg,
+            out_dir=out_dir,
+            save_freq=save_freq,
+            penalty=pen,
+            init=start,
+            halvings=RL_HALVINGS,
+            carry=CarryConfig(solve_gap=RL_SOLVE_GAP),
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from exc

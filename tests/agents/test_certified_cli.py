@@ -56,7 +56,9 @@ def test_rl_callback_for_the_rl_command() -> None:
     from gym_nntrack.cli import UsageError
 
     cb = rl_callback("reference-set", 0.345, "range", 1.0, save_freq=1000)
-    assert isinstance(cb, CertifiedCallback) and cb.cfg.target_range == 1.0 and cb.penalty_cfg is not None
+    assert isinstance(cb, CertifiedCallback) and cb.cfg.target_range == 1.0 and cb.penalty_cfg is None
+    assert cb.carry.enabled and cb.cfg.eps == pytest.approx(1e-2)  # carried checks, solved with a margin
+    assert rl_callback(penalty=True).penalty_cfg is not None
     with pytest.raises(UsageError, match="target range"):
         rl_callback("local", target_range=1.0)
     with pytest.raises(UsageError, match="does not exist"):
