@@ -15,7 +15,13 @@ exported exactly by :func:`agents.export.export_policy`):
   ``VectorReferenceGovernorWrapper`` found in the training env is switched to the new
   certificate whenever the certified network changes, through
   :func:`gym_nntrack.governor.check_certificate` with the new network (hash check): the
-  governor never runs with another network's certificate;
+  governor never runs with another network's certificate; and a new certificate is taken only
+  when every governed env's current state and applied reference lie in its certified set
+  (:func:`governed_states_inside`; otherwise the update counts as breaking), so the pair the
+  next step starts from is covered by the certificate the governor switches to;
+- **carried checks** -- with ``carry=CarryConfig()`` an update is first checked with the last
+  solve's multipliers (:mod:`agents.certified.carry`, no solve), see
+  :class:`agents.certified.updates.CarryConfig`;
 - **a certified start from scratch** -- with ``init=InitConfig()`` an uncertified initial
   policy (SB3's random initialisation) is replaced, before the first rollout, by the plant
   model's LQR law carried by the network (:func:`agents.certified.init.model_based_init`, no
