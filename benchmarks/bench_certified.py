@@ -293,8 +293,8 @@ def ppo_table(rows: list[dict[str, Any]]) -> str:
     lines = [
         "| seed | method | return | converged | offset | Thm 3 at d = 0.345 | range at optimised d (d) "
         "| wall [s] (of which certify) | CPU [s] | overhead vs PPO: wall, CPU "
-        "| checks: accepted/shortened/rejected |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| checks: accepted/shortened/rejected | solves, carried | load avg (start, end) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(rows, key=lambda r: (r["seed"], r["method"] != "ppo")):
         st = r.get("stats")
@@ -306,13 +306,15 @@ def ppo_table(rows: list[dict[str, Any]]) -> str:
             if "cpu_s" in r and "cpu_s" in p:
                 over += f", {100 * (r['cpu_s'] / p['cpu_s'] - 1):+.0f} %"
         counts = f"{st['checks']}: {st['accepted']}/{st['shortened']}/{st['rejected']}" if st else ""
+        solves = f"{st['solves']}, {st['carried']}" if st and "solves" in st else ""
+        load = "{:.1f}, {:.1f}".format(*r["load_avg"]) if r.get("load_avg") else ""
         s345 = r["status_345"] if not np.isfinite(r["range_345"]) else f"certified, {r['range_345']:.3f}"
         dopt = f" ({r['d_opt']:.3f})" if r.get("d_opt") is not None else ""
         lines.append(
             f"| {r['seed']} | {r['method']} | {_fmt(r.get('return'), '.2f')} | "
             f"{100 * r.get('converged', float('nan')):.0f} % | {_fmt(r.get('offset'), '.2e')} | {s345} | "
             f"{_fmt(r['range_opt_d'])}{dopt} | {r['wall_s']:.1f}{cert_s} | {_fmt(r.get('cpu_s'), '.1f')} "
-            f"| {over} | {counts} |"
+            f"| {over} | {counts} | {solves} | {load} |"
         )
     return "\n".join(lines)
 
