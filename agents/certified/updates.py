@@ -196,6 +196,11 @@ class CarryConfig:
         Solve only when at least this many checks passed since the last solve (0: whenever
         the carried check fails); in between, a failed carried check goes straight to the
         carried line search.
+    solve_at : {"update", "accepted"}
+        What a solve certifies when the carried check of the full update fails: the full
+        update (``"update"``, then the line search), or, after the carried line search, the
+        parameters it kept (``"accepted"``: a fresh anchor with the solve's margin where the
+        policy now is, so that the next update has room).
     """
 
     enabled: bool = True
@@ -203,8 +208,11 @@ class CarryConfig:
     max_scale: float = 4.0
     solve_gap: int = 0
     ladder: tuple[float, ...] = (0.75, 0.5, 0.35, 0.25, 0.125, 0.0625, 0.03125, 0.015625)
+    solve_at: str = "update"
 
     def __post_init__(self) -> None:
+        if self.solve_at not in ("update", "accepted"):
+            raise ValueError(f"solve_at must be 'update' or 'accepted', got {self.solve_at!r}")
         if self.resolve_every < 0 or self.solve_gap < 0:
             raise ValueError(
                 f"resolve_every and solve_gap must be >= 0, got {self.resolve_every}, {self.solve_gap}"
@@ -410,7 +418,8 @@ class CertifiedUpdater:
         carried = None if due else self._carry_current()
         if self._take(carried):
             return True
-        if self._may_solve() and self._take(self._certify_current()):
+        solve = self.anchor is None or self.carry.solve_at == "update" or not self.carry.enabled
+        if solve and self._may_solve() and self._take(self._certify_current()):
             return True
         return due and self._take(self._carry_current())  # the re-solve failed: the cheap check
 
@@ -438,6 +447,7 @@ class CertifiedUpdater:
         if t is not None:
             self.stats.shortened += 1
             self.stats.steps.append(t)
+            self._refresh()
             return "shortened"
         self._set(self._theta_c)
         self.stats.rejected += 1
@@ -446,7 +456,17 @@ class CertifiedUpdater:
             raise RuntimeError(
                 "restoring the last certified parameters did not reproduce the certified network"
             )
+        self._refresh()
         return "rejected"
+
+    def _refresh(self) -> None:
+        """``solve_at="accepted"``: solve where the policy now is (a carried certificate's
+        network), and take the solve when it certifies (a fresh anchor)."""
+        cur = self.certificate
+        if self.carry.solve_at != "accepted" or cur is None or cur.solver.get("name") != "carried":
+            return
+        if self._may_solve():
+            self._take(self._certify_current())
 
     def adopt(self, net: Network, cert: Certificate) -> None:
         """Declare the policy's current parameters certified by ``cert`` (hash-checked)."""

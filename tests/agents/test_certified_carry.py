@@ -132,3 +132,17 @@ def test_updater_with_carry_never_keeps_an_uncertified_update() -> None:
     assert net.sha256() == up.certificate.network_sha256
     up.certificate.verify()
     assert certify(net, theorem="reference-set").certified
+
+
+def test_solve_at_accepted_renews_the_anchor_where_the_policy_is() -> None:
+    pol = _policy()
+    up = CertifiedUpdater(pol, CertifyConfig(eps=1e-2), carry=CarryConfig(solve_at="accepted"), halvings=0)
+    assert up.check() == "accepted"
+    with torch.no_grad():
+        actor_linears(pol)[1].weight.mul_(10.0)
+    assert up.check() == "shortened"  # a carried step of the line search
+    assert up.stats.solves == 2  # no solve of the broken full update; one where the policy now is
+    assert up.certificate.solver.get("name") != "carried"  # the carried step renewed by that solve
+    assert up.anchor is up.certificate
+    assert up.export().sha256() == up.certificate.network_sha256
+    up.certificate.verify()
