@@ -28,3 +28,39 @@ def test_the_first_rung_certifies_an_easy_instance_and_records_it() -> None:
     assert cert.certified and cert.solver["attempt"] == 1 and cert.solver["backend"] == "clarabel"
     assert cert.solver["settings"]["tol_feas"] == 1e-7  # the ladder's Clarabel tolerances
     assert np.all(cert.lam >= 0)  # repaired: no negative multiplier
+
+
+def _claim_infeasible(monkeypatch, status: str) -> list[float]:  # type: ignore[no-untyped-def]
+    """Every lowrank solve reports ``status`` and no dual point verifies; the solves' margins."""
+    import dataclasses
+
+    from gym_nntrack.certify import attempts
+    from gym_nntrack.certify.backends.structure import StructureSDP
+
+    margins: list[float] = []
+    solve = StructureSDP.solve
+
+    def claim(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        margins.append(kwargs["eps"])
+        return dataclasses.replace(solve(self, *args, **kwargs), status=status, P=None, Q=None, lam=None)
+
+    monkeypatch.setattr(StructureSDP, "solve", claim)
+    monkeypatch.setattr(attempts, "farkas_evidence", lambda *args: "stub: no dual point")
+    return margins
+
+
+def test_the_ladder_stops_at_an_unverified_infeasibility_claim(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from gym_nntrack.certify.attempts import STOP_AFTER_INFEASIBLE
+
+    margins = _claim_infeasible(monkeypatch, "infeasible")
+    cert = certify(saturated_net(), theorem="local", d=0.4, k_xi=lqr_gains()[1], solver="lowrank")
+    assert cert.status == "not_certified" and len(margins) == 1
+    assert "no verified dual certificate (stub: no dual point)" in cert.reason
+    assert cert.reason.endswith(STOP_AFTER_INFEASIBLE)
+
+
+def test_an_inaccurate_infeasibility_claim_runs_the_other_rungs(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    margins = _claim_infeasible(monkeypatch, "infeasible_inaccurate")
+    cert = certify(saturated_net(), theorem="local", d=0.4, k_xi=lqr_gains()[1], solver="lowrank")
+    assert cert.status == "not_certified" and len(margins) == len(ladder(get_backend("lowrank")))
+    assert "ladder stopped" not in cert.reason

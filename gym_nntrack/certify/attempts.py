@@ -30,7 +30,7 @@ from gym_nntrack.certify.sectors import Sectors
 from gym_nntrack.certify.theorems import Theorem
 from gym_nntrack.certify.verify import check, farkas_evidence
 
-__all__ = ["Attempt", "LADDER", "LOWRANK_EXTRA", "ladder", "solve_once", "repair"]
+__all__ = ["Attempt", "LADDER", "LOWRANK_EXTRA", "STOP_AFTER_INFEASIBLE", "ladder", "solve_once", "repair"]
 
 
 @dataclass(frozen=True)
@@ -72,6 +72,14 @@ LADDER: tuple[Attempt, ...] = (
 LOWRANK_EXTRA = Attempt(scaled=True, margin=300.0)
 
 
+#: why the ladder stops at a solver's "infeasible" claim (docs/design.md section 3.8)
+STOP_AFTER_INFEASIBLE = (
+    "ladder stopped at the solver's infeasibility claim: the later rungs solve the same LMIs in "
+    "other units or with larger margins (subsets of this feasible set), so none can certify if the "
+    "claim is right; the claim itself is not verified, hence not_certified, not infeasible"
+)
+
+
 def ladder(backend: Backend) -> tuple[Attempt, ...]:
     """The rungs ``backend`` runs: :data:`LADDER`, without re-centring step one more
     (:data:`LOWRANK_EXTRA`) and each ``(scaled, margin)`` once (the other rungs would repeat a solve)."""
@@ -95,6 +103,8 @@ class _Run:
     fallback: Certificate | None = None
     last: Certificate | None = None
     farkas_tried: bool = False
+    #: why the ladder stopped before its last rung (None: it did not)
+    stopped: str | None = None
 
     def fail(self, label: str, info: dict[str, Any] | None = None, eps: float = 0.0) -> None:
         self.failures.append(label)
@@ -104,7 +114,7 @@ class _Run:
             )
 
     def result(self) -> Certificate:
-        summary = "; ".join(self.failures)
+        summary = "; ".join(self.failures + ([self.stopped] if self.stopped else []))
         if self.fallback is not None:
             return dataclasses.replace(
                 self.fallback,
@@ -142,6 +152,8 @@ def solve_once(
         cert = _rung(prob, backend, label, sec, d, eps, opts, q_min, attempt, rung, run)
         if cert is not None:
             return cert
+        if run.stopped:
+            break
     return run.result()
 
 
@@ -216,7 +228,9 @@ def _infeasible(
 ) -> Certificate | None:
     """A solver's "infeasible": ``"infeasible"`` only with a dual (Farkas) certificate that the
     independent check accepts (tried once per :func:`solve_once`); otherwise the solver's word is
-    just "not certified" (after the other attempts)."""
+    just "not certified", and after a plain ``"infeasible"`` (not ``"infeasible_inaccurate"``) the
+    ladder stops (:data:`STOP_AFTER_INFEASIBLE`; measured on lqr-pendulum 2x128 at d = 0.02: all
+    four lowrank rungs said "infeasible", 43 s in all, benchmarks/results_scaling.md)."""
     if not run.farkas_tried:
         run.farkas_tried = True
         evidence = farkas_evidence(prob.structure, sec, d, float(eps))
@@ -233,6 +247,8 @@ def _infeasible(
             )
         how += f", no verified dual certificate ({evidence})"
     run.fail(how, info, float(info["eps"]))
+    if sol.status == "infeasible":
+        run.stopped = STOP_AFTER_INFEASIBLE
     return None
 
 

@@ -428,8 +428,9 @@ def solve_primal_dual(
             assert dXc is not None
             dX = dXc
             ap, ad = _pd_step(scal, tilde)
-        except (np.linalg.LinAlgError, ValueError):
+        except (np.linalg.LinAlgError, ValueError) as exc:
             status = "numerical_error"
+            info["error"] = f"iteration {it}: {exc}"
             break
         history.append((pinf, dinf, relgap, mu, ap, ad, sigma))
         X = [x + ap * d for x, d in zip(X, dX, strict=True)]
@@ -437,6 +438,7 @@ def solve_primal_dual(
         y = y + ad * dy
         if max(ap, ad) < 1e-10:
             status = "numerical_error"
+            info["error"] = f"iteration {it}: step lengths {ap:.1e}, {ad:.1e}"
             break
     info["penalty_term"] = weight * float(np.sum(y[free]))
     return SDPResult(
