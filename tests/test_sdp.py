@@ -316,3 +316,18 @@ def test_primal_dual_proves_infeasibility_of_generated_instances_quickly() -> No
         assert solve_clarabel(pb).status == "infeasible"
         assert res.status == "infeasible" and res.iterations <= 30
         assert res.info["infeasibility_bound"] < 0
+
+
+@pytest.mark.parametrize(("seed", "d"), [(3, 0.05), (4, 0.05)])
+def test_primal_dual_centres_once_the_gap_is_met(seed: int, d: float) -> None:
+    """Instances that ended ``numerical_error`` ("X is not positive definite") when the gap was
+    pushed past the tolerance while ``|c - A(X)|`` lagged: with pure centring (``sigma = 1``) from
+    there on they end ``optimal``, at Clarabel's objective."""
+    pb = _generated_thm2(seed, (8, 8), d)
+    res = solve_primal_dual(pb)
+    assert res.status == "optimal", res.info.get("error")
+    assert all(h[6] == 1.0 for h in res.info["history"] if h[2] <= 1e-6)
+    assert any(h[2] <= 1e-6 for h in res.info["history"])  # the centring steps were taken
+    ref = solve_clarabel(pb, _CLARABEL_TIGHT)
+    if ref.status == "optimal":
+        assert res.objective == pytest.approx(ref.objective, rel=1e-4)

@@ -335,6 +335,14 @@ def solve_primal_dual(
     the final margin, reported as ``info["margin"]`` (``info["margin_updates"]`` the number of
     raises). The margin only grows: a solution is still feasible for every smaller one.
 
+    Once the relative gap is below ``tol_gap_rel`` while a residual is not, the corrector is
+    pure centring (``sigma = 1``): ``mu`` is held and the steps only reduce the residuals.
+    Pushing the gap further (Mehrotra's ``sigma ~ 0``) drives the small eigenvalues of ``X``
+    below what double precision resolves: measured on the generated 2x64 Thm 2 instances
+    (benchmarks/results_scaling.md), 3 of 4 first solves ended ``numerical_error`` ("X is not
+    positive definite" at relative gaps of 1e-8-1e-9, ``|c - A(X)|`` stuck at 1e-6-2e-5) and
+    paid a second solve; with centring all 4 end ``optimal``.
+
     ``keep_dual``: on ``"infeasible"``, ``info["dual"]`` holds the dual iterate ``X / tr X`` per
     block of the problem (a list in block order; the sign constraints as ``info["dual_sign"]``),
     the raw material of a Farkas certificate (:func:`farkas_dual`).
@@ -424,6 +432,8 @@ def solve_primal_dual(
             _, _, _, tilde = _pd_direction(*args, _predictor_rhs(scal), [-x for x in X])  # predictor
             ap, ad = _pd_step(scal, tilde)
             sigma = float(np.clip((_scaled_gap(scal, tilde, ap, ad) / nu / mu) ** 3, 0.0, 1.0))
+            if relgap <= tol_gap_rel:
+                sigma = 1.0  # the gap is met: centre, reduce only the residuals
             dy, dXc, dS, tilde = _pd_direction(*args, _pd_corrector(scal, tilde, sigma * mu))
             assert dXc is not None
             dX = dXc
