@@ -331,3 +331,32 @@ def test_primal_dual_centres_once_the_gap_is_met(seed: int, d: float) -> None:
     ref = solve_clarabel(pb, _CLARABEL_TIGHT)
     if ref.status == "optimal":
         assert res.objective == pytest.approx(ref.objective, rel=1e-4)
+
+
+def test_primal_dual_gives_up_when_the_margin_keeps_growing() -> None:
+    """A margin rule that always asks for twice as much (as the float-error bound does when the
+    multipliers run away) is followed a few times, then the run ends ``numerical_error`` with the
+    reason instead of running to ``max_iter``."""
+    from gym_nntrack.sdp.primal_dual import _MAX_MARGIN_UPDATES
+
+    pb = _generated_thm2(0, (5, 5), 0.3)
+    asked: list[float] = []
+
+    def greedy(y: np.ndarray) -> float:
+        asked.append(1e-4 * 2.0 ** len(asked))
+        return asked[-1]
+
+    res = solve_primal_dual(pb, margin_rule=greedy)
+    assert res.status == "numerical_error" and "margin grew" in res.info["error"]
+    assert res.info["margin_updates"] == _MAX_MARGIN_UPDATES + 1 and res.iterations < 100
+
+
+def test_progress_gives_up_only_without_progress() -> None:
+    from gym_nntrack.sdp.primal_dual import _STALL_WINDOW, _Progress
+
+    slow = _Progress()
+    assert not any(slow.stalled(0.9**k) for k in range(500))  # halves every 7 iterations
+    flat = _Progress()
+    flags = [flat.stalled(1.0) for _ in range(_STALL_WINDOW + 1)]
+    assert not any(flags[:_STALL_WINDOW]) and flags[_STALL_WINDOW]
+    assert flat.give_up(1.0, {}) == f"no progress in {_STALL_WINDOW} iterations"

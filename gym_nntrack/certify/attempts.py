@@ -182,7 +182,9 @@ def _rung(
     info = dict(sol.solver, backend=label, eps=cur_eps, build_time_s=prob.build_time_s, attempt=attempt)
     if backend.recentres:
         info["settings"] = {k: v for k, v in rung_opts.items() if isinstance(v, (int, float, str, bool))}
-    how = f"{rung.describe(cur_eps)}: {sol.status}"
+    how = f"{rung.describe(cur_eps)}: {sol.status}" + (
+        f" ({sol.solver['error']})" if sol.solver.get("error") else ""
+    )
     if sol.status in ("infeasible", "infeasible_inaccurate"):
         return _infeasible(prob, sec, d, eps, label, sol, info, how, run)
     if sol.P is None or sol.lam is None:

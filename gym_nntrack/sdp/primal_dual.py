@@ -268,6 +268,41 @@ def _predictor_rhs(scal: list[_Scaling]) -> list[FloatArray]:
     return out
 
 
+#: iterations without halving the worst of ``pinf / tol_feas``, ``dinf / tol_feas`` and
+#: ``relgap / tol_gap_rel`` after which :func:`solve_primal_dual` gives up (``numerical_error``):
+#: a failing run ends in tens of iterations instead of running to ``max_iter`` (issue 12: on
+#: failure the retry ladder spent minutes at 2x128 and above)
+_STALL_WINDOW = 20
+#: margin raises of ``margin_rule`` after which :func:`solve_primal_dual` gives up: each raise
+#: follows multipliers that keep growing (issue 12: margins of 1-800 at 2x256 instead of giving up)
+_MAX_MARGIN_UPDATES = 4
+
+
+class _Progress:
+    """The best merit so far and when it was last halved (:data:`_STALL_WINDOW`)."""
+
+    def __init__(self) -> None:
+        self.ref = np.inf  # the merit when it was last halved
+        self.since = 0
+
+    def stalled(self, merit: float) -> bool:
+        """Record one iteration's ``merit``; True after :data:`_STALL_WINDOW` without halving it."""
+        if merit <= 0.5 * self.ref:
+            self.ref, self.since = merit, 0
+            return False
+        self.since += 1
+        return self.since >= _STALL_WINDOW
+
+    def give_up(self, merit: float, info: dict[str, Any]) -> str | None:
+        """Why the run should stop (:data:`_STALL_WINDOW`, :data:`_MAX_MARGIN_UPDATES`), or None."""
+        if self.stalled(merit):
+            return f"no progress in {_STALL_WINDOW} iterations"
+        raises = int(info.get("margin_updates", 0))
+        if raises > _MAX_MARGIN_UPDATES:
+            return f"the check's margin grew with the multipliers {raises} times (now {info['margin']:.3g})"
+        return None
+
+
 #: relative duality gap below which :func:`solve_primal_dual` evaluates its ``margin_rule``
 _MARGIN_RULE_GAP = 1e-5
 #: the margin is raised to this multiple of the rule's value (head-room for the last iterations)
@@ -380,6 +415,7 @@ def solve_primal_dual(
         margin = float(problem.meta.get("eps", 0.0))
         info.update(margin=margin, margin_updates=0)
     status, iters = "max_iterations", 0
+    progress = _Progress()
     history: list[tuple[float, ...]] = []
     info["history"] = history
     for it in range(1, max_iter + 1):
@@ -399,18 +435,17 @@ def solve_primal_dual(
         if margin_rule is not None and relgap <= _MARGIN_RULE_GAP:
             need = float(margin_rule(y))
             if need > margin:
-                # raise the main block's margin above need and go on from the current iterate
-                new = _MARGIN_RULE_FACTOR * need
-                blk = D.fblocks[margin_k]
-                D.fblocks[margin_k] = dataclasses.replace(
-                    blk, F0=blk.F0 - (new - margin) * np.eye(blk.F0.shape[0])
-                )
-                margin = new
-                info.update(margin=margin, margin_updates=info["margin_updates"] + 1)
+                margin = _raise_margin(D, margin_k, margin, _MARGIN_RULE_FACTOR * need, info)
                 F0 = D.astar(np.zeros(n), True)
+                progress = _Progress()  # the data changed: progress is measured afresh
                 continue
         if pinf <= tol_feas and dinf <= tol_feas and relgap <= tol_gap_rel:
             status = "optimal"
+            break
+        error = progress.give_up(max(pinf / tol_feas, dinf / tol_feas, relgap / tol_gap_rel), info)
+        if error:
+            status = "numerical_error"
+            info["error"] = f"iteration {it}: {error}"
             break
         trX = sum(float(np.trace(x, axis1=-2, axis2=-1).sum()) if x.ndim > 1 else float(x.sum()) for x in X)
         if -dobj < 0 and -dobj + proof_radius * float(np.linalg.norm(AX)) < 0:
@@ -454,6 +489,15 @@ def solve_primal_dual(
     return SDPResult(
         y, status, iters, time.perf_counter() - t_start, 0.0, problem.objective(y), "primal-dual", info
     )
+
+
+def _raise_margin(D: _PDData, k: int, margin: float, new: float, info: dict[str, Any]) -> float:
+    """Raise the margin of factored block ``k`` (the main LMI, ``F0 = -margin I``) to ``new`` in
+    ``D``'s copy of the data (the caller's problem is untouched); returns ``new``."""
+    blk = D.fblocks[k]
+    D.fblocks[k] = dataclasses.replace(blk, F0=blk.F0 - (new - margin) * np.eye(blk.F0.shape[0]))
+    info.update(margin=new, margin_updates=info["margin_updates"] + 1)
+    return new
 
 
 def _dual_blocks(D: _PDData, Xs: list[FloatArray]) -> tuple[list[FloatArray], FloatArray]:
