@@ -206,6 +206,8 @@ def bench_one(g: Generated, args: argparse.Namespace, rows: list[Row], gains: li
             note += f"  (reference {row.ref_time_s:.3f} s, attempt {ref.solver.get('attempt')}"
             note += "" if row.trace_rel is None else f", trace P rel. diff {row.trace_rel:+.1e}"
             note += ")"
+        if not cert.certified:
+            note += f"\n      reason: {cert.reason[:300]}"
         print(
             f"    {g.family} {size} {case} d = {d:.4g}: {cert.status}, {t:.3f} s, {row.iterations} "
             f"iterations (attempt {cert.solver.get('attempt')}){note}",
@@ -276,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     gains: list[dict] = []
     load0 = os.getloadavg()
     print(f"load average at start: {load0[0]:.2f} (1 min), {load0[1]:.2f} (5 min)", flush=True)
+    print(f"gym_nntrack from {Path(sys.modules['gym_nntrack'].__file__).parent}", flush=True)
     t0 = time.perf_counter()
     for depth in (int(x) for x in args.depths.split(",")):
         for width in (int(x) for x in args.widths.split(",")):
