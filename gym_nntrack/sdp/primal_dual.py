@@ -273,17 +273,20 @@ def _predictor_rhs(scal: list[_Scaling]) -> list[FloatArray]:
 #: a failing run ends in tens of iterations instead of running to ``max_iter`` (issue 12: on
 #: failure the retry ladder spent minutes at 2x128 and above)
 _STALL_WINDOW = 20
+#: the same after a margin raise, which leaves the iterate outside the new cone by more than ``mu``
+_STALL_AFTER_RAISE = 50
 #: margin raises of ``margin_rule`` after which :func:`solve_primal_dual` gives up: each raise
 #: follows multipliers that keep growing (issue 12: margins of 1-800 at 2x256 instead of giving up)
 _MAX_MARGIN_UPDATES = 4
 
 
 class _Progress:
-    """The best merit so far and when it was last halved (:data:`_STALL_WINDOW`)."""
+    """The merit when it was last halved, and the iterations since (:data:`_STALL_WINDOW`)."""
 
-    def __init__(self) -> None:
+    def __init__(self, window: int = 0) -> None:
         self.ref = np.inf  # the merit when it was last halved
         self.since = 0
+        self.window = window or _STALL_WINDOW
 
     def stalled(self, merit: float) -> bool:
         """Record one iteration's ``merit``; True after :data:`_STALL_WINDOW` without halving it."""
@@ -291,12 +294,12 @@ class _Progress:
             self.ref, self.since = merit, 0
             return False
         self.since += 1
-        return self.since >= _STALL_WINDOW
+        return self.since >= self.window
 
     def give_up(self, merit: float, info: dict[str, Any]) -> str | None:
         """Why the run should stop (:data:`_STALL_WINDOW`, :data:`_MAX_MARGIN_UPDATES`), or None."""
         if self.stalled(merit):
-            return f"no progress in {_STALL_WINDOW} iterations"
+            return f"no progress in {self.window} iterations"
         raises = int(info.get("margin_updates", 0))
         if raises > _MAX_MARGIN_UPDATES:
             return f"the check's margin grew with the multipliers {raises} times (now {info['margin']:.3g})"
@@ -437,7 +440,10 @@ def solve_primal_dual(
             if need > margin:
                 margin = _raise_margin(D, margin_k, margin, _MARGIN_RULE_FACTOR * need, info)
                 F0 = D.astar(np.zeros(n), True)
-                progress = _Progress()  # the data changed: progress is measured afresh
+                # the data changed: progress is measured afresh, with time to recover (measured:
+                # random-tanh 2x128, d = 0.03: ~20 iterations of short steps re-centring after the
+                # raise at iteration 39, optimal at 73)
+                progress = _Progress(_STALL_AFTER_RAISE)
                 continue
         if pinf <= tol_feas and dinf <= tol_feas and relgap <= tol_gap_rel:
             status = "optimal"
