@@ -281,24 +281,29 @@ _MAX_MARGIN_UPDATES = 4
 
 
 class _Progress:
-    """The merit when it was last halved, and the iterations since (:data:`_STALL_WINDOW`)."""
+    """Progress of a run towards optimality and towards a proof of infeasibility: the merits
+    when each was last halved, and the iterations since (:data:`_STALL_WINDOW`)."""
 
     def __init__(self, window: int = 0) -> None:
-        self.ref = np.inf  # the merit when it was last halved
-        self.since = 0
+        self.ref = [np.inf, np.inf]  # the merits when they were last halved
+        self.since = [0, 0]
         self.window = window or _STALL_WINDOW
 
-    def stalled(self, merit: float) -> bool:
-        """Record one iteration's ``merit``; True after :data:`_STALL_WINDOW` without halving it."""
-        if merit <= 0.5 * self.ref:
-            self.ref, self.since = merit, 0
-            return False
-        self.since += 1
-        return self.since >= self.window
+    def stalled(self, merit: float, ray: float = np.inf) -> bool:
+        """Record one iteration's ``merit`` (optimality) and ``ray`` (``R |A(X)| / <F_0, X>``, below
+        1 a proof of infeasibility); True once neither was halved in :data:`_STALL_WINDOW`
+        iterations (measured: without ``ray``, lqr-pendulum 2x128 and random-tanh 4x64 at
+        d = 0.03 gave up at iteration ~40 on every rung, where main proves infeasibility at 48)."""
+        for k, value in enumerate((merit, ray)):
+            if value <= 0.5 * self.ref[k]:
+                self.ref[k], self.since[k] = value, 0
+            else:
+                self.since[k] += 1
+        return min(self.since) >= self.window
 
-    def give_up(self, merit: float, info: dict[str, Any]) -> str | None:
+    def give_up(self, merit: float, info: dict[str, Any], ray: float = np.inf) -> str | None:
         """Why the run should stop (:data:`_STALL_WINDOW`, :data:`_MAX_MARGIN_UPDATES`), or None."""
-        if self.stalled(merit):
+        if self.stalled(merit, ray):
             return f"no progress in {self.window} iterations"
         raises = int(info.get("margin_updates", 0))
         if raises > _MAX_MARGIN_UPDATES:
@@ -448,11 +453,6 @@ def solve_primal_dual(
         if pinf <= tol_feas and dinf <= tol_feas and relgap <= tol_gap_rel:
             status = "optimal"
             break
-        error = progress.give_up(max(pinf / tol_feas, dinf / tol_feas, relgap / tol_gap_rel), info)
-        if error:
-            status = "numerical_error"
-            info["error"] = f"iteration {it}: {error}"
-            break
         trX = sum(float(np.trace(x, axis1=-2, axis2=-1).sum()) if x.ndim > 1 else float(x.sum()) for x in X)
         if -dobj < 0 and -dobj + proof_radius * float(np.linalg.norm(AX)) < 0:
             status = "infeasible"  # X / tr X proves it for every |y| <= proof_radius
@@ -461,6 +461,12 @@ def solve_primal_dual(
             if keep_dual:
                 info["dual"], info["dual_sign"] = _dual_blocks(D, [x / trX for x in X])
                 info["pd_data"] = D
+            break
+        ray = proof_radius * float(np.linalg.norm(AX)) / dobj if dobj > 0 else np.inf
+        error = progress.give_up(max(pinf / tol_feas, dinf / tol_feas, relgap / tol_gap_rel), info, ray)
+        if error:
+            status = "numerical_error"
+            info["error"] = f"iteration {it}: {error}"
             break
         try:
             scal = [_nt_scaling(x, s) for x, s in zip(X, S, strict=True)]
