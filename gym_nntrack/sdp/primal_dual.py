@@ -295,7 +295,7 @@ class _Progress:
         iterations (measured: without ``ray``, lqr-pendulum 2x128 and random-tanh 4x64 at
         d = 0.03 gave up at iteration ~40 on every rung, where main proves infeasibility at 48)."""
         for k, value in enumerate((merit, ray)):
-            if value <= 0.5 * self.ref[k]:
+            if np.isfinite(value) and value <= 0.5 * self.ref[k]:
                 self.ref[k], self.since[k] = value, 0
             else:
                 self.since[k] += 1
