@@ -386,6 +386,12 @@ def solve_primal_dual(
     positive definite" at relative gaps of 1e-8-1e-9, ``|c - A(X)|`` stuck at 1e-6-2e-5) and
     paid a second solve; with centring all 4 end ``optimal``.
 
+    A failing run gives up (``"numerical_error"``, ``info["error"]`` says why, as for every
+    ``numerical_error``) when neither ``max(pinf / tol_feas, dinf / tol_feas, relgap /
+    tol_gap_rel)`` nor the infeasibility ratio ``R |A(X)| / <F_0, X>`` was halved in
+    :data:`_STALL_WINDOW` iterations (:data:`_STALL_AFTER_RAISE` after a margin raise), or at the
+    margin raise after :data:`_MAX_MARGIN_UPDATES` (:class:`_Progress`).
+
     ``keep_dual``: on ``"infeasible"``, ``info["dual"]`` holds the dual iterate ``X / tr X`` per
     block of the problem (a list in block order; the sign constraints as ``info["dual_sign"]``),
     the raw material of a Farkas certificate (:func:`farkas_dual`).
