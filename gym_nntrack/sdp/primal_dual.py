@@ -268,6 +268,49 @@ def _predictor_rhs(scal: list[_Scaling]) -> list[FloatArray]:
     return out
 
 
+#: iterations without halving the worst of ``pinf / tol_feas``, ``dinf / tol_feas`` and
+#: ``relgap / tol_gap_rel`` after which :func:`solve_primal_dual` gives up (``numerical_error``):
+#: a failing run ends in tens of iterations instead of running to ``max_iter`` (issue 12: on
+#: failure the retry ladder spent minutes at 2x128 and above)
+_STALL_WINDOW = 20
+#: the same after a margin raise, which leaves the iterate outside the new cone by more than ``mu``
+_STALL_AFTER_RAISE = 50
+#: margin raises of ``margin_rule`` after which :func:`solve_primal_dual` gives up: each raise
+#: follows multipliers that keep growing (issue 12: margins of 1-800 at 2x256 instead of giving up)
+_MAX_MARGIN_UPDATES = 4
+
+
+class _Progress:
+    """Progress of a run towards optimality and towards a proof of infeasibility: the merits
+    when each was last halved, and the iterations since (:data:`_STALL_WINDOW`)."""
+
+    def __init__(self, window: int = 0) -> None:
+        self.ref = [np.inf, np.inf]  # the merits when they were last halved
+        self.since = [0, 0]
+        self.window = window or _STALL_WINDOW
+
+    def stalled(self, merit: float, ray: float = np.inf) -> bool:
+        """Record one iteration's ``merit`` (optimality) and ``ray`` (``R |A(X)| / <F_0, X>``, below
+        1 a proof of infeasibility); True once neither was halved in :data:`_STALL_WINDOW`
+        iterations (measured: without ``ray``, lqr-pendulum 2x128 and random-tanh 4x64 at
+        d = 0.03 gave up at iteration ~40 on every rung, where main proves infeasibility at 48)."""
+        for k, value in enumerate((merit, ray)):
+            if np.isfinite(value) and value <= 0.5 * self.ref[k]:
+                self.ref[k], self.since[k] = value, 0
+            else:
+                self.since[k] += 1
+        return min(self.since) >= self.window
+
+    def give_up(self, merit: float, info: dict[str, Any], ray: float = np.inf) -> str | None:
+        """Why the run should stop (:data:`_STALL_WINDOW`, :data:`_MAX_MARGIN_UPDATES`), or None."""
+        if self.stalled(merit, ray):
+            return f"no progress in {self.window} iterations"
+        raises = int(info.get("margin_updates", 0))
+        if raises > _MAX_MARGIN_UPDATES:
+            return f"the check's margin grew with the multipliers {raises} times (now {info['margin']:.3g})"
+        return None
+
+
 #: relative duality gap below which :func:`solve_primal_dual` evaluates its ``margin_rule``
 _MARGIN_RULE_GAP = 1e-5
 #: the margin is raised to this multiple of the rule's value (head-room for the last iterations)
@@ -335,6 +378,20 @@ def solve_primal_dual(
     the final margin, reported as ``info["margin"]`` (``info["margin_updates"]`` the number of
     raises). The margin only grows: a solution is still feasible for every smaller one.
 
+    Once the relative gap is below ``tol_gap_rel`` while a residual is not, the corrector is
+    pure centring (``sigma = 1``): ``mu`` is held and the steps only reduce the residuals.
+    Pushing the gap further (Mehrotra's ``sigma ~ 0``) drives the small eigenvalues of ``X``
+    below what double precision resolves: measured on the generated 2x64 Thm 2 instances
+    (benchmarks/results_scaling.md), 3 of 4 first solves ended ``numerical_error`` ("X is not
+    positive definite" at relative gaps of 1e-8-1e-9, ``|c - A(X)|`` stuck at 1e-6-2e-5) and
+    paid a second solve; with centring all 4 end ``optimal``.
+
+    A failing run gives up (``"numerical_error"``, ``info["error"]`` says why, as for every
+    ``numerical_error``) when neither ``max(pinf / tol_feas, dinf / tol_feas, relgap /
+    tol_gap_rel)`` nor the infeasibility ratio ``R |A(X)| / <F_0, X>`` was halved in
+    :data:`_STALL_WINDOW` iterations (:data:`_STALL_AFTER_RAISE` after a margin raise), or at the
+    margin raise after :data:`_MAX_MARGIN_UPDATES` (:class:`_Progress`).
+
     ``keep_dual``: on ``"infeasible"``, ``info["dual"]`` holds the dual iterate ``X / tr X`` per
     block of the problem (a list in block order; the sign constraints as ``info["dual_sign"]``),
     the raw material of a Farkas certificate (:func:`farkas_dual`).
@@ -372,6 +429,7 @@ def solve_primal_dual(
         margin = float(problem.meta.get("eps", 0.0))
         info.update(margin=margin, margin_updates=0)
     status, iters = "max_iterations", 0
+    progress = _Progress()
     history: list[tuple[float, ...]] = []
     info["history"] = history
     for it in range(1, max_iter + 1):
@@ -391,15 +449,12 @@ def solve_primal_dual(
         if margin_rule is not None and relgap <= _MARGIN_RULE_GAP:
             need = float(margin_rule(y))
             if need > margin:
-                # raise the main block's margin above need and go on from the current iterate
-                new = _MARGIN_RULE_FACTOR * need
-                blk = D.fblocks[margin_k]
-                D.fblocks[margin_k] = dataclasses.replace(
-                    blk, F0=blk.F0 - (new - margin) * np.eye(blk.F0.shape[0])
-                )
-                margin = new
-                info.update(margin=margin, margin_updates=info["margin_updates"] + 1)
+                margin = _raise_margin(D, margin_k, margin, _MARGIN_RULE_FACTOR * need, info)
                 F0 = D.astar(np.zeros(n), True)
+                # the data changed: progress is measured afresh, with time to recover (measured:
+                # random-tanh 2x128, d = 0.03: ~20 iterations of short steps re-centring after the
+                # raise at iteration 39, optimal at 73)
+                progress = _Progress(_STALL_AFTER_RAISE)
                 continue
         if pinf <= tol_feas and dinf <= tol_feas and relgap <= tol_gap_rel:
             status = "optimal"
@@ -413,6 +468,12 @@ def solve_primal_dual(
                 info["dual"], info["dual_sign"] = _dual_blocks(D, [x / trX for x in X])
                 info["pd_data"] = D
             break
+        ray = proof_radius * float(np.linalg.norm(AX)) / dobj if dobj > 0 else np.inf
+        error = progress.give_up(max(pinf / tol_feas, dinf / tol_feas, relgap / tol_gap_rel), info, ray)
+        if error:
+            status = "numerical_error"
+            info["error"] = f"iteration {it}: {error}"
+            break
         try:
             scal = [_nt_scaling(x, s) for x, s in zip(X, S, strict=True)]
             W = [sc.W for sc in scal]
@@ -424,12 +485,15 @@ def solve_primal_dual(
             _, _, _, tilde = _pd_direction(*args, _predictor_rhs(scal), [-x for x in X])  # predictor
             ap, ad = _pd_step(scal, tilde)
             sigma = float(np.clip((_scaled_gap(scal, tilde, ap, ad) / nu / mu) ** 3, 0.0, 1.0))
+            if relgap <= tol_gap_rel:
+                sigma = 1.0  # the gap is met: centre, reduce only the residuals
             dy, dXc, dS, tilde = _pd_direction(*args, _pd_corrector(scal, tilde, sigma * mu))
             assert dXc is not None
             dX = dXc
             ap, ad = _pd_step(scal, tilde)
-        except (np.linalg.LinAlgError, ValueError):
+        except (np.linalg.LinAlgError, ValueError) as exc:
             status = "numerical_error"
+            info["error"] = f"iteration {it}: {exc}"
             break
         history.append((pinf, dinf, relgap, mu, ap, ad, sigma))
         X = [x + ap * d for x, d in zip(X, dX, strict=True)]
@@ -437,11 +501,21 @@ def solve_primal_dual(
         y = y + ad * dy
         if max(ap, ad) < 1e-10:
             status = "numerical_error"
+            info["error"] = f"iteration {it}: step lengths {ap:.1e}, {ad:.1e}"
             break
     info["penalty_term"] = weight * float(np.sum(y[free]))
     return SDPResult(
         y, status, iters, time.perf_counter() - t_start, 0.0, problem.objective(y), "primal-dual", info
     )
+
+
+def _raise_margin(D: _PDData, k: int, margin: float, new: float, info: dict[str, Any]) -> float:
+    """Raise the margin of factored block ``k`` (the main LMI, ``F0 = -margin I``) to ``new`` in
+    ``D``'s copy of the data (the caller's problem is untouched); returns ``new``."""
+    blk = D.fblocks[k]
+    D.fblocks[k] = dataclasses.replace(blk, F0=blk.F0 - (new - margin) * np.eye(blk.F0.shape[0]))
+    info.update(margin=new, margin_updates=info["margin_updates"] + 1)
+    return new
 
 
 def _dual_blocks(D: _PDData, Xs: list[FloatArray]) -> tuple[list[FloatArray], FloatArray]:
