@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from fractions import Fraction
 
 import numpy as np
@@ -13,6 +14,10 @@ from hypothesis import strategies as st
 from gym_nntrack import TrackingLoop, pendulum
 from gym_nntrack.certify.backends.cvxpy import CvxpyProblem
 from gym_nntrack.certify.lmi import (
+    MAIN_LMI_TERMS,
+    MainLMI,
+    Part,
+    Term,
     lmi_structure,
     main_lmi,
     region_block,
@@ -275,3 +280,102 @@ def test_farkas_check_never_accepts_a_dual_of_a_feasible_problem(seed: int, mix:
     T = 0.5 * (T + T.transpose(0, 2, 1))
     with pytest.raises(ValueError):
         farkas_check(s, cert.alpha, cert.beta, cert.d, 1e-6, 1e-6, X, T)
+
+
+# ----------------------------------------------------------------------------- the one description
+def _direct_main_lmi(s, terms, P, lam, a, b) -> np.ndarray:
+    """``sum scale sym(L' X R)`` of ``terms`` straight from their definition (the reference)."""
+    mats = {"G": s.G, "E": s.E, "Rv": s.Rv, "Rw": s.Rw}
+
+    def factor(parts):
+        sec = {"alpha": a, "beta": b, None: np.ones(s.n)}
+        return sum(p.coef * (sec[p.sector][:, None] if p.sector else 1.0) * mats[p.name] for p in parts)
+
+    F = np.zeros((s.size, s.size))
+    for t in terms:
+        L, R = factor(t.left), factor(t.right)
+        X = P if t.variable == "P" else np.diag(lam)
+        Y = L.T @ X @ R
+        F += t.scale * 0.5 * (Y + Y.T)
+    return F
+
+
+#: a changed LMI: an extra cross term in P (the pair G, E) and an extra multiplier term
+_EXTRA_TERMS = (
+    Term("P", (Part("G", 1.0),), (Part("E", 1.0),), 0.3),
+    Term(
+        "lambda",
+        (Part("Rv", 1.0, "alpha"), Part("Rw", 0.5)),
+        (Part("Rv", 1.0, "beta"), Part("Rw", 0.5)),
+        0.25,
+    ),
+)
+
+
+def _structures():
+    _, kxi = lqr_gains()
+    s = lmi_structure(saturated_net(gamma=0.8), TrackingLoop(pendulum(), kxi), "reference-set")
+    return [s, dataclasses.replace(s, terms=MAIN_LMI_TERMS + _EXTRA_TERMS)]
+
+
+def test_main_lmi_description_expands_to_the_paper_terms() -> None:
+    """MAIN_LMI_TERMS expands to G'PG - E'PE - 2 ab Rv'Lam Rv + (a+b)(Rv'Lam Rw + Rw'Lam Rv) - 2 Rw'Lam Rw."""
+    s = _structures()[0]
+    got = [(t.variable, t.left, t.right, t.monomial, t.coef) for t in s.main.expanded]
+    assert got == [
+        ("P", "G", "G", "1", 1.0),
+        ("P", "E", "E", "1", -1.0),
+        ("lambda", "Rv", "Rv", "alpha*beta", -2.0),
+        ("lambda", "Rv", "Rw", "alpha+beta", 1.0),
+        ("lambda", "Rw", "Rw", "1", -2.0),
+    ]
+    bad = MainLMI(s.main.matrices, (Term("lambda", (Part("Rv", 1.0, "alpha"),), (Part("Rw", 1.0),), 1.0),))
+    with pytest.raises(ValueError, match="not symmetric in alpha, beta"):
+        _ = bad.expanded
+
+
+@pytest.mark.parametrize("changed", [False, True])
+def test_every_converter_follows_the_description(changed: bool) -> None:
+    """The numpy check, the cvxpy expression, the factored block (lowrank) and Clarabel's svec
+    data all equal the terms' definition, for today's LMI and for a changed one (extra terms
+    written only in the description)."""
+    from gym_nntrack.certify.backends.factored_lmi import main_block
+    from gym_nntrack.certify.backends.structure import _main_svec
+    from gym_nntrack.sdp.conic import svec_upper_colmajor
+    from gym_nntrack.sdp.problem import _sym_index
+
+    s = _structures()[int(changed)]
+    rng = np.random.default_rng(7)
+    P, lam = _random_spd(s.n_xt, rng), rng.uniform(0.1, 2.0, s.n)
+    a, b = rng.uniform(-0.2, 0.5, s.n), rng.uniform(0.5, 1.0, s.n)
+    ref = _direct_main_lmi(s, s.terms, P, lam, a, b)
+    other = MAIN_LMI_TERMS if changed else MAIN_LMI_TERMS + _EXTRA_TERMS
+    assert not np.allclose(ref, _direct_main_lmi(s, other, P, lam, a, b))  # the change matters
+    np.testing.assert_allclose(main_lmi(s, P, lam, a, b), ref, rtol=1e-12, atol=1e-12)
+    prob = CvxpyProblem(s)
+    prob.P.value, prob.lam.value, prob.ab.value, prob.apb.value = P, lam, a * b, a + b
+    np.testing.assert_allclose(prob._F.value, ref, rtol=1e-12, atol=1e-12)
+    aP, bP = _sym_index(s.n_xt)
+    nP = aP.size
+    y = np.concatenate([P[aP, bP], lam])
+    blk = main_block(s.main, a, b, 1e-6, {"P": np.arange(nP), "lambda": nP + np.arange(s.n)})
+    np.testing.assert_allclose(blk.value(y), -ref - 1e-6 * np.eye(s.size), rtol=1e-12, atol=1e-10)
+    r, c, sc = svec_upper_colmajor(s.size)
+    A0, Aapb, Aab = _main_svec(s.main, r, c, sc, nP + s.n, {"P": 0, "lambda": nP})
+    coeffs = A0.copy()
+    coeffs[:, nP:] += (a + b) * Aapb[:, nP:] + (a * b) * Aab[:, nP:]
+    np.testing.assert_allclose(coeffs @ y, sc * ref[r, c], rtol=1e-12, atol=1e-10)
+
+
+def test_region_description_places_p_and_q() -> None:
+    """Thm 3's region blocks: Z = blkdiag(P, Q), P after the d^2 entry, Q after P."""
+    s = _structures()[0]
+    assert s.region is not None and s.region.variables == (("P", s.n_xt), ("Q", s.n_r))
+    assert s.region.offsets() == {"P": 1, "Q": 1 + s.n_xt} and s.region.size == 1 + s.n_xt + s.n_r
+    rng = np.random.default_rng(1)
+    P, Q = _random_spd(s.n_xt, rng), _random_spd(s.n_r, rng)
+    blk = region_block(s, P, Q, 0.4, 1)
+    np.testing.assert_array_equal(blk[1 : 1 + s.n_xt, 1 : 1 + s.n_xt], P)
+    np.testing.assert_array_equal(blk[1 + s.n_xt :, 1 + s.n_xt :], Q)
+    np.testing.assert_array_equal(blk[0, 1:], s.H[1])
+    assert blk[0, 0] == pytest.approx(0.16)

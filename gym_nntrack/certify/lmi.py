@@ -14,18 +14,40 @@ Region rows (one per first-layer neuron ``j``) against ``P`` (Thm 2) or ``blkdia
 
     [[d_j^2, h_j], [h_j', Z]] >= 0.
 
+The LMIs are described once, here: :data:`MAIN_LMI_TERMS` lists the terms of the main LMI in
+factored form (each ``scale * sym(L' X R)`` for one decision variable ``X``), which is the
+same matrix as above::
+
+    F(P, Lambda) = sym((G - E)' P (G + E)) - 2 sym((Rw - A Rv)' Lambda (Rw - B Rv)),
+
+``A = diag(alpha)``, ``B = diag(beta)``; :class:`RegionLMI` lists the variables of ``Z``.
+:class:`MainLMI` binds the terms to one structure's matrices and gives the two forms every
+converter starts from: the factors (:meth:`MainLMI.factor`, for the factored data of
+:mod:`gym_nntrack.sdp`) and the expansion into congruences ``coef mono(alpha, beta)
+(M' X N [+ N' X M])`` (:attr:`MainLMI.expanded`, for the dense numpy check, the cvxpy
+expression and Clarabel's svec data). A new term of the LMI is written in
+:data:`MAIN_LMI_TERMS` only; the converters are generic over it:
+
+* :func:`assemble_main_lmi` (numpy: :func:`main_lmi`, the verification; cvxpy:
+  :class:`gym_nntrack.certify.backends.cvxpy.CvxpyProblem`), with its error bound
+  :func:`main_lmi_error_bound`;
+* :func:`gym_nntrack.certify.backends.factored_lmi.main_block` (lowrank);
+* :meth:`gym_nntrack.certify.backends.structure.StructureSDP._assemble` (Clarabel).
+
 Every backend and the verification share :class:`LMIStructure` (:func:`lmi_structure`, the
-constant matrices, built once per network and loop): :func:`main_lmi` / :func:`region_slack`
-evaluate the conditions in numpy for given matrices, with floating-point error bounds
-(:func:`main_lmi_error_bound`, :func:`region_error_bound`; used by :meth:`Certificate.verify`,
-independent of any solver); :func:`farkas_check` checks a dual certificate of infeasibility;
-:class:`LMISolution` is what a backend (:mod:`gym_nntrack.certify.backends`) returns.
+constant matrices and the description, built once per network and loop): :func:`main_lmi` /
+:func:`region_slack` evaluate the conditions in numpy for given matrices, with floating-point
+error bounds (:func:`main_lmi_error_bound`, :func:`region_error_bound`; used by
+:meth:`Certificate.verify`, independent of any solver); :func:`farkas_check` checks a dual
+certificate of infeasibility; :class:`LMISolution` is what a backend
+(:mod:`gym_nntrack.certify.backends`) returns.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, Literal
 
 import numpy as np
@@ -38,6 +60,12 @@ from gym_nntrack.model.network import Network
 __all__ = [
     "Objective",
     "OBJECTIVES",
+    "Part",
+    "Term",
+    "Congruence",
+    "MAIN_LMI_TERMS",
+    "MainLMI",
+    "RegionLMI",
     "LMIStructure",
     "lmi_structure",
     "assemble_main_lmi",
@@ -59,6 +87,182 @@ OBJECTIVES: tuple[str, ...] = ("trace", "logdet", "range")
 DEFAULT_EPS = 1e-6
 
 
+Sector = Literal["alpha", "beta"]
+Monomial = Literal["1", "alpha+beta", "alpha*beta"]
+
+
+# ----------------------------------------------------------------------------- the description
+@dataclass(frozen=True)
+class Part:
+    """One summand ``coef * diag(sector) * M`` of a factor; ``M`` is the structure's matrix
+    ``name`` (``"G"``, ``"E"``, ``"Rv"``, ``"Rw"``), ``sector`` None for no row scaling."""
+
+    name: str
+    coef: float
+    sector: Sector | None = None
+
+
+@dataclass(frozen=True)
+class Term:
+    """One term ``scale * sym(L' X R)`` of the main LMI, ``sym(Y) = (Y + Y') / 2``.
+
+    ``X`` is the decision variable: ``"P"`` (symmetric ``n_xt x n_xt``) or ``"lambda"``
+    (``diag(lambda)``, one multiplier per neuron); ``L``, ``R`` are sums of :class:`Part` s.
+    """
+
+    variable: Literal["P", "lambda"]
+    left: tuple[Part, ...]
+    right: tuple[Part, ...]
+    scale: float
+
+
+#: The main LMI of Thm 1/2/3 (paper eqs. LMI, LMI_local; docs/design.md section 3.2), the one
+#: place where it is written: ``F(P, Lambda) = sym((G - E)' P (G + E))
+#: - 2 sym((Rw - A Rv)' Lambda (Rw - B Rv))``. The first term is ``G' P G - E' P E`` (the
+#: cross terms are antisymmetric); the second the S-procedure terms of the sectors,
+#: ``-2 lambda_j (w_j - alpha_j v_j)(w_j - beta_j v_j)`` per neuron (docs/design.md section 3.2).
+#: The factors avoid cancellation: ``G - E`` for an integrator row of ``At`` close to ``e``,
+#: ``Rw - A Rv`` for nearly linear neurons (``alpha ~ beta``).
+MAIN_LMI_TERMS: tuple[Term, ...] = (
+    Term("P", (Part("G", 1.0), Part("E", -1.0)), (Part("G", 1.0), Part("E", 1.0)), 1.0),
+    Term(
+        "lambda",
+        (Part("Rv", -1.0, "alpha"), Part("Rw", 1.0)),
+        (Part("Rv", -1.0, "beta"), Part("Rw", 1.0)),
+        -2.0,
+    ),
+)
+
+
+@dataclass(frozen=True)
+class Congruence:
+    """``coef * mono(alpha, beta) * (M' X N)`` if ``left == right``, else
+    ``coef * mono * (M' X N + N' X M)``; for ``"lambda"``, ``X = diag(lambda)`` and ``mono``
+    scales each multiplier (``"1"``, ``alpha_j + beta_j`` or ``alpha_j beta_j``)."""
+
+    variable: Literal["P", "lambda"]
+    left: str
+    right: str
+    monomial: Monomial
+    coef: float
+
+
+@dataclass(frozen=True)
+class MainLMI:
+    """:data:`MAIN_LMI_TERMS` bound to one structure's matrices.
+
+    Attributes
+    ----------
+    matrices : mapping
+        ``"G"``, ``"E"``, ``"Rv"``, ``"Rw"`` (:class:`LMIStructure`).
+    terms : tuple of Term
+    size : int
+        Side of the LMI, ``n_xt + n``.
+    """
+
+    matrices: Mapping[str, FloatArray] = field(compare=False)
+    terms: tuple[Term, ...] = MAIN_LMI_TERMS
+
+    @property
+    def size(self) -> int:
+        """Side of the main LMI (``n_xt + n``)."""
+        return int(self.matrices["G"].shape[1])
+
+    def factor(self, parts: tuple[Part, ...], alpha: Any = None, beta: Any = None) -> FloatArray:
+        """The rows of ``sum coef diag(sector) M`` for given sectors (one factor of a term)."""
+        sectors = {"alpha": alpha, "beta": beta}
+        out: FloatArray | None = None
+        for part in parts:
+            M = self.matrices[part.name]
+            if part.sector is not None:
+                M = np.asarray(sectors[part.sector], dtype=np.float64)[:, None] * M
+            M = M if part.coef == 1.0 else part.coef * M
+            out = M if out is None else out + M
+        assert out is not None
+        return out
+
+    @cached_property
+    def expanded(self) -> tuple[Congruence, ...]:
+        """The terms expanded into :class:`Congruence` s, in order of first appearance.
+
+        ``sym(L' X R) = sum_{i,k} c_i c_k sym(M_i' S_i X S_k N_k)``; the ordered pairs
+        ``(M, N)`` and ``(N, M)`` merge (``sym(M' X N) = sym(N' X M)``), sector monomials
+        multiply, and vanishing pairs are dropped (``G, E`` of the first term). The multiplier
+        terms must be symmetric in ``alpha, beta`` (the parametric forms are linear in
+        ``alpha + beta`` and ``alpha beta``); ValueError otherwise.
+        """
+        acc: dict[tuple[str, str, str], dict[tuple[str, ...], float]] = {}
+        for t in self.terms:
+            for lp in t.left:
+                for rp in t.right:
+                    key = (t.variable, lp.name, rp.name)
+                    if key not in acc and (t.variable, rp.name, lp.name) in acc:
+                        key = (t.variable, rp.name, lp.name)
+                    mono = tuple(sorted(s for s in (lp.sector, rp.sector) if s is not None))
+                    half = 1.0 if lp.name == rp.name else 0.5
+                    monos = acc.setdefault(key, {})
+                    monos[mono] = monos.get(mono, 0.0) + half * t.scale * lp.coef * rp.coef
+        return tuple(c for (var, m, n), monos in acc.items() for c in _congruences(var, m, n, monos))
+
+
+def _congruences(
+    variable: str, left: str, right: str, monos: dict[tuple[str, ...], float]
+) -> list[Congruence]:
+    """The nonzero :class:`Congruence` s of one merged pair (see :attr:`MainLMI.expanded`)."""
+    c_a, c_b = monos.pop(("alpha",), 0.0), monos.pop(("beta",), 0.0)
+    if c_a != c_b:
+        raise ValueError(f"the {variable} term {left}, {right} is not symmetric in alpha, beta")
+    names: dict[tuple[str, ...], Monomial] = {(): "1", ("alpha", "beta"): "alpha*beta"}
+    out = [Congruence(variable, left, right, "alpha+beta", c_a)] if c_a != 0.0 else []  # type: ignore[arg-type]
+    for mono, coef in monos.items():
+        if mono not in names or (variable == "P" and mono):
+            raise ValueError(f"unsupported sector monomial {mono} in the {variable} term {left}, {right}")
+        if coef != 0.0:
+            out.append(Congruence(variable, left, right, names[mono], coef))  # type: ignore[arg-type]
+    return out
+
+
+@dataclass(frozen=True)
+class RegionLMI:
+    """The region blocks ``[[d_j^2, h_j], [h_j', Z]] >= 0`` (paper eqs. LMI_RoA, LMI_RoA_2),
+    one per row ``h_j`` of ``H``, with ``Z = blkdiag`` of ``variables`` (``(("P", n_xt),)``
+    for Thm 2, ``(("P", n_xt), ("Q", n_r))`` for Thm 3; docs/design.md sections 3.4, 3.5)."""
+
+    H: FloatArray
+    variables: tuple[tuple[str, int], ...]
+
+    @property
+    def size(self) -> int:
+        """Side of one block (``1 + n_z``)."""
+        return 1 + int(self.H.shape[1])
+
+    def offsets(self) -> dict[str, int]:
+        """The row/column where each variable starts in a block (after the ``d_j^2`` entry)."""
+        out, k = {}, 1
+        for name, m in self.variables:
+            out[name] = k
+            k += m
+        return out
+
+    def z_matrix(self, values: Mapping[str, Any], bmat: Callable[[list[list[Any]]], Any] = np.block) -> Any:
+        """``Z = blkdiag(values[name] ...)``; ``bmat`` assembles blocks (numpy or cvxpy)."""
+        names = [name for name, _ in self.variables]
+        sizes = dict(self.variables)
+        if len(names) == 1:
+            return values[names[0]]
+        return bmat(
+            [[values[a] if a == b else np.zeros((sizes[a], sizes[b])) for b in names] for a in names]
+        )
+
+
+def region_lmi(H: FloatArray | None, n_xt: int) -> RegionLMI | None:
+    """:class:`RegionLMI` of rows ``H`` (``n_xt`` columns against ``P``, the rest against ``Q``)."""
+    if H is None:
+        return None
+    n_q = int(H.shape[1]) - n_xt
+    return RegionLMI(H, (("P", n_xt),) + ((("Q", n_q),) if n_q > 0 else ()))
+
+
 @dataclass(frozen=True)
 class LMIStructure:
     """The constant matrices of the LMIs for one network and loop.
@@ -75,6 +279,9 @@ class LMIStructure:
     H : (n_1, n_z) array or None
         Region rows (``n_z = n_xt`` for Thm 2, ``n_xt + n_r`` for Thm 3), None for Thm 1.
     n_xt, n_r, n, n1 : int
+    terms : tuple of Term
+        The main LMI's terms (:data:`MAIN_LMI_TERMS`; another tuple poses another LMI on the
+        same matrices, e.g. in the tests of the converters).
     """
 
     theorem: str
@@ -87,11 +294,22 @@ class LMIStructure:
     n_r: int
     n: int
     n1: int
+    terms: tuple[Term, ...] = MAIN_LMI_TERMS
 
     @property
     def size(self) -> int:
         """Side of the main LMI (``n_xt + n``)."""
         return self.n_xt + self.n
+
+    @cached_property
+    def main(self) -> MainLMI:
+        """The main LMI (:data:`MAIN_LMI_TERMS`) on this structure's matrices."""
+        return MainLMI({"G": self.G, "E": self.E, "Rv": self.Rv, "Rw": self.Rw}, self.terms)
+
+    @cached_property
+    def region(self) -> RegionLMI | None:
+        """The region blocks (:class:`RegionLMI`), None for Thm 1."""
+        return region_lmi(self.H, self.n_xt)
 
 
 def lmi_structure(network: Network, loop: TrackingLoop, theorem: str) -> LMIStructure:
@@ -141,33 +359,58 @@ def lmi_structure(network: Network, loop: TrackingLoop, theorem: str) -> LMIStru
 
 
 # ----------------------------------------------------------------------------- numeric assembly
+#: ``mono(alpha, beta)`` per neuron, from ``alpha`` and ``beta``
+MONOMIALS: dict[str, Callable[[Any, Any], Any]] = {
+    "alpha+beta": lambda a, b: a + b,
+    "alpha*beta": lambda a, b: a * b,
+}
+
+
 def assemble_main_lmi(
-    s: LMIStructure,
+    lmi: MainLMI,
     P: Any,
-    c_vv: Any,
-    c_vw: Any,
-    c_ww: Any,
+    multiplier: Callable[[Congruence], Any],
     scale_rows: Callable[[Any, FloatArray], Any],
 ) -> Any:
-    """The main LMI ``F(P, Lambda)`` (paper eq. LMI / LMI_local), the one assembly every user shares.
+    """The main LMI ``F(P, Lambda)`` (paper eq. LMI / LMI_local) from :attr:`MainLMI.expanded`.
 
-    ``F = G' P G - E' P E + Rv' diag(c_vv) Rv + Rv' diag(c_vw) Rw + Rw' diag(c_vw) Rv
-    + Rw' diag(c_ww) Rw``, symmetrised, with the multiplier terms ``c_vv = -2 alpha beta Lam``,
-    ``c_vw = (alpha + beta) Lam``, ``c_ww = -2 Lam`` (docs/design.md section 3.2).
+    The sum of the congruences ``coef mono (M' X N [+ N' X M])``, symmetrised (for the
+    description of today, ``G' P G - E' P E + Rv' diag(c_vv) Rv + Rv' diag(c_vw) Rw
+    + Rw' diag(c_vw) Rv + Rw' diag(c_ww) Rw`` with ``c_vv = -2 alpha beta Lam``,
+    ``c_vw = (alpha + beta) Lam``, ``c_ww = -2 Lam``; docs/design.md section 3.2).
+    ``multiplier(t)`` is the vector ``t.coef * mono * lambda`` of a multiplier congruence and
     ``scale_rows(c, R)`` is ``diag(c) R``: numpy arrays give the matrix (:func:`main_lmi`, the
     verification), cvxpy expressions give the constraint's expression
     (:class:`gym_nntrack.certify.backends.cvxpy.CvxpyProblem`).
     """
-    F = s.G.T @ P @ s.G - s.E.T @ P @ s.E
-    F = F + s.Rv.T @ scale_rows(c_vv, s.Rv)
-    cross = s.Rv.T @ scale_rows(c_vw, s.Rw)
-    F = F + (cross + cross.T)
-    F = F + s.Rw.T @ scale_rows(c_ww, s.Rw)
+    F: Any = None
+    for t in lmi.expanded:
+        M, N = lmi.matrices[t.left], lmi.matrices[t.right]
+        if t.variable == "P":
+            X = M.T @ P @ N
+            sign = 1.0
+            if t.coef not in (1.0, -1.0):
+                X, sign = t.coef * X, 1.0
+            elif t.coef == -1.0:
+                sign = -1.0
+        else:
+            X, sign = M.T @ scale_rows(multiplier(t), N), 1.0
+        if t.left != t.right:
+            X = X + X.T
+        F = (sign * X if sign < 0 else X) if F is None else (F + X if sign > 0 else F - X)
     return 0.5 * (F + F.T)
 
 
 def _scale_rows(c: FloatArray, R: FloatArray) -> FloatArray:
     return c[:, None] * R
+
+
+def _numpy_multiplier(lam: FloatArray, a: FloatArray, b: FloatArray) -> Callable[[Congruence], FloatArray]:
+    def coeff(t: Congruence) -> FloatArray:
+        mono = t.coef if t.monomial == "1" else t.coef * MONOMIALS[t.monomial](a, b)
+        return mono * lam
+
+    return coeff
 
 
 def main_lmi(s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, beta: ArrayLike) -> FloatArray:
@@ -180,7 +423,7 @@ def main_lmi(s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, be
     lam = np.asarray(lam, dtype=np.float64)
     a = np.asarray(alpha, dtype=np.float64)
     b = np.asarray(beta, dtype=np.float64)
-    return assemble_main_lmi(s, P, -2.0 * a * b * lam, (a + b) * lam, -2.0 * lam, _scale_rows)
+    return assemble_main_lmi(s.main, P, _numpy_multiplier(lam, a, b), _scale_rows)
 
 
 def main_lmi_error_bound(
@@ -205,22 +448,23 @@ def main_lmi_error_bound(
 
 def region_block(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None, d: ArrayLike, j: int) -> FloatArray:
     """The region block ``[[d_j^2, h_j], [h_j', Z]]`` of neuron ``j`` (eq. LMI_RoA / LMI_RoA_2)."""
-    if s.H is None:
+    if s.region is None:
         raise ValueError("Thm 1 has no region blocks")
     Z = _region_matrix(s, P, Q)
     dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
-    h = s.H[j]
+    h = s.region.H[j]
     return np.block([[np.array([[dd[j] ** 2]]), h[None, :]], [h[:, None], Z]])
 
 
 def _region_matrix(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None) -> FloatArray:
-    P = np.asarray(P, dtype=np.float64)
-    if s.theorem != "reference-set":
-        return P
-    if Q is None:
-        raise ValueError("Thm 3 needs Q")
-    Q = np.asarray(Q, dtype=np.float64)
-    return np.block([[P, np.zeros((s.n_xt, s.n_r))], [np.zeros((s.n_r, s.n_xt)), Q]])
+    """``Z`` of the region blocks (:meth:`RegionLMI.z_matrix`) for given ``P`` (and ``Q``)."""
+    assert s.region is not None
+    values = {"P": np.asarray(P, dtype=np.float64)}
+    if "Q" in dict(s.region.variables):
+        if Q is None:
+            raise ValueError("Thm 3 needs Q")
+        values["Q"] = np.asarray(Q, dtype=np.float64)
+    return s.region.z_matrix(values)
 
 
 def region_slack(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None, d: ArrayLike) -> FloatArray:
@@ -230,11 +474,11 @@ def region_slack(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None, d: ArrayLik
     most one (Schur complement; paper eq. Schur). Raises ``numpy.linalg.LinAlgError`` when
     ``Z`` is not positive definite.
     """
-    if s.H is None:
+    if s.region is None:
         raise ValueError("Thm 1 has no region blocks")
     Z = _region_matrix(s, P, Q)
     L = np.linalg.cholesky(0.5 * (Z + Z.T))
-    y = np.linalg.solve(L, s.H.T)
+    y = np.linalg.solve(L, s.region.H.T)
     dd = np.broadcast_to(np.asarray(d, dtype=np.float64), (s.n1,))
     return np.sum(y * y, axis=0) / dd**2
 

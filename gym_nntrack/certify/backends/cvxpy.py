@@ -21,6 +21,7 @@ from gym_nntrack.certify.backends.clarabel import clarabel_options
 from gym_nntrack.certify.lmi import (
     DEFAULT_EPS,
     OBJECTIVES,
+    Congruence,
     FloatArray,
     LMISolution,
     LMIStructure,
@@ -76,11 +77,9 @@ class CvxpyProblem:
         self.apb = cp.Parameter(s.n, name="alpha_plus_beta")
         self.eps = cp.Parameter(nonneg=True, name="eps", value=DEFAULT_EPS)
         self.W_P = cp.Parameter((s.n_xt, s.n_xt), name="W_P", value=np.eye(s.n_xt))
-        P, lam = self.P, self.lam
+        P = self.P
         N = s.size
-        F = assemble_main_lmi(
-            s, P, -2.0 * cp.multiply(self.ab, lam), cp.multiply(self.apb, lam), -2.0 * lam, _scale_rows
-        )
+        F = assemble_main_lmi(s.main, P, self._multiplier, _scale_rows)
         self._F = F
         self._main_con = F << -self.eps * np.eye(N)
         cons = [self._main_con]
@@ -100,19 +99,21 @@ class CvxpyProblem:
             self.d2 = cp.Parameter(s.n1, pos=True, name="d_squared")
             obj = cp.sum(cp.multiply(self.W_P, P))
             capped = cp.sum(cp.multiply(self.C_P, P))
-            if s.theorem == "reference-set":
+            region = s.region
+            assert region is not None
+            values = {"P": P}
+            if "Q" in dict(region.variables):
                 self.Q = cp.Variable((s.n_r, s.n_r), symmetric=True, name="Q")
                 self.W_Q = cp.Parameter((s.n_r, s.n_r), name="W_Q", value=np.eye(s.n_r))
                 self.q_min = cp.Parameter(nonneg=True, name="q_min", value=DEFAULT_EPS)
                 cons.append(self.Q >> self.q_min * np.eye(s.n_r))
-                Z = cp.bmat([[P, np.zeros((s.n_xt, s.n_r))], [np.zeros((s.n_r, s.n_xt)), self.Q]])
+                values["Q"] = self.Q
                 obj = obj + cp.sum(cp.multiply(self.W_Q, self.Q))
                 self.C_Q = cp.Parameter((s.n_r, s.n_r), name="C_Q", value=np.eye(s.n_r))
                 capped = capped + cp.sum(cp.multiply(self.C_Q, self.Q))
-            else:
-                Z = P
+            Z = region.z_matrix(values, cp.bmat)
             for j in range(s.n1):
-                h = s.H[j : j + 1]
+                h = region.H[j : j + 1]
                 cons.append(cp.bmat([[cp.reshape(self.d2[j], (1, 1), order="C"), h], [h.T, Z]]) >> 0)
         self.problem = cp.Problem(cp.Minimize(obj), cons)
         self._capped = capped
@@ -120,6 +121,14 @@ class CvxpyProblem:
         self.build_time_s = time.perf_counter() - t0
         self.n_solves = 0
         self._scale = 1.0
+
+    def _multiplier(self, t: Congruence) -> Any:
+        """``t.coef * mono * lambda`` of a multiplier congruence, ``mono`` as a parameter."""
+        import cvxpy as cp
+
+        params = {"alpha+beta": self.apb, "alpha*beta": self.ab}
+        c = self.lam if t.monomial == "1" else cp.multiply(params[t.monomial], self.lam)
+        return c if t.coef == 1.0 else t.coef * c
 
     def _solve_raw(
         self, solver: str, options: dict[str, Any], problem: Any = None

@@ -1,12 +1,20 @@
-"""The paper's LMIs (Thm 1/2/3) in factored form (:func:`lmi_problem_thm2` and friends)."""
+"""The paper's LMIs (Thm 1/2/3) in factored form (:func:`lmi_problem_thm2` and friends).
+
+Derived from the one description of :mod:`gym_nntrack.certify.lmi`: :func:`main_block` turns
+the terms ``scale * sym(L' X R)`` of :class:`~gym_nntrack.certify.lmi.MainLMI` into one
+:class:`~gym_nntrack.sdp.problem.LMIBlock` (basis ``U = [L_1', R_1', L_2', R_2', ...]``), and
+:func:`region_block` the blocks of :class:`~gym_nntrack.certify.lmi.RegionLMI`.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from gym_nntrack.certify.lmi import MAIN_LMI_TERMS, MainLMI, RegionLMI, Term, region_lmi
 from gym_nntrack.sdp.problem import FloatArray, IntArray, LMIBlock, LMIProblem, _sym_index
 
 
@@ -131,7 +139,7 @@ def lmi_problem_from_structure(
     ``q_min`` (Thm 3): ``Q - q_min I >= 0`` instead of ``Q - eps I >= 0``.
     """
     s = _standard_structure(structure)
-    return _factored_problem(s.G, s.Rv, alpha, beta, s.H, d, eps, p_min, p_weight, q_weight, q_min)
+    return _factored_problem(s.G, s.Rv, alpha, beta, s.H, d, eps, p_min, p_weight, q_weight, q_min, s.terms)
 
 
 def _factored_problem(
@@ -146,6 +154,7 @@ def _factored_problem(
     p_weight: float,
     q_weight: float,
     q_min: float | None = None,
+    terms: tuple[Term, ...] = MAIN_LMI_TERMS,
 ) -> LMIProblem:
     G = np.asarray(G, dtype=np.float64)
     Rv = np.asarray(Rv, dtype=np.float64)
@@ -164,33 +173,20 @@ def _factored_problem(
         raise ValueError("p_min must be positive")
     nP = nxt * (nxt + 1) // 2
     a_idx, b_idx = _sym_index(nxt)
-    offdiag = np.where(a_idx == b_idx, 1.0, 2.0)
-    # Basis chosen so that no coefficient is a difference of nearly equal terms:
-    #   g_a g_b' - e_a e_b' = (d_a s_b' + s_a d_b') / 2,  d = g - e, s = g + e
-    #   lambda_j: 2ab p p' - 2(a+b) sym(p e') + 2 e e' = 2 sym((e - a p)(e - b p)')
-    # (the at-integrator row of At is close to e, and nearly linear neurons have a ~ b).
-    E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
-    Ew = np.vstack([np.zeros((nxt, n)), np.eye(n)])
-    U = np.hstack([(G - E).T, (G + E).T, Ew - Rv.T * alpha[None, :], Ew - Rv.T * beta[None, :]])
-    colS, colU, colV = nxt, 2 * nxt, 2 * nxt + n
     jP = np.arange(nP)
     jL = nP + np.arange(n)
-    # P_ab enters -M with -(g_a g_b' - e_a e_b') (times 2 off the diagonal)
-    var = np.concatenate([jP, jP, jL])
-    p = np.concatenate([a_idx, colS + a_idx, colU + np.arange(n)])
-    q = np.concatenate([colS + b_idx, b_idx, colV + np.arange(n)])
-    val = np.concatenate([-0.5 * offdiag, -0.5 * offdiag, 2.0 * np.ones(n)])
-    main = LMIBlock(-eps * np.eye(Nm), U, var, p, q, val, "main")
+    E = np.hstack([np.eye(nxt), np.zeros((nxt, n))])
+    Rw = np.hstack([np.zeros((n, nxt)), np.eye(n)])
+    lmi = MainLMI({"G": G, "E": E, "Rv": Rv, "Rw": Rw}, terms)
+    main = main_block(lmi, alpha, beta, eps, {"P": jP, "lambda": jL})
     nvars = nP + n
-    n_q = 0
-    rows: FloatArray | None = None
+    region: RegionLMI | None = None
     dd = np.zeros(0)
     if region_rows is not None:
         rows = np.asarray(region_rows, dtype=np.float64)
         if rows.ndim != 2 or rows.shape[1] < nxt:
             raise ValueError(f"region_rows must have at least {nxt} columns, got shape {rows.shape}")
-        rows = _check("region_rows", rows, rows.shape)
-        n_q = rows.shape[1] - nxt
+        region = region_lmi(_check("region_rows", rows, rows.shape), nxt)
         if d is None:
             raise ValueError("region_rows need the box half-widths d")
         dd = _check("d", np.broadcast_to(np.asarray(d, dtype=np.float64), (rows.shape[0],)), (rows.shape[0],))
@@ -198,6 +194,7 @@ def _factored_problem(
             raise ValueError("box half-widths d must be positive")
     elif d is not None:
         raise ValueError("d given without region_rows")
+    n_q = dict(region.variables).get("Q", 0) if region is not None else 0
     nQ = n_q * (n_q + 1) // 2
     jQ = nvars + np.arange(nQ)
     nvars += nQ
@@ -212,25 +209,10 @@ def _factored_problem(
         blocks.append(_sym_block(n_q, jQ, 0, -q_lo * np.eye(n_q), "Q > 0"))
         slices["Q"] = slice(nP + n, nvars)
     region_blocks = []
-    if rows is not None:
-        m = 1 + rows.shape[1]
-        oq = np.where(aq == bq, 1.0, 2.0)
-        for j, (h, dj) in enumerate(zip(rows, dd, strict=True)):
-            F0 = np.zeros((m, m))
-            F0[0, 0] = dj**2
-            F0[0, 1:] = F0[1:, 0] = h
+    if region is not None:
+        for j, dj in enumerate(dd):
             region_blocks.append(len(blocks))
-            blocks.append(
-                LMIBlock(
-                    F0,
-                    np.eye(m),
-                    np.concatenate([jP, jQ]),
-                    np.concatenate([1 + a_idx, 1 + nxt + aq]),
-                    np.concatenate([1 + b_idx, 1 + nxt + bq]),
-                    np.concatenate([offdiag, oq]),
-                    f"region {j}",
-                )
-            )
+            blocks.append(region_block(region, j, float(dj), {"P": jP, "Q": jQ}))
     return LMIProblem(
         c=c,
         blocks=blocks,
@@ -245,3 +227,64 @@ def _sym_block(m: int, jvars: IntArray, offset: int, F0: FloatArray, name: str) 
     a, b = _sym_index(m)
     val = np.where(a == b, 1.0, 2.0)
     return LMIBlock(F0, np.eye(F0.shape[0]), jvars, offset + a, offset + b, val, name)
+
+
+def main_block(
+    lmi: MainLMI, alpha: FloatArray, beta: FloatArray, eps: float, jvars: Mapping[str, IntArray]
+) -> LMIBlock:
+    """``-F(P, Lambda) - eps I >= 0`` in factored form, from the terms of ``lmi``.
+
+    Each term ``scale * sym(L' X R)`` contributes its factors ``L'``, ``R'`` (at the given
+    sectors) to the basis ``U`` and, for ``X = P`` (svec variables ``jvars["P"]``), the entries
+    ``-scale sym(l_a r_b')`` and ``-scale sym(r_a l_b')`` per pair ``a <= b`` (halved on the
+    diagonal), for ``X = diag(lambda)`` (``jvars["lambda"]``) ``-scale sym(l_j r_j')``: with the
+    basis of :data:`gym_nntrack.certify.lmi.MAIN_LMI_TERMS`, the coefficient of ``P_ab`` is
+    ``-(sym(d_a s_b') + sym(s_a d_b')) / 2`` (times 2 off the diagonal; ``d = g - e``,
+    ``s = g + e``) and that of ``lambda_j`` is ``2 sym((e_j - a_j p_j)(e_j - b_j p_j)')``, one
+    rank-2 term each and no cancellation for nearly linear neurons.
+    """
+    cols: list[FloatArray] = []
+    var: list[IntArray] = []
+    p: list[IntArray] = []
+    q: list[IntArray] = []
+    val: list[FloatArray] = []
+    k = 0
+    for t in lmi.terms:
+        L, R = lmi.factor(t.left, alpha, beta), lmi.factor(t.right, alpha, beta)
+        cols += [L.T, R.T]
+        offL, offR, k = k, k + L.shape[0], k + L.shape[0] + R.shape[0]
+        j = np.asarray(jvars[t.variable])
+        if t.variable == "P":
+            a_idx, b_idx = _sym_index(L.shape[0])
+            v = -0.5 * t.scale * np.where(a_idx == b_idx, 1.0, 2.0)
+            var += [j, j]
+            p += [offL + a_idx, offR + a_idx]
+            q += [offR + b_idx, offL + b_idx]
+            val += [v, v]
+        else:
+            idx = np.arange(L.shape[0])
+            var.append(j)
+            p.append(offL + idx)
+            q.append(offR + idx)
+            val.append(-t.scale * np.ones(idx.size))
+    cat = np.concatenate
+    return LMIBlock(-eps * np.eye(lmi.size), np.hstack(cols), cat(var), cat(p), cat(q), cat(val), "main")
+
+
+def region_block(region: RegionLMI, j: int, d: float, jvars: Mapping[str, IntArray]) -> LMIBlock:
+    """The region block ``[[d^2, h_j], [h_j', Z]] >= 0`` of row ``j`` (dense, ``U = I``), each
+    variable of ``Z`` (svec variables ``jvars[name]``) at its offset in the block."""
+    m = region.size
+    F0 = np.zeros((m, m))
+    F0[0, 0] = d**2
+    F0[0, 1:] = F0[1:, 0] = region.H[j]
+    offsets = region.offsets()
+    var, p, q, val = [], [], [], []
+    for name, size in region.variables:
+        a, b = _sym_index(size)
+        var.append(np.asarray(jvars[name]))
+        p.append(offsets[name] + a)
+        q.append(offsets[name] + b)
+        val.append(np.where(a == b, 1.0, 2.0))
+    cat = np.concatenate
+    return LMIBlock(F0, np.eye(m), cat(var), cat(p), cat(q), cat(val), f"region {j}")

@@ -121,7 +121,7 @@ class StructureSDP:
         import clarabel
 
         s = self.structure
-        nxt, n, nr, nP, nQ = int(s.n_xt), int(s.n), self.n_r, self.nP, self.nQ
+        nxt, n, nr, nP = int(s.n_xt), int(s.n), self.n_r, self.nP
         N = nxt + n
         nv = self.n_vars + (1 if recentre else 0)
         aP, bP = _sym_index(nxt)
@@ -148,21 +148,7 @@ class StructureSDP:
         # main LMI: s = svec(-F(P, Lam) - (eps [+ t]) I), so A = svec(coefficients of F)
         r, c, sc = svec_upper_colmajor(N)
         T = r.size
-        A0 = np.zeros((T, nv))
-        GR, GC, ER, EC = s.G[:, r], s.G[:, c], s.E[:, r], s.E[:, c]
-        half = np.where(aP == bP, 0.5, 1.0)
-        A0[:, :nP] = (
-            sc[:, None]
-            * half[None, :]
-            * (GR[aP].T * GC[bP].T + GR[bP].T * GC[aP].T - ER[aP].T * EC[bP].T - ER[bP].T * EC[aP].T)
-        )
-        VR, VC = s.Rv[:, r], s.Rv[:, c]
-        WR, WC = s.Rw[:, r], s.Rw[:, c]
-        A0[:, jL] = sc[:, None] * (-2.0 * WR.T * WC.T)
-        Aapb = np.zeros((T, nv))
-        Aab = np.zeros((T, nv))
-        Aapb[:, jL] = sc[:, None] * (VR.T * WC.T + WR.T * VC.T)
-        Aab[:, jL] = sc[:, None] * (-2.0 * VR.T * VC.T)
+        A0, Aapb, Aab = _main_svec(s.main, r, c, sc, nv, {"P": 0, "lambda": nP})
         diag = np.flatnonzero(r == c)
         if recentre:
             A0[diag, nv - 1] = 1.0
@@ -185,16 +171,18 @@ class StructureSDP:
             rec[key] = list(row + np.flatnonzero(rr == cc))
             cones.append(clarabel.PSDTriangleConeT(m))
             row += rr.size
-        # region blocks [[d_j^2, h_j], [h_j', blkdiag(P, Q)]] >= 0
-        if s.H is not None:
-            m = 1 + nxt + nr
+        # region blocks [[d_j^2, h_j], [h_j', Z]] >= 0, Z = blkdiag(P[, Q]) (s.region)
+        if s.region is not None:
+            m = s.region.size
             rr, cc, sc_r = svec_upper_colmajor(m)
             blk = np.zeros((rr.size, nv))
-            blk[:, :nP] = sym_coeffs(m, 1, aP, bP)
-            if nr:
-                blk[:, nP + n : nP + n + nQ] = sym_coeffs(m, 1 + nxt, aQ, bQ)
+            var_cols = {"P": (0, aP, bP), "Q": (nP + n, aQ, bQ)}
+            offsets = s.region.offsets()
+            for name, _ in s.region.variables:
+                col, a_, b_ = var_cols[name]
+                blk[:, col : col + a_.size] = sym_coeffs(m, offsets[name], a_, b_)
             hrow = np.flatnonzero((rr == 0) & (cc > 0))
-            for h in s.H:
+            for h in s.region.H:
                 bj = np.zeros(rr.size)
                 bj[hrow] = sc_r[hrow] * h[cc[hrow] - 1]
                 blocks_A0.append(blk)
@@ -525,6 +513,54 @@ class StructureSDP:
         Q = unpack_symmetric(x, slice(self.nP + n, self.n_vars), self.n_r) / c if self.nQ else None
         value = float(self._weights(w_p, w_q, self.n_vars) @ x[: self.n_vars])
         return LMISolution(status, P, Q, lam, value, info)
+
+
+def _main_svec(
+    lmi: Any, r: IntArray, c: IntArray, sc: FloatArray, nv: int, col: dict[str, int]
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """svec (upper triangle ``(r, c)``, scaling ``sc``) of the coefficients of the main LMI,
+    from its congruences (:attr:`gym_nntrack.certify.lmi.MainLMI.expanded`).
+
+    Returns ``(A0, A_apb, A_ab)`` (``T x nv``): the coefficient of a multiplier column is
+    ``A0 + (alpha + beta) A_apb + alpha beta A_ab`` (its monomial picks the array), the ``P``
+    columns (svec of ``P`` from ``col["P"]``) are in ``A0``. The coefficient of ``P_ab`` in
+    ``M' P N`` is ``m_a n_b' + m_b n_a'`` (halved on the diagonal), in ``M' P N + N' P M`` that
+    plus its transpose; that of ``lambda_j`` in ``M' diag(lambda) N`` is ``m_j n_j'``.
+    """
+    T = r.size
+    out = {"1": np.zeros((T, nv)), "alpha+beta": np.zeros((T, nv)), "alpha*beta": np.zeros((T, nv))}
+    acc_P: FloatArray | None = None
+    aP = bP = np.zeros(0, np.int64)
+    written: set[str] = set()
+    for t in lmi.expanded:
+        M, N = lmi.matrices[t.left], lmi.matrices[t.right]
+        MR, MC, NR, NC = M[:, r], M[:, c], N[:, r], N[:, c]
+        if t.variable == "lambda":
+            x = MR.T * NC.T if t.left == t.right else MR.T * NC.T + NR.T * MC.T
+            jL = col["lambda"] + np.arange(M.shape[0])
+            y = sc[:, None] * (t.coef * x)
+            out[t.monomial][:, jL] = y if t.monomial not in written else out[t.monomial][:, jL] + y
+            written.add(t.monomial)
+            continue
+        aP, bP = _sym_index(M.shape[0])
+        prods = [MR[aP].T * NC[bP].T, MR[bP].T * NC[aP].T]
+        if t.left != t.right:
+            prods += [NR[aP].T * MC[bP].T, NR[bP].T * MC[aP].T]
+        for x in prods:
+            acc_P = _accumulate(acc_P, t.coef, x)
+    if acc_P is not None:
+        half = np.where(aP == bP, 0.5, 1.0)
+        out["1"][:, col["P"] : col["P"] + aP.size] = sc[:, None] * half[None, :] * acc_P
+    return out["1"], out["alpha+beta"], out["alpha*beta"]
+
+
+def _accumulate(acc: FloatArray | None, coef: float, x: FloatArray) -> FloatArray:
+    """``acc + coef x`` (``coef = +-1`` without a product, so that ``x - y`` stays one rounding)."""
+    if coef == 1.0:
+        return x if acc is None else acc + x
+    if coef == -1.0:
+        return -x if acc is None else acc - x
+    return coef * x if acc is None else acc + coef * x
 
 
 def _sym_inv(M: FloatArray) -> FloatArray:
