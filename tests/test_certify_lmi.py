@@ -18,6 +18,8 @@ from gym_nntrack.certify.lmi import (
     MainLMI,
     Part,
     Term,
+    _adjoint_lambda,
+    _adjoint_P,
     lmi_structure,
     main_lmi,
     region_block,
@@ -365,6 +367,12 @@ def test_every_converter_follows_the_description(changed: bool) -> None:
     coeffs = A0.copy()
     coeffs[:, nP:] += (a + b) * Aapb[:, nP:] + (a * b) * Aab[:, nP:]
     np.testing.assert_allclose(coeffs @ y, sc * ref[r, c], rtol=1e-12, atol=1e-10)
+    # the Farkas check's adjoint: <-F(P, Lam), X> = <P, C_P> + c_lam' lambda
+    L = rng.standard_normal((s.size, s.size))
+    X = L @ L.T
+    C_P, _ = _adjoint_P(s.main, X)
+    c_lam, _ = _adjoint_lambda(s.main, X, a, b)
+    assert np.sum(-ref * X) == pytest.approx(np.sum(P * C_P) + c_lam @ lam, rel=1e-10)
 
 
 def test_region_description_places_p_and_q() -> None:

@@ -366,6 +366,16 @@ MONOMIALS: dict[str, Callable[[Any, Any], Any]] = {
 }
 
 
+def add_scaled(acc: Any, coef: float, x: Any) -> Any:
+    """``acc + coef x``, ``coef x`` when ``acc`` is None (numpy arrays or cvxpy expressions;
+    ``coef = +-1`` without a product, so that ``a - b`` stays one rounding)."""
+    if coef == 1.0:
+        return x if acc is None else acc + x
+    if coef == -1.0:
+        return -x if acc is None else acc - x
+    return coef * x if acc is None else acc + coef * x
+
+
 def assemble_main_lmi(
     lmi: MainLMI,
     P: Any,
@@ -386,18 +396,10 @@ def assemble_main_lmi(
     F: Any = None
     for t in lmi.expanded:
         M, N = lmi.matrices[t.left], lmi.matrices[t.right]
-        if t.variable == "P":
-            X = M.T @ P @ N
-            sign = 1.0
-            if t.coef not in (1.0, -1.0):
-                X, sign = t.coef * X, 1.0
-            elif t.coef == -1.0:
-                sign = -1.0
-        else:
-            X, sign = M.T @ scale_rows(multiplier(t), N), 1.0
+        X = M.T @ P @ N if t.variable == "P" else M.T @ scale_rows(multiplier(t), N)
         if t.left != t.right:
             X = X + X.T
-        F = (sign * X if sign < 0 else X) if F is None else (F + X if sign > 0 else F - X)
+        F = add_scaled(F, t.coef if t.variable == "P" else 1.0, X)
     return 0.5 * (F + F.T)
 
 
@@ -539,6 +541,56 @@ def _eig_error(M: FloatArray) -> float:
     return 4.0 * m * float(np.finfo(np.float64).eps) * float(np.linalg.norm(M))
 
 
+def _adjoint_P(lmi: MainLMI, X: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``C_P`` with ``<-F(P, 0), X> = <P, C_P>``, and its magnitude ``sum |M| |X| |N|'``.
+
+    The adjoint of the ``P`` congruences of :attr:`MainLMI.expanded`:
+    ``C_P = -sum coef (M X N' [+ N X M'])`` (``E X E' - G X G'`` for :data:`MAIN_LMI_TERMS`).
+    """
+    C: FloatArray | None = None
+    mag: FloatArray | None = None
+    Xa = np.abs(X)
+    for t in lmi.expanded:
+        if t.variable != "P":
+            continue
+        M, N = lmi.matrices[t.left], lmi.matrices[t.right]
+        Y = M @ X @ N.T
+        Ya = abs(t.coef) * (np.abs(M) @ Xa @ np.abs(N).T)
+        if t.left != t.right:
+            Y, Ya = Y + Y.T, Ya + Ya.T
+        C = add_scaled(C, -t.coef, Y)
+        mag = Ya if mag is None else mag + Ya
+    assert C is not None and mag is not None
+    return C, mag
+
+
+def _adjoint_lambda(
+    lmi: MainLMI, X: FloatArray, a: FloatArray, b: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """``c_lam`` with ``<-F(0, Lambda), X> = c_lam' lambda``, and its magnitude.
+
+    The adjoint of the multiplier congruences: ``c_lam_j = -sum coef (1 or 2) mono_j
+    (M X N')_jj`` (``2 a b (Rv X Rv')_jj - 2 (a + b) (Rv X Rw')_jj + 2 (Rw X Rw')_jj`` for
+    :data:`MAIN_LMI_TERMS`); the magnitude takes ``|coef mono|`` and ``|M| |X| |N|'``.
+    """
+    c_lam: FloatArray | None = None
+    mag: FloatArray | None = None
+    Xa = np.abs(X)
+    for t in lmi.expanded:
+        if t.variable != "lambda":
+            continue
+        M, N = lmi.matrices[t.left], lmi.matrices[t.right]
+        k = -t.coef * (1.0 if t.left == t.right else 2.0)
+        mono = MONOMIALS[t.monomial](a, b) if t.monomial != "1" else None
+        kk = k if mono is None else k * mono
+        term = kk * np.sum((M @ X) * N, axis=1)
+        tmag = np.abs(kk) * np.sum((np.abs(M) @ Xa) * np.abs(N), axis=1)
+        c_lam = term if c_lam is None else c_lam + term
+        mag = tmag if mag is None else mag + tmag
+    assert c_lam is not None and mag is not None
+    return c_lam, mag
+
+
 def farkas_check(
     s: LMIStructure,
     alpha: ArrayLike,
@@ -557,7 +609,8 @@ def farkas_check(
     local theorems, ``T_j >= 0`` of size ``1 + n_xt`` (the ``[1, P]`` principal part of the region
     blocks; ``Q`` only loosens a region block, so it takes no part). For a solution, the sum
     ``<-M - eps I, X> + sum_j <[[d_j^2, h_j], [h_j', P]], T_j>`` is non-negative; it equals
-    ``<P, C_P> + c_lam' Lambda + k`` with
+    ``<P, C_P> + c_lam' Lambda + k`` with (the adjoint of :attr:`MainLMI.expanded`,
+    :func:`_adjoint_P`, :func:`_adjoint_lambda`; for :data:`MAIN_LMI_TERMS`)::
 
         C_P = E X E' - G X G' + sum_j T_j[P, P],
         c_lam_i = 2 a_i b_i (Rv X Rv')_ii - 2 (a_i + b_i) (Rv X Rw')_ii + 2 (Rw X Rw')_ii,
@@ -597,9 +650,8 @@ def farkas_check(
         raise ValueError(
             f"the dual main block is not positive semidefinite (smallest eigenvalue {x_min:.3g})"
         )
-    C = s.E @ X @ s.E.T - s.G @ X @ s.G.T
+    C, mag = _adjoint_P(s.main, X)
     Xa = np.abs(X)
-    mag = np.abs(s.E) @ Xa @ np.abs(s.E).T + np.abs(s.G) @ Xa @ np.abs(s.G).T
     kappa = -eps * float(np.trace(X))
     kmag = eps * float(np.trace(Xa))
     n_ops = N + 4
@@ -636,23 +688,8 @@ def farkas_check(
             f"the dual does not bound P: C_P has eigenvalue {c_max:.3g} "
             f"(float error bound {e_C:.2g}), not <= 0"
         )
-    V = s.Rv @ X
-    nx = s.n_xt
-    idx = np.arange(s.n)
-    rvr = np.sum(V * s.Rv, axis=1)
-    rvw = V[idx, nx + idx]
-    rww = X[nx + idx, nx + idx]
-    c_lam = 2.0 * a * b * rvr - 2.0 * (a + b) * rvw + 2.0 * rww
-    Va = np.abs(s.Rv) @ Xa
-    e_lam = (
-        4.0
-        * _gamma(N + 4)
-        * (
-            np.abs(2.0 * a * b) * np.sum(Va * np.abs(s.Rv), axis=1)
-            + 2.0 * np.abs(a + b) * Va[idx, nx + idx]
-            + 2.0 * np.abs(rww)
-        )
-    )
+    c_lam, e_lam = _adjoint_lambda(s.main, X, a, b)
+    e_lam = 4.0 * _gamma(N + 4) * e_lam
     margins["farkas_lambda_max"] = float(np.max(c_lam + e_lam, initial=-np.inf))
     if not np.all(c_lam + e_lam <= 0):
         i = int(np.argmax(c_lam + e_lam))

@@ -13,6 +13,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
 from gym_nntrack.certify.backends.factored_lmi import _standard_structure, lmi_problem_from_structure
+from gym_nntrack.certify.lmi import add_scaled
 from gym_nntrack.sdp._threads import blas_limited
 from gym_nntrack.sdp.barrier import solve_lowrank
 from gym_nntrack.sdp.conic import _run_clarabel, svec_upper_colmajor
@@ -547,20 +548,11 @@ def _main_svec(
         if t.left != t.right:
             prods += [NR[aP].T * MC[bP].T, NR[bP].T * MC[aP].T]
         for x in prods:
-            acc_P = _accumulate(acc_P, t.coef, x)
+            acc_P = add_scaled(acc_P, t.coef, x)
     if acc_P is not None:
         half = np.where(aP == bP, 0.5, 1.0)
         out["1"][:, col["P"] : col["P"] + aP.size] = sc[:, None] * half[None, :] * acc_P
     return out["1"], out["alpha+beta"], out["alpha*beta"]
-
-
-def _accumulate(acc: FloatArray | None, coef: float, x: FloatArray) -> FloatArray:
-    """``acc + coef x`` (``coef = +-1`` without a product, so that ``x - y`` stays one rounding)."""
-    if coef == 1.0:
-        return x if acc is None else acc + x
-    if coef == -1.0:
-        return -x if acc is None else acc - x
-    return coef * x if acc is None else acc + coef * x
 
 
 def _sym_inv(M: FloatArray) -> FloatArray:
