@@ -227,17 +227,18 @@ def _bench_net(name: str) -> tuple[Network, dict]:
 
 
 def test_lowrank_margin_follows_the_check_error_bound_in_one_attempt() -> None:
-    """2x32 benchmark net: the multipliers (~1e5) make verify()'s float-error bound larger than
-    the 1e-6 margin; the solver raises the margin to it during the solve, so attempt 1 certifies;
-    without the rule the 1e-6-margin point fails verification and the ladder needs more attempts."""
+    """2x32 benchmark net at a 1e-9 margin: the multipliers (~1e5) make verify()'s float-error
+    bound larger than the margin; the solver raises the margin to it during the solve, so attempt
+    1 certifies; without the rule the 1e-9-margin point fails verification and the ladder needs
+    more attempts. (At the default 1e-6 the bound stays below the margin on this net.)"""
     net, meta = _bench_net("2x32")
-    kw = dict(theorem="local", d=meta["d"], k_xi=meta["k_xi"], solver="lowrank")
+    kw = dict(theorem="local", d=meta["d"], k_xi=meta["k_xi"], solver="lowrank", eps=1e-9)
     cert = certify(net, **kw)
     assert cert.certified and cert.solver["attempt"] == 1
-    assert cert.solver["margin_updates"] >= 1 and cert.eps > 1e-6
+    assert cert.solver["margin_updates"] >= 1 and cert.eps > 1e-9
     m = cert.verify()
     assert m["main_lmi_max_eig"] + m["main_lmi_error_bound"] < 0
-    assert m["main_lmi_error_bound"] > 1e-6 / min(cert.d) ** 2  # the bound beats the requested margin
+    assert m["main_lmi_error_bound"] > 1e-9 / min(cert.d) ** 2  # the bound beats the requested margin
     plain = certify(net, **kw, solver_options={"adaptive_margin": False})
     assert plain.solver["attempt"] > 1 and "verification failed" in plain.reason
     assert cert.trace_P <= plain.trace_P * (1 + 1e-3)

@@ -22,6 +22,7 @@ from gym_nntrack.certify.lmi import (
     _adjoint_P,
     lmi_structure,
     main_lmi,
+    main_lmi_error_bound,
     region_block,
     region_error_bound,
     region_slack,
@@ -387,3 +388,44 @@ def test_region_description_places_p_and_q() -> None:
     np.testing.assert_array_equal(blk[1 + s.n_xt :, 1 + s.n_xt :], Q)
     np.testing.assert_array_equal(blk[0, 1:], s.H[1])
     assert blk[0, 0] == pytest.approx(0.16)
+
+
+def _exact_main_lmi(s, terms, P, lam, a, b) -> list[list[Fraction]]:
+    """The main LMI of ``terms`` in rational arithmetic (the floats taken as exact)."""
+    fr = np.vectorize(lambda x: Fraction(float(x)), otypes=[object])
+    mats = {k: fr(v) for k, v in (("G", s.G), ("E", s.E), ("Rv", s.Rv), ("Rw", s.Rw))}
+    sec = {"alpha": fr(a), "beta": fr(b)}
+
+    def factor(parts):
+        return sum(
+            Fraction(p.coef) * (sec[p.sector][:, None] * mats[p.name] if p.sector else mats[p.name])
+            for p in parts
+        )
+
+    F = np.zeros((s.size, s.size), dtype=object) + Fraction(0)
+    for t in terms:
+        L, R = factor(t.left), factor(t.right)
+        X = fr(P) if t.variable == "P" else np.diag(fr(lam))
+        Y = L.T.dot(X).dot(R)
+        F = F + Fraction(t.scale) * (Y + Y.T) / 2
+    return F
+
+
+@pytest.mark.parametrize("changed", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_main_lmi_error_bound_covers_the_rounding_of_the_matrix(changed: bool, seed: int) -> None:
+    """Exact (rational) main LMI minus the computed one: its Frobenius norm is at most
+    :func:`main_lmi_error_bound`, for multipliers up to 1e5, nearly linear neurons (alpha ~ beta)
+    and for a changed description (the bound follows the terms)."""
+    rng = np.random.default_rng(seed)
+    s = _structures()[int(changed)]
+    P = _random_spd(s.n_xt, rng) * 10.0 ** rng.uniform(-2, 3)
+    lam = 10.0 ** rng.uniform(-3, 5, s.n)
+    a = rng.uniform(-0.2, 0.9, s.n)
+    b = a + 10.0 ** rng.uniform(-8, 0, s.n)
+    F = main_lmi(s, P, lam, a, b)
+    exact = _exact_main_lmi(s, s.terms, P, lam, a, b)
+    err2 = sum((exact[i, j] - Fraction(float(F[i, j]))) ** 2 for i in range(s.size) for j in range(s.size))
+    bound = main_lmi_error_bound(s, P, lam, a, b)
+    assert float(err2) > 0  # the rounding is real
+    assert err2 <= Fraction(bound) ** 2

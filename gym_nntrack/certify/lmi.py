@@ -431,21 +431,35 @@ def main_lmi(s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, be
 def main_lmi_error_bound(
     s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, beta: ArrayLike
 ) -> float:
-    """A bound on the floating-point error (spectral norm) of :func:`main_lmi`'s result."""
+    """A bound on the floating-point error (spectral norm) of :func:`main_lmi`'s result.
+
+    Each congruence ``coef mono (M' X N)`` is two matrix products of inner dimension at most
+    ``n_xt + n`` (``diag(c) N`` and the coefficient ``c`` a few roundings more), so its computed
+    value errs entrywise by at most ``gamma_k |coef| |M|' |X| |N|`` (Higham, Thm 3.5), with ``X``
+    the matrix ``P`` or ``diag(|mono lambda|)``; summing the ``T`` congruences (and their
+    transposes) and symmetrising adds ``gamma_{2T+1}`` of the sum of magnitudes. The total,
+    ``gamma_{2 (n_xt + n) + 2T + 8}``, is below ``8 (n_xt + n + 4) eps`` while ``T <= 6 (n_xt + n)
+    + 12``; the spectral norm of the error is below the Frobenius norm of its entrywise bound.
+    """
     P = np.abs(np.asarray(P, dtype=np.float64))
     lam = np.abs(np.asarray(lam, dtype=np.float64))
-    a = np.abs(np.asarray(alpha, dtype=np.float64))
-    b = np.abs(np.asarray(beta, dtype=np.float64))
-    G, Rv = np.abs(s.G), np.abs(s.Rv)
-    mag = (
-        G.T @ P @ G
-        + P.sum()
-        + Rv.T @ ((2 * a * b * lam)[:, None] * Rv)
-        + 2 * Rv.sum() * np.max((a + b) * lam, initial=0.0)
-    )
-    mag_norm = float(np.linalg.norm(mag)) + 2.0 * float(np.max(lam, initial=0.0))
+    a = np.asarray(alpha, dtype=np.float64)
+    b = np.asarray(beta, dtype=np.float64)
+    mats = {k: np.abs(v) for k, v in s.main.matrices.items()}
+    mag = np.zeros((s.size, s.size))
+    terms = s.main.expanded
+    for t in terms:
+        M, N = mats[t.left], mats[t.right]
+        if t.variable == "P":
+            X = abs(t.coef) * (M.T @ P @ N)
+        else:
+            mono = 1.0 if t.monomial == "1" else np.abs(MONOMIALS[t.monomial](a, b))
+            X = M.T @ ((abs(t.coef) * mono * lam)[:, None] * N)
+        mag += X if t.left == t.right else X + X.T
+    if len(terms) > 6 * s.size + 12:
+        raise ValueError("too many congruences for the error bound's constant")
     eps = float(np.finfo(np.float64).eps)
-    return 8.0 * (s.size + 4) * eps * mag_norm
+    return 8.0 * (s.size + 4) * eps * float(np.linalg.norm(mag))
 
 
 def region_block(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None, d: ArrayLike, j: int) -> FloatArray:
