@@ -182,6 +182,11 @@ class MainLMI:
         return out
 
     @cached_property
+    def abs_matrices(self) -> dict[str, FloatArray]:
+        """``|M|`` of every matrix (:func:`main_lmi_error_bound`)."""
+        return {k: np.abs(v) for k, v in self.matrices.items()}
+
+    @cached_property
     def expanded(self) -> tuple[Congruence, ...]:
         """The terms expanded into :class:`Congruence` s, in order of first appearance.
 
@@ -445,17 +450,21 @@ def main_lmi_error_bound(
     lam = np.abs(np.asarray(lam, dtype=np.float64))
     a = np.asarray(alpha, dtype=np.float64)
     b = np.asarray(beta, dtype=np.float64)
-    mats = {k: np.abs(v) for k, v in s.main.matrices.items()}
-    mag = np.zeros((s.size, s.size))
+    mats = s.main.abs_matrices
+    # sum_t k_t |M|' |X_t| |N| (k_t = 2 for a pair M != N), one product per left matrix M;
+    # the magnitude is its symmetric part (M' X N + N' X M has the magnitude sym(2 |M|'|X||N|))
+    right: dict[str, Any] = {}
     terms = s.main.expanded
     for t in terms:
-        M, N = mats[t.left], mats[t.right]
+        k = abs(t.coef) * (1.0 if t.left == t.right else 2.0)
         if t.variable == "P":
-            X = abs(t.coef) * (M.T @ P @ N)
+            Y = k * (P @ mats[t.right])
         else:
             mono = 1.0 if t.monomial == "1" else np.abs(MONOMIALS[t.monomial](a, b))
-            X = M.T @ ((abs(t.coef) * mono * lam)[:, None] * N)
-        mag += X if t.left == t.right else X + X.T
+            Y = (k * mono * lam)[:, None] * mats[t.right]
+        right[t.left] = Y if t.left not in right else right[t.left] + Y
+    mag = sum(mats[name].T @ Y for name, Y in right.items())
+    mag = 0.5 * (mag + mag.T)
     if len(terms) > 6 * s.size + 12:
         raise ValueError("too many congruences for the error bound's constant")
     eps = float(np.finfo(np.float64).eps)

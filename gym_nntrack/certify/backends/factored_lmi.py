@@ -210,9 +210,10 @@ def _factored_problem(
         slices["Q"] = slice(nP + n, nvars)
     region_blocks = []
     if region is not None:
+        entries = region_entries(region, {"P": jP, "Q": jQ})
         for j, dj in enumerate(dd):
             region_blocks.append(len(blocks))
-            blocks.append(region_block(region, j, float(dj), {"P": jP, "Q": jQ}))
+            blocks.append(region_block(region, j, float(dj), entries))
     return LMIProblem(
         c=c,
         blocks=blocks,
@@ -271,13 +272,11 @@ def main_block(
     return LMIBlock(-eps * np.eye(lmi.size), np.hstack(cols), cat(var), cat(p), cat(q), cat(val), "main")
 
 
-def region_block(region: RegionLMI, j: int, d: float, jvars: Mapping[str, IntArray]) -> LMIBlock:
-    """The region block ``[[d^2, h_j], [h_j', Z]] >= 0`` of row ``j`` (dense, ``U = I``), each
-    variable of ``Z`` (svec variables ``jvars[name]``) at its offset in the block."""
-    m = region.size
-    F0 = np.zeros((m, m))
-    F0[0, 0] = d**2
-    F0[0, 1:] = F0[1:, 0] = region.H[j]
+def region_entries(
+    region: RegionLMI, jvars: Mapping[str, IntArray]
+) -> tuple[IntArray, IntArray, IntArray, FloatArray]:
+    """``(var, p, q, val)`` of ``Z`` in a region block (the same for every row): each variable
+    of ``Z`` (svec variables ``jvars[name]``) at its offset in the block (``U = I``)."""
     offsets = region.offsets()
     var, p, q, val = [], [], [], []
     for name, size in region.variables:
@@ -287,4 +286,16 @@ def region_block(region: RegionLMI, j: int, d: float, jvars: Mapping[str, IntArr
         q.append(offsets[name] + b)
         val.append(np.where(a == b, 1.0, 2.0))
     cat = np.concatenate
-    return LMIBlock(F0, np.eye(m), cat(var), cat(p), cat(q), cat(val), f"region {j}")
+    return cat(var), cat(p), cat(q), cat(val)
+
+
+def region_block(
+    region: RegionLMI, j: int, d: float, entries: tuple[IntArray, IntArray, IntArray, FloatArray]
+) -> LMIBlock:
+    """The region block ``[[d^2, h_j], [h_j', Z]] >= 0`` of row ``j``, ``Z`` from
+    :func:`region_entries`."""
+    m = region.size
+    F0 = np.zeros((m, m))
+    F0[0, 0] = d**2
+    F0[0, 1:] = F0[1:, 0] = region.H[j]
+    return LMIBlock(F0, np.eye(m), *entries, f"region {j}")
