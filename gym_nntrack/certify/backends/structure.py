@@ -533,9 +533,10 @@ def _main_svec(
     acc_P: FloatArray | None = None
     aP = bP = np.zeros(0, np.int64)
     written: set[str] = set()
+    cols = {k: (M[:, r], M[:, c]) for k, M in lmi.matrices.items()}  # entries at (r, c), once
     for t in lmi.expanded:
-        M, N = lmi.matrices[t.left], lmi.matrices[t.right]
-        MR, MC, NR, NC = M[:, r], M[:, c], N[:, r], N[:, c]
+        M = lmi.matrices[t.left]
+        (MR, MC), (NR, NC) = cols[t.left], cols[t.right]
         if t.variable == "lambda":
             x = MR.T * NC.T if t.left == t.right else MR.T * NC.T + NR.T * MC.T
             jL = col["lambda"] + np.arange(M.shape[0])
