@@ -35,9 +35,16 @@ from gym_nntrack.certify.lmi import (
 )
 from gym_nntrack.certify.sectors import Sectors, certificate_sectors
 from gym_nntrack.certify.theorems import Theorem, reference_row
-from gym_nntrack.model.loop import TrackingLoop
+from gym_nntrack.model.loop import FloatArray, TrackingLoop
 
-__all__ = ["check", "recompute_sectors", "sectors_to_check", "check_infeasibility", "farkas_evidence"]
+__all__ = [
+    "check",
+    "recompute_sectors",
+    "smallest_eigenvalue",
+    "sectors_to_check",
+    "check_infeasibility",
+    "farkas_evidence",
+]
 
 
 def recompute_sectors(cert: Certificate) -> Sectors:
@@ -145,12 +152,22 @@ def _check_matrices(cert: Certificate) -> LMIStructure:
     return s
 
 
+def smallest_eigenvalue(M: FloatArray) -> float:
+    """The smallest eigenvalue of ``sym(M) = (M + M') / 2``.
+
+    ``eigvalsh`` reads one triangle only, while the LMIs and the level use ``x' M x =
+    x' sym(M) x``: a matrix within the symmetry tolerance whose lower triangle is positive
+    definite can have an indefinite ``sym(M)`` (docs/design.md section 3.8).
+    """
+    return float(np.linalg.eigvalsh(0.5 * (M + M.T)).min())
+
+
 def _check_main_lmi(cert: Certificate, s: LMIStructure, sec: Sectors) -> dict[str, float]:
     """``P > 0``, ``Lambda >= 0`` and the main LMI: largest eigenvalue + error bound ``< 0``."""
     P, lam = cert.P, cert.lam
     assert P is not None and lam is not None
     margins: dict[str, float] = {}
-    p_min = float(np.linalg.eigvalsh(P).min())
+    p_min = smallest_eigenvalue(P)
     margins["P_min_eig"] = p_min
     if not p_min > 1e-12 * max(1.0, float(np.max(np.abs(P)))):
         raise CertificateError(f"P is not positive definite (smallest eigenvalue {p_min:.3g})")
@@ -174,7 +191,7 @@ def _check_q(cert: Certificate, s: LMIStructure) -> dict[str, float]:
     """Thm 3: ``Q`` symmetric positive definite; sound-tight: the references inside the ball."""
     if cert.Q is None or cert.Q.shape != (s.n_r, s.n_r) or not np.all(np.isfinite(cert.Q)):
         raise CertificateError("Thm 3 certificate without a valid Q")
-    q_min = float(np.linalg.eigvalsh(0.5 * (cert.Q + cert.Q.T)).min())
+    q_min = smallest_eigenvalue(cert.Q)
     margins = {"Q_min_eig": q_min}
     if not q_min > 0 or np.max(np.abs(cert.Q - cert.Q.T)) > 1e-12 * np.max(np.abs(cert.Q)):
         raise CertificateError(f"Q is not symmetric positive definite (smallest eigenvalue {q_min:.3g})")
