@@ -445,6 +445,10 @@ def main_lmi_error_bound(
     transposes) and symmetrising adds ``gamma_{2T+1}`` of the sum of magnitudes. The total,
     ``gamma_{2 (n_xt + n) + 2T + 8}``, is below ``8 (n_xt + n + 4) eps`` while ``T <= 6 (n_xt + n)
     + 12``; the spectral norm of the error is below the Frobenius norm of its entrywise bound.
+    Today's five congruences use at most ``gamma_{max(2 n_xt + 2, n + 5) + T + 1}``; the rest of
+    the constant covers ``eigvalsh``'s own error, which the check adds no term for. The budget
+    and the inputs taken as exact (dyadic coefficients, ``G`` and ``Rv``) are in docs/design.md
+    section 3.8.
     """
     P = np.abs(np.asarray(P, dtype=np.float64))
     lam = np.abs(np.asarray(lam, dtype=np.float64))
