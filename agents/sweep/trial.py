@@ -18,10 +18,13 @@ exception anywhere is a failed trial.
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import json
 import math
 import os
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -35,7 +38,10 @@ __all__ = [
     "certify_network",
     "evaluate_network",
     "write_json",
+    "import_stack",
     "INPUT_MODE",
+    "HEAVY_MODULES",
+    "STAGES",
 ]
 
 #: metrics of :class:`agents.rl.EvalResult` reported per trial -> their names in the metrics
@@ -47,6 +53,17 @@ EVAL_METRICS = {
 }
 #: env observation mode -> network input mode (:func:`gym_nntrack.model.loop.input_maps`)
 INPUT_MODE = {"state": "state_reference", "output_error": "output_error"}
+#: the modules a trial needs that take seconds to import on a first use in a process: torch,
+#: ``torch._dynamo`` (imported by the first ``torch.optim.Adam``), python-control (``pendulum``'s
+#: discretisation; it imports scipy.signal and scipy.stats), SB3, cvxpy. :func:`import_stack`
+#: imports them first, so that a trial's ``import_s`` is the import cost its process paid (0 after
+#: the process's first trial) and its ``train_s`` is training
+HEAVY_MODULES = (
+    "torch", "torch._dynamo", "control", "stable_baselines3", "cvxpy", "clarabel",
+    "agents.imitation", "agents.mpc", "agents.rl", "agents.export", "gym_nntrack.certify",
+)  # fmt: skip
+#: the stages of :func:`run_trial`, each reported as ``<stage>_s`` (wall) and ``<stage>_cpu_s``
+STAGES = ("import", "train", "save", "certify", "evaluate")
 
 
 def write_json(path: str, obj: Any) -> None:
@@ -70,7 +87,9 @@ def train_bc(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
     Returns
     -------
     model, info
-        A ``stable_baselines3.PPO`` whose policy is the cloned one, and the MSE before/after.
+        A ``stable_baselines3.PPO`` whose policy is the cloned one, and the MSE before/after;
+        for plain BC also the CPU seconds of the MPC data set (``data_cpu_s``) and of the fit
+        (``fit_cpu_s``).
     """
     import stable_baselines3 as sb3
 
@@ -94,14 +113,18 @@ def train_bc(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
         res, data = im.dagger(policy, mpc, mode, rounds=s.dagger_rounds, n_trajectories=s.trajectories,
                               steps=s.steps, r_range=s.r_range, x0_range=s.x0_range, bc_kwargs=bc,
                               seed=cfg.seed, progress=False)  # fmt: skip
+        cpu: dict[str, float] = {}
     else:
+        cpu0 = time.thread_time()
         data = im.mpc_dataset(mpc, mode, s.trajectories, s.steps, s.r_range, s.x0_range, seed=cfg.seed,
                               progress=False)  # fmt: skip
+        cpu1 = time.thread_time()
         res = im.behaviour_cloning(policy, data, seed=cfg.seed, **bc)
+        cpu = {"data_cpu_s": cpu1 - cpu0, "fit_cpu_s": time.thread_time() - cpu1}
     pk = policy_kwargs("ppo", cfg.net_arch, cfg.activation)
     model = sb3.PPO("MlpPolicy", env, seed=cfg.seed, device="cpu", policy_kwargs=pk)
     model.policy.load_state_dict(policy.state_dict())
-    return model, {"samples": len(data), "mse_initial": res.initial_loss, "mse_final": res.final_loss}
+    return model, {"samples": len(data), "mse_initial": res.initial_loss, "mse_final": res.final_loss, **cpu}
 
 
 def train_rl(cfg: TrialConfig, bc_policy: Any = None) -> Any:
@@ -194,12 +217,52 @@ def evaluate_network(net: Any, cfg: TrialConfig, certificate: Any = None) -> dic
     return {"env_id": env_id, **res.to_dict()}
 
 
+def import_stack() -> None:
+    """Import :data:`HEAVY_MODULES` (a no-op in a process that already did)."""
+    for name in HEAVY_MODULES:
+        importlib.import_module(name)
+
+
+@contextlib.contextmanager
+def _stage(m: dict[str, Any], name: str) -> Iterator[None]:
+    """Record the stage's wall time ``<name>_s`` and this thread's CPU time ``<name>_cpu_s``.
+
+    The CPU time is the calling thread's (``time.thread_time``): the trial runs torch, BLAS and
+    the solvers on one thread, while a Ray worker's own threads (its RPC and I/O) are not the
+    trial's work and are left out.
+    """
+    wall, cpu = time.perf_counter(), time.thread_time()
+    try:
+        yield
+    finally:
+        m[f"{name}_s"] = time.perf_counter() - wall
+        m[f"{name}_cpu_s"] = time.thread_time() - cpu
+
+
 def _set_threads(cfg: TrialConfig, cpus: float) -> int:
     import torch
 
     n = cfg.torch_threads or max(int(math.floor(cpus)), 1)
     torch.set_num_threads(n)
     return n
+
+
+def _blas_threads() -> int:
+    """The most threads any loaded BLAS / OpenMP library would use now (threadpoolctl)."""
+    from threadpoolctl import threadpool_info
+
+    return max((int(lib.get("num_threads") or 1) for lib in threadpool_info()), default=1)
+
+
+def _certify_all(net: Any, cfg: TrialConfig, trial_dir: str, m: dict[str, Any]) -> dict[str, Any]:
+    """Certify ``net`` for every requested theorem, save each certificate, add its metrics to ``m``."""
+    certs: dict[str, Any] = {}
+    for theorem in cfg.certify.theorems:
+        cert = certify_network(net, cfg, theorem)
+        cert.save(os.path.join(trial_dir, f"cert_{theorem}.json"))
+        certs[theorem] = cert
+        m.update(_cert_metrics(cert, "thm2" if theorem == "local" else "thm3"))
+    return certs
 
 
 def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, Any]:
@@ -220,45 +283,46 @@ def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, An
         ``mean_offset``, the same with the ``gov_`` prefix (NaN when no certified Thm 3
         certificate), ``thm2_status``, ``thm2_volume``, ``thm3_status``, ``thm3_volume``,
         ``thm3_range`` (width of the certified reference interval, 0 when not certified),
-        ``certified`` (every requested theorem certified) and the times of each stage.
+        ``certified`` (every requested theorem certified), and the accounting of the trial:
+        ``started_at`` / ``ended_at`` (epoch s), ``pid``, ``wall_s``, ``cpu_s`` (the trial
+        thread's CPU time), ``process_cpu_s`` (the whole process's, e.g. a Ray worker's own
+        threads too) and, per stage of :data:`STAGES`, ``<stage>_s`` and ``<stage>_cpu_s``.
     """
     from agents.export import export_policy
     from gym_nntrack.model.plant import pendulum
 
     os.makedirs(trial_dir, exist_ok=True)
-    started = time.time()
+    started, cpu0, process_cpu0 = time.time(), time.thread_time(), time.process_time()
     write_json(os.path.join(trial_dir, "trial.json"), cfg.to_dict())
-    m: dict[str, Any] = {"started_at": started, "pid": os.getpid(), "torch_threads": _set_threads(cfg, cpus)}
-    t0 = time.perf_counter()
-    model, info = _train(cfg)
-    m["train_s"] = time.perf_counter() - t0
+    m: dict[str, Any] = {"started_at": started, "pid": os.getpid()}
+    with _stage(m, "import"):
+        import_stack()
+    m["torch_threads"] = _set_threads(cfg, cpus)
+    m["blas_threads"] = _blas_threads()
+    with _stage(m, "train"):
+        model, info = _train(cfg)
     m.update({f"bc_{k}": v for k, v in info.items()})
-    model.save(os.path.join(trial_dir, "model.zip"))
-    net = export_policy(model.policy, INPUT_MODE[cfg.observation], pendulum())  # type: ignore[arg-type]
-    net.save(os.path.join(trial_dir, "network.npz"))
+    with _stage(m, "save"):
+        model.save(os.path.join(trial_dir, "model.zip"))
+        net = export_policy(model.policy, INPUT_MODE[cfg.observation], pendulum())  # type: ignore[arg-type]
+        net.save(os.path.join(trial_dir, "network.npz"))
     m["network_sha256"] = net.sha256()
-
-    t0 = time.perf_counter()
-    certs: dict[str, Any] = {}
-    for theorem in cfg.certify.theorems:
-        cert = certify_network(net, cfg, theorem)
-        cert.save(os.path.join(trial_dir, f"cert_{theorem}.json"))
-        certs[theorem] = cert
-        m.update(_cert_metrics(cert, "thm2" if theorem == "local" else "thm3"))
-    m["certify_s"] = time.perf_counter() - t0
+    with _stage(m, "certify"):
+        certs = _certify_all(net, cfg, trial_dir, m)
     m["certified"] = bool(certs) and all(c.certified for c in certs.values())
-
-    t0 = time.perf_counter()
-    evaluation = {"plain": evaluate_network(net, cfg)}
-    thm3 = certs.get("reference-set")
-    if cfg.evaluate.governor and thm3 is not None and thm3.certified:
-        evaluation["governor"] = evaluate_network(net, cfg, thm3)
-    write_json(os.path.join(trial_dir, "evaluation.json"), evaluation)
-    m["evaluate_s"] = time.perf_counter() - t0
+    with _stage(m, "evaluate"):
+        evaluation = {"plain": evaluate_network(net, cfg)}
+        thm3 = certs.get("reference-set")
+        if cfg.evaluate.governor and thm3 is not None and thm3.certified:
+            evaluation["governor"] = evaluate_network(net, cfg, thm3)
+        write_json(os.path.join(trial_dir, "evaluation.json"), evaluation)
     gov = evaluation.get("governor", {})
     for key, name in EVAL_METRICS.items():
         m[name] = evaluation["plain"][key]
         m[f"gov_{name}"] = gov.get(key, float("nan"))
-    m["wall_s"] = time.time() - started
+    m["ended_at"] = time.time()
+    m["wall_s"] = m["ended_at"] - started
+    m["cpu_s"] = time.thread_time() - cpu0
+    m["process_cpu_s"] = time.process_time() - process_cpu0
     write_json(os.path.join(trial_dir, "metrics.json"), m)
     return m

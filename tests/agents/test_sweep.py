@@ -137,6 +137,18 @@ def test_rl_trial_through_the_adapter(tmp_path: Path) -> None:
     assert list(model.policy.net_arch["pi"]) == [5, 5]  # the trial's net_arch, not the file's [16, 16]
     assert m["bc_samples"] == 4 * 20 and m["thm2_status"] in ("certified", "infeasible", "not_certified")
     assert json.loads((tmp_path / "t" / "trial.json").read_text())["algo"] == "ppo"
+    _check_accounting(m)
+
+
+def _check_accounting(m: dict[str, Any]) -> None:
+    """A trial's time accounting: every stage reported, the stages add up to the trial's CPU."""
+    from agents.sweep.trial import STAGES
+
+    stages = sum(m[f"{st}_cpu_s"] for st in STAGES)
+    assert all(m[f"{st}_s"] >= 0 and m[f"{st}_cpu_s"] >= 0 for st in STAGES)
+    assert stages <= m["cpu_s"] + 1e-6 and m["cpu_s"] - stages < 0.5, (stages, m["cpu_s"])
+    assert m["cpu_s"] <= m["process_cpu_s"] + 1e-6 and m["ended_at"] - m["started_at"] == m["wall_s"]
+    assert m["torch_threads"] >= 1 and m["blas_threads"] >= 1
 
 
 @given(st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), max_size=30))
@@ -199,6 +211,17 @@ def test_four_trial_sweep(ray_address: str, tmp_path: Path) -> None:
         assert ev["plain"]["episodes"] == 5 and ev["plain"]["mean_return"] == t.metrics["mean_return"]
         assert ("governor" in ev) == (t.metrics["thm3_status"] == "certified")
         assert t.metrics["torch_threads"] == 1
+        _check_accounting(t.metrics)
+        assert not glob.glob(os.path.join(t.path, "events.out.tfevents*"))  # no TensorBoard logger
+        assert os.path.isfile(os.path.join(t.path, "progress.csv"))
+    # reuse_actors: at most 2 worker processes, each imports the trial's modules in its first trial only
+    by_pid: dict[int, list[dict[str, Any]]] = {}
+    for t in res.trials:
+        by_pid.setdefault(t.metrics["pid"], []).append(t.metrics)
+    assert len(by_pid) <= 2 and max(len(ms) for ms in by_pid.values()) >= 2, sorted(by_pid)
+    for ms in by_pid.values():
+        first, *later = sorted(ms, key=lambda m: m["started_at"])
+        assert all(m["import_s"] < 0.1 < first["import_s"] for m in later), [m["import_s"] for m in ms]
     assert n_certified >= 1, "no certificate to verify: the tiny budget certifies nothing"
     assert res.best is not None and res.best.metrics["mean_return"] == max(
         t.metrics["mean_return"] for t in res.trials
@@ -322,7 +345,7 @@ def test_resume_after_killing_the_driver(ray_address: str, tmp_path: Path) -> No
         cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
     )
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 300  # a loaded machine: the first trial imports torch, SB3, cvxpy
         while not _finished(exp) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
         assert proc.poll() is None, f"driver ended before the kill: {proc.stderr.read().decode()[-2000:]}"  # type: ignore[union-attr]
