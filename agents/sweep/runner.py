@@ -245,6 +245,18 @@ def _searcher(cfg: SweepConfig) -> Any:
     return ConcurrencyLimiter(searcher, max_concurrent=limit) if limit > 0 else searcher
 
 
+def _loggers() -> list[Any]:
+    """Tune's CSV and JSON result loggers, what ``ExperimentAnalysis`` reads.
+
+    Not its TensorBoard logger: tensorboardX imports torch into the driver, about 2 s of CPU on
+    an idle core before the first trial can start (``TUNE_DISABLE_AUTO_CALLBACK_LOGGERS``, set
+    by :func:`run` unless already set, keeps Tune from adding it; set it to ``0`` for TensorBoard).
+    """
+    from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
+
+    return [CSVLoggerCallback(), JsonLoggerCallback()]
+
+
 def _tuner(cfg: SweepConfig, resume: bool) -> Any:
     from ray import tune
 
@@ -280,6 +292,7 @@ def _tuner(cfg: SweepConfig, resume: bool) -> Any:
         storage_path=cfg.storage,
         failure_config=tune.FailureConfig(max_failures=st.max_failures, fail_fast=st.fail_fast),
         verbose=0,
+        callbacks=_loggers(),
     )
     return tune.Tuner(trainable, param_space=param_space(cfg), tune_config=tune_config, run_config=run_config)
 
@@ -400,6 +413,7 @@ def run(
     from agents.sweep import results
 
     os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
+    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # no TensorBoard logger: _loggers
     if "://" not in cfg.storage:
         os.makedirs(cfg.storage, exist_ok=True)
     _check_searcher(cfg)
