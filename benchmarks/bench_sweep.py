@@ -1,28 +1,42 @@
 """Sweep benchmarks (issue 15): Ray Tune against one process, and the largest sweep in 10 minutes.
 
-1. **8 BC trials on 2 cores**, same run: the 8 trials (seeds 0-7, the same trial settings,
-   of the size ``--trial``)
-   one after another in this process (:func:`agents.sweep.trial.run_trial`, one torch
-   thread), then as a sweep on a local Ray with ``num_cpus=2`` and 1 CPU per trial. The Ray
-   start-up (``ray.init``) is timed apart from the sweep; the sweep time includes each Ray
-   worker's first imports (torch, SB3, cvxpy), which a user pays too.
+1. **8 BC trials on 2 cores**, same run (the 8 trials: seeds 0-7, the same settings, of the size
+   ``--trial``), three ways:
+
+   - one after another in this process (:func:`agents.sweep.trial.run_trial`; the first trial
+     pays the imports of torch, SB3, cvxpy and python-control, as a user's script would);
+   - the control without Ray: a pool of 2 spawned processes (each pays the imports once);
+   - a sweep on a local Ray with ``num_cpus=2`` and 1 CPU per trial. The Ray start-up
+     (``import ray``, ``import ray.tune`` and ``ray.init``) is timed apart from the sweep.
+
+   Every trial runs with one torch thread and one BLAS thread (printed). Besides the wall times
+   and ratios it prints what does not depend on the machine's load: the trials' CPU time by
+   stage (import, train with MPC data and BC fit, save, certify, evaluate), a process's first
+   trial against its later ones, and for the sweep the CPU time of every Ray process during it
+   (raylet, GCS, dashboard, agents, the workers outside the trials, the driver), sampled from
+   ``/proc`` (Linux), against 2 cores x its wall; and per worker process when its first trial
+   started, the gaps between its trials and its idle tail.
 2. **The largest sweep in a time budget** (``--budget``, default 600 s): a grid larger than
    fits, run with ``stop.time_budget_s``; the trials that finished, the table and the Pareto
    figure (``docs/sweep_pareto.png``) are what the budget bought.
 
-The machine's load average is printed before and after each part (the machine is shared).
+The machine's load average is printed with every figure (the machine may be shared).
 
-Usage: ``python benchmarks/bench_sweep.py [--trial recipe|small] [--skip-compare] [--skip-largest]
-[--budget S]``.
+Usage: ``python benchmarks/bench_sweep.py [--trial recipe|small] [--trials N] [--repeat N]
+[--skip-compare] [--skip-largest] [--budget S]``; part 1 alone: ``--skip-largest`` (about 3
+minutes on 2 idle cores with the default ``--trial recipe``).
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import shutil
 import tempfile
+import threading
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 #: trials of part 1 (``--trial``): ``recipe`` is the shipped network's BC recipe size (60 MPC
@@ -53,41 +67,274 @@ def _load() -> str:
     return f"load average {a:.2f} {b:.2f} {c:.2f} (2 cores)"
 
 
-def compare(n_trials: int, trial: dict[str, Any]) -> None:
-    """Part 1: sequential in one process vs Ray Tune on 2 CPUs."""
-    import ray
-    import torch
+# ------------------------------------------------------------------ CPU accounting (Linux /proc)
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
-    from agents.sweep.config import parse_config, trial_from_dict
-    from agents.sweep.runner import run
+
+def _proc_cpu(pid: int) -> tuple[int, float, str] | None:
+    """(parent pid, user + system CPU seconds, command line) of a live process, from /proc."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="utf-8") as fh:
+            stat = fh.read()
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            cmd = fh.read().replace(b"\0", b" ").decode(errors="replace").strip()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) "
+    return int(fields[1]), (int(fields[11]) + int(fields[12])) / _TICK, cmd
+
+
+def _descendants(root: int) -> dict[int, tuple[float, str]]:
+    """pid -> (CPU seconds, command line) of every live descendant of ``root`` (Ray's processes)."""
+    procs = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            info = _proc_cpu(int(entry))
+            if info is not None:
+                procs[int(entry)] = info
+    children: dict[int, list[int]] = {}
+    for pid, (ppid, _, _) in procs.items():
+        children.setdefault(ppid, []).append(pid)
+    out, todo = {}, list(children.get(root, []))
+    while todo:
+        pid = todo.pop()
+        out[pid] = procs[pid][1:]
+        todo.extend(children.get(pid, []))
+    return out
+
+
+#: Ray's processes by a piece of their command line (the first match names the process)
+RAY_PROCESSES = (
+    ("gcs_server", "gcs_server"),
+    ("raylet/raylet", "raylet"),
+    ("dashboard/dashboard.py", "dashboard (API server)"),
+    ("ray::DashboardAgent", "dashboard agent"),
+    ("ray::RuntimeEnvAgent", "runtime env agent"),
+    ("log_monitor.py", "log monitor"),
+    ("autoscaler/_private/monitor.py", "autoscaler monitor"),
+)
+
+
+def _ray_component(pid: int, cmd: str, trial_pids: set[int]) -> str:
+    if pid in trial_pids:
+        return "trial workers (outside the trials)"
+    for needle, name in RAY_PROCESSES:
+        if needle in cmd:
+            return name
+    return "idle workers" if cmd.startswith("ray::") else f"other ({cmd.split(' ')[0][-30:]})"
+
+
+class _RaySampler(threading.Thread):
+    """The CPU seconds of every descendant of this process (Ray's), sampled every ``period`` s.
+
+    Ray ends a trial worker it no longer needs before the sweep returns, so a snapshot at the end
+    would miss it; the last sample of a process that ended is kept (it misses at most ``period``
+    s of that process's CPU). The sampler's own CPU (``cpu``) is taken out of the driver's.
+    """
+
+    def __init__(self, period: float = 0.5) -> None:
+        super().__init__(daemon=True)
+        self.period, self.cpu = period, 0.0
+        self.before = _descendants(os.getpid())
+        self.last = {pid: cpu for pid, (cpu, _) in self.before.items()}
+        self.cmds = {pid: cmd for pid, (_, cmd) in self.before.items()}
+        self._done = threading.Event()
+
+    def _sample(self) -> None:
+        for pid, (cpu, cmd) in _descendants(os.getpid()).items():
+            self.last[pid], self.cmds[pid] = cpu, cmd
+
+    def run(self) -> None:
+        t0 = time.thread_time()
+        while not self._done.wait(self.period):
+            self._sample()
+        self.cpu = time.thread_time() - t0
+
+    def stop(self) -> dict[int, float]:
+        """Stop; CPU seconds of each process since the start (a process born since: all of it)."""
+        self._done.set()
+        self.join()
+        self._sample()
+        return {pid: cpu - self.before.get(pid, (0.0, ""))[0] for pid, cpu in self.last.items()}
+
+
+# ------------------------------------------------------------------ part 1
+@dataclass
+class Timed:
+    """One way of running the trials: its wall time, when it started, and every trial's metrics.
+
+    ``extra`` holds what only the Ray sweep has: ``start`` (``import ray`` + ``ray.init``),
+    ``driver_cpu``, ``sampler_cpu``, ``ray_cpu`` (pid -> CPU s during the sweep) and ``cmds``.
+    """
+
+    name: str
+    wall: float
+    t0: float
+    metrics: list[dict[str, Any]]
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _configs(n_trials: int, trial: dict[str, Any]) -> list[Any]:
+    from agents.sweep.config import trial_from_dict
+
+    return [trial_from_dict(trial, {"seed": seed}) for seed in range(n_trials)]
+
+
+def _sequential(n_trials: int, trial: dict[str, Any], tmp: str) -> Timed:
+    """The trials one after another in this process; the first one pays the imports, as a user's would."""
     from agents.sweep.trial import run_trial
 
-    print(f"== {n_trials} BC trials: sequential (one process) vs Ray Tune (num_cpus=2, 1 CPU per trial)")
+    t0, epoch0 = time.perf_counter(), time.time()
+    metrics = [
+        run_trial(cfg, os.path.join(tmp, f"seq-{i}")) for i, cfg in enumerate(_configs(n_trials, trial))
+    ]
+    return Timed("sequential, one process", time.perf_counter() - t0, epoch0, metrics)
+
+
+def _pool(n_trials: int, trial: dict[str, Any], tmp: str) -> Timed:
+    """The control without Ray: the same trials on 2 fresh (spawned) processes of a process pool."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from agents.sweep.trial import run_trial
+
+    cfgs = _configs(n_trials, trial)
+    t0, epoch0 = time.perf_counter(), time.time()
+    with ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(run_trial, cfg, os.path.join(tmp, f"pool-{i}")) for i, cfg in enumerate(cfgs)]
+        metrics = [f.result() for f in futures]
+    return Timed("process pool, 2 processes (no Ray)", time.perf_counter() - t0, epoch0, metrics)
+
+
+def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
+    """A local Ray (its start-up timed apart), the sweep, and the CPU of every Ray process during it."""
+    from agents.sweep.config import parse_config
+
+    t0 = time.perf_counter()
+    import ray
+    import ray.tune  # noqa: F401 - part of the start-up: Tune's import, once per driver
+
+    from agents.sweep.runner import run
+
+    t1 = time.perf_counter()
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    start, imports = time.perf_counter() - t0, t1 - t0
+    try:
+        spec = {
+            "name": f"compare{rep}",
+            "storage": tmp,
+            "trial": trial,
+            "space": {"seed": list(range(n_trials))},
+        }
+        cfg = parse_config({**spec, "resources": {"cpus_per_trial": 1}})
+        sampler, cpu0 = _RaySampler(), time.process_time()
+        sampler.start()
+        t0, epoch0 = time.perf_counter(), time.time()
+        res = run(cfg, figure=False)
+        wall = time.perf_counter() - t0
+        ray_cpu = sampler.stop()
+        driver_cpu = time.process_time() - cpu0 - sampler.cpu
+    finally:
+        ray.shutdown()
+    extra = {"start": start, "imports": imports, "driver_cpu": driver_cpu, "ray_cpu": ray_cpu,
+             "cmds": sampler.cmds, "sampler_cpu": sampler.cpu}  # fmt: skip
+    metrics = [t.metrics for t in res.trials if t.status == "ok"]
+    return Timed("Ray Tune sweep, num_cpus=2, 1 CPU per trial", wall, epoch0, metrics, extra)
+
+
+def _sum(metrics: list[dict[str, Any]], key: str) -> float:
+    return float(sum(m.get(key, 0.0) for m in metrics))
+
+
+def _cpu_line(run: Timed) -> str:
+    """The trials' CPU seconds (the trial threads'), by stage."""
+    from agents.sweep.trial import STAGES
+
+    m = run.metrics
+    stages = ", ".join(f"{st} {_sum(m, f'{st}_cpu_s'):.1f}" for st in STAGES)
+    bc = f"MPC data {_sum(m, 'bc_data_cpu_s'):.1f}, BC fit {_sum(m, 'bc_fit_cpu_s'):.1f}"
+    threads = sorted({(x["torch_threads"], x["blas_threads"]) for x in m})
+    total, proc = _sum(m, "cpu_s"), _sum(m, "process_cpu_s")
+    return (f"  trial CPU {total:.1f} s (processes during the trials {proc:.1f} s): "
+            f"{stages} (train: {bc}); torch/BLAS threads {threads}")  # fmt: skip
+
+
+def _first_vs_later(by_pid: dict[int, list[dict[str, Any]]]) -> str:
+    """Mean CPU seconds of a process's first trial against its later ones (the process's warm-up)."""
+    first = [min(ms, key=lambda m: m["started_at"]) for ms in by_pid.values()]
+    later = [m for ms in by_pid.values() for m in ms if not any(m is f for f in first)]
+
+    def mean(ms: list[dict[str, Any]], key: str) -> float:
+        return _sum(ms, key) / max(len(ms), 1)
+
+    imp = "import_cpu_s"
+    return (f"CPU {mean(first, 'cpu_s'):.2f} s (imports {mean(first, imp):.2f} s), "
+            f"a later one {mean(later, 'cpu_s'):.2f} s (imports {mean(later, imp):.2f} s)")  # fmt: skip
+
+
+def _timeline(run: Timed) -> list[str]:
+    """Per worker process: when its first trial started, the gaps between its trials, its idle tail."""
+    by_pid: dict[int, list[dict[str, Any]]] = {}
+    for m in run.metrics:
+        by_pid.setdefault(int(m["pid"]), []).append(m)
+    lines = [f"  per process: its first trial {_first_vs_later(by_pid)}"]
+    for pid, ms in sorted(by_pid.items()):
+        ms.sort(key=lambda m: m["started_at"])
+        gaps = [b["started_at"] - a["ended_at"] for a, b in zip(ms, ms[1:], strict=False)]
+        head, tail = ms[0]["started_at"] - run.t0, run.t0 + run.wall - ms[-1]["ended_at"]
+        lines.append(f"  process {pid}: {len(ms)} trials, first starts at +{head:.1f} s, gaps between trials "
+                     f"{sum(gaps):.1f} s (max {max(gaps, default=0.0):.1f}), idle after its last trial "
+                     f"{tail:.1f} s")  # fmt: skip
+    return lines
+
+
+def _cpu_table(run: Timed) -> list[str]:
+    """The Ray sweep's CPU seconds by who spent them, against 2 cores x its wall."""
+    ex = run.extra
+    pids = {int(m["pid"]) for m in run.metrics}
+    by: dict[str, float] = {"trials (the trial threads)": _sum(run.metrics, "cpu_s")}
+    by["trial workers (outside the trials)"] = -_sum(run.metrics, "cpu_s")  # + the workers' total, below
+    for pid, cpu in ex["ray_cpu"].items():
+        name = _ray_component(pid, ex["cmds"][pid], pids)
+        by[name] = by.get(name, 0.0) + cpu
+    by["driver (Tune, results)"] = ex["driver_cpu"]
+    by["this benchmark's /proc sampler"] = ex["sampler_cpu"]
+    cap = 2 * run.wall
+    lines = [f"  CPU during the sweep, of 2 cores x {run.wall:.1f} s = {cap:.1f} CPU s:"]
+    for name, cpu in sorted(by.items(), key=lambda kv: -kv[1]):
+        lines.append(f"    {name:38s} {cpu:7.1f} s  {100 * cpu / cap:5.1f} %")
+    rest = cap - sum(by.values())
+    lines.append(f"    {'not ours (idle, or other users)':38s} {rest:7.1f} s  {100 * rest / cap:5.1f} %")
+    return lines
+
+
+def _report(runs: list[Timed]) -> None:
+    seq, pool, ray = runs
+    for run in runs:
+        print(f"{run.name}: {run.wall:.1f} s ({len(run.metrics)} trials ok)")
+        print(_cpu_line(run))
+        print("\n".join(_timeline(run) if run is not seq else _timeline(run)[:1]))
+    print("\n".join(_cpu_table(ray)))
+    start, imports = ray.extra["start"], ray.extra["imports"]
+    ideal = max(_sum(ray.metrics, "cpu_s") / 2, max((m["cpu_s"] for m in ray.metrics), default=0.0))
+    print(f"ray start-up: {start:.1f} s (import ray and ray.tune {imports:.1f} s, "
+          f"ray.init {start - imports:.1f} s); the sweep's trial CPU / 2 cores: {ideal:.1f} s")  # fmt: skip
+    print(f"speed-up sequential / sweep: {seq.wall / ray.wall:.2f}x (including start-up "
+          f"{seq.wall / (ray.wall + start):.2f}x); sequential / pool: {seq.wall / pool.wall:.2f}x; "
+          f"pool / sweep: {pool.wall / ray.wall:.2f}x; {_load()}")  # fmt: skip
+
+
+def compare(n_trials: int, trial: dict[str, Any], repeat: int = 1) -> None:
+    """Part 1: sequential in one process, a 2-process pool and Ray Tune on 2 CPUs, interleaved."""
+    print(f"== {n_trials} BC trials: sequential (one process), a 2-process pool, Ray Tune (num_cpus=2)")
     print(_load())
-    torch.set_num_threads(1)
     tmp = tempfile.mkdtemp(prefix="bench-sweep-")
     try:
-        t0 = time.perf_counter()
-        for seed in range(n_trials):
-            run_trial(trial_from_dict(trial, {"seed": seed}), os.path.join(tmp, f"seq{seed}"))
-        seq = time.perf_counter() - t0
-        print(f"sequential: {seq:.1f} s ({seq / n_trials:.2f} s per trial); {_load()}")
-        t0 = time.perf_counter()
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-        start = time.perf_counter() - t0
-        try:
-            space = {"seed": list(range(n_trials))}
-            spec = {"name": "compare", "storage": tmp, "trial": trial, "space": space}
-            cfg = parse_config({**spec, "resources": {"cpus_per_trial": 1}})
-            t0 = time.perf_counter()
-            res = run(cfg, figure=False)
-            sweep = time.perf_counter() - t0
-        finally:
-            ray.shutdown()
-        ok = sum(t.status == "ok" for t in res.trials)
-        print(f"ray start-up: {start:.1f} s; ray sweep: {sweep:.1f} s ({ok}/{n_trials} ok); {_load()}")
-        total = sweep + start
-        print(f"speed-up sequential / sweep: {seq / sweep:.2f}x; including start-up: {seq / total:.2f}x")
+        for rep in range(repeat):
+            print(f"-- run {rep + 1}/{repeat}; {_load()}")
+            order = [_sequential, _pool] if rep % 2 == 0 else [_pool, _sequential]
+            done = {f.__name__: f(n_trials, trial, os.path.join(tmp, f"r{rep}")) for f in order}
+            runs = [done["_sequential"], done["_pool"], _ray(n_trials, trial, tmp, rep)]
+            _report(runs)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -124,6 +371,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=8, help="trials of part 1 (default 8)")
     ap.add_argument("--trial", choices=sorted(COMPARE_TRIALS), default="recipe", help="trial size of part 1")
+    ap.add_argument("--repeat", type=int, default=1, help="part 1: sequential, then sweep, this many times")
     ap.add_argument("--budget", type=float, default=600.0, help="time budget of part 2 in s (default 600)")
     ap.add_argument(
         "--figure", default=os.path.join(os.path.dirname(__file__), "..", "docs", "sweep_pareto.png")
@@ -134,7 +382,7 @@ def main() -> None:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     if not args.skip_compare:
-        compare(args.trials, COMPARE_TRIALS[args.trial])
+        compare(args.trials, COMPARE_TRIALS[args.trial], args.repeat)
     if not args.skip_largest:
         largest(args.budget, os.path.abspath(args.figure))
 
