@@ -15,6 +15,7 @@
   trials skipped and unfinished ones resumed. The experiment state is saved every second
   (``TUNE_GLOBAL_CHECKPOINT_S``, unless set) and a resumed trial that had already persisted its
   artifacts re-reports them instead of training again, so no finished trial is lost or rerun.
+- **Loggers:** Tune's CSV and JSON result files, not its TensorBoard files (:func:`_loggers`).
 - **Failures:** a trial that raises is retried ``stop.max_failures`` times, then reported
   with its error; the other trials go on (unless ``stop.fail_fast``).
 """
@@ -248,9 +249,10 @@ def _searcher(cfg: SweepConfig) -> Any:
 def _loggers() -> list[Any]:
     """Tune's CSV and JSON result loggers, what ``ExperimentAnalysis`` reads.
 
-    Not its TensorBoard logger: tensorboardX imports torch into the driver, about 2 s of CPU on
-    an idle core before the first trial can start (``TUNE_DISABLE_AUTO_CALLBACK_LOGGERS``, set
-    by :func:`run` unless already set, keeps Tune from adding it; set it to ``0`` for TensorBoard).
+    Not its TensorBoard logger: tensorboardX imports torch into the driver before the first
+    trial can start (a 6-trial sweep at a load average of 8-12: the driver's CPU 10.7 s with it,
+    4.8 s without; docs/sweep.md). ``TUNE_DISABLE_AUTO_CALLBACK_LOGGERS``, set by :func:`run`
+    unless already set, keeps Tune from adding it; set it to ``0`` for TensorBoard files.
     """
     from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
 
