@@ -3,9 +3,10 @@
 1. **8 BC trials on 2 cores**, same run (the 8 trials: seeds 0-7, the same settings, of the size
    ``--trial``), three ways:
 
-   - one after another in this process (:func:`agents.sweep.trial.run_trial`; the first trial
-     pays the imports of torch, SB3, cvxpy and python-control, as a user's script would);
-   - the control without Ray: a pool of 2 spawned processes (each pays the imports once);
+   - one after another in one fresh (spawned) process (:func:`agents.sweep.trial.run_trial`;
+     the first trial pays the imports of torch, SB3, cvxpy and python-control, as a user's
+     script would);
+   - the control without Ray: a pool of 2 fresh processes (each pays the imports once);
    - a sweep on a local Ray with ``num_cpus=2`` and 1 CPU per trial. The Ray start-up
      (``import ray``, ``import ray.tune`` and ``ray.init``) is timed apart from the sweep.
 
@@ -180,29 +181,35 @@ def _configs(n_trials: int, trial: dict[str, Any]) -> list[Any]:
     return [trial_from_dict(trial, {"seed": seed}) for seed in range(n_trials)]
 
 
-def _sequential(n_trials: int, trial: dict[str, Any], tmp: str) -> Timed:
-    """The trials one after another in this process; the first one pays the imports, as a user's would."""
-    from agents.sweep.trial import run_trial
+def _in_processes(workers: int, n_trials: int, trial: dict[str, Any], tmp: str, name: str) -> Timed:
+    """The trials on ``workers`` fresh (spawned) processes; each process pays the imports once.
 
-    t0, epoch0 = time.perf_counter(), time.time()
-    metrics = [
-        run_trial(cfg, os.path.join(tmp, f"seq-{i}")) for i, cfg in enumerate(_configs(n_trials, trial))
-    ]
-    return Timed("sequential, one process", time.perf_counter() - t0, epoch0, metrics)
-
-
-def _pool(n_trials: int, trial: dict[str, Any], tmp: str) -> Timed:
-    """The control without Ray: the same trials on 2 fresh (spawned) processes of a process pool."""
+    With one worker this is the sequential baseline: the trials one after another in one
+    process, as a user's script runs them, and fresh in every repeat.
+    """
     from concurrent.futures import ProcessPoolExecutor
 
     from agents.sweep.trial import run_trial
 
     cfgs = _configs(n_trials, trial)
     t0, epoch0 = time.perf_counter(), time.time()
-    with ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(run_trial, cfg, os.path.join(tmp, f"pool-{i}")) for i, cfg in enumerate(cfgs)]
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = [
+            pool.submit(run_trial, cfg, os.path.join(tmp, f"{workers}-{i}")) for i, cfg in enumerate(cfgs)
+        ]
         metrics = [f.result() for f in futures]
-    return Timed("process pool, 2 processes (no Ray)", time.perf_counter() - t0, epoch0, metrics)
+    return Timed(name, time.perf_counter() - t0, epoch0, metrics)
+
+
+def _sequential(n_trials: int, trial: dict[str, Any], tmp: str) -> Timed:
+    """The trials one after another in one fresh process."""
+    return _in_processes(1, n_trials, trial, tmp, "sequential, one process")
+
+
+def _pool(n_trials: int, trial: dict[str, Any], tmp: str) -> Timed:
+    """The control without Ray: the same trials on a pool of 2 fresh processes."""
+    return _in_processes(2, n_trials, trial, tmp, "process pool, 2 processes (no Ray)")
 
 
 def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
@@ -267,8 +274,10 @@ def _first_vs_later(by_pid: dict[int, list[dict[str, Any]]]) -> str:
         return _sum(ms, key) / max(len(ms), 1)
 
     imp = "import_cpu_s"
-    return (f"CPU {mean(first, 'cpu_s'):.2f} s (imports {mean(first, imp):.2f} s), "
-            f"a later one {mean(later, 'cpu_s'):.2f} s (imports {mean(later, imp):.2f} s)")  # fmt: skip
+    head = f"CPU {mean(first, 'cpu_s'):.2f} s (imports {mean(first, imp):.2f} s)"
+    if not later:
+        return head + ", no later trials"
+    return head + f", a later one {mean(later, 'cpu_s'):.2f} s (imports {mean(later, imp):.2f} s)"
 
 
 def _timeline(run: Timed) -> list[str]:
@@ -316,7 +325,7 @@ def _report(runs: list[Timed]) -> None:
     print("\n".join(_cpu_table(ray)))
     start, imports = ray.extra["start"], ray.extra["imports"]
     ideal = max(_sum(ray.metrics, "cpu_s") / 2, max((m["cpu_s"] for m in ray.metrics), default=0.0))
-    print(f"ray start-up: {start:.1f} s (import ray and ray.tune {imports:.1f} s, "
+    print(f"ray start-up: {start:.1f} s (import ray and ray.tune {imports:.1f} s, cold in the first repeat only; "
           f"ray.init {start - imports:.1f} s); the sweep's trial CPU / 2 cores: {ideal:.1f} s")  # fmt: skip
     print(f"speed-up sequential / sweep: {seq.wall / ray.wall:.2f}x (including start-up "
           f"{seq.wall / (ray.wall + start):.2f}x); sequential / pool: {seq.wall / pool.wall:.2f}x; "
