@@ -325,7 +325,7 @@ def _report(runs: list[Timed]) -> None:
     print("\n".join(_cpu_table(ray)))
     start, imports = ray.extra["start"], ray.extra["imports"]
     ideal = max(_sum(ray.metrics, "cpu_s") / 2, max((m["cpu_s"] for m in ray.metrics), default=0.0))
-    print(f"ray start-up: {start:.1f} s (import ray and ray.tune {imports:.1f} s, cold in the first repeat only; "
+    print(f"ray start-up: {start:.1f} s (import ray and ray.tune {imports:.1f} s, cold in the first repeat; "
           f"ray.init {start - imports:.1f} s); the sweep's trial CPU / 2 cores: {ideal:.1f} s")  # fmt: skip
     print(f"speed-up sequential / sweep: {seq.wall / ray.wall:.2f}x (including start-up "
           f"{seq.wall / (ray.wall + start):.2f}x); sequential / pool: {seq.wall / pool.wall:.2f}x; "
