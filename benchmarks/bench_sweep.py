@@ -25,7 +25,8 @@ The machine's load average is printed with every figure (the machine may be shar
 
 Usage: ``python benchmarks/bench_sweep.py [--trial recipe|small] [--trials N] [--repeat N]
 [--skip-compare] [--skip-largest] [--budget S]``; part 1 alone: ``--skip-largest`` (about 3
-minutes on 2 idle cores with the default ``--trial recipe``).
+minutes expected on 2 idle cores with the default ``--trial recipe``; 7 minutes measured at a
+load average of 2-3).
 """
 
 from __future__ import annotations
