@@ -15,6 +15,7 @@
   trials skipped and unfinished ones resumed. The experiment state is saved every second
   (``TUNE_GLOBAL_CHECKPOINT_S``, unless set) and a resumed trial that had already persisted its
   artifacts re-reports them instead of training again, so no finished trial is lost or rerun.
+- **Loggers:** Tune's CSV and JSON result files, not its TensorBoard files (:func:`_loggers`).
 - **Failures:** a trial that raises is retried ``stop.max_failures`` times, then reported
   with its error; the other trials go on (unless ``stop.fail_fast``).
 """
@@ -245,6 +246,19 @@ def _searcher(cfg: SweepConfig) -> Any:
     return ConcurrencyLimiter(searcher, max_concurrent=limit) if limit > 0 else searcher
 
 
+def _loggers() -> list[Any]:
+    """Tune's CSV and JSON result loggers, what ``ExperimentAnalysis`` reads.
+
+    Not its TensorBoard logger: tensorboardX imports torch into the driver before the first
+    trial can start (a 6-trial sweep at a load average of 8-12: the driver's CPU 10.7 s with it,
+    4.8 s without; docs/sweep.md). ``TUNE_DISABLE_AUTO_CALLBACK_LOGGERS``, set by :func:`run`
+    unless already set, keeps Tune from adding it; set it to ``0`` for TensorBoard files.
+    """
+    from ray.tune.logger import CSVLoggerCallback, JsonLoggerCallback
+
+    return [CSVLoggerCallback(), JsonLoggerCallback()]
+
+
 def _tuner(cfg: SweepConfig, resume: bool) -> Any:
     from ray import tune
 
@@ -280,6 +294,7 @@ def _tuner(cfg: SweepConfig, resume: bool) -> Any:
         storage_path=cfg.storage,
         failure_config=tune.FailureConfig(max_failures=st.max_failures, fail_fast=st.fail_fast),
         verbose=0,
+        callbacks=_loggers(),
     )
     return tune.Tuner(trainable, param_space=param_space(cfg), tune_config=tune_config, run_config=run_config)
 
@@ -400,6 +415,7 @@ def run(
     from agents.sweep import results
 
     os.environ.setdefault("TUNE_GLOBAL_CHECKPOINT_S", "1")
+    os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # no TensorBoard logger: _loggers
     if "://" not in cfg.storage:
         os.makedirs(cfg.storage, exist_ok=True)
     _check_searcher(cfg)
