@@ -72,7 +72,7 @@ class ImitationSettings:
     trajectories, steps : closed-loop MPC trajectories and their length (the data set)
     horizon : MPC horizon
     epochs, batch_size, lr : Adam on the MSE (:func:`agents.imitation.behaviour_cloning`)
-    hidden_l2, reference_l2 : the certifiability penalties (DESIGN.md section 5)
+    hidden_l2, reference_l2 : the certifiability penalties (docs/design.md section 5)
     dagger_rounds : 1 = plain BC
     r_range, x0_range : references and start offsets of the data
     """
