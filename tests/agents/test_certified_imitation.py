@@ -27,8 +27,13 @@ from gym_nntrack import Certificate, Network, default_network, pendulum
 
 MODE = "state_reference"
 #: measured (3 seeds, this budget): plain BC from the shipped network ends not_certified /
-#: infeasible (MSE 4-5e-4), certified BC certified (MSE 1.0-1.4e-3), about 4 s per run
+#: infeasible (MSE 4-5e-4), certified BC certified (MSE 1.0-2.0e-3 depending on the CPU),
+#: about 4 s per run
 EPOCHS = 30
+#: "it imitates": the MSE is below this fraction of the best constant policy's MSE on the same
+#: data (the variance of the expert actions, measured in the test; 0.15 on this dataset), i.e.
+#: R^2 >= 0.95. Measured: certified BC 0.007-0.013 of it, the untrained network ~0.98.
+IMITATES = 0.05
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +49,32 @@ def _policy(seed: int, load: bool = True) -> object:
     return pol
 
 
+def _constant_mse(data: im.Dataset) -> float:
+    """MSE of the best constant policy (the mean expert action) on ``data``."""
+    return float(np.mean((data.act - data.act.mean(axis=0)) ** 2))
+
+
+def _policy_mse(policy: object, data: im.Dataset) -> float:
+    import torch
+
+    obs = torch.as_tensor(data.obs, dtype=torch.float32)
+    with torch.no_grad():
+        u = policy.get_distribution(obs).mode().numpy()  # type: ignore[attr-defined]
+    return float(np.mean((u - data.act) ** 2))
+
+
+def _imitates(mse: float, data: im.Dataset) -> bool:
+    return mse < IMITATES * _constant_mse(data)
+
+
+def test_imitation_check_can_fail(data: im.Dataset) -> None:
+    """The criterion used below rejects policies that do not imitate (zero, untrained)."""
+    assert _constant_mse(data) > 0
+    assert not _imitates(float(np.mean(data.act**2)), data)  # the zero action
+    assert not _imitates(_policy_mse(_policy(0, load=False), data), data)  # untrained network
+    assert _imitates(_policy_mse(_policy(0), data), data)  # the shipped network imitates MPC
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_certified_where_plain_bc_is_not(data: im.Dataset, seed: int, tmp_path: os.PathLike[str]) -> None:
     plant = pendulum()
@@ -56,7 +87,8 @@ def test_certified_where_plain_bc_is_not(data: im.Dataset, seed: int, tmp_path: 
     res = certified_behaviour_cloning(pol, data, CertifyConfig(), cfg, out_dir=tmp_path)
     final = certify_network(im.policy_network(pol, plant, MODE), CertifyConfig())  # from scratch
     assert final.certified and final.network_sha256 == res.network.sha256()
-    assert res.final_mse < 0.5 * res.losses[0] or res.final_mse < 2e-3  # it does imitate
+    assert res.final_mse == pytest.approx(_policy_mse(pol, data), rel=1e-5)
+    assert _imitates(res.final_mse, data), (res.final_mse, _constant_mse(data))  # it does imitate
     # every checkpoint, the best and the final file verify against the network beside them
     nets = sorted(glob.glob(os.path.join(tmp_path, "*.npz")))
     assert {"best.npz", "final.npz"} <= {os.path.basename(p) for p in nets}
