@@ -141,7 +141,8 @@ class UpdateStats:
         steps : the accepted ``t`` of every shortened update; solves : SDP solves
         (:func:`gym_nntrack.certify` calls); carried : accepted or shortened updates certified
         with the anchor's multipliers (:func:`agents.certified.carry.carry_certificate`, no
-        solve); carry_tries : carried checks run
+        solve); carry_tries : carried checks run; failed : checks that raised (the last
+        certified parameters were restored before the exception propagated)
     """
 
     checks: int = 0
@@ -154,6 +155,7 @@ class UpdateStats:
     solves: int = 0
     carried: int = 0
     carry_tries: int = 0
+    failed: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly copy."""
@@ -167,6 +169,7 @@ class UpdateStats:
             "solves": self.solves,
             "carried": self.carried,
             "carry_tries": self.carry_tries,
+            "failed": self.failed,
             "shortened_steps": [round(t, 4) for t in self.steps],
         }
 
@@ -380,9 +383,21 @@ class CertifiedUpdater:
             return "unchanged"
         self.stats.checks += 1
         try:
-            return self._check_changed()
-        finally:
-            self._checked = self._fingerprint()
+            status = self._check_changed()
+        except BaseException:
+            self._restore_after_error()
+            raise
+        self._checked = self._fingerprint()
+        return status
+
+    def _restore_after_error(self) -> None:
+        """A check raised (e.g. in the ``admissible`` hook, mid line search): put the last
+        certified parameters back, so that the policy never keeps uncertified interpolated
+        weights, and leave the fingerprint of the last completed check in place (the next
+        check re-checks whatever the parameters then are)."""
+        self.stats.failed += 1
+        if self._theta_c is not None:
+            self._set(self._theta_c)
 
     def _acceptable(self, cert: Certificate) -> bool:
         """Certified, not below the range floor once the floor was reached, and admissible."""

@@ -123,3 +123,35 @@ def test_config_validation() -> None:
     ):
         with pytest.raises(ValueError):
             CertifyConfig(**bad)
+
+
+def test_exception_in_line_search_restores_the_certified_parameters() -> None:
+    """An exception mid line search (here from the ``admissible`` hook) must not leave the
+    policy with uncertified interpolated weights that the next check calls "unchanged"."""
+    from agents.certified.updates import CarryConfig
+
+    pol = _policy()
+    seen: dict[str, object] = {"armed": False, "moved": False}
+
+    def admissible(cert: Certificate) -> bool:
+        if not seen["armed"]:
+            return True
+        seen["moved"] = not all(torch.equal(a, b) for a, b in zip(theta0, up._get(), strict=True))
+        raise ValueError("xt contains NaN or inf")  # e.g. Certificate.contains on a bad env state
+
+    cfg = CertifyConfig(eps=1e-2)
+    up = CertifiedUpdater(pol, cfg, carry=CarryConfig(), admissible=admissible, halvings=0)
+    assert up.check() == "accepted"
+    theta0 = up._get()
+    with torch.no_grad():  # a breaking update: the full step fails, the carried ladder runs
+        actor_linears(pol)[1].weight.mul_(10.0)
+    seen["armed"] = True
+    with pytest.raises(ValueError, match="NaN"):
+        up.check()
+    assert seen["moved"]  # the exception came while the parameters were interpolated
+    assert all(torch.equal(a, b) for a, b in zip(theta0, up._get(), strict=True))
+    assert up.certificate is not None and up.export().sha256() == up.certificate.network_sha256
+    assert up.stats.failed == 1
+    seen["armed"] = False
+    assert up.check() in ("unchanged", "accepted")  # truthful either way: these are certified
+    assert up.export().sha256() == up.certificate.network_sha256
