@@ -69,6 +69,7 @@ __all__ = [
     "find_governors",
     "switch_governor",
     "governed_states_inside",
+    "candidate_governor",
 ]
 
 
@@ -118,28 +119,58 @@ def switch_governor(wrapper: Any, certificate: Certificate, network: Network) ->
     wrapper.governor = ReferenceGovernor(certificate, grid=getattr(wrapper.governor, "grid", 129))
 
 
-def governed_states_inside(wrappers: list[Any], certificate: Certificate) -> bool:
-    """Whether every governed env's current state and applied reference lie in ``certificate``'s set.
+def _current_pair(wrapper: Any) -> tuple[Any, Any] | None:
+    """``(xt, r_hat)`` the next step of a governed env starts from (2-D rows), None before a reset.
 
-    The pair the next step starts from is ``(xt, r_hat)``: the env's state and the ``r_hat`` of
-    the last observation the wrapper returned (``last_result.applied``; the env's applied
-    reference before the first one). A governor switched to ``certificate`` keeps the
-    invariance argument only from a pair inside the new certified set; a pair admissible for
-    the previous certificate alone is not covered (issue 11, the switch gap). Envs not reset
-    yet hold no state and impose nothing.
+    ``r_hat`` is that of the last observation the wrapper returned (``last_result.applied``;
+    the env's applied reference before the first one).
     """
     import numpy as np
 
-    for w in wrappers:
-        base = w.env.unwrapped
-        try:
-            xt = np.atleast_2d(np.asarray(base.xt, dtype=np.float64))
-        except RuntimeError:  # not reset yet
+    base = wrapper.env.unwrapped
+    try:
+        xt = np.atleast_2d(np.asarray(base.xt, dtype=np.float64))
+    except RuntimeError:  # not reset yet
+        return None
+    res = getattr(wrapper, "last_result", None)
+    r = base.reference_applied if res is None else res.applied
+    return xt, np.asarray(r, dtype=np.float64).reshape(xt.shape[0], -1)
+
+
+def candidate_governor(wrapper: Any, certificate: Certificate) -> Any:
+    """The governor ``wrapper`` would run with ``certificate`` (same grid); None when it cannot
+    take it (e.g. a certificate a governor refuses)."""
+    from gym_nntrack.governor import ReferenceGovernor
+
+    try:
+        return ReferenceGovernor(certificate, grid=getattr(wrapper.governor, "grid", 129))
+    except ValueError:
+        return None
+
+
+def governed_states_inside(
+    wrappers: list[Any], certificate: Certificate, governors: list[Any] | None = None
+) -> bool:
+    """Whether every governed env's current pair lies in the set the new governor accepts.
+
+    The pair the next step starts from is ``(xt, r_hat)`` (:func:`_current_pair`). A governor
+    switched to ``certificate`` keeps the invariance argument only from a pair inside the new
+    certified set; a pair admissible for the previous certificate alone is not covered (issue
+    11, the switch gap). Inside means at a level ``<=`` the new governor's
+    :attr:`~gym_nntrack.governor.ReferenceGovernor.accepted_level` (``1 - h``, the head-room
+    for rounding; ``certificate.contains``, level ``<= 1``, is not enough: the governor itself
+    would not accept that pair). Envs not reset yet hold no state and impose nothing.
+    ``governors`` are the candidate governors of ``wrappers`` (:func:`candidate_governor`;
+    built when not given).
+    """
+    import numpy as np
+
+    govs = governors if governors is not None else [candidate_governor(w, certificate) for w in wrappers]
+    for w, gov in zip(wrappers, govs, strict=True):
+        pair = _current_pair(w)
+        if pair is None:
             continue
-        res = getattr(w, "last_result", None)
-        r = base.reference_applied if res is None else res.applied
-        r = np.asarray(r, dtype=np.float64).reshape(xt.shape[0], -1)
-        if not bool(np.all(certificate.contains(xt, r))):
+        if gov is None or not bool(np.all(gov.level(*pair) <= gov.accepted_level)):
             return False
     return True
 

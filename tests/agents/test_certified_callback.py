@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import glob
 import os
+from types import SimpleNamespace
 
 import pytest
 import stable_baselines3 as sb3
@@ -210,3 +211,35 @@ def test_switch_never_leaves_the_applied_pair_outside_the_new_certificate() -> N
     assert gov.network_sha256 == cb.updater.network.sha256()
     assert bool(gov.contains(wrapper.env.unwrapped.xt, wrapper.last_result.applied)[()])
     assert status in ("shortened", "rejected")  # the full update was not taken
+
+
+def test_switch_check_uses_the_governors_accepted_level() -> None:
+    """A pair at a level in (accepted_level, 1] is inside ``certificate.contains`` but the new
+    governor would not accept it: the switch check must count it as outside."""
+    import numpy as np
+
+    from agents.certified.callback import governed_states_inside
+    from gym_nntrack.governor import ReferenceGovernor
+
+    model = _model(governed=True)
+    (wrapper,) = find_governors(model.get_env())
+    cert = wrapper.governor.certificate
+    gov = ReferenceGovernor(cert)
+    r = np.asarray(cert.r_nom, dtype=np.float64).reshape(1)
+    x0 = cert.xt_star(r)
+    e = np.linalg.cholesky(np.linalg.inv(cert.P))[:, 0]  # level of x0 + s e at r_nom: s^2
+    target = 0.5 * (1.0 + gov.accepted_level)
+    xt = x0 + np.sqrt(target) * e
+    for _ in range(60):  # nudge onto the band (accepted_level, 1] despite rounding
+        lev = float(cert.level(xt, r))
+        if gov.accepted_level < lev <= 1.0:
+            break
+        xt = x0 + (xt - x0) * (1.0 + (target - lev) / 2.0)
+    lev = float(cert.level(xt, r))
+    assert gov.accepted_level < lev <= 1.0 and bool(cert.contains(xt, r)[()])
+    # the pair as a governed env would hold it (a governor stepping there would move r_hat)
+    pair = SimpleNamespace(env=SimpleNamespace(unwrapped=SimpleNamespace(xt=xt, reference_applied=r)),
+                           last_result=None, governor=wrapper.governor)  # fmt: skip
+    assert not governed_states_inside([pair], cert)
+    pair.env.unwrapped.xt = x0 + 0.9 * (xt - x0)
+    assert governed_states_inside([pair], cert)
