@@ -16,9 +16,12 @@ exported exactly by :func:`agents.export.export_policy`):
   certificate whenever the certified network changes, through
   :func:`gym_nntrack.governor.check_certificate` with the new network (hash check): the
   governor never runs with another network's certificate; and a new certificate is taken only
-  when every governed env's current state and applied reference lie in its certified set
-  (:func:`governed_states_inside`; otherwise the update counts as breaking), so the pair the
-  next step starts from is covered by the certificate the governor switches to;
+  when every governed env's current pair ``(xt, r_hat)`` lies in the set its new governor
+  accepts (level ``<= accepted_level``), as it is or re-governed: the new governor's projection
+  of the requested reference at the current state, applied through the wrapper and put into
+  the observation SB3 acts on next (:mod:`agents.certified.switch`; otherwise the update counts
+  as breaking), so the pair the next step starts from is covered by the certificate the
+  governor switches to (``regoverned`` counts the re-governed switches);
 - **carried checks** -- with ``carry=CarryConfig()`` an update is first checked with the last
   solve's multipliers (:mod:`agents.certified.carry`, no solve), see
   :class:`agents.certified.updates.CarryConfig`;
@@ -51,6 +54,14 @@ from typing import Any
 
 from agents.certified.init import InitConfig, InitError, model_based_init
 from agents.certified.loss import CertificatePenalty, PenaltyConfig, TorchNetwork, attach_to_optimizer
+from agents.certified.switch import (
+    SwitchPlan,
+    candidate_governor,
+    governed_states_inside,
+    observation_rows,
+    plan_switch,
+    refresh_last_obs,
+)
 from agents.certified.updates import (
     NO_CARRY,
     CarryConfig,
@@ -103,8 +114,13 @@ def find_governors(env: Any) -> list[Any]:
     return found
 
 
-def switch_governor(wrapper: Any, certificate: Certificate, network: Network) -> None:
+def switch_governor(
+    wrapper: Any, certificate: Certificate, network: Network, governor: Any = None
+) -> None:
     """Give a governor wrapper ``certificate`` for ``network`` (checked: plant, maps, clip, hash).
+
+    ``governor`` : the wrapper's new governor when already built for ``certificate``
+    (:func:`agents.certified.switch.candidate_governor`).
 
     Raises
     ------
@@ -116,63 +132,15 @@ def switch_governor(wrapper: Any, certificate: Certificate, network: Network) ->
     if not certificate.certified:
         raise ValueError(f"a governor needs a certified certificate, got {certificate.status!r}")
     check_certificate(certificate, wrapper.env.unwrapped, network)
-    wrapper.governor = ReferenceGovernor(certificate, grid=getattr(wrapper.governor, "grid", 129))
+    if governor is None or governor.certificate is not certificate:
+        governor = ReferenceGovernor(certificate, grid=getattr(wrapper.governor, "grid", 129))
+    wrapper.governor = governor
 
 
-def _current_pair(wrapper: Any) -> tuple[Any, Any] | None:
-    """``(xt, r_hat)`` the next step of a governed env starts from (2-D rows), None before a reset.
+def _log() -> Any:
+    import logging
 
-    ``r_hat`` is that of the last observation the wrapper returned (``last_result.applied``;
-    the env's applied reference before the first one).
-    """
-    import numpy as np
-
-    base = wrapper.env.unwrapped
-    try:
-        xt = np.atleast_2d(np.asarray(base.xt, dtype=np.float64))
-    except RuntimeError:  # not reset yet
-        return None
-    res = getattr(wrapper, "last_result", None)
-    r = base.reference_applied if res is None else res.applied
-    return xt, np.asarray(r, dtype=np.float64).reshape(xt.shape[0], -1)
-
-
-def candidate_governor(wrapper: Any, certificate: Certificate) -> Any:
-    """The governor ``wrapper`` would run with ``certificate`` (same grid); None when it cannot
-    take it (e.g. a certificate a governor refuses)."""
-    from gym_nntrack.governor import ReferenceGovernor
-
-    try:
-        return ReferenceGovernor(certificate, grid=getattr(wrapper.governor, "grid", 129))
-    except ValueError:
-        return None
-
-
-def governed_states_inside(
-    wrappers: list[Any], certificate: Certificate, governors: list[Any] | None = None
-) -> bool:
-    """Whether every governed env's current pair lies in the set the new governor accepts.
-
-    The pair the next step starts from is ``(xt, r_hat)`` (:func:`_current_pair`). A governor
-    switched to ``certificate`` keeps the invariance argument only from a pair inside the new
-    certified set; a pair admissible for the previous certificate alone is not covered (issue
-    11, the switch gap). Inside means at a level ``<=`` the new governor's
-    :attr:`~gym_nntrack.governor.ReferenceGovernor.accepted_level` (``1 - h``, the head-room
-    for rounding; ``certificate.contains``, level ``<= 1``, is not enough: the governor itself
-    would not accept that pair). Envs not reset yet hold no state and impose nothing.
-    ``governors`` are the candidate governors of ``wrappers`` (:func:`candidate_governor`;
-    built when not given).
-    """
-    import numpy as np
-
-    govs = governors if governors is not None else [candidate_governor(w, certificate) for w in wrappers]
-    for w, gov in zip(wrappers, govs, strict=True):
-        pair = _current_pair(w)
-        if pair is None:
-            continue
-        if gov is None or not bool(np.all(gov.level(*pair) <= gov.accepted_level)):
-            return False
-    return True
+    return logging.getLogger(__name__)
 
 
 def _sb3_callback_base() -> Any:
@@ -220,7 +188,12 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
     best : (Network, Certificate) or None
         The widest certified policy of the run (Thm 3 half-range; Thm 2: the first).
     init_message : str
-        What the model-based initialisation did (empty when it did not run).
+        What the model-based initialisation did (empty when it did not run); when it replaced
+        the initial policy, why (also logged as a warning and said in :meth:`result`).
+    replaced_initial_policy : bool
+        The model-based initialisation replaced the user's (uncertified) initial policy.
+    regoverned : int
+        Governed envs whose ``r_hat`` was re-governed at a switch (:mod:`agents.certified.switch`).
     governed_envs : list
         Envs besides the training env whose governors follow the acting policy (e.g. the
         evaluation env of ``EvalCallback``, :func:`agents.rl.train` adds it): every governor in
@@ -264,6 +237,9 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         self.penalty: CertificatePenalty | None = None
         self._hook: Any = None
         self._governed_sha: str | None = None
+        self._plans: dict[int, SwitchPlan] = {}
+        self.regoverned = 0
+        self.replaced_initial_policy = False
         self.governed_envs: list[Any] = []
         self._last_save = 0
         self.history: list[dict[str, Any]] = []
@@ -283,13 +259,17 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         )
         status = self._check()
         if status == "uncertified" and self.init is not None:
+            reason = self._uncertified_reason()
             status = self._initialise()
+            if status == "accepted":  # never silently: the user's policy was replaced
+                self.replaced_initial_policy = True
+                self.init_message = f"the initial policy {reason}; it was REPLACED: {self.init_message}"
+                _log().warning(self.init_message)
         governed = self._governors()
         if status == "uncertified" and (governed or self.require_certified_start):
             why = "the training env is governed, and a governor needs the acting network's certificate"
-            last = self.updater.last.status if self.updater.last else "?"
             raise ValueError(
-                f"the initial policy is not certified ({last}); "
+                f"the initial policy {self._uncertified_reason()}; "
                 + (why if governed else "require_certified_start=True")
             )
         if self.penalty_cfg is not None and self._hook is None:
@@ -315,8 +295,40 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
 
     # ----------------------------------------------------------- pieces
     def _admissible(self, cert: Certificate) -> bool:
-        """A new certificate must hold every governed env's current pair (switch gap)."""
-        return governed_states_inside(self._governors(), cert)
+        """A new certificate must hold every governed env's current pair, as it is or
+        re-governed (:func:`agents.certified.switch.plan_switch`; the switch gap)."""
+        wrappers = self._governors()
+        if not wrappers:
+            return True
+        plan = plan_switch(wrappers, cert, self._refreshable(wrappers))
+        if plan is None:
+            return False
+        self._plans[id(cert)] = plan
+        return True
+
+    def _train_wrappers(self) -> list[Any]:
+        return find_governors(self.training_env)
+
+    def _refreshable(self, wrappers: list[Any]) -> set[int]:
+        """Wrappers that may be re-governed: those of the training env whose observation SB3
+        holds can be rebuilt, and every one of :attr:`governed_envs` (SB3's evaluation resets
+        them before use)."""
+        train = {id(w) for w in self._train_wrappers()}
+        rows = observation_rows(self.training_env, [w for w in wrappers if id(w) in train]) or {}
+        return {id(w) for w in wrappers if id(w) not in train or id(w) in rows}
+
+    def _uncertified_reason(self) -> str:
+        """Why the current policy has no certificate the run can take (for messages)."""
+        assert self.updater is not None
+        last = self.updater.last
+        if last is None:
+            return "was not checked"
+        if last.certified:
+            return (
+                "is certified, but its certified set does not hold a governed env's current "
+                "(xt, r_hat) and its governor has no certified reference there"
+            )
+        return f"is not certified (solver status {last.status}: {last.reason})"
 
     def _initialise(self) -> str:
         """The model-based certified start (``init``); ``"uncertified"`` when it fails."""
@@ -359,9 +371,11 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
             return None
         net, cert = up.network, up.certificate
         target = self.cfg.target_range
+        init = "; the initial policy was REPLACED by the model-based initialisation"
+        init *= self.replaced_initial_policy
         if target is None or half_range(cert) >= target:
             met = "" if target is None else f" (target +-{target:g} met)"
-            return net, cert, f"certified{met}"
+            return net, cert, f"certified{met}{init}"
         assert self.best is not None
         net, cert = self.best
         return (
@@ -369,7 +383,7 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
             cert,
             (
                 f"target range +-{target:g} NOT met: the widest certified policy of the run, "
-                f"+-{half_range(cert):.3f}, is kept"
+                f"+-{half_range(cert):.3f}, is kept{init}"
             ),
         )
 
@@ -400,6 +414,7 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
 
     def _check(self) -> str:
         assert self.updater is not None
+        self._plans = {}
         status = self.updater.check()
         cert = self.updater.certificate
         self.history.append(
@@ -428,8 +443,22 @@ class CertifiedCallback(_sb3_callback_base()):  # type: ignore[misc]
         assert net is not None
         if net.sha256() == self._governed_sha:
             return
-        for wrapper in self._governors():
-            switch_governor(wrapper, cert, net)
+        wrappers = self._governors()
+        plan = self._plans.get(id(cert))
+        if plan is None or plan.certificate is not cert or len(plan.governors) != len(wrappers):
+            plan = plan_switch(wrappers, cert, self._refreshable(wrappers))
+        if plan is None:  # admitted certificates have a plan; this is a bug, not a fallback
+            raise RuntimeError("the new certificate cannot be switched to soundly (no plan)")
+        rows = observation_rows(self.training_env, self._train_wrappers()) or {}
+        for wrapper, gov, again in zip(wrappers, plan.governors, plan.regovern, strict=True):
+            switch_governor(wrapper, cert, net, governor=gov)
+            if again:
+                obs = wrapper.set_requested_reference(wrapper.env.unwrapped.reference_requested)
+                if id(wrapper) in rows:
+                    refresh_last_obs(self.model, rows[id(wrapper)], obs)
+        if not governed_states_inside(wrappers, cert, plan.governors):
+            raise RuntimeError("a re-governed pair is outside the new certificate's accepted set")
+        self.regoverned += plan.regoverned
         self._governed_sha = net.sha256()
 
     def _governors(self) -> list[Any]:

@@ -183,34 +183,95 @@ def _outside_point(old: Certificate, new: Certificate) -> tuple[object, object]:
     raise AssertionError("no state inside the old set and outside the new one")
 
 
-def test_switch_never_leaves_the_applied_pair_outside_the_new_certificate() -> None:
-    """The switch gap: after an update, the pair (xt, r_hat) the next step starts from was only
-    checked against the previous certificate. The callback must not switch to a certificate
-    whose set excludes it (without the check, the governor switches and the pair is outside)."""
+def _outside_setup(wrap: object = None) -> tuple[object, object, object, object]:
+    """A governed PPO whose env sits at a pair the shipped certificate holds and the
+    certificate of an updated network ``other`` excludes (the switch gap)."""
     import numpy as np
 
-    model = _model(governed=True)
+    net = default_network()
+    cert = certify(net, theorem="reference-set")
+    env = DummyVecEnv([lambda: (wrap or (lambda e: e))(make_env("state", certificate=cert, network=net))])
+    model = sb3.PPO("MlpPolicy", env, seed=0, device="cpu", policy_kwargs=policy_kwargs("ppo"),
+                    n_steps=64, batch_size=32, n_epochs=2)  # fmt: skip
+    load_network(model.policy, net)
     cb = CertifiedCallback(CertifyConfig())
     cb.init_callback(model)
     cb.on_training_start({}, {})
     (wrapper,) = find_governors(model.get_env())
     old = cb.updater.certificate
-    net = default_network()
     other = Network(
         (net.weights[0] * 1.08, *net.weights[1:]), net.biases, net.activations, net.Hx, net.Hr
     )
     new = certify(other, theorem="reference-set")
     assert new.certified  # the update certifies on its own ...
     xt, r = _outside_point(old, new)  # ... but its set excludes a pair the old one holds
-    x0, xi0 = xt[:2], xt[2:]
-    wrapper.reset(options={"x0": x0, "xi0": xi0, "reference": r})
+    obs, _ = wrapper.reset(options={"x0": xt[:2], "xi0": xt[2:], "reference": r})
     assert np.allclose(wrapper.env.unwrapped.xt, xt) and wrapper.last_result.applied.tolist() == r.tolist()
+    model._last_obs = np.array([obs])  # what SB3 acts on next
     load_network(model.policy, other)
+    return model, cb, wrapper, new
+
+
+def test_switch_regoverns_a_pair_outside_the_new_certificate() -> None:
+    """The pair the next step starts from is outside the new set, but the new governor has a
+    certified reference at the current state: the update is taken, r_hat is re-governed
+    through the wrapper, and the observation SB3 acts on next carries the new r_hat."""
+    import numpy as np
+
+    from gym_nntrack.governor import ReferenceGovernor
+
+    model, cb, wrapper, new = _outside_setup()
+    xt = wrapper.env.unwrapped.xt.copy()
     status = cb._check()
-    gov = wrapper.governor.certificate
-    assert gov.network_sha256 == cb.updater.network.sha256()
-    assert bool(gov.contains(wrapper.env.unwrapped.xt, wrapper.last_result.applied)[()])
-    assert status in ("shortened", "rejected")  # the full update was not taken
+    assert status == "accepted" and cb.regoverned == 1
+    gov = wrapper.governor
+    assert gov.certificate.network_sha256 == cb.updater.network.sha256()
+    r_hat = wrapper.last_result.applied
+    assert wrapper.env.unwrapped.xt.tolist() == xt.tolist()  # the state is untouched
+    assert wrapper.env.unwrapped.reference_applied.tolist() == r_hat.tolist()
+    assert float(ReferenceGovernor(gov.certificate).level(xt, r_hat)) <= gov.accepted_level
+    assert model._last_obs[0].tolist() == wrapper.env.unwrapped.set_applied_reference(r_hat).tolist()
+    assert np.float32(r_hat[0]) == model._last_obs[0, -1]  # state obs: [x, r_hat]
+
+
+def test_switch_is_refused_when_the_observation_cannot_be_refreshed() -> None:
+    """An observation wrapper between SB3 and the governor: the observation SB3 holds cannot be
+    rebuilt, so re-governing would be unsound; the update counts as breaking (as before)."""
+    import gymnasium as gym
+
+    class Identity(gym.ObservationWrapper):  # unknown to the refresh
+        def observation(self, observation: object) -> object:
+            return observation
+
+    model, cb, wrapper, new = _outside_setup(Identity)
+    status = cb._check()
+    assert status in ("shortened", "rejected") and cb.regoverned == 0  # the full update was not taken
+    assert wrapper.governor.certificate.network_sha256 == cb.updater.network.sha256()
+    lev = float(wrapper.governor.level(wrapper.env.unwrapped.xt, wrapper.last_result.applied))
+    assert lev <= wrapper.governor.accepted_level
+
+
+def test_replacing_the_initial_policy_is_said() -> None:
+    """The model-based initialisation replaces an uncertified policy loudly (message, result)."""
+    from agents.certified.init import InitConfig
+
+    model = _model(governed=False)
+    with torch.no_grad():
+        actor_linears(model.policy)[1].weight.mul_(10.0)  # not certified any more
+    cb = CertifiedCallback(CertifyConfig(), init=InitConfig())
+    model.learn(64, callback=cb)
+    assert cb.replaced_initial_policy and "REPLACED" in cb.init_message
+    assert "is not certified (solver status" in cb.init_message
+    assert "REPLACED" in cb.result()[2]
+
+
+def test_uncertified_start_message_names_the_reason() -> None:
+    model = _model(governed=True)
+    with torch.no_grad():
+        actor_linears(model.policy)[1].weight.mul_(10.0)
+    with pytest.raises(ValueError, match=r"is not certified \(solver status") as info:
+        model.learn(64, callback=CertifiedCallback(CertifyConfig()))
+    assert "(certified)" not in str(info.value)
 
 
 def test_switch_check_uses_the_governors_accepted_level() -> None:
@@ -243,3 +304,28 @@ def test_switch_check_uses_the_governors_accepted_level() -> None:
     assert not governed_states_inside([pair], cert)
     pair.env.unwrapped.xt = x0 + 0.9 * (xt - x0)
     assert governed_states_inside([pair], cert)
+
+
+def test_refresh_last_obs_goes_through_vecnormalize() -> None:
+    """The re-governed observation SB3 acts on is the normalised one; VecNormalize's raw copy
+    (``get_original_obs``) and the model's ``_last_original_obs`` take the raw row."""
+    import numpy as np
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from agents.certified.switch import observation_rows, refresh_last_obs
+
+    net = default_network()
+    cert = certify(net, theorem="reference-set")
+    vn = VecNormalize(DummyVecEnv([lambda: make_env("state", certificate=cert, network=net)] * 2))
+    vn.obs_rms.mean[:] = [0.1, -0.2, 0.3]
+    vn.obs_rms.var[:] = [4.0, 9.0, 0.25]
+    vn.reset()
+    (w0, w1) = [find_governors(e)[0] for e in vn.venv.envs]
+    assert {k: v.tolist() for k, v in observation_rows(vn, [w1]).items()} == {id(w1): [1]}
+    raw = np.array([1.0, 2.0, 0.5], dtype=np.float32)
+    model = SimpleNamespace(get_vec_normalize_env=lambda: vn, _last_obs=np.zeros((2, 3), np.float32),
+                            _last_original_obs=np.zeros((2, 3), np.float32))  # fmt: skip
+    refresh_last_obs(model, np.array([1]), raw)
+    assert model._last_obs[0].tolist() == [0.0, 0.0, 0.0]
+    assert np.allclose(model._last_obs[1], vn.normalize_obs(raw)) and not np.allclose(model._last_obs[1], raw)
+    assert vn.get_original_obs()[1].tolist() == raw.tolist() == model._last_original_obs[1].tolist()
