@@ -17,9 +17,16 @@ tries exactly that, without any solver:
 
 Only a draft that passes both checks is returned with status ``"certified"`` (it is then a
 sound certificate of the new network, by the same theorem: the check is the one every
-solved certificate passes, docs/design.md section 3.8); otherwise the status is
-``"not_certified"`` and the reason names the failed check. The certificate files of a carried
-certificate load and verify like any other (:meth:`Certificate.load`).
+solved certificate passes, docs/design.md section 3.8; carried certificates: section 8);
+otherwise the status is ``"not_certified"`` and the reason names the failed check. The
+certificate files of a carried certificate load and verify like any other
+(:meth:`Certificate.load`).
+
+A carried certificate says what it is: ``objective = "carried"`` and ``solver["name"] =
+"carried"`` (no optimisation ran for this network; the anchor's ``eps``, ``objective`` and
+``q_weight`` are kept in ``solver`` as ``anchor_*``, with ``anchor_sha256`` and ``scale``),
+``q_weight = 0`` and ``eps`` the margin the checked main LMI actually meets
+(:func:`met_margin`), never the anchor's requested one.
 """
 
 from __future__ import annotations
@@ -35,10 +42,19 @@ from gym_nntrack.certify.verify import check, recompute_sectors
 from gym_nntrack.model.loop import NoEquilibriumError
 from gym_nntrack.model.network import Network
 
-__all__ = ["carry_certificate", "region_scale", "SCALE_MARGIN"]
+__all__ = ["CARRIED", "carry_certificate", "met_margin", "region_scale", "SCALE_MARGIN"]
 
 #: relative margin added to the region scale (rounding of the scaled matrices)
 SCALE_MARGIN = 1e-6
+#: ``objective`` and ``solver["name"]`` of a carried certificate (no optimisation ran for it)
+CARRIED = "carried"
+
+
+def met_margin(margins: dict[str, float]) -> float:
+    """The margin ``eps`` the checked main LMI meets: ``M <= -eps I`` with ``eps`` the distance
+    of its largest eigenvalue from zero less the eigenvalue's float error bound, floored at 0
+    (:func:`gym_nntrack.certify.verify.check`'s ``main_lmi_max_eig`` and ``main_lmi_error_bound``)."""
+    return max(0.0, -(margins["main_lmi_max_eig"] + margins.get("main_lmi_error_bound", 0.0)))
 
 
 def _with_maps(net: Network, anchor: Certificate) -> Network:
@@ -120,7 +136,13 @@ def carry_certificate(anchor: Certificate, net: Network, max_scale: float = np.i
         raise ValueError(
             f"network layers {net.layer_sizes} differ from the anchor's {anchor.network.layer_sizes}"
         )
-    solver = {"name": "carried", "anchor_sha256": anchor.network_sha256}
+    solver = {
+        "name": CARRIED,
+        "anchor_sha256": anchor.network_sha256,
+        "anchor_eps": anchor.eps,
+        "anchor_objective": anchor.objective,
+        "anchor_q_weight": anchor.q_weight,
+    }
     try:
         draft = _draft(anchor, net)
         c = region_scale(draft)
@@ -142,6 +164,9 @@ def carry_certificate(anchor: Certificate, net: Network, max_scale: float = np.i
     cert = dataclasses.replace(
         draft,
         status="certified",
+        objective=CARRIED,
+        q_weight=0.0,
+        eps=met_margin(margins),
         reason=(
             f"LMIs verified independently with the P, Q, Lambda of the certificate of network "
             f"{anchor.network_sha256[:12]} (scaled by {c:.6g}) and the sectors recomputed from this "

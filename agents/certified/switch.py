@@ -10,12 +10,12 @@ gap). This module decides whether the switch is sound and performs it:
 - **re-governed** -- otherwise, the new governor's own projection of the requested reference
   at the current state (its ``__call__`` / ``batch`` with the old ``r_hat`` as the previous
   value) gives a certified ``r_hat'``: the state is unchanged, so ``(xt, r_hat')`` is inside
-  the new set and the invariance argument of the governor (docs/design.md, the certified
-  training section) holds from this step on, with the new certificate. The wrapper applies it
-  through its public ``set_requested_reference`` (which governs the request again, then sets
-  ``r_hat'`` with the env's ``set_applied_reference`` hook), and the observation SB3 holds as
-  the last one (``model._last_obs``, through ``VecNormalize`` when present) is replaced by the
-  one with ``r_hat'``, so the next action is the certified network's at ``(xt, r_hat')``;
+  the new set and the invariance argument of the governor (docs/design.md section 8) holds
+  from this step on, with the new certificate. The wrapper applies it through its public
+  ``set_requested_reference`` (which governs the request again, then sets ``r_hat'`` with the
+  env's ``set_applied_reference`` hook), and the observation SB3 holds as the last one
+  (``model._last_obs``, through ``VecNormalize`` when present) is replaced by the one with
+  ``r_hat'``, so the next action is the certified network's at ``(xt, r_hat')``;
 - **refused** -- no certified projection exists, or the observation SB3 holds cannot be
   refreshed (a wrapper between SB3 and the governor that changes observations): the new
   certificate is not admissible (the update counts as breaking).

@@ -146,3 +146,30 @@ def test_solve_at_accepted_renews_the_anchor_where_the_policy_is() -> None:
     assert up.anchor is up.certificate
     assert up.export().sha256() == up.certificate.network_sha256
     up.certificate.verify()
+
+
+def test_carried_certificate_says_so_and_claims_only_the_margin_it_meets(
+    anchor: Certificate, tmp_path: os.PathLike[str]
+) -> None:
+    """A carried file must not claim the anchor's solve settings: the objective is "carried",
+    and ``eps`` is the margin its main LMI meets (here below the anchor's 1e-2)."""
+    rng = np.random.default_rng(3)
+    base = anchor.network
+    W = list(base.weights)
+    W[2] = (
+        W[2] * (1 + 0.03 * rng.standard_normal(W[2].shape))
+        + 0.009 * rng.standard_normal(W[2].shape) * np.abs(W[2]).mean()
+    )
+    B = list(base.biases)
+    B[2] = B[2] + 0.03 * rng.standard_normal(B[2].shape) * (np.abs(B[2]).mean() + 0.1)
+    new = Network(tuple(W), tuple(B), base.activations, base.Hx, base.Hr)
+    c = carry_certificate(anchor, new)
+    assert c.certified
+    met = -(c.margins["main_lmi_max_eig"] + c.margins["main_lmi_error_bound"])
+    assert 0 < met < anchor.eps  # the update used up part of the anchor's margin
+    assert c.objective == "carried" and c.solver["name"] == "carried"
+    assert 0 <= c.eps <= met and c.eps == pytest.approx(met)
+    assert c.solver["anchor_eps"] == anchor.eps and c.solver["anchor_objective"] == anchor.objective
+    _, cpath = write_certified(new, c, os.path.join(tmp_path, "carried.npz"))
+    back = Certificate.load(cpath)
+    assert back.objective == "carried" and back.eps == c.eps and back.solver["anchor_eps"] == anchor.eps
