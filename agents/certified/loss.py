@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gym_nntrack.certify.certificate import Certificate
+from gym_nntrack.certify.lmi import MainLMI, main_lmi_of
 from gym_nntrack.model.network import Network
 
 __all__ = ["PenaltyConfig", "TorchNetwork", "CertificatePenalty", "actor_linears", "attach_to_optimizer"]
@@ -384,11 +385,8 @@ class CertificatePenalty:
         E = torch.cat([torch.eye(n_xt, dtype=torch.float64), torch.zeros(n_xt, n, dtype=torch.float64)], 1)
         Rv = torch.cat([N0, Nmid], 1)
         Rw = torch.cat([torch.zeros(n, n_xt, dtype=torch.float64), torch.eye(n, dtype=torch.float64)], 1)
-        F = G.T @ self.P @ G - E.T @ self.P @ E
-        F = F + Rv.T @ ((-2 * alpha * beta * self.lam)[:, None] * Rv)
-        cross = Rv.T @ (((alpha + beta) * self.lam)[:, None] * Rw)
-        F = F + cross + cross.T + Rw.T @ ((-2 * self.lam)[:, None] * Rw)
-        return 0.5 * (F + F.T)
+        lmi = MainLMI({"G": G, "E": E, "Rv": Rv, "Rw": Rw})
+        return main_lmi_of(lmi, self.P, self.lam, alpha, beta)
 
     def region_ratios(self) -> Any:
         """``h_j Z^-1 h_j' / d_j^2`` per first-layer neuron (the region rows hold iff ``<= 1``)."""

@@ -70,6 +70,7 @@ __all__ = [
     "lmi_structure",
     "assemble_main_lmi",
     "main_lmi",
+    "main_lmi_of",
     "region_slack",
     "region_error_bound",
     "region_block",
@@ -430,7 +431,18 @@ def main_lmi(s: LMIStructure, P: ArrayLike, lam: ArrayLike, alpha: ArrayLike, be
     lam = np.asarray(lam, dtype=np.float64)
     a = np.asarray(alpha, dtype=np.float64)
     b = np.asarray(beta, dtype=np.float64)
-    return assemble_main_lmi(s.main, P, _numpy_multiplier(lam, a, b), _scale_rows)
+    return main_lmi_of(s.main, P, lam, a, b)
+
+
+def main_lmi_of(lmi: MainLMI, P: Any, lam: Any, alpha: Any, beta: Any) -> Any:
+    """:func:`main_lmi` for matrices of any array type with ``@``, ``.T`` and broadcasting.
+
+    ``lmi.matrices`` holds ``"G"``, ``"E"``, ``"Rv"``, ``"Rw"`` (:class:`LMIStructure`); with
+    torch tensors built from the weights the result is differentiable in them (the
+    certificate-aware loss of ``agents.certified.loss``), from the same description
+    (:data:`MAIN_LMI_TERMS`) as the verification's.
+    """
+    return assemble_main_lmi(lmi, P, _numpy_multiplier(lam, alpha, beta), _scale_rows)
 
 
 def main_lmi_error_bound(
