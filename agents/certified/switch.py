@@ -91,14 +91,12 @@ def governed_states_inside(
     return all(g is not None and _inside(g, current_pair(w)) for w, g in zip(wrappers, govs, strict=True))
 
 
-def _projection(wrapper: Any, gov: Any) -> Any:
+def _projection(wrapper: Any, gov: Any, pair: tuple[Any, Any]) -> Any:
     """The new governor's ``r_hat`` for the env's current state and request (old ``r_hat`` as
-    the previous value), as the wrapper's next step would compute it."""
-    base = wrapper.env.unwrapped
-    pair = current_pair(wrapper)
-    assert pair is not None
+    the previous value; ``pair`` is :func:`current_pair`), as the wrapper's next step would
+    compute it."""
     xt, r_hat = pair
-    req = np.asarray(base.reference_requested, dtype=np.float64)
+    req = np.asarray(wrapper.env.unwrapped.reference_requested, dtype=np.float64)
     from gym_nntrack.governor import VectorReferenceGovernorWrapper
 
     if isinstance(wrapper, VectorReferenceGovernorWrapper):
@@ -144,15 +142,16 @@ def plan_switch(
         return None
     regovern = []
     for w, g in zip(wrappers, govs, strict=True):
-        if _inside(g, current_pair(w)):
+        pair = current_pair(w)
+        if _inside(g, pair):
             regovern.append(False)
             continue
+        assert pair is not None  # _inside holds for an env not reset yet
         if refreshable is not None and id(w) not in refreshable:
             return None
-        res = _projection(w, g)
+        res = _projection(w, g, pair)
         applied = np.asarray(res.applied, dtype=np.float64).reshape(-1, g.n_r)
-        xt = current_pair(w)[0]  # type: ignore[index]
-        if not (bool(np.all(res.certified)) and bool(np.all(g.level(xt, applied) <= g.accepted_level))):
+        if not (bool(np.all(res.certified)) and bool(np.all(g.level(pair[0], applied) <= g.accepted_level))):
             return None
         regovern.append(True)
     return SwitchPlan(certificate, govs, regovern)
