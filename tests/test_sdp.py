@@ -366,3 +366,26 @@ def test_progress_gives_up_only_without_progress() -> None:
     flags = [flat.stalled(1.0) for _ in range(_STALL_WINDOW + 1)]
     assert not any(flags[:_STALL_WINDOW]) and flags[_STALL_WINDOW]
     assert flat.give_up(1.0, {}) == f"no progress in {_STALL_WINDOW} iterations"
+
+
+@pytest.mark.parametrize("widths", [(6, 6), (5, 4, 3)])
+def test_sparse_basis_products_equal_the_dense_ones(widths: tuple[int, ...]) -> None:
+    """The grouped basis of the main LMI (columns by their support without its last row): ``W U``
+    and ``U' W U`` equal the dense products to rounding, the permuted block is the same block
+    (same coefficient matrices), and a dense basis is not grouped."""
+    from gym_nntrack.sdp.factored import SparseBasis
+
+    block = _generated_thm2(0, widths, 0.1).blocks[0]
+    sb = SparseBasis.of(block.U)
+    assert sb is not None and len(sb.groups) <= 2 * len(widths) + 4
+    perm = sb.permuted(block)
+    y = np.random.default_rng(0).standard_normal(int(block.var.max()) + 1)
+    np.testing.assert_allclose(perm.value(y), block.value(y), rtol=1e-13, atol=1e-13)
+    A = np.random.default_rng(1).standard_normal((block.size, block.size))
+    W = A @ A.T
+    U = perm.U
+    np.testing.assert_allclose(sb.times(W), W @ U, rtol=1e-12, atol=1e-12 * np.abs(W @ U).max())
+    G = sb.gram(W)
+    np.testing.assert_allclose(G, U.T @ W @ U, rtol=1e-12, atol=1e-12 * np.abs(G).max())
+    assert np.array_equal(G, G.T)
+    assert SparseBasis.of(np.random.default_rng(2).standard_normal((8, 12))) is None

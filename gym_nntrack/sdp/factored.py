@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,3 +118,100 @@ class _Eval:
 def _barrier_dimension(problem: LMIProblem) -> int:
     """Barrier parameter ``nu = sum_k m_k + |nonneg|`` (bounds the duality gap by ``nu / t``)."""
     return int(sum(b.size for b in problem.blocks) + problem.nonneg.size)
+
+
+# ------------------------------------------------ products with a sparse basis U
+Index = slice | IntArray
+
+
+def _as_index(idx: IntArray) -> Index:
+    """A slice when ``idx`` is a contiguous increasing range (views instead of copies)."""
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
+
+
+@dataclass(frozen=True)
+class _ColumnGroup:
+    """Columns ``cols`` (a slice of the permuted basis) whose support is ``rows`` plus at most
+    one row each: ``U[:, cols] = embed(rows, core) + E_own diag(own_val)``."""
+
+    cols: slice
+    rows: Index
+    core: FloatArray  # U[rows, cols] with the own entries left out
+    own: IntArray  # the extra row of each column (0 with own_val 0 when there is none)
+    own_val: FloatArray
+
+
+@dataclass(frozen=True)
+class SparseBasis:
+    """A basis ``U`` (``m x r``) stored by column groups, for ``W U`` and ``U' W U`` at a cost
+    proportional to the supports instead of ``m``.
+
+    The paper's main LMI has ``U = [G -/+ E | e_j - a_j p_j | e_j - b_j p_j]``
+    (:mod:`gym_nntrack.certify.backends.factored_lmi`): the column of neuron ``j`` of layer
+    ``l`` is the unit vector of its own row plus row ``j`` of ``Rv``, supported on the rows of
+    layer ``l - 1``. Grouped by "support without its last row", the columns of one layer share
+    that support, so ``W U`` costs ``m sum_l (n_{l-1} + 1) 2 n_l`` instead of ``m^2 r``. The
+    grouping only decides the cost: every entry is the same sum of products (in another
+    order) whatever the partition. ``perm`` orders the columns group by group.
+    """
+
+    m: int
+    r: int
+    perm: IntArray
+    inv: IntArray
+    groups: tuple[_ColumnGroup, ...]
+
+    @classmethod
+    def of(cls, U: FloatArray) -> SparseBasis | None:
+        """The grouped form of ``U``, or None when it would not save at least half the work
+        (or has more than 64 groups: the Python loop would cost more than it saves)."""
+        m, r = U.shape
+        nz = U != 0
+        keys: dict[tuple[int, ...], list[tuple[int, int]]] = {}
+        for j in range(r):
+            rows = np.flatnonzero(nz[:, j])
+            own = int(rows[-1]) if rows.size else -1
+            keys.setdefault(tuple(rows[:-1].tolist()), []).append((j, own))
+        cost = sum((len(key) + 1) * len(members) for key, members in keys.items())
+        if 2 * cost > m * r or len(keys) > 64:
+            return None
+        groups, perm, start = [], [], 0
+        for key, members in keys.items():
+            cols = np.array([j for j, _ in members], dtype=np.int64)
+            own = np.array([max(o, 0) for _, o in members], dtype=np.int64)
+            rows = np.array(key, dtype=np.int64)
+            own_val = np.where([o >= 0 for _, o in members], U[own, cols], 0.0)
+            core = np.ascontiguousarray(U[np.ix_(rows, cols)])
+            groups.append(_ColumnGroup(slice(start, start + cols.size), _as_index(rows), core, own, own_val))
+            perm.append(cols)
+            start += cols.size
+        p = np.concatenate(perm)
+        return cls(m, r, p, np.argsort(p), tuple(groups))
+
+    def permuted(self, block: LMIBlock) -> LMIBlock:
+        """``block`` with its basis columns in group order (``U[:, perm]``, ``p``, ``q`` renumbered):
+        the same matrices, and :meth:`gram` needs no final permutation."""
+        return dataclasses.replace(block, U=block.U[:, self.perm], p=self.inv[block.p], q=self.inv[block.q])
+
+    def times(self, W: FloatArray) -> FloatArray:
+        """``W U[:, perm]`` for a symmetric ``W`` (``m x m``)."""
+        out = np.empty((self.m, self.r))
+        for g in self.groups:
+            out[:, g.cols] = W[:, g.rows] @ g.core + W[:, g.own] * g.own_val
+        return out
+
+    def gram(self, W: FloatArray) -> FloatArray:
+        """``U[:, perm]' W U[:, perm]`` for a symmetric ``W``: the block rows of the upper block
+        triangle, mirrored (half the work of the full product)."""
+        WU = self.times(W)
+        out = np.empty((self.r, self.r))
+        for g in self.groups:
+            a, b = g.cols.start, g.cols.stop
+            blk = g.core.T @ WU[g.rows, a:] + g.own_val[:, None] * WU[g.own, a:]
+            diag = blk[:, : b - a]
+            out[a:b, a:b] = 0.5 * (diag + diag.T)
+            out[a:b, b:] = blk[:, b - a :]
+            out[b:, a:b] = blk[:, b - a :].T
+        return out

@@ -10,10 +10,12 @@ from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg import lapack
 
 from gym_nntrack import limits
 from gym_nntrack.sdp._threads import blas_limited
 from gym_nntrack.sdp.factored import (
+    SparseBasis,
     _barrier_dimension,
     _dense_groups,
     _pair_traces,
@@ -34,14 +36,7 @@ class _Scaling:
 
     W: FloatArray
     G: FloatArray
-    Ginv: FloatArray
     sig: FloatArray
-
-    def scaled(self, dX: FloatArray, dS: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """``(G^-1 dX G^-T, G' dS G)``."""
-        if dX.ndim == 1:
-            return dX / self.W, dS * self.W
-        return self.Ginv @ dX @ _t(self.Ginv), _t(self.G) @ dS @ self.G
 
     def unscale(self, Z: FloatArray) -> FloatArray:
         """``G Z G'``."""
@@ -64,9 +59,10 @@ class _Scaling:
 def _min_eigenvalue(E: FloatArray) -> float:
     """Smallest eigenvalue of a symmetric matrix (LAPACK ``syevr``, one eigenvalue) or stack."""
     if E.ndim == 2 and E.shape[0] > 8:
-        return float(
-            sla.eigh(E, eigvals_only=True, subset_by_index=[0, 0], driver="evr", check_finite=False)[0]
-        )
+        w, _, info = lapack.dsyevr(E, compute_v=0, range="I", il=1, iu=1, overwrite_a=1)[::2]
+        if info != 0 or not np.isfinite(w[0]):
+            raise np.linalg.LinAlgError(f"LAPACK dsyevr failed (info {info})")
+        return float(w[0])
     return float(np.min(np.linalg.eigvalsh(E)))
 
 
@@ -82,7 +78,7 @@ def _nt_scaling(X: FloatArray, S: FloatArray) -> _Scaling:
         if not (np.all(X > 0) and np.all(S > 0)):
             raise np.linalg.LinAlgError("sign iterate left the orthant")
         w = np.sqrt(X / S)
-        return _Scaling(w, np.sqrt(w), 1.0 / np.sqrt(w), np.sqrt(X * S))
+        return _Scaling(w, np.sqrt(w), np.sqrt(X * S))
     Ls = np.linalg.cholesky(S)
     T = _t(Ls) @ X @ Ls
     e, V = np.linalg.eigh(0.5 * (T + _t(T)))
@@ -90,13 +86,14 @@ def _nt_scaling(X: FloatArray, S: FloatArray) -> _Scaling:
         raise np.linalg.LinAlgError("X is not positive definite")
     q = e**0.25
     if Ls.ndim == 2:
-        Lsi = sla.solve_triangular(Ls, np.eye(Ls.shape[0]), lower=True, check_finite=False)
+        Lsi, info = lapack.dtrtri(Ls, lower=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"LAPACK dtrtri failed (info {info})")
     else:
         Lsi = np.linalg.inv(Ls)
     G = (_t(Lsi) @ V) * q[..., None, :]
-    Ginv = (_t(V) / q[..., :, None]) @ _t(Ls)
     W = G @ _t(G)
-    return _Scaling(0.5 * (W + _t(W)), G, Ginv, np.sqrt(e))
+    return _Scaling(0.5 * (W + _t(W)), G, np.sqrt(e))
 
 
 class _PDData:
@@ -108,8 +105,17 @@ class _PDData:
         self.pb = problem
         self.n = n = problem.n_vars
         self.factored, self.groups = _dense_groups(problem)
-        self.fblocks = [problem.blocks[k] for k in self.factored]
+        # a basis with sparse columns (the main LMI's) in group order, for W U and U' W U
+        self.sparse = [SparseBasis.of(problem.blocks[k].U) for k in self.factored]
+        self.fblocks = [
+            sb.permuted(problem.blocks[k]) if sb is not None else problem.blocks[k]
+            for k, sb in zip(self.factored, self.sparse, strict=True)
+        ]
         self.pairs = [(b.var[:, None] * n + b.var[None, :]).ravel() for b in self.fblocks]
+        # the basis vectors of every stored entry, gathered once: ``u_p`` and ``u_q`` per entry
+        # (the evaluations below multiply by them instead of by ``U`` and then gathering)
+        self.up = [np.ascontiguousarray(b.U[:, b.p]) for b in self.fblocks]
+        self.uq = [np.ascontiguousarray(b.U[:, b.q]) for b in self.fblocks]
         self.nn = problem.nonneg
         self.nu = _barrier_dimension(problem)
 
@@ -117,25 +123,22 @@ class _PDData:
         """``F_k(y)`` (``with_f0``) or ``sum_i y_i F_ki`` for every block (groups batched; sign
         constraints last)."""
         out: list[FloatArray] = []
-        for b in self.fblocks:
+        for b, up, uq in zip(self.fblocks, self.up, self.uq, strict=True):
             # sum_e y_var val sym(u_p u_q') without forming the r x r core
-            V = (b.U[:, b.p] * (0.5 * b.val * y[b.var])) @ b.U[:, b.q].T
+            V = (up * (0.5 * b.val * y[b.var])) @ uq.T
             out.append(V + V.T + (b.F0 if with_f0 else 0.0))
         for gr in self.groups:
             out.append(gr.A @ y[gr.act] + (gr.F0 if with_f0 else 0.0))
         out.append(y[self.nn].copy())
         return out
 
-    def _xu(self, Xs: list[FloatArray]) -> list[FloatArray]:
-        return [X @ b.U for b, X in zip(self.fblocks, Xs, strict=False)]
-
     def a_op(self, Xs: list[FloatArray]) -> FloatArray:
         """``(<F_i, X>)_i`` summed over the blocks."""
         n = self.n
         r = np.zeros(n)
-        for b, XU in zip(self.fblocks, self._xu(Xs), strict=False):
+        for b, sb, up, uq, X in zip(self.fblocks, self.sparse, self.up, self.uq, Xs, strict=False):
             if b.var.size:  # u_p' X u_q for the stored entries only
-                w = np.einsum("ie,ie->e", b.U[:, b.p], XU[:, b.q])
+                w = np.einsum("ie,ie->e", up, X @ uq if sb is None else sb.times(X)[:, b.q])
                 r += np.bincount(b.var, weights=b.val * w, minlength=n)
         k = len(self.fblocks)
         for gr, X in zip(self.groups, Xs[k:], strict=False):
@@ -148,9 +151,9 @@ class _PDData:
         """``M_ij = sum_k tr(W_k F_ki W_k F_kj)`` (NT scaling ``W_k``) from the factored data."""
         n = self.n
         M = np.zeros((n, n))
-        for b, W, pairs in zip(self.fblocks, Ws, self.pairs, strict=False):
+        for b, sb, W, pairs in zip(self.fblocks, self.sparse, Ws, self.pairs, strict=False):
             if b.var.size:
-                M += _pair_traces(b, b.U.T @ W @ b.U, pairs, n)
+                M += _pair_traces(b, b.U.T @ W @ b.U if sb is None else sb.gram(W), pairs, n)
         k = len(self.fblocks)
         for gr, W in zip(self.groups, Ws[k:], strict=False):
             T = np.einsum("bkl,blmj,bmn->bknj", W, gr.A, W)
@@ -429,6 +432,7 @@ def solve_primal_dual(
         margin = float(problem.meta.get("eps", 0.0))
         info.update(margin=margin, margin_updates=0)
     status, iters = "max_iterations", 0
+    Fy = D.astar(y, True)  # F(y), updated along the steps
     progress = _Progress()
     history: list[tuple[float, ...]] = []
     info["history"] = history
@@ -439,7 +443,7 @@ def solve_primal_dual(
         iters = it
         AX = D.a_op(X)
         rp = c - AX
-        rd = [f - s for f, s in zip(D.astar(y, True), S, strict=True)]
+        rd = [f - s for f, s in zip(Fy, S, strict=True)]
         mu = _inner(X, S) / nu
         pobj, dobj = float(c @ y), -_inner(F0, X)
         pinf = float(np.linalg.norm(rp)) / norm_c
@@ -451,6 +455,7 @@ def solve_primal_dual(
             if need > margin:
                 margin = _raise_margin(D, margin_k, margin, _MARGIN_RULE_FACTOR * need, info)
                 F0 = D.astar(np.zeros(n), True)
+                Fy = D.astar(y, True)
                 # the data changed: progress is measured afresh, with time to recover (measured:
                 # random-tanh 2x128, d = 0.03: ~20 iterations of short steps re-centring after the
                 # raise at iteration 39, optimal at 73)
@@ -497,6 +502,8 @@ def solve_primal_dual(
             break
         history.append((pinf, dinf, relgap, mu, ap, ad, sigma))
         X = [x + ap * d for x, d in zip(X, dX, strict=True)]
+        # F(y + ad dy) = F(y) + ad A*(dy), and A*(dy) = dS - rd (no third evaluation of A*)
+        Fy = [f + ad * (ds - r) for f, ds, r in zip(Fy, dS, rd, strict=True)]
         S = [s + ad * d for s, d in zip(S, dS, strict=True)]
         y = y + ad * dy
         if max(ap, ad) < 1e-10:
