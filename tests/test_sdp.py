@@ -389,3 +389,23 @@ def test_sparse_basis_products_equal_the_dense_ones(widths: tuple[int, ...]) -> 
     np.testing.assert_allclose(G, U.T @ W @ U, rtol=1e-12, atol=1e-12 * np.abs(G).max())
     assert np.array_equal(G, G.T)
     assert SparseBasis.of(np.random.default_rng(2).standard_normal((8, 12))) is None
+
+
+def test_polished_farkas_dual_passes_the_check_where_the_projected_ray_fails(monkeypatch) -> None:
+    """Random tanh 8x8 seed 5 at d = 0.3: the primal-dual method's ray, projected onto
+    ``A(X) = target``, leaves a multiplier coefficient at +1e-12 (the check rejects it); the polished
+    dual (:func:`gym_nntrack.sdp.farkas.polish_dual`, largest margin near the ray) passes
+    :func:`gym_nntrack.certify.lmi.farkas_check`, with its margins negative."""
+    import gym_nntrack.sdp.farkas as farkas_module
+    from gym_nntrack.certify.verify import farkas_evidence
+
+    net, loop = random_tanh_net(5, (8, 8))
+    sec = chord_sectors(net, loop.steady_state(np.zeros(1), net).v, 0.3)
+    s = lmi_structure(net, loop, "local")
+    d = np.full(s.n1, 0.3)
+    ev = farkas_evidence(s, sec, d, 1e-6)
+    assert isinstance(ev, dict), ev
+    assert ev["margins"]["farkas_value"] < 0 and ev["margins"]["farkas_lambda_max"] < 0
+    assert ev["margins"]["farkas_C_P_max_eig"] < 0
+    monkeypatch.setattr(farkas_module, "polish_dual", lambda *args: None)
+    assert "does not bound multiplier" in farkas_evidence(s, sec, d, 1e-6)

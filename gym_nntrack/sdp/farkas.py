@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 
+from gym_nntrack.sdp.conic import _block_svec_columns, svec_upper_colmajor
 from gym_nntrack.sdp.primal_dual import _dual_blocks, _PDData, solve_primal_dual
-from gym_nntrack.sdp.problem import FloatArray, LMIProblem, _sym_index
+from gym_nntrack.sdp.problem import FloatArray, LMIBlock, LMIProblem, _sym_index
 
 
 def _project_ray(
@@ -76,7 +79,167 @@ def farkas_dual(
     duals, _ = _dual_blocks(D, _project_ray(D, Xs, target))
     info = {k: v for k, v in res.info.items() if isinstance(v, (int, float, str, bool))}
     info.update(iterations=res.iterations, solve_time_s=res.solve_time)
+    polished = polish_dual(problem, duals)
+    if polished is not None:
+        duals, info["polish_margin"] = polished
     return duals, info
+
+
+#: blocks up to this size keep a full PSD dual in :func:`polish_dual`; in larger ones (the main
+#: LMI) the dual is ``V_r Y V_r' + V_o diag(y) V_o'`` in the ray's eigenbasis (``Y`` PSD over
+#: the :data:`_POLISH_RANK` leading eigenvectors, ``y >= 0`` on the others): Clarabel's cost
+#: grows with the cube of a PSD cone's svec size (measured: a full 67-row cone took 25 s)
+_POLISH_FULL = 16
+_POLISH_RANK = 24
+
+
+def _split_block(
+    block: LMIBlock, X: FloatArray, n: int
+) -> tuple[LMIBlock, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The ray's eigenbasis ``[V_r, V_o]`` of ``X`` (leading :data:`_POLISH_RANK` first), the block
+    projected onto ``V_r`` (``V_r' F_i V_r``), and for ``V_o`` the columns ``<F_i, v_j v_j'>``
+    (``n x m_o``) and ``<F_0, v_j v_j'>``."""
+    w, V = np.linalg.eigh(0.5 * (X + X.T))
+    V = V[:, ::-1]
+    r = min(_POLISH_RANK, V.shape[1])
+    Vr, Vo = V[:, :r], V[:, r:]
+    proj = LMIBlock(Vr.T @ block.F0 @ Vr, Vr.T @ block.U, block.var, block.p, block.q, block.val, block.name)
+    UV = block.U.T @ Vo
+    H = np.zeros((n, Vo.shape[1]))
+    np.add.at(H, block.var, block.val[:, None] * UV[block.p] * UV[block.q])
+    return proj, Vr, Vo, H, np.einsum("ij,ik,kj->j", Vo, block.F0, Vo)
+
+
+@dataclass(frozen=True)
+class _Part:
+    """One group of variables of :func:`polish_dual`: a PSD dual in svec form (``size`` rows;
+    ``basis`` maps it back, ``margin``: at least ``delta I``) or non-negative weights of the
+    rank-one duals ``v_j v_j'`` (the columns of ``basis``)."""
+
+    kind: str  # "svec" or "diag"
+    dim: int  # the matrix size (svec) or the number of weights (diag)
+    size: int  # number of variables
+    margin: bool = False
+    basis: FloatArray | None = None
+
+
+def _polish_columns(
+    problem: LMIProblem, duals: list[FloatArray], margin_blocks: set[int]
+) -> tuple[FloatArray, FloatArray, list[_Part]]:
+    """``A(X)`` and ``<F_0, X>`` as linear maps of the polish variables (blocks, then the sign
+    duals and ``delta``): ``(H, f, parts)``."""
+    n = problem.n_vars
+    H_parts, f_parts, parts = [], [], []
+    for k, (b, X) in enumerate(zip(problem.blocks, duals, strict=True)):
+        if b.size > _POLISH_FULL:
+            proj, Vr, Vo, H, f0 = _split_block(b, X, n)
+            A, g0 = _block_svec_columns(proj, n)
+            H_parts += [A.T.toarray(), H]
+            f_parts += [g0, f0]
+            parts += [
+                _Part("svec", proj.size, A.shape[0], False, Vr),
+                _Part("diag", H.shape[1], H.shape[1], False, Vo),
+            ]
+        else:
+            A, f0 = _block_svec_columns(b, n)
+            H_parts.append(A.T.toarray())
+            f_parts.append(f0)
+            parts.append(_Part("svec", b.size, A.shape[0], k in margin_blocks))
+    nn = problem.nonneg
+    Hs = np.zeros((n, nn.size))
+    Hs[nn, np.arange(nn.size)] = 1.0
+    parts.append(_Part("diag", nn.size, nn.size, True))
+    return (
+        np.hstack([*H_parts, Hs, np.zeros((n, 1))]),
+        np.concatenate([*f_parts, np.zeros(nn.size + 1)]),
+        parts,
+    )
+
+
+def _polish_cones(parts: list[_Part], off: int, nz: int) -> tuple[sp.csc_matrix, FloatArray, Any]:
+    """Rows ``s = b - A z`` and the cone of one part (variables from ``off``; ``delta`` last)."""
+    import clarabel
+
+    p = parts[0]
+    sel = sp.csc_matrix((-np.ones(p.size), (np.arange(p.size), off + np.arange(p.size))), shape=(p.size, nz))
+    if p.kind == "diag":
+        shift = np.ones(p.size) if p.margin else np.zeros(p.size)
+        cone = clarabel.NonnegativeConeT(p.size)
+    else:
+        r, c, _ = svec_upper_colmajor(p.dim)
+        shift = np.where(r == c, 1.0, 0.0) if p.margin else np.zeros(p.size)
+        cone = clarabel.PSDTriangleConeT(p.dim)
+    delta = sp.csc_matrix((shift, (np.arange(p.size), np.full(p.size, nz - 1))), shape=(p.size, nz))
+    return sp.csc_matrix(sel + delta), np.zeros(p.size), cone
+
+
+def _polish_blocks(z: FloatArray, parts: list[_Part]) -> list[FloatArray]:
+    """The block duals of the polish solution (the sign duals are implied: not returned)."""
+    out: list[FloatArray] = []
+    off = 0
+    for p in parts[:-1]:
+        x = z[off : off + p.size]
+        off += p.size
+        if p.kind == "diag":  # rank-one terms added to the projected part of the same block
+            assert p.basis is not None
+            out[-1] = out[-1] + (p.basis * np.maximum(x, 0.0)) @ p.basis.T
+            continue
+        r, c, scale = svec_upper_colmajor(p.dim)
+        M = np.zeros((p.dim, p.dim))
+        M[r, c] = x / scale
+        M[c, r] = x / scale
+        out.append(M if p.basis is None else p.basis @ M @ p.basis.T)
+    return out
+
+
+def polish_dual(problem: LMIProblem, duals: list[FloatArray]) -> tuple[list[FloatArray], float] | None:
+    """A Farkas point near the ray ``duals`` with the largest margin ``delta`` (one conic solve).
+
+    The dual of infeasibility of ``F_k(y) >= 0`` (all ``k``, the sign constraints as a diagonal
+    block): ``X_k >= 0`` with ``sum_k <F_ki, X_k> = 0`` for every ``i`` and ``sum_k <F_k0, X_k> < 0``.
+    The independent check (:func:`gym_nntrack.certify.lmi.farkas_check`) recomputes the implied
+    duals of ``P >= p_min I`` and of ``lambda >= 0`` (every block but the main LMI, block 0, and
+    the region blocks ``meta["region_blocks"]``; the sign duals) from the main and region duals,
+    with rounding, so they must be bounded away from zero. Maximise ``delta <= 1`` subject to
+    those duals ``>= delta I``, ``sum_k <F_k0, X_k> <= -1``, full PSD duals for the small blocks
+    and, for a large one (the main LMI), ``V_r Y V_r' + V_o diag(y) V_o'`` in the ray's eigenbasis
+    (:data:`_POLISH_RANK`). Solved by Clarabel (``n_vars`` equality rows). Measured on the generated
+    16x16 and 32x32 Thm 2 instances at d = 0.3 where the projected ray failed the check (a
+    multiplier coefficient of +2e-12 to +4e-11): every polished point passed, in 0.5-1.5 s.
+    ``None`` unless Clarabel ends solved with ``delta > 0``. A candidate only: the caller checks it.
+    """
+    import clarabel
+
+    n = problem.n_vars
+    margin_blocks = set(range(1, len(problem.blocks))) - set(problem.meta.get("region_blocks", []))
+    H, f, parts = _polish_columns(problem, duals, margin_blocks)
+    nz = H.shape[1]
+    rows = [
+        sp.csc_matrix(H),
+        sp.csc_matrix(f[None, :]),
+        sp.csc_matrix(([1.0], ([0], [nz - 1])), shape=(1, nz)),
+    ]
+    rhs = [np.zeros(n), np.array([-1.0]), np.array([1.0])]
+    cones = [clarabel.ZeroConeT(n), clarabel.NonnegativeConeT(2)]
+    off = 0
+    for k in range(len(parts)):
+        A, b, cone = _polish_cones(parts[k:], off, nz)
+        rows.append(A)
+        rhs.append(b)
+        cones.append(cone)
+        off += parts[k].size
+    q = np.zeros(nz)
+    q[-1] = -1.0
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    A_all = sp.vstack(rows).tocsc()
+    sol = clarabel.DefaultSolver(
+        sp.csc_matrix((nz, nz)), q, A_all, np.concatenate(rhs), cones, settings
+    ).solve()
+    z = np.asarray(sol.x)
+    if str(sol.status).split(".")[-1] != "Solved" or not z[-1] > 0:
+        return None
+    return _polish_blocks(z, parts), float(z[-1])
 
 
 def _order_blocks(D: _PDData, per_block: list[FloatArray], sign: FloatArray) -> list[FloatArray]:
