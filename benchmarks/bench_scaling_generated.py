@@ -29,6 +29,12 @@ Run (default ~10 min on the shared 2-core machine)::
     python benchmarks/bench_scaling_generated.py
     python benchmarks/bench_scaling_generated.py --widths 16,32,64,128,256 --depths 2,4 --seeds 3
     python benchmarks/bench_scaling_generated.py --widths 64,128,256 --fixed-d 0.02,0.05  # no edge search
+    python benchmarks/bench_scaling_generated.py --quick  # the issue's sizes at d = 0.03 (~2-4 min idle)
+
+``--quick``: the target sizes of issue 12 (2x64, 2x128, 4x64, 2x256) of ``lqr-pendulum``,
+``lqr-cart`` and ``random-tanh`` (seed 0) at the fixed ``d = 0.03``, Thm 2, plus the 2x5 case
+(``benchmarks/data/net_2x5.npz`` at its ``d = 0.345``, median of 20 calls after a warm-up); no
+edge search, no reference (every main LMI has more than 40 rows).
 """
 
 from __future__ import annotations
@@ -215,6 +221,32 @@ def bench_one(g: Generated, args: argparse.Namespace, rows: list[Row], gains: li
         )
 
 
+#: ``--quick``: the sizes of issue 12's targets
+QUICK_WIDTHS = ((64, 64), (128, 128), (64, 64, 64, 64), (256, 256))
+QUICK_FAMILIES = ("lqr-pendulum", "lqr-cart", "random-tanh")
+QUICK_D = 0.03
+
+
+def time_2x5(calls: int = 20) -> tuple[str, float, float]:
+    """Status, median and minimum time of ``certify`` on ``benchmarks/data/net_2x5.npz`` (Thm 2 at
+    its stored ``d``, r = 0), after one warm-up call."""
+    import json
+
+    from gym_nntrack import Network
+
+    data = Path(__file__).resolve().parent / "data"
+    meta = json.loads((data / "networks.json").read_text())["2x5"]
+    net = Network.load(data / "net_2x5.npz")
+    call = lambda: certify(net, theorem="local", d=meta["d"], reference=0.0, k_xi=meta["k_xi"])  # noqa: E731
+    status = call().status
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    return status, statistics.median(times), min(times)
+
+
 def _agreement(sel: list[Row]) -> str:
     # the reference is conclusive when it certifies or proves infeasibility (a Clarabel solution
     # that fails the independent check, "not_certified", decides nothing)
@@ -254,6 +286,19 @@ def summarise(rows: list[Row]) -> list[str]:
     return lines
 
 
+def _networks(args: argparse.Namespace) -> list[tuple[tuple[int, ...], str, int]]:
+    """``(widths, family, seed)`` of the run: ``--quick``'s list, or depths x widths x families x seeds."""
+    if args.quick:
+        return [(w, f, 0) for w in QUICK_WIDTHS for f in QUICK_FAMILIES]
+    return [
+        ((width,) * depth, family, seed)
+        for depth in (int(x) for x in args.depths.split(","))
+        for width in (int(x) for x in args.widths.split(","))
+        for family in args.families.split(",")
+        for seed in range(args.seeds)
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--families", default=",".join(FAMILIES))
@@ -272,7 +317,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--thm3", action="store_true", help="also time Thm 3 at d_in")
     ap.add_argument("--old-sectors", action="store_true", help="measure the edge with the earlier beta rule")
+    ap.add_argument("--quick", action="store_true", help="issue 12's target sizes at d = 0.03, and 2x5")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.fixed_d = [QUICK_D]
     _pin_threads()
     rows: list[Row] = []
     gains: list[dict] = []
@@ -280,11 +328,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average at start: {load0[0]:.2f} (1 min), {load0[1]:.2f} (5 min)", flush=True)
     print(f"gym_nntrack from {Path(sys.modules['gym_nntrack'].__file__).parent}", flush=True)
     t0 = time.perf_counter()
-    for depth in (int(x) for x in args.depths.split(",")):
-        for width in (int(x) for x in args.widths.split(",")):
-            for family in args.families.split(","):
-                for seed in range(args.seeds):
-                    bench_one(generate(family, (width,) * depth, seed), args, rows, gains)
+    if args.quick:
+        status, med, low = time_2x5()
+        print(
+            f"  2x5 (net_2x5.npz, d = 0.345): {status}, median {1e3 * med:.1f} ms, min {1e3 * low:.1f} ms",
+            flush=True,
+        )
+    for widths, family, seed in _networks(args):
+        bench_one(generate(family, widths, seed), args, rows, gains)
     print()
     print("\n".join(summarise(rows)))
     if gains:
