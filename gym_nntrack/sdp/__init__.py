@@ -29,7 +29,10 @@ Backends
 :func:`solve_primal_dual` (the default of :func:`solve_lowrank`)
     An infeasible-start primal-dual interior-point method (Nesterov-Todd direction,
     Mehrotra predictor-corrector) whose Schur complement is formed from the same factored
-    data as the barrier method's Hessian; tens of iterations on the paper's LMIs.
+    data as the barrier method's Hessian; tens of iterations on the paper's LMIs. A basis with
+    sparse columns (the main LMI's: each neuron's column is its own unit vector plus a row of
+    ``[N0, N]``, supported on the previous layer) is grouped by support
+    (``factored.SparseBasis``), so ``W U`` and ``U' W U`` cost a fraction of the dense products.
 :func:`solve_lowrank` with ``method="barrier"``
     A primal barrier (interior-point) method that exploits the factored data: Newton
     steps on ``t c'y - sum_k log det F_k(y) - sum log y_i`` with the Hessian
@@ -47,10 +50,11 @@ Modules
 ``problem`` (the factored data: :class:`LMIBlock`, :class:`LMIProblem`, :class:`SDPResult`),
 ``conic`` (Clarabel), ``factored`` (evaluation helpers shared by the interior-point methods),
 ``primal_dual`` and ``barrier`` (the interior-point methods), ``farkas`` (candidate dual
-certificates of infeasibility), ``_threads`` (BLAS limits): none imports the certification
-modules. The paper-specific part, the LMIs of Thm 1/2/3 in this factored form and
-:class:`StructureSDP`, is certify's (``gym_nntrack.certify.backends.factored_lmi`` and
-``.structure``).
+certificates of infeasibility: the primal-dual method's ray, projected, then polished to the
+largest-margin dual point near it by one Clarabel solve, ``farkas.polish_dual``),
+``_threads`` (BLAS limits): none imports the certification modules. The paper-specific
+part, the LMIs of Thm 1/2/3 in this factored form and :class:`StructureSDP`, is certify's
+(``gym_nntrack.certify.backends.factored_lmi`` and ``.structure``).
 """
 
 from gym_nntrack.sdp._threads import BLAS_THREADS, blas_limited

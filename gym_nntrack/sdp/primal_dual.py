@@ -338,7 +338,11 @@ def solve_primal_dual(
     with its dual ``max -sum_k <F_k0, X_k>`` s.t. ``sum_k <F_ki, X_k> = c_i``, ``X_k >= 0``,
     from ``X = S = s0 I``, ``y = 0``. Each iteration forms the Schur complement
     ``M_ij = sum_k tr(W_k F_ki W_k F_kj)`` (``W_k`` the NT scaling, ``W S W = X``) from
-    ``U_k' W_k U_k`` with :func:`_pair_traces`, as the barrier method forms its Hessian, factors
+    ``U_k' W_k U_k`` with :func:`_pair_traces`, as the barrier method forms its Hessian
+    (``U_k' W_k U_k`` and ``X U_k`` by column groups when ``U_k`` is sparse,
+    :class:`~gym_nntrack.sdp.factored.SparseBasis`: measured on the captured first solves of
+    generated 2x64, 2x128 and 4x64 Thm 2 instances, with the other changes of that commit, 1.6-1.9x
+    less time at the same iteration counts, benchmarks/results_scaling.md), factors
     it once, and solves it for the predictor (affine) and the corrector (centring
     ``sigma = (mu_aff / mu)^3`` and the second-order term, :func:`_pd_corrector`); primal and
     dual steps go :data:`_PD_STEP` of the way to the cone boundary. The NT scaling comes from one
