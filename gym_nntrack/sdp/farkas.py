@@ -232,10 +232,12 @@ def polish_dual(problem: LMIProblem, duals: list[FloatArray]) -> tuple[list[Floa
     q[-1] = -1.0
     settings = clarabel.DefaultSettings()
     settings.verbose = False
-    A_all = sp.vstack(rows).tocsc()
-    sol = clarabel.DefaultSolver(
-        sp.csc_matrix((nz, nz)), q, A_all, np.concatenate(rhs), cones, settings
-    ).solve()
+    A_all, b_all = sp.vstack(rows).tocsc(), np.concatenate(rhs)
+    try:
+        solver = clarabel.DefaultSolver(sp.csc_matrix((nz, nz)), q, A_all, b_all, cones, settings)
+        sol = solver.solve()
+    except Exception:  # a failed polish leaves the projected ray (the check decides)
+        return None
     z = np.asarray(sol.x)
     if str(sol.status).split(".")[-1] != "Solved" or not z[-1] > 0:
         return None
