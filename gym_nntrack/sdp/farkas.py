@@ -238,6 +238,10 @@ def polish_dual(problem: LMIProblem, duals: list[FloatArray]) -> tuple[list[Floa
         sol = solver.solve()
     except Exception:  # a failed polish leaves the projected ray (the check decides)
         return None
+    except BaseException as exc:  # pyo3's PanicException (a Rust panic in Clarabel) included
+        if type(exc).__name__ != "PanicException":
+            raise
+        return None
     z = np.asarray(sol.x)
     if str(sol.status).split(".")[-1] != "Solved" or not z[-1] > 0:
         return None
