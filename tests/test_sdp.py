@@ -376,7 +376,8 @@ def test_sparse_basis_products_equal_the_dense_ones(widths: tuple[int, ...]) -> 
     from gym_nntrack.sdp.factored import SparseBasis
 
     block = _generated_thm2(0, widths, 0.1).blocks[0]
-    sb = SparseBasis.of(block.U)
+    assert SparseBasis.of(block.U) is None  # too small to pay off
+    sb = SparseBasis.of(block.U, min_saving=0)
     assert sb is not None and len(sb.groups) <= 2 * len(widths) + 4
     perm = sb.permuted(block)
     y = np.random.default_rng(0).standard_normal(int(block.var.max()) + 1)
@@ -388,7 +389,7 @@ def test_sparse_basis_products_equal_the_dense_ones(widths: tuple[int, ...]) -> 
     G = sb.gram(W)
     np.testing.assert_allclose(G, U.T @ W @ U, rtol=1e-12, atol=1e-12 * np.abs(G).max())
     assert np.array_equal(G, G.T)
-    assert SparseBasis.of(np.random.default_rng(2).standard_normal((8, 12))) is None
+    assert SparseBasis.of(np.random.default_rng(2).standard_normal((8, 12)), min_saving=0) is None
 
 
 def test_polished_farkas_dual_passes_the_check_where_the_projected_ray_fails(monkeypatch) -> None:

@@ -143,6 +143,13 @@ class _ColumnGroup:
     own_val: FloatArray
 
 
+#: multiply-adds :class:`SparseBasis` must save to be used: below this its Python loop and
+#: gathers cost more than they save (measured, best of 40 on the loaded machine: the 2x64 main
+#: LMI, 131 rows, 13.5 M multiply-adds dense: ``U' W U`` 1.33 ms grouped against 0.78 ms dense;
+#: 4x64, 259 rows: 3.1 ms against 22 ms; 2x256, 515 rows: 159 ms against 263 ms)
+MIN_SAVING = 2e7
+
+
 @dataclass(frozen=True)
 class SparseBasis:
     """A basis ``U`` (``m x r``) stored by column groups, for ``W U`` and ``U' W U`` at a cost
@@ -164,9 +171,9 @@ class SparseBasis:
     groups: tuple[_ColumnGroup, ...]
 
     @classmethod
-    def of(cls, U: FloatArray) -> SparseBasis | None:
-        """The grouped form of ``U``, or None when it would not save at least half the work
-        (or has more than 64 groups: the Python loop would cost more than it saves)."""
+    def of(cls, U: FloatArray, min_saving: float = MIN_SAVING) -> SparseBasis | None:
+        """The grouped form of ``U``, or None when ``W U`` and ``U' W U`` by groups would not save
+        ``min_saving`` multiply-adds and half the work (or there are more than 64 groups)."""
         m, r = U.shape
         nz = U != 0
         keys: dict[tuple[int, ...], list[tuple[int, int]]] = {}
@@ -174,8 +181,9 @@ class SparseBasis:
             rows = np.flatnonzero(nz[:, j])
             own = int(rows[-1]) if rows.size else -1
             keys.setdefault(tuple(rows[:-1].tolist()), []).append((j, own))
-        cost = sum((len(key) + 1) * len(members) for key, members in keys.items())
-        if 2 * cost > m * r or len(keys) > 64:
+        cost = sum((len(key) + 1) * len(members) for key, members in keys.items()) * (m + r)
+        dense = m * r * (m + r)
+        if 2 * cost > dense or dense - cost < min_saving or len(keys) > 64:
             return None
         groups, perm, start = [], [], 0
         for key, members in keys.items():
