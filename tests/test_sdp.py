@@ -324,11 +324,13 @@ def test_primal_dual_proves_infeasibility_of_generated_instances_quickly() -> No
         assert res.info["infeasibility_bound"] < 0
 
 
-@pytest.mark.parametrize(("seed", "d"), [(3, 0.05), (4, 0.05)])
+@pytest.mark.parametrize(("seed", "d"), [(1, 0.05), (4, 0.05)])
 def test_primal_dual_centres_once_the_gap_is_met(seed: int, d: float) -> None:
-    """Instances that ended ``numerical_error`` ("X is not positive definite") when the gap was
-    pushed past the tolerance while ``|c - A(X)|`` lagged: with pure centring (``sigma = 1``) from
-    there on they end ``optimal``, at Clarabel's objective."""
+    """Instances whose run meets the gap tolerance before ``|c - A(X)|`` does (seed 4 ended
+    ``numerical_error``, "X is not positive definite", when the gap was pushed further): with
+    pure centring (``sigma = 1``) from there on they end ``optimal``, at Clarabel's objective.
+    (Seed 3, the other original case, no longer meets the gap first since the rounding of the
+    session-6 kernels changed its path; seed 1 does.)"""
     pb = _generated_thm2(seed, (8, 8), d)
     res = solve_primal_dual(pb)
     assert res.status == "optimal", res.info.get("error")
