@@ -340,9 +340,9 @@ def solve_primal_dual(
     ``M_ij = sum_k tr(W_k F_ki W_k F_kj)`` (``W_k`` the NT scaling, ``W S W = X``) from
     ``U_k' W_k U_k`` with :func:`_pair_traces`, as the barrier method forms its Hessian
     (``U_k' W_k U_k`` and ``X U_k`` by column groups when ``U_k`` is sparse,
-    :class:`~gym_nntrack.sdp.factored.SparseBasis`: measured on the captured first solves of
-    generated 2x64, 2x128 and 4x64 Thm 2 instances, with the other changes of that commit, 1.6-1.9x
-    less time at the same iteration counts, benchmarks/results_scaling.md), factors
+    :class:`~gym_nntrack.sdp.factored.SparseBasis`, from 4x64 and 2x128 up; measured on the
+    shared machine, benchmarks/results_scaling.md session 6: 1.1-1.9x less time on captured 2x64
+    to 4x64 first solves at load 3-5, no difference measurable at load 9-10), factors
     it once, and solves it for the predictor (affine) and the corrector (centring
     ``sigma = (mu_aff / mu)^3`` and the second-order term, :func:`_pd_corrector`); primal and
     dual steps go :data:`_PD_STEP` of the way to the cone boundary. The NT scaling comes from one
