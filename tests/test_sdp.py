@@ -412,3 +412,24 @@ def test_polished_farkas_dual_passes_the_check_where_the_projected_ray_fails(mon
     assert ev["margins"]["farkas_C_P_max_eig"] < 0
     monkeypatch.setattr(farkas_module, "polish_dual", lambda *args: None)
     assert "does not bound multiplier" in farkas_evidence(s, sec, d, 1e-6)
+
+
+def test_polish_runs_only_when_the_projected_ray_fails_its_check(monkeypatch) -> None:
+    """The saturated network's Thm 1 infeasibility is proved by the projected ray itself: the
+    polish (one conic solve, seconds at 2x64 and above) is then not run at all."""
+    from _certify_nets import saturated_net
+
+    import gym_nntrack.sdp.farkas as farkas_module
+    from gym_nntrack import certify
+
+    calls: list[int] = []
+
+    def counted(*args):
+        calls.append(1)
+        return None
+
+    monkeypatch.setattr(farkas_module, "polish_dual", counted)
+    _, kxi = lqr_gains()
+    cert = certify(saturated_net(), theorem="global", k_xi=kxi)
+    assert cert.status == "infeasible" and "dual certificate verified" in cert.reason
+    assert calls == []

@@ -289,13 +289,20 @@ def farkas_evidence(
     found = farkas_dual_blocks(structure, sec.alpha, sec.beta, rows, d_s, float(eps), p_min)
     if found is None:
         return "the primal-dual method found no dual ray"
-    main, regions, run = found
-    X = _psd_part(main)
-    T = None if regions is None else np.stack([_psd_part(t) for t in regions])
-    try:
-        margins = farkas_check(structure, sec.alpha, sec.beta, d_s, float(eps), p_min, X, T)
-    except ValueError as exc:
-        return f"dual check failed: {exc}"
+    failure, evidence = "the primal-dual method proposed no dual point", None
+    for main, regions, run in found:  # the projected ray, then its polished point if it fails
+        X = _psd_part(main)
+        T = None if regions is None else np.stack([_psd_part(t) for t in regions])
+        try:
+            margins = farkas_check(structure, sec.alpha, sec.beta, d_s, float(eps), p_min, X, T)
+        except ValueError as exc:
+            failure = f"dual check failed: {exc}"
+            continue
+        evidence = X, T, margins, run
+        break
+    if evidence is None:
+        return failure
+    X, T, margins, run = evidence
     claim = f"no P >= {p_min / c:.3g} I, Lambda >= 0 with main LMI <= -{eps / c:.3g} I" + (
         "" if rows is None else " and E_P inside the boxes of d"
     )

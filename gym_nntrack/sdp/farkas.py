@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,13 +52,16 @@ def _clip_psd(x: FloatArray) -> FloatArray:
 
 def farkas_dual(
     problem: LMIProblem, max_iter: int = 100, proof_radius: float = 1e10, delta: float = 1e-11
-) -> tuple[list[FloatArray], dict[str, Any]] | None:
-    """A candidate Farkas certificate of infeasibility of ``problem``'s constraints.
+) -> Iterator[tuple[list[FloatArray], dict[str, Any]]] | None:
+    """Candidate Farkas certificates of infeasibility of ``problem``'s constraints.
 
     Runs :func:`solve_primal_dual` on the feasibility problem (objective dropped, no multiplier
-    penalty); when it detects infeasibility, returns the normalised dual iterate per block
-    (interior, so strictly positive definite) and the run's info, else ``None``. A candidate
-    only: the caller checks it independently (:func:`gym_nntrack.certify.lmi.farkas_check`).
+    penalty); when it detects infeasibility, returns an iterator of candidates, each the dual
+    point per block and the run's info: first the dual iterate projected onto the ray's
+    equations, then, computed only if the caller asks for it (the first failed its check), the
+    polished point of :func:`polish_dual` (one conic solve). ``None`` when no ray was found.
+    Candidates only: the caller checks each independently
+    (:func:`gym_nntrack.certify.lmi.farkas_check`).
     """
     feas = dataclasses.replace(problem, c=np.zeros_like(problem.c))
     res = solve_primal_dual(
@@ -79,10 +83,17 @@ def farkas_dual(
     duals, _ = _dual_blocks(D, _project_ray(D, Xs, target))
     info = {k: v for k, v in res.info.items() if isinstance(v, (int, float, str, bool))}
     info.update(iterations=res.iterations, solve_time_s=res.solve_time)
+    return _candidates(problem, duals, info)
+
+
+def _candidates(
+    problem: LMIProblem, duals: list[FloatArray], info: dict[str, Any]
+) -> Iterator[tuple[list[FloatArray], dict[str, Any]]]:
+    """The projected ray, then (only when the caller asks for another) its polished point."""
+    yield duals, info
     polished = polish_dual(problem, duals)
     if polished is not None:
-        duals, info["polish_margin"] = polished
-    return duals, info
+        yield polished[0], {**info, "polish_margin": polished[1]}
 
 
 #: blocks up to this size keep a full PSD dual in :func:`polish_dual`; in larger ones (the main

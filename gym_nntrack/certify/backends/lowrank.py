@@ -10,7 +10,7 @@ primal-dual method's Farkas ray, which :func:`gym_nntrack.certify.lmi.farkas_che
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -42,13 +42,14 @@ def farkas_dual_blocks(
     d: FloatArray | None,
     eps: float,
     p_min: float,
-) -> tuple[FloatArray, list[FloatArray] | None, dict[str, Any]] | None:
+) -> Iterator[tuple[FloatArray, list[FloatArray] | None, dict[str, Any]]] | None:
     """-- the call into :mod:`gym_nntrack.sdp` (infeasibility) --
 
-    A candidate dual (Farkas) point of the feasibility problem ``P >= p_min I``, ``Lambda >= 0``,
-    main LMI ``<= -eps I`` (and the region blocks of ``rows``, ``d``): the main block, the region
-    blocks (None for Thm 1) and the run's info; None when the primal-dual method finds no ray.
-    A candidate only (:func:`gym_nntrack.certify.verify.farkas_evidence` checks it).
+    Candidate dual (Farkas) points of the feasibility problem ``P >= p_min I``, ``Lambda >= 0``,
+    main LMI ``<= -eps I`` (and the region blocks of ``rows``, ``d``), in the order of
+    :func:`gym_nntrack.sdp.farkas_dual` (each computed when asked for): the main block, the
+    region blocks (None for Thm 1) and the run's info; None when the primal-dual method finds no
+    ray. Candidates only (:func:`gym_nntrack.certify.verify.farkas_evidence` checks each).
     """
     from gym_nntrack.certify.backends.factored_lmi import _factored_problem
     from gym_nntrack.sdp import farkas_dual
@@ -57,9 +58,11 @@ def farkas_dual_blocks(
     found = farkas_dual(pb)
     if found is None:
         return None
-    duals, run = found
-    regions = None if rows is None else [np.asarray(duals[k]) for k in pb.meta["region_blocks"]]
-    return np.asarray(duals[0]), regions, run
+    blocks = pb.meta.get("region_blocks", [])
+    return (
+        (np.asarray(duals[0]), None if rows is None else [np.asarray(duals[k]) for k in blocks], run)
+        for duals, run in found
+    )
 
 
 BACKEND = Backend("lowrank", "lowrank", build, lowrank_options, recentres=False)
