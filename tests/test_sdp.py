@@ -324,11 +324,13 @@ def test_primal_dual_proves_infeasibility_of_generated_instances_quickly() -> No
         assert res.info["infeasibility_bound"] < 0
 
 
-@pytest.mark.parametrize(("seed", "d"), [(3, 0.05), (4, 0.05)])
+@pytest.mark.parametrize(("seed", "d"), [(1, 0.05), (4, 0.05)])
 def test_primal_dual_centres_once_the_gap_is_met(seed: int, d: float) -> None:
-    """Instances that ended ``numerical_error`` ("X is not positive definite") when the gap was
-    pushed past the tolerance while ``|c - A(X)|`` lagged: with pure centring (``sigma = 1``) from
-    there on they end ``optimal``, at Clarabel's objective."""
+    """Instances whose run meets the gap tolerance before ``|c - A(X)|`` does (seed 4 ended
+    ``numerical_error``, "X is not positive definite", when the gap was pushed further): with
+    pure centring (``sigma = 1``) from there on they end ``optimal``, at Clarabel's objective.
+    (Seed 3, the other original case, no longer meets the gap first since the rounding of the
+    session-6 kernels changed its path; seed 1 does.)"""
     pb = _generated_thm2(seed, (8, 8), d)
     res = solve_primal_dual(pb)
     assert res.status == "optimal", res.info.get("error")
@@ -366,3 +368,68 @@ def test_progress_gives_up_only_without_progress() -> None:
     flags = [flat.stalled(1.0) for _ in range(_STALL_WINDOW + 1)]
     assert not any(flags[:_STALL_WINDOW]) and flags[_STALL_WINDOW]
     assert flat.give_up(1.0, {}) == f"no progress in {_STALL_WINDOW} iterations"
+
+
+@pytest.mark.parametrize("widths", [(6, 6), (5, 4, 3)])
+def test_sparse_basis_products_equal_the_dense_ones(widths: tuple[int, ...]) -> None:
+    """The grouped basis of the main LMI (columns by their support without its last row): ``W U``
+    and ``U' W U`` equal the dense products to rounding, the permuted block is the same block
+    (same coefficient matrices), and a dense basis is not grouped."""
+    from gym_nntrack.sdp.factored import SparseBasis
+
+    block = _generated_thm2(0, widths, 0.1).blocks[0]
+    assert SparseBasis.of(block.U) is None  # too small to pay off
+    sb = SparseBasis.of(block.U, min_saving=0)
+    assert sb is not None and len(sb.groups) <= 2 * len(widths) + 4
+    perm = sb.permuted(block)
+    y = np.random.default_rng(0).standard_normal(int(block.var.max()) + 1)
+    np.testing.assert_allclose(perm.value(y), block.value(y), rtol=1e-13, atol=1e-13)
+    A = np.random.default_rng(1).standard_normal((block.size, block.size))
+    W = A @ A.T
+    U = perm.U
+    np.testing.assert_allclose(sb.times(W), W @ U, rtol=1e-12, atol=1e-12 * np.abs(W @ U).max())
+    G = sb.gram(W)
+    np.testing.assert_allclose(G, U.T @ W @ U, rtol=1e-12, atol=1e-12 * np.abs(G).max())
+    assert np.array_equal(G, G.T)
+    assert SparseBasis.of(np.random.default_rng(2).standard_normal((8, 12)), min_saving=0) is None
+
+
+def test_polished_farkas_dual_passes_the_check_where_the_projected_ray_fails(monkeypatch) -> None:
+    """Random tanh 8x8 seed 5 at d = 0.3: the primal-dual method's ray, projected onto
+    ``A(X) = target``, leaves a multiplier coefficient at +1e-12 (the check rejects it); the polished
+    dual (:func:`gym_nntrack.sdp.farkas.polish_dual`, largest margin near the ray) passes
+    :func:`gym_nntrack.certify.lmi.farkas_check`, with its margins negative."""
+    import gym_nntrack.sdp.farkas as farkas_module
+    from gym_nntrack.certify.verify import farkas_evidence
+
+    net, loop = random_tanh_net(5, (8, 8))
+    sec = chord_sectors(net, loop.steady_state(np.zeros(1), net).v, 0.3)
+    s = lmi_structure(net, loop, "local")
+    d = np.full(s.n1, 0.3)
+    ev = farkas_evidence(s, sec, d, 1e-6)
+    assert isinstance(ev, dict), ev
+    assert ev["margins"]["farkas_value"] < 0 and ev["margins"]["farkas_lambda_max"] < 0
+    assert ev["margins"]["farkas_C_P_max_eig"] < 0
+    monkeypatch.setattr(farkas_module, "polish_dual", lambda *args: None)
+    assert "does not bound multiplier" in farkas_evidence(s, sec, d, 1e-6)
+
+
+def test_polish_runs_only_when_the_projected_ray_fails_its_check(monkeypatch) -> None:
+    """The saturated network's Thm 1 infeasibility is proved by the projected ray itself: the
+    polish (one conic solve, seconds at 2x64 and above) is then not run at all."""
+    from _certify_nets import saturated_net
+
+    import gym_nntrack.sdp.farkas as farkas_module
+    from gym_nntrack import certify
+
+    calls: list[int] = []
+
+    def counted(*args):
+        calls.append(1)
+        return None
+
+    monkeypatch.setattr(farkas_module, "polish_dual", counted)
+    _, kxi = lqr_gains()
+    cert = certify(saturated_net(), theorem="global", k_xi=kxi)
+    assert cert.status == "infeasible" and "dual certificate verified" in cert.reason
+    assert calls == []
