@@ -100,3 +100,12 @@ def dense_closest(cert, xt: np.ndarray, request: float, n: int = 100_001) -> tup
     g = np.linspace(lo[0], hi[0], n)
     adm = g[cert.level(np.broadcast_to(xt, (n, xt.size)), g[:, None]) <= 1.0]
     return float(adm[np.argmin(np.abs(adm - request))]), float(g[1] - g[0])
+
+
+def closeness(gov) -> float:
+    """How far an answer may lie from the exact projection's: ``256 eps s`` (the exact probes'
+    rule plus the rounding of the certificate's level) plus, when the per-step bound is on, its
+    documented resolution ``delta_max`` (``ProjectionConfig.resolution`` of the range width)."""
+    tol = 256 * np.finfo(float).eps * gov.table.scale
+    step = gov.step
+    return tol + (step.delta_max if step is not None and step.bound is not None else 0.0)

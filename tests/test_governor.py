@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 from _governor_helpers import (
+    closeness,
     coupled_pendulums_certificate,
     pendulum_certificate,
     pendulum_network,
@@ -119,14 +120,15 @@ def test_governor_pickles(cert, gov):
 
 
 def test_projection_is_tight_to_a_few_ulps(cert, gov):
-    """Projected answers (request r = 0) are admissible and within a few ulps of the boundary.
+    """Projected answers (request r = 0) are admissible and within ``closeness`` of the boundary.
 
     (4 eps from the root search, plus a few ulps inwards when the certificate's rounding of the
-    level differs from the governor's at the boundary: 256 eps of the range's scale in all.)
+    level differs from the governor's at the boundary: 256 eps of the range's scale; plus the
+    bound's resolution when the per-step bound decides, see tests/test_governor_bound.py.)
     """
     rng = np.random.default_rng(5)
     lo, hi = cert.reference_range
-    tol = 256 * np.finfo(float).eps * max(abs(lo[0]), abs(hi[0]))
+    tol = closeness(gov)
     checked = 0
     for _ in range(300):
         xt, r0 = state_in_set(cert, rng, shrink=0.999)
@@ -335,7 +337,8 @@ def test_requests_and_previous_references_at_the_rounding_boundary(cert, gov):
         far = gov(xt, np.array([hi[0] + 1.0]), previous=r)  # nothing closer admissible than r itself
         assert far.certified and cert.level(xt, far.applied) <= 1.0
         rows = gov.batch(np.stack([xt] * 3), np.full((3, 1), hi[0] + 1.0), np.stack([r] * 3))
-        assert rows.certified.all() and np.all(rows.applied == far.applied)  # single == batch
+        # single == batch, to the per-step bound's resolution (the batch rows take the exact probes)
+        assert rows.certified.all() and np.all(np.abs(rows.applied - far.applied) <= closeness(gov))
         assert np.all(cert.level(np.stack([xt] * 3), rows.applied) <= 1.0)
 
 

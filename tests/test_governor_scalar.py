@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _governor_helpers import dense_closest, state_in_set, table_certificate
+from _governor_helpers import closeness, dense_closest, state_in_set, table_certificate
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -59,7 +59,7 @@ def test_fast_and_general_paths_are_sound_and_agree(cert, gov, seed, request):
     c, found, level = gov.table.project(xt[None], r, np.array([lev]))
     assert found[0]
     assert cert.level(xt, c) <= 1.0 and level[0] <= gov.accepted_level
-    tol = 256 * EPS * gov.table.scale
+    tol = closeness(gov)
     if fast is not None:
         assert cert.level(xt, np.array([fast[0]])) <= 1.0 and fast[1] <= gov.accepted_level
         assert abs(abs(fast[0] - request) - abs(c[0] - request)) <= tol
@@ -94,7 +94,7 @@ def test_fast_path_handles_the_paper_scenario(cert, gov):
             res = gov(xt, -1.0, prev)
             assert res.certified and cert.level(xt, res.applied) <= 1.0
             # tight: a few ulps towards the request the level exceeds the accepted level (1 - h)
-            beyond = res.applied - 256 * EPS * gov.table.scale
+            beyond = res.applied - closeness(gov)
             edge = res.applied[0] == cert.reference_range[0][0]
             assert edge or cert.level(xt, beyond) > gov.accepted_level - 64 * EPS
             prev = res.applied
@@ -121,7 +121,7 @@ def test_batched_fast_path_is_sound_and_matches_the_general_path(cert, gov, seed
     xt, r, lev = xt[out], r[out], lev[out]
     c, found, level = project_batch(gov.table.fine, xt, r)
     g, g_found, _ = gov.table.project(xt, r, lev)
-    tol = 256 * EPS * gov.table.scale
+    tol = closeness(gov)
     for i in np.flatnonzero(found):
         assert cert.level(xt[i], np.array([c[i]])) <= 1.0 and level[i] <= gov.accepted_level
         assert g_found[i] and abs(abs(c[i] - r[i]) - abs(g[i] - r[i])) <= tol
@@ -168,7 +168,7 @@ def test_matches_the_old_implementation(cert, gov, old_governor, seed, request):
     new_res, old_res = gov(xt, request), old(xt, request)
     assert new_res.certified and cert.level(xt, new_res.applied) <= 1.0
     if old_res.certified:
-        tol = 256 * EPS * gov.table.scale
+        tol = closeness(gov)
         assert abs(new_res.applied[0] - request) <= abs(old_res.applied[0] - request) + tol
         assert abs(new_res.applied[0] - old_res.applied[0]) <= tol
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _governor_helpers import dense_closest, pendulum_certificate, state_in_set, table_certificate
+from _governor_helpers import closeness, dense_closest, pendulum_certificate, state_in_set, table_certificate
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -52,7 +52,7 @@ def test_lane_is_sound_and_as_close_as_the_general_path(cert, gov, seed, request
     assert level <= gov.accepted_level
     assert cert.level(xt, np.array([r_hat])) <= 1.0
     assert cert.level(xt[None], np.array([[r_hat]]))[0] <= 1.0
-    tol = 256 * EPS * gov.table.scale
+    tol = closeness(gov)
     assert abs(abs(r_hat - request) - abs(c[0] - request)) <= tol
 
 
@@ -80,7 +80,7 @@ def test_lane_settles_the_paper_scenario_and_agrees_with_the_previous_fast_path(
     loop, net = cert.loop, cert.network
     n_x = loop.n_x
     xt, prev = state(cert, seed), None
-    tol = 256 * EPS * gov.table.scale
+    tol = closeness(gov)
     for _ in range(80):
         lev = float(cert.level(xt, np.array([-1.0])))
         got = lane(gov, xt, -1.0)
@@ -169,7 +169,7 @@ def test_batched_lane_is_sound_and_matches_the_other_paths(cert, gov, seed):
     c, found, level = gov.step.project_rows(xt, r)
     b, b_found, _ = project_batch(gov.table.fine, xt, r)
     g, g_found, _ = gov.table.project(xt, r, lev)
-    tol = 256 * EPS * gov.table.scale
+    tol = closeness(gov)
     for i in np.flatnonzero(found):
         assert level[i] <= gov.accepted_level
         assert cert.level(xt[i], np.array([c[i]])) <= 1.0

@@ -7,7 +7,7 @@ import pickle
 import gymnasium as gym
 import numpy as np
 import pytest
-from _governor_helpers import pendulum_certificate, pendulum_network
+from _governor_helpers import closeness, pendulum_certificate, pendulum_network
 
 import gym_nntrack
 from gym_nntrack.envs import LinearTrackingEnv, LinearTrackingVectorEnv
@@ -254,8 +254,8 @@ def test_vector_set_requested_reference_is_projected(cert, request_):
     gov = ReferenceGovernor(cert)
     base = venv.unwrapped
     for i in range(n):
-        single = gov(base.xt[i], np.array([request_]))
-        assert base.reference_applied[i, 0] == single.applied[0]
+        single = gov(base.xt[i], np.array([request_]))  # the bound's answer: within its resolution
+        assert abs(base.reference_applied[i, 0] - single.applied[0]) <= closeness(gov)
     assert np.all(base.reference_requested == request_)
     assert np.all(_levels(cert, venv) <= 1.0)
     obs = venv.set_requested_reference(np.array([[request_], [0.05]]), indices=[1, 3])  # per env

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.governor.batch import project_batch
+from gym_nntrack.governor.bound import ProjectionConfig
 from gym_nntrack.governor.level import LevelFunction
 from gym_nntrack.governor.scalar import ScalarTable
 from gym_nntrack.governor.step import StepProjector
@@ -101,6 +102,10 @@ class ReferenceGovernor:
     max_refine : int
         Refinement rounds of cells the table's bound cannot clear (see
         :class:`~gym_nntrack.governor.scalar.ScalarTable`).
+    projection : ProjectionConfig, optional
+        How an intervening step proves its answer: the rigorous bound of
+        :mod:`~gym_nntrack.governor.bound` first (default), or ``ProjectionConfig(exact=True)``
+        for the exact probes only.
 
     Raises
     ------
@@ -135,7 +140,13 @@ class ReferenceGovernor:
     is none); nothing is guaranteed and nothing pretends otherwise.
     """
 
-    def __init__(self, certificate: Any, grid: int = 129, max_refine: int = 3) -> None:
+    def __init__(
+        self,
+        certificate: Any,
+        grid: int = 129,
+        max_refine: int = 3,
+        projection: ProjectionConfig | None = None,
+    ) -> None:
         if not bool(getattr(certificate, "certified", False)):
             raise ValueError(
                 f"the certificate is not certified (status {getattr(certificate, 'status', '?')!r}); "
@@ -191,7 +202,7 @@ class ReferenceGovernor:
         if theorem == "reference-set" and self.n_r == 1:
             self.table = ScalarTable(self, self.grid, self.max_refine)
             #: the lean per-step projection of one state on the fine grid
-            self.step = StepProjector(self.table.fine)
+            self.step = StepProjector(self.table.fine, projection)
 
     @property
     def unresolved_cells(self) -> int:

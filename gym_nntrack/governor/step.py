@@ -41,6 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _newton, _piece_test, _select
+from gym_nntrack.governor.bound import LevelBound, ProjectionConfig
 from gym_nntrack.governor.hermite import _OFFSETS
 
 __all__ = ["StepProjector"]
@@ -56,10 +57,23 @@ class StepProjector:
     ----------
     fine : FineTable
         The fine Hermite table (grid, tabulated level coefficients, cell bounds).
+    config : ProjectionConfig, optional
+        Exact probes only, or the rigorous bound of :mod:`~gym_nntrack.governor.bound` first
+        (the default).
     """
 
-    def __init__(self, fine: Any) -> None:
+    def __init__(self, fine: Any, config: ProjectionConfig | None = None) -> None:
         tab = fine.table
+        self.config = ProjectionConfig() if config is None else config
+        #: the rigorous enclosure of the level near a crossing (None: exact probes only)
+        self.bound: LevelBound | None = None
+        if not self.config.exact:
+            bound = LevelBound(tab.fn, fine.phi)
+            self.bound = bound if bound.ok else None
+        #: largest accepted distance between the bound path's answer and the boundary
+        self.delta_max = float(self.config.resolution) * float(fine.phi[-1] - fine.phi[0])
+        #: steps the bound decided / left to the exact probes (cumulative)
+        self.bound_steps = self.exact_steps = 0
         self.fine, self.fn = fine, tab.fn
         self.P = tab.P
         self.phi = fine.phi
@@ -129,21 +143,21 @@ class StepProjector:
             return None
         d_l = r - phi[il] if il >= 0 else np.inf
         d_r = phi[ir] - r if ir < K else np.inf
-        roots: list[tuple[float, int]] = []
+        roots: list[tuple[float, int, int, float]] = []  # (root, direction, fine cell, slope)
         if il >= 0 and r - (phi[il + 1] if il + 1 <= j - 1 else r) < d_r:  # the left side can win
             if il + 1 < j and not self._cleared(L, xPx, il + 1, j, il):
                 return None
-            rho = self._root(xt, il, 1, r)
-            if rho is None:
+            got = self._root(xt, il, 1, r)
+            if got is None:
                 return None
-            roots.append((rho, 1))
+            roots.append((got[0], 1, il, got[1]))
         if ir < K and (phi[ir - 1] if ir - 1 >= j else r) - r < d_l:
             if j - 1 < ir - 1 and not self._cleared(L, xPx, j - 1, ir - 1, ir - 1):
                 return None
-            rho = self._root(xt, ir - 1, -1, r)
-            if rho is None:
+            got = self._root(xt, ir - 1, -1, r)
+            if got is None:
                 return None
-            roots.append((rho, -1))
+            roots.append((got[0], -1, ir - 1, got[1]))
         if not roots:
             return None
         if len(roots) == 1:
@@ -176,11 +190,12 @@ class StepProjector:
     # ---------------------------------------------------------------- root
     def _solve(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
         """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end."""
-        rho_m = self._root(xt, i, direction, r)
-        return None if rho_m is None else self._probe(xt, rho_m, direction)
+        got = self._root(xt, i, direction, r)
+        return None if got is None else self._probe(xt, got[0], direction, i, got[1])
 
-    def _root(self, xt: FloatArray, i: int, direction: int, r: float) -> float | None:
-        """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton).
+    def _root(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
+        """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton)
+        and the model's slope ``dp/drho`` there.
 
         ``p(t) = d' P d - 2 sum_k t^k d' P a_k + sum_k c_k t^k`` with ``d = xt - xt*_i`` (the
         tabulated coefficients ``c_k`` of :class:`FineTable`); ``direction`` +1: the admissible
@@ -207,6 +222,7 @@ class StepProjector:
         h = b_i - a_i
         tol = 0.25 * _EPS * self.scale / h  # a quarter ulp of rho on the reference's scale
         t = ta + (tb - ta) * fa / (fa - fb)
+        dv = 0.0
         for _ in range(30):
             v = ((((((c6 * t + c5) * t + c4) * t + c3) * t + c2) * t + c1) * t) + c0
             if v == 0.0:
@@ -226,7 +242,7 @@ class StepProjector:
             t = tn
             if done:
                 break
-        return a_i + t * h
+        return a_i + t * h, dv / h
 
     # ----------------------------------------------------------------- rows
     def project_rows(self, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
@@ -356,8 +372,17 @@ class StepProjector:
             fail[br[rest[~done_w]]] = True
 
     # --------------------------------------------------------------- check
-    def _probe(self, xt: FloatArray, rho_m: float, direction: int) -> tuple[float, float] | None:
-        """One call of the level function on ``rho_m -+ k u``: the admissible probe next to the boundary."""
+    def _probe(
+        self, xt: FloatArray, rho_m: float, direction: int, i: int = -1, slope: float = 0.0
+    ) -> tuple[float, float] | None:
+        """The answer next to the model root ``rho_m`` of fine cell ``i``: the bound when it
+        decides (:meth:`_decide`), else one call of the level function on ``rho_m -+ k u``."""
+        if self.bound is not None and i >= 0:
+            got = self._decide(xt, rho_m, direction, i, slope)
+            if got is not None:
+                self.bound_steps += 1
+                return got
+        self.exact_steps += 1
         off = self._up if direction > 0 else self._down  # increasing towards r
         probes = rho_m + off
         if not (self.lo <= rho_m - self._span and rho_m + self._span <= self.hi):
@@ -365,11 +390,48 @@ class StepProjector:
         lev = self.fn.level(xt[None], probes).tolist()  # the certificate's level function
         return self._select(probes[:, 0].tolist(), lev)
 
-    def _probe_two(
-        self, xt: FloatArray, r: float, roots: list[tuple[float, int]]
+    def _decide(
+        self, xt: FloatArray, rho_m: float, direction: int, i: int, slope: float
     ) -> tuple[float, float] | None:
-        """:meth:`_probe` of two brackets in one call of the level function; the closer answer."""
-        (ra, da), (rb, db) = roots
+        """``(r_a, U(r_a))`` proven by :class:`LevelBound` (module notes of ``bound``, step 5).
+
+        ``r_a = rho_m - direction d``, ``r_b = rho_m + direction d`` with ``d`` from the bound's
+        width and the model's slope: ``U(r_a) <= target`` (admissible by the certificate's
+        ``level()``) and ``Lo(r_b) > target`` (not admissible), ``|r_b - r_a| <= delta_max``.
+        None when the bound does not decide (then the exact probes run).
+        """
+        bound = self.bound
+        assert bound is not None
+        s = abs(slope)
+        if not s > 0.0:
+            return None
+        z0 = bound.offset(xt.tolist())
+        target = self.target
+        d = 4.0 * bound.mu / s + self.gap
+        while 2.0 * d <= self.delta_max:
+            r_a, r_b = rho_m - direction * d, rho_m + direction * d
+            lo_a, up_a = bound.enclose(z0, r_a, i)
+            if up_a <= target:
+                lo_b, up_b = bound.enclose(z0, r_b, i)
+                if lo_b > target and up_b <= 2.0:
+                    return r_a, up_a
+            elif lo_a > target:  # the root lies farther inwards than the model says
+                return None
+            d *= 16.0
+        return None
+
+    def _probe_two(
+        self, xt: FloatArray, r: float, roots: list[tuple[float, int, int, float]]
+    ) -> tuple[float, float] | None:
+        """:meth:`_probe` of two brackets (one call of the level function when the bound does
+        not decide both); the closer answer."""
+        if self.bound is not None:
+            got = [self._decide(xt, rho, d, i, sl) for rho, d, i, sl in roots]
+            if got[0] is not None and got[1] is not None:
+                self.bound_steps += 1
+                return min(got, key=lambda g: abs(g[0] - r))  # type: ignore[union-attr]
+        self.exact_steps += 1
+        (ra, da, _, _), (rb, db, _, _) = roots
         probes = np.concatenate(
             [ra + (self._up if da > 0 else self._down), rb + (self._up if db > 0 else self._down)]
         )
@@ -378,11 +440,11 @@ class StepProjector:
         n = _OFFSETS.size
         best: tuple[float, float] | None = None
         for part in (0, 1):
-            got = self._select(probes[part * n : (part + 1) * n, 0].tolist(), lev[part * n : (part + 1) * n])
-            if got is None:
+            got1 = self._select(probes[part * n : (part + 1) * n, 0].tolist(), lev[part * n : (part + 1) * n])
+            if got1 is None:
                 return None
-            if best is None or abs(got[0] - r) < abs(best[0] - r):
-                best = got
+            if best is None or abs(got1[0] - r) < abs(best[0] - r):
+                best = got1
         return best
 
     def _select(self, probes: list[float], lev: list[float]) -> tuple[float, float] | None:
@@ -399,6 +461,14 @@ class StepProjector:
         return a, lev[k]
 
     def _point(self, xt: FloatArray, rho: float) -> tuple[float, float] | None:
-        """An end of the range admissible on the table: checked by the level function."""
+        """An end of the range admissible on the table: proven by the bound (a tabulated node:
+        no interpolation error) or checked by the level function."""
+        if self.bound is not None:
+            i = 0 if rho == self.lo else self.K - 2
+            up = self.bound.enclose(self.bound.offset(xt.tolist()), rho, i)[1]
+            if up <= self.target:
+                self.bound_steps += 1
+                return rho, up
+        self.exact_steps += 1
         lev = float(self.fn.level(xt[None], np.array([[rho]]))[0])
         return (rho, lev) if lev <= self.target else None
