@@ -1,6 +1,6 @@
 """The certified level of eq. (RG) on the one steady state ``xt*(r)``: one evaluator for all.
 
-:class:`LevelFunction` extends :class:`gym_nntrack.model.loop.SteadyStateMap` (the single
+:class:`LevelFunction` extends :class:`gym_nntrack.model.steady_state.SteadyStateMap` (the single
 evaluation of ``xt*(r)`` of a network controller, which :meth:`TrackingLoop.xt_star` runs too)
 with
 
@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gym_nntrack.model.loop import SteadyStateMap
+from gym_nntrack.model.steady_state import SteadyStateMap
 
 __all__ = ["LevelFunction"]
 

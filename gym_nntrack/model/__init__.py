@@ -6,7 +6,9 @@
 - :mod:`~gym_nntrack.model.network`: the feed-forward network ``kappa`` and its ``.npz`` format
   (:class:`Network`);
 - :mod:`~gym_nntrack.model.loop`: the tracking loop with the integrator, its steady state
-  ``xt*(r)`` and ``v*(r)`` (:class:`TrackingLoop`, :func:`integral_lqr`).
+  ``xt*(r)`` and ``v*(r)`` (:class:`TrackingLoop`, :func:`integral_lqr`);
+- :mod:`~gym_nntrack.model.steady_state`: the one evaluation of ``xt*(r)`` of a network
+  controller (:class:`~gym_nntrack.model.steady_state.SteadyStateMap`).
 """
 
 from gym_nntrack.model.activations import Activation, get_activation
