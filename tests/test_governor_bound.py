@@ -153,3 +153,20 @@ def test_undecided_steps_take_the_exact_probes(cert, exact):
         a, b = tight(xt, -1.0), exact(xt, -1.0)
         assert a.applied[0] == b.applied[0] and a.level == b.level
     assert tight.step.bound_steps == 0 and tight.step.exact_steps > 0
+
+
+def test_batched_rows_use_the_bound_and_agree_with_the_exact_path(cert, gov, exact):
+    """governor.batch (the vector governor's path): 40 states asking for r = -1 and r = +1, the
+    brackets mostly decided by the vectorised bound, every row certified by the certificate's
+    level and within ``closeness`` of the exact path's rows and of the single-state answers."""
+    rng = np.random.default_rng(9)
+    xt = np.stack([state_in_set(cert, rng)[0] for _ in range(40)])
+    r = np.where(np.arange(40) % 2 == 0, -1.0, 1.0)[:, None]
+    before = gov.step.bound_rows
+    a, b = gov.batch(xt, r), exact.batch(xt, r)
+    assert a.certified.all() and b.certified.all()
+    assert np.all(cert.level(xt, a.applied) <= 1.0) and np.all(a.level <= gov.accepted_level)
+    assert np.all(np.abs(a.applied - b.applied) <= closeness(gov))
+    single = np.array([gov(xt[k], r[k]).applied[0] for k in range(40)])
+    assert np.all(np.abs(a.applied[:, 0] - single) <= closeness(gov))
+    assert gov.step.bound_rows - before >= 20

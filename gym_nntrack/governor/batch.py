@@ -314,15 +314,28 @@ def _select(
     tight = np.abs(b - a) <= 4 * _EPS * np.maximum(np.maximum(np.abs(a), np.abs(b)), scale)
     ok = (k >= 0) & (k < n - 1) & tight
     j = np.flatnonzero(ok)
-    if j.size:  # per row the closest settled bracket, if closer than what the row has
-        rr, aa, ff = rows[j], a[j], f[j, kk[j]] + target
-        dd = np.abs(aa - r[rr])
-        order = np.lexsort((dd, rr))
-        rr, aa, ff, dd = rr[order], aa[order], ff[order], dd[order]
-        first = np.ones(rr.size, bool)
-        first[1:] = rr[1:] != rr[:-1]
-        rr, aa, ff, dd = rr[first], aa[first], ff[first], dd[first]
-        better = ~found[rr] | (dd < np.abs(out[rr] - r[rr]))
-        rr, aa, ff = rr[better], aa[better], ff[better]
-        out[rr], level[rr], found[rr] = aa, ff, True
+    if j.size:
+        _keep_closest(rows[j], a[j], f[j, kk[j]] + target, r, out, level, found)
     return ok
+
+
+def _keep_closest(
+    rr: NDArray[np.int64],
+    aa: FloatArray,
+    ff: FloatArray,
+    r: FloatArray,
+    out: FloatArray,
+    level: FloatArray,
+    found: NDArray[np.bool_],
+) -> None:
+    """Settled brackets ``(row rr, answer aa, level ff)``: per row the closest to ``r`` is kept
+    when it is closer than what the row already has."""
+    dd = np.abs(aa - r[rr])
+    order = np.lexsort((dd, rr))
+    rr, aa, ff, dd = rr[order], aa[order], ff[order], dd[order]
+    first = np.ones(rr.size, bool)
+    first[1:] = rr[1:] != rr[:-1]
+    rr, aa, ff, dd = rr[first], aa[first], ff[first], dd[first]
+    better = ~found[rr] | (dd < np.abs(out[rr] - r[rr]))
+    rr, aa, ff = rr[better], aa[better], ff[better]
+    out[rr], level[rr], found[rr] = aa, ff, True

@@ -258,12 +258,14 @@ class LevelBound:
         mz = np.sqrt(4.0 * np.abs(np.diag(M))) * (1.0 + 1e-6)  # |(M z)_i| on V <= 4
         n_xt = fn.n_xt
         star_max = np.abs(self.fn._xt_star2(np.array([[lo], [hi]]))).max(axis=0)
-        star_max = np.maximum(star_max, np.abs(fn._S0T[0]) * max(abs(lo), abs(hi))
-                              + np.abs(fn._TWT).T @ self.w_max + np.abs(fn._Tb))
+        star_max = np.maximum(
+            star_max,
+            np.abs(fn._S0T[0]) * max(abs(lo), abs(hi)) + np.abs(fn._TWT).T @ self.w_max + np.abs(fn._Tb),
+        )
         xt_max = star_max + sig[:n_xt]
         aB = np.abs(fn._B)  # (m, N)
         x_pad = np.concatenate([xt_max, np.zeros(N - n_xt)])
-        base = (np.abs(fn._A[0]) * max(abs(lo), abs(hi)) + self.w_max @ aB + np.abs(fn._c) + x_pad)
+        base = np.abs(fn._A[0]) * max(abs(lo), abs(hi)) + self.w_max @ aB + np.abs(fn._c) + x_pad
         dz = aB.T @ self.dw + _gamma(self.m + 4) * base
         aM = np.abs(M)
         zf = sig + dz
@@ -308,6 +310,12 @@ class LevelBound:
         self._absH = self.absH.tolist()
         self._gpad = self.g_pad.tolist()
         self.n_xt = fn.n_xt
+        # the same data as arrays, for :meth:`enclose_rows`
+        self._inv_den_a = 1.0 / den
+        self._s0_a = np.asarray(self._s0)
+        self._s1_a = np.asarray(self._s1)
+        self._M4_a = np.asarray(self._M4)
+        self._lam_err_a = np.asarray(self._lam_err)
 
     # --------------------------------------------------------------- runtime
     def offset(self, x: list[float]) -> list[float]:
@@ -363,3 +371,38 @@ class LevelBound:
         V = sum(map(mul, z, Mz))
         mu = self.mu
         return V - gE - mu, V + gE + EHE + mu
+
+    def enclose_rows(
+        self, xt: FloatArray, r: FloatArray, i: NDArray[np.int64]
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`enclose` of rows ``xt`` (p, n_xt) at ``r`` (p,) in fine cells ``i`` (p,), in numpy.
+
+        The same formula with the same roundings per term (Lemma 4 does not depend on the order
+        of summation), so the same ``mu`` holds; ``(-inf, inf)`` where ``r`` is outside the span.
+        """
+        K, ph = self.K, self.phi
+        c = np.clip(i, 1, K - 3)
+        a = r[:, None] - ph[c[:, None] + np.arange(-1, 3)]  # (p, 4): r - phi_{c-1..c+2}
+        iv = self._inv_den_a[i]
+        l0 = a[:, 1] * a[:, 2] * a[:, 3] * iv[:, 0]
+        l1 = a[:, 0] * a[:, 2] * a[:, 3] * iv[:, 1]
+        l2 = a[:, 0] * a[:, 1] * a[:, 3] * iv[:, 2]
+        l3 = a[:, 0] * a[:, 1] * a[:, 2] * iv[:, 3]
+        om = np.abs(a[:, 0] * a[:, 1] * a[:, 2] * a[:, 3]) * (1.0 + 1e-9)
+        lam = (np.abs(l0) + np.abs(l1) + np.abs(l2) + np.abs(l3)) * (1.0 + 1e-9)
+        Wn = self.W
+        w3 = l0[:, None] * Wn[c - 1] + l1[:, None] * Wn[c] + l2[:, None] * Wn[c + 1] + l3[:, None] * Wn[c + 2]
+        E = om[:, None] * self._M4_a[i] + lam[:, None] * self._lam_err_a  # (p, m)
+        fn = self.fn
+        z = r[:, None] * fn._A[0] + fn._c
+        z += w3 @ fn._B
+        z[:, : self.n_xt] -= xt
+        Mz = z @ fn._PQ
+        V = (z * Mz).sum(1)
+        g = 2.0 * (Mz @ fn._B.T)  # (p, m)
+        gE = ((np.abs(g) + self.g_pad) * E).sum(1)
+        EHE = ((E @ self.absH) * E).sum(1)
+        inside = (self._s0_a[i] <= r) & (r <= self._s1_a[i])
+        lo = np.where(inside, V - gE - self.mu, -np.inf)
+        up = np.where(inside, V + gE + EHE + self.mu, np.inf)
+        return lo, up

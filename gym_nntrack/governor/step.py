@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _newton, _piece_test, _select
+from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _keep_closest, _newton, _piece_test, _select
 from gym_nntrack.governor.bound import LevelBound, ProjectionConfig
 from gym_nntrack.governor.hermite import _OFFSETS
 
@@ -72,8 +72,9 @@ class StepProjector:
             self.bound = bound if bound.ok else None
         #: largest accepted distance between the bound path's answer and the boundary
         self.delta_max = float(self.config.resolution) * float(fine.phi[-1] - fine.phi[0])
-        #: steps the bound decided / left to the exact probes (cumulative)
-        self.bound_steps = self.exact_steps = 0
+        #: steps the bound decided / left to the exact probes (cumulative); brackets of
+        #: :meth:`project_rows` the bound decided
+        self.bound_steps = self.exact_steps = self.bound_rows = 0
         self.fine, self.fn = fine, tab.fn
         self.P = tab.P
         self.phi = fine.phi
@@ -299,9 +300,12 @@ class StepProjector:
         out, level, found = np.full(m, np.nan), np.full(m, np.nan), np.zeros(m, bool)
         if br.size == 0:
             return out, found, level
-        rho_m, ok = self._window_roots(xt[br], xPx[br], r[br], start, direction)
+        rho_m, ok, cell, slope = self._window_roots(xt[br], xPx[br], r[br], start, direction)
         fail[br[~ok]] = True
-        br, rho_m, direction = br[ok], rho_m[ok], direction[ok]
+        br, rho_m, direction, cell, slope = br[ok], rho_m[ok], direction[ok], cell[ok], slope[ok]
+        if self.bound is not None and br.size:
+            keep = ~self._decide_rows(xt, r, br, rho_m, direction, cell, slope, out, level, found)
+            br, rho_m, direction = br[keep], rho_m[keep], direction[keep]
         self._check_rows(xt, r, br, rho_m, direction, out, level, found, fail)
         found &= ~fail
         return out, found, level
@@ -313,9 +317,10 @@ class StepProjector:
         r: FloatArray,
         start: NDArray[np.int64],
         direction: NDArray[np.int64],
-    ) -> tuple[FloatArray, NDArray[np.bool_]]:
+    ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.int64], FloatArray]:
         """Per bracket: the first admissible fine point of its window seen from ``r``, the crossing
-        fine cell next to it, and the Hermite root there; ``ok`` False where that fails."""
+        fine cell next to it, and the Hermite root there; ``ok`` False where that fails. Also the
+        crossing cell and the level's slope across it (the fine points' levels, for the bound)."""
         phi, K = self.phi, self.K
         nb = r.size
         # window positions in the order seen from r: +1 brackets (r to the right) walk left
@@ -342,7 +347,39 @@ class StepProjector:
         t_r = np.where(at_r, (r - phi[i]) / h, np.nan)
         t = _newton(self.fine, xt, i, direction > 0, t_r, self.target, ok)
         ok &= np.isfinite(t)
-        return phi[i] + np.where(ok, t, 0.0) * h, ok
+        d_lev = (self.C[i + 1] - self.C[i]) - np.einsum("pn,pn->p", self.G2[i + 1] - self.G2[i], xt)
+        return phi[i] + np.where(ok, t, 0.0) * h, ok, i, d_lev / h
+
+    def _decide_rows(
+        self,
+        xt: FloatArray,
+        r: FloatArray,
+        br: NDArray[np.int64],
+        rho_m: FloatArray,
+        direction: NDArray[np.int64],
+        cell: NDArray[np.int64],
+        slope: FloatArray,
+        out: FloatArray,
+        level: FloatArray,
+        found: NDArray[np.bool_],
+    ) -> NDArray[np.bool_]:
+        """:meth:`_decide` of the brackets ``br`` at once (one try each, no widening); returns
+        which brackets the bound settled (their answers enter ``out`` / ``level`` / ``found``)."""
+        bound = self.bound
+        assert bound is not None
+        s = np.abs(slope)
+        with np.errstate(divide="ignore"):
+            d = np.where(s > 0.0, 4.0 * bound.mu / s + self.gap, np.inf)
+        r_a = rho_m - direction * d
+        r_b = rho_m + direction * d
+        rows = xt[br]
+        _, up_a = bound.enclose_rows(rows, r_a, cell)
+        lo_b, up_b = bound.enclose_rows(rows, r_b, cell)
+        dec = (up_a <= self.target) & (lo_b > self.target) & (up_b <= 2.0) & (2.0 * d <= self.delta_max)
+        if dec.any():
+            _keep_closest(br[dec], r_a[dec], up_a[dec], r, out, level, found)
+            self.bound_rows += int(dec.sum())
+        return dec
 
     def _check_rows(
         self,
