@@ -35,6 +35,8 @@ and of the one next to it scanned (the semantics of :mod:`gym_nntrack.governor.b
 
 from __future__ import annotations
 
+import math
+from operator import mul, sub
 from typing import Any
 
 import numpy as np
@@ -48,6 +50,8 @@ __all__ = ["StepProjector"]
 
 FloatArray = NDArray[np.float64]
 _EPS = float(np.finfo(np.float64).eps)
+#: a clearing over at most this many fine cells runs in Python floats
+_FEW = 24
 
 
 class StepProjector:
@@ -86,6 +90,9 @@ class StepProjector:
         self.Sf, self.Pa, self.coef = fine.Sf, fine.Pa, fine.coef
         self.h = np.diff(fine.phi)
         self._phi_l = fine.phi.tolist()
+        self._Sf_l, self._Pa_l, self._coef_l = fine.Sf.tolist(), fine.Pa.tolist(), fine.coef.tolist()
+        self._P_l = tab.P.tolist()
+        self._qf_l, self._lipw_l, self._thr2_l = self.qf.tolist(), self.lipw.tolist(), self.thr2.tolist()
         self.F = int(fine.F)
         self.scale = tab.scale
         self.u = 2.0 * _EPS * tab.scale
@@ -180,6 +187,15 @@ class StepProjector:
             b = min(b, near - self.F)
         if a >= b:
             return True
+        if b - a <= _FEW:  # a few cells: the same test in Python floats (sqrt correctly rounded)
+            Ls = L[a : b + 1].tolist()
+            lq = [max(lk + (xPx - qk), 0.0) for lk, qk in zip(Ls, self._qf_l[a : b + 1], strict=True)]
+            ev = [math.sqrt(v) for v in lq]
+            if all(
+                (e0 + e1 - lw) > t2
+                for e0, e1, lw, t2 in zip(ev, ev[1:], self._lipw_l[a:b], self._thr2_l[a:b], strict=False)
+            ):
+                return True
         e = np.sqrt(np.maximum(L[a : b + 1] + (xPx - self.qf[a : b + 1]), 0.0))
         ok = (e[:-1] + e[1:] - self.lipw[a:b]) > self.thr2[a:b]
         if ok.all():
@@ -205,11 +221,11 @@ class StepProjector:
         a_i, b_i = self._phi_l[i], self._phi_l[i + 1]
         t_r = (r - a_i) / (b_i - a_i) if a_i < r < b_i else None
         adm_left = direction > 0
-        d = xt - self.Sf[i]
-        Pd = self.P @ d
-        pa = (self.Pa[i] @ d).tolist()  # a_k' P d
-        c0, c1, c2, c3, c4, c5, c6 = self.coef[i].tolist()
-        c0 += float(d @ Pd) - self.target
+        d = list(map(sub, xt.tolist(), self._Sf_l[i]))  # Python floats: no small numpy calls
+        pa = [sum(map(mul, row, d)) for row in self._Pa_l[i]]  # a_k' P d
+        dPd = sum([dj * sum(map(mul, row, d)) for dj, row in zip(d, self._P_l, strict=True)])
+        c0, c1, c2, c3, c4, c5, c6 = self._coef_l[i]
+        c0 += dPd - self.target
         c1 -= 2.0 * pa[0]
         c2 -= 2.0 * pa[1]
         c3 -= 2.0 * pa[2]
