@@ -13,7 +13,11 @@ hermite
     The fine Hermite table (and the earlier per-step path: coarse scan, fine window, one level call).
 step
     :class:`~gym_nntrack.governor.step.StepProjector`, the per-step projection of one state
-    that the governor runs first: the flat fine table, one Newton root, one level call.
+    that the governor runs first: the flat fine table, one Newton root, the proof by the bound
+    (or one level call).
+bound
+    :class:`~gym_nntrack.governor.bound.LevelBound`, the rigorous enclosure of the level near a
+    crossing, and :class:`~gym_nntrack.governor.bound.ProjectionConfig` (exact probes or bound).
 batch
     The same fast path batched over states (the vector env).
 vector
@@ -24,12 +28,14 @@ wrappers
     :class:`ReferenceGovernorWrapper`, :class:`VectorReferenceGovernorWrapper`.
 """
 
+from gym_nntrack.governor.bound import ProjectionConfig
 from gym_nntrack.governor.core import GovernorResult, ReferenceGovernor
 from gym_nntrack.governor.matching import CertificateMismatchError, check_certificate
 from gym_nntrack.governor.wrappers import ReferenceGovernorWrapper, VectorReferenceGovernorWrapper
 
 __all__ = [
     "GovernorResult",
+    "ProjectionConfig",
     "ReferenceGovernor",
     "ReferenceGovernorWrapper",
     "VectorReferenceGovernorWrapper",

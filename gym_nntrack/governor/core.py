@@ -128,6 +128,12 @@ class ReferenceGovernor:
     leaves, then to the general projection of ``scalar``; a request with
     ``Q (r - r_nom)^2 > 1 + 1e-6`` cannot be admissible and skips its level.
 
+    **Relaxed exactness.** An intervening step's answer is proven by the rigorous bound of
+    :mod:`~gym_nntrack.governor.bound` (its level ``<= 1 - h`` by the certificate's own
+    ``level()``, the boundary within ``delta`` of it: about ``1e-13`` of the range, at most
+    ``projection.resolution``), the exact probes deciding what the bound cannot
+    (docs/design.md section 4).
+
     **Numerical safety.** A new reference is accepted only at a level ``<= 1 - h``, the
     head-room ``h = max(16 eps, 16 eps S)`` with ``S`` the size of the level's floating-point
     terms sampled over the certified set (:meth:`_setup_headroom`; about 180 eps for the

@@ -17,11 +17,18 @@ not admissible, directly on the fine grid ``phi`` of :class:`~gym_nntrack.govern
    a cell;
 3. the root of the Hermite model of the level on the bracket cell (a polynomial of degree 6 in
    the cell's coordinate, Newton on Python floats);
-4. **one** call of the certificate's level function on probes ``rho_m -+ k u`` (``u = 2 eps s``)
-   around that root: the answer is the admissible probe next to an inadmissible one at most
-   ``4 eps max(|rho|, s)`` away, exactly the acceptance rule of the other paths.
+4. the proof of the answer: by default the rigorous enclosure of
+   :class:`~gym_nntrack.governor.bound.LevelBound` (no network evaluation; module notes there):
+   ``r_a`` inwards of the root with ``U(r_a) <= target`` and ``r_b`` towards the request with
+   ``Lo(r_b) > target``, ``|r_b - r_a| <= delta`` (about ``1e-13`` of the range; at most
+   ``ProjectionConfig.resolution`` of it); when the bound cannot decide (or with
+   ``ProjectionConfig(exact=True)``), **one** call of the certificate's level function on probes
+   ``rho_m -+ k u`` (``u = 2 eps s``) around that root: the answer is the admissible probe next
+   to an inadmissible one at most ``4 eps max(|rho|, s)`` away, the acceptance rule of the
+   other paths.
 
-The answer's level is therefore the certificate's own, ``<= 1 - h``. What is not excluded is
+The answer's level by the certificate's own ``level()`` is therefore ``<= 1 - h`` (on the bound
+path the reported level is ``U(r_a)``, an upper bound of it). What is not excluded is
 what the earlier fast path of :mod:`gym_nntrack.governor.hermite` left too: an admissible
 island narrower than a fine cell (2e-4 on the shipped range) between the fine points of the
 coarse cell next to the bracket, or inside the bracket cell beyond the model's root (the tests

@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gym_nntrack.governor.bound import ProjectionConfig
 from gym_nntrack.governor.core import GovernorResult, ReferenceGovernor
 from gym_nntrack.governor.matching import _check_chain, check_certificate
 
@@ -61,6 +62,8 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         The policy network the loop runs; its hash is checked against the certificate.
     grid : int
         Table size of the scalar projection (see :class:`ReferenceGovernor`).
+    projection : ProjectionConfig, optional
+        Bound first (default) or exact probes only (see :class:`ReferenceGovernor`).
 
     Raises
     ------
@@ -80,14 +83,23 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     wrapper around each sub-env.
     """
 
-    def __init__(self, env: gym.Env, certificate: Any, network: Any | None = None, grid: int = 129) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, certificate=certificate, network=network, grid=grid)
+    def __init__(
+        self,
+        env: gym.Env,
+        certificate: Any,
+        network: Any | None = None,
+        grid: int = 129,
+        projection: ProjectionConfig | None = None,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self, certificate=certificate, network=network, grid=grid, projection=projection
+        )
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
         _check_hooks(base)
         _check_chain(env)
         check_certificate(certificate, base, network)
-        self.governor = ReferenceGovernor(certificate, grid=grid)
+        self.governor = ReferenceGovernor(certificate, grid=grid, projection=projection)
         self._base = base  # env.unwrapped, looked up once (it walks the wrapper chain)
         self._prev: FloatArray | None = None
         self._n_int = self._n_unc = self._n_steps = 0
@@ -171,7 +183,12 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
     """
 
     def __init__(
-        self, env: gym.vector.VectorEnv, certificate: Any, network: Any | None = None, grid: int = 129
+        self,
+        env: gym.vector.VectorEnv,
+        certificate: Any,
+        network: Any | None = None,
+        grid: int = 129,
+        projection: ProjectionConfig | None = None,
     ):
         super().__init__(env)
         base = env.unwrapped
@@ -184,7 +201,7 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
             )
         _check_hooks(base)
         check_certificate(certificate, base, network)
-        self.governor = ReferenceGovernor(certificate, grid=grid)
+        self.governor = ReferenceGovernor(certificate, grid=grid, projection=projection)
         n = self.num_envs
         self._prev = np.full((n, certificate.loop.n_r), np.nan)
         self._done = np.zeros(n, bool)
