@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _governor_helpers import closeness, state_in_set, table_certificate
+from _governor_helpers import closeness, pendulum_certificate, state_in_set, table_certificate
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -170,3 +170,24 @@ def test_batched_rows_use_the_bound_and_agree_with_the_exact_path(cert, gov, exa
     single = np.array([gov(xt[k], r[k]).applied[0] for k in range(40)])
     assert np.all(np.abs(a.applied[:, 0] - single) <= closeness(gov))
     assert gov.step.bound_rows - before >= 20
+
+
+@pytest.mark.parametrize("kind", ["wide", "shipped"])
+def test_enclosure_of_rows_and_of_several_output_units(kind):
+    """enclose (Python floats) and enclose_rows (numpy) agree to rounding and both hold, also for a
+    last hidden layer of two units (the test controller without its output clip)."""
+    cert = pendulum_certificate(a_max=None) if kind == "wide" else table_certificate("shipped")
+    gov = ReferenceGovernor(cert)
+    bound = gov.step.bound
+    assert bound.m == (2 if kind == "wide" else 1)
+    rng = np.random.default_rng(4)
+    xt = np.stack([state_in_set(cert, rng)[0] for _ in range(50)])
+    i = rng.integers(0, bound.K - 1, 50)
+    r = bound.phi[i] + rng.uniform(0.0, 1.0, 50) * (bound.phi[i + 1] - bound.phi[i])
+    lo_rows, up_rows = bound.enclose_rows(xt, r, i)
+    for k in range(50):
+        lo, up = bound.enclose(bound.offset(xt[k].tolist()), float(r[k]), int(i[k]))
+        assert abs(lo - lo_rows[k]) <= 1e-13 and abs(up - up_rows[k]) <= 1e-13
+        if up <= 2.0:
+            v = float(cert.level(xt[k], np.array([r[k]])))
+            assert lo <= v <= up and lo_rows[k] <= v <= up_rows[k]

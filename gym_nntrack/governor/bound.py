@@ -310,6 +310,13 @@ class LevelBound:
         self._absH = self.absH.tolist()
         self._gpad = self.g_pad.tolist()
         self.n_xt = fn.n_xt
+        if self.m == 1:  # per cell, for :meth:`enclose`: span, nodes, 1 / denominators, M4/24, w
+            q = self.W[:, 0]
+            cols = [self._s0, self._s1, *nodes.T.tolist(), *(1.0 / den).T.tolist()]
+            cols += [[row[0] for row in self._M4], *(q[c + k].tolist() for k in range(-1, 3))]
+            self._cells = list(zip(*cols, strict=True))
+            self._le0, self._B0, self._gp0 = self._lam_err[0], self._B[0], self._gpad[0]
+            self._H0 = self._absH[0][0]
         # the same data as arrays, for :meth:`enclose_rows`
         self._inv_den_a = 1.0 / den
         self._s0_a = np.asarray(self._s0)
@@ -331,6 +338,26 @@ class LevelBound:
         ``r`` must lie in the span of fine cell ``i``'s nodes; ``(-inf, inf)`` outside it and on
         a cell where the bound does not hold. When ``U <= 2``: ``Lo <= level_fl(xt, r) <= U``.
         """
+        if self.m == 1:  # the common case (one output unit): one tuple per cell, no loops over w
+            s0, s1, n0, n1, n2, n3, i0, i1, i2, i3, m4, q0, q1, q2, q3 = self._cells[i]
+            if not (s0 <= r <= s1):
+                return -math.inf, math.inf
+            a0, a1, a2, a3 = r - n0, r - n1, r - n2, r - n3
+            l0 = a1 * a2 * a3 * i0
+            l1 = a0 * a2 * a3 * i1
+            l2 = a0 * a1 * a3 * i2
+            l3 = a0 * a1 * a2 * i3
+            om = abs(a0 * a1 * a2 * a3) * (1.0 + 1e-9)
+            lam = (abs(l0) + abs(l1) + abs(l2) + abs(l3)) * (1.0 + 1e-9)
+            w = l0 * q0 + l1 * q1 + l2 * q2 + l3 * q3
+            E = om * m4 + lam * self._le0
+            B = self._B0
+            z = [r * a + w * b + q for a, b, q in zip(self._A, B, z0, strict=True)]
+            Mz = [sum(map(mul, row, z)) for row in self._M]
+            gE = (abs(2.0 * sum(map(mul, B, Mz))) + self._gp0) * E
+            V = sum(map(mul, z, Mz))
+            mu = self.mu
+            return V - gE - mu, V + gE + self._H0 * E * E + mu
         if not (self._s0[i] <= r <= self._s1[i]):
             return -math.inf, math.inf
         c = min(max(i, 1), self.K - 3)
@@ -344,30 +371,20 @@ class LevelBound:
         om = abs(a0 * a1 * a2 * a3) * (1.0 + 1e-9)
         lam = (abs(l0) + abs(l1) + abs(l2) + abs(l3)) * (1.0 + 1e-9)
         M4 = self._M4[i]
-        if self.m == 1:  # the common case (one output unit): no loops over w
-            q = self._Wl[0]
-            w = l0 * q[c - 1] + l1 * q[c] + l2 * q[c + 1] + l3 * q[c + 2]
-            E = om * M4[0] + lam * self._lam_err[0]
-            B = self._B[0]
-            z = [r * a + w * b + q0 for a, b, q0 in zip(self._A, B, z0, strict=True)]
-            Mz = [sum(map(mul, row, z)) for row in self._M]
-            g = 2.0 * sum(map(mul, B, Mz))
-            gE = (abs(g) + self._gpad[0]) * E
-            EHE = self._absH[0][0] * E * E
-        else:
-            ws, Es = [], []
-            for j, q in enumerate(self._Wl):
-                ws.append(l0 * q[c - 1] + l1 * q[c] + l2 * q[c + 1] + l3 * q[c + 2])
-                Es.append(om * M4[j] + lam * self._lam_err[j])
-            z = [r * a + q0 for a, q0 in zip(self._A, z0, strict=True)]
-            for wj, Bj in zip(ws, self._B, strict=True):
-                z = [zk + wj * bk for zk, bk in zip(z, Bj, strict=True)]
-            Mz = [sum(map(mul, row, z)) for row in self._M]
-            gE = sum(
-                (abs(2.0 * sum(map(mul, Bj, Mz))) + pj) * Ej
-                for Bj, pj, Ej in zip(self._B, self._gpad, Es, strict=True)
-            )
-            EHE = sum(Ej * sum(map(mul, row, Es)) for Ej, row in zip(Es, self._absH, strict=True))
+        # several output units
+        ws, Es = [], []
+        for j, q in enumerate(self._Wl):
+            ws.append(l0 * q[c - 1] + l1 * q[c] + l2 * q[c + 1] + l3 * q[c + 2])
+            Es.append(om * M4[j] + lam * self._lam_err[j])
+        z = [r * a + q0 for a, q0 in zip(self._A, z0, strict=True)]
+        for wj, Bj in zip(ws, self._B, strict=True):
+            z = [zk + wj * bk for zk, bk in zip(z, Bj, strict=True)]
+        Mz = [sum(map(mul, row, z)) for row in self._M]
+        gE = sum(
+            (abs(2.0 * sum(map(mul, Bj, Mz))) + pj) * Ej
+            for Bj, pj, Ej in zip(self._B, self._gpad, Es, strict=True)
+        )
+        EHE = sum(Ej * sum(map(mul, row, Es)) for Ej, row in zip(Es, self._absH, strict=True))
         V = sum(map(mul, z, Mz))
         mu = self.mu
         return V - gE - mu, V + gE + EHE + mu
