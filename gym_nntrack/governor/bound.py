@@ -64,8 +64,10 @@ means the exact real value of this formula with those constants, ``V_fl`` the va
    pad far above its rounding.
 5. **Decision.** At a point ``r`` of the span, ``U(r) = V_py(w3) + (|g| + pad)' E + E'|H|E + mu``
    and ``Lo(r) = V_py(w3) - (|g| + pad)' E - mu``. If ``U(r) <= 2``, then ``V(w3) <= 4`` (the
-   relative rounding of a positive definite form is at most ``gamma_{2N} N cond(M)`` plus that
-   of ``z``, checked below ``0.01`` when the bound is built, else the bound is off) and
+   relative rounding of a positive definite form is at most ``gamma_{2N} N cond(M)``, that of
+   ``z`` at most ``gamma_{m+4} (1 + (|r| |A| + w_max |B| + |c| + |xt*|) sqrt(lambda_max(M)))``
+   once ``z' M z >= 4``; their sum is checked below ``0.01`` when the bound is built, else the
+   bound is off) and
    ``V(r) <= 2.01``, so both ``mu`` terms apply and ``Lo(r) <= V_fl(r) <= U(r)``. The caller
    accepts ``r_a`` when ``U(r_a) <= target`` (``level(xt, r_a) <= target < 1`` by the
    certificate's own arithmetic, in any batch shape: the bounds of Lemma 4 do not depend on the
@@ -279,7 +281,15 @@ class LevelBound:
         self.g_pad = 1e-6 * 2.0 * (aB @ mz)  # (m,)
         # step 5: the relative rounding of the positive definite form (and of z) stays small
         ev = np.linalg.eigvalsh(M)
-        rel = _gamma(2 * N + self.m + 4) * N * float(ev[-1] / ev[0]) if ev[0] > 0 else np.inf
+        if ev[0] > 0:
+            # the form's rounding relative to z' M z, and z's own rounding relative to |z| when
+            # z' M z >= 4 (then |z| >= 2 / sqrt(lambda_max); the xt part of z's terms is |z| + |xt*|)
+            rel = _gamma(2 * N + self.m + 4) * N * float(ev[-1] / ev[0])
+            rel += _gamma(self.m + 4) * (
+                1.0 + float(np.sum(base - x_pad + np.pad(star_max, (0, N - n_xt)))) * float(np.sqrt(ev[-1]))
+            )
+        else:
+            rel = np.inf
         #: False: the bound is off (every step takes the exact probes)
         self.ok = bool(rel < 0.01 and np.isfinite(self.mu))
 
