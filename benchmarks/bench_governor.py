@@ -21,7 +21,10 @@ the certificate covers), as an RL or evaluation loop runs:
    separately the certificate re-verification it runs;
 6. the floor of an exact intervening step, as fractions of the bare step of the same repeat:
    the policy's forward pass alone, and one call of the certificate's level function on the
-   23 probes the lane checks (rows marked "(floor)").
+   23 probes the exact check runs (rows marked "(floor)"; the default path proves its answer
+   with the bound of ``governor.bound`` instead, see the next item);
+7. the r = -1 scenario once more with ``ProjectionConfig(exact=True)`` (the exact probes on
+   every intervening step), the same-run baseline of the bound.
 
 ``--compare-with OLD.py`` times an earlier single-file governor module in the same run (its
 ``ReferenceGovernorWrapper`` / ``VectorReferenceGovernorWrapper``), e.g. the governor before
@@ -51,6 +54,11 @@ import gym_nntrack  # noqa: E402
 from gym_nntrack import certify, default_network, pendulum  # noqa: E402
 from gym_nntrack.envs import LinearTrackingVectorEnv  # noqa: E402
 from gym_nntrack.governor import ReferenceGovernor, VectorReferenceGovernorWrapper  # noqa: E402
+
+try:  # the per-step bound (issue 13, relaxed exactness); absent on trees before it
+    from gym_nntrack.governor import ProjectionConfig  # noqa: E402
+except ImportError:  # pragma: no cover - an earlier tree on PYTHONPATH
+    ProjectionConfig = None  # noqa: N816
 
 ID = "gym_nntrack/PendulumTracking-v0"
 
@@ -192,6 +200,12 @@ def single_env(cert: Any, steps: int, repeats: int, old: Any = None) -> list[Row
         Row("governed, admissible request r = 0.1", "<= 1.3x"),
         Row("governed, r = -1 (paper scenario, every step intervenes)", "<= 2x"),
     ]
+    exact = None
+    if ProjectionConfig is not None:
+        exact = gym_nntrack.ReferenceGovernorWrapper(
+            gym.make(ID), cert, network=cert.network, projection=ProjectionConfig(exact=True)
+        )
+        rows.append(Row("  same, exact probes on every step (ProjectionConfig(exact=True))", ""))
     prev = None
     if old is not None:
         prev = old.ReferenceGovernorWrapper(gym.make(ID), cert, network=cert.network)
@@ -206,6 +220,8 @@ def single_env(cert: Any, steps: int, repeats: int, old: Any = None) -> list[Row
         for row, t in zip(parts, run_parts(cert, steps, rep), strict=True):
             row.runs.append(t)
             row.base.append(b)
+        if exact is not None:
+            runs.append(run_single(exact, cert, steps, rep, -1.0))
         if prev is not None:
             runs += [run_single(prev, cert, steps, rep, 0.1), run_single(prev, cert, steps, rep, -1.0)]
         for row, t in zip(rows, runs, strict=True):
@@ -213,6 +229,9 @@ def single_env(cert: Any, steps: int, repeats: int, old: Any = None) -> list[Row
             row.base.append(b)
     for row in rows[1:]:
         row.note = f"interventions {statistics.median(t.interventions for t in row.runs):.0f}/{steps}"
+    if ProjectionConfig is not None:
+        step = governed.governor.step
+        rows[2].note += f"; bound decided {step.bound_steps}, exact probes {step.exact_steps}"
     return rows[:3] + parts + rows[3:]
 
 

@@ -51,7 +51,7 @@ def test_enclosure_holds_for_the_certificates_level(cert, gov, seed, shrink, t):
         r0 = float(rng.uniform(*np.ravel(cert.reference_range)))
         xt = cert.xt_star(np.array([r0])) + (xt - cert.xt_star(np.array([r0]))) * shrink
     i = int(rng.integers(0, bound.K - 1))
-    s0, s1 = bound._s0[i], bound._s1[i]
+    s0, s1 = float(bound._s0_a[i]), float(bound._s1_a[i])
     r = s0 + t * (s1 - s0)
     lo, up = bound.enclose(bound.offset(xt.tolist()), r, i)
     if up > 2.0:
@@ -66,7 +66,7 @@ def test_enclosure_holds_for_the_certificates_level(cert, gov, seed, shrink, t):
 def test_enclosure_outside_the_span_decides_nothing(gov):
     bound = gov.step.bound
     z0 = bound.offset([0.0] * bound.n_xt)
-    assert bound.enclose(z0, bound._s1[5] + 1e-3, 5) == (-np.inf, np.inf)
+    assert bound.enclose(z0, float(bound._s1_a[5]) + 1e-3, 5) == (-np.inf, np.inf)
 
 
 def test_fourth_derivative_bound_exceeds_divided_differences(cert):

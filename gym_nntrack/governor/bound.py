@@ -304,14 +304,19 @@ class LevelBound:
             for j in range(4):
                 if j != k:
                     den[:, k] *= nodes[:, k] - nodes[:, j]
-        self._phi = phi.tolist()
-        self._inv_den = (1.0 / den).tolist()
-        self._Wl = self.W.T.tolist()  # m lists of K node values
         smooth = np.all(np.isfinite(self.M4), axis=1) & self.ok
-        #: per cell: its span's ends, an empty span where the bound does not hold
-        self._s0 = np.where(smooth, nodes[:, 0], np.inf).tolist()
-        self._s1 = np.where(smooth, nodes[:, 3], -np.inf).tolist()
-        self._M4 = np.where(smooth[:, None], self.M4 / 24.0 * (1.0 + 1e-9), 0.0).tolist()
+        #: per cell (arrays, for :meth:`enclose_rows`): its span's ends (empty where the bound
+        #: does not hold), 1 / prod (phi_k - phi_j), M4 / 24
+        self._s0_a = np.where(smooth, nodes[:, 0], np.inf)
+        self._s1_a = np.where(smooth, nodes[:, 3], -np.inf)
+        self._inv_den_a = 1.0 / den
+        self._M4_a = np.where(smooth[:, None], self.M4 / 24.0 * (1.0 + 1e-9), 0.0)
+        if self.m > 1:  # the same as Python floats for :meth:`enclose` (several output units)
+            self._phi = phi.tolist()
+            self._inv_den = self._inv_den_a.tolist()
+            self._Wl = self.W.T.tolist()  # m lists of K node values
+            self._s0, self._s1 = self._s0_a.tolist(), self._s1_a.tolist()
+            self._M4 = self._M4_a.tolist()
         self._lam_err = (self.dw + _gamma(20) * self.w_max).tolist()
         self._A = fn._A[0].tolist()
         self._B = fn._B.tolist()
@@ -320,18 +325,11 @@ class LevelBound:
         self._absH = self.absH.tolist()
         self._gpad = self.g_pad.tolist()
         self.n_xt = fn.n_xt
-        if self.m == 1:  # per cell, for :meth:`enclose`: span, nodes, 1 / denominators, M4/24, w
-            q = self.W[:, 0]
-            cols = [self._s0, self._s1, *nodes.T.tolist(), *(1.0 / den).T.tolist()]
-            cols += [[row[0] for row in self._M4], *(q[c + k].tolist() for k in range(-1, 3))]
-            self._cells = list(zip(*cols, strict=True))
+        #: per fine cell, on first use (:meth:`_cell`): span, nodes, 1 / denominators, M4/24, w
+        self._cells: dict[int, tuple[float, ...]] = {}
+        if self.m == 1:
             self._le0, self._B0, self._gp0 = self._lam_err[0], self._B[0], self._gpad[0]
             self._H0 = self._absH[0][0]
-        # the same data as arrays, for :meth:`enclose_rows`
-        self._inv_den_a = 1.0 / den
-        self._s0_a = np.asarray(self._s0)
-        self._s1_a = np.asarray(self._s1)
-        self._M4_a = np.asarray(self._M4)
         self._lam_err_a = np.asarray(self._lam_err)
 
     # --------------------------------------------------------------- runtime
@@ -342,6 +340,15 @@ class LevelBound:
             z0[k] -= xk
         return z0
 
+    def _cell(self, i: int) -> tuple[float, ...]:
+        """The per-cell floats of :meth:`enclose` (one output unit), built on first use."""
+        c = min(max(i, 1), self.K - 3)
+        q = self.W[c - 1 : c + 3, 0].tolist()
+        nodes = self.phi[c - 1 : c + 3].tolist()
+        cell = (self._s0_a[i], self._s1_a[i], *nodes, *self._inv_den_a[i].tolist(), self._M4_a[i, 0], *q)
+        self._cells[i] = cell = tuple(float(v) for v in cell)
+        return cell
+
     def enclose(self, z0: list[float], r: float, i: int) -> tuple[float, float]:
         """``(Lo, U)`` of the module notes (step 5) at ``r``; ``z0 = offset(x)`` of the state.
 
@@ -349,7 +356,8 @@ class LevelBound:
         a cell where the bound does not hold. When ``U <= 2``: ``Lo <= level_fl(xt, r) <= U``.
         """
         if self.m == 1:  # the common case (one output unit): one tuple per cell, no loops over w
-            s0, s1, n0, n1, n2, n3, i0, i1, i2, i3, m4, q0, q1, q2, q3 = self._cells[i]
+            cell = self._cells.get(i)
+            s0, s1, n0, n1, n2, n3, i0, i1, i2, i3, m4, q0, q1, q2, q3 = cell or self._cell(i)
             if not (s0 <= r <= s1):
                 return -math.inf, math.inf
             a0, a1, a2, a3 = r - n0, r - n1, r - n2, r - n3

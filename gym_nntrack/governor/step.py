@@ -97,7 +97,8 @@ class StepProjector:
         self.Sf, self.Pa, self.coef = fine.Sf, fine.Pa, fine.coef
         self.h = np.diff(fine.phi)
         self._phi_l = fine.phi.tolist()
-        self._Sf_l, self._Pa_l, self._coef_l = fine.Sf.tolist(), fine.Pa.tolist(), fine.coef.tolist()
+        #: per fine cell, on first use: (xt*_i, the rows a_k' P, the model's coefficients) as floats
+        self._cell_l: dict[int, tuple[list[float], list[list[float]], list[float]]] = {}
         self._P_l = tab.P.tolist()
         self._qf_l, self._lipw_l, self._thr2_l = self.qf.tolist(), self.lipw.tolist(), self.thr2.tolist()
         self.F = int(fine.F)
@@ -228,10 +229,13 @@ class StepProjector:
         a_i, b_i = self._phi_l[i], self._phi_l[i + 1]
         t_r = (r - a_i) / (b_i - a_i) if a_i < r < b_i else None
         adm_left = direction > 0
-        d = list(map(sub, xt.tolist(), self._Sf_l[i]))  # Python floats: no small numpy calls
-        pa = [sum(map(mul, row, d)) for row in self._Pa_l[i]]  # a_k' P d
+        cell = self._cell_l.get(i)
+        if cell is None:
+            cell = self._cell_l[i] = (self.Sf[i].tolist(), self.Pa[i].tolist(), self.coef[i].tolist())
+        d = list(map(sub, xt.tolist(), cell[0]))  # Python floats: no small numpy calls
+        pa = [sum(map(mul, row, d)) for row in cell[1]]  # a_k' P d
         dPd = sum([dj * sum(map(mul, row, d)) for dj, row in zip(d, self._P_l, strict=True)])
-        c0, c1, c2, c3, c4, c5, c6 = self._coef_l[i]
+        c0, c1, c2, c3, c4, c5, c6 = cell[2]
         c0 += dPd - self.target
         c1 -= 2.0 * pa[0]
         c2 -= 2.0 * pa[1]
