@@ -4,8 +4,9 @@ The per-step projection (:class:`~gym_nntrack.governor.step.StepProjector`) loca
 crossing ``level(xt, rho) = target`` on a fine cell with a polynomial model and then has to
 *prove* that its answer is admissible by the certificate's own ``level()``. The exact way is
 one call of the level function on probes around the model root; this module gives a bound that
-decides without any network evaluation (docs/design.md, section "Reference governor",
-"relaxed exactness"), and the exact probes run whenever it cannot decide.
+decides without any network evaluation (docs/design.md section 4, "relaxed exactness"), and
+the exact probes run whenever it cannot decide. On that path the reported level of the answer
+is its upper bound ``U(r_a)`` (within about ``1e-12`` of the certificate's value).
 
 The proof (every step is a sound inequality; ``u = 2^-53``, ``gamma_k = k u / (1 - k u)``)
 -----------------------------------------------------------------------------------------
@@ -76,8 +77,9 @@ means the exact real value of this formula with those constants, ``V_fl`` the va
    ``delta = |r_b - r_a|`` of the answer (the resolution; at most ``resolution`` times the
    range width, else the exact probes run).
 
-Everything here is computed once per governor except :meth:`LevelBound.enclose` (Python floats,
-no numpy call).
+Everything here is computed once per governor except :meth:`LevelBound.enclose` (one state,
+Python floats, no numpy call) and :meth:`LevelBound.enclose_rows` (the same for many rows, in
+numpy: the same roundings per term).
 """
 
 from __future__ import annotations
