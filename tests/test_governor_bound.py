@@ -191,3 +191,42 @@ def test_enclosure_of_rows_and_of_several_output_units(kind):
         if up <= 2.0:
             v = float(cert.level(xt[k], np.array([r[k]])))
             assert lo <= v <= up and lo_rows[k] <= v <= up_rows[k]
+
+
+@pytest.mark.parametrize("kind", ["sigmoid", "leaky_relu", "relu", "tanh", "identity"])
+def test_enclosure_for_every_activation_kind(kind):
+    """A one-layer controller of each activation kind (a level function with P, Q, r_nom of its
+    own): Lo <= level <= U at random points, and the spans holding a kink switched off."""
+    from _governor_helpers import K_STATE
+
+    from gym_nntrack import Activation, Network, TrackingLoop, input_maps, pendulum
+    from gym_nntrack.governor.level import LevelFunction
+
+    plant = pendulum()
+    loop = TrackingLoop(plant, 1.0)
+    Hx, Hr = input_maps(plant, "state_reference")
+    row = np.hstack([-K_STATE, K_STATE @ loop.M + 0.4])
+    rng = np.random.default_rng(0)
+    W0 = np.vstack([row / 0.8, row / 1.6, rng.standard_normal((1, 3))])
+    act = Activation(kind, (0.1,) if kind == "leaky_relu" else ())
+    b0 = np.array([0.1, -0.2, 0.05])
+    net = Network((W0, np.array([[0.5, 0.5, 0.2]])), (b0, np.zeros(1)), (act,), Hx, Hr)
+    fn = LevelFunction(loop, net, np.diag([50.0, 5.0, 2.0]), np.array([[4.0]]), np.zeros(1))
+    phi = np.linspace(-0.45, 0.45, 1025)
+    lb = LevelBound(fn, phi)
+    assert lb.ok
+    smooth = np.isfinite(lb.M4).all(axis=1)
+    if kind in ("sigmoid", "tanh", "identity"):
+        assert smooth.all()
+    else:  # a kink inside the range: the spans around it are off, the others on
+        assert (~smooth).any() and smooth.mean() > 0.9
+    checked = 0
+    for _ in range(600):
+        i = int(rng.integers(0, phi.size - 1))
+        r = float(rng.uniform(phi[i], phi[i + 1]))
+        xt = fn.xt_star(np.array([[rng.uniform(-0.4, 0.4)]]))[0] + 0.1 * rng.standard_normal(3)
+        lo, up = lb.enclose(lb.offset(xt.tolist()), r, i)
+        if up <= 2.0:
+            checked += 1
+            assert lo <= float(fn.level(xt[None], np.array([[r]]))[0]) <= up
+    assert checked > 100
