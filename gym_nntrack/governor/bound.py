@@ -131,12 +131,13 @@ class ProjectionConfig:
             raise ValueError(f"resolution must lie in (0, 1), got {self.resolution!r}")
 
 
-def _act_sups(act: Any, lo: FloatArray, hi: FloatArray) -> tuple[FloatArray, ...]:
-    """``(S1, S2, S3, S4)`` per unit and cell (Lemma 1): global sups, or a constant slope / inf."""
+def _act_sups(act: Any, lo: FloatArray, hi: FloatArray) -> tuple[Any, ...]:
+    """``(S1, S2, S3, S4)`` per unit and cell (Lemma 1): global sups (scalars), or a constant
+    slope / inf per unit and cell."""
     k = act.kind
-    if k in ("tanh", "sigmoid"):  # sigmoid^(k)(v) = 2^-(k+1) tanh^(k)(v / 2)
+    if k in ("tanh", "sigmoid"):  # sigmoid^(k)(v) = 2^-(k+1) tanh^(k)(v / 2); the same on every cell
         scale = [1.0 if k == "tanh" else 0.5 ** (j + 2) for j in range(4)]
-        return tuple(np.full(lo.shape, s * f) for s, f in zip(_TANH_SUP, scale, strict=True))
+        return tuple(np.float64(s * f) for s, f in zip(_TANH_SUP, scale, strict=True))
     if k not in _PIECEWISE:
         inf = np.full(lo.shape, np.inf)
         return inf, inf, inf, inf
@@ -184,20 +185,23 @@ def derivative_bounds(fn: Any, lo: FloatArray, hi: FloatArray) -> FloatArray:
     boxes = _interval_layers(fn, lo[:, None], hi[:, None])
     m = lo.size
     D = [np.ones((m, 1)), np.zeros((m, 1)), np.zeros((m, 1)), np.zeros((m, 1))]  # |r^(k)|
+    off = np.zeros(m, bool)  # spans where some unit has no bound (a kink): M4 = inf there
     for L, (v_lo, v_hi) in zip(fn._layers, boxes, strict=True):
         aW = np.abs(L.W)
         V1, V2, V3, V4 = (d @ aW.T for d in D)
-        S1, S2, S3, S4 = _act_sups(L.spec, v_lo, v_hi)
-        with np.errstate(invalid="ignore"):  # inf * 0 on a non-smooth cell: inf below
-            D = [
-                S1 * V1,
-                S2 * V1**2 + S1 * V2,
-                S3 * V1**3 + 3 * S2 * V1 * V2 + S1 * V3,
-                S4 * V1**4 + 6 * S3 * V1**2 * V2 + S2 * (3 * V2**2 + 4 * V1 * V3) + S1 * V4,
-            ]
-        bad = ~np.isfinite(S1)
-        D = [np.where(bad, np.inf, np.nan_to_num(d, nan=np.inf)) for d in D]
-    return D[3] * (1.0 + 1e-9)
+        S = _act_sups(L.spec, v_lo, v_hi)
+        bad = ~np.isfinite(S[0])
+        if bad.any():
+            off |= bad.any(axis=1)
+            S = tuple(np.where(bad, 0.0, Sk) for Sk in S)
+        S1, S2, S3, S4 = S
+        D = [
+            S1 * V1,
+            S2 * V1**2 + S1 * V2,
+            S3 * V1**3 + 3 * S2 * V1 * V2 + S1 * V3,
+            S4 * V1**4 + 6 * S3 * V1**2 * V2 + S2 * (3 * V2**2 + 4 * V1 * V3) + S1 * V4,
+        ]
+    return np.where(off[:, None], np.inf, D[3] * (1.0 + 1e-9))
 
 
 def _act_error(act: Any, a_v: FloatArray) -> tuple[FloatArray, FloatArray]:
