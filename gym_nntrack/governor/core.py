@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.governor.batch import project_batch
+from gym_nntrack.governor.bound import ProjectionConfig
 from gym_nntrack.governor.level import LevelFunction
 from gym_nntrack.governor.scalar import ScalarTable
 from gym_nntrack.governor.step import StepProjector
@@ -101,6 +102,10 @@ class ReferenceGovernor:
     max_refine : int
         Refinement rounds of cells the table's bound cannot clear (see
         :class:`~gym_nntrack.governor.scalar.ScalarTable`).
+    projection : ProjectionConfig, optional
+        How an intervening step proves its answer: the rigorous bound of
+        :mod:`~gym_nntrack.governor.bound` first (default), or ``ProjectionConfig(exact=True)``
+        for the exact probes only.
 
     Raises
     ------
@@ -123,6 +128,12 @@ class ReferenceGovernor:
     leaves, then to the general projection of ``scalar``; a request with
     ``Q (r - r_nom)^2 > 1 + 1e-6`` cannot be admissible and skips its level.
 
+    **Relaxed exactness.** An intervening step's answer is proven by the rigorous bound of
+    :mod:`~gym_nntrack.governor.bound` (its level ``<= 1 - h`` by the certificate's own
+    ``level()``, the boundary within ``delta`` of it: about ``1e-13`` of the range, at most
+    ``projection.resolution``), the exact probes deciding what the bound cannot
+    (docs/design.md section 4).
+
     **Numerical safety.** A new reference is accepted only at a level ``<= 1 - h``, the
     head-room ``h = max(16 eps, 16 eps S)`` with ``S`` the size of the level's floating-point
     terms sampled over the certified set (:meth:`_setup_headroom`; about 180 eps for the
@@ -135,7 +146,13 @@ class ReferenceGovernor:
     is none); nothing is guaranteed and nothing pretends otherwise.
     """
 
-    def __init__(self, certificate: Any, grid: int = 129, max_refine: int = 3) -> None:
+    def __init__(
+        self,
+        certificate: Any,
+        grid: int = 129,
+        max_refine: int = 3,
+        projection: ProjectionConfig | None = None,
+    ) -> None:
         if not bool(getattr(certificate, "certified", False)):
             raise ValueError(
                 f"the certificate is not certified (status {getattr(certificate, 'status', '?')!r}); "
@@ -191,7 +208,7 @@ class ReferenceGovernor:
         if theorem == "reference-set" and self.n_r == 1:
             self.table = ScalarTable(self, self.grid, self.max_refine)
             #: the lean per-step projection of one state on the fine grid
-            self.step = StepProjector(self.table.fine)
+            self.step = StepProjector(self.table.fine, projection)
 
     @property
     def unresolved_cells(self) -> int:

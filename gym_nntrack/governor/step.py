@@ -17,11 +17,18 @@ not admissible, directly on the fine grid ``phi`` of :class:`~gym_nntrack.govern
    a cell;
 3. the root of the Hermite model of the level on the bracket cell (a polynomial of degree 6 in
    the cell's coordinate, Newton on Python floats);
-4. **one** call of the certificate's level function on probes ``rho_m -+ k u`` (``u = 2 eps s``)
-   around that root: the answer is the admissible probe next to an inadmissible one at most
-   ``4 eps max(|rho|, s)`` away, exactly the acceptance rule of the other paths.
+4. the proof of the answer: by default the rigorous enclosure of
+   :class:`~gym_nntrack.governor.bound.LevelBound` (no network evaluation; module notes there):
+   ``r_a`` inwards of the root with ``U(r_a) <= target`` and ``r_b`` towards the request with
+   ``Lo(r_b) > target``, ``|r_b - r_a| <= delta`` (about ``1e-13`` of the range; at most
+   ``ProjectionConfig.resolution`` of it); when the bound cannot decide (or with
+   ``ProjectionConfig(exact=True)``), **one** call of the certificate's level function on probes
+   ``rho_m -+ k u`` (``u = 2 eps s``) around that root: the answer is the admissible probe next
+   to an inadmissible one at most ``4 eps max(|rho|, s)`` away, the acceptance rule of the
+   other paths.
 
-The answer's level is therefore the certificate's own, ``<= 1 - h``. What is not excluded is
+The answer's level by the certificate's own ``level()`` is therefore ``<= 1 - h`` (on the bound
+path the reported level is ``U(r_a)``, an upper bound of it). What is not excluded is
 what the earlier fast path of :mod:`gym_nntrack.governor.hermite` left too: an admissible
 island narrower than a fine cell (2e-4 on the shipped range) between the fine points of the
 coarse cell next to the bracket, or inside the bracket cell beyond the model's root (the tests
@@ -35,18 +42,23 @@ and of the one next to it scanned (the semantics of :mod:`gym_nntrack.governor.b
 
 from __future__ import annotations
 
+import math
+from operator import mul, sub
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _newton, _piece_test, _select
+from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _keep_closest, _newton, _piece_test, _select
+from gym_nntrack.governor.bound import LevelBound, ProjectionConfig
 from gym_nntrack.governor.hermite import _OFFSETS
 
 __all__ = ["StepProjector"]
 
 FloatArray = NDArray[np.float64]
 _EPS = float(np.finfo(np.float64).eps)
+#: a clearing over at most this many fine cells runs in Python floats
+_FEW = 24
 
 
 class StepProjector:
@@ -56,10 +68,24 @@ class StepProjector:
     ----------
     fine : FineTable
         The fine Hermite table (grid, tabulated level coefficients, cell bounds).
+    config : ProjectionConfig, optional
+        Exact probes only, or the rigorous bound of :mod:`~gym_nntrack.governor.bound` first
+        (the default).
     """
 
-    def __init__(self, fine: Any) -> None:
+    def __init__(self, fine: Any, config: ProjectionConfig | None = None) -> None:
         tab = fine.table
+        self.config = ProjectionConfig() if config is None else config
+        #: the rigorous enclosure of the level near a crossing (None: exact probes only)
+        self.bound: LevelBound | None = None
+        if not self.config.exact:
+            bound = LevelBound(tab.fn, fine.phi)
+            self.bound = bound if bound.ok else None
+        #: largest accepted distance between the bound path's answer and the boundary
+        self.delta_max = float(self.config.resolution) * float(fine.phi[-1] - fine.phi[0])
+        #: steps the bound decided / left to the exact probes (cumulative); brackets of
+        #: :meth:`project_rows` the bound decided
+        self.bound_steps = self.exact_steps = self.bound_rows = 0
         self.fine, self.fn = fine, tab.fn
         self.P = tab.P
         self.phi = fine.phi
@@ -71,6 +97,10 @@ class StepProjector:
         self.Sf, self.Pa, self.coef = fine.Sf, fine.Pa, fine.coef
         self.h = np.diff(fine.phi)
         self._phi_l = fine.phi.tolist()
+        #: per fine cell, on first use: (xt*_i, the rows a_k' P, the model's coefficients) as floats
+        self._cell_l: dict[int, tuple[list[float], list[list[float]], list[float]]] = {}
+        self._P_l = tab.P.tolist()
+        self._qf_l, self._lipw_l, self._thr2_l = self.qf.tolist(), self.lipw.tolist(), self.thr2.tolist()
         self.F = int(fine.F)
         self.scale = tab.scale
         self.u = 2.0 * _EPS * tab.scale
@@ -129,21 +159,21 @@ class StepProjector:
             return None
         d_l = r - phi[il] if il >= 0 else np.inf
         d_r = phi[ir] - r if ir < K else np.inf
-        roots: list[tuple[float, int]] = []
+        roots: list[tuple[float, int, int, float]] = []  # (root, direction, fine cell, slope)
         if il >= 0 and r - (phi[il + 1] if il + 1 <= j - 1 else r) < d_r:  # the left side can win
             if il + 1 < j and not self._cleared(L, xPx, il + 1, j, il):
                 return None
-            rho = self._root(xt, il, 1, r)
-            if rho is None:
+            got = self._root(xt, il, 1, r)
+            if got is None:
                 return None
-            roots.append((rho, 1))
+            roots.append((got[0], 1, il, got[1]))
         if ir < K and (phi[ir - 1] if ir - 1 >= j else r) - r < d_l:
             if j - 1 < ir - 1 and not self._cleared(L, xPx, j - 1, ir - 1, ir - 1):
                 return None
-            rho = self._root(xt, ir - 1, -1, r)
-            if rho is None:
+            got = self._root(xt, ir - 1, -1, r)
+            if got is None:
                 return None
-            roots.append((rho, -1))
+            roots.append((got[0], -1, ir - 1, got[1]))
         if not roots:
             return None
         if len(roots) == 1:
@@ -165,6 +195,15 @@ class StepProjector:
             b = min(b, near - self.F)
         if a >= b:
             return True
+        if b - a <= _FEW:  # a few cells: the same test in Python floats (sqrt correctly rounded)
+            Ls = L[a : b + 1].tolist()
+            lq = [max(lk + (xPx - qk), 0.0) for lk, qk in zip(Ls, self._qf_l[a : b + 1], strict=True)]
+            ev = [math.sqrt(v) for v in lq]
+            if all(
+                (e0 + e1 - lw) > t2
+                for e0, e1, lw, t2 in zip(ev, ev[1:], self._lipw_l[a:b], self._thr2_l[a:b], strict=False)
+            ):
+                return True
         e = np.sqrt(np.maximum(L[a : b + 1] + (xPx - self.qf[a : b + 1]), 0.0))
         ok = (e[:-1] + e[1:] - self.lipw[a:b]) > self.thr2[a:b]
         if ok.all():
@@ -176,11 +215,12 @@ class StepProjector:
     # ---------------------------------------------------------------- root
     def _solve(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
         """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end."""
-        rho_m = self._root(xt, i, direction, r)
-        return None if rho_m is None else self._probe(xt, rho_m, direction)
+        got = self._root(xt, i, direction, r)
+        return None if got is None else self._probe(xt, got[0], direction, i, got[1])
 
-    def _root(self, xt: FloatArray, i: int, direction: int, r: float) -> float | None:
-        """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton).
+    def _root(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
+        """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton)
+        and the model's slope ``dp/drho`` there.
 
         ``p(t) = d' P d - 2 sum_k t^k d' P a_k + sum_k c_k t^k`` with ``d = xt - xt*_i`` (the
         tabulated coefficients ``c_k`` of :class:`FineTable`); ``direction`` +1: the admissible
@@ -189,11 +229,14 @@ class StepProjector:
         a_i, b_i = self._phi_l[i], self._phi_l[i + 1]
         t_r = (r - a_i) / (b_i - a_i) if a_i < r < b_i else None
         adm_left = direction > 0
-        d = xt - self.Sf[i]
-        Pd = self.P @ d
-        pa = (self.Pa[i] @ d).tolist()  # a_k' P d
-        c0, c1, c2, c3, c4, c5, c6 = self.coef[i].tolist()
-        c0 += float(d @ Pd) - self.target
+        cell = self._cell_l.get(i)
+        if cell is None:
+            cell = self._cell_l[i] = (self.Sf[i].tolist(), self.Pa[i].tolist(), self.coef[i].tolist())
+        d = list(map(sub, xt.tolist(), cell[0]))  # Python floats: no small numpy calls
+        pa = [sum(map(mul, row, d)) for row in cell[1]]  # a_k' P d
+        dPd = sum([dj * sum(map(mul, row, d)) for dj, row in zip(d, self._P_l, strict=True)])
+        c0, c1, c2, c3, c4, c5, c6 = cell[2]
+        c0 += dPd - self.target
         c1 -= 2.0 * pa[0]
         c2 -= 2.0 * pa[1]
         c3 -= 2.0 * pa[2]
@@ -207,6 +250,7 @@ class StepProjector:
         h = b_i - a_i
         tol = 0.25 * _EPS * self.scale / h  # a quarter ulp of rho on the reference's scale
         t = ta + (tb - ta) * fa / (fa - fb)
+        dv = 0.0
         for _ in range(30):
             v = ((((((c6 * t + c5) * t + c4) * t + c3) * t + c2) * t + c1) * t) + c0
             if v == 0.0:
@@ -226,7 +270,7 @@ class StepProjector:
             t = tn
             if done:
                 break
-        return a_i + t * h
+        return a_i + t * h, dv / h
 
     # ----------------------------------------------------------------- rows
     def project_rows(self, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
@@ -283,9 +327,12 @@ class StepProjector:
         out, level, found = np.full(m, np.nan), np.full(m, np.nan), np.zeros(m, bool)
         if br.size == 0:
             return out, found, level
-        rho_m, ok = self._window_roots(xt[br], xPx[br], r[br], start, direction)
+        rho_m, ok, cell, slope = self._window_roots(xt[br], xPx[br], r[br], start, direction)
         fail[br[~ok]] = True
-        br, rho_m, direction = br[ok], rho_m[ok], direction[ok]
+        br, rho_m, direction, cell, slope = br[ok], rho_m[ok], direction[ok], cell[ok], slope[ok]
+        if self.bound is not None and br.size:
+            keep = ~self._decide_rows(xt, r, br, rho_m, direction, cell, slope, out, level, found)
+            br, rho_m, direction = br[keep], rho_m[keep], direction[keep]
         self._check_rows(xt, r, br, rho_m, direction, out, level, found, fail)
         found &= ~fail
         return out, found, level
@@ -297,9 +344,10 @@ class StepProjector:
         r: FloatArray,
         start: NDArray[np.int64],
         direction: NDArray[np.int64],
-    ) -> tuple[FloatArray, NDArray[np.bool_]]:
+    ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.int64], FloatArray]:
         """Per bracket: the first admissible fine point of its window seen from ``r``, the crossing
-        fine cell next to it, and the Hermite root there; ``ok`` False where that fails."""
+        fine cell next to it, and the Hermite root there; ``ok`` False where that fails. Also the
+        crossing cell and the level's slope across it (the fine points' levels, for the bound)."""
         phi, K = self.phi, self.K
         nb = r.size
         # window positions in the order seen from r: +1 brackets (r to the right) walk left
@@ -326,7 +374,39 @@ class StepProjector:
         t_r = np.where(at_r, (r - phi[i]) / h, np.nan)
         t = _newton(self.fine, xt, i, direction > 0, t_r, self.target, ok)
         ok &= np.isfinite(t)
-        return phi[i] + np.where(ok, t, 0.0) * h, ok
+        d_lev = (self.C[i + 1] - self.C[i]) - np.einsum("pn,pn->p", self.G2[i + 1] - self.G2[i], xt)
+        return phi[i] + np.where(ok, t, 0.0) * h, ok, i, d_lev / h
+
+    def _decide_rows(
+        self,
+        xt: FloatArray,
+        r: FloatArray,
+        br: NDArray[np.int64],
+        rho_m: FloatArray,
+        direction: NDArray[np.int64],
+        cell: NDArray[np.int64],
+        slope: FloatArray,
+        out: FloatArray,
+        level: FloatArray,
+        found: NDArray[np.bool_],
+    ) -> NDArray[np.bool_]:
+        """:meth:`_decide` of the brackets ``br`` at once (one try each, no widening); returns
+        which brackets the bound settled (their answers enter ``out`` / ``level`` / ``found``)."""
+        bound = self.bound
+        assert bound is not None
+        s = np.abs(slope)
+        with np.errstate(divide="ignore"):
+            d = np.where(s > 0.0, 4.0 * bound.mu / s + self.gap, np.inf)
+        r_a = rho_m - direction * d
+        r_b = rho_m + direction * d
+        rows = xt[br]
+        _, up_a = bound.enclose_rows(rows, r_a, cell)
+        lo_b, up_b = bound.enclose_rows(rows, r_b, cell)
+        dec = (up_a <= self.target) & (lo_b > self.target) & (up_b <= 2.0) & (2.0 * d <= self.delta_max)
+        if dec.any():
+            _keep_closest(br[dec], r_a[dec], up_a[dec], r, out, level, found)
+            self.bound_rows += int(dec.sum())
+        return dec
 
     def _check_rows(
         self,
@@ -356,8 +436,17 @@ class StepProjector:
             fail[br[rest[~done_w]]] = True
 
     # --------------------------------------------------------------- check
-    def _probe(self, xt: FloatArray, rho_m: float, direction: int) -> tuple[float, float] | None:
-        """One call of the level function on ``rho_m -+ k u``: the admissible probe next to the boundary."""
+    def _probe(
+        self, xt: FloatArray, rho_m: float, direction: int, i: int = -1, slope: float = 0.0
+    ) -> tuple[float, float] | None:
+        """The answer next to the model root ``rho_m`` of fine cell ``i``: the bound when it
+        decides (:meth:`_decide`), else one call of the level function on ``rho_m -+ k u``."""
+        if self.bound is not None and i >= 0:
+            got = self._decide(xt, rho_m, direction, i, slope)
+            if got is not None:
+                self.bound_steps += 1
+                return got
+        self.exact_steps += 1
         off = self._up if direction > 0 else self._down  # increasing towards r
         probes = rho_m + off
         if not (self.lo <= rho_m - self._span and rho_m + self._span <= self.hi):
@@ -365,11 +454,48 @@ class StepProjector:
         lev = self.fn.level(xt[None], probes).tolist()  # the certificate's level function
         return self._select(probes[:, 0].tolist(), lev)
 
-    def _probe_two(
-        self, xt: FloatArray, r: float, roots: list[tuple[float, int]]
+    def _decide(
+        self, xt: FloatArray, rho_m: float, direction: int, i: int, slope: float
     ) -> tuple[float, float] | None:
-        """:meth:`_probe` of two brackets in one call of the level function; the closer answer."""
-        (ra, da), (rb, db) = roots
+        """``(r_a, U(r_a))`` proven by :class:`LevelBound` (module notes of ``bound``, step 5).
+
+        ``r_a = rho_m - direction d``, ``r_b = rho_m + direction d`` with ``d`` from the bound's
+        width and the model's slope: ``U(r_a) <= target`` (admissible by the certificate's
+        ``level()``) and ``Lo(r_b) > target`` (not admissible), ``|r_b - r_a| <= delta_max``.
+        None when the bound does not decide (then the exact probes run).
+        """
+        bound = self.bound
+        assert bound is not None
+        s = abs(slope)
+        if not s > 0.0:
+            return None
+        z0 = bound.offset(xt.tolist())
+        target = self.target
+        d = 4.0 * bound.mu / s + self.gap
+        while 2.0 * d <= self.delta_max:
+            r_a, r_b = rho_m - direction * d, rho_m + direction * d
+            lo_a, up_a = bound.enclose(z0, r_a, i)
+            if up_a <= target:
+                lo_b, up_b = bound.enclose(z0, r_b, i)
+                if lo_b > target and up_b <= 2.0:
+                    return r_a, up_a
+            elif lo_a > target:  # the root lies farther inwards than the model says
+                return None
+            d *= 16.0
+        return None
+
+    def _probe_two(
+        self, xt: FloatArray, r: float, roots: list[tuple[float, int, int, float]]
+    ) -> tuple[float, float] | None:
+        """:meth:`_probe` of two brackets (one call of the level function when the bound does
+        not decide both); the closer answer."""
+        if self.bound is not None:
+            got = [self._decide(xt, rho, d, i, sl) for rho, d, i, sl in roots]
+            if got[0] is not None and got[1] is not None:
+                self.bound_steps += 1
+                return min(got, key=lambda g: abs(g[0] - r))  # type: ignore[union-attr]
+        self.exact_steps += 1
+        (ra, da, _, _), (rb, db, _, _) = roots
         probes = np.concatenate(
             [ra + (self._up if da > 0 else self._down), rb + (self._up if db > 0 else self._down)]
         )
@@ -378,11 +504,11 @@ class StepProjector:
         n = _OFFSETS.size
         best: tuple[float, float] | None = None
         for part in (0, 1):
-            got = self._select(probes[part * n : (part + 1) * n, 0].tolist(), lev[part * n : (part + 1) * n])
-            if got is None:
+            got1 = self._select(probes[part * n : (part + 1) * n, 0].tolist(), lev[part * n : (part + 1) * n])
+            if got1 is None:
                 return None
-            if best is None or abs(got[0] - r) < abs(best[0] - r):
-                best = got
+            if best is None or abs(got1[0] - r) < abs(best[0] - r):
+                best = got1
         return best
 
     def _select(self, probes: list[float], lev: list[float]) -> tuple[float, float] | None:
@@ -399,6 +525,14 @@ class StepProjector:
         return a, lev[k]
 
     def _point(self, xt: FloatArray, rho: float) -> tuple[float, float] | None:
-        """An end of the range admissible on the table: checked by the level function."""
+        """An end of the range admissible on the table: proven by the bound (a tabulated node:
+        no interpolation error) or checked by the level function."""
+        if self.bound is not None:
+            i = 0 if rho == self.lo else self.K - 2
+            up = self.bound.enclose(self.bound.offset(xt.tolist()), rho, i)[1]
+            if up <= self.target:
+                self.bound_steps += 1
+                return rho, up
+        self.exact_steps += 1
         lev = float(self.fn.level(xt[None], np.array([[rho]]))[0])
         return (rho, lev) if lev <= self.target else None
