@@ -350,3 +350,31 @@ def test_a_non_finite_previous_reference_is_refused_on_every_path(cert, gov, bad
         for previous in (np.array([bad]), [bad]):
             with pytest.raises(ValueError, match="previous reference"):
                 gov(xt, r, previous)
+
+
+def test_screen_respects_the_headroom_with_an_ill_conditioned_P(cert, monkeypatch) -> None:
+    """Review finding (session 6): the request screen accepted a Python-float level <= 1 - 1e-9
+    without the certificate's level, whatever ``h``; with cond(P) = 1e10 its rounding exceeds
+    1e-9 and requests were applied with certificate level > 1. The screen now also needs
+    ``<= 1 - 2 h``. The contract of ``level()`` does not depend on the LMIs, so P is replaced
+    (the LMI check stubbed out) to reach that conditioning."""
+    from gym_nntrack.certify.certificate import Certificate
+
+    rng = np.random.default_rng(0)
+    U, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    P = (U * np.array([1.0, 1e5, 1e10])) @ U.T
+    bad = dataclasses.replace(cert, P=0.5 * (P + P.T), fingerprint="")
+    monkeypatch.setattr(Certificate, "verify", lambda self: {})
+    gov = ReferenceGovernor(bad)
+    lo, hi = (float(v[0]) for v in bad.reference_range)
+    worst = -np.inf
+    for _ in range(1500):
+        r = float(rng.uniform(0.9 * lo, 0.9 * hi))
+        rho = 1.0 - float(bad.Q[0, 0] * r * r)
+        e = U[:, 0] * np.sqrt(rho) * (1 - 10 ** rng.uniform(-9.5, -8))
+        e = e + rng.standard_normal(3) * 10 ** -rng.uniform(9, 14)
+        xt = bad.xt_star(np.array([r])) + e
+        res = gov(xt, np.array([r]))
+        if res.certified:
+            worst = max(worst, float(bad.level(xt, res.applied)))
+    assert worst <= gov.accepted_level

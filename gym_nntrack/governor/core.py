@@ -38,8 +38,9 @@ __all__ = ["GovernorResult", "ReferenceGovernor"]
 
 FloatArray = NDArray[np.float64]
 _EPS = float(np.finfo(np.float64).eps)
-#: a request whose level (the shared evaluator's value) is at most this is accepted at once;
-#: above it the request is checked against the accepted level ``1 - h`` (see the class notes)
+#: a request whose level (a cached or Python-float form of it) is at most this, and at most
+#: ``1 - 2 h`` (:meth:`ReferenceGovernor._setup_headroom`), is accepted at once; above it the
+#: request is checked by the certificate's level against the accepted level ``1 - h``
 _SCREEN = 1.0 - 1e-9
 #: smallest rounding head-room of an accepted level
 _HEADROOM = 16 * _EPS
@@ -121,8 +122,9 @@ class ReferenceGovernor:
 
     **Fast path.** The steady state ``xt*(r)`` of the last request is cached, so while the
     request stays the same a step costs one small quadratic form (Python floats). A request
-    with level ``<= 1 - 1e-9`` is applied as is; one in the boundary layer above is accepted
-    when its level is ``<= 1 - h``. A request out of reach (scalar references) goes to the lane
+    with level ``<= min(1 - 1e-9, 1 - 2 h)`` is applied as is; one in the boundary layer above is
+    accepted when the certificate's level is ``<= 1 - h``. A request out of reach (scalar
+    references) goes to the lane
     of :class:`~gym_nntrack.governor.step.StepProjector` (one state: :meth:`__call__`; many:
     :meth:`batch`), then to the earlier fast paths of ``hermite`` / ``batch`` for what the lane
     leaves, then to the general projection of ``scalar``; a request with
@@ -196,7 +198,7 @@ class ReferenceGovernor:
             self._r_nom = loop.reference(certificate.r_nom).astype(np.float64)
         elif theorem == "local":
             self._ref = loop.reference(certificate.reference).copy()
-        self._accept = self._target = np.inf
+        self._accept = self._target = self._screen_level = np.inf
         if theorem != "global":
             self._setup_headroom()
         self._P_rows = np.asarray(certificate.P, dtype=np.float64).tolist()
@@ -267,6 +269,10 @@ class ReferenceGovernor:
         )
         self._accept = 1.0 - max(_HEADROOM, 16.0 * _EPS * float(np.max(terms)))
         self._target = self._accept - 8 * _EPS
+        # the screens' arithmetic differs from the level function's by about S eps <= h / 16:
+        # a screened value <= 1 - 2 h is a certificate level < 1 - h (a fixed 1 - 1e-9 alone
+        # let ill-conditioned P through with a level above 1)
+        self._screen_level = min(_SCREEN, 2.0 * self._accept - 1.0)
 
     # -------------------------------------------------------------- levels
     def _levels(self, xt: FloatArray, r: FloatArray) -> FloatArray:
@@ -279,7 +285,7 @@ class ReferenceGovernor:
     def _batch_levels(self, xt: FloatArray, r: FloatArray) -> FloatArray:
         """Levels of a batch of requests, ``xt*(r)`` cached for the rows whose request is unchanged.
 
-        Values ``<= 1 - 1e-9`` of the cached form are final; the others are recomputed with the
+        Values ``<= min(1 - 1e-9, 1 - 2 h)`` of the cached form are final; the others are recomputed with the
         level function itself (the boundary layer decides on the certificate's arithmetic).
         """
         if self.theorem != "reference-set":
@@ -297,7 +303,7 @@ class ReferenceGovernor:
         e = xt - stars
         d = r - self._r_nom
         lev = ((e @ self.fn.P) * e).sum(-1) + ((d @ self.fn.Q) * d).sum(-1)
-        near = np.flatnonzero(lev > _SCREEN)
+        near = np.flatnonzero(lev > self._screen_level)
         if near.size:
             lev[near] = self._levels(xt[near], r[near])
         return lev
@@ -306,8 +312,9 @@ class ReferenceGovernor:
         """Level of one request with ``xt*(r)`` and its Q term cached per request (Thm 3).
 
         Python floats (no floating-point warnings for a non-finite ``xt``: the level is then
-        NaN or inf and the caller validates); only a screen far from the boundary (``<= 1 - 1e-9``)
-        trusts this arithmetic, the boundary layer is decided by the level function.
+        NaN or inf and the caller validates); only a screen far from the boundary
+        (``<= min(1 - 1e-9, 1 - 2 h)``) trusts this arithmetic, the boundary layer is decided
+        by the level function.
         """
         key = r.tolist()
         c = self._cache
@@ -410,7 +417,7 @@ class ReferenceGovernor:
             lev = np.inf
         if self.theorem == "reference-set" and not screened:
             lev = self._request_level(xt_a, r_a)
-            if lev <= _SCREEN:
+            if lev <= self._screen_level:
                 return GovernorResult(r_a, r_a.copy(), False, lev, 1.0 - lev, True)
         if lev <= 1.0 + 1e-9:  # the boundary layer (or Thm 2): the certificate's level decides
             lev = float(self._levels(xt_a[None], r_a[None])[0])
@@ -459,7 +466,7 @@ class ReferenceGovernor:
             lev = np.inf
         else:
             lev = self._request_level(xt, r)
-            if lev <= _SCREEN:
+            if lev <= self._screen_level:
                 return GovernorResult(r, r.copy(), False, lev, 1.0 - lev, True), lev
             if not (math.isfinite(lev) and lev > 1.0 + 1e-9 and self.step is not None):
                 return None, lev
