@@ -84,6 +84,14 @@ class CertifiedBCConfig:
         reused in between (it does not depend on the data; its weights move slowly)
     tau, range_step : requested LMI margin and target-range continuation of the penalty
         (:class:`PenaltyConfig`)
+    reference_only : the region rows steer the reference block only
+        (:attr:`PenaltyConfig.reference_only`)
+    hold_target : once a certified policy meets the target range, a new certificate with a
+        narrower range counts as breaking (:attr:`CertifiedUpdater.range_floor`: line search
+        or rollback), so that the fit continues inside the target
+    steer_margin : the penalty asks for ``steer_margin`` times the target range (the result
+        is still judged against the target itself: a margin so that the trace re-solve lands
+        on the target)
     hidden_l2, reference_l2 : today's heuristic penalties throughout (0: off)
     warmup_l2 : both heuristic penalties at this weight while no certified network exists yet
         (the steering before the first LMI anchor; see ``fallback``)
@@ -107,6 +115,9 @@ class CertifiedBCConfig:
     penalty_every: int = 8
     tau: float = 1e-3
     range_step: float = 1.25
+    reference_only: bool = False
+    steer_margin: float = 1.0
+    hold_target: bool = False
     hidden_l2: float = 0.0
     reference_l2: float = 0.0
     warmup_l2: float = 1e-3
@@ -122,6 +133,13 @@ class CertifiedBCConfig:
             raise ValueError("need lr > 0, mu0 >= 0, mu_growth >= 1, mu_decay >= 1")
         if not 0 <= self.mu_min <= self.mu0 <= self.mu_max:
             raise ValueError("need 0 <= mu_min <= mu0 <= mu_max")
+        if not (np.isfinite(self.steer_margin) and self.steer_margin >= 1):
+            raise ValueError(f"steer_margin must be >= 1, got {self.steer_margin}")
+
+    def penalty(self, mu: float, target_range: float | None) -> PenaltyConfig:
+        """The penalty's settings at weight ``mu`` for the run's target range."""
+        steer = None if target_range is None else target_range * self.steer_margin
+        return PenaltyConfig(mu, self.tau, steer, self.range_step, self.reference_only)
 
 
 @dataclass
@@ -252,8 +270,9 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
         raise ValueError("dataset contains NaN or inf")
     if out_dir is not None and not os.path.isdir(out_dir):
         raise ValueError(f"output directory {os.fspath(out_dir)!r} does not exist")
-    updater = CertifiedUpdater(policy, cert_cfg, plant, halvings=cfg.halvings)
-    pcfg = PenaltyConfig(cfg.mu0, cfg.tau, cert_cfg.target_range, cfg.range_step)
+    floor = cert_cfg.target_range if cfg.hold_target else None
+    updater = CertifiedUpdater(policy, cert_cfg, plant, halvings=cfg.halvings, range_floor=floor)
+    pcfg = cfg.penalty(cfg.mu0, cert_cfg.target_range)
     obs = torch.as_tensor(data.obs, dtype=torch.float32)
     act = torch.as_tensor(data.act, dtype=torch.float32)
     params = [p for lin in updater.linears for p in (lin.weight, lin.bias)]
@@ -298,7 +317,7 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
                 penalty = CertificatePenalty(anchor, TorchNetwork(updater.export(), updater.linears), pcfg)
             else:
                 penalty.update(anchor)
-            penalty.config = PenaltyConfig(mu, cfg.tau, cert_cfg.target_range, cfg.range_step)
+            penalty.config = cfg.penalty(mu, cert_cfg.target_range)
         rec: dict[str, Any] = {"epoch": epoch, "status": status, "mse": mse, "mu": mu}
         if penalty is not None:
             with torch.no_grad():

@@ -60,12 +60,20 @@ class PenaltyConfig:
     range_step : float
         Continuation of the target: each anchor asks for at most ``range_step`` times its own
         certified half-range (``inf``: the target at once).
+    reference_only : bool
+        Thm 3 region rows: let only the reference block ``W^0 (Hx M + Hr)`` of each row carry
+        the gradient (the state block's share ``a_j P^-1 a_j' / d_j^2`` is held at its value).
+        With the anchor's ``P`` fixed, the full gradient also shrinks the state rows ``W^0 Hx``
+        (the feedback gains), although a re-solve could enlarge ``P`` instead; this keeps the
+        feedback and moves the reference sensitivity off the neurons whose box the state
+        already uses (benchmarks/results_certified.md, "trace-range steering").
     """
 
     weight: float = 1.0
     tau: float = 1e-3
     target_range: float | None = None
     range_step: float = float("inf")
+    reference_only: bool = False
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.weight) and self.weight >= 0):
@@ -395,9 +403,15 @@ class CertificatePenalty:
         net = self.net
         W0, _ = net.layer(0)
         H = torch.cat([W0 @ net.Hx, torch.zeros(W0.shape[0], self.n_xt - self.n_x, dtype=torch.float64)], 1)
-        if self.theorem == "reference-set":
-            H = torch.cat([H, W0 @ (net.Hx @ self.M + net.Hr)], 1)
-        return torch.sum((H @ self.Zinv) * H, 1) / self.d**2
+        if self.theorem != "reference-set":
+            return torch.sum((H @ self.Zinv) * H, 1) / self.d**2
+        Hr = W0 @ (net.Hx @ self.M + net.Hr)
+        if not self.config.reference_only:
+            H = torch.cat([H, Hr], 1)
+            return torch.sum((H @ self.Zinv) * H, 1) / self.d**2
+        n = self.n_xt  # Z = blkdiag(P, Q): the two blocks of a row add up
+        state = torch.sum((H @ self.Zinv[:n, :n]) * H, 1).detach()
+        return (state + torch.sum((Hr @ self.Zinv[n:, n:]) * Hr, 1)) / self.d**2
 
     def terms(self) -> tuple[Any, Any]:
         """``(main, region)``: the two penalty terms (float64 tensors)."""

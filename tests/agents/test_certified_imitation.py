@@ -138,3 +138,27 @@ def test_bad_input(data: im.Dataset) -> None:
     for kw in ({"epochs": 0}, {"mu_growth": 0.5}, {"mu0": -1.0}):
         with pytest.raises(ValueError):
             CertifiedBCConfig(**kw)
+
+
+def test_steering_settings(data: im.Dataset) -> None:
+    cfg = CertifiedBCConfig(steer_margin=1.3, reference_only=True)
+    pen = cfg.penalty(2.0, 0.5)
+    assert pen.weight == 2.0 and pen.target_range == pytest.approx(0.65) and pen.reference_only
+    assert cfg.penalty(1.0, None).target_range is None
+    with pytest.raises(ValueError, match="steer_margin"):
+        CertifiedBCConfig(steer_margin=0.9)
+
+
+def test_hold_target_never_takes_a_narrower_certificate(data: im.Dataset) -> None:
+    """With ``hold_target``, once a certified policy meets the target no later one falls below it."""
+    pol = _policy(0)
+    target = 0.9 * half_range(certify_network(default_network(), CertifyConfig()))
+    res = certified_behaviour_cloning(
+        pol,
+        data,
+        CertifyConfig(target_range=target),
+        CertifiedBCConfig(epochs=20, batch_size=64, check_every=2, hold_target=True),
+    )
+    ranges = [h["half_range"] for h in res.history if "half_range" in h]
+    assert ranges[0] >= target  # the shipped network meets it at the start
+    assert min(ranges) >= target and half_range(res.certificate) >= target

@@ -134,3 +134,26 @@ def test_relaxed_anchor_is_never_a_certificate() -> None:
     with torch.no_grad():
         main, _ = pen.terms()
     assert float(main) > 0  # the relaxation's t > 0 shows up as a violated main LMI
+
+
+def test_reference_only_keeps_the_value_and_moves_only_the_reference_block() -> None:
+    """Same region ratios; the gradient no longer reaches the state-only column of ``W^0``."""
+    cert = certify(default_network(), theorem="reference-set")
+    half = float(cert.reference_range[1][0])
+    pol = _policy_at_default()
+    lins = actor_linears(pol)
+    net = TorchNetwork(im.policy_network(pol, pendulum(), MODE), lins)
+    grads = {}
+    for only in (False, True):
+        cfg = PenaltyConfig(tau=0.0, target_range=3 * half, reference_only=only)
+        pen = CertificatePenalty(cert, net, cfg)
+        ratios = pen.region_ratios()
+        grads[only] = torch.autograd.grad(torch.sum(ratios), lins[0].weight)[0]
+        grads[(only, "value")] = ratios.detach()
+    torch.testing.assert_close(grads[(True, "value")], grads[(False, "value")])
+    # w0 = [theta, omega, r]; D = Hx M + Hr = [1, ~0 (-4.6e-15), 1]: omega's column is in the
+    # state block only (up to the rounding of M)
+    full = float(grads[False][:, 1].abs().max())
+    assert full > 1e-3
+    assert float(grads[True][:, 1].abs().max()) <= 1e-9 * full
+    assert float(grads[True][:, 2].abs().max()) > 0  # the reference column still steers
