@@ -14,7 +14,12 @@ Rows per seed (MPC data of the CLI defaults: 60 trajectories x 100 steps, data s
   objective, no target range (the best certified policy of the run: the lowest MSE);
 * ``cert-trace``: the same with the target range 0.5 (steering the region rows; the best
   policy meeting it, else the widest);
-* ``cert-range``: the same with the range objective and target range 1.0.
+* ``cert-range``: the same with the range objective and target range 1.0;
+* ``cert-steer``: ``cert-trace`` with the trace-range steering (:data:`STEER`: the region rows
+  move only the reference block ``W^0 (Hx M + Hr)``, continuation 1.6x, an LMI step every 5
+  epochs, heuristic penalties 3e-3 before the first certificate).
+
+``--bc-methods`` picks the certified rows (``today`` always runs: the baseline of the ratios).
 
 For each row: full-data MSE, the Thm 3 sound half-range at d = 0.345 of the reported network
 with the trace and with the range objective (``-`` = not certified), wall time (training,
@@ -62,6 +67,19 @@ MODE = "state_reference"
 OPT_D_LIMIT_S = 120.0
 
 
+#: ``cert-steer``'s settings (benchmarks/results_certified.md, "trace-range steering")
+STEER: dict[str, Any] = {
+    "reference_only": True, "range_step": 1.6, "check_every": 5, "warmup_l2": 3e-3,
+}  # fmt: skip
+#: the certified BC rows: (name, objective, target range, CertifiedBCConfig overrides)
+BC_METHODS: dict[str, tuple[str, float | None, dict[str, Any]]] = {
+    "cert": ("trace", None, {}),
+    "cert-trace": ("trace", 0.5, {}),
+    "cert-range": ("range", 1.0, {}),
+    "cert-steer": ("trace", 0.5, STEER),
+}
+
+
 def _ranges(net: Any) -> tuple[float, float]:
     from agents.certified.updates import CertifyConfig, certify_network, half_range
 
@@ -72,8 +90,10 @@ def _ranges(net: Any) -> tuple[float, float]:
     return out[0], out[1]
 
 
-def bench_bc_seed(seed: int, epochs: int) -> list[dict[str, Any]]:
-    """The three rows of one seed."""
+def bench_bc_seed(
+    seed: int, epochs: int, methods: tuple[str, ...] = tuple(BC_METHODS)
+) -> list[dict[str, Any]]:
+    """``today`` and the certified rows ``methods`` of one seed."""
     import torch
 
     from agents import imitation as im
@@ -91,6 +111,7 @@ def bench_bc_seed(seed: int, epochs: int) -> list[dict[str, Any]]:
         return im.make_policy(im.observation_space(plant, MODE), im.action_space(plant), seed=seed)
 
     pol = policy()
+    load0 = os.getloadavg()[0]
     t0 = time.perf_counter()
     res = im.behaviour_cloning(pol, data, epochs=epochs, hidden_l2=1e-3, reference_l2=1e-3,
                                reference_direction=im.reference_direction(plant, MODE), seed=seed,
@@ -98,20 +119,19 @@ def bench_bc_seed(seed: int, epochs: int) -> list[dict[str, Any]]:
     t_today = time.perf_counter() - t0
     tr, rg = _ranges(im.policy_network(pol, plant, MODE))
     rows.append({"seed": seed, "method": "today", "mse": res.final_loss, "range_trace": tr, "range_range": rg,
-                 "wall_s": t_today, "train_s": t_today, "certify_s": 0.0})  # fmt: skip
-    for name, obj, target in (
-        ("cert", "trace", None),
-        ("cert-trace", "trace", 0.5),
-        ("cert-range", "range", 1.0),
-    ):
+                 "wall_s": t_today, "train_s": t_today, "certify_s": 0.0,
+                 "load_avg": (load0, os.getloadavg()[0])})  # fmt: skip
+    for name in methods:
+        obj, target, overrides = BC_METHODS[name]
         pol = policy()
+        load0 = os.getloadavg()[0]
         t0 = time.perf_counter()
         try:
             r = certified_behaviour_cloning(
                 pol,
                 data,
                 CertifyConfig(objective=obj, target_range=target),
-                CertifiedBCConfig(epochs=epochs, seed=seed),
+                CertifiedBCConfig(epochs=epochs, seed=seed, **overrides),
             )
         except NotCertifiedError as exc:
             rows.append({"seed": seed, "method": name, "error": str(exc), "wall_s": time.perf_counter() - t0})
@@ -122,7 +142,8 @@ def bench_bc_seed(seed: int, epochs: int) -> list[dict[str, Any]]:
         rows.append({"seed": seed, "method": name, "mse": r.best_mse, "range_trace": tr, "range_range": rg,
                      "wall_s": wall, "train_s": r.train_time_s, "certify_s": r.certify_time_s,
                      "overhead": wall / t_today - 1.0, "stats": r.stats, "first_certified_epoch": first,
-                     "target_met": r.target_met})  # fmt: skip
+                     "target_met": r.target_met, "mse_ratio": r.best_mse / res.final_loss,
+                     "load_avg": (load0, os.getloadavg()[0])})  # fmt: skip
     return rows
 
 
@@ -135,13 +156,14 @@ def _fmt(x: Any, spec: str = ".3f") -> str:
 def print_bc(rows: list[dict[str, Any]]) -> None:
     head = ["seed", "method", "MSE", "Thm 3 range (trace)", "Thm 3 range (range obj.)",
             "wall [s] (train + certify)", "overhead vs today", "first certified epoch",
-            "accepted/shortened/rejected"]  # fmt: skip
+            "accepted/shortened/rejected", "MSE / today's", "load avg (start, end)"]  # fmt: skip
     print("| " + " | ".join(head) + " |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|" + "---|" * len(head))
     for r in rows:
         if "error" in r:
             print(
-                f"| {r['seed']} | {r['method']} | not certified: {r['error']} | | | {r['wall_s']:.1f} | | | |"
+                f"| {r['seed']} | {r['method']} | not certified: {r['error']} | | "
+                f"| {r['wall_s']:.1f} | | | | | |"
             )
             continue
         st = r.get("stats")
@@ -151,7 +173,8 @@ def print_bc(rows: list[dict[str, Any]]) -> None:
             f"| {r['seed']} | {r['method']} | {r['mse']:.3g} | {_fmt(r['range_trace'])} "
             f"| {_fmt(r['range_range'])} "
             f"| {r['wall_s']:.1f} ({r['train_s']:.1f} + {r['certify_s']:.1f}) | {ov} "
-            f"| {r.get('first_certified_epoch', '') if r['method'] != 'today' else ''} | {counts} |"
+            f"| {r.get('first_certified_epoch', '') if r['method'] != 'today' else ''} | {counts} "
+            f"| {_fmt(r.get('mse_ratio'), '.2f')} | {'{:.1f}, {:.1f}'.format(*r['load_avg'])} |"
         )
 
 
@@ -401,6 +424,7 @@ def main(argv: list[str] | None = None) -> int:
         "--ppo-warm", action="store_true", help="PPO from the shipped network, plain vs certified"
     )
     ap.add_argument("--ppo-steps", type=int, default=200_000)
+    ap.add_argument("--bc-methods", nargs="+", choices=tuple(BC_METHODS), default=list(BC_METHODS))
     ap.add_argument("--methods", nargs="+", choices=("ppo", "cert-ppo"), default=["ppo", "cert-ppo"])
     ap.add_argument(
         "--save-dir", metavar="DIR", help="--ppo: write each run's policy (NET.npz, MODEL.zip) here"
@@ -425,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.skip_bc:
         rows = []
         for seed in args.seeds:
-            rows += bench_bc_seed(seed, args.epochs)
+            rows += bench_bc_seed(seed, args.epochs, tuple(args.bc_methods))
             print(f"seed {seed} done", flush=True)
         print_bc(rows)
         out["bc"] = rows
