@@ -149,16 +149,25 @@ def test_steering_settings(data: im.Dataset) -> None:
         CertifiedBCConfig(steer_margin=0.9)
 
 
-def test_hold_target_never_takes_a_narrower_certificate(data: im.Dataset) -> None:
-    """With ``hold_target``, once a certified policy meets the target no later one falls below it."""
-    pol = _policy(0)
-    target = 0.9 * half_range(certify_network(default_network(), CertifyConfig()))
-    res = certified_behaviour_cloning(
-        pol,
-        data,
-        CertifyConfig(target_range=target),
-        CertifiedBCConfig(epochs=20, batch_size=64, check_every=2, hold_target=True),
-    )
-    ranges = [h["half_range"] for h in res.history if "half_range" in h]
-    assert ranges[0] >= target  # the shipped network meets it at the start
-    assert min(ranges) >= target and half_range(res.certificate) >= target
+def test_hold_target_sets_the_updaters_range_floor(data: im.Dataset, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``hold_target`` hands the target to :class:`CertifiedUpdater` as its range floor; without
+    it there is no floor (the floor itself:
+    ``test_certified_init.test_range_floor_refuses_a_narrower_certificate``)."""
+    import agents.certified.imitation as cbc
+
+    floors = []
+
+    class Recording(cbc.CertifiedUpdater):
+        def __init__(self, *args: object, **kwargs: object) -> None:
+            floors.append(kwargs.get("range_floor"))
+            super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(cbc, "CertifiedUpdater", Recording)
+    for hold in (True, False):
+        certified_behaviour_cloning(
+            _policy(0),
+            data,
+            CertifyConfig(target_range=0.3),
+            CertifiedBCConfig(epochs=1, batch_size=64, check_every=1, hold_target=hold),
+        )
+    assert floors == [0.3, None]
