@@ -138,3 +138,36 @@ def test_bad_input(data: im.Dataset) -> None:
     for kw in ({"epochs": 0}, {"mu_growth": 0.5}, {"mu0": -1.0}):
         with pytest.raises(ValueError):
             CertifiedBCConfig(**kw)
+
+
+def test_steering_settings(data: im.Dataset) -> None:
+    cfg = CertifiedBCConfig(steer_margin=1.3, reference_only=True)
+    pen = cfg.penalty(2.0, 0.5)
+    assert pen.weight == 2.0 and pen.target_range == pytest.approx(0.65) and pen.reference_only
+    assert cfg.penalty(1.0, None).target_range is None
+    with pytest.raises(ValueError, match="steer_margin"):
+        CertifiedBCConfig(steer_margin=0.9)
+
+
+def test_hold_target_sets_the_updaters_range_floor(data: im.Dataset, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``hold_target`` hands the target to :class:`CertifiedUpdater` as its range floor; without
+    it there is no floor (the floor itself:
+    ``test_certified_init.test_range_floor_refuses_a_narrower_certificate``)."""
+    import agents.certified.imitation as cbc
+
+    floors = []
+
+    class Recording(cbc.CertifiedUpdater):
+        def __init__(self, *args: object, **kwargs: object) -> None:
+            floors.append(kwargs.get("range_floor"))
+            super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(cbc, "CertifiedUpdater", Recording)
+    for hold in (True, False):
+        certified_behaviour_cloning(
+            _policy(0),
+            data,
+            CertifyConfig(target_range=0.3),
+            CertifiedBCConfig(epochs=1, batch_size=64, check_every=1, hold_target=hold),
+        )
+    assert floors == [0.3, None]
