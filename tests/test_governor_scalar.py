@@ -196,3 +196,29 @@ def test_a_cleared_cell_holds_no_admissible_point(cert, gov, seed, shrink):
             continue
         rho = tab.rho[c] + (tab.rho[c + 1] - tab.rho[c]) * t
         assert np.all(cert.level(np.broadcast_to(xt, (t.size, xt.size)), rho[:, None]) > 1.0)
+
+
+def test_r_nom_next_to_a_grid_point_leaves_no_degenerate_cell() -> None:
+    """Review finding (session 6): with ``r_nom = 0.05`` the coarse grid's midpoint lay 1.4e-17
+    from ``r_nom``, ``np.unique`` kept both, and the zero-width cell's coinciding fine points
+    made the bound divide by zero (an exception under ``-W error``). An interior grid point
+    within a quarter cell of ``r_nom`` now gives way to it."""
+    import warnings
+
+    from _governor_helpers import pendulum_network
+
+    from gym_nntrack import certify, pendulum
+
+    cert = certify(
+        pendulum_network(), theorem="reference-set", d=0.3, r_nom=0.05, plant=pendulum(), k_xi=1.0,
+        q_weight=100.0,
+    )
+    assert cert.certified, cert.reason
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gov = ReferenceGovernor(cert)
+    rho = gov.table.rho
+    assert 0.05 in rho
+    assert np.diff(rho).min() >= 0.25 * (rho[-1] - rho[0]) / (rho.size - 1) * 0.99
+    if gov.step is not None:
+        assert np.diff(gov.step.phi).min() > 0

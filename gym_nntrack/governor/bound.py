@@ -61,8 +61,9 @@ means the exact real value of this formula with those constants, ``V_fl`` the va
    (Cauchy-Schwarz) and ``|xt_i| <= |xt*_i| + sqrt(4 (P^-1)_ii)``. So one constant
    ``mu = mu_level + mu_py`` bounds the error of the certificate's ``level()``
    (``|V_fl - V| <= mu_level``) plus that of this module's own Python evaluation of ``V(w3)``
-   (the same formula with ``dw = 0``: ``mu_py``). ``g`` is used as ``|g_py| + 1e-6 g_max``, the
-   pad far above its rounding.
+   (the same formula with ``dw = 0``: ``mu_py``), plus ``16 u`` for the final sums of ``U`` and
+   ``Lo`` below (at most three roundings of terms of total size ``<= 2.1`` once ``U <= 2``).
+   ``g`` is used as ``|g_py| + 1e-6 g_max``, the pad far above its rounding.
 5. **Decision.** At a point ``r`` of the span, ``U(r) = V_py(w3) + (|g| + pad)' E + E'|H|E + mu``
    and ``Lo(r) = V_py(w3) - (|g| + pad)' E - mu``. If ``U(r) <= 2``, then ``V(w3) <= 4`` (the
    relative rounding of a positive definite form is at most ``gamma_{2N} N cond(M)``, that of
@@ -168,7 +169,11 @@ def _interval_layers(fn: Any, lo: FloatArray, hi: FloatArray) -> list[tuple[Floa
         Wp, Wn = np.maximum(L.W, 0.0), np.minimum(L.W, 0.0)
         v_lo = w_lo @ Wp.T + w_hi @ Wn.T + L.b
         v_hi = w_hi @ Wp.T + w_lo @ Wn.T + L.b
-        pad = 1e-9 * np.maximum(np.abs(v_lo), np.abs(v_hi)) + 1e-12  # the rounding of these sums
+        # the rounding of these sums: gamma_{n+2} (|W| max|w| + |b|) for any summation order
+        # (review: a pad relative to |v| alone can miss a kink under cancellation), plus slack
+        a_w = np.maximum(np.abs(w_lo), np.abs(w_hi))
+        pad = _gamma(L.W.shape[1] + 2) * (a_w @ np.abs(L.W).T + np.abs(L.b))
+        pad += 1e-9 * np.maximum(np.abs(v_lo), np.abs(v_hi)) + 1e-12
         v_lo, v_hi = v_lo - pad, v_hi + pad
         out.append((v_lo, v_hi))
         # monotone activations; widened by the activation's own rounding (Lemma 4)
@@ -281,7 +286,9 @@ class LevelBound:
         dz0 = _gamma(self.m + 4) * base
         zf0 = sig + dz0
         mu_py = _gamma(2 * N) * zf0 @ aM @ zf0 + 2 * mz @ dz0 + dz0 @ aM @ dz0
-        self.mu = float(mu_level + mu_py) * (1.0 + 1e-6)
+        # + 16 u: the final sums of U and Lo (three roundings of terms of size <= 2.1 once U <= 2;
+        # review of session 6: they were covered only by the slack of mu, not by the argument)
+        self.mu = float(mu_level + mu_py) * (1.0 + 1e-6) + 16 * _U
         H = fn._B @ M @ fn._B.T  # (m, m)
         self.absH = np.abs(H) * (1.0 + 1e-9)
         self.g_pad = 1e-6 * 2.0 * (aB @ mz)  # (m,)

@@ -73,8 +73,10 @@ class ScalarTable:
         lo, hi, rn = float(gov._lo[0]), float(gov._hi[0]), float(gov._r_nom[0])
         self.lo, self.hi, self.rn = lo, hi, rn
         g = np.linspace(lo, hi, grid)
-        if lo < rn < hi:
-            g = np.unique(np.append(g, rn))
+        if lo < rn < hi:  # r_nom a grid point; an interior point within a quarter cell gives way
+            # (review: a midpoint 1.4e-17 from r_nom left a zero-width cell whose fine points coincide)
+            near = (np.abs(g - rn) < 0.25 * (g[1] - g[0])) & (g > lo) & (g < hi)
+            g = np.unique(np.append(g[~near], rn))
         self.rho = g
         self.S = fn.xt_star(g[:, None])  # (K, n_xt)
         self.P = fn.P
