@@ -160,6 +160,68 @@ class _RaySampler(threading.Thread):
         return {pid: cpu - self.before.get(pid, (0.0, ""))[0] for pid, cpu in self.last.items()}
 
 
+# ------------------------------------------------------------------ part 0: the machine's ceiling
+#: the control's work units, neither ours nor Ray's: a pure-Python loop and small numpy matrix
+#: products (one BLAS thread), each about a second of CPU on an idle core
+CEILING_UNITS = ("python", "numpy")
+
+
+def _unit(kind: str) -> tuple[float, float]:
+    """One unit of the control's work; (wall s, CPU s of this process) for it alone."""
+    import numpy as np
+
+    wall, cpu = time.perf_counter(), time.process_time()
+    if kind == "python":
+        acc = 0
+        for i in range(12_000_000):
+            acc += i * i % 7
+    else:
+        rng = np.random.default_rng(0)
+        a, b = rng.standard_normal((64, 64)), rng.standard_normal((64, 64))
+        for _ in range(12_000):
+            a = np.tanh(a @ b) * 0.5
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def _units(kind: str, n: int, barrier: Any = None) -> list[tuple[float, float]]:
+    """``n`` units one after another (after ``barrier``, so that paired processes start together)."""
+    if barrier is not None:
+        barrier.wait()
+    return [_unit(kind) for _ in range(n)]
+
+
+def ceiling(units: int = 2) -> None:
+    """Part 0: what two processes deliver here, with work that is not ours.
+
+    The same ``2 * units`` units of work run once in one process (one after another) and once
+    split over two processes that start together (``units`` each). The ratio of the two walls
+    is what 2 vCPUs give a perfectly parallel job with no start-up and no imbalance: the
+    ceiling of the sweep's speed-up. Each unit's CPU seconds, alone and paired, show whether a
+    process gets less done per CPU second when the other vCPU is busy (shared core, cache,
+    memory bandwidth, or another tenant).
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    print(f"== the machine's ceiling: {2 * units} units in one process against 2 processes x {units}")
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
+        for f in [pool.submit(_units, "python", 0) for _ in range(2)]:  # both processes started
+            f.result()
+        barrier = ctx.Manager().Barrier(2)
+        for kind in CEILING_UNITS:
+            t0 = time.perf_counter()
+            alone = pool.submit(_units, kind, 2 * units).result()
+            one = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            pair = [u for f in [pool.submit(_units, kind, units, barrier) for _ in range(2)] for u in f.result()]
+            two = time.perf_counter() - t0
+            cpu_alone = sum(c for _, c in alone) / len(alone)
+            cpu_pair = sum(c for _, c in pair) / len(pair)
+            print(f"  {kind:6s}: one process {one:.2f} s, two processes {two:.2f} s: {one / two:.2f}x; "
+                  f"a unit's CPU alone {cpu_alone:.3f} s, paired {cpu_pair:.3f} s "
+                  f"({100 * (cpu_pair / cpu_alone - 1):+.1f} %); {_load()}")  # fmt: skip
+
+
 # ------------------------------------------------------------------ part 1
 @dataclass
 class Timed:
@@ -386,11 +448,14 @@ def main() -> None:
     ap.add_argument(
         "--figure", default=os.path.join(os.path.dirname(__file__), "..", "docs", "sweep_pareto.png")
     )
+    ap.add_argument("--skip-ceiling", action="store_true", help="skip part 0 (the machine's ceiling)")
     ap.add_argument("--skip-compare", action="store_true")
     ap.add_argument("--skip-largest", action="store_true")
     args = ap.parse_args()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    if not args.skip_ceiling:
+        ceiling()
     if not args.skip_compare:
         compare(args.trials, COMPARE_TRIALS[args.trial], args.repeat)
     if not args.skip_largest:
