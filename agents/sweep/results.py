@@ -4,7 +4,7 @@ The trade-off a user picks from is tracking return (``mean_return`` of the evalu
 without the governor) against the certified reference range of Thm 3 (``thm3_range``, the
 width of ``[r_lo, r_hi]``; 0 when not certified). A trial is Pareto-optimal when no other
 trial has a return and a range at least as large, one of them larger. Files are written
-atomically (a temporary file, then ``os.replace``) into the experiment directory:
+atomically (:mod:`agents.sweep.files`) into the experiment directory:
 ``results.txt`` (the table), ``results.csv`` and ``pareto.png``.
 """
 
@@ -14,9 +14,10 @@ import csv
 import io
 import math
 import os
-import tempfile
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
+
+from agents.sweep import files
 
 if TYPE_CHECKING:
     from agents.sweep.runner import SweepResult, TrialRecord
@@ -145,29 +146,6 @@ def _csv(result: SweepResult) -> str:
     return buf.getvalue()
 
 
-def _atomic(path: str, write: Callable[[str], None]) -> None:
-    """Call ``write(tmp)`` on a temporary path beside ``path``, then move it into place."""
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.splitext(path)[1])
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _write_text(path: str, text: str) -> None:
-    def w(tmp: str) -> None:
-        with open(tmp, "w", encoding="utf-8") as fh:
-            fh.write(text)
-
-    _atomic(path, w)
-
-
 def save_figure(result: SweepResult, path: str, title: str | None = None) -> None:
     """Pareto figure: ``mean_return`` against the certified Thm 3 range, front and best marked."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -201,7 +179,7 @@ def save_figure(result: SweepResult, path: str, title: str | None = None) -> Non
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
-    _atomic(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    files.save_figure(fig, path, dpi=120)
 
 
 def write(result: SweepResult, figure: bool = True) -> SweepResult:
@@ -213,8 +191,8 @@ def write(result: SweepResult, figure: bool = True) -> SweepResult:
         return result
     result.table_path = os.path.join(base, "results.txt")
     result.csv_path = os.path.join(base, "results.csv")
-    _write_text(result.table_path, table(result))
-    _write_text(result.csv_path, _csv(result))
+    files.write_text(result.table_path, table(result))
+    files.write_text(result.csv_path, _csv(result))
     if figure:
         result.figure_path = os.path.join(base, "pareto.png")
         save_figure(result, result.figure_path)

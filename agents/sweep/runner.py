@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from agents.sweep.config import SelectSettings, SweepConfig, SweepConfigError, trial_from_dict
-from agents.sweep.trial import write_json
+from agents.sweep.files import write_json
 
 __all__ = [
     "run",

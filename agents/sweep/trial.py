@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import json
 import math
 import os
 import time
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from agents.sweep.config import TrialConfig
+from agents.sweep.files import write_json
 
 __all__ = [
     "run_trial",
@@ -37,7 +37,6 @@ __all__ = [
     "train_rl",
     "certify_network",
     "evaluate_network",
-    "write_json",
     "import_stack",
     "INPUT_MODE",
     "HEAVY_MODULES",
@@ -64,21 +63,6 @@ HEAVY_MODULES = (
 )  # fmt: skip
 #: the stages of :func:`run_trial`, each reported as ``<stage>_s`` (wall) and ``<stage>_cpu_s``
 STAGES = ("import", "train", "save", "certify", "evaluate")
-
-
-def write_json(path: str, obj: Any) -> None:
-    """Write JSON atomically (:func:`gym_nntrack._atomic.write_text`: temporary file, fsync, rename)."""
-    from gym_nntrack._atomic import write_text
-
-    write_text(path, json.dumps(obj, indent=1, default=_jsonable))
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 def train_bc(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
