@@ -35,6 +35,7 @@ import argparse
 import multiprocessing
 import os
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -84,6 +85,25 @@ def _proc_cpu(pid: int) -> tuple[int, float, str] | None:
         return None
     fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) "
     return int(fields[1]), (int(fields[11]) + int(fields[12])) / _TICK, cmd
+
+
+def _boot_time() -> float:
+    """Epoch seconds of the boot (``btime`` of ``/proc/stat``); 0 where unknown."""
+    try:
+        with open("/proc/stat", encoding="utf-8") as fh:
+            return float(next(ln.split()[1] for ln in fh if ln.startswith("btime ")))
+    except (OSError, StopIteration):
+        return 0.0
+
+
+def _born(pid: int) -> float | None:
+    """Epoch seconds at which a live process started (``starttime`` of ``/proc/PID/stat``)."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="utf-8") as fh:
+            stat = fh.read()
+    except OSError:
+        return None
+    return _boot_time() + int(stat[stat.rindex(")") + 2 :].split()[19]) / _TICK
 
 
 def _descendants(root: int) -> dict[int, tuple[float, str]]:
@@ -140,11 +160,14 @@ class _RaySampler(threading.Thread):
         self.before = _descendants(os.getpid())
         self.last = {pid: cpu for pid, (cpu, _) in self.before.items()}
         self.cmds = {pid: cmd for pid, (_, cmd) in self.before.items()}
+        self.born: dict[int, float | None] = {}
         self._done = threading.Event()
 
     def _sample(self) -> None:
         for pid, (cpu, cmd) in _descendants(os.getpid()).items():
             self.last[pid], self.cmds[pid] = cpu, cmd
+            if pid not in self.born:
+                self.born[pid] = _born(pid)
 
     def run(self) -> None:
         t0 = time.thread_time()
@@ -276,6 +299,10 @@ def _pool(n_trials: int, trial: dict[str, Any], tmp: str) -> Timed:
     return _in_processes(2, n_trials, trial, tmp, "process pool, 2 processes (no Ray)")
 
 
+#: modules the driver of a sweep should not need (the trials import them, in the workers)
+DRIVER_HEAVY = ("gym_nntrack", "cvxpy", "torch", "stable_baselines3", "control")
+
+
 def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
     """A local Ray (its start-up timed apart), the sweep, and the CPU of every Ray process during it."""
     from agents.sweep.config import parse_config
@@ -284,10 +311,10 @@ def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
     import ray
     import ray.tune  # noqa: F401 - part of the start-up: Tune's import, once per driver
 
-    from agents.sweep.runner import run
+    from agents.sweep.runner import connect, run
 
     t1 = time.perf_counter()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    connect(num_cpus=2)  # the command's own ray.init (dashboard off, no log to the driver)
     start, imports = time.perf_counter() - t0, t1 - t0
     try:
         spec = {
@@ -306,8 +333,10 @@ def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
         driver_cpu = time.process_time() - cpu0 - sampler.cpu
     finally:
         ray.shutdown()
+    heavy = [name for name in DRIVER_HEAVY if name in sys.modules]
     extra = {"start": start, "imports": imports, "driver_cpu": driver_cpu, "ray_cpu": ray_cpu,
-             "cmds": sampler.cmds, "sampler_cpu": sampler.cpu}  # fmt: skip
+             "cmds": sampler.cmds, "sampler_cpu": sampler.cpu, "driver_heavy": heavy,
+             "born": sampler.born, "marks": res.marks}  # fmt: skip
     metrics = [t.metrics for t in res.trials if t.status == "ok"]
     return Timed("Ray Tune sweep, num_cpus=2, 1 CPU per trial", wall, epoch0, metrics, extra)
 
@@ -354,9 +383,11 @@ def _timeline(run: Timed) -> list[str]:
         ms.sort(key=lambda m: m["started_at"])
         gaps = [b["started_at"] - a["ended_at"] for a, b in zip(ms, ms[1:], strict=False)]
         head, tail = ms[0]["started_at"] - run.t0, run.t0 + run.wall - ms[-1]["ended_at"]
-        lines.append(f"  process {pid}: {len(ms)} trials, first starts at +{head:.1f} s, gaps between trials "
-                     f"{sum(gaps):.1f} s (max {max(gaps, default=0.0):.1f}), idle after its last trial "
-                     f"{tail:.1f} s")  # fmt: skip
+        born = run.extra.get("born", {}).get(pid)
+        started = "" if born is None else f"process started at +{born - run.t0:.1f} s, "
+        lines.append(f"  process {pid}: {len(ms)} trials, {started}first starts at +{head:.1f} s, "
+                     f"gaps between trials {sum(gaps):.1f} s (max {max(gaps, default=0.0):.1f}), "
+                     f"idle after its last trial {tail:.1f} s")  # fmt: skip
     return lines
 
 
@@ -389,6 +420,12 @@ def _report(runs: list[Timed]) -> None:
     print("\n".join(_cpu_table(ray)))
     start, imports = ray.extra["start"], ray.extra["imports"]
     ideal = max(_sum(ray.metrics, "cpu_s") / 2, max((m["cpu_s"] for m in ray.metrics), default=0.0))
+    mk = ray.extra["marks"]
+    setup, fit, after = (mk[b] - mk[a] for a, b in (("started", "fit_started"), ("fit_started", "fit_ended"),
+                                                    ("fit_ended", "ended")))  # fmt: skip
+    print(f"  driver: checks, connect and the Tuner {setup:.1f} s, Tune's fit {fit:.1f} s, "
+          f"records and files {after:.1f} s")
+    print(f"  heavy modules in the driver after the sweep: {', '.join(ray.extra['driver_heavy']) or 'none'}")
     print(f"ray start-up: {start:.1f} s (import ray and ray.tune {imports:.1f} s, cold in the first repeat; "
           f"ray.init {start - imports:.1f} s); the sweep's trial CPU / 2 cores: {ideal:.1f} s")  # fmt: skip
     print(f"speed-up sequential / sweep: {seq.wall / ray.wall:.2f}x (including start-up "

@@ -28,6 +28,7 @@ import math
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -86,6 +87,9 @@ class SweepResult:
     table_path: str = ""
     csv_path: str = ""
     figure_path: str = ""
+    #: epoch seconds of :func:`run`'s phases: ``started``, ``fit_started`` (checks, Ray and the
+    #: Tuner ready), ``fit_ended`` (Tune's ``fit`` returned), ``ended`` (records and files written)
+    marks: dict[str, float] = field(default_factory=dict)
 
     @property
     def failed(self) -> list[TrialRecord]:
@@ -418,15 +422,21 @@ def run(
     os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # no TensorBoard logger: _loggers
     if "://" not in cfg.storage:
         os.makedirs(cfg.storage, exist_ok=True)
+    marks = {"started": time.time()}
     _check_searcher(cfg)
     _check_storage(cfg, resume)  # before Ray starts: a bad request fails fast
     owned = connect(address, cfg.resources.num_cpus)
     try:
-        grid = _tuner(cfg, resume).fit()
+        tuner = _tuner(cfg, resume)
+        marks["fit_started"] = time.time()
+        grid = tuner.fit()
+        marks["fit_ended"] = time.time()
     finally:
         if owned:
             import ray
 
             ray.shutdown()
-    out = SweepResult(cfg, _records(grid, cfg), cfg.experiment_path)
-    return results.write(out, figure=figure)
+    out = SweepResult(cfg, _records(grid, cfg), cfg.experiment_path, marks=marks)
+    results.write(out, figure=figure)
+    marks["ended"] = time.time()
+    return out
