@@ -367,7 +367,8 @@ def _first_vs_later(by_pid: dict[int, list[dict[str, Any]]]) -> str:
         return _sum(ms, key) / max(len(ms), 1)
 
     imp = "import_cpu_s"
-    head = f"CPU {mean(first, 'cpu_s'):.2f} s (imports {mean(first, imp):.2f} s)"
+    before = f"; the process's CPU before it {mean(first, 'process_cpu_before_s'):.2f} s"
+    head = f"CPU {mean(first, 'cpu_s'):.2f} s (imports {mean(first, imp):.2f} s{before})"
     if not later:
         return head + ", no later trials"
     return head + f", a later one {mean(later, 'cpu_s'):.2f} s (imports {mean(later, imp):.2f} s)"

@@ -270,7 +270,9 @@ def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, An
         ``certified`` (every requested theorem certified), and the accounting of the trial:
         ``started_at`` / ``ended_at`` (epoch s), ``pid``, ``wall_s``, ``cpu_s`` (the trial
         thread's CPU time), ``process_cpu_s`` (the whole process's, e.g. a Ray worker's own
-        threads too) and, per stage of :data:`STAGES`, ``<stage>_s`` and ``<stage>_cpu_s``.
+        threads too), ``process_cpu_before_s`` (the CPU the process had spent before this trial
+        began: in a worker's first trial, what starting the worker cost) and, per stage of
+        :data:`STAGES`, ``<stage>_s`` and ``<stage>_cpu_s``.
     """
     from agents.export import export_policy
     from gym_nntrack.model.plant import pendulum
@@ -278,7 +280,7 @@ def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, An
     os.makedirs(trial_dir, exist_ok=True)
     started, cpu0, process_cpu0 = time.time(), time.thread_time(), time.process_time()
     write_json(os.path.join(trial_dir, "trial.json"), cfg.to_dict())
-    m: dict[str, Any] = {"started_at": started, "pid": os.getpid()}
+    m: dict[str, Any] = {"started_at": started, "pid": os.getpid(), "process_cpu_before_s": process_cpu0}
     with _stage(m, "import"):
         import_stack()
     m["torch_threads"] = _set_threads(cfg, cpus)

@@ -149,6 +149,7 @@ def _check_accounting(m: dict[str, Any]) -> None:
     assert stages <= m["cpu_s"] + 1e-6 and m["cpu_s"] - stages < 0.5, (stages, m["cpu_s"])
     assert m["cpu_s"] <= m["process_cpu_s"] + 1e-6 and m["ended_at"] - m["started_at"] == m["wall_s"]
     assert m["torch_threads"] >= 1 and m["blas_threads"] >= 1
+    assert m["process_cpu_before_s"] >= 0
 
 
 @given(st.lists(st.tuples(st.floats(-5, 5), st.floats(-5, 5)), max_size=30))
@@ -226,6 +227,8 @@ def test_four_trial_sweep(ray_address: str, tmp_path: Path) -> None:
     assert res.best is not None and res.best.metrics["mean_return"] == max(
         t.metrics["mean_return"] for t in res.trials
     )
+    marks = [res.marks[k] for k in ("started", "fit_started", "fit_ended", "ended")]
+    assert marks == sorted(marks) and marks[1] <= min(t.metrics["started_at"] for t in res.trials)
     text = Path(res.table_path).read_text()
     assert f"*  {res.best.trial_id}" in text and "4 trials: 4 ok" in text
     assert os.path.getsize(res.figure_path) > 1000 and len(Path(res.csv_path).read_text().splitlines()) == 5
