@@ -1,5 +1,9 @@
 """Sweep benchmarks (issue 15): Ray Tune against one process, and the largest sweep in 10 minutes.
 
+0. **The machine's ceiling**, with work that is neither ours nor Ray's (:func:`ceiling`): a
+   pure-Python loop and small numpy products, 4 units in one process against 2 processes x 2
+   units started together. The wall ratio is what 2 vCPUs give a perfectly parallel job here;
+   a unit's CPU alone against paired shows how much a busy second vCPU slows the first.
 1. **8 BC trials on 2 cores**, same run (the 8 trials: seeds 0-7, the same settings, of the size
    ``--trial``), three ways:
 
@@ -24,9 +28,9 @@
 The machine's load average is printed with every figure (the machine may be shared).
 
 Usage: ``python benchmarks/bench_sweep.py [--trial recipe|small] [--trials N] [--repeat N]
-[--skip-compare] [--skip-largest] [--budget S]``; part 1 alone: ``--skip-largest`` (about 3
-minutes expected on 2 idle cores with the default ``--trial recipe``; 7 minutes measured at a
-load average of 2-3).
+[--skip-ceiling] [--skip-compare] [--skip-largest] [--budget S]``; parts 0 and 1:
+``--skip-largest`` (about 3.5 minutes on 2 idle cores with the default ``--trial recipe``;
+11 minutes measured at a load average of 4-7).
 """
 
 from __future__ import annotations
