@@ -389,7 +389,7 @@ def _timeline(run: Timed) -> list[str]:
         gaps = [b["started_at"] - a["ended_at"] for a, b in zip(ms, ms[1:], strict=False)]
         head, tail = ms[0]["started_at"] - run.t0, run.t0 + run.wall - ms[-1]["ended_at"]
         born = run.extra.get("born", {}).get(pid)
-        started = "" if born is None else f"process started at +{born - run.t0:.1f} s, "
+        started = "" if born is None else f"process started at {born - run.t0:+.1f} s, "
         lines.append(f"  process {pid}: {len(ms)} trials, {started}first starts at +{head:.1f} s, "
                      f"gaps between trials {sum(gaps):.1f} s (max {max(gaps, default=0.0):.1f}), "
                      f"idle after its last trial {tail:.1f} s")  # fmt: skip
