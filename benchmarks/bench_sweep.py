@@ -29,8 +29,8 @@ The machine's load average is printed with every figure (the machine may be shar
 
 Usage: ``python benchmarks/bench_sweep.py [--trial recipe|small] [--trials N] [--repeat N]
 [--skip-ceiling] [--skip-compare] [--skip-largest] [--budget S]``; parts 0 and 1:
-``--skip-largest`` (about 3.5 minutes on 2 idle cores with the default ``--trial recipe``;
-11 minutes measured at a load average of 4-7).
+``--skip-largest`` (about 4 minutes expected on 2 idle cores with the default ``--trial recipe``;
+11-22 minutes measured at a load average of 4-13).
 """
 
 from __future__ import annotations
