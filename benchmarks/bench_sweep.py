@@ -101,7 +101,10 @@ def _boot_time() -> float:
 
 
 def _born(pid: int) -> float | None:
-    """Epoch seconds at which a live process started (``starttime`` of ``/proc/PID/stat``)."""
+    """Epoch seconds at which a live process started (``starttime`` of ``/proc/PID/stat``).
+
+    To within a second: ``btime`` of ``/proc/stat`` is in whole seconds.
+    """
     try:
         with open(f"/proc/{pid}/stat", encoding="utf-8") as fh:
             stat = fh.read()
