@@ -1,5 +1,9 @@
 """Sweep benchmarks (issue 15): Ray Tune against one process, and the largest sweep in 10 minutes.
 
+0. **The machine's ceiling**, with work that is neither ours nor Ray's (:func:`ceiling`): a
+   pure-Python loop and small numpy products, 4 units in one process against 2 processes x 2
+   units started together. The wall ratio is what 2 vCPUs give a perfectly parallel job here;
+   a unit's CPU alone against paired shows how much a busy second vCPU slows the first.
 1. **8 BC trials on 2 cores**, same run (the 8 trials: seeds 0-7, the same settings, of the size
    ``--trial``), three ways:
 
@@ -24,9 +28,9 @@
 The machine's load average is printed with every figure (the machine may be shared).
 
 Usage: ``python benchmarks/bench_sweep.py [--trial recipe|small] [--trials N] [--repeat N]
-[--skip-compare] [--skip-largest] [--budget S]``; part 1 alone: ``--skip-largest`` (about 3
-minutes expected on 2 idle cores with the default ``--trial recipe``; 7 minutes measured at a
-load average of 2-3).
+[--skip-ceiling] [--skip-compare] [--skip-largest] [--budget S]``; parts 0 and 1:
+``--skip-largest`` (about 4 minutes expected on 2 idle cores with the default ``--trial recipe``;
+11-22 minutes measured at a load average of 4-13).
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import argparse
 import multiprocessing
 import os
 import shutil
+import sys
 import tempfile
 import threading
 import time
@@ -84,6 +89,28 @@ def _proc_cpu(pid: int) -> tuple[int, float, str] | None:
         return None
     fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) "
     return int(fields[1]), (int(fields[11]) + int(fields[12])) / _TICK, cmd
+
+
+def _boot_time() -> float:
+    """Epoch seconds of the boot (``btime`` of ``/proc/stat``); 0 where unknown."""
+    try:
+        with open("/proc/stat", encoding="utf-8") as fh:
+            return float(next(ln.split()[1] for ln in fh if ln.startswith("btime ")))
+    except (OSError, StopIteration):
+        return 0.0
+
+
+def _born(pid: int) -> float | None:
+    """Epoch seconds at which a live process started (``starttime`` of ``/proc/PID/stat``).
+
+    To within a second: ``btime`` of ``/proc/stat`` is in whole seconds.
+    """
+    try:
+        with open(f"/proc/{pid}/stat", encoding="utf-8") as fh:
+            stat = fh.read()
+    except OSError:
+        return None
+    return _boot_time() + int(stat[stat.rindex(")") + 2 :].split()[19]) / _TICK
 
 
 def _descendants(root: int) -> dict[int, tuple[float, str]]:
@@ -140,11 +167,14 @@ class _RaySampler(threading.Thread):
         self.before = _descendants(os.getpid())
         self.last = {pid: cpu for pid, (cpu, _) in self.before.items()}
         self.cmds = {pid: cmd for pid, (_, cmd) in self.before.items()}
+        self.born: dict[int, float | None] = {}
         self._done = threading.Event()
 
     def _sample(self) -> None:
         for pid, (cpu, cmd) in _descendants(os.getpid()).items():
             self.last[pid], self.cmds[pid] = cpu, cmd
+            if pid not in self.born:
+                self.born[pid] = _born(pid)
 
     def run(self) -> None:
         t0 = time.thread_time()
@@ -158,6 +188,69 @@ class _RaySampler(threading.Thread):
         self.join()
         self._sample()
         return {pid: cpu - self.before.get(pid, (0.0, ""))[0] for pid, cpu in self.last.items()}
+
+
+# ------------------------------------------------------------------ part 0: the machine's ceiling
+#: the control's work units, neither ours nor Ray's: a pure-Python loop and small numpy matrix
+#: products (one BLAS thread), each about a second of CPU on an idle core
+CEILING_UNITS = ("python", "numpy")
+
+
+def _unit(kind: str) -> tuple[float, float]:
+    """One unit of the control's work; (wall s, CPU s of this process) for it alone."""
+    import numpy as np
+
+    wall, cpu = time.perf_counter(), time.process_time()
+    if kind == "python":
+        acc = 0
+        for i in range(12_000_000):
+            acc += i * i % 7
+    else:
+        rng = np.random.default_rng(0)
+        a, b = rng.standard_normal((64, 64)), rng.standard_normal((64, 64))
+        for _ in range(12_000):
+            a = np.tanh(a @ b) * 0.5
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def _units(kind: str, n: int, barrier: Any = None) -> list[tuple[float, float]]:
+    """``n`` units one after another (after ``barrier``, so that paired processes start together)."""
+    if barrier is not None:
+        barrier.wait()
+    return [_unit(kind) for _ in range(n)]
+
+
+def ceiling(units: int = 2) -> None:
+    """Part 0: what two processes deliver here, with work that is not ours.
+
+    The same ``2 * units`` units of work run once in one process (one after another) and once
+    split over two processes that start together (``units`` each). The ratio of the two walls
+    is what 2 vCPUs give a perfectly parallel job with no start-up and no imbalance: the
+    ceiling of the sweep's speed-up. Each unit's CPU seconds, alone and paired, show whether a
+    process gets less done per CPU second when the other vCPU is busy (shared core, cache,
+    memory bandwidth, or another tenant).
+    """
+    from concurrent.futures import ProcessPoolExecutor
+
+    print(f"== the machine's ceiling: {2 * units} units in one process against 2 processes x {units}")
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=2, mp_context=ctx) as pool:
+        for f in [pool.submit(_units, "python", 0) for _ in range(2)]:  # both processes started
+            f.result()
+        barrier = ctx.Manager().Barrier(2)
+        for kind in CEILING_UNITS:
+            t0 = time.perf_counter()
+            alone = pool.submit(_units, kind, 2 * units).result()
+            one = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            futures = [pool.submit(_units, kind, units, barrier) for _ in range(2)]
+            pair = [u for f in futures for u in f.result()]
+            two = time.perf_counter() - t0
+            cpu_alone = sum(c for _, c in alone) / len(alone)
+            cpu_pair = sum(c for _, c in pair) / len(pair)
+            print(f"  {kind:6s}: one process {one:.2f} s, two processes {two:.2f} s: {one / two:.2f}x; "
+                  f"a unit's CPU alone {cpu_alone:.3f} s, paired {cpu_pair:.3f} s "
+                  f"({100 * (cpu_pair / cpu_alone - 1):+.1f} %); {_load()}")  # fmt: skip
 
 
 # ------------------------------------------------------------------ part 1
@@ -213,6 +306,10 @@ def _pool(n_trials: int, trial: dict[str, Any], tmp: str) -> Timed:
     return _in_processes(2, n_trials, trial, tmp, "process pool, 2 processes (no Ray)")
 
 
+#: modules the driver of a sweep should not need (the trials import them, in the workers)
+DRIVER_HEAVY = ("gym_nntrack", "cvxpy", "torch", "stable_baselines3", "control")
+
+
 def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
     """A local Ray (its start-up timed apart), the sweep, and the CPU of every Ray process during it."""
     from agents.sweep.config import parse_config
@@ -221,10 +318,10 @@ def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
     import ray
     import ray.tune  # noqa: F401 - part of the start-up: Tune's import, once per driver
 
-    from agents.sweep.runner import run
+    from agents.sweep.runner import connect, run
 
     t1 = time.perf_counter()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    connect(num_cpus=2)  # the command's own ray.init (dashboard off, no log to the driver)
     start, imports = time.perf_counter() - t0, t1 - t0
     try:
         spec = {
@@ -243,8 +340,10 @@ def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
         driver_cpu = time.process_time() - cpu0 - sampler.cpu
     finally:
         ray.shutdown()
+    heavy = [name for name in DRIVER_HEAVY if name in sys.modules]
     extra = {"start": start, "imports": imports, "driver_cpu": driver_cpu, "ray_cpu": ray_cpu,
-             "cmds": sampler.cmds, "sampler_cpu": sampler.cpu}  # fmt: skip
+             "cmds": sampler.cmds, "sampler_cpu": sampler.cpu, "driver_heavy": heavy,
+             "born": sampler.born, "marks": res.marks}  # fmt: skip
     metrics = [t.metrics for t in res.trials if t.status == "ok"]
     return Timed("Ray Tune sweep, num_cpus=2, 1 CPU per trial", wall, epoch0, metrics, extra)
 
@@ -275,7 +374,8 @@ def _first_vs_later(by_pid: dict[int, list[dict[str, Any]]]) -> str:
         return _sum(ms, key) / max(len(ms), 1)
 
     imp = "import_cpu_s"
-    head = f"CPU {mean(first, 'cpu_s'):.2f} s (imports {mean(first, imp):.2f} s)"
+    before = f"; the process's CPU before it {mean(first, 'process_cpu_before_s'):.2f} s"
+    head = f"CPU {mean(first, 'cpu_s'):.2f} s (imports {mean(first, imp):.2f} s{before})"
     if not later:
         return head + ", no later trials"
     return head + f", a later one {mean(later, 'cpu_s'):.2f} s (imports {mean(later, imp):.2f} s)"
@@ -291,9 +391,11 @@ def _timeline(run: Timed) -> list[str]:
         ms.sort(key=lambda m: m["started_at"])
         gaps = [b["started_at"] - a["ended_at"] for a, b in zip(ms, ms[1:], strict=False)]
         head, tail = ms[0]["started_at"] - run.t0, run.t0 + run.wall - ms[-1]["ended_at"]
-        lines.append(f"  process {pid}: {len(ms)} trials, first starts at +{head:.1f} s, gaps between trials "
-                     f"{sum(gaps):.1f} s (max {max(gaps, default=0.0):.1f}), idle after its last trial "
-                     f"{tail:.1f} s")  # fmt: skip
+        born = run.extra.get("born", {}).get(pid)
+        started = "" if born is None else f"process started at {born - run.t0:+.1f} s, "
+        lines.append(f"  process {pid}: {len(ms)} trials, {started}first starts at +{head:.1f} s, "
+                     f"gaps between trials {sum(gaps):.1f} s (max {max(gaps, default=0.0):.1f}), "
+                     f"idle after its last trial {tail:.1f} s")  # fmt: skip
     return lines
 
 
@@ -326,6 +428,12 @@ def _report(runs: list[Timed]) -> None:
     print("\n".join(_cpu_table(ray)))
     start, imports = ray.extra["start"], ray.extra["imports"]
     ideal = max(_sum(ray.metrics, "cpu_s") / 2, max((m["cpu_s"] for m in ray.metrics), default=0.0))
+    mk = ray.extra["marks"]
+    setup, fit, after = (mk[b] - mk[a] for a, b in (("started", "fit_started"), ("fit_started", "fit_ended"),
+                                                    ("fit_ended", "ended")))  # fmt: skip
+    print(f"  driver: checks, connect and the Tuner {setup:.1f} s, Tune's fit {fit:.1f} s, "
+          f"records and files {after:.1f} s")
+    print(f"  heavy modules in the driver after the sweep: {', '.join(ray.extra['driver_heavy']) or 'none'}")
     print(f"ray start-up: {start:.1f} s (import ray and ray.tune {imports:.1f} s, cold in the first repeat; "
           f"ray.init {start - imports:.1f} s); the sweep's trial CPU / 2 cores: {ideal:.1f} s")  # fmt: skip
     print(f"speed-up sequential / sweep: {seq.wall / ray.wall:.2f}x (including start-up "
@@ -386,11 +494,14 @@ def main() -> None:
     ap.add_argument(
         "--figure", default=os.path.join(os.path.dirname(__file__), "..", "docs", "sweep_pareto.png")
     )
+    ap.add_argument("--skip-ceiling", action="store_true", help="skip part 0 (the machine's ceiling)")
     ap.add_argument("--skip-compare", action="store_true")
     ap.add_argument("--skip-largest", action="store_true")
     args = ap.parse_args()
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    if not args.skip_ceiling:
+        ceiling()
     if not args.skip_compare:
         compare(args.trials, COMPARE_TRIALS[args.trial], args.repeat)
     if not args.skip_largest:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import json
 import math
 import os
 import time
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from agents.sweep.config import TrialConfig
+from agents.sweep.files import write_json
 
 __all__ = [
     "run_trial",
@@ -37,7 +37,6 @@ __all__ = [
     "train_rl",
     "certify_network",
     "evaluate_network",
-    "write_json",
     "import_stack",
     "INPUT_MODE",
     "HEAVY_MODULES",
@@ -64,21 +63,6 @@ HEAVY_MODULES = (
 )  # fmt: skip
 #: the stages of :func:`run_trial`, each reported as ``<stage>_s`` (wall) and ``<stage>_cpu_s``
 STAGES = ("import", "train", "save", "certify", "evaluate")
-
-
-def write_json(path: str, obj: Any) -> None:
-    """Write JSON atomically (:func:`gym_nntrack._atomic.write_text`: temporary file, fsync, rename)."""
-    from gym_nntrack._atomic import write_text
-
-    write_text(path, json.dumps(obj, indent=1, default=_jsonable))
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 def train_bc(cfg: TrialConfig) -> tuple[Any, dict[str, Any]]:
@@ -286,7 +270,9 @@ def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, An
         ``certified`` (every requested theorem certified), and the accounting of the trial:
         ``started_at`` / ``ended_at`` (epoch s), ``pid``, ``wall_s``, ``cpu_s`` (the trial
         thread's CPU time), ``process_cpu_s`` (the whole process's, e.g. a Ray worker's own
-        threads too) and, per stage of :data:`STAGES`, ``<stage>_s`` and ``<stage>_cpu_s``.
+        threads too), ``process_cpu_before_s`` (the CPU the process had spent before this trial
+        began: in a worker's first trial, what starting the worker cost) and, per stage of
+        :data:`STAGES`, ``<stage>_s`` and ``<stage>_cpu_s``.
     """
     from agents.export import export_policy
     from gym_nntrack.model.plant import pendulum
@@ -294,7 +280,7 @@ def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, An
     os.makedirs(trial_dir, exist_ok=True)
     started, cpu0, process_cpu0 = time.time(), time.thread_time(), time.process_time()
     write_json(os.path.join(trial_dir, "trial.json"), cfg.to_dict())
-    m: dict[str, Any] = {"started_at": started, "pid": os.getpid()}
+    m: dict[str, Any] = {"started_at": started, "pid": os.getpid(), "process_cpu_before_s": process_cpu0}
     with _stage(m, "import"):
         import_stack()
     m["torch_threads"] = _set_threads(cfg, cpus)
