@@ -278,7 +278,10 @@ def run_trial(cfg: TrialConfig, trial_dir: str, cpus: float = 1) -> dict[str, An
     from gym_nntrack.model.plant import pendulum
 
     os.makedirs(trial_dir, exist_ok=True)
-    started, cpu0, process_cpu0 = time.time(), time.thread_time(), time.process_time()
+    # the process clock is read first and last, so that its interval encloses the thread's
+    # (read the other way round, cpu_s exceeded process_cpu_s by a few us under load)
+    process_cpu0 = time.process_time()
+    started, cpu0 = time.time(), time.thread_time()
     write_json(os.path.join(trial_dir, "trial.json"), cfg.to_dict())
     m: dict[str, Any] = {"started_at": started, "pid": os.getpid(), "process_cpu_before_s": process_cpu0}
     with _stage(m, "import"):
