@@ -334,6 +334,40 @@ def chord_sup(act: Activation, vstar: ArrayLike, lo: ArrayLike, hi: ArrayLike) -
     return np.where(np.isfinite(beta), beta, d_point)
 
 
+def _by_activation(
+    network: Network,
+    fn: Callable[..., tuple[FloatArray, FloatArray]],
+    *stacked: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """``fn(act, *parts)`` once per distinct activation, on the stacked neurons of all its layers.
+
+    ``stacked`` are ``(n,)`` arrays over all hidden layers; ``fn`` must act entry by entry (every
+    sector bound here does), so the result equals the per-layer calls bit for bit; grouping only
+    saves numpy's per-call overhead (a 2x5 tanh network: one call instead of two,
+    benchmarks/results_scaling.md).
+    """
+    groups: dict[Activation, list[int]] = {}
+    for i, act in enumerate(network.activations):
+        groups.setdefault(act, []).append(i)
+    if len(groups) == 1:
+        (act,) = groups
+        return fn(act, *stacked)
+    layer_of = np.repeat(np.arange(network.n_hidden_layers), network.layer_sizes)
+    first, second = np.zeros(network.n_neurons), np.zeros(network.n_neurons)
+    for act, layers in groups.items():
+        idx = np.flatnonzero(np.isin(layer_of, layers))
+        first[idx], second[idx] = fn(act, *(a[idx] for a in stacked))
+    return first, second
+
+
+def _about_steady_state(
+    act: Activation, vs: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """``(alpha, beta)`` of the chords through ``vs`` over ``[lo, hi]`` (one activation)."""
+    a, _ = act.chord_range(vs, lo, hi)
+    return a, np.maximum(chord_sup(act, vs, lo, hi), a)
+
+
 def chord_sectors(network: Network, vstar: ArrayLike, d: ArrayLike, rule: SectorRule = "sound") -> Sectors:
     """Local incremental sectors about ``v*`` over the Thm 2 boxes (paper Thm 2, eq. LMI_local).
 
@@ -351,14 +385,11 @@ def chord_sectors(network: Network, vstar: ArrayLike, d: ArrayLike, rule: Sector
     vs = split_layers(network, vstar)
     lo1, hi1 = first_layer_box(vs[0], d)
     los, his = propagate_boxes(network, lo1, hi1)
-    al, be = [], []
-    for act, v_i, lo, hi in zip(network.activations, vs, los, his, strict=True):
-        if np.any(v_i < lo) or np.any(v_i > hi):
-            raise ValueError("steady state outside its interval box (inconsistent steady state)")
-        a, _ = act.chord_range(v_i, lo, hi)
-        al.append(a)
-        be.append(np.maximum(chord_sup(act, v_i, lo, hi), a))
-    return Sectors(_stack(al), _stack(be), _stack(los), _stack(his), rule)
+    v, lo, hi = _stack(vs), _stack(los), _stack(his)
+    if np.any(v < lo) or np.any(v > hi):
+        raise ValueError("steady state outside its interval box (inconsistent steady state)")
+    al, be = _by_activation(network, _about_steady_state, v, lo, hi)
+    return Sectors(al, be, lo, hi, rule)
 
 
 def box_sectors(network: Network, vstar1: ArrayLike, d: ArrayLike) -> Sectors:
@@ -371,12 +402,9 @@ def box_sectors(network: Network, vstar1: ArrayLike, d: ArrayLike) -> Sectors:
     """
     lo1, hi1 = first_layer_box(vstar1, d)
     los, his = propagate_boxes(network, lo1, hi1)
-    al, be = [], []
-    for act, lo, hi in zip(network.activations, los, his, strict=True):
-        a, b = act.slope_range(lo, hi)
-        al.append(a)
-        be.append(b)
-    return Sectors(_stack(al), _stack(be), _stack(los), _stack(his), "sound")
+    lo, hi = _stack(los), _stack(his)
+    al, be = _by_activation(network, lambda act, a, b: act.slope_range(a, b), lo, hi)
+    return Sectors(al, be, lo, hi, "sound")
 
 
 def steady_state_set(
@@ -413,20 +441,18 @@ def set_chord_sectors(network: Network, box: Sectors, s_lo: ArrayLike, s_hi: Arr
     hi_all = np.minimum(np.asarray(s_hi, dtype=np.float64), box.v_hi)
     if np.any(lo_all > hi_all):
         raise ValueError("the steady-state set misses the boxes (reference ball too large)")
-    al, be = [], []
-    for act, lo, hi, sl, sh in zip(
-        network.activations,
-        split_layers(network, box.v_lo),
-        split_layers(network, box.v_hi),
-        split_layers(network, lo_all),
-        split_layers(network, hi_all),
-        strict=True,
-    ):
-        a1, b1 = act.chord_range(sl, lo, hi)
-        a2, _ = act.chord_range(sh, lo, hi)
-        al.append(np.minimum(a1, a2))
-        be.append(np.maximum(_set_chord_sup(act, sl, sh, lo, hi, b1), np.minimum(a1, a2)))
-    return Sectors(_stack(al), _stack(be), box.v_lo.copy(), box.v_hi.copy(), "sound-tight")
+    al, be = _by_activation(network, _set_chord_bounds, box.v_lo, box.v_hi, lo_all, hi_all)
+    return Sectors(al, be, box.v_lo.copy(), box.v_hi.copy(), "sound-tight")
+
+
+def _set_chord_bounds(
+    act: Activation, lo: FloatArray, hi: FloatArray, sl: FloatArray, sh: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """``(alpha, beta)`` of :func:`set_chord_sectors` for the neurons of one activation."""
+    a1, b1 = act.chord_range(sl, lo, hi)
+    a2, _ = act.chord_range(sh, lo, hi)
+    alpha = np.minimum(a1, a2)
+    return alpha, np.maximum(_set_chord_sup(act, sl, sh, lo, hi, b1), alpha)
 
 
 def _set_chord_sup(
