@@ -184,17 +184,17 @@ def _chord_error(f_num: FloatArray, f_star: FloatArray, gap: FloatArray, value: 
         return 8.0 * _EPS * (np.abs(f_num) + np.abs(f_star) + 1.0) / np.abs(gap) + 4.0 * _EPS * np.abs(value)
 
 
-def _right_chord_sup(
-    f: Callable[[FloatArray], FloatArray],
-    dbounds: Callable[[FloatArray], tuple[FloatArray, FloatArray]],
-    mode: float,
-    vs: FloatArray,
-    end: FloatArray,
-) -> FloatArray:
+#: ``x -> (f(x), lower, upper)``: a function's values and an enclosure of both one-sided
+#: derivatives at the same points (one evaluation of the function for both)
+Evaluator = Callable[[FloatArray], tuple[FloatArray, FloatArray, FloatArray]]
+
+
+def _right_chord_sup(fd: Evaluator, mode: float, vs: FloatArray, end: FloatArray) -> FloatArray:
     """Sound upper bound of ``s(v) = (f(v) - f(vs)) / (v - vs)`` over ``v in (vs, end]``.
 
     ``f`` is non-decreasing with a derivative that is non-decreasing up to ``mode`` and
-    non-increasing after it; ``dbounds(x)`` encloses both one-sided derivatives at ``x``.
+    non-increasing after it; ``fd(x)`` returns ``f(x)`` and an enclosure of both one-sided
+    derivatives at ``x``.
     ``s`` is the mean of ``f'`` over ``[vs, v]``, quasi-concave in ``v`` (it grows while
     ``f'(v) >= s(v)`` and falls after); its supremum is, per entry:
 
@@ -217,85 +217,113 @@ def _right_chord_sup(
     """
     out = np.full(vs.shape, -np.inf)
     live = end > vs
-    f_vs = f(vs)
-    _, d_hi_vs = dbounds(vs)
+    f_vs, _, d_hi_vs = fd(vs)
     concave = live & (vs >= mode)
     out[concave] = d_hi_vs[concave]
     rest = live & ~concave
     if not np.any(rest):
         return out
     v0, e0, f0 = vs[rest], end[rest], f_vs[rest]
-
-    def chord(x: FloatArray, mask: NDArray[np.bool_] | slice = slice(None)) -> tuple[FloatArray, FloatArray]:
-        fx = f(x)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            c = (fx - f0[mask]) / (x - v0[mask])
-        return c, _chord_error(fx, f0[mask], x - v0[mask], c)
-
-    s_end, e_end = chord(e0)
-    d_lo_end, _ = dbounds(e0)
+    f_end, d_lo_end, _ = fd(e0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_end = (f_end - f0) / (e0 - v0)
+    e_end = _chord_error(f_end, f0, e0 - v0, s_end)
     # the chord still rises at ``end`` (or f' grows all the way): the supremum is s(end)
     at_end = (e0 <= mode) | (d_lo_end - s_end >= e_end)
     res = np.where(at_end, s_end + e_end, np.inf)
     idx = np.flatnonzero(~at_end)
     if idx.size:
-        v_i, f_i = v0[idx][:, None], f0[idx][:, None]
-        a = np.full((idx.size, 1), float(mode))
-        b = e0[idx][:, None].copy()
-        for _ in range(_TANGENT_ROUNDS):
-            grid = a + (b - a) * _GRID  # (k, K): candidates strictly inside each bracket
-            fx = f(grid)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                c = (fx - f_i) / (grid - v_i)
-            err = _chord_error(fx, f_i, grid - v_i, c)
-            d_lo, d_hi = dbounds(grid)
-            left = d_lo - c >= err  # grid point <= v^ certified
-            right = c - d_hi >= err  # grid point >= v^ certified
-            a = np.max(np.where(left, grid, a), axis=1, keepdims=True)
-            b = np.min(np.where(right & (grid > a), grid, b), axis=1, keepdims=True)
-        a, b, v_i, f_i = a[:, 0], b[:, 0], v_i[:, 0], f_i[:, 0]
-        _, d_hi_a = dbounds(a)
-        f_b = f(b)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = (f_b - f_i) / (a - v_i)
-        ratio = ratio + _chord_error(f_b, f_i, a - v_i, ratio)
-        res[idx] = np.minimum(d_hi_a, np.where(a > v_i, ratio, np.inf))
+        res[idx] = _tangent_bound(fd, mode, v0[idx], f0[idx], e0[idx])
     out[rest] = res
     return out
 
 
+def _tangent_bound(fd: Evaluator, mode: float, v: FloatArray, f_v: FloatArray, end: FloatArray) -> FloatArray:
+    """The bracket rounds of :func:`_right_chord_sup` for entries whose chord peaks inside
+    ``(mode, end)``: ``min(f'(a), (f(b) - f(v)) / (a - v))`` plus rounding bounds.
+
+    Each round evaluates :data:`_GRID` inside every bracket at once (one call of ``fd``); the
+    rounding bound is :func:`_chord_error`'s, written out so that one ``errstate`` covers the
+    rounds (the same operations in the same order).
+    """
+    v_i, f_i = v[:, None], f_v[:, None]
+    abs_f_i = np.abs(f_i)
+    a = np.full((v.size, 1), float(mode))
+    b = end[:, None].copy()
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for _ in range(_TANGENT_ROUNDS):
+            grid = a + (b - a) * _GRID  # (k, K): candidates strictly inside each bracket
+            fx, d_lo, d_hi = fd(grid)
+            gap = grid - v_i
+            c = (fx - f_i) / gap
+            err = 8.0 * _EPS * (np.abs(fx) + abs_f_i + 1.0) / np.abs(gap) + 4.0 * _EPS * np.abs(c)
+            left = d_lo - c >= err  # grid point <= v^ certified
+            right = c - d_hi >= err  # grid point >= v^ certified
+            a = np.max(np.where(left, grid, a), axis=1, keepdims=True)
+            b = np.min(np.where(right & (grid > a), grid, b), axis=1, keepdims=True)
+    a, b = a[:, 0], b[:, 0]
+    f_b, _, _ = fd(b)
+    _, _, d_hi_a = fd(a)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = (f_b - f_v) / (a - v)
+    ratio = ratio + _chord_error(f_b, f_v, a - v, ratio)
+    return np.minimum(d_hi_a, np.where(a > v, ratio, np.inf))
+
+
 #: absolute error bound of the smooth derivatives ``1 - tanh^2`` and ``s (1 - s)``: at least
-#: :meth:`Activation.slope_range`'s (tests/test_bounds.py checks the enclosure)
+#: :meth:`Activation.slope_range`'s (tests/test_certify_sectors.py checks the enclosure)
 _SMOOTH_DERIVATIVE_ERROR = 16.0 * _EPS
 
 
-def _derivative_bounds(act: Activation) -> Callable[[FloatArray], tuple[FloatArray, FloatArray]]:
-    """``x ->`` an enclosure of both one-sided derivatives of ``act`` at ``x``.
+def _evaluator(act: Activation) -> Evaluator:
+    """``x -> (act(x), lower, upper)`` with ``[lower, upper]`` enclosing both one-sided
+    derivatives of ``act`` at ``x``.
 
-    Smooth kinds: the derivative widened by :data:`_SMOOTH_DERIVATIVE_ERROR` (cheap; the grid
-    rounds of :func:`_right_chord_sup` evaluate it thousands of times); kinked kinds: the exact
-    one-sided values of :meth:`Activation.slope_range` on the point.
+    Smooth kinds: the derivative from the value, ``1 - t^2`` (tanh) or ``s (1 - s)`` (sigmoid),
+    the expressions of :meth:`Activation.derivative` on the same ``t = act(x)``, widened by
+    :data:`_SMOOTH_DERIVATIVE_ERROR` (cheap: the grid rounds of :func:`_right_chord_sup`
+    evaluate it thousands of times); kinked kinds: the exact one-sided values of
+    :meth:`Activation.slope_range` on the point.
     """
     if act.kind in ("tanh", "sigmoid"):
+        tanh = act.kind == "tanh"
 
-        def smooth(x: FloatArray) -> tuple[FloatArray, FloatArray]:
-            d = act.derivative(x)
-            return d - _SMOOTH_DERIVATIVE_ERROR, d + _SMOOTH_DERIVATIVE_ERROR
+        def smooth(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+            t = act(x)
+            d = 1.0 - t * t if tanh else t * (1.0 - t)
+            return t, d - _SMOOTH_DERIVATIVE_ERROR, d + _SMOOTH_DERIVATIVE_ERROR
 
         return smooth
-    return lambda x: act.slope_range(x, x)
+
+    def kinked(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        return (act(x), *act.slope_range(x, x))
+
+    return kinked
 
 
-def chord_sup(act: Activation, vstar: ArrayLike, lo: ArrayLike, hi: ArrayLike) -> FloatArray:
+def _derivative_bounds(act: Activation) -> Callable[[FloatArray], tuple[FloatArray, FloatArray]]:
+    """``x ->`` the derivative enclosure of :func:`_evaluator` (without the values)."""
+    fd = _evaluator(act)
+
+    def bounds(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        _, lo, hi = fd(x)
+        return lo, hi
+
+    return bounds
+
+
+def chord_sup(
+    act: Activation, vstar: ArrayLike, lo: ArrayLike, hi: ArrayLike, d_max: FloatArray | None = None
+) -> FloatArray:
     """Sound, tight upper bound of the chord slopes through ``v*`` over ``[lo, hi]`` (Thm 2).
 
     ``sup {(phi(v) - phi(v*)) / (v - v*) : v in [lo, hi], v != v*}``, the exact ``beta`` of the
     local sector condition of paper Thm 2 (only chords through ``v*`` enter it), bounded from
     above per side by :func:`_right_chord_sup` (the left side by the reflection
     ``psi(u) = -phi(-u)``, whose derivative ``phi'(-u)`` is unimodal with mode ``-mode``).
-    Never above ``sup phi'`` over the box (:meth:`Activation.slope_range`, the earlier rule),
-    to which it reduces when the box contains the tangent points (e.g. ``v* = 0`` and a
-    symmetric box for tanh).
+    Never above ``sup phi'`` over the box (``d_max``: :meth:`Activation.slope_range`'s upper
+    bound, computed here unless given; the earlier rule), to which it reduces when the box
+    contains the tangent points (e.g. ``v* = 0`` and a symmetric box for tanh).
     """
     vs = np.asarray(vstar, dtype=np.float64)
     lo_a = np.asarray(lo, dtype=np.float64)
@@ -304,34 +332,35 @@ def chord_sup(act: Activation, vstar: ArrayLike, lo: ArrayLike, hi: ArrayLike) -
     if np.any(lo_a > vs) or np.any(vs > hi_a):
         raise ValueError("chord_sup: steady state outside its box")
 
-    dbounds = _derivative_bounds(act)
-
-    def reflected(u: FloatArray) -> FloatArray:
-        return -act(-u)
-
-    def dbounds_reflected(u: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return dbounds(-u)
-
+    fd = _evaluator(act)
     if act.kind in ("tanh", "sigmoid"):
         # point-symmetric about (0, phi(0)): psi(u) = -phi(-u) = phi(u) - 2 phi(0) has the chords
         # of phi itself, so both sides go through one vectorised call
         k = vs.size
         both = _right_chord_sup(
-            act,
-            dbounds,
+            fd,
             act.mode,
             np.concatenate([vs.ravel(), -vs.ravel()]),
             np.concatenate([hi_a.ravel(), -lo_a.ravel()]),
         )
         right, left = both[:k].reshape(vs.shape), both[k:].reshape(vs.shape)
     else:
-        right = _right_chord_sup(act, dbounds, act.mode, vs, hi_a)
-        left = _right_chord_sup(reflected, dbounds_reflected, -act.mode, -vs, -lo_a)
-    _, d_max = act.slope_range(lo_a, hi_a)
-    _, d_point = act.slope_range(vs, vs)
+
+        def reflected(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+            fx, d_lo, d_hi = fd(-u)
+            return -fx, d_lo, d_hi
+
+        right = _right_chord_sup(fd, act.mode, vs, hi_a)
+        left = _right_chord_sup(reflected, -act.mode, -vs, -lo_a)
+    if d_max is None:
+        _, d_max = act.slope_range(lo_a, hi_a)
     beta = np.minimum(np.maximum(right, left), d_max)
+    finite = np.isfinite(beta)
+    if np.all(finite):
+        return beta
     # a box of one point has no chord: keep the derivative there (alpha <= beta stays true)
-    return np.where(np.isfinite(beta), beta, d_point)
+    _, d_point = act.slope_range(vs, vs)
+    return np.where(finite, beta, d_point)
 
 
 def _by_activation(
@@ -364,8 +393,8 @@ def _about_steady_state(
     act: Activation, vs: FloatArray, lo: FloatArray, hi: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
     """``(alpha, beta)`` of the chords through ``vs`` over ``[lo, hi]`` (one activation)."""
-    a, _ = act.chord_range(vs, lo, hi)
-    return a, np.maximum(chord_sup(act, vs, lo, hi), a)
+    a, d_max = act.chord_range(vs, lo, hi)  # d_max: sup phi' over the box, as chord_sup's cap
+    return a, np.maximum(chord_sup(act, vs, lo, hi, d_max), a)
 
 
 def chord_sectors(network: Network, vstar: ArrayLike, d: ArrayLike, rule: SectorRule = "sound") -> Sectors:
