@@ -47,9 +47,12 @@ __all__ = [
 ]
 
 
-def recompute_sectors(cert: Certificate) -> Sectors:
-    """Sectors and boxes from the stored network, plant, ``d`` and reference(s)."""
-    net, loop = cert.network, TrackingLoop(cert.plant, cert.k_xi, integrator=cert.integrator)
+def recompute_sectors(cert: Certificate, loop: TrackingLoop | None = None) -> Sectors:
+    """Sectors and boxes from the stored network, plant, ``d`` and reference(s); ``loop``: the
+    loop already rebuilt from the same stored plant and gain (:func:`check`'s), else rebuilt here."""
+    net = cert.network
+    if loop is None:
+        loop = TrackingLoop(cert.plant, cert.k_xi, integrator=cert.integrator)
     if cert.theorem == "global":
         return certificate_sectors(net, "global", "global", None, None)
     if cert.d is None:
@@ -115,9 +118,9 @@ def check(cert: Certificate) -> dict[str, float]:
     and ``Lambda >= 0``, the main LMI with its error bound (:meth:`_check_main_lmi`), then
     for Thm 2/3 ``Q`` and the region blocks (:meth:`_check_regions`); docs/design.md 3.8.
     """
-    s = _check_matrices(cert)
+    s, loop = _check_matrices(cert)
     try:
-        sec = recompute_sectors(cert)
+        sec = recompute_sectors(cert, loop)
     except ValueError as exc:
         raise CertificateError(f"cannot recompute the sectors: {exc}") from exc
     sec = sectors_to_check(cert, sec)
@@ -129,8 +132,9 @@ def check(cert: Certificate) -> dict[str, float]:
     return margins
 
 
-def _check_matrices(cert: Certificate) -> LMIStructure:
-    """Matrices present, unmodified (fingerprint), of the loop's sizes, finite, ``P`` symmetric."""
+def _check_matrices(cert: Certificate) -> tuple[LMIStructure, TrackingLoop]:
+    """Matrices present, unmodified (fingerprint), of the loop's sizes, finite, ``P`` symmetric;
+    returns the rebuilt LMI structure and loop."""
     if cert.P is None or cert.lam is None:
         raise CertificateError(f"the certificate holds no matrices (status {cert.status})")
     if cert.fingerprint != cert._compute_fingerprint():
@@ -149,7 +153,7 @@ def _check_matrices(cert: Certificate) -> LMIStructure:
         raise CertificateError("P or lambda contains NaN or inf")
     if np.max(np.abs(P - P.T)) > 1e-12 * max(1.0, float(np.max(np.abs(P)))):
         raise CertificateError("P is not symmetric")
-    return s
+    return s, loop
 
 
 def smallest_eigenvalue(M: FloatArray) -> float:
@@ -247,7 +251,7 @@ def check_infeasibility(cert: Certificate) -> dict[str, float]:
     try:
         loop = TrackingLoop(cert.plant, cert.k_xi, integrator=cert.integrator)
         s = lmi_structure(cert.network, loop, cert.theorem)
-        sec = recompute_sectors(cert)
+        sec = recompute_sectors(cert, loop)
     except ValueError as exc:
         raise CertificateError(f"cannot rebuild the LMI: {exc}") from exc
     for name in ("alpha", "beta", "v_lo", "v_hi"):
