@@ -433,3 +433,33 @@ def test_polish_runs_only_when_the_projected_ray_fails_its_check(monkeypatch) ->
     cert = certify(saturated_net(), theorem="global", k_xi=kxi)
     assert cert.status == "infeasible" and "dual certificate verified" in cert.reason
     assert calls == []
+
+
+def test_farkas_search_starts_from_the_claiming_solve_ray(monkeypatch) -> None:
+    """Random tanh 8x8 seed 5 at d = 0.3, lowrank: the solve that claims infeasibility keeps its
+    dual ray (``LMISolution.dual_ray``) and the Farkas search starts from it, without a second
+    primal-dual solve; the stored evidence re-verifies. A ray that does not fit the problem's
+    blocks is not used (the search solves as before)."""
+    import gym_nntrack.sdp.farkas as farkas_module
+    from gym_nntrack import certify
+
+    solves: list[int] = []
+    solve = farkas_module.solve_primal_dual
+
+    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        solves.append(1)
+        return solve(*args, **kwargs)
+
+    monkeypatch.setattr(farkas_module, "solve_primal_dual", counted)
+    net, loop = random_tanh_net(5, (8, 8))
+    cert = certify(net, theorem="local", d=0.3, k_xi=float(loop.k_xi[0, 0]), solver="lowrank")
+    assert cert.status == "infeasible", cert.reason
+    assert cert.solver["farkas"]["warm_start"] is True and solves == []
+    assert cert.verify_infeasibility()["farkas_value"] < 0
+    # a ray of the wrong shapes: the feasibility solve runs
+    sec = chord_sectors(net, loop.steady_state(np.zeros(1), net).v, 0.3)
+    pb = lmi_problem_from_structure(lmi_structure(net, loop, "local"), sec.alpha, sec.beta, np.full(8, 0.3))
+    bad = ([np.eye(2) for _ in pb.blocks], np.ones(pb.nonneg.size))
+    found = farkas_module.farkas_dual(pb, ray=bad)
+    assert solves == [1] and found is not None
+    assert "warm_start" not in next(found)[1]

@@ -186,7 +186,10 @@ def _rung(
         f" ({sol.solver['error']})" if sol.solver.get("error") else ""
     )
     if sol.status in ("infeasible", "infeasible_inaccurate"):
-        return _infeasible(prob, sec, d, eps, label, sol, info, how, run)
+        # the solve's own dual ray starts the Farkas search when it solved that search's problem
+        # (scaled, the margin eps): benchmarks/results_scaling.md, session 7
+        ray = sol.dual_ray if rung.scaled and rung.margin == 1.0 else None
+        return _infeasible(prob, sec, d, eps, label, sol, info, how, run, ray)
     if sol.P is None or sol.lam is None:
         run.fail(f"{how} without a solution", info, cur_eps)
         return None
@@ -227,6 +230,7 @@ def _infeasible(
     info: dict[str, Any],
     how: str,
     run: _Run,
+    ray: Any = None,
 ) -> Certificate | None:
     """A solver's "infeasible": ``"infeasible"`` only with a dual (Farkas) certificate that the
     independent check accepts (tried once per :func:`solve_once`); otherwise the solver's word is
@@ -235,7 +239,7 @@ def _infeasible(
     four lowrank rungs said "infeasible", 43 s in all, benchmarks/results_scaling.md)."""
     if not run.farkas_tried:
         run.farkas_tried = True
-        evidence = farkas_evidence(prob.structure, sec, d, float(eps))
+        evidence = farkas_evidence(prob.structure, sec, d, float(eps), ray)
         if isinstance(evidence, dict):
             name = Theorem.parse(run.fields["theorem"]).label
             return Certificate(

@@ -556,7 +556,13 @@ def region_error_bound(s: LMIStructure, P: ArrayLike, Q: ArrayLike | None) -> fl
 # ----------------------------------------------------------------------------- solver results
 @dataclass
 class LMISolution:
-    """What a solve returned (not yet a certificate: see :meth:`Certificate.verify`)."""
+    """What a solve returned (not yet a certificate: see :meth:`Certificate.verify`).
+
+    ``dual_ray``: after an ``"infeasible"`` status, the solver's dual iterate when it kept one
+    (the ``"lowrank"`` backend: per block of its problem, and the sign duals), the start of the
+    search for a verified dual certificate (:func:`gym_nntrack.certify.verify.farkas_evidence`);
+    only a candidate, never evidence by itself.
+    """
 
     status: str
     P: FloatArray | None
@@ -564,6 +570,7 @@ class LMISolution:
     lam: FloatArray | None
     value: float
     solver: dict[str, Any] = field(default_factory=dict)
+    dual_ray: Any = None
 
 
 # ----------------------------------------------------------------------------- infeasibility

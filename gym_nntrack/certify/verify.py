@@ -273,7 +273,7 @@ def check_infeasibility(cert: Certificate) -> dict[str, float]:
 
 
 def farkas_evidence(
-    structure: LMIStructure, sec: Sectors, d: np.ndarray | None, eps: float
+    structure: LMIStructure, sec: Sectors, d: np.ndarray | None, eps: float, ray: Any = None
 ) -> dict[str, Any] | str:
     """A verified dual (Farkas) certificate that the LMIs have no solution, or why there is none.
 
@@ -284,13 +284,15 @@ def farkas_evidence(
     dual point and :func:`gym_nntrack.certify.lmi.farkas_check` checks it with floating-point
     error bounds; only a checked point is returned (as ``{"X", "T", "scale", "eps", "p_min",
     "claim", "margins"}``, stored in ``certificate.solver["farkas"]`` and re-checked by
-    :meth:`gym_nntrack.Certificate.verify_infeasibility`).
+    :meth:`gym_nntrack.Certificate.verify_infeasibility`). ``ray``: the dual ray of the solve
+    that claimed infeasibility, on this same scaled problem (a warm start for the search; the
+    check is the same whatever proposed the point).
     """
     p_min = 1.0 if structure.theorem == Theorem.GLOBAL else float(eps)
     c = 1.0 if d is None or structure.H is None else float(np.min(d) ** 2)
     d_s = None if d is None or structure.H is None else np.asarray(d, dtype=np.float64) / np.sqrt(c)
     rows = None if structure.H is None else structure.H[:, : structure.n_xt]
-    found = farkas_dual_blocks(structure, sec.alpha, sec.beta, rows, d_s, float(eps), p_min)
+    found = farkas_dual_blocks(structure, sec.alpha, sec.beta, rows, d_s, float(eps), p_min, ray)
     if found is None:
         return "the primal-dual method found no dual ray"
     failure, evidence = "the primal-dual method proposed no dual point", None
@@ -319,6 +321,7 @@ def farkas_evidence(
         "claim": claim,
         "margins": margins,
         "iterations": run.get("iterations"),
+        "warm_start": bool(run.get("warm_start", False)),
     }
 
 

@@ -284,14 +284,15 @@ def solve_lowrank(  # noqa: C901 -- one interior-point loop; its safeguards read
     method: str = "primal-dual",
     multiplier_penalty: float = 1e-8,
     margin_rule: Callable[[FloatArray], float] | None = None,
+    keep_dual: bool = False,
 ) -> SDPResult:
     """Interior-point method exploiting factored coefficients ``F_ki = U_k D_ki U_k'``.
 
     ``method="primal-dual"`` (default): :func:`solve_primal_dual` with ``tol_feas =
     tol_gap_rel``, ``min(max_iter, 150)`` iterations and ``proof_radius`` (tens of iterations
     where the barrier method needs hundreds to thousands; ``y0``, ``tol_gap_abs``, ``mu`` and
-    ``tol_infeas`` are the barrier method's; ``multiplier_penalty`` and ``margin_rule`` are
-    the primal-dual method's). Problems with a log-det objective, and
+    ``tol_infeas`` are the barrier method's; ``multiplier_penalty``, ``margin_rule`` and
+    ``keep_dual`` are the primal-dual method's). Problems with a log-det objective, and
     ``method="barrier"``, use the barrier method below.
 
     Barrier method:
@@ -353,6 +354,7 @@ def solve_lowrank(  # noqa: C901 -- one interior-point loop; its safeguards read
             proof_radius=proof_radius,
             multiplier_penalty=multiplier_penalty,
             margin_rule=margin_rule,
+            keep_dual=keep_dual,
         )
     if margin_rule is not None:
         raise ValueError("margin_rule needs the primal-dual method (no log-det objective)")

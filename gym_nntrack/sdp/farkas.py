@@ -50,8 +50,18 @@ def _clip_psd(x: FloatArray) -> FloatArray:
     return (V * np.maximum(w, 0.0)[..., None, :]) @ np.swapaxes(V, -1, -2)
 
 
+#: a dual ray kept from an earlier solve of the same blocks: the dual iterate per block of the
+#: problem (block order) and the duals of the sign constraints (``solve_primal_dual``'s
+#: ``info["dual"]``, ``info["dual_sign"]`` with ``keep_dual``)
+Ray = tuple[list[FloatArray], FloatArray]
+
+
 def farkas_dual(
-    problem: LMIProblem, max_iter: int = 100, proof_radius: float = 1e10, delta: float = 1e-11
+    problem: LMIProblem,
+    max_iter: int = 100,
+    proof_radius: float = 1e10,
+    delta: float = 1e-11,
+    ray: Ray | None = None,
 ) -> Iterator[tuple[list[FloatArray], dict[str, Any]]] | None:
     """Candidate Farkas certificates of infeasibility of ``problem``'s constraints.
 
@@ -62,17 +72,30 @@ def farkas_dual(
     polished point of :func:`polish_dual` (one conic solve). ``None`` when no ray was found.
     Candidates only: the caller checks each independently
     (:func:`gym_nntrack.certify.lmi.farkas_check`).
+
+    ``ray``: the dual iterate of an earlier run on the same blocks that ended ``"infeasible"``
+    (e.g. the certifying solve itself, whose objective and margin may differ: a dual point only
+    meets the blocks); when its shapes fit ``problem``, it replaces the feasibility solve
+    (``info["warm_start"]``). Measured (benchmarks/results_scaling.md, session 7): the same
+    verified statuses on 10 of 10 claims from 2x16 to 4x64, without a solve of 0.1-5 s.
     """
-    feas = dataclasses.replace(problem, c=np.zeros_like(problem.c))
-    res = solve_primal_dual(
-        feas, max_iter=max_iter, multiplier_penalty=0.0, keep_dual=True, proof_radius=proof_radius
-    )
-    if res.status != "infeasible" or "dual" not in res.info:
-        return None
-    D: _PDData = res.info.pop("pd_data")
+    if ray is not None and _fits(problem, ray):
+        D = _PDData(problem)
+        Xs = _order_blocks(D, list(ray[0]), np.asarray(ray[1]))
+        info: dict[str, Any] = {"warm_start": True, "iterations": 0, "solve_time_s": 0.0}
+    else:
+        feas = dataclasses.replace(problem, c=np.zeros_like(problem.c))
+        res = solve_primal_dual(
+            feas, max_iter=max_iter, multiplier_penalty=0.0, keep_dual=True, proof_radius=proof_radius
+        )
+        if res.status != "infeasible" or "dual" not in res.info:
+            return None
+        D = res.info.pop("pd_data")
+        Xs = _order_blocks(D, res.info["dual"], res.info["dual_sign"])
+        info = {k: v for k, v in res.info.items() if isinstance(v, (int, float, str, bool))}
+        info.update(iterations=res.iterations, solve_time_s=res.solve_time)
     # the ray's residual A(X) pushed to zero (the signs the Farkas argument needs then come from
     # the interior duals of ``P >= p_min I`` and ``lambda >= 0``, where they are not too small)
-    Xs = _order_blocks(D, res.info["dual"], res.info["dual_sign"])
     # target -delta (not 0) at the diagonal of P and at every multiplier: C_P <= -delta I and
     # c_lam <= -delta even where those duals vanish, so rounding cannot flip the signs
     target = np.zeros(D.n)
@@ -81,9 +104,19 @@ def farkas_dual(
     target[jP] = np.where(a_idx == b_idx, -delta, 0.0)
     target[problem.nonneg] = -delta
     duals, _ = _dual_blocks(D, _project_ray(D, Xs, target))
-    info = {k: v for k, v in res.info.items() if isinstance(v, (int, float, str, bool))}
-    info.update(iterations=res.iterations, solve_time_s=res.solve_time)
     return _candidates(problem, duals, info)
+
+
+def _fits(problem: LMIProblem, ray: Ray) -> bool:
+    """Whether ``ray`` has one finite dual matrix of each block's size and one sign dual per
+    sign constraint of ``problem``."""
+    blocks, sign = ray
+    if len(blocks) != len(problem.blocks) or np.shape(sign) != (problem.nonneg.size,):
+        return False
+    return all(
+        np.shape(x) == (b.size, b.size) and bool(np.all(np.isfinite(x)))
+        for x, b in zip(blocks, problem.blocks, strict=True)
+    ) and bool(np.all(np.isfinite(sign)))
 
 
 def _candidates(

@@ -42,6 +42,7 @@ def farkas_dual_blocks(
     d: FloatArray | None,
     eps: float,
     p_min: float,
+    ray: Any = None,
 ) -> Iterator[tuple[FloatArray, list[FloatArray] | None, dict[str, Any]]] | None:
     """-- the call into :mod:`gym_nntrack.sdp` (infeasibility) --
 
@@ -50,12 +51,15 @@ def farkas_dual_blocks(
     :func:`gym_nntrack.sdp.farkas_dual` (each computed when asked for): the main block, the
     region blocks (None for Thm 1) and the run's info; None when the primal-dual method finds no
     ray. Candidates only (:func:`gym_nntrack.certify.verify.farkas_evidence` checks each).
+    ``ray``: the dual ray of the certifying solve of the same blocks
+    (:attr:`~gym_nntrack.certify.backends.structure.StructureSDP.last_ray`), used instead of a
+    new feasibility solve when it fits (:func:`gym_nntrack.sdp.farkas_dual`).
     """
     from gym_nntrack.certify.backends.factored_lmi import _factored_problem
     from gym_nntrack.sdp import farkas_dual
 
     pb = _factored_problem(structure.G, structure.Rv, alpha, beta, rows, d, eps, p_min, 1.0, 1.0)
-    found = farkas_dual(pb)
+    found = farkas_dual(pb, ray=ray)
     if found is None:
         return None
     blocks = pb.meta.get("region_blocks", [])

@@ -54,6 +54,11 @@ class _ConicForm:
     shape: tuple[int, int]
 
 
+#: key under which :meth:`StructureSDP._solve_lowrank` hands the dual ray to :meth:`StructureSDP.solve`
+#: (popped there into ``LMISolution.dual_ray``: arrays never reach the certificate's ``solver``)
+_DUAL_RAY = "_dual_ray"
+
+
 class StructureSDP:
     """The SDP of Thm 1/2/3 for one :class:`gym_nntrack.certify.lmi.LMIStructure`, without cvxpy.
 
@@ -303,8 +308,10 @@ class StructureSDP:
         else:
             q = self._weights(w_p, w_q, self.n_vars)
             status, x, info = self._solve_clarabel(False, a, b, d2, eps, p_min, q_lo, q, 0.0, options)
+        ray = info.pop(_DUAL_RAY, None)
         info.update(name=self.backend, scale=c)
         sol = self._solution(status, x, c, info, t0, w_p, w_q)
+        sol.dual_ray = ray
         if recenter is None or self.backend != "clarabel" or sol.P is None:
             return sol
         # re-centring: objective within (1 + recenter) of the optimum, maximise the margin t
@@ -399,6 +406,8 @@ class StructureSDP:
         options = dict(options)
         if options.pop("adaptive_margin", True) and options.get("method", "primal-dual") == "primal-dual":
             options.setdefault("margin_rule", self._margin_rule(a, b))
+        if options.get("method", "primal-dual") == "primal-dual" and not pb.logdet_blocks:
+            options.setdefault("keep_dual", True)  # the dual ray of an "infeasible" (dual_ray)
         res = solve_lowrank(pb, **options)
         self.n_solves += 1
         penalty = options.get("multiplier_penalty", 1e-8)
@@ -413,6 +422,8 @@ class StructureSDP:
             self.n_solves += 1
         info = {"status": res.status, "solve_time_s": res.solve_time, "iterations": res.iterations}
         info.update({k: v for k, v in res.info.items() if isinstance(v, (int, float, bool, str))})
+        if res.status == "infeasible" and "dual" in res.info:
+            info[_DUAL_RAY] = (res.info["dual"], res.info["dual_sign"])
         return res.status, res.y, info
 
     def _matrix_weights(self, WP: FloatArray, WQ: FloatArray | None) -> FloatArray:
@@ -445,6 +456,7 @@ class StructureSDP:
         for k in range(1, steps + 1):
             q = self._matrix_weights(WP, WQ)
             status, x, info = self._solve_lowrank(*data, 1.0, 1.0, options, weights=q)
+            info.pop(_DUAL_RAY, None)  # an "infeasible" step ends the search (no Farkas search here)
             total["solve_time_s"] += info["solve_time_s"]
             total["iterations"] += info["iterations"]
             first = first or (status, x, info)
