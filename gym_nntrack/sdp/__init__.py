@@ -50,7 +50,8 @@ Modules
 ``problem`` (the factored data: :class:`LMIBlock`, :class:`LMIProblem`, :class:`SDPResult`),
 ``conic`` (Clarabel), ``factored`` (evaluation helpers shared by the interior-point methods),
 ``primal_dual`` and ``barrier`` (the interior-point methods), ``farkas`` (candidate dual
-certificates of infeasibility: the primal-dual method's ray, projected, then, only if that
+certificates of infeasibility: the primal-dual method's ray (the claiming solve's own when the
+caller passes it, else a feasibility solve's), projected, then, only if that
 point fails the caller's check, polished to the largest-margin dual point near it by one
 Clarabel solve, ``farkas.polish_dual``),
 ``_threads`` (BLAS limits): none imports the certification modules. The paper-specific
