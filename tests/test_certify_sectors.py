@@ -358,3 +358,27 @@ def test_set_chord_sup_bounds_chords_from_the_steady_state_set(
             if w != s:
                 c = chord(spec, s, w)
                 assert c <= mpmath.mpf(beta), (spec, lo, hi, a, b, s, w, float(c), beta)
+
+
+@pytest.mark.parametrize(
+    "acts", [("relu", "tanh", "relu"), ("tanh", "sigmoid", "tanh", "tanh"), ("tanh", "tanh")]
+)
+def test_sectors_grouped_by_activation_equal_the_per_layer_bounds(acts: tuple[str, ...]) -> None:
+    """Layers with the same activation are bounded in one call (``_by_activation``); every
+    neuron still gets exactly its own layer's bounds: chord_range / chord_sup (Thm 2),
+    slope_range (box) over its own box."""
+    sizes = (4, 3, 5, 2)[: len(acts)]
+    net = random_network(7, acts, sizes=sizes)
+    vs_layers, _ = net.forward_layers(np.random.default_rng(3).standard_normal(net.n_in))
+    vstar = np.concatenate(vs_layers)
+    sec = chord_sectors(net, vstar, 0.4)
+    box = box_sectors(net, vstar[: sizes[0]], 0.4)
+    start = 0
+    for act, n_i in zip(net.activations, sizes, strict=True):
+        j = slice(start, start + n_i)
+        a, _ = act.chord_range(vstar[j], sec.v_lo[j], sec.v_hi[j])
+        b = np.maximum(chord_sup(act, vstar[j], sec.v_lo[j], sec.v_hi[j]), a)
+        assert np.array_equal(sec.alpha[j], a) and np.array_equal(sec.beta[j], b)
+        lo, hi = act.slope_range(box.v_lo[j], box.v_hi[j])
+        assert np.array_equal(box.alpha[j], lo) and np.array_equal(box.beta[j], hi)
+        start += n_i
