@@ -368,3 +368,24 @@ def test_logdet_runs_on_the_fast_path_above_the_clarabel_size() -> None:
     assert abs(fast.log_det_P - ref.log_det_P) <= 1e-2
     trace = certify(net, **kw)
     assert fast.log_det_P < trace.log_det_P - 1e-3
+
+
+_FALLBACK_K_XI = 0.4296351582343187  # tests/data/README.md
+
+
+def test_auto_retries_on_lowrank_when_clarabel_is_not_certified() -> None:
+    """A small network Clarabel fails on (tests/data/lqr_pendulum_5x5_seed1.npz, Thm 2 at
+    d = 0.025): auto ends certified and verified, on lowrank when Clarabel alone does not
+    certify, and records the first attempt; an explicit ``solver="clarabel"`` is never retried."""
+    net = Network.load(Path(__file__).parent / "data" / "lqr_pendulum_5x5_seed1.npz")
+    kw = dict(theorem="local", d=0.025, k_xi=_FALLBACK_K_XI)
+    clar = certify(net, **kw, solver="clarabel")
+    auto = certify(net, **kw)
+    assert auto.certified and auto.verify(), auto.reason
+    assert "first_attempt" not in clar.solver and "selected_by" not in clar.solver
+    if clar.certified:  # Clarabel did certify on this CPU: auto kept it, no retry
+        assert auto.solver["backend"] == "clarabel" and "first_attempt" not in auto.solver
+    else:
+        assert auto.solver["backend"] == "lowrank"
+        assert auto.solver["selected_by"] == "auto (lowrank after clarabel was not certified)"
+        assert auto.solver["first_attempt"] == {"backend": "clarabel", "reason": clar.reason}

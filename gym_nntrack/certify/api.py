@@ -167,7 +167,9 @@ def certify(
         ``"auto"`` (default): ``"clarabel"`` while the main LMI has at most
         :data:`AUTO_LOWRANK_ABOVE` rows (every network of the paper's size), ``"lowrank"``
         above, where Clarabel's dense PSD scaling blocks cost seconds to minutes and GBs
-        (``solver["selected_by"] = "auto"`` records the choice).
+        (``solver["selected_by"] = "auto"`` records the choice). A Clarabel result that is
+        ``not_certified`` is retried once on ``"lowrank"`` (``solver["first_attempt"]`` keeps
+        Clarabel's reason).
         ``"clarabel"``: the conic form assembled directly and solved by Clarabel
         (:mod:`gym_nntrack.certify.backends.clarabel`, no cvxpy); ``"cvxpy"``: the cvxpy problem
         (:mod:`gym_nntrack.certify.backends.cvxpy`) solved by Clarabel; ``"lowrank"``: the barrier
@@ -204,7 +206,7 @@ def certify(
         q_weight, eps, solver, solver_options, time_limit, memory_budget,
     )  # fmt: skip
     with limits.deadline(time_limit):
-        cert = _certify(network, Theorem.parse(theorem), options)
+        cert = _certify_with_fallback(network, Theorem.parse(theorem), options)
         timed_out = limits.expired()
     if timed_out and cert.status == "not_certified":
         cert = dataclasses.replace(
@@ -254,6 +256,36 @@ def infer_input_maps(network: Network, plant: Plant) -> Network:
             "set Hx, Hr with Network.with_input_maps"
         )
     return network.with_input_maps(*input_maps(plant, modes[0]))  # type: ignore[arg-type]
+
+
+def _certify_with_fallback(network: Network, theorem: Theorem, opts: CertifyOptions) -> Certificate:
+    """:func:`_certify`; with ``solver="auto"``, a Clarabel result that is ``not_certified``
+    is retried once on ``"lowrank"`` within the same deadline.
+
+    Clarabel can report ``optimal`` at a point whose main LMI is far from negative definite
+    (e.g. largest eigenvalue +0.255 on a 5x5 LQR imitation at d = 0.025, every margin
+    attempt alike), where the barrier method certifies at its first attempt: 7 of 72 small
+    generated instances (benchmarks/results_scaling.md, session 7), none the other way. The
+    retry's certificate is returned when it is certified or a verified ``infeasible``;
+    otherwise the first one, its reason naming both. The independent verification is the
+    same for both backends, so the retry can only turn a ``not_certified`` into a checked
+    verdict.
+    """
+    cert = _certify(network, theorem, opts)
+    on_clarabel = opts.solver == "auto" and cert.solver.get("backend") == DEFAULT_SOLVER
+    if not on_clarabel or cert.status != "not_certified" or limits.expired():
+        return cert
+    retry = _certify(network, theorem, dataclasses.replace(opts, solver="lowrank"))
+    retry.time_s += cert.time_s
+    if retry.status != "not_certified":
+        retry.solver["selected_by"] = "auto (lowrank after clarabel was not certified)"
+        retry.solver["first_attempt"] = {"backend": DEFAULT_SOLVER, "reason": cert.reason}
+        return retry
+    return dataclasses.replace(
+        cert,
+        reason=f"{cert.reason}; retried on lowrank: {retry.reason}",
+        time_s=retry.time_s,
+    )
 
 
 def _certify(network: Network, theorem: Theorem, opts: CertifyOptions) -> Certificate:
