@@ -229,6 +229,21 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         self._require_state()
         return self._apply_reference(self._reference(r))
 
+    def float_view(self) -> tuple[list[float], list[float], list[float]]:
+        """``(xt, reference_requested, reference_applied)`` as fresh lists of Python floats.
+
+        The same values as :attr:`xt`, :attr:`reference_requested` and
+        :attr:`reference_applied`, without three array copies: the per-step read of the
+        reference governor's wrapper (docs/design.md section 4).
+
+        Raises
+        ------
+        RuntimeError
+            Before the first ``reset``.
+        """
+        self._require_state()
+        return list(self._xl), list(self._r_req_l), list(self._r_app_l)
+
     def _apply_reference(self, r_app: FloatArray) -> NDArray[np.float32]:
         """:meth:`set_applied_reference` without validation, for a wrapper's own ``(n_r,)`` float64
         array (``self._r_req`` itself: apply the request); the array is kept, not copied."""

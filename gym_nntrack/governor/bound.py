@@ -93,6 +93,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gym_nntrack.governor.floats import level_form
+
 __all__ = ["LevelBound", "ProjectionConfig", "derivative_bounds"]
 
 FloatArray = NDArray[np.float64]
@@ -341,8 +343,11 @@ class LevelBound:
         #: per fine cell, on first use (:meth:`_cell`): span, nodes, 1 / denominators, M4/24, w
         self._cells: dict[int, tuple[float, ...]] = {}
         if self.m == 1:
-            self._le0, self._B0, self._gp0 = self._lam_err[0], self._B[0], self._gpad[0]
+            self._le0, self._gp0 = self._lam_err[0], self._gpad[0]
             self._H0 = self._absH[0][0]
+            #: ``z' M z`` and ``B' M z`` of ``z = r A + w B + z0``: the loops of the several-unit
+            #: branch of :meth:`enclose` as one straight-line kernel (the same operations)
+            self._form = level_form(self._A, self._B[0], self._M)
         self._lam_err_a = np.asarray(self._lam_err)
 
     # --------------------------------------------------------------- runtime
@@ -382,11 +387,8 @@ class LevelBound:
             lam = (abs(l0) + abs(l1) + abs(l2) + abs(l3)) * (1.0 + 1e-9)
             w = l0 * q0 + l1 * q1 + l2 * q2 + l3 * q3
             E = om * m4 + lam * self._le0
-            B = self._B0
-            z = [r * a + w * b + q for a, b, q in zip(self._A, B, z0, strict=True)]
-            Mz = [sum(map(mul, row, z)) for row in self._M]
-            gE = (abs(2.0 * sum(map(mul, B, Mz))) + self._gp0) * E
-            V = sum(map(mul, z, Mz))
+            V, BMz = self._form.fn(r, w, z0)  # z = r A + w B + z0: z' M z and B' M z
+            gE = (abs(2.0 * BMz) + self._gp0) * E
             mu = self.mu
             return V - gE - mu, V + gE + self._H0 * E * E + mu
         if not (self._s0[i] <= r <= self._s1[i]):

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from operator import mul, sub
 from typing import Any
 
 import numpy as np
@@ -29,6 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.governor.batch import project_batch
 from gym_nntrack.governor.bound import ProjectionConfig
+from gym_nntrack.governor.floats import quadratic_form
 from gym_nntrack.governor.level import LevelFunction
 from gym_nntrack.governor.scalar import ScalarTable
 from gym_nntrack.governor.step import StepProjector
@@ -202,6 +202,9 @@ class ReferenceGovernor:
         if theorem != "global":
             self._setup_headroom()
         self._P_rows = np.asarray(certificate.P, dtype=np.float64).tolist()
+        #: ``(x - s)' P (x - s)`` and ``x' P x`` on Python floats (straight-line kernels)
+        self._quad = quadratic_form(self._P_rows)
+        self._quad0 = quadratic_form(self._P_rows, shifted=False)
         #: requests outside this interval have Q (r - r_nom)^2 > 1 + 1e-6 (n_r = 1, Thm 3)
         self._far = (-np.inf, np.inf)
         if theorem == "reference-set" and self.n_r == 1:
@@ -316,20 +319,51 @@ class ReferenceGovernor:
         (``<= min(1 - 1e-9, 1 - 2 h)``) trusts this arithmetic, the boundary layer is decided
         by the level function.
         """
-        key = r.tolist()
+        return self._level_l(xt.tolist(), r.tolist())
+
+    def _level_l(self, x: list[float], key: list[float]) -> float:
+        """:meth:`_request_level` of a state and a request given as lists of Python floats."""
         c = self._cache
         if c is None or c[0] != key:
+            r = np.array(key)
             with np.errstate(invalid="ignore", over="ignore"):
                 star = self.fn.xt_star(r[None])[0]
                 d = r - self._r_nom
                 c = self._cache = (key, star.tolist(), float(d @ self.fn.Q @ d))
-        e = list(map(sub, xt.tolist(), c[1]))
-        return sum([ei * sum(map(mul, row, e)) for ei, row in zip(e, self._P_rows, strict=True)]) + c[2]
+        return self._quad.fn(x, c[1]) + c[2]
 
     def _xPx(self, xt: FloatArray) -> float:
         """``xt' P xt`` in Python floats."""
-        x = xt.tolist()
-        return sum([xi * sum(map(mul, row, x)) for xi, row in zip(x, self._P_rows, strict=True)])
+        return self._xPx_l(xt.tolist())
+
+    def _xPx_l(self, x: list[float]) -> float:
+        """``x' P x`` of a list of Python floats."""
+        return self._quad0.fn(x)
+
+    def step_floats(self, x: list[float], r0: float) -> tuple[float, float] | None:
+        """``(r_hat, level)`` for one state ``x`` (a list of ``n_xt`` Python floats) and a scalar
+        request ``r0``: the wrappers' per-step path (Thm 3, ``n_r = 1``; None otherwise).
+
+        The screen and the lean lane of :meth:`__call__`, on Python floats: a request with level
+        ``<= min(1 - 1e-9, 1 - 2 h)`` is applied as is; one with level ``> 1 + 1e-9`` (or
+        ``Q (r - r_nom)^2 > 1 + 1e-6``) goes to :meth:`StepProjector.project`, whose answer is
+        proven as there. None for everything else (non-finite values, the boundary layer, a
+        state the lane does not settle): the caller then runs :meth:`__call__`, which validates
+        and decides with the certificate's level.
+        """
+        step = self.step
+        if step is None or not math.isfinite(r0):
+            return None
+        if self._far[0] <= r0 <= self._far[1]:
+            lev = self._level_l(x, [r0])
+            if lev <= self._screen_level:
+                return r0, lev
+            if not (lev > 1.0 + 1e-9 and math.isfinite(lev)):
+                return None
+        xPx = self._xPx_l(x)
+        if not math.isfinite(xPx):
+            return None
+        return step.project(np.array(x), r0, xPx)
 
     def _previous(self, previous: ArrayLike | None) -> FloatArray | None:
         """The validated previous reference (the governor's own last answer passes at once)."""

@@ -43,7 +43,7 @@ and of the one next to it scanned (the semantics of :mod:`gym_nntrack.governor.b
 from __future__ import annotations
 
 import math
-from operator import mul, sub
+from operator import sub
 from typing import Any
 
 import numpy as np
@@ -51,7 +51,9 @@ from numpy.typing import NDArray
 
 from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _keep_closest, _newton, _piece_test, _select
 from gym_nntrack.governor.bound import LevelBound, ProjectionConfig
+from gym_nntrack.governor.floats import matvec, quadratic_form
 from gym_nntrack.governor.hermite import _OFFSETS
+from gym_nntrack.governor.warm import ClearedPrefix
 
 __all__ = ["StepProjector"]
 
@@ -96,6 +98,11 @@ class StepProjector:
         self.q, self.rn = tab.q, tab.rn
         self.Sf, self.Pa, self.coef = fine.Sf, fine.Pa, fine.coef
         self.h = np.diff(fine.phi)
+        #: the warm start of :meth:`_side`: cells proven free since an anchor state, per end
+        #: (``True``: from ``lo``, for requests ``r <= lo``)
+        self._quad = quad = quadratic_form(tab.P.tolist())  # (x - s)' P (x - s)
+        self._pa = matvec(3, tab.P.shape[0])  # the model's a_k' P d
+        self._prefix = {True: ClearedPrefix(quad), False: ClearedPrefix(quad)}
         self._phi_l = fine.phi.tolist()
         #: per fine cell, on first use: (xt*_i, the rows a_k' P, the model's coefficients) as floats
         self._cell_l: dict[int, tuple[list[float], list[list[float]], list[float]]] = {}
@@ -123,10 +130,30 @@ class StepProjector:
 
         None when this path cannot settle the state (the caller's other paths then decide).
         """
+        if r <= self.lo or r >= self.hi:
+            return self._side(xt, r, xPx, r <= self.lo)
+        L = self.C - self.G2 @ xt  # level - xPx at every fine point
+        return self._inside(xt, r, xPx, L, L <= self.target - xPx)
+
+    def _side(self, xt: FloatArray, r: float, xPx: float, left: bool) -> tuple[float, float] | None:
+        """A request beyond an end of the range (``left``: ``r <= lo``): the bracket nearest that end.
+
+        Warm start (:mod:`~gym_nntrack.governor.warm`): the leading cells still proven free since
+        the anchor state need no test; the fine points after them are scanned in a window of
+        ``4 F`` (from the end itself when no cell is proven free), the cells between that prefix
+        and the bracket's zone cleared directly. When the window holds no admissible point, the
+        whole fine grid is scanned and the prefix anchored at this state.
+        """
+        prefix = self._prefix[left]
+        x = xt.tolist()
+        done, got = self._side_window(xt, x, r, xPx, left, prefix.covered(x))
+        if done:
+            return got
+        K = self.K
         L = self.C - self.G2 @ xt  # level - xPx at every fine point
         feas = L <= self.target - xPx
-        K = self.K
-        if r <= self.lo:
+        prefix.clear()
+        if left:
             i = int(feas.argmax())
             if not feas[i]:
                 return None
@@ -134,17 +161,66 @@ class StepProjector:
                 return self._point(xt, self.lo)
             if i > 1 and not self._cleared(L, xPx, 0, i - 1, i - 1):
                 return None
+            prefix.set(x, self._slack(L, xPx, 0, i - 1))
             return self._solve(xt, i - 1, -1, r)
-        if r >= self.hi:
-            i = K - 1 - int(feas[::-1].argmax())
-            if not feas[i]:
-                return None
-            if i == K - 1:
-                return self._point(xt, self.hi)
-            if i < K - 2 and not self._cleared(L, xPx, i + 1, K - 1, i):
-                return None
-            return self._solve(xt, i, 1, r)
-        return self._inside(xt, r, xPx, L, feas)
+        i = K - 1 - int(feas[::-1].argmax())
+        if not feas[i]:
+            return None
+        if i == K - 1:
+            return self._point(xt, self.hi)
+        if i < K - 2 and not self._cleared(L, xPx, i + 1, K - 1, i):
+            return None
+        prefix.set(x, self._slack(L, xPx, i + 1, K - 1)[::-1])
+        return self._solve(xt, i, 1, r)
+
+    def _side_window(
+        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
+    ) -> tuple[bool, tuple[float, float] | None]:
+        """:meth:`_side` after a prefix of ``n`` cells proven free (``n = 0``: none): ``(True,
+        answer)`` when the window of ``4 F`` fine points after the prefix holds an admissible one
+        (the answer then is what the full scan gives), ``(False, None)`` for the full scan."""
+        K, F = self.K, self.F
+        W = 4 * F
+        if left:  # cells 0 .. n-1 free: fine points 0 .. n inadmissible; scan n .. n+W-1
+            a, b = n, min(n + W, K)
+        else:  # cells K-1-n .. K-2 free: scan down to K-1-n
+            a, b = max(K - n - W, 0), K - n
+        Lw = self.C[a:b] - self.G2[a:b] @ xt
+        feas = Lw <= self.target - xPx
+        if left:
+            k = int(feas.argmax())
+            if not feas[k]:
+                return False, None
+            i = a + k  # fine point i - 1 is inadmissible (scanned, or in the prefix)
+            if i == 0:
+                return True, self._point(xt, self.lo)
+            lo_c, hi_c = n, i - 1 - F  # the cells left to clear directly
+            if lo_c < hi_c and not self._cleared(Lw, xPx, n, i - 1, i - 1, off=a):
+                return False, None
+            if hi_c - lo_c > 2 * F:  # the prefix fell far behind: anchor it here
+                L = self.C[: i + 1] - self.G2[: i + 1] @ xt
+                self._prefix[left].set(x, self._slack(L, xPx, 0, i - 1))
+            return True, self._solve(xt, i - 1, -1, r)
+        k = b - a - 1 - int(feas[::-1].argmax())
+        if not feas[k]:
+            return False, None
+        i = a + k
+        if i == K - 1:
+            return True, self._point(xt, self.hi)
+        lo_c, hi_c = i + F + 1, K - 1 - n
+        if lo_c < hi_c and not self._cleared(Lw, xPx, i + 1, K - 1 - n, i, off=a):
+            return False, None
+        if hi_c - lo_c > 2 * F:
+            L = self.C[i:] - self.G2[i:] @ xt
+            self._prefix[left].set(x, self._slack(L, xPx, i + 1, K - 1, off=i)[::-1])
+        return True, self._solve(xt, i, 1, r)
+
+    def _slack(self, L: FloatArray, xPx: float, a: int, b: int, off: int = 0) -> FloatArray:
+        """Per fine cell ``a .. b-1``: the slack of the first clearing test (see :meth:`_cleared`),
+        ``(e_a + e_b - L_c w - thr2_c) / 2``, lowered by ``1e-12`` for its own roundings; the
+        :class:`~gym_nntrack.governor.warm.ClearedPrefix` of the warm start."""
+        e = np.sqrt(np.maximum(L[a - off : b + 1 - off] + (xPx - self.qf[a : b + 1]), 0.0))
+        return 0.5 * (e[:-1] + e[1:] - self.lipw[a:b] - self.thr2[a:b]) - 1e-12
 
     def _inside(
         self, xt: FloatArray, r: float, xPx: float, L: FloatArray, feas: NDArray[np.bool_]
@@ -181,9 +257,10 @@ class StepProjector:
         return self._probe_two(xt, r, roots)
 
     # -------------------------------------------------------------- bounds
-    def _cleared(self, L: FloatArray, xPx: float, a: int, b: int, near: int) -> bool:
+    def _cleared(self, L: FloatArray, xPx: float, a: int, b: int, near: int, off: int = 0) -> bool:
         """Fine cells ``a .. b-1`` hold no admissible reference, except possibly within ``F``
         cells of cell ``near`` (the bracket cell), which the table checks at the fine points only.
+        ``L[k - off]`` is the level minus ``xt' P xt`` at fine point ``k`` (a window of the grid).
 
         First test per cell: ``e_a + e_b - L_c w > 2 sqrt(1 - Q dist(r_nom, cell)^2)``
         (``e = ||xt - xt*||_P`` at the cell's ends, ``L_c`` the cell's sound Lipschitz constant);
@@ -196,7 +273,7 @@ class StepProjector:
         if a >= b:
             return True
         if b - a <= _FEW:  # a few cells: the same test in Python floats (sqrt correctly rounded)
-            Ls = L[a : b + 1].tolist()
+            Ls = L[a - off : b + 1 - off].tolist()
             lq = [max(lk + (xPx - qk), 0.0) for lk, qk in zip(Ls, self._qf_l[a : b + 1], strict=True)]
             ev = [math.sqrt(v) for v in lq]
             if all(
@@ -204,7 +281,7 @@ class StepProjector:
                 for e0, e1, lw, t2 in zip(ev, ev[1:], self._lipw_l[a:b], self._thr2_l[a:b], strict=False)
             ):
                 return True
-        e = np.sqrt(np.maximum(L[a : b + 1] + (xPx - self.qf[a : b + 1]), 0.0))
+        e = np.sqrt(np.maximum(L[a - off : b + 1 - off] + (xPx - self.qf[a : b + 1]), 0.0))
         ok = (e[:-1] + e[1:] - self.lipw[a:b]) > self.thr2[a:b]
         if ok.all():
             return True
@@ -232,9 +309,9 @@ class StepProjector:
         cell = self._cell_l.get(i)
         if cell is None:
             cell = self._cell_l[i] = (self.Sf[i].tolist(), self.Pa[i].tolist(), self.coef[i].tolist())
-        d = list(map(sub, xt.tolist(), cell[0]))  # Python floats: no small numpy calls
-        pa = [sum(map(mul, row, d)) for row in cell[1]]  # a_k' P d
-        dPd = sum([dj * sum(map(mul, row, d)) for dj, row in zip(d, self._P_l, strict=True)])
+        x = xt.tolist()  # Python floats: no small numpy calls
+        pa = self._pa.fn(cell[1], list(map(sub, x, cell[0])))  # a_k' P d
+        dPd = self._quad.fn(x, cell[0])
         c0, c1, c2, c3, c4, c5, c6 = cell[2]
         c0 += dPd - self.target
         c1 -= 2.0 * pa[0]

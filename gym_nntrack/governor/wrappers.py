@@ -101,19 +101,58 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         check_certificate(certificate, base, network)
         self.governor = ReferenceGovernor(certificate, grid=grid, projection=projection)
         self._base = base  # env.unwrapped, looked up once (it walks the wrapper chain)
+        #: the per-step path on Python floats (scalar Thm 3 and an env with ``float_view``)
+        self._fast = self.governor.step is not None and hasattr(type(base), "float_view")
         self._prev: FloatArray | None = None
+        self._prev_l: list[float] | None = None  # self._prev as floats
         self._n_int = self._n_unc = self._n_steps = 0
-        self.last_result: GovernorResult | None = None
+        self._last: GovernorResult | tuple[list[float], float, float] | None = None
+
+    @property
+    def last_result(self) -> GovernorResult | None:
+        """The :class:`GovernorResult` of the last governed step (None before the first reset)."""
+        last = self._last
+        if isinstance(last, tuple):  # the float path: built on demand
+            req, a, lev = last
+            last = GovernorResult(np.array(req), np.array([a]), a != req[0], lev, 1.0 - lev, True)
+            self._last = last
+        return last
+
+    @last_result.setter
+    def last_result(self, value: GovernorResult | None) -> None:
+        self._last = value
 
     def _govern(self, info: dict[str, Any], obs: NDArray[np.float32] | None = None) -> NDArray[np.float32]:
         """Govern from the env's current state; ``obs`` is the env's own observation, kept when
         the env already applies exactly ``r_hat``."""
         base = self._base
+        if self._fast:
+            x, req, app = base.float_view()
+            got = self.governor.step_floats(x, req[0])
+            if got is not None:
+                a, lev = got
+                applied = np.array([a])
+                if obs is None or app[0] != a:
+                    obs = base.set_applied_reference(applied)
+                self._prev, self._prev_l = applied, [a]
+                self._last = (req, a, lev)
+                intervened = a != req[0]
+                self._n_int += intervened
+                info["reference_applied"] = np.array([a])
+                info["governor"] = {
+                    "requested": np.array(req),
+                    "applied": applied.copy(),
+                    "intervened": intervened,
+                    "level": lev,
+                    "margin": 1.0 - lev,
+                    "certified": True,
+                }
+                return obs
         res = self.governor(base.xt, base.reference_requested, self._prev)
         if obs is None or res.applied.tolist() != base.reference_applied.tolist():
             obs = base.set_applied_reference(res.applied)
-        self._prev = res.applied
-        self.last_result = res
+        self._prev, self._prev_l = res.applied, res.applied.tolist()
+        self._last = res
         self._n_int += int(res.intervened)
         self._n_unc += int(not res.certified)
         info["reference_applied"] = res.applied.copy()
@@ -125,7 +164,7 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
         """Reset the env, then govern the initial reference."""
         obs, info = self.env.reset(seed=seed, options=options)
-        self._prev = None
+        self._prev = self._prev_l = None
         self._n_int = self._n_unc = self._n_steps = 0
         return self._govern(info, obs), info
 
@@ -134,7 +173,9 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
         """Step with the applied ``r_hat_k``, then govern ``r_hat_{k+1}`` from the new state."""
         base = self._base
-        if self._prev is not None and base.reference_applied.tolist() != self._prev.tolist():
+        prev = self._prev_l
+        now = base.float_view()[2] if self._fast else base.reference_applied.tolist()
+        if prev is not None and now != prev:
             base.set_applied_reference(self._prev)  # changed behind the wrapper: the observed r_hat
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._n_steps += 1
