@@ -242,52 +242,35 @@ def _newton(
     c[:, 0] += ((d @ P) * d).sum(1) - target
     c[:, 1:4] -= 2.0 * pa
 
-    c0, c1, c2, c3, c4, c5, c6 = (np.ascontiguousarray(c[:, k]) for k in range(7))
-    d6, d5, d4, d3, d2 = 6.0 * c6, 5.0 * c5, 4.0 * c4, 3.0 * c3, 2.0 * c2
+    # the value and the slope in one Horner pass over (2, nb): p and p' (its degree-5 coefficients
+    # padded with a zero) evaluated together
+    H = np.empty((7, 2, c.shape[0]))
+    H[:, 0] = c[:, ::-1].T  # c6 .. c0
+    H[0, 1] = 0.0
+    H[1:, 1] = (c[:, 1:] * np.arange(1.0, 7.0)).T[::-1]  # 6 c6 .. c1
 
-    def p(t: FloatArray) -> tuple[FloatArray, FloatArray]:
-        v = c6 * t
-        v += c5
-        dv = d6 * t
-        dv += d5
-        for ck, dk in ((c4, d4), (c3, d3), (c2, d2)):
+    def p(t: FloatArray) -> FloatArray:
+        v = H[0] * t
+        v += H[1]
+        for k in range(2, 7):
             v *= t
-            v += ck
-            dv *= t
-            dv += dk
-        v *= t
-        v += c1
-        v *= t
-        v += c0
-        dv *= t
-        dv += c1
-        return v, dv
+            v += H[k]
+        return v  # v[0] = p(t), v[1] = p'(t)
 
-    h = ft.phi[i + 1] - ft.phi[i]
-    tol = 0.25 * _EPS * ft.table.scale / h  # a quarter ulp of rho on the reference's scale
     ta = np.where(adm_left, 0.0, 1.0)
     tb = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
     fa, fb = p(ta)[0], p(tb)[0]
     ok = good & (fa <= 0.0) & (fb > 0.0)
+    lo_t, hi_t = np.minimum(ta, tb), np.maximum(ta, tb)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(ok, ta + (tb - ta) * fa / (fa - fb), 0.5)
-        done = ~ok
-        for _ in range(12):
-            v, dv = p(t)
-            done |= v == 0.0  # the root itself (in floating point)
-            adm = v <= 0.0
-            # Illinois: halve the value kept at the end that did not move
-            fa, fb = np.where(adm, v, 0.5 * fa), np.where(adm, 0.5 * fb, v)
-            ta, tb = np.where(adm, t, ta), np.where(adm, tb, t)
-            lo_t, hi_t = np.minimum(ta, tb), np.maximum(ta, tb)
-            tn = t - v / dv
-            sec = ta + (tb - ta) * fa / (fa - fb)
-            tn = np.where((tn > lo_t) & (tn < hi_t), tn, sec)
-            tn = np.where(done, t, np.where((tn > lo_t) & (tn < hi_t), tn, 0.5 * (ta + tb)))
-            done |= np.abs(tn - t) <= tol
-            t = tn
-            if done.all():
-                break
+        # Newton from the secant point, kept in the cell's bracket: on a fine cell the model is
+        # nearly linear and three steps reach its root to rounding (measured: the earlier
+        # tolerance of a quarter ulp was met after three steps on every bracket). The root is
+        # only a location: the bound or the exact probes prove the answer next to it.
+        for _ in range(3):
+            v = p(t)
+            t = np.minimum(np.maximum(t - v[0] / v[1], lo_t), hi_t)
     return np.where(ok, t, np.nan)
 
 

@@ -288,8 +288,9 @@ class ReferenceGovernor:
     def _batch_levels(self, xt: FloatArray, r: FloatArray) -> FloatArray:
         """Levels of a batch of requests, ``xt*(r)`` cached for the rows whose request is unchanged.
 
-        Values ``<= min(1 - 1e-9, 1 - 2 h)`` of the cached form are final; the others are recomputed with the
-        level function itself (the boundary layer decides on the certificate's arithmetic).
+        Values ``<= min(1 - 1e-9, 1 - 2 h)`` of the cached form are final, and so are those
+        ``> 1 + 1e-9`` (not admissible: the forms differ by about ``S eps``); the boundary layer
+        between is recomputed with the level function itself (the certificate's arithmetic).
         """
         if self.theorem != "reference-set":
             return self._levels(xt, r)
@@ -306,7 +307,10 @@ class ReferenceGovernor:
         e = xt - stars
         d = r - self._r_nom
         lev = ((e @ self.fn.P) * e).sum(-1) + ((d @ self.fn.Q) * d).sum(-1)
-        near = np.flatnonzero(lev > self._screen_level)
+        # the boundary layer is decided by the level function itself; above 1 + 1e-9 the cached
+        # form (within about S eps << 1e-9 of it, see _setup_headroom) already shows the request
+        # is not admissible, and the projection computes its own levels
+        near = np.flatnonzero((lev > self._screen_level) & ~(lev > 1.0 + 1e-9))
         if near.size:
             lev[near] = self._levels(xt[near], r[near])
         return lev

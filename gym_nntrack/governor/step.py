@@ -477,8 +477,10 @@ class StepProjector:
         r_a = rho_m - direction * d
         r_b = rho_m + direction * d
         rows = xt[br]
-        _, up_a = bound.enclose_rows(rows, r_a, cell)
-        lo_b, up_b = bound.enclose_rows(rows, r_b, cell)
+        nb = br.size  # both points of every bracket in one call
+        both = np.concatenate([r_a, r_b])
+        lo, up = bound.enclose_rows(np.concatenate([rows, rows]), both, np.tile(cell, 2))
+        up_a, lo_b, up_b = up[:nb], lo[nb:], up[nb:]
         dec = (up_a <= self.target) & (lo_b > self.target) & (up_b <= 2.0) & (2.0 * d <= self.delta_max)
         if dec.any():
             _keep_closest(br[dec], r_a[dec], up_a[dec], r, out, level, found)
