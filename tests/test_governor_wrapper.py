@@ -345,3 +345,35 @@ def test_vector_governor_never_leaves_the_certified_set(cert):
         assert info["governor"]["certified"].all()
         assert np.all(_levels(cert, venv) <= 1.0), k
     assert info["governor"]["episode_interventions"].sum() > 0
+
+
+@pytest.mark.parametrize("request_", [-1.0, 0.1, 0.9])
+def test_float_path_gives_what_the_array_path_gives(cert, request_):
+    """The wrapper's per-step path on Python floats (``env.float_view``, ``step_floats``) returns
+    the observations, ``info["reference_applied"]`` and ``info["governor"]`` (values and types)
+    of the governor's array call, step by step, and ``last_result`` agrees."""
+    fast = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID, max_episode_steps=300), cert)
+    slow = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID, max_episode_steps=300), cert)
+    slow._fast = False
+    assert fast._fast
+    xt0, _ = start_in_set(cert, 2)
+    opts = {"x0": xt0[:2], "xi0": xt0[2:], "reference": np.array([request_])}
+    (o1, i1), (o2, i2) = fast.reset(seed=2, options=opts), slow.reset(seed=2, options=opts)
+    act = policy(cert)
+    for _ in range(300):
+        assert np.array_equal(o1, o2)
+        assert i1["reference_applied"].tolist() == i2["reference_applied"].tolist()
+        g1, g2 = i1["governor"], i2["governor"]
+        assert set(g1) == set(g2)
+        for k in g1:
+            v1, v2 = g1[k], g2[k]
+            assert type(v1) is type(v2) or {type(v1), type(v2)} <= {bool, np.bool_}, k
+            assert np.array_equal(v1, v2), (k, v1, v2)
+        r1, r2 = fast.last_result, slow.last_result
+        assert r1.applied.tolist() == r2.applied.tolist() and r1.level == r2.level
+        assert r1.intervened == r2.intervened and r1.certified == r2.certified
+        a = act(o1)
+        (o1, _, t1, u1, i1), (o2, _, t2, u2, i2) = fast.step(a), slow.step(a)
+        assert (t1, u1) == (t2, u2)
+        if t1 or u1:
+            break

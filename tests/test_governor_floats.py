@@ -1,0 +1,60 @@
+"""Tests of the straight-line float kernels (gym_nntrack.governor.floats)."""
+
+from __future__ import annotations
+
+import pickle
+from operator import mul, sub
+
+import numpy as np
+import pytest
+
+from gym_nntrack.governor.floats import level_form, matvec, quadratic_form
+
+
+def _loop_quad(P: list[list[float]], x: list[float], s: list[float] | None) -> float:
+    e = list(map(sub, x, s)) if s is not None else x
+    return sum([ei * sum(map(mul, row, e)) for ei, row in zip(e, P, strict=True)])
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 8])
+def test_quadratic_form_is_bit_for_bit_the_loop(n):
+    rng = np.random.default_rng(n)
+    for _ in range(200):
+        A = rng.standard_normal((n, n)) * 10.0 ** rng.uniform(-3, 3)
+        P = (A @ A.T).tolist()
+        x, s = (rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 2)).tolist(), rng.standard_normal(n).tolist()
+        assert quadratic_form(P).fn(x, s) == _loop_quad(P, x, s)
+        assert quadratic_form(P, shifted=False).fn(x) == _loop_quad(P, x, None)
+
+
+def test_level_form_is_bit_for_bit_the_loop():
+    rng = np.random.default_rng(1)
+    for n in (2, 4, 7):
+        for _ in range(100):
+            A, B, c = (rng.standard_normal(n).tolist() for _ in range(3))
+            G = rng.standard_normal((n, n))
+            M = (G @ G.T).tolist()
+            r, w = float(rng.standard_normal()), float(rng.standard_normal())
+            z = [r * a + w * b + q for a, b, q in zip(A, B, c, strict=True)]
+            Mz = [sum(map(mul, row, z)) for row in M]
+            assert level_form(A, B, M).fn(r, w, c) == (sum(map(mul, z, Mz)), sum(map(mul, B, Mz)))
+
+
+def test_matvec_is_bit_for_bit_the_loop():
+    rng = np.random.default_rng(2)
+    f = matvec(3, 4).fn
+    for _ in range(100):
+        A, x = rng.standard_normal((3, 4)).tolist(), rng.standard_normal(4).tolist()
+        assert list(f(A, x)) == [sum(map(mul, row, x)) for row in A]
+
+
+def test_kernels_pickle_and_refuse_bad_input():
+    k = quadratic_form([[2.0, 0.5], [0.5, 1.0]])
+    k2 = pickle.loads(pickle.dumps(k))
+    assert k2([1.0, 2.0], [0.5, -1.0]) == k.fn([1.0, 2.0], [0.5, -1.0])
+    with pytest.raises(ValueError, match="not finite"):
+        quadratic_form([[np.inf]])
+    with pytest.raises(ValueError, match="square"):
+        quadratic_form([[1.0, 2.0]])
+    with pytest.raises(ValueError, match="matching"):
+        level_form([1.0], [1.0, 2.0], [[1.0]])
