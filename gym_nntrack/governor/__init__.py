@@ -15,6 +15,11 @@ step
     :class:`~gym_nntrack.governor.step.StepProjector`, the per-step projection of one state
     that the governor runs first: the flat fine table, one Newton root, the proof by the bound
     (or one level call).
+warm
+    :class:`~gym_nntrack.governor.warm.ClearedPrefix`, the warm start of a one-sided step: cells
+    proven free at an earlier state stay free within their ``P``-norm slack.
+floats
+    Straight-line Python-float kernels of the per-step path (bit for bit the loops they replace).
 bound
     :class:`~gym_nntrack.governor.bound.LevelBound`, the rigorous enclosure of the level near a
     crossing, and :class:`~gym_nntrack.governor.bound.ProjectionConfig` (exact probes or bound).

@@ -121,7 +121,8 @@ class ReferenceGovernor:
     no second implementation of the network.
 
     **Fast path.** The steady state ``xt*(r)`` of the last request is cached, so while the
-    request stays the same a step costs one small quadratic form (Python floats). A request
+    request stays the same a step costs one small quadratic form (Python floats; the wrappers
+    call :meth:`step_floats` with the env's ``float_view``, no array per admissible step). A request
     with level ``<= min(1 - 1e-9, 1 - 2 h)`` is applied as is; one in the boundary layer above is
     accepted when the certificate's level is ``<= 1 - h``. A request out of reach (scalar
     references) goes to the lane

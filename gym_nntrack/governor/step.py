@@ -35,6 +35,11 @@ coarse cell next to the bracket, or inside the bracket cell beyond the model's r
 compare with a dense grid of the certificate's level and find none). Anything the path cannot
 settle returns None and goes to the other paths.
 
+A request beyond an end of the range (the paper's ``r = -1``) is warm-started
+(:meth:`StepProjector._side`, :mod:`~gym_nntrack.governor.warm`): the cells proven free at an
+earlier state that are still free by their ``P``-norm slack are not tested again, the fine points
+after them are scanned in a window, and the bracket (hence the answer) is the full scan's.
+
 :meth:`StepProjector.project_rows` is the same lane batched over states (the vector governor),
 with the brackets located on the coarse table and the fine points of the bracket's coarse cell
 and of the one next to it scanned (the semantics of :mod:`gym_nntrack.governor.batch`).
