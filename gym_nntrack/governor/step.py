@@ -48,7 +48,7 @@ and of the one next to it scanned (the semantics of :mod:`gym_nntrack.governor.b
 from __future__ import annotations
 
 import math
-from operator import sub
+from operator import mul, sub
 from typing import Any
 
 import numpy as np
@@ -109,6 +109,7 @@ class StepProjector:
         self._pa = matvec(3, tab.P.shape[0])  # the model's a_k' P d
         self._prefix = {True: ClearedPrefix(quad), False: ClearedPrefix(quad)}
         self._phi_l = fine.phi.tolist()
+        self._C_l, self._G2_l = self.C.tolist(), self.G2.tolist()  # the table as floats (_side_near)
         #: per fine cell, on first use: (xt*_i, the rows a_k' P, the model's coefficients) as floats
         self._cell_l: dict[int, tuple[list[float], list[list[float]], list[float]]] = {}
         self._P_l = tab.P.tolist()
@@ -151,7 +152,11 @@ class StepProjector:
         """
         prefix = self._prefix[left]
         x = xt.tolist()
-        done, got = self._side_window(xt, x, r, xPx, left, prefix.covered(x))
+        n = prefix.covered(x)
+        done, got = self._side_near(xt, x, r, xPx, left, n)
+        if done:
+            return got
+        done, got = self._side_window(xt, x, r, xPx, left, n)
         if done:
             return got
         K = self.K
@@ -177,6 +182,25 @@ class StepProjector:
             return None
         prefix.set(x, self._slack(L, xPx, i + 1, K - 1)[::-1])
         return self._solve(xt, i, 1, r)
+
+    def _side_near(
+        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
+    ) -> tuple[bool, tuple[float, float] | None]:
+        """:meth:`_side_window` for the two fine points right after the prefix of ``n`` cells
+        (``n = 0``: the end itself and its neighbour), in Python floats: ``(True, answer)`` when
+        one of them is admissible on the table (every fine point before it is not, and every cell
+        to clear lies in the prefix), else ``(False, None)``."""
+        K, thr = self.K, self.target - xPx
+        C, G2 = self._C_l, self._G2_l
+        j0 = (n + 1 if n else 0) if left else (K - 2 - n if n else K - 1)
+        for j in (j0, j0 + 1) if left else (j0, j0 - 1):
+            if not 0 <= j < K:
+                return False, None
+            if C[j] - sum(map(mul, G2[j], x)) <= thr:
+                if j == (0 if left else K - 1):
+                    return True, self._point(xt, self.lo if left else self.hi)
+                return True, self._solve(xt, j - 1, -1, r) if left else self._solve(xt, j, 1, r)
+        return False, None
 
     def _side_window(
         self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
@@ -330,7 +354,9 @@ class StepProjector:
         if not (fa <= 0.0 < fb):
             return None
         h = b_i - a_i
-        tol = 0.25 * _EPS * self.scale / h  # a quarter ulp of rho on the reference's scale
+        # a Newton step below 1e-10 of the cell leaves an error of its square (quadratic
+        # convergence): the root to rounding, far inside the bound's d (about 1e-13 of rho)
+        tol = max(0.25 * _EPS * self.scale / h, 1e-10)
         t = ta + (tb - ta) * fa / (fa - fb)
         dv = 0.0
         for _ in range(30):
