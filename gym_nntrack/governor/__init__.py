@@ -23,6 +23,9 @@ floats
 bound
     :class:`~gym_nntrack.governor.bound.LevelBound`, the rigorous enclosure of the level near a
     crossing, and :class:`~gym_nntrack.governor.bound.ProjectionConfig` (exact probes or bound).
+rows
+    :class:`~gym_nntrack.governor.rows.RowsLane`, the lane of ``step`` batched over states (the
+    vector governor).
 batch
     The same fast path batched over states (the vector env).
 vector

@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from gym_nntrack.governor.batch import project_batch
 from gym_nntrack.governor.bound import ProjectionConfig
 from gym_nntrack.governor.floats import quadratic_form
+from gym_nntrack.governor.headroom import rounding_size
 from gym_nntrack.governor.level import LevelFunction
 from gym_nntrack.governor.scalar import ScalarTable
 from gym_nntrack.governor.step import StepProjector
@@ -228,50 +229,13 @@ class ReferenceGovernor:
 
     # ------------------------------------------------------------------ setup
     def _setup_headroom(self) -> None:
-        """The accepted level ``1 - max(16 eps, 16 eps S)`` and the search target 8 eps inside.
-
-        ``S`` is the largest value of ``|e|'|P||e| + 2 |P e|'(|xt| + |xt*|) + |d|'|Q||d| +
-        2 |Q d|'(|r| + |r_nom|)`` (``e = xt - xt*(r)``, ``d = r - r_nom``) on the boundary of the
-        certified set, sampled at 257 references (Thm 2: its one) times the ``P`` axes and 16
-        fixed random directions: the size of the rounding of ``e`` and of the quadratic forms,
-        which is what two evaluation orders of the same level can differ by (measured: up to
-        about ``S`` eps; the head-room is 16 times that).
-        """
-        cert = self.certificate
-        P = np.asarray(cert.P, dtype=np.float64)
-        n = P.shape[0]
-        rng = np.random.default_rng(0)
-        _, V = np.linalg.eigh(P)
-        dirs = np.vstack([V.T, -V.T, rng.standard_normal((16, n))])
-        dirs /= np.sqrt(np.einsum("ki,ij,kj->k", dirs, P, dirs))[:, None]  # unit P-norm
+        """The accepted level ``1 - h``, the search target 8 eps inside and the screens' level
+        (:func:`~gym_nntrack.governor.headroom.rounding_size`: ``S`` and the argument)."""
         if self.theorem == "reference-set":
-            n_r = self.n_r
-            Q = np.asarray(cert.Q, dtype=np.float64)
-            if n_r == 1:
-                u = np.linspace(-1.0, 1.0, 257)[:, None]
-            else:
-                g = rng.standard_normal((257, n_r))
-                u = g / np.linalg.norm(g, axis=1, keepdims=True) * rng.random((257, 1)) ** (1 / n_r)
-            refs = self._r_nom + np.linalg.solve(np.linalg.cholesky(Q).T, u.T).T
-            rad = np.sqrt(np.maximum(1.0 - np.sum(u * u, axis=1), 0.0))
-            stars = self.fn.xt_star(refs)
-            r_nom = self._r_nom
+            S = rounding_size(self.fn, self.certificate.P, self.certificate.Q, self._r_nom, None)
         else:
-            refs = self._ref[None]
-            rad, stars, Q = np.ones(1), self.fn.xt_star(self._ref[None]), np.zeros((self.n_r, self.n_r))
-            r_nom = self._ref
-        e = (rad[:, None, None] * dirs[None]).reshape(-1, n)  # (refs x dirs, n)
-        star = np.repeat(stars, dirs.shape[0], axis=0)
-        r = np.repeat(refs, dirs.shape[0], axis=0)
-        d = r - r_nom
-        xt = star + e
-        terms = (
-            (np.abs(e) @ np.abs(P) * np.abs(e)).sum(-1)
-            + 2 * (np.abs(e @ P) * (np.abs(xt) + np.abs(star))).sum(-1)
-            + (np.abs(d) @ np.abs(Q) * np.abs(d)).sum(-1)
-            + 2 * (np.abs(d @ Q) * (np.abs(r) + np.abs(r_nom))).sum(-1)
-        )
-        self._accept = 1.0 - max(_HEADROOM, 16.0 * _EPS * float(np.max(terms)))
+            S = rounding_size(self.fn, self.certificate.P, None, self._ref, self._ref)
+        self._accept = 1.0 - max(_HEADROOM, 16.0 * _EPS * S)
         self._target = self._accept - 8 * _EPS
         # the screens' arithmetic differs from the level function's by about S eps <= h / 16:
         # a screened value <= 1 - 2 h is a certificate level < 1 - h (a fixed 1 - 1e-9 alone

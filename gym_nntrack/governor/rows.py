@@ -1,0 +1,214 @@
+"""The per-step lane of :mod:`gym_nntrack.governor.step`, batched over states (the vector governor).
+
+:class:`RowsLane` holds :meth:`~RowsLane.project_rows` and its helpers; it is a base of
+:class:`~gym_nntrack.governor.step.StepProjector`, whose tables it reads (the coarse and fine
+grids, the bound). The rule and its proof are those of the single-state lane (module notes of
+``step`` and ``bound``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _keep_closest, _newton, _select
+from gym_nntrack.governor.hermite import _OFFSETS
+
+__all__ = ["RowsLane"]
+
+FloatArray = NDArray[np.float64]
+
+
+class RowsLane:
+    """:meth:`project_rows`: the lane for many states (attributes set by ``StepProjector``)."""
+
+    fine: Any
+    fn: Any
+    bound: Any
+    P: FloatArray
+    phi: FloatArray
+    K: int
+    F: int
+    lo: float
+    hi: float
+    C: FloatArray
+    G2: FloatArray
+    g: FloatArray
+    Kc: int
+    Cc: FloatArray
+    G2cT: FloatArray
+    qc: FloatArray
+    lipwc: FloatArray
+    thr2c: FloatArray
+    target: float
+    u: float
+    gap: float
+    delta_max: float
+    bound_rows: int
+    _window: NDArray[np.int64]
+
+    def project_rows(self, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
+        """The lane for rows ``xt`` (m, n), requests ``r`` (m,) out of reach: ``(r_hat, found, level)``.
+
+        The same rule as :meth:`project`, batched: the brackets on the coarse table (the nearest
+        admissible table point on each side of ``r``), every coarse cell between them and ``r``
+        cleared by the first bound test except the one next to the bracket, whose fine points
+        (and the bracket cell's) are scanned; the Hermite root per bracket and one level call on
+        the probes around the roots (a second, wider one for the brackets the first leaves).
+        Rows it does not settle (``found`` False) go to :func:`~gym_nntrack.governor.batch.project_batch`.
+        """
+        m = r.size
+        K, g, F = self.Kc, self.g, self.F
+        rows = np.arange(m)
+        xPx = (np.dot(xt, self.P) * xt).sum(1)
+        L = np.dot(xt, self.G2cT)
+        np.subtract(self.Cc, L, out=L)
+        L += xPx[:, None]  # the level at every coarse point
+        feas = L <= self.target
+        rc = np.minimum(np.maximum(r, self.lo), self.hi)
+        nl = np.searchsorted(g, rc, side="left")  # coarse points < rc
+        cr = np.searchsorted(g, rc, side="right") - 1  # the last coarse point <= rc
+        idx = np.arange(K)
+        last = np.maximum.accumulate(np.where(feas, idx, -1), axis=1)
+        first = np.minimum.accumulate(np.where(feas, idx, K)[:, ::-1], axis=1)[:, ::-1]
+        il = np.where(nl > 0, last[rows, np.maximum(nl - 1, 0)], -1)
+        ir = np.where(cr + 1 < K, first[rows, np.minimum(cr + 1, K - 1)], K)
+        at = np.minimum(nl, K - 1)
+        fail = (il < 0) & (ir >= K)  # no admissible coarse point
+        fail |= (g[at] == rc) & feas[rows, at]  # the range's end itself: the batched path
+        d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
+        d_r = np.where(ir < K, g[np.minimum(ir, K - 1)] - r, np.inf)
+        b_l = np.where(il >= 0, np.minimum(g[np.minimum(il + 1, K - 1)], rc), np.nan)
+        b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
+        use_l = ~fail & (il >= 0) & (r - b_l < d_r)
+        use_r = ~fail & (ir < K) & (b_r - r < d_l)
+        # the coarse cells between: il+2 .. nl-1 (left bracket), cr .. ir-3 (right bracket)
+        e = np.sqrt(np.maximum(L - self.qc, 0.0))
+        simple = (e[:, :-1] + e[:, 1:] - self.lipwc) > self.thr2c
+        bad = np.zeros((m, K), np.int64)  # bad[:, k]: cells < k the first test leaves
+        np.cumsum(~simple, axis=1, out=bad[:, 1:])
+        fine = self.fine
+        fail |= use_l & ~_cleared_rows(fine, xt, xPx, e, simple, bad, il + 2, nl, use_l)
+        fail |= use_r & ~_cleared_rows(fine, xt, xPx, e, simple, bad, np.maximum(cr, 0), ir - 2, use_r)
+        use_l &= ~fail
+        use_r &= ~fail
+        br = np.concatenate([np.flatnonzero(use_l), np.flatnonzero(use_r)])
+        direction = np.concatenate(
+            [np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)]
+        )
+        # the fine window: the bracket's coarse cell and the one next to it, from r's side
+        start = np.concatenate([(il[use_l] + 2) * F, (ir[use_r] - 2) * F])
+        out, level, found = np.full(m, np.nan), np.full(m, np.nan), np.zeros(m, bool)
+        if br.size == 0:
+            return out, found, level
+        rho_m, ok, cell, slope = self._window_roots(xt[br], xPx[br], r[br], start, direction)
+        fail[br[~ok]] = True
+        br, rho_m, direction, cell, slope = br[ok], rho_m[ok], direction[ok], cell[ok], slope[ok]
+        if self.bound is not None and br.size:
+            keep = ~self._decide_rows(xt, r, br, rho_m, direction, cell, slope, out, level, found)
+            br, rho_m, direction = br[keep], rho_m[keep], direction[keep]
+        self._check_rows(xt, r, br, rho_m, direction, out, level, found, fail)
+        found &= ~fail
+        return out, found, level
+
+    def _window_roots(
+        self,
+        xt: FloatArray,
+        xPx: FloatArray,
+        r: FloatArray,
+        start: NDArray[np.int64],
+        direction: NDArray[np.int64],
+    ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.int64], FloatArray]:
+        """Per bracket: the first admissible fine point of its window seen from ``r``, the crossing
+        fine cell next to it, and the Hermite root there; ``ok`` False where that fails. Also the
+        crossing cell and the level's slope across it (the fine points' levels, for the bound)."""
+        phi, K = self.phi, self.K
+        nb = r.size
+        # window positions in the order seen from r: +1 brackets (r to the right) walk left
+        pos = np.where(direction[:, None] > 0, start[:, None] - self._window, start[:, None] + self._window)
+        valid = (pos >= 0) & (pos < K)
+        pos = np.minimum(np.maximum(pos, 0), K - 1)
+        at = phi[pos]
+        side = valid & np.where(direction[:, None] > 0, at < r[:, None], at > r[:, None])
+        Lw = self.C[pos] - np.einsum("pkn,pn->pk", self.G2[pos], xt)
+        adm = side & (Lw <= (self.target - xPx)[:, None])
+        k = np.argmax(adm, axis=1)
+        rows = np.arange(nb)
+        ok = adm[rows, k]
+        a_f = pos[rows, k]
+        # the predecessor towards r: an inadmissible fine point, or r itself (then r bounds the cell)
+        kp = np.maximum(k - 1, 0)
+        at_r = (k == 0) | ~side[rows, kp]
+        i = np.where(direction > 0, a_f, a_f - 1)
+        ok &= (i >= 0) & (i < K - 1)
+        i = np.minimum(np.maximum(i, 0), K - 2)
+        h = phi[i + 1] - phi[i]
+        inside = (phi[i] < r) & (r < phi[i + 1])
+        ok &= ~at_r | inside  # r bounds the crossing only from inside that cell
+        t_r = np.where(at_r, (r - phi[i]) / h, np.nan)
+        t = _newton(self.fine, xt, i, direction > 0, t_r, self.target, ok)
+        ok &= np.isfinite(t)
+        d_lev = (self.C[i + 1] - self.C[i]) - np.einsum("pn,pn->p", self.G2[i + 1] - self.G2[i], xt)
+        return phi[i] + np.where(ok, t, 0.0) * h, ok, i, d_lev / h
+
+    def _decide_rows(
+        self,
+        xt: FloatArray,
+        r: FloatArray,
+        br: NDArray[np.int64],
+        rho_m: FloatArray,
+        direction: NDArray[np.int64],
+        cell: NDArray[np.int64],
+        slope: FloatArray,
+        out: FloatArray,
+        level: FloatArray,
+        found: NDArray[np.bool_],
+    ) -> NDArray[np.bool_]:
+        """:meth:`_decide` of the brackets ``br`` at once (one try each, no widening); returns
+        which brackets the bound settled (their answers enter ``out`` / ``level`` / ``found``)."""
+        bound = self.bound
+        assert bound is not None
+        s = np.abs(slope)
+        with np.errstate(divide="ignore"):
+            d = np.where(s > 0.0, 4.0 * bound.mu / s + self.gap, np.inf)
+        r_a = rho_m - direction * d
+        r_b = rho_m + direction * d
+        rows = xt[br]
+        nb = br.size  # both points of every bracket in one call
+        both = np.concatenate([r_a, r_b])
+        lo, up = bound.enclose_rows(np.concatenate([rows, rows]), both, np.tile(cell, 2))
+        up_a, lo_b, up_b = up[:nb], lo[nb:], up[nb:]
+        dec = (up_a <= self.target) & (lo_b > self.target) & (up_b <= 2.0) & (2.0 * d <= self.delta_max)
+        if dec.any():
+            _keep_closest(br[dec], r_a[dec], up_a[dec], r, out, level, found)
+            self.bound_rows += int(dec.sum())
+        return dec
+
+    def _check_rows(
+        self,
+        xt: FloatArray,
+        r: FloatArray,
+        br: NDArray[np.int64],
+        rho_m: FloatArray,
+        direction: NDArray[np.int64],
+        out: FloatArray,
+        level: FloatArray,
+        found: NDArray[np.bool_],
+        fail: NDArray[np.bool_],
+    ) -> None:
+        """The level calls on the probes around the roots (near ones, then wide ones for the rest)."""
+        if br.size == 0:
+            return
+        lo, hi = self.lo, self.hi
+        step = direction[:, None] * self.u
+        pr = np.minimum(np.maximum(rho_m[:, None] + step * _NEAR, lo), hi)
+        f = self.fn.level(xt[np.repeat(br, _NEAR.size)], pr.reshape(-1, 1)) - self.target
+        done = _select(self.fine, pr, f.reshape(pr.shape), br, r, self.target, out, level, found)
+        rest = np.flatnonzero(~done)
+        if rest.size:
+            pw = np.minimum(np.maximum(rho_m[rest, None] + step[rest] * _OFFSETS, lo), hi)
+            fw = self.fn.level(xt[np.repeat(br[rest], _OFFSETS.size)], pw.reshape(-1, 1)) - self.target
+            done_w = _select(self.fine, pw, fw.reshape(pw.shape), br[rest], r, self.target, out, level, found)
+            fail[br[rest[~done_w]]] = True
