@@ -71,10 +71,11 @@ class RowsLane:
         nl = np.searchsorted(g, rc, side="left")  # coarse points < rc
         cr = np.searchsorted(g, rc, side="right") - 1  # the last coarse point <= rc
         idx = np.arange(K)
-        last = np.maximum.accumulate(np.where(feas, idx, -1), axis=1)
-        first = np.minimum.accumulate(np.where(feas, idx, K)[:, ::-1], axis=1)[:, ::-1]
-        il = np.where(nl > 0, last[rows, np.maximum(nl - 1, 0)], -1)
-        ir = np.where(cr + 1 < K, first[rows, np.minimum(cr + 1, K - 1)], K)
+        # the last admissible coarse point < rc (index < nl) and the first > rc (index > cr)
+        left = feas & (idx < nl[:, None])
+        il = np.where(left.any(1), K - 1 - np.argmax(left[:, ::-1], axis=1), -1)
+        right = feas & (idx > cr[:, None])
+        ir = np.where(right.any(1), np.argmax(right, axis=1), K)
         at = np.minimum(nl, K - 1)
         fail = (il < 0) & (ir >= K)  # no admissible coarse point
         fail |= (g[at] == rc) & feas[rows, at]  # the range's end itself: the batched path
@@ -85,8 +86,12 @@ class RowsLane:
         use_l = ~fail & (il >= 0) & (r - b_l < d_r)
         use_r = ~fail & (ir < K) & (b_r - r < d_l)
         # the coarse cells between: il+2 .. nl-1 (left bracket), cr .. ir-3 (right bracket)
-        e = np.sqrt(np.maximum(L - self.qc, 0.0))
-        simple = (e[:, :-1] + e[:, 1:] - self.lipwc) > self.thr2c
+        e = L - self.qc
+        np.maximum(e, 0.0, out=e)
+        np.sqrt(e, out=e)
+        s = e[:, :-1] + e[:, 1:]
+        s -= self.lipwc
+        simple = s > self.thr2c
         bad = np.zeros((m, K), np.int64)  # bad[:, k]: cells < k the first test leaves
         np.cumsum(~simple, axis=1, out=bad[:, 1:])
         fine = self.fine
