@@ -377,3 +377,11 @@ def test_float_path_gives_what_the_array_path_gives(cert, request_):
         assert (t1, u1) == (t2, u2)
         if t1 or u1:
             break
+
+
+def test_step_floats_checks_the_state_length(cert):
+    gov = ReferenceGovernor(cert)
+    with pytest.raises(ValueError, match="3 entries, got 4"):
+        gov.step_floats([0.0, 0.0, 0.0, 0.0], 0.0)
+    assert gov.step_floats([0.0, 0.0, float("nan")], 0.0) is None  # the caller's __call__ raises
+    assert gov.step_floats([0.0, 0.0, 0.0], float("inf")) is None

@@ -319,7 +319,14 @@ class ReferenceGovernor:
         proven as there. None for everything else (non-finite values, the boundary layer, a
         state the lane does not settle): the caller then runs :meth:`__call__`, which validates
         and decides with the certificate's level.
+
+        Raises
+        ------
+        ValueError
+            When ``x`` does not have ``n_xt`` entries.
         """
+        if len(x) != self.n_xt:
+            raise ValueError(f"augmented state xt must have {self.n_xt} entries, got {len(x)}")
         step = self.step
         if step is None or not math.isfinite(r0):
             return None
