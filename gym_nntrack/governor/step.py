@@ -356,9 +356,10 @@ class StepProjector(RowsLane):
         if not (fa <= 0.0 < fb):
             return None
         h = b_i - a_i
-        # a Newton step below 1e-10 of the cell leaves an error of its square (quadratic
-        # convergence): the root to rounding, far inside the bound's d (about 1e-13 of rho)
-        tol = max(0.25 * _EPS * self.scale / h, 1e-10)
+        # a Newton step below 1e-6 of the cell leaves an error of about its square times the
+        # model's relative curvature (quadratic convergence): ~1e-12 of the cell, ~1e-16 of rho,
+        # far inside the bound's d (about 1e-13 of rho; the bound widens d if ever needed)
+        tol = max(0.25 * _EPS * self.scale / h, 1e-6)
         t = ta + (tb - ta) * fa / (fa - fb)
         dv = 0.0
         for _ in range(30):
