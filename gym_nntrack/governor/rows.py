@@ -13,12 +13,43 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _keep_closest, _newton, _select
+from gym_nntrack.governor.batch import _NEAR, _cleared, _keep_closest, _newton, _select
 from gym_nntrack.governor.hermite import _OFFSETS
 
 __all__ = ["RowsLane"]
 
 FloatArray = NDArray[np.float64]
+Side = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]
+
+
+def _cleared_sides(
+    ft: Any,
+    xt: FloatArray,
+    xPx: FloatArray,
+    e: FloatArray,
+    simple: NDArray[np.bool_],
+    bad: NDArray[np.int64],
+    left: Side,
+    right: Side,
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """:func:`~gym_nntrack.governor.batch._cleared_rows` of both sides' cells ``(lo, hi, use)`` in
+    one call of :func:`~gym_nntrack.governor.batch._cleared` (which treats each row on its own):
+    per row, are the coarse cells ``lo..hi-1`` of the left / right bracket cleared?"""
+    m, K = bad.shape
+    rows = np.arange(m)
+    need = []
+    for lo, hi, use in (left, right):
+        a = np.minimum(np.maximum(lo, 0), K - 1)
+        b = np.maximum(np.minimum(np.maximum(hi, 0), K - 1), a)
+        need.append(np.flatnonzero(use & (bad[rows, b] > bad[rows, a])))
+    ok_l, ok_r = np.ones(m, bool), np.ones(m, bool)
+    both = np.concatenate(need)
+    if both.size:
+        lo = np.concatenate([left[0][need[0]], right[0][need[1]]])
+        hi = np.concatenate([left[1][need[0]], right[1][need[1]]])
+        res = _cleared(ft, xt[both], xPx[both], e[both], simple[both], lo, hi)
+        ok_l[need[0]], ok_r[need[1]] = res[: need[0].size], res[need[0].size :]
+    return ok_l, ok_r
 
 
 class RowsLane:
@@ -95,8 +126,10 @@ class RowsLane:
         bad = np.zeros((m, K), np.int64)  # bad[:, k]: cells < k the first test leaves
         np.cumsum(~simple, axis=1, out=bad[:, 1:])
         fine = self.fine
-        fail |= use_l & ~_cleared_rows(fine, xt, xPx, e, simple, bad, il + 2, nl, use_l)
-        fail |= use_r & ~_cleared_rows(fine, xt, xPx, e, simple, bad, np.maximum(cr, 0), ir - 2, use_r)
+        ok_l, ok_r = _cleared_sides(
+            fine, xt, xPx, e, simple, bad, (il + 2, nl, use_l), (np.maximum(cr, 0), ir - 2, use_r)
+        )
+        fail |= (use_l & ~ok_l) | (use_r & ~ok_r)
         use_l &= ~fail
         use_r &= ~fail
         br = np.concatenate([np.flatnonzero(use_l), np.flatnonzero(use_r)])
