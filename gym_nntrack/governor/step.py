@@ -351,8 +351,9 @@ class StepProjector(RowsLane):
         ta, tb = (0.0, 1.0) if adm_left else (1.0, 0.0)
         if t_r is not None:
             tb = t_r
-        fa = ((((((c6 * ta + c5) * ta + c4) * ta + c3) * ta + c2) * ta + c1) * ta) + c0
-        fb = ((((((c6 * tb + c5) * tb + c4) * tb + c3) * tb + c2) * tb + c1) * tb) + c0
+        # Horner at t = 0 is c0 exactly (finite coefficients)
+        fa = c0 if ta == 0.0 else ((((((c6 * ta + c5) * ta + c4) * ta + c3) * ta + c2) * ta + c1) * ta) + c0
+        fb = c0 if tb == 0.0 else ((((((c6 * tb + c5) * tb + c4) * tb + c3) * tb + c2) * tb + c1) * tb) + c0
         if not (fa <= 0.0 < fb):
             return None
         h = b_i - a_i
@@ -362,6 +363,7 @@ class StepProjector(RowsLane):
         tol = max(0.25 * _EPS * self.scale / h, 1e-6)
         t = ta + (tb - ta) * fa / (fa - fb)
         dv = 0.0
+        d6, d5, d4, d3, d2 = 6.0 * c6, 5.0 * c5, 4.0 * c4, 3.0 * c3, 2.0 * c2
         for _ in range(30):
             v = ((((((c6 * t + c5) * t + c4) * t + c3) * t + c2) * t + c1) * t) + c0
             if v == 0.0:
@@ -370,7 +372,7 @@ class StepProjector(RowsLane):
                 ta, fa, fb = t, v, 0.5 * fb
             else:
                 tb, fb, fa = t, v, 0.5 * fa
-            dv = (((((6.0 * c6 * t + 5.0 * c5) * t + 4.0 * c4) * t + 3.0 * c3) * t + 2.0 * c2) * t) + c1
+            dv = (((((d6 * t + d5) * t + d4) * t + d3) * t + d2) * t) + c1
             lo_t, hi_t = (ta, tb) if ta < tb else (tb, ta)
             tn = t - v / dv if dv != 0.0 else ta
             if not (lo_t < tn < hi_t):
