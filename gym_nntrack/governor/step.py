@@ -68,6 +68,8 @@ FloatArray = NDArray[np.float64]
 _EPS = float(np.finfo(np.float64).eps)
 #: a clearing over at most this many fine cells runs in Python floats
 _FEW = 24
+#: fine points after the warm prefix checked in Python floats before the numpy window
+_NEAR_POINTS = 6
 
 
 class StepProjector(RowsLane):
@@ -188,14 +190,15 @@ class StepProjector(RowsLane):
     def _side_near(
         self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
     ) -> tuple[bool, tuple[float, float] | None]:
-        """:meth:`_side_window` for the two fine points right after the prefix of ``n`` cells
-        (``n = 0``: the end itself and its neighbour), in Python floats: ``(True, answer)`` when
-        one of them is admissible on the table (every fine point before it is not, and every cell
-        to clear lies in the prefix), else ``(False, None)``."""
+        """:meth:`_side_window` for the few fine points right after the prefix of ``n`` cells
+        (``n = 0``: from the end itself), in Python floats: ``(True, answer)`` when one of them is
+        admissible on the table (every fine point before it is not, and every cell to clear lies
+        in the prefix), else ``(False, None)``."""
         K, thr = self.K, self.target - xPx
         C, G2 = self._C_l, self._G2_l
         j0 = (n + 1 if n else 0) if left else (K - 2 - n if n else K - 1)
-        for j in (j0, j0 + 1) if left else (j0, j0 - 1):
+        m = min(_NEAR_POINTS, self.F + 1)  # within F + 1 points every cell to clear is in the prefix
+        for j in range(j0, j0 + m) if left else range(j0, j0 - m, -1):
             if not 0 <= j < K:
                 return False, None
             if C[j] - sum(map(mul, G2[j], x)) <= thr:
