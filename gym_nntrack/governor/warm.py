@@ -19,7 +19,7 @@ passes it at every state with ``||xt - xt0||_P < s_c``: ``e_xt(rho) >= e_xt0(rho
 xt0||_P >= (e_a + e_b - L_c w) / 2 - ||xt - xt0||_P > thr2_c / 2``. :class:`ClearedPrefix`
 keeps the running minimum ``m_k = min(s_0 .. s_k)`` of the cells in order from the range's
 end, so the leading cells still cleared at ``xt`` are those with ``m_k > delta``,
-``delta >= ||xt - xt0||_P`` (one bisection). ``delta`` is the float ``sqrt((xt - xt0)' P (xt -
+``delta >= ||xt - xt0||_P`` (one binary search). ``delta`` is the float ``sqrt((xt - xt0)' P (xt -
 xt0))`` raised by ``1e-9`` relative and ``1e-12`` absolute, far above its few roundings (the
 slacks themselves come from the same float ``e`` values and pads as the test they extend;
 cells that pass only the piece test get no slack and end the prefix).
@@ -32,7 +32,6 @@ exact probes.
 from __future__ import annotations
 
 import math
-from bisect import bisect_left
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +41,7 @@ from gym_nntrack.governor.floats import Kernel
 __all__ = ["ClearedPrefix"]
 
 FloatArray = NDArray[np.float64]
+_EMPTY = np.zeros(0)
 
 
 class ClearedPrefix:
@@ -57,7 +57,7 @@ class ClearedPrefix:
     def __init__(self, quad: Kernel) -> None:
         self._quad = quad
         self._anchor: list[float] | None = None
-        self._neg: list[float] = []  # -min(s_0 .. s_k), non-decreasing
+        self._neg: FloatArray = _EMPTY  # -min(s_0 .. s_k), non-decreasing
 
     def covered(self, x: list[float]) -> int:
         """How many leading cells are proven free of admissible references at state ``x``."""
@@ -68,16 +68,16 @@ class ClearedPrefix:
         if not d2 < math.inf:  # NaN or inf: nothing is known
             return 0
         delta = math.sqrt(max(d2, 0.0)) * (1.0 + 1e-9) + 1e-12
-        return bisect_left(self._neg, -delta)
+        return int(self._neg.searchsorted(-delta, side="left"))  # bisect_left
 
     def set(self, x: list[float], slack: FloatArray) -> None:
         """Anchor at state ``x`` with ``slack[k]`` (cell ``k`` from the range's end; ``<= 0`` or
         NaN where the first test failed)."""
         s = np.where(slack > 0.0, slack, 0.0)  # NaN -> 0: the prefix ends there
-        self._neg = (-np.minimum.accumulate(s)).tolist() if s.size else []
+        self._neg = -np.minimum.accumulate(s) if s.size else _EMPTY
         self._anchor = x
 
     def clear(self) -> None:
         """Forget the anchor."""
         self._anchor = None
-        self._neg = []
+        self._neg = _EMPTY
