@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from operator import mul, sub
 from typing import Any
 
 import numpy as np
@@ -29,6 +28,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from gym_nntrack.governor.batch import project_batch
 from gym_nntrack.governor.bound import ProjectionConfig
+from gym_nntrack.governor.floats import quadratic_form
+from gym_nntrack.governor.headroom import rounding_size
 from gym_nntrack.governor.level import LevelFunction
 from gym_nntrack.governor.scalar import ScalarTable
 from gym_nntrack.governor.step import StepProjector
@@ -121,7 +122,8 @@ class ReferenceGovernor:
     no second implementation of the network.
 
     **Fast path.** The steady state ``xt*(r)`` of the last request is cached, so while the
-    request stays the same a step costs one small quadratic form (Python floats). A request
+    request stays the same a step costs one small quadratic form (Python floats; the wrappers
+    call :meth:`step_floats` with the env's ``float_view``, no array per admissible step). A request
     with level ``<= min(1 - 1e-9, 1 - 2 h)`` is applied as is; one in the boundary layer above is
     accepted when the certificate's level is ``<= 1 - h``. A request out of reach (scalar
     references) goes to the lane
@@ -202,6 +204,9 @@ class ReferenceGovernor:
         if theorem != "global":
             self._setup_headroom()
         self._P_rows = np.asarray(certificate.P, dtype=np.float64).tolist()
+        #: ``(x - s)' P (x - s)`` and ``x' P x`` on Python floats (straight-line kernels)
+        self._quad = quadratic_form(self._P_rows)
+        self._quad0 = quadratic_form(self._P_rows, shifted=False)
         #: requests outside this interval have Q (r - r_nom)^2 > 1 + 1e-6 (n_r = 1, Thm 3)
         self._far = (-np.inf, np.inf)
         if theorem == "reference-set" and self.n_r == 1:
@@ -224,50 +229,13 @@ class ReferenceGovernor:
 
     # ------------------------------------------------------------------ setup
     def _setup_headroom(self) -> None:
-        """The accepted level ``1 - max(16 eps, 16 eps S)`` and the search target 8 eps inside.
-
-        ``S`` is the largest value of ``|e|'|P||e| + 2 |P e|'(|xt| + |xt*|) + |d|'|Q||d| +
-        2 |Q d|'(|r| + |r_nom|)`` (``e = xt - xt*(r)``, ``d = r - r_nom``) on the boundary of the
-        certified set, sampled at 257 references (Thm 2: its one) times the ``P`` axes and 16
-        fixed random directions: the size of the rounding of ``e`` and of the quadratic forms,
-        which is what two evaluation orders of the same level can differ by (measured: up to
-        about ``S`` eps; the head-room is 16 times that).
-        """
-        cert = self.certificate
-        P = np.asarray(cert.P, dtype=np.float64)
-        n = P.shape[0]
-        rng = np.random.default_rng(0)
-        _, V = np.linalg.eigh(P)
-        dirs = np.vstack([V.T, -V.T, rng.standard_normal((16, n))])
-        dirs /= np.sqrt(np.einsum("ki,ij,kj->k", dirs, P, dirs))[:, None]  # unit P-norm
+        """The accepted level ``1 - h``, the search target 8 eps inside and the screens' level
+        (:func:`~gym_nntrack.governor.headroom.rounding_size`: ``S`` and the argument)."""
         if self.theorem == "reference-set":
-            n_r = self.n_r
-            Q = np.asarray(cert.Q, dtype=np.float64)
-            if n_r == 1:
-                u = np.linspace(-1.0, 1.0, 257)[:, None]
-            else:
-                g = rng.standard_normal((257, n_r))
-                u = g / np.linalg.norm(g, axis=1, keepdims=True) * rng.random((257, 1)) ** (1 / n_r)
-            refs = self._r_nom + np.linalg.solve(np.linalg.cholesky(Q).T, u.T).T
-            rad = np.sqrt(np.maximum(1.0 - np.sum(u * u, axis=1), 0.0))
-            stars = self.fn.xt_star(refs)
-            r_nom = self._r_nom
+            S = rounding_size(self.fn, self.certificate.P, self.certificate.Q, self._r_nom, None)
         else:
-            refs = self._ref[None]
-            rad, stars, Q = np.ones(1), self.fn.xt_star(self._ref[None]), np.zeros((self.n_r, self.n_r))
-            r_nom = self._ref
-        e = (rad[:, None, None] * dirs[None]).reshape(-1, n)  # (refs x dirs, n)
-        star = np.repeat(stars, dirs.shape[0], axis=0)
-        r = np.repeat(refs, dirs.shape[0], axis=0)
-        d = r - r_nom
-        xt = star + e
-        terms = (
-            (np.abs(e) @ np.abs(P) * np.abs(e)).sum(-1)
-            + 2 * (np.abs(e @ P) * (np.abs(xt) + np.abs(star))).sum(-1)
-            + (np.abs(d) @ np.abs(Q) * np.abs(d)).sum(-1)
-            + 2 * (np.abs(d @ Q) * (np.abs(r) + np.abs(r_nom))).sum(-1)
-        )
-        self._accept = 1.0 - max(_HEADROOM, 16.0 * _EPS * float(np.max(terms)))
+            S = rounding_size(self.fn, self.certificate.P, None, self._ref, self._ref)
+        self._accept = 1.0 - max(_HEADROOM, 16.0 * _EPS * S)
         self._target = self._accept - 8 * _EPS
         # the screens' arithmetic differs from the level function's by about S eps <= h / 16:
         # a screened value <= 1 - 2 h is a certificate level < 1 - h (a fixed 1 - 1e-9 alone
@@ -285,8 +253,9 @@ class ReferenceGovernor:
     def _batch_levels(self, xt: FloatArray, r: FloatArray) -> FloatArray:
         """Levels of a batch of requests, ``xt*(r)`` cached for the rows whose request is unchanged.
 
-        Values ``<= min(1 - 1e-9, 1 - 2 h)`` of the cached form are final; the others are recomputed with the
-        level function itself (the boundary layer decides on the certificate's arithmetic).
+        Values ``<= min(1 - 1e-9, 1 - 2 h)`` of the cached form are final, and so are those
+        ``> 1 + 1e-9`` (not admissible: the forms differ by about ``S eps``); the boundary layer
+        between is recomputed with the level function itself (the certificate's arithmetic).
         """
         if self.theorem != "reference-set":
             return self._levels(xt, r)
@@ -303,7 +272,10 @@ class ReferenceGovernor:
         e = xt - stars
         d = r - self._r_nom
         lev = ((e @ self.fn.P) * e).sum(-1) + ((d @ self.fn.Q) * d).sum(-1)
-        near = np.flatnonzero(lev > self._screen_level)
+        # the boundary layer is decided by the level function itself; above 1 + 1e-9 the cached
+        # form (within about S eps << 1e-9 of it, see _setup_headroom) already shows the request
+        # is not admissible, and the projection computes its own levels
+        near = np.flatnonzero((lev > self._screen_level) & ~(lev > 1.0 + 1e-9))
         if near.size:
             lev[near] = self._levels(xt[near], r[near])
         return lev
@@ -316,20 +288,58 @@ class ReferenceGovernor:
         (``<= min(1 - 1e-9, 1 - 2 h)``) trusts this arithmetic, the boundary layer is decided
         by the level function.
         """
-        key = r.tolist()
+        return self._level_l(xt.tolist(), r.tolist())
+
+    def _level_l(self, x: list[float], key: list[float]) -> float:
+        """:meth:`_request_level` of a state and a request given as lists of Python floats."""
         c = self._cache
         if c is None or c[0] != key:
+            r = np.array(key)
             with np.errstate(invalid="ignore", over="ignore"):
                 star = self.fn.xt_star(r[None])[0]
                 d = r - self._r_nom
                 c = self._cache = (key, star.tolist(), float(d @ self.fn.Q @ d))
-        e = list(map(sub, xt.tolist(), c[1]))
-        return sum([ei * sum(map(mul, row, e)) for ei, row in zip(e, self._P_rows, strict=True)]) + c[2]
+        return self._quad.fn(x, c[1]) + c[2]
 
     def _xPx(self, xt: FloatArray) -> float:
         """``xt' P xt`` in Python floats."""
-        x = xt.tolist()
-        return sum([xi * sum(map(mul, row, x)) for xi, row in zip(x, self._P_rows, strict=True)])
+        return self._xPx_l(xt.tolist())
+
+    def _xPx_l(self, x: list[float]) -> float:
+        """``x' P x`` of a list of Python floats."""
+        return self._quad0.fn(x)
+
+    def step_floats(self, x: list[float], r0: float) -> tuple[float, float] | None:
+        """``(r_hat, level)`` for one state ``x`` (a list of ``n_xt`` Python floats) and a scalar
+        request ``r0``: the wrappers' per-step path (Thm 3, ``n_r = 1``; None otherwise).
+
+        The screen and the lean lane of :meth:`__call__`, on Python floats: a request with level
+        ``<= min(1 - 1e-9, 1 - 2 h)`` is applied as is; one with level ``> 1 + 1e-9`` (or
+        ``Q (r - r_nom)^2 > 1 + 1e-6``) goes to :meth:`StepProjector.project`, whose answer is
+        proven as there. None for everything else (non-finite values, the boundary layer, a
+        state the lane does not settle): the caller then runs :meth:`__call__`, which validates
+        and decides with the certificate's level.
+
+        Raises
+        ------
+        ValueError
+            When ``x`` does not have ``n_xt`` entries.
+        """
+        if len(x) != self.n_xt:
+            raise ValueError(f"augmented state xt must have {self.n_xt} entries, got {len(x)}")
+        step = self.step
+        if step is None or not math.isfinite(r0):
+            return None
+        if self._far[0] <= r0 <= self._far[1]:
+            lev = self._level_l(x, [r0])
+            if lev <= self._screen_level:
+                return r0, lev
+            if not (lev > 1.0 + 1e-9 and math.isfinite(lev)):
+                return None
+        xPx = self._xPx_l(x)
+        if not math.isfinite(xPx):
+            return None
+        return step.project(np.array(x), r0, xPx)
 
     def _previous(self, previous: ArrayLike | None) -> FloatArray | None:
         """The validated previous reference (the governor's own last answer passes at once)."""

@@ -35,9 +35,15 @@ coarse cell next to the bracket, or inside the bracket cell beyond the model's r
 compare with a dense grid of the certificate's level and find none). Anything the path cannot
 settle returns None and goes to the other paths.
 
-:meth:`StepProjector.project_rows` is the same lane batched over states (the vector governor),
-with the brackets located on the coarse table and the fine points of the bracket's coarse cell
-and of the one next to it scanned (the semantics of :mod:`gym_nntrack.governor.batch`).
+A request beyond an end of the range (the paper's ``r = -1``) is warm-started
+(:meth:`StepProjector._side`, :mod:`~gym_nntrack.governor.warm`): the cells proven free at an
+earlier state that are still free by their ``P``-norm slack are not tested again, the fine points
+after them are scanned in a window, and the bracket (hence the answer) is the full scan's.
+
+:meth:`StepProjector.project_rows` (:class:`~gym_nntrack.governor.rows.RowsLane`) is the same lane
+batched over states (the vector governor), with the brackets located on the coarse table and the
+fine points of the bracket's coarse cell and of the one next to it scanned (the semantics of
+:mod:`gym_nntrack.governor.batch`).
 """
 
 from __future__ import annotations
@@ -49,9 +55,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gym_nntrack.governor.batch import _NEAR, _cleared_rows, _keep_closest, _newton, _piece_test, _select
+from gym_nntrack.governor.batch import _piece_test
 from gym_nntrack.governor.bound import LevelBound, ProjectionConfig
+from gym_nntrack.governor.floats import matvec, quadratic_form
 from gym_nntrack.governor.hermite import _OFFSETS
+from gym_nntrack.governor.rows import RowsLane
+from gym_nntrack.governor.warm import ClearedPrefix
 
 __all__ = ["StepProjector"]
 
@@ -59,9 +68,11 @@ FloatArray = NDArray[np.float64]
 _EPS = float(np.finfo(np.float64).eps)
 #: a clearing over at most this many fine cells runs in Python floats
 _FEW = 24
+#: fine points after the warm prefix checked in Python floats before the numpy window
+_NEAR_POINTS = 6
 
 
-class StepProjector:
+class StepProjector(RowsLane):
     """The lean single-state scalar projection on the fine grid of a :class:`FineTable`.
 
     Parameters
@@ -96,7 +107,13 @@ class StepProjector:
         self.q, self.rn = tab.q, tab.rn
         self.Sf, self.Pa, self.coef = fine.Sf, fine.Pa, fine.coef
         self.h = np.diff(fine.phi)
+        #: the warm start of :meth:`_side`: cells proven free since an anchor state, per end
+        #: (``True``: from ``lo``, for requests ``r <= lo``)
+        self._quad = quad = quadratic_form(tab.P.tolist())  # (x - s)' P (x - s)
+        self._pa = matvec(3, tab.P.shape[0])  # the model's a_k' P d
+        self._prefix = {True: ClearedPrefix(quad), False: ClearedPrefix(quad)}
         self._phi_l = fine.phi.tolist()
+        self._C_l, self._G2_l = self.C.tolist(), self.G2.tolist()  # the table as floats (_side_near)
         #: per fine cell, on first use: (xt*_i, the rows a_k' P, the model's coefficients) as floats
         self._cell_l: dict[int, tuple[list[float], list[list[float]], list[float]]] = {}
         self._P_l = tab.P.tolist()
@@ -123,10 +140,34 @@ class StepProjector:
 
         None when this path cannot settle the state (the caller's other paths then decide).
         """
+        if r <= self.lo or r >= self.hi:
+            return self._side(xt, r, xPx, r <= self.lo)
+        L = self.C - self.G2 @ xt  # level - xPx at every fine point
+        return self._inside(xt, r, xPx, L, L <= self.target - xPx)
+
+    def _side(self, xt: FloatArray, r: float, xPx: float, left: bool) -> tuple[float, float] | None:
+        """A request beyond an end of the range (``left``: ``r <= lo``): the bracket nearest that end.
+
+        Warm start (:mod:`~gym_nntrack.governor.warm`): the leading cells still proven free since
+        the anchor state need no test; the fine points after them are scanned in a window of
+        ``4 F`` (from the end itself when no cell is proven free), the cells between that prefix
+        and the bracket's zone cleared directly. When the window holds no admissible point, the
+        whole fine grid is scanned and the prefix anchored at this state.
+        """
+        prefix = self._prefix[left]
+        x = xt.tolist()
+        n = prefix.covered(x)
+        done, got = self._side_near(xt, x, r, xPx, left, n)
+        if done:
+            return got
+        done, got = self._side_window(xt, x, r, xPx, left, n)
+        if done:
+            return got
+        K = self.K
         L = self.C - self.G2 @ xt  # level - xPx at every fine point
         feas = L <= self.target - xPx
-        K = self.K
-        if r <= self.lo:
+        prefix.clear()
+        if left:
             i = int(feas.argmax())
             if not feas[i]:
                 return None
@@ -134,17 +175,86 @@ class StepProjector:
                 return self._point(xt, self.lo)
             if i > 1 and not self._cleared(L, xPx, 0, i - 1, i - 1):
                 return None
+            prefix.set(x, self._slack(L, xPx, 0, i - 1))
             return self._solve(xt, i - 1, -1, r)
-        if r >= self.hi:
-            i = K - 1 - int(feas[::-1].argmax())
-            if not feas[i]:
-                return None
-            if i == K - 1:
-                return self._point(xt, self.hi)
-            if i < K - 2 and not self._cleared(L, xPx, i + 1, K - 1, i):
-                return None
-            return self._solve(xt, i, 1, r)
-        return self._inside(xt, r, xPx, L, feas)
+        i = K - 1 - int(feas[::-1].argmax())
+        if not feas[i]:
+            return None
+        if i == K - 1:
+            return self._point(xt, self.hi)
+        if i < K - 2 and not self._cleared(L, xPx, i + 1, K - 1, i):
+            return None
+        prefix.set(x, self._slack(L, xPx, i + 1, K - 1)[::-1])
+        return self._solve(xt, i, 1, r)
+
+    def _side_near(
+        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
+    ) -> tuple[bool, tuple[float, float] | None]:
+        """:meth:`_side_window` for the few fine points right after the prefix of ``n`` cells
+        (``n = 0``: from the end itself), in Python floats: ``(True, answer)`` when one of them is
+        admissible on the table (every fine point before it is not, and every cell to clear lies
+        in the prefix), else ``(False, None)``."""
+        K, thr = self.K, self.target - xPx
+        C, G2 = self._C_l, self._G2_l
+        j0 = (n + 1 if n else 0) if left else (K - 2 - n if n else K - 1)
+        m = min(_NEAR_POINTS, self.F + 1)  # within F + 1 points every cell to clear is in the prefix
+        for j in range(j0, j0 + m) if left else range(j0, j0 - m, -1):
+            if not 0 <= j < K:
+                return False, None
+            if C[j] - sum(map(mul, G2[j], x)) <= thr:
+                if j == (0 if left else K - 1):
+                    return True, self._point(xt, self.lo if left else self.hi)
+                return True, self._solve(xt, j - 1, -1, r) if left else self._solve(xt, j, 1, r)
+        return False, None
+
+    def _side_window(
+        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
+    ) -> tuple[bool, tuple[float, float] | None]:
+        """:meth:`_side` after a prefix of ``n`` cells proven free (``n = 0``: none): ``(True,
+        answer)`` when the window of ``4 F`` fine points after the prefix holds an admissible one
+        (the answer then is what the full scan gives), ``(False, None)`` for the full scan."""
+        K, F = self.K, self.F
+        W = 4 * F
+        if left:  # cells 0 .. n-1 free: fine points 0 .. n inadmissible; scan n .. n+W-1
+            a, b = n, min(n + W, K)
+        else:  # cells K-1-n .. K-2 free: scan down to K-1-n
+            a, b = max(K - n - W, 0), K - n
+        Lw = self.C[a:b] - self.G2[a:b] @ xt
+        feas = Lw <= self.target - xPx
+        if left:
+            k = int(feas.argmax())
+            if not feas[k]:
+                return False, None
+            i = a + k  # fine point i - 1 is inadmissible (scanned, or in the prefix)
+            if i == 0:
+                return True, self._point(xt, self.lo)
+            lo_c, hi_c = n, i - 1 - F  # the cells left to clear directly
+            if lo_c < hi_c and not self._cleared(Lw, xPx, n, i - 1, i - 1, off=a):
+                return False, None
+            if hi_c - lo_c > 2 * F:  # the prefix fell far behind: anchor it here
+                L = self.C[: i + 1] - self.G2[: i + 1] @ xt
+                self._prefix[left].set(x, self._slack(L, xPx, 0, i - 1))
+            return True, self._solve(xt, i - 1, -1, r)
+        k = b - a - 1 - int(feas[::-1].argmax())
+        if not feas[k]:
+            return False, None
+        i = a + k
+        if i == K - 1:
+            return True, self._point(xt, self.hi)
+        lo_c, hi_c = i + F + 1, K - 1 - n
+        if lo_c < hi_c and not self._cleared(Lw, xPx, i + 1, K - 1 - n, i, off=a):
+            return False, None
+        if hi_c - lo_c > 2 * F:
+            L = self.C[i:] - self.G2[i:] @ xt
+            self._prefix[left].set(x, self._slack(L, xPx, i + 1, K - 1, off=i)[::-1])
+        return True, self._solve(xt, i, 1, r)
+
+    def _slack(self, L: FloatArray, xPx: float, a: int, b: int, off: int = 0) -> FloatArray:
+        """Per fine cell ``a .. b-1``: the slack of the first clearing test (see :meth:`_cleared`),
+        ``(e_a + e_b - L_c w - thr2_c) / 2``, lowered by ``1e-12`` for its own roundings; the
+        :class:`~gym_nntrack.governor.warm.ClearedPrefix` of the warm start."""
+        e = np.sqrt(np.maximum(L[a - off : b + 1 - off] + (xPx - self.qf[a : b + 1]), 0.0))
+        return 0.5 * (e[:-1] + e[1:] - self.lipw[a:b] - self.thr2[a:b]) - 1e-12
 
     def _inside(
         self, xt: FloatArray, r: float, xPx: float, L: FloatArray, feas: NDArray[np.bool_]
@@ -181,9 +291,10 @@ class StepProjector:
         return self._probe_two(xt, r, roots)
 
     # -------------------------------------------------------------- bounds
-    def _cleared(self, L: FloatArray, xPx: float, a: int, b: int, near: int) -> bool:
+    def _cleared(self, L: FloatArray, xPx: float, a: int, b: int, near: int, off: int = 0) -> bool:
         """Fine cells ``a .. b-1`` hold no admissible reference, except possibly within ``F``
         cells of cell ``near`` (the bracket cell), which the table checks at the fine points only.
+        ``L[k - off]`` is the level minus ``xt' P xt`` at fine point ``k`` (a window of the grid).
 
         First test per cell: ``e_a + e_b - L_c w > 2 sqrt(1 - Q dist(r_nom, cell)^2)``
         (``e = ||xt - xt*||_P`` at the cell's ends, ``L_c`` the cell's sound Lipschitz constant);
@@ -196,7 +307,7 @@ class StepProjector:
         if a >= b:
             return True
         if b - a <= _FEW:  # a few cells: the same test in Python floats (sqrt correctly rounded)
-            Ls = L[a : b + 1].tolist()
+            Ls = L[a - off : b + 1 - off].tolist()
             lq = [max(lk + (xPx - qk), 0.0) for lk, qk in zip(Ls, self._qf_l[a : b + 1], strict=True)]
             ev = [math.sqrt(v) for v in lq]
             if all(
@@ -204,7 +315,7 @@ class StepProjector:
                 for e0, e1, lw, t2 in zip(ev, ev[1:], self._lipw_l[a:b], self._thr2_l[a:b], strict=False)
             ):
                 return True
-        e = np.sqrt(np.maximum(L[a : b + 1] + (xPx - self.qf[a : b + 1]), 0.0))
+        e = np.sqrt(np.maximum(L[a - off : b + 1 - off] + (xPx - self.qf[a : b + 1]), 0.0))
         ok = (e[:-1] + e[1:] - self.lipw[a:b]) > self.thr2[a:b]
         if ok.all():
             return True
@@ -232,9 +343,9 @@ class StepProjector:
         cell = self._cell_l.get(i)
         if cell is None:
             cell = self._cell_l[i] = (self.Sf[i].tolist(), self.Pa[i].tolist(), self.coef[i].tolist())
-        d = list(map(sub, xt.tolist(), cell[0]))  # Python floats: no small numpy calls
-        pa = [sum(map(mul, row, d)) for row in cell[1]]  # a_k' P d
-        dPd = sum([dj * sum(map(mul, row, d)) for dj, row in zip(d, self._P_l, strict=True)])
+        x = xt.tolist()  # Python floats: no small numpy calls
+        pa = self._pa.fn(cell[1], list(map(sub, x, cell[0])))  # a_k' P d
+        dPd = self._quad.fn(x, cell[0])
         c0, c1, c2, c3, c4, c5, c6 = cell[2]
         c0 += dPd - self.target
         c1 -= 2.0 * pa[0]
@@ -243,14 +354,19 @@ class StepProjector:
         ta, tb = (0.0, 1.0) if adm_left else (1.0, 0.0)
         if t_r is not None:
             tb = t_r
-        fa = ((((((c6 * ta + c5) * ta + c4) * ta + c3) * ta + c2) * ta + c1) * ta) + c0
-        fb = ((((((c6 * tb + c5) * tb + c4) * tb + c3) * tb + c2) * tb + c1) * tb) + c0
+        # Horner at t = 0 is c0 exactly (finite coefficients)
+        fa = c0 if ta == 0.0 else ((((((c6 * ta + c5) * ta + c4) * ta + c3) * ta + c2) * ta + c1) * ta) + c0
+        fb = c0 if tb == 0.0 else ((((((c6 * tb + c5) * tb + c4) * tb + c3) * tb + c2) * tb + c1) * tb) + c0
         if not (fa <= 0.0 < fb):
             return None
         h = b_i - a_i
-        tol = 0.25 * _EPS * self.scale / h  # a quarter ulp of rho on the reference's scale
+        # a Newton step below 1e-6 of the cell leaves an error of about its square times the
+        # model's relative curvature (quadratic convergence): ~1e-12 of the cell, ~1e-16 of rho,
+        # far inside the bound's d (about 1e-13 of rho; the bound widens d if ever needed)
+        tol = max(0.25 * _EPS * self.scale / h, 1e-6)
         t = ta + (tb - ta) * fa / (fa - fb)
         dv = 0.0
+        d6, d5, d4, d3, d2 = 6.0 * c6, 5.0 * c5, 4.0 * c4, 3.0 * c3, 2.0 * c2
         for _ in range(30):
             v = ((((((c6 * t + c5) * t + c4) * t + c3) * t + c2) * t + c1) * t) + c0
             if v == 0.0:
@@ -259,7 +375,7 @@ class StepProjector:
                 ta, fa, fb = t, v, 0.5 * fb
             else:
                 tb, fb, fa = t, v, 0.5 * fa
-            dv = (((((6.0 * c6 * t + 5.0 * c5) * t + 4.0 * c4) * t + 3.0 * c3) * t + 2.0 * c2) * t) + c1
+            dv = (((((d6 * t + d5) * t + d4) * t + d3) * t + d2) * t) + c1
             lo_t, hi_t = (ta, tb) if ta < tb else (tb, ta)
             tn = t - v / dv if dv != 0.0 else ta
             if not (lo_t < tn < hi_t):
@@ -271,169 +387,6 @@ class StepProjector:
             if done:
                 break
         return a_i + t * h, dv / h
-
-    # ----------------------------------------------------------------- rows
-    def project_rows(self, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
-        """The lane for rows ``xt`` (m, n), requests ``r`` (m,) out of reach: ``(r_hat, found, level)``.
-
-        The same rule as :meth:`project`, batched: the brackets on the coarse table (the nearest
-        admissible table point on each side of ``r``), every coarse cell between them and ``r``
-        cleared by the first bound test except the one next to the bracket, whose fine points
-        (and the bracket cell's) are scanned; the Hermite root per bracket and one level call on
-        the probes around the roots (a second, wider one for the brackets the first leaves).
-        Rows it does not settle (``found`` False) go to :func:`~gym_nntrack.governor.batch.project_batch`.
-        """
-        m = r.size
-        K, g, F = self.Kc, self.g, self.F
-        rows = np.arange(m)
-        xPx = (np.dot(xt, self.P) * xt).sum(1)
-        L = np.dot(xt, self.G2cT)
-        np.subtract(self.Cc, L, out=L)
-        L += xPx[:, None]  # the level at every coarse point
-        feas = L <= self.target
-        rc = np.minimum(np.maximum(r, self.lo), self.hi)
-        nl = np.searchsorted(g, rc, side="left")  # coarse points < rc
-        cr = np.searchsorted(g, rc, side="right") - 1  # the last coarse point <= rc
-        idx = np.arange(K)
-        last = np.maximum.accumulate(np.where(feas, idx, -1), axis=1)
-        first = np.minimum.accumulate(np.where(feas, idx, K)[:, ::-1], axis=1)[:, ::-1]
-        il = np.where(nl > 0, last[rows, np.maximum(nl - 1, 0)], -1)
-        ir = np.where(cr + 1 < K, first[rows, np.minimum(cr + 1, K - 1)], K)
-        at = np.minimum(nl, K - 1)
-        fail = (il < 0) & (ir >= K)  # no admissible coarse point
-        fail |= (g[at] == rc) & feas[rows, at]  # the range's end itself: the batched path
-        d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
-        d_r = np.where(ir < K, g[np.minimum(ir, K - 1)] - r, np.inf)
-        b_l = np.where(il >= 0, np.minimum(g[np.minimum(il + 1, K - 1)], rc), np.nan)
-        b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
-        use_l = ~fail & (il >= 0) & (r - b_l < d_r)
-        use_r = ~fail & (ir < K) & (b_r - r < d_l)
-        # the coarse cells between: il+2 .. nl-1 (left bracket), cr .. ir-3 (right bracket)
-        e = np.sqrt(np.maximum(L - self.qc, 0.0))
-        simple = (e[:, :-1] + e[:, 1:] - self.lipwc) > self.thr2c
-        bad = np.zeros((m, K), np.int64)  # bad[:, k]: cells < k the first test leaves
-        np.cumsum(~simple, axis=1, out=bad[:, 1:])
-        fine = self.fine
-        fail |= use_l & ~_cleared_rows(fine, xt, xPx, e, simple, bad, il + 2, nl, use_l)
-        fail |= use_r & ~_cleared_rows(fine, xt, xPx, e, simple, bad, np.maximum(cr, 0), ir - 2, use_r)
-        use_l &= ~fail
-        use_r &= ~fail
-        br = np.concatenate([np.flatnonzero(use_l), np.flatnonzero(use_r)])
-        direction = np.concatenate(
-            [np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)]
-        )
-        # the fine window: the bracket's coarse cell and the one next to it, from r's side
-        start = np.concatenate([(il[use_l] + 2) * F, (ir[use_r] - 2) * F])
-        out, level, found = np.full(m, np.nan), np.full(m, np.nan), np.zeros(m, bool)
-        if br.size == 0:
-            return out, found, level
-        rho_m, ok, cell, slope = self._window_roots(xt[br], xPx[br], r[br], start, direction)
-        fail[br[~ok]] = True
-        br, rho_m, direction, cell, slope = br[ok], rho_m[ok], direction[ok], cell[ok], slope[ok]
-        if self.bound is not None and br.size:
-            keep = ~self._decide_rows(xt, r, br, rho_m, direction, cell, slope, out, level, found)
-            br, rho_m, direction = br[keep], rho_m[keep], direction[keep]
-        self._check_rows(xt, r, br, rho_m, direction, out, level, found, fail)
-        found &= ~fail
-        return out, found, level
-
-    def _window_roots(
-        self,
-        xt: FloatArray,
-        xPx: FloatArray,
-        r: FloatArray,
-        start: NDArray[np.int64],
-        direction: NDArray[np.int64],
-    ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.int64], FloatArray]:
-        """Per bracket: the first admissible fine point of its window seen from ``r``, the crossing
-        fine cell next to it, and the Hermite root there; ``ok`` False where that fails. Also the
-        crossing cell and the level's slope across it (the fine points' levels, for the bound)."""
-        phi, K = self.phi, self.K
-        nb = r.size
-        # window positions in the order seen from r: +1 brackets (r to the right) walk left
-        pos = np.where(direction[:, None] > 0, start[:, None] - self._window, start[:, None] + self._window)
-        valid = (pos >= 0) & (pos < K)
-        pos = np.minimum(np.maximum(pos, 0), K - 1)
-        at = phi[pos]
-        side = valid & np.where(direction[:, None] > 0, at < r[:, None], at > r[:, None])
-        Lw = self.C[pos] - np.einsum("pkn,pn->pk", self.G2[pos], xt)
-        adm = side & (Lw <= (self.target - xPx)[:, None])
-        k = np.argmax(adm, axis=1)
-        rows = np.arange(nb)
-        ok = adm[rows, k]
-        a_f = pos[rows, k]
-        # the predecessor towards r: an inadmissible fine point, or r itself (then r bounds the cell)
-        kp = np.maximum(k - 1, 0)
-        at_r = (k == 0) | ~side[rows, kp]
-        i = np.where(direction > 0, a_f, a_f - 1)
-        ok &= (i >= 0) & (i < K - 1)
-        i = np.minimum(np.maximum(i, 0), K - 2)
-        h = phi[i + 1] - phi[i]
-        inside = (phi[i] < r) & (r < phi[i + 1])
-        ok &= ~at_r | inside  # r bounds the crossing only from inside that cell
-        t_r = np.where(at_r, (r - phi[i]) / h, np.nan)
-        t = _newton(self.fine, xt, i, direction > 0, t_r, self.target, ok)
-        ok &= np.isfinite(t)
-        d_lev = (self.C[i + 1] - self.C[i]) - np.einsum("pn,pn->p", self.G2[i + 1] - self.G2[i], xt)
-        return phi[i] + np.where(ok, t, 0.0) * h, ok, i, d_lev / h
-
-    def _decide_rows(
-        self,
-        xt: FloatArray,
-        r: FloatArray,
-        br: NDArray[np.int64],
-        rho_m: FloatArray,
-        direction: NDArray[np.int64],
-        cell: NDArray[np.int64],
-        slope: FloatArray,
-        out: FloatArray,
-        level: FloatArray,
-        found: NDArray[np.bool_],
-    ) -> NDArray[np.bool_]:
-        """:meth:`_decide` of the brackets ``br`` at once (one try each, no widening); returns
-        which brackets the bound settled (their answers enter ``out`` / ``level`` / ``found``)."""
-        bound = self.bound
-        assert bound is not None
-        s = np.abs(slope)
-        with np.errstate(divide="ignore"):
-            d = np.where(s > 0.0, 4.0 * bound.mu / s + self.gap, np.inf)
-        r_a = rho_m - direction * d
-        r_b = rho_m + direction * d
-        rows = xt[br]
-        _, up_a = bound.enclose_rows(rows, r_a, cell)
-        lo_b, up_b = bound.enclose_rows(rows, r_b, cell)
-        dec = (up_a <= self.target) & (lo_b > self.target) & (up_b <= 2.0) & (2.0 * d <= self.delta_max)
-        if dec.any():
-            _keep_closest(br[dec], r_a[dec], up_a[dec], r, out, level, found)
-            self.bound_rows += int(dec.sum())
-        return dec
-
-    def _check_rows(
-        self,
-        xt: FloatArray,
-        r: FloatArray,
-        br: NDArray[np.int64],
-        rho_m: FloatArray,
-        direction: NDArray[np.int64],
-        out: FloatArray,
-        level: FloatArray,
-        found: NDArray[np.bool_],
-        fail: NDArray[np.bool_],
-    ) -> None:
-        """The level calls on the probes around the roots (near ones, then wide ones for the rest)."""
-        if br.size == 0:
-            return
-        lo, hi = self.lo, self.hi
-        step = direction[:, None] * self.u
-        pr = np.minimum(np.maximum(rho_m[:, None] + step * _NEAR, lo), hi)
-        f = self.fn.level(xt[np.repeat(br, _NEAR.size)], pr.reshape(-1, 1)) - self.target
-        done = _select(self.fine, pr, f.reshape(pr.shape), br, r, self.target, out, level, found)
-        rest = np.flatnonzero(~done)
-        if rest.size:
-            pw = np.minimum(np.maximum(rho_m[rest, None] + step[rest] * _OFFSETS, lo), hi)
-            fw = self.fn.level(xt[np.repeat(br[rest], _OFFSETS.size)], pw.reshape(-1, 1)) - self.target
-            done_w = _select(self.fine, pw, fw.reshape(pw.shape), br[rest], r, self.target, out, level, found)
-            fail[br[rest[~done_w]]] = True
 
     # --------------------------------------------------------------- check
     def _probe(
