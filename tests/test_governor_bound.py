@@ -187,7 +187,9 @@ def test_enclosure_of_rows_and_of_several_output_units(kind):
     lo_rows, up_rows = bound.enclose_rows(xt, r, i)
     for k in range(50):
         lo, up = bound.enclose(bound.offset(xt[k].tolist()), float(r[k]), int(i[k]))
-        assert abs(lo - lo_rows[k]) <= 1e-13 and abs(up - up_rows[k]) <= 1e-13
+        # two evaluation orders of the same enclosure: equal to a few ulps of the value
+        assert lo == pytest.approx(lo_rows[k], rel=1e-14, abs=1e-13)
+        assert up == pytest.approx(up_rows[k], rel=1e-14, abs=1e-13)
         if up <= 2.0:
             v = float(cert.level(xt[k], np.array([r[k]])))
             assert lo <= v <= up and lo_rows[k] <= v <= up_rows[k]

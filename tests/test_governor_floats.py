@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import pickle
-from operator import mul, sub
+from functools import reduce
+from operator import add, mul, sub
 
 import numpy as np
 import pytest
@@ -11,9 +12,19 @@ import pytest
 from gym_nntrack.governor.floats import level_form, matvec, quadratic_form
 
 
+def _lsum(terms) -> float:
+    """Left-to-right float summation from 0 (``sum`` up to Python 3.11; 3.12's ``sum`` of
+    floats is compensated, so it is not the reference here)."""
+    return reduce(add, terms, 0)
+
+
+def _dot(a, b) -> float:
+    return _lsum(map(mul, a, b))
+
+
 def _loop_quad(P: list[list[float]], x: list[float], s: list[float] | None) -> float:
     e = list(map(sub, x, s)) if s is not None else x
-    return sum([ei * sum(map(mul, row, e)) for ei, row in zip(e, P, strict=True)])
+    return _lsum([ei * _dot(row, e) for ei, row in zip(e, P, strict=True)])
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 8])
@@ -36,8 +47,8 @@ def test_level_form_is_bit_for_bit_the_loop():
             M = (G @ G.T).tolist()
             r, w = float(rng.standard_normal()), float(rng.standard_normal())
             z = [r * a + w * b + q for a, b, q in zip(A, B, c, strict=True)]
-            Mz = [sum(map(mul, row, z)) for row in M]
-            assert level_form(A, B, M).fn(r, w, c) == (sum(map(mul, z, Mz)), sum(map(mul, B, Mz)))
+            Mz = [_dot(row, z) for row in M]
+            assert level_form(A, B, M).fn(r, w, c) == (_dot(z, Mz), _dot(B, Mz))
 
 
 def test_matvec_is_bit_for_bit_the_loop():
@@ -45,7 +56,7 @@ def test_matvec_is_bit_for_bit_the_loop():
     f = matvec(3, 4).fn
     for _ in range(100):
         A, x = rng.standard_normal((3, 4)).tolist(), rng.standard_normal(4).tolist()
-        assert list(f(A, x)) == [sum(map(mul, row, x)) for row in A]
+        assert list(f(A, x)) == [_dot(row, x) for row in A]
 
 
 def test_kernels_pickle_and_refuse_bad_input():

@@ -7,9 +7,12 @@ float locals, the matrix entries written as float literals (``repr`` round-trips
 exactly), so that one quadratic form of a 3-vector is about 0.5 us.
 
 Every kernel performs **the same floating-point operations in the same order** as the loop it
-replaces, ``sum(e_i * sum(P_ij * e_j for j) for i)`` (``sum`` starts from the integer 0, and
-``0 + a == a`` exactly), so each result is bit for bit that of the loop: the rounding analyses
-of the callers (the screen's head-room, :mod:`~gym_nntrack.governor.bound`) are unchanged.
+replaces, ``sum(e_i * sum(P_ij * e_j for j) for i)`` summed left to right from 0 (``0 + a == a``
+exactly), so each result is bit for bit that loop's up to Python 3.11: the rounding analyses of
+the callers (the screen's head-room, :mod:`~gym_nntrack.governor.bound`) are unchanged. Python
+3.12's ``sum`` of floats is compensated (Neumaier), so there the remaining ``sum`` calls can
+differ from the kernels by an ulp; both are within the analyses' bounds, which hold for
+recursive summation in any order and a fortiori for the more accurate compensated sum.
 """
 
 from __future__ import annotations
