@@ -71,13 +71,32 @@ OPT_D_LIMIT_S = 120.0
 STEER: dict[str, Any] = {
     "reference_only": True, "range_step": 1.6, "check_every": 5, "warmup_l2": 3e-3,
 }  # fmt: skip
+#: ``cert-struct``'s settings (benchmarks/results_certified.md, "error coordinates"): the
+#: structured start and projection, no certificate penalty (``mu0 = 0``), an LMI step every 5
+#: epochs, training continued from the unrepaired parameters (the best certified one is kept)
+STRUCT: dict[str, Any] = {
+    "structure": "default", "mu0": 0.0, "mu_min": 0.0, "project": False, "check_every": 5, "lr": 3e-3,
+}  # fmt: skip
 #: the certified BC rows: (name, objective, target range, CertifiedBCConfig overrides)
 BC_METHODS: dict[str, tuple[str, float | None, dict[str, Any]]] = {
     "cert": ("trace", None, {}),
     "cert-trace": ("trace", 0.5, {}),
     "cert-range": ("range", 1.0, {}),
     "cert-steer": ("trace", 0.5, STEER),
+    "cert-struct": ("trace", 0.5, STRUCT),
+    "cert-struct-range": ("range", 1.0, STRUCT),
+    "cert-struct-fast": ("trace", 0.5, {**STRUCT, "check_every": 10, "halvings": 1}),
 }
+
+
+def _overrides(overrides: dict[str, Any]) -> dict[str, Any]:
+    """``STRUCT``'s ``"default"`` structure as a ``StructureConfig``."""
+    from agents.certified.structure import StructureConfig
+
+    out = dict(overrides)
+    if out.get("structure") == "default":
+        out["structure"] = StructureConfig()
+    return out
 
 
 def _ranges(net: Any) -> tuple[float, float]:
@@ -131,7 +150,7 @@ def bench_bc_seed(
                 pol,
                 data,
                 CertifyConfig(objective=obj, target_range=target),
-                CertifiedBCConfig(epochs=epochs, seed=seed, **overrides),
+                CertifiedBCConfig(epochs=epochs, seed=seed, **_overrides(overrides)),
             )
         except NotCertifiedError as exc:
             rows.append({"seed": seed, "method": name, "error": str(exc), "wall_s": time.perf_counter() - t0})

@@ -34,7 +34,9 @@ from typing import Any
 
 import numpy as np
 
+from agents.certified.init import InitError
 from agents.certified.loss import CertificatePenalty, PenaltyConfig, TorchNetwork
+from agents.certified.structure import Structure, StructureConfig, clip_box_penalty, structured_init
 from agents.certified.updates import (
     CertifiedUpdater,
     CertifyConfig,
@@ -99,6 +101,11 @@ class CertifiedBCConfig:
     project : after an update that broke certification, continue from the line-search /
         last certified parameters (True) or from the uncertified ones (False; only the
         emitted policies are certified then)
+    structure : StructureConfig or None
+        Train in error coordinates (:mod:`agents.certified.structure`): the run starts from
+        :func:`agents.certified.structure.structured_init` (the policy's actor is overwritten),
+        the first layer is projected on the structure after every optimiser step, and the
+        clip-box penalty is added to the loss
     seed : minibatch order
     """
 
@@ -123,6 +130,7 @@ class CertifiedBCConfig:
     warmup_l2: float = 1e-3
     halvings: int = 4
     project: bool = True
+    structure: StructureConfig | None = None
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -270,6 +278,7 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
         raise ValueError("dataset contains NaN or inf")
     if out_dir is not None and not os.path.isdir(out_dir):
         raise ValueError(f"output directory {os.fspath(out_dir)!r} does not exist")
+    st = _structure_start(policy, cert_cfg, cfg, plant)
     floor = cert_cfg.target_range if cfg.hold_target else None
     updater = CertifiedUpdater(policy, cert_cfg, plant, halvings=cfg.halvings, range_floor=floor)
     pcfg = cfg.penalty(cfg.mu0, cert_cfg.target_range)
@@ -280,6 +289,8 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs, eta_min=cfg.lr * cfg.lr_floor)
     gen = torch.Generator().manual_seed(cfg.seed)
     D = torch.as_tensor(reference_direction(plant, cert_cfg.mode), dtype=torch.float32)
+
+    acts_net = updater.export() if st is not None else None
 
     def mean_action(x: Any) -> Any:
         return policy.get_distribution(x).mode()
@@ -350,6 +361,9 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
                 loss = loss + h_l2 * sum(torch.sum(W**2) for W in hidden_weights(policy))
             if r_l2 > 0:
                 loss = loss + r_l2 * torch.sum((updater.linears[0].weight @ D) ** 2)
+            if st is not None and acts_net is not None and cfg.structure and cfg.structure.box_weight > 0:
+                box = clip_box_penalty(st, acts_net, cert_cfg.d, cfg.structure.box_margin)
+                loss = loss + cfg.structure.box_weight * box
             opt.zero_grad()
             loss.backward()
             if penalty is not None and mu > 0:
@@ -358,6 +372,8 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
                 for p, g in zip(params, pen_grads, strict=True):
                     p.grad = p.grad + g
             opt.step()
+            if st is not None:
+                st.project()
             step += 1
         sched.step()
         train_time += time.perf_counter() - t0
@@ -407,6 +423,24 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
         certify_time_s=updater.stats.certify_time_s,
         files=files,
     )
+
+
+def _structure_start(
+    policy: Any, cert_cfg: CertifyConfig, cfg: CertifiedBCConfig, plant: Plant
+) -> Structure | None:
+    """The structured start of ``cfg.structure`` (None without one).
+
+    Raises
+    ------
+    NotCertifiedError
+        When the structured start does not certify (nothing was written).
+    """
+    if cfg.structure is None:
+        return None
+    try:
+        return structured_init(policy, cert_cfg, plant, cfg.structure)[2]
+    except InitError as exc:
+        raise NotCertifiedError(f"certified BC in error coordinates: {exc}; nothing was written") from exc
 
 
 def load_params(policy: Any, params: list[Any]) -> None:
