@@ -19,6 +19,15 @@ Rows per seed (MPC data of the CLI defaults: 60 trajectories x 100 steps, data s
   move only the reference block ``W^0 (Hx M + Hr)``, continuation 1.6x, an LMI step every 5
   epochs, heuristic penalties 3e-3 before the first certificate).
 
+* ``cert-struct``: certified BC in error coordinates (:data:`STRUCT`,
+  :mod:`agents.certified.structure`): the certified LQR + reference-path start, the first layer
+  projected on the structure (feedback neurons blind to ``r``, one reference neuron with
+  ``|c| <= d / (1.05 x 0.5)``), the clip-box penalty, no certificate penalty, an LMI step every
+  5 epochs with 4 halvings, training continued from the unrepaired parameters;
+  ``cert-struct-fast`` / ``cert-struct-lean``: an LMI step every 10 epochs with 1 / 0
+  halvings (cheaper); ``cert-struct-range``: the range objective with target 1.0 (its start
+  does not certify: the reference path takes most of the clip's box).
+
 ``--bc-methods`` picks the certified rows (``today`` always runs: the baseline of the ratios).
 
 For each row: full-data MSE, the Thm 3 sound half-range at d = 0.345 of the reported network
@@ -86,6 +95,7 @@ BC_METHODS: dict[str, tuple[str, float | None, dict[str, Any]]] = {
     "cert-struct": ("trace", 0.5, STRUCT),
     "cert-struct-range": ("range", 1.0, STRUCT),
     "cert-struct-fast": ("trace", 0.5, {**STRUCT, "check_every": 10, "halvings": 1}),
+    "cert-struct-lean": ("trace", 0.5, {**STRUCT, "check_every": 10, "halvings": 0}),
 }
 
 
@@ -131,20 +141,20 @@ def bench_bc_seed(
 
     pol = policy()
     load0 = os.getloadavg()[0]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = im.behaviour_cloning(pol, data, epochs=epochs, hidden_l2=1e-3, reference_l2=1e-3,
                                reference_direction=im.reference_direction(plant, MODE), seed=seed,
                                progress=False)  # fmt: skip
-    t_today = time.perf_counter() - t0
+    t_today, c_today = time.perf_counter() - t0, time.process_time() - c0
     tr, rg = _ranges(im.policy_network(pol, plant, MODE))
     rows.append({"seed": seed, "method": "today", "mse": res.final_loss, "range_trace": tr, "range_range": rg,
-                 "wall_s": t_today, "train_s": t_today, "certify_s": 0.0,
+                 "wall_s": t_today, "train_s": t_today, "certify_s": 0.0, "cpu_s": c_today,
                  "load_avg": (load0, os.getloadavg()[0])})  # fmt: skip
     for name in methods:
         obj, target, overrides = BC_METHODS[name]
         pol = policy()
         load0 = os.getloadavg()[0]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             r = certified_behaviour_cloning(
                 pol,
@@ -155,12 +165,13 @@ def bench_bc_seed(
         except NotCertifiedError as exc:
             rows.append({"seed": seed, "method": name, "error": str(exc), "wall_s": time.perf_counter() - t0})
             continue
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         tr, rg = _ranges(r.best_network)
         first = next((h["epoch"] for h in r.history if h["status"] != "uncertified"), None)
         rows.append({"seed": seed, "method": name, "mse": r.best_mse, "range_trace": tr, "range_range": rg,
                      "wall_s": wall, "train_s": r.train_time_s, "certify_s": r.certify_time_s,
-                     "overhead": wall / t_today - 1.0, "stats": r.stats, "first_certified_epoch": first,
+                     "overhead": wall / t_today - 1.0, "cpu_s": cpu, "cpu_overhead": cpu / c_today - 1.0,
+                     "stats": r.stats, "first_certified_epoch": first,
                      "target_met": r.target_met, "mse_ratio": r.best_mse / res.final_loss,
                      "load_avg": (load0, os.getloadavg()[0])})  # fmt: skip
     return rows
@@ -174,7 +185,7 @@ def _fmt(x: Any, spec: str = ".3f") -> str:
 
 def print_bc(rows: list[dict[str, Any]]) -> None:
     head = ["seed", "method", "MSE", "Thm 3 range (trace)", "Thm 3 range (range obj.)",
-            "wall [s] (train + certify)", "overhead vs today", "first certified epoch",
+            "wall [s] (train + certify)", "overhead vs today", "CPU [s], overhead", "first certified epoch",
             "accepted/shortened/rejected", "MSE / today's", "load avg (start, end)"]  # fmt: skip
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
@@ -182,16 +193,19 @@ def print_bc(rows: list[dict[str, Any]]) -> None:
         if "error" in r:
             print(
                 f"| {r['seed']} | {r['method']} | not certified: {r['error']} | | "
-                f"| {r['wall_s']:.1f} | | | | | |"
+                f"| {r['wall_s']:.1f} | | | | | | |"
             )
             continue
         st = r.get("stats")
         counts = f"{st['accepted']}/{st['shortened']}/{st['rejected']}" if st else ""
         ov = f"{100 * r['overhead']:+.0f} %" if "overhead" in r else ""
+        cpu = f"{r['cpu_s']:.1f}" if "cpu_s" in r else ""
+        if "cpu_overhead" in r:
+            cpu += f", {100 * r['cpu_overhead']:+.0f} %"
         print(
             f"| {r['seed']} | {r['method']} | {r['mse']:.3g} | {_fmt(r['range_trace'])} "
             f"| {_fmt(r['range_range'])} "
-            f"| {r['wall_s']:.1f} ({r['train_s']:.1f} + {r['certify_s']:.1f}) | {ov} "
+            f"| {r['wall_s']:.1f} ({r['train_s']:.1f} + {r['certify_s']:.1f}) | {ov} | {cpu} "
             f"| {r.get('first_certified_epoch', '') if r['method'] != 'today' else ''} | {counts} "
             f"| {_fmt(r.get('mse_ratio'), '.2f')} | {'{:.1f}, {:.1f}'.format(*r['load_avg'])} |"
         )

@@ -105,7 +105,7 @@ class CertifiedBCConfig:
         Train in error coordinates (:mod:`agents.certified.structure`): the run starts from
         :func:`agents.certified.structure.structured_init` (the policy's actor is overwritten),
         the first layer is projected on the structure after every optimiser step, and the
-        clip-box penalty is added to the loss
+        clip-box penalty's gradient is added (recomputed every ``penalty_every`` minibatches)
     seed : minibatch order
     """
 
@@ -347,6 +347,7 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
     n = len(data)
     train_time = 0.0
     pen_grads: list[Any] | None = None
+    box_grads: list[Any] | None = None
     step = 0
     for epoch in tqdm(range(1, cfg.epochs + 1), desc="certified BC", disable=not progress, leave=False):
         t0 = time.perf_counter()
@@ -361,11 +362,13 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
                 loss = loss + h_l2 * sum(torch.sum(W**2) for W in hidden_weights(policy))
             if r_l2 > 0:
                 loss = loss + r_l2 * torch.sum((updater.linears[0].weight @ D) ** 2)
-            if st is not None and acts_net is not None and cfg.structure and cfg.structure.box_weight > 0:
-                box = clip_box_penalty(st, acts_net, cert_cfg.d, cfg.structure.box_margin)
-                loss = loss + cfg.structure.box_weight * box
             opt.zero_grad()
             loss.backward()
+            if st is not None and acts_net is not None and cfg.structure and cfg.structure.box_weight > 0:
+                if step % cfg.penalty_every == 0 or box_grads is None:  # data-free, reused
+                    box_grads = box_gradient(st, acts_net, cert_cfg.d, cfg.structure, params)
+                for p, g in zip(params, box_grads, strict=True):
+                    p.grad = p.grad + g
             if penalty is not None and mu > 0:
                 if step % cfg.penalty_every == 0 or pen_grads is None:
                     pen_grads = penalty_gradient(penalty, params)
@@ -380,7 +383,7 @@ def certified_behaviour_cloning(  # noqa: C901 -- the alternation loop; to split
         if epoch % cfg.check_every == 0 or epoch == cfg.epochs:
             theta = updater._get() if not cfg.project else None
             lmi_step(epoch)
-            pen_grads = None
+            pen_grads = box_grads = None
             if theta is not None:  # keep training from the unrepaired parameters
                 updater._set(theta)
         losses.append(full_mse())
@@ -455,6 +458,19 @@ def load_params(policy: Any, params: list[Any]) -> None:
     with torch.no_grad():
         for p, v in zip(targets, params, strict=True):
             p.copy_(v)
+
+
+def box_gradient(
+    st: Structure, network: Network, d: float, cfg: StructureConfig, params: list[Any]
+) -> list[Any]:
+    """``d (box_weight * clip_box_penalty) / d params`` (zeros while the clip's box is inside)."""
+    import torch
+
+    value = cfg.box_weight * clip_box_penalty(st, network, d, cfg.box_margin)
+    if not value.requires_grad or float(value.detach()) == 0.0:
+        return [torch.zeros_like(p) for p in params]
+    grads = torch.autograd.grad(value, params, allow_unused=True)
+    return [torch.zeros_like(p) if g is None else g.to(p.dtype) for p, g in zip(params, grads, strict=True)]
 
 
 def penalty_gradient(penalty: CertificatePenalty, params: list[Any]) -> list[Any]:
