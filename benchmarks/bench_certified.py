@@ -25,8 +25,10 @@ Rows per seed (MPC data of the CLI defaults: 60 trajectories x 100 steps, data s
   ``|c| <= d / (1.05 x 0.5)``), the clip-box penalty, no certificate penalty, an LMI step every
   5 epochs with 4 halvings, training continued from the unrepaired parameters;
   ``cert-struct-fast`` / ``cert-struct-lean``: an LMI step every 10 epochs with 1 / 0
-  halvings (cheaper); ``cert-struct-range``: the range objective with target 1.0 (its start
-  does not certify: the reference path takes most of the clip's box).
+  halvings (cheaper); ``cert-struct-range``: the range objective with target 1.0
+  (``|c| <= d / 1.05``) and the LQR path at scale margin 4 (its share of the clip's box 1/4:
+  the reference path takes ~0.72 of it); ``cert-struct-range-m1.8``: the same at the default
+  margin 1.8 (its start does not certify: the clip's box exceeds the clip).
 
 ``--bc-methods`` picks the certified rows (``today`` always runs: the baseline of the ratios).
 
@@ -93,19 +95,22 @@ BC_METHODS: dict[str, tuple[str, float | None, dict[str, Any]]] = {
     "cert-range": ("range", 1.0, {}),
     "cert-steer": ("trace", 0.5, STEER),
     "cert-struct": ("trace", 0.5, STRUCT),
-    "cert-struct-range": ("range", 1.0, STRUCT),
     "cert-struct-fast": ("trace", 0.5, {**STRUCT, "check_every": 10, "halvings": 1}),
     "cert-struct-lean": ("trace", 0.5, {**STRUCT, "check_every": 10, "halvings": 0}),
+    "cert-struct-range": ("range", 1.0, {**STRUCT, "structure": {"feedback_margin": 4.0}}),
+    "cert-struct-range-m1.8": ("range", 1.0, STRUCT),
 }
 
 
 def _overrides(overrides: dict[str, Any]) -> dict[str, Any]:
-    """``STRUCT``'s ``"default"`` structure as a ``StructureConfig``."""
+    """A ``"structure"`` entry (``"default"`` or a dict of its fields) as a ``StructureConfig``."""
     from agents.certified.structure import StructureConfig
 
     out = dict(overrides)
     if out.get("structure") == "default":
         out["structure"] = StructureConfig()
+    elif isinstance(out.get("structure"), dict):
+        out["structure"] = StructureConfig(**out["structure"])
     return out
 
 

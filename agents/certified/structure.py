@@ -16,7 +16,9 @@ give the half-range ``d / |c|`` (scalar ``r``) whenever the rest certifies; ``c_
 (margin * target)`` sets the range. The price is paid in the action clip's box: its interval
 bound (docs/design.md 3.3) now adds the reference path's excursion (about ``|M_u| * range``)
 to the feedback's, and the clip's sector is ``[0, 1]`` (no certificate) once that box leaves
-``[-a_max, a_max]``. :func:`clip_box_penalty` keeps the box inside during training.
+``[-a_max, a_max]``: ``StructureConfig.feedback_margin`` leaves the reference path its share
+(1.8 for a target of 0.5, 4 for 1.0), and :func:`clip_box_penalty` keeps the box inside
+during training.
 
 - :func:`project` puts the first layer back on the structure (after every optimiser step; a
   linear subspace, so the certified updater's interpolations stay on it);
@@ -60,7 +62,10 @@ class StructureConfig:
         Head-room of the range over the target (``>= 1``).
     feedback_margin : float
         Scale margin of the LQR path (:class:`agents.certified.init.InitConfig`): the feedback
-        path's share of the clip's box is ``1 / feedback_margin``.
+        path's share of the clip's box is ``1 / feedback_margin``; the reference path takes
+        about ``|M_u| * range`` of it (pendulum: 0.36 at range 0.525, 0.72 at 1.05), so a
+        target of 1.0 needs 4 (measured: 1.8 and 3 do not certify at the start, 4 does;
+        benchmarks/results_certified.md, "error coordinates").
     box_weight, box_margin : the clip-box penalty's weight and its margin (a fraction of
         ``a_max``; :func:`clip_box_penalty`)
     """

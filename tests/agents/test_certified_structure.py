@@ -82,13 +82,17 @@ def test_structured_start_certifies_with_range_d_over_c() -> None:
     assert float(net(obs[0])[0]) == pytest.approx(-0.73575 * 0.1, rel=0.02)
 
 
-def test_a_too_wide_target_does_not_certify_at_the_start() -> None:
-    """Range 1.0 leaves the feedback path too little of the clip's box (the reference path's
-    steady input ``|M_u| r`` alone takes ~0.74 of it): refused, with the solver's reason."""
+def test_a_wide_target_needs_the_feedback_margin() -> None:
+    """Range 1.05: the reference path's steady input ``|M_u| r`` takes ~0.72 of the clip's box.
+    At the default feedback margin (1.8) the box leaves the clip: refused, with the solver's
+    reason; at margin 4 the start certifies with half-range ``d / |c| = 1.05``."""
     from agents.certified.init import InitError
 
+    cfg = CertifyConfig(target_range=1.0)
     with pytest.raises(InitError, match="did not certify"):
-        structured_init(_policy(), CertifyConfig(target_range=1.0), pendulum(), StructureConfig())
+        structured_init(_policy(), cfg, pendulum(), StructureConfig())
+    _, cert, _ = structured_init(_policy(), cfg, pendulum(), StructureConfig(feedback_margin=4.0))
+    assert half_range(cert) == pytest.approx(1.05, rel=1e-3)
 
 
 def test_clip_box_penalty_matches_the_interval_bound() -> None:
