@@ -210,8 +210,10 @@ def structured_init(
     loop = TrackingLoop(plant)
     assert loop.M_u is not None
     base = replace(cert_cfg, objective="trace", target_range=None, optimize_d=False)  # the LQR path alone
-    model_based_init(policy, base, plant, InitConfig(margins=(cfg.feedback_margin,)))
     linears = actor_linears(policy)
+    if any(lin.out_features < 2 for lin in linears[:-1]):
+        raise InitError("the error-coordinate start needs two neurons in every hidden layer (two paths)")
+    model_based_init(policy, base, plant, InitConfig(margins=(cfg.feedback_margin,)))
     try:
         st = Structure(linears, plant, cert_cfg, cfg.c_max(cert_cfg))
     except ValueError as exc:

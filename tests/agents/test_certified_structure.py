@@ -95,6 +95,15 @@ def test_a_wide_target_needs_the_feedback_margin() -> None:
     assert half_range(cert) == pytest.approx(1.05, rel=1e-3)
 
 
+def test_a_one_neuron_layer_is_refused() -> None:
+    from agents.certified.init import InitError
+
+    plant = pendulum()
+    pol = im.make_policy(im.observation_space(plant, MODE), im.action_space(plant), net_arch=(5, 1), seed=0)
+    with pytest.raises(InitError, match="two neurons"):
+        structured_init(pol, CertifyConfig(target_range=0.5), plant, StructureConfig())
+
+
 def test_clip_box_penalty_matches_the_interval_bound() -> None:
     """The torch box equals :func:`propagate_boxes` of the exported network (the clip's input is
     its last layer); the penalty is 0 inside the clip and positive once the output layer is
