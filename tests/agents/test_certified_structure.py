@@ -130,20 +130,23 @@ def data() -> im.Dataset:
     return im.mpc_dataset(TrackingMPC(pendulum()), MODE, n_trajectories=16, steps=60, seed=0, progress=False)
 
 
+@pytest.mark.parametrize(("objective", "target", "margin"), [("trace", 0.5, 1.8), ("range", 1.0, 4.0)])
 def test_structured_certified_bc_keeps_the_structure_and_the_range(
-    data: im.Dataset, tmp_path: os.PathLike[str]
+    data: im.Dataset, tmp_path: os.PathLike[str], objective: str, target: float, margin: float
 ) -> None:
     """Small budget: every file verifies, the first layer stays on the structure, the emitted
-    policies meet the target range with the trace objective, and the fit improves on the start."""
-    cert_cfg = CertifyConfig(target_range=0.5)
+    policies meet the target range, and the fit improves on the start."""
+    cert_cfg = CertifyConfig(objective=objective, target_range=target)
     cfg = CertifiedBCConfig(
         epochs=20, batch_size=64, lr=3e-3, check_every=5, mu0=0.0, mu_min=0.0, project=False,
-        structure=StructureConfig(), seed=0,
+        structure=StructureConfig(feedback_margin=margin), seed=0,
     )  # fmt: skip
     pol = _policy(0)
     res = certified_behaviour_cloning(pol, data, cert_cfg, cfg, out_dir=tmp_path)
     assert res.target_met and res.best_certificate.certified
-    assert half_range(res.best_certificate) >= 0.5
+    assert half_range(res.best_certificate) >= target
+    trace = certify_network(res.best_network, CertifyConfig(), pendulum())  # plain trace objective
+    assert half_range(trace) >= target
     assert res.best_mse < res.losses[0]
     c = res.best_network.weights[0] @ np.array([1.0, 0.0, 1.0])  # W0 (Hx M + Hr), M = [1; 0]
     np.testing.assert_allclose(c[:-1], 0.0, atol=1e-6)
@@ -153,7 +156,7 @@ def test_structured_certified_bc_keeps_the_structure_and_the_range(
     for f in files:
         cert = Certificate.load(certificate_path(f))  # re-verifies
         assert cert.certified and cert.network_sha256 == Network.load(f).sha256()
-        assert half_range(cert) >= 0.5
+        assert half_range(cert) >= target
 
 
 def test_structured_bc_reports_an_uncertifiable_start(data: im.Dataset) -> None:
