@@ -19,6 +19,17 @@ Rows per seed (MPC data of the CLI defaults: 60 trajectories x 100 steps, data s
   move only the reference block ``W^0 (Hx M + Hr)``, continuation 1.6x, an LMI step every 5
   epochs, heuristic penalties 3e-3 before the first certificate).
 
+* ``cert-struct``: certified BC in error coordinates (:data:`STRUCT`,
+  :mod:`agents.certified.structure`): the certified LQR + reference-path start, the first layer
+  projected on the structure (feedback neurons blind to ``r``, one reference neuron with
+  ``|c| <= d / (1.05 x 0.5)``), the clip-box penalty, no certificate penalty, an LMI step every
+  5 epochs with 4 halvings, training continued from the unrepaired parameters;
+  ``cert-struct-fast`` / ``cert-struct-lean``: an LMI step every 10 epochs with 1 / 0
+  halvings (cheaper); ``cert-struct-range``: the range objective with target 1.0
+  (``|c| <= d / 1.05``) and the LQR path at scale margin 4 (its share of the clip's box 1/4:
+  the reference path takes ~0.72 of it); ``cert-struct-range-m1.8``: the same at the default
+  margin 1.8 (its start does not certify: the clip's box exceeds the clip).
+
 ``--bc-methods`` picks the certified rows (``today`` always runs: the baseline of the ratios).
 
 For each row: full-data MSE, the Thm 3 sound half-range at d = 0.345 of the reported network
@@ -71,13 +82,36 @@ OPT_D_LIMIT_S = 120.0
 STEER: dict[str, Any] = {
     "reference_only": True, "range_step": 1.6, "check_every": 5, "warmup_l2": 3e-3,
 }  # fmt: skip
+#: ``cert-struct``'s settings (benchmarks/results_certified.md, "error coordinates"): the
+#: structured start and projection, no certificate penalty (``mu0 = 0``), an LMI step every 5
+#: epochs, training continued from the unrepaired parameters (the best certified one is kept)
+STRUCT: dict[str, Any] = {
+    "structure": "default", "mu0": 0.0, "mu_min": 0.0, "project": False, "check_every": 5, "lr": 3e-3,
+}  # fmt: skip
 #: the certified BC rows: (name, objective, target range, CertifiedBCConfig overrides)
 BC_METHODS: dict[str, tuple[str, float | None, dict[str, Any]]] = {
     "cert": ("trace", None, {}),
     "cert-trace": ("trace", 0.5, {}),
     "cert-range": ("range", 1.0, {}),
     "cert-steer": ("trace", 0.5, STEER),
+    "cert-struct": ("trace", 0.5, STRUCT),
+    "cert-struct-fast": ("trace", 0.5, {**STRUCT, "check_every": 10, "halvings": 1}),
+    "cert-struct-lean": ("trace", 0.5, {**STRUCT, "check_every": 10, "halvings": 0}),
+    "cert-struct-range": ("range", 1.0, {**STRUCT, "structure": {"feedback_margin": 4.0}}),
+    "cert-struct-range-m1.8": ("range", 1.0, STRUCT),
 }
+
+
+def _overrides(overrides: dict[str, Any]) -> dict[str, Any]:
+    """A ``"structure"`` entry (``"default"`` or a dict of its fields) as a ``StructureConfig``."""
+    from agents.certified.structure import StructureConfig
+
+    out = dict(overrides)
+    if out.get("structure") == "default":
+        out["structure"] = StructureConfig()
+    elif isinstance(out.get("structure"), dict):
+        out["structure"] = StructureConfig(**out["structure"])
+    return out
 
 
 def _ranges(net: Any) -> tuple[float, float]:
@@ -112,36 +146,37 @@ def bench_bc_seed(
 
     pol = policy()
     load0 = os.getloadavg()[0]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = im.behaviour_cloning(pol, data, epochs=epochs, hidden_l2=1e-3, reference_l2=1e-3,
                                reference_direction=im.reference_direction(plant, MODE), seed=seed,
                                progress=False)  # fmt: skip
-    t_today = time.perf_counter() - t0
+    t_today, c_today = time.perf_counter() - t0, time.process_time() - c0
     tr, rg = _ranges(im.policy_network(pol, plant, MODE))
     rows.append({"seed": seed, "method": "today", "mse": res.final_loss, "range_trace": tr, "range_range": rg,
-                 "wall_s": t_today, "train_s": t_today, "certify_s": 0.0,
+                 "wall_s": t_today, "train_s": t_today, "certify_s": 0.0, "cpu_s": c_today,
                  "load_avg": (load0, os.getloadavg()[0])})  # fmt: skip
     for name in methods:
         obj, target, overrides = BC_METHODS[name]
         pol = policy()
         load0 = os.getloadavg()[0]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             r = certified_behaviour_cloning(
                 pol,
                 data,
                 CertifyConfig(objective=obj, target_range=target),
-                CertifiedBCConfig(epochs=epochs, seed=seed, **overrides),
+                CertifiedBCConfig(epochs=epochs, seed=seed, **_overrides(overrides)),
             )
         except NotCertifiedError as exc:
             rows.append({"seed": seed, "method": name, "error": str(exc), "wall_s": time.perf_counter() - t0})
             continue
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         tr, rg = _ranges(r.best_network)
         first = next((h["epoch"] for h in r.history if h["status"] != "uncertified"), None)
         rows.append({"seed": seed, "method": name, "mse": r.best_mse, "range_trace": tr, "range_range": rg,
                      "wall_s": wall, "train_s": r.train_time_s, "certify_s": r.certify_time_s,
-                     "overhead": wall / t_today - 1.0, "stats": r.stats, "first_certified_epoch": first,
+                     "overhead": wall / t_today - 1.0, "cpu_s": cpu, "cpu_overhead": cpu / c_today - 1.0,
+                     "stats": r.stats, "first_certified_epoch": first,
                      "target_met": r.target_met, "mse_ratio": r.best_mse / res.final_loss,
                      "load_avg": (load0, os.getloadavg()[0])})  # fmt: skip
     return rows
@@ -155,7 +190,7 @@ def _fmt(x: Any, spec: str = ".3f") -> str:
 
 def print_bc(rows: list[dict[str, Any]]) -> None:
     head = ["seed", "method", "MSE", "Thm 3 range (trace)", "Thm 3 range (range obj.)",
-            "wall [s] (train + certify)", "overhead vs today", "first certified epoch",
+            "wall [s] (train + certify)", "overhead vs today", "CPU [s], overhead", "first certified epoch",
             "accepted/shortened/rejected", "MSE / today's", "load avg (start, end)"]  # fmt: skip
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
@@ -163,16 +198,19 @@ def print_bc(rows: list[dict[str, Any]]) -> None:
         if "error" in r:
             print(
                 f"| {r['seed']} | {r['method']} | not certified: {r['error']} | | "
-                f"| {r['wall_s']:.1f} | | | | | |"
+                f"| {r['wall_s']:.1f} | | | | | | |"
             )
             continue
         st = r.get("stats")
         counts = f"{st['accepted']}/{st['shortened']}/{st['rejected']}" if st else ""
         ov = f"{100 * r['overhead']:+.0f} %" if "overhead" in r else ""
+        cpu = f"{r['cpu_s']:.1f}" if "cpu_s" in r else ""
+        if "cpu_overhead" in r:
+            cpu += f", {100 * r['cpu_overhead']:+.0f} %"
         print(
             f"| {r['seed']} | {r['method']} | {r['mse']:.3g} | {_fmt(r['range_trace'])} "
             f"| {_fmt(r['range_range'])} "
-            f"| {r['wall_s']:.1f} ({r['train_s']:.1f} + {r['certify_s']:.1f}) | {ov} "
+            f"| {r['wall_s']:.1f} ({r['train_s']:.1f} + {r['certify_s']:.1f}) | {ov} | {cpu} "
             f"| {r.get('first_certified_epoch', '') if r['method'] != 'today' else ''} | {counts} "
             f"| {_fmt(r.get('mse_ratio'), '.2f')} | {'{:.1f}, {:.1f}'.format(*r['load_avg'])} |"
         )
