@@ -68,6 +68,8 @@ def _threads(n: int) -> None:
 
 def train_imitation(args: argparse.Namespace) -> int:
     """Clone the MPC into an ActorCriticPolicy and save it inside a PPO model."""
+    if getattr(args, "structure", False) and not getattr(args, "certified", False):
+        raise UsageError("--structure is a certified-BC recipe: add --certified")
     if getattr(args, "certified", False):
         from agents.certified.cli import train_imitation_certified
 

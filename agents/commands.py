@@ -93,6 +93,12 @@ def _register_imitation(tsub: argparse._SubParsersAction) -> None:
     im.add_argument(
         "--init-network", metavar="NET.npz", help="--certified: start from this network ('default')"
     )
+    im.add_argument(
+        "--structure",
+        action="store_true",
+        help="--certified: error coordinates (feedback neurons blind to r, one reference neuron; needs "
+        "--theorem reference-set and --target-range): the Thm 3 range is d / |c| with either objective",
+    )
     im.set_defaults(func=_lazy("train_imitation"))
 
 

@@ -72,6 +72,8 @@ from typing import Any
 
 import numpy as np
 
+from agents.certified.structure import STRUCTURED_BC
+
 MODE = "state_reference"
 #: wall-clock limit of the d search of one reported policy (an uncertifiable network runs the
 #: whole ladder for minutes); when it passes the row says "-" (not certified within the limit)
@@ -85,9 +87,7 @@ STEER: dict[str, Any] = {
 #: ``cert-struct``'s settings (benchmarks/results_certified.md, "error coordinates"): the
 #: structured start and projection, no certificate penalty (``mu0 = 0``), an LMI step every 5
 #: epochs, training continued from the unrepaired parameters (the best certified one is kept)
-STRUCT: dict[str, Any] = {
-    "structure": "default", "mu0": 0.0, "mu_min": 0.0, "project": False, "check_every": 5, "lr": 3e-3,
-}  # fmt: skip
+STRUCT: dict[str, Any] = {"structure": "default", **STRUCTURED_BC}
 #: the certified BC rows: (name, objective, target range, CertifiedBCConfig overrides)
 BC_METHODS: dict[str, tuple[str, float | None, dict[str, Any]]] = {
     "cert": ("trace", None, {}),

@@ -11,6 +11,9 @@ Wired from :func:`agents.cli.train_imitation` (one ``if``). Writes, for ``-o OUT
 ``--init-network NET.npz`` (or ``default``, the shipped network) starts from a network of the
 same structure (certified fine-tuning); otherwise the policy starts from SB3's random
 initialisation and today's heuristic penalties steer it until the first certificate.
+``--structure`` (with ``--theorem reference-set --target-range R``) trains in error coordinates
+(:mod:`agents.certified.structure`) from a certified start: the recipe that reached +-1.05 on 5
+of 5 seeds with the MSE within 1.7x of plain BC (benchmarks/results_certified.md).
 
 Exit 0 when certified (and the target range, if any, met); 1 when the target was not met (the
 best certified policy is still written and the message says so) or nothing certified
@@ -87,6 +90,21 @@ def rl_callback(
         raise UsageError(str(exc)) from exc
 
 
+def _structure(args: argparse.Namespace) -> dict[str, object]:
+    """``--structure``: the error-coordinate recipe's ``CertifiedBCConfig`` fields
+    (:data:`agents.certified.structure.STRUCTURED_BC`), checked against the other flags."""
+    if not getattr(args, "structure", False):
+        return {}
+    from agents.certified.structure import STRUCTURED_BC, StructureConfig, feedback_margin_for
+
+    if args.theorem != "reference-set" or args.target_range is None:
+        raise UsageError("--structure needs --theorem reference-set and a --target-range")
+    if args.init_network:
+        raise UsageError("--structure writes its own certified start; drop --init-network")
+    margin = feedback_margin_for(args.target_range)
+    return {"structure": StructureConfig(feedback_margin=margin), **STRUCTURED_BC}
+
+
 def train_imitation_certified(args: argparse.Namespace) -> int:
     """Run certified BC with the imitation parser's arguments (see module docstring)."""
     import stable_baselines3 as sb3
@@ -127,7 +145,9 @@ def train_imitation_certified(args: argparse.Namespace) -> int:
             target_range=args.target_range,
             mode=mode,
         )
-        cfg = CertifiedBCConfig(epochs=args.epochs, seed=args.seed, hidden_l2=0.0, reference_l2=0.0)
+        cfg = CertifiedBCConfig(
+            epochs=args.epochs, seed=args.seed, hidden_l2=0.0, reference_l2=0.0, **_structure(args)
+        )
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
     plant = pendulum()

@@ -44,9 +44,31 @@ from gym_nntrack.model.loop import TrackingLoop, input_maps
 from gym_nntrack.model.network import Network
 from gym_nntrack.model.plant import Plant
 
-__all__ = ["StructureConfig", "Structure", "structured_init", "clip_box_penalty"]
+__all__ = [
+    "StructureConfig",
+    "Structure",
+    "structured_init",
+    "clip_box_penalty",
+    "STRUCTURED_BC",
+    "feedback_margin_for",
+]
 
 FloatArray = NDArray[np.float64]
+
+
+#: the certified-BC settings that go with the structure (``CertifiedBCConfig`` fields; measured
+#: on 5 seeds, benchmarks/results_certified.md, "error coordinates"): no certificate penalty
+#: (the structure does its work), an LMI step every 5 epochs, training continued from the
+#: unrepaired parameters (the best certified one is kept), Adam at 3e-3
+STRUCTURED_BC: dict[str, Any] = {"mu0": 0.0, "mu_min": 0.0, "project": False, "check_every": 5, "lr": 3e-3}
+
+
+def feedback_margin_for(target_range: float) -> float:
+    """:attr:`StructureConfig.feedback_margin` for a target half-range on the pendulum: 1.8 up to
+    +-0.5, 4 above (the reference path takes ~0.36 of the clip's box at 0.525 and ~0.72 at 1.05;
+    margins 1.8, 2.5 and 3 do not certify the start at a target of 1.0, 4 does; measured in
+    benchmarks/results_certified.md, "error coordinates")."""
+    return 1.8 if target_range <= 0.5 else 4.0
 
 
 @dataclass(frozen=True)

@@ -88,3 +88,36 @@ def test_a_stale_model_zip_is_never_claimed(tmp_path: Path, capsys: pytest.Captu
     assert out.read_text() == "an earlier run"
     written = Certificate.load(tmp_path / "m.cert.json")
     assert written.network_sha256 == Network.load(tmp_path / "m.npz").sha256() == best.sha256()
+
+
+def test_structured_certified_imitation_reaches_its_target(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--structure``: the error-coordinate recipe from its own certified start; the written
+    network's Thm 3 half-range (re-certified with the plain trace objective) meets the target."""
+    from agents.certified.updates import CertifyConfig, certify_network, half_range
+
+    out = tmp_path / "bc.zip"
+    small = SMALL[:-2]  # no --init-network: the structure writes its own start
+    rc = main(["train", "imitation", "--certified", "--structure", "--target-range", "0.5", "-o", str(out),
+               "--epochs", "10", *small])  # fmt: skip
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    net = Network.load(tmp_path / "bc.npz")
+    cert = Certificate.load(str(tmp_path / "bc.cert.json"))
+    assert cert.certified and cert.network_sha256 == net.sha256()
+    trace = certify_network(net, CertifyConfig(theorem="reference-set", d=0.345, objective="trace"))
+    assert trace.certified and half_range(trace) >= 0.5
+
+
+def test_structure_needs_its_flags(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "bc.zip")
+    small = SMALL[:-2]
+    assert main(["train", "imitation", "--structure", "-o", out, *small]) == 2
+    assert "--certified" in capsys.readouterr().err
+    assert main(["train", "imitation", "--certified", "--structure", "-o", out, *small]) == 2
+    assert "--target-range" in capsys.readouterr().err
+    assert main(["train", "imitation", "--certified", "--structure", "--target-range", "1", "-o", out,
+                 *SMALL]) == 2  # fmt: skip
+    assert "--init-network" in capsys.readouterr().err
+    assert not (tmp_path / "bc.zip").exists()
