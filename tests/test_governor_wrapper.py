@@ -385,3 +385,47 @@ def test_step_floats_checks_the_state_length(cert):
         gov.step_floats([0.0, 0.0, 0.0, 0.0], 0.0)
     assert gov.step_floats([0.0, 0.0, float("nan")], 0.0) is None  # the caller's __call__ raises
     assert gov.step_floats([0.0, 0.0, 0.0], float("inf")) is None
+
+
+class _Kicked(LinearTrackingEnv):
+    """A subclass that disturbs its state after the base step (it sets ``_xt``, as
+    ``TaskAttributes`` documents for subclasses): the wrapper must govern the kicked state."""
+
+    def step(self, action):
+        out = super().step(action)
+        self._k += 1
+        if self._k % 50 == 0:
+            self._xt = self._xt + np.array([0.0, 0.6, 0.0])
+        return out
+
+    def reset(self, **kw):
+        self._k = 0
+        return super().reset(**kw)
+
+
+class _Shifted(LinearTrackingEnv):
+    """A subclass that overrides the state property: the wrapper reads it, not ``float_view``."""
+
+    @property
+    def xt(self):
+        return super().xt + np.array([0.0, 0.3, 0.0])
+
+
+def test_the_wrapper_governs_the_state_a_subclass_sets(cert):
+    """The session-7 review: the float path read a float copy refreshed only in the base step,
+    so a state set after it was governed stale (8 steps labelled certified at level up to 3.5)."""
+    env = gym_nntrack.ReferenceGovernorWrapper(_Kicked(reference_range=(-1.0, 1.0)), cert)
+    assert env._fast  # the float path is the one under test
+    obs, info = env.reset(seed=0, options={"reference": np.array([-1.0]), "x0": np.zeros(2)})
+    n_certified = 0
+    for _ in range(400):
+        a = cert.network.forward(np.asarray(obs, np.float64)).astype(np.float32)
+        obs, _, term, trunc, info = env.step(a)
+        if info["governor"]["certified"]:
+            n_certified += 1
+            assert float(cert.level(env.unwrapped.xt, info["reference_applied"])) <= 1.0
+        if term or trunc:
+            break
+    assert n_certified > 100
+    shifted = gym_nntrack.ReferenceGovernorWrapper(_Shifted(reference_range=(-1.0, 1.0)), cert)
+    assert not shifted._fast

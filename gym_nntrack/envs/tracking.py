@@ -205,7 +205,6 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         self._state_cost = 0.0
         self._kxi_l = [0.0] * task.n_r
         self._r_req_xs: FloatArray | None = None  # the r_req that _xs_l = x*(r_req) belongs to
-        self._xl: list[float] = []  # the current state as floats (a wrapper's fast path reads it)
         self._x_l: list[float] = []
         self._y_l: list[float] = []
         self._set_references(np.zeros(task.n_r), np.zeros(task.n_r))
@@ -233,7 +232,8 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         """``(xt, reference_requested, reference_applied)`` as fresh lists of Python floats.
 
         The same values as :attr:`xt`, :attr:`reference_requested` and
-        :attr:`reference_applied`, without three array copies: the per-step read of the
+        :attr:`reference_applied`, read from the same arrays (so a subclass that sets ``_xt``
+        after the base step is seen), without three array copies: the per-step read of the
         reference governor's wrapper (docs/design.md section 4).
 
         Raises
@@ -241,8 +241,7 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         RuntimeError
             Before the first ``reset``.
         """
-        self._require_state()
-        return list(self._xl), list(self._r_req_l), list(self._r_app_l)
+        return self._require_state().tolist(), self._r_req.tolist(), self._r_app.tolist()
 
     def _apply_reference(self, r_app: FloatArray) -> NDArray[np.float32]:
         """:meth:`set_applied_reference` without validation, for a wrapper's own ``(n_r,)`` float64
@@ -368,7 +367,7 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
             xl = xt.tolist()
         x_l = xl[:n_x]
         y = [sum(map(mul, row, x_l)) for row in self._C_rows]
-        self._xl, self._x_l, self._y_l = xl, x_l, y
+        self._x_l, self._y_l = x_l, y
         r_req, r_app = self._r_req_l, self._r_app_l
         e_req = list(map(sub, r_req, y))
         e_app = e_req if r_app is r_req else list(map(sub, r_app, y))

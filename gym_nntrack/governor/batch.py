@@ -257,20 +257,34 @@ def _newton(
             v += H[k]
         return v  # v[0] = p(t), v[1] = p'(t)
 
+    h = ft.phi[i + 1] - ft.phi[i]
+    tol = 0.25 * _EPS * ft.table.scale / h  # a quarter ulp of rho on the reference's scale
     ta = np.where(adm_left, 0.0, 1.0)
     tb = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
     fa, fb = p(ta)[0], p(tb)[0]
     ok = good & (fa <= 0.0) & (fb > 0.0)
-    lo_t, hi_t = np.minimum(ta, tb), np.maximum(ta, tb)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(ok, ta + (tb - ta) * fa / (fa - fb), 0.5)
-        # Newton from the secant point, kept in the cell's bracket: on a fine cell the model is
-        # nearly linear and three steps reach its root to rounding (measured: the earlier
-        # tolerance of a quarter ulp was met after three steps on every bracket). The root is
-        # only a location: the bound or the exact probes prove the answer next to it.
-        for _ in range(3):
-            v = p(t)
-            t = np.minimum(np.maximum(t - v[0] / v[1], lo_t), hi_t)
+        done = ~ok
+        # safeguarded Newton on a shrinking bracket (Illinois for the secant fallback) until the
+        # step is below a quarter ulp of rho: on most fine cells the model is nearly linear and
+        # this stops after 2-3 steps; a plain fixed number of clamped steps left a bracket
+        # unconverged on an adversarial certificate (session-7 review) and lost the closest answer
+        for _ in range(12):
+            v, dv = p(t)
+            done |= v == 0.0  # the root itself (in floating point)
+            adm = v <= 0.0
+            fa, fb = np.where(adm, v, 0.5 * fa), np.where(adm, 0.5 * fb, v)
+            ta, tb = np.where(adm, t, ta), np.where(adm, tb, t)
+            lo_t, hi_t = np.minimum(ta, tb), np.maximum(ta, tb)
+            tn = t - v / dv
+            sec = ta + (tb - ta) * fa / (fa - fb)
+            tn = np.where((tn > lo_t) & (tn < hi_t), tn, sec)
+            tn = np.where(done, t, np.where((tn > lo_t) & (tn < hi_t), tn, 0.5 * (ta + tb)))
+            done |= np.abs(tn - t) <= tol
+            t = tn
+            if done.all():
+                break
     return np.where(ok, t, np.nan)
 
 

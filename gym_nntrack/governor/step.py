@@ -111,7 +111,8 @@ class StepProjector(RowsLane):
         #: (``True``: from ``lo``, for requests ``r <= lo``)
         self._quad = quad = quadratic_form(tab.P.tolist())  # (x - s)' P (x - s)
         self._pa = matvec(3, tab.P.shape[0])  # the model's a_k' P d
-        self._prefix = {True: ClearedPrefix(quad), False: ClearedPrefix(quad)}
+        absq = quadratic_form(np.abs(tab.P).tolist(), shifted=False)  # |e|' |P| |e|: the rounding term
+        self._prefix = {True: ClearedPrefix(quad, absq), False: ClearedPrefix(quad, absq)}
         self._phi_l = fine.phi.tolist()
         self._C_l, self._G2_l = self.C.tolist(), self.G2.tolist()  # the table as floats (_side_near)
         #: per fine cell, on first use: (xt*_i, the rows a_k' P, the model's coefficients) as floats

@@ -42,6 +42,17 @@ def _check_hooks(base: Any) -> None:
         )
 
 
+def _reads_floats(cls: type) -> bool:
+    """Whether the wrapper may read the env through ``float_view``: the class defining it also
+    defines the state and reference properties the class uses (a subclass overriding ``xt``,
+    ``reference_requested`` or ``reference_applied`` is read through them instead)."""
+    owner = next((c for c in cls.__mro__ if "float_view" in c.__dict__), None)
+    if owner is None:
+        return False
+    names = ("xt", "reference_requested", "reference_applied")
+    return all(getattr(cls, n, None) is getattr(owner, n, None) for n in names)
+
+
 class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Apply the certified reference governor to a :class:`~gym_nntrack.envs.LinearTrackingEnv`.
 
@@ -102,7 +113,7 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.governor = ReferenceGovernor(certificate, grid=grid, projection=projection)
         self._base = base  # env.unwrapped, looked up once (it walks the wrapper chain)
         #: the per-step path on Python floats (scalar Thm 3 and an env with ``float_view``)
-        self._fast = self.governor.step is not None and hasattr(type(base), "float_view")
+        self._fast = self.governor.step is not None and _reads_floats(type(base))
         self._prev: FloatArray | None = None
         self._prev_l: list[float] | None = None  # self._prev as floats
         self._n_int = self._n_unc = self._n_steps = 0
