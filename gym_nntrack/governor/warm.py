@@ -26,10 +26,10 @@ round within ``gamma_{2n}``, and the differences' own roundings ``|e_i| u`` add
 ``2 u (1 + u)^2 |e|'|P||e|``; the float ``|e|'|P||e|`` is low by at most ``gamma_{2n}``
 relative, covered by the 2 % raise of :func:`_gamma`), then ``sqrt`` raised by ``1e-9``
 relative and ``1e-12`` absolute (the square root's and the pad's own roundings are below
-``3 u``). A plain relative pad of ``d2`` is not enough when ``P`` is ill-conditioned: ``|e|'|P||e|`` can exceed ``e'Pe`` by ``cond(P)``
-(the session-7 review measured shortfalls of 1.8e-5 relative at cond 1e12). The slacks
-themselves come from the same float ``e`` values and pads as the test they extend; cells that
-pass only the piece test get no slack and end the prefix.
+``3 u``). A relative pad of ``d2`` alone is not enough when ``P`` is ill-conditioned:
+``|e|'|P||e|`` can exceed ``e'Pe`` by ``cond(P)`` (the session-7 review measured shortfalls
+of 1.8e-5 relative at cond 1e12). The slacks themselves come from the same float ``e`` values
+and pads as the test they extend; cells that pass only the piece test get no slack and end the prefix.
 
 Nothing here decides an answer: the lane still locates the bracket on the fine points after the
 prefix, clears the cells between directly, finds the root and proves it with the bound or the
