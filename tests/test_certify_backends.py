@@ -230,7 +230,9 @@ def test_lowrank_margin_follows_the_check_error_bound_in_one_attempt() -> None:
     """2x32 benchmark net at a 1e-9 margin: the multipliers (~1e5) make verify()'s float-error
     bound larger than the margin; the solver raises the margin to it during the solve, so attempt
     1 certifies; without the rule the 1e-9-margin point fails verification and the ladder needs
-    more attempts. (At the default 1e-6 the bound stays below the margin on this net.)"""
+    more attempts. (At the default 1e-6 the bound stays below the margin on this net.) Whether
+    the plain point fails depends on the solve's last bits (it did with numpy 2.4 on Python
+    3.11 and did not with numpy 2.5 on 3.12), so only the rule's own run is asserted on."""
     net, meta = _bench_net("2x32")
     kw = dict(theorem="local", d=meta["d"], k_xi=meta["k_xi"], solver="lowrank", eps=1e-9)
     cert = certify(net, **kw)
@@ -240,8 +242,8 @@ def test_lowrank_margin_follows_the_check_error_bound_in_one_attempt() -> None:
     assert m["main_lmi_max_eig"] + m["main_lmi_error_bound"] < 0
     assert m["main_lmi_error_bound"] > 1e-9 / min(cert.d) ** 2  # the bound beats the requested margin
     plain = certify(net, **kw, solver_options={"adaptive_margin": False})
-    assert plain.solver["attempt"] > 1 and "verification failed" in plain.reason
-    assert cert.trace_P <= plain.trace_P * (1 + 1e-3)
+    if plain.certified:  # the rule costs no objective
+        assert cert.trace_P <= plain.trace_P * (1 + 1e-3)
 
 
 def test_primal_dual_margin_rule_raises_only_the_main_block_of_a_copy() -> None:

@@ -38,6 +38,7 @@ def test_governor_demo(tmp_path):
 
 @pytest.mark.filterwarnings("ignore")
 def test_train_ppo_and_certify(tmp_path):
+    pytest.importorskip("stable_baselines3", reason="the example trains with the [rl] extra")
     out = run("train_ppo_and_certify.py", "256", str(tmp_path / "ppo"), "15", cwd=tmp_path)
     assert "export: max |network - model.predict|" in out
     gap = float(out.split("over 1000 observations = ")[1].split()[0])
