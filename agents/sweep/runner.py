@@ -15,6 +15,8 @@
   trials skipped and unfinished ones resumed. The experiment state is saved every second
   (``TUNE_GLOBAL_CHECKPOINT_S``, unless set) and a resumed trial that had already persisted its
   artifacts re-reports them instead of training again, so no finished trial is lost or rerun.
+- **Workers:** Tune's trial actors run in the workers Ray prestarts at ``ray.init``
+  (:func:`_prestarted_workers`), not in new processes.
 - **Loggers:** Tune's CSV and JSON result files, not its TensorBoard files (:func:`_loggers`).
 - **Failures:** a trial that raises is retried ``stop.max_failures`` times, then reported
   with its error; the other trials go on (unless ``stop.fail_fast``).
@@ -22,6 +24,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import json
 import math
@@ -29,6 +32,7 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -202,9 +206,48 @@ def _read_metrics(directory: str) -> dict[str, Any]:
         return dict(json.load(fh))
 
 
+def _tune_actor_env() -> dict[str, str] | None:
+    """Tune's default environment variables of a trial actor (``PL_DISABLE_FORK=1``), or None.
+
+    The dict is ``ray.tune.execution.class_cache.DEFAULT_ENV_VARS`` (Ray 2.61), a private name:
+    None where a Ray release no longer has it, and then :func:`_prestarted_workers` does nothing.
+    """
+    try:
+        from ray.tune.execution import class_cache
+    except ImportError:
+        return None
+    env = getattr(class_cache, "DEFAULT_ENV_VARS", None)
+    return env if isinstance(env, dict) else None
+
+
+@contextlib.contextmanager
+def _prestarted_workers() -> Iterator[None]:
+    """Let Tune place its trial actors in the workers Ray prestarted (docs/sweep.md, session 7).
+
+    Tune registers the trainable actor with the ``runtime_env`` ``{"env_vars": {"PL_DISABLE_FORK":
+    "1"}}`` (for PyTorch Lightning, which no trial uses). A worker with a ``runtime_env`` other than
+    the job's is a new process, so the ``num_cpus`` workers Ray prestarts at ``ray.init``, which
+    have already paid Python and ``import ray``, were left idle, and every trial actor waited for a
+    new process (0.5-1 s of CPU per worker, on the sweep's critical path). Inside this context
+    Tune's default is empty, so the actor's ``runtime_env`` is the job's and Ray hands it a
+    prestarted worker. The variable itself still reaches the workers of a local Ray started by
+    :func:`connect`, through the environment they inherit. Tune's default is restored on exit.
+    """
+    env = _tune_actor_env()
+    saved = dict(env or {})
+    if env is not None:
+        env.clear()
+    try:
+        yield
+    finally:
+        if env is not None:
+            env.update(saved)
+
+
 def connect(address: str | None = None, num_cpus: int = 0) -> bool:
     """Connect to Ray: ``address`` / ``RAY_ADDRESS``, else start a local Ray.
 
+    A local Ray inherits Tune's default actor environment (:func:`_prestarted_workers`).
     Returns True when this call started (or connected) Ray and should shut it down.
     """
     import ray
@@ -216,6 +259,8 @@ def connect(address: str | None = None, num_cpus: int = 0) -> bool:
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
+            for name, value in (_tune_actor_env() or {}).items():
+                os.environ.setdefault(name, value)  # the local raylet's workers inherit it
             ray.init(num_cpus=num_cpus or None, include_dashboard=False, log_to_driver=False)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         where = address or "a local Ray"
@@ -429,7 +474,8 @@ def run(
     try:
         tuner = _tuner(cfg, resume)
         marks["fit_started"] = time.time()
-        grid = tuner.fit()
+        with _prestarted_workers():
+            grid = tuner.fit()
         marks["fit_ended"] = time.time()
     finally:
         if owned:

@@ -182,12 +182,51 @@ def _cfg(tmp_path: Path, name: str, trial: dict[str, Any], space: dict[str, Any]
                          "resources": {"cpus_per_trial": 1}, **extra})  # fmt: skip
 
 
+def _idle_ray_workers() -> set[int]:
+    """Pids of this process's idle Ray workers (``ray::IDLE``, the prestarted ones), from /proc."""
+    parent, idle = {}, set()
+    for entry in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            cmd = Path(f"/proc/{entry}/cmdline").read_bytes()
+        except OSError:
+            continue
+        parent[int(entry)] = int(stat[stat.rindex(")") + 2 :].split()[1])
+        if cmd.startswith(b"ray::IDLE"):
+            idle.add(int(entry))
+
+    def mine(pid: int) -> bool:
+        while pid > 1:
+            pid = parent.get(pid, 0)
+            if pid == os.getpid():
+                return True
+        return False
+
+    return {pid for pid in idle if mine(pid)}
+
+
+def test_tune_actors_get_the_jobs_runtime_env() -> None:
+    """Inside :func:`_prestarted_workers` Tune registers its actor without its own runtime_env."""
+    pytest.importorskip("ray")
+    from ray.tune.execution.class_cache import DEFAULT_ENV_VARS, _ActorClassCache
+
+    from agents.sweep.runner import _prestarted_workers
+
+    before = dict(DEFAULT_ENV_VARS)
+    assert before == {"PL_DISABLE_FORK": "1"}  # what Tune 2.61 sets; this test follows a change
+    with _prestarted_workers():
+        assert _ActorClassCache().get(type("A", (), {}))._default_options["runtime_env"] == {}
+    assert DEFAULT_ENV_VARS == before
+    assert _ActorClassCache().get(type("B", (), {}))._default_options["runtime_env"] == {"env_vars": before}
+
+
 def test_four_trial_sweep(ray_address: str, tmp_path: Path) -> None:
     from agents.sweep import run
     from gym_nntrack import Certificate, Network
 
     cfg = _cfg(tmp_path, "four", TINY, {"seed": [1, 2], "net_arch": [[5, 5], [4, 4]]},
                select={"require_certified": False})  # fmt: skip
+    prestarted = _idle_ray_workers()  # Ray prestarts num_cpus = 2 workers; no test used them yet
     res = run(cfg)
     assert len(res.trials) == 4 and all(t.status == "ok" for t in res.trials), [t.error for t in res.trials]
     assert {(t.params["seed"], tuple(t.params["net_arch"])) for t in res.trials} == {
@@ -220,6 +259,8 @@ def test_four_trial_sweep(ray_address: str, tmp_path: Path) -> None:
     for t in res.trials:
         by_pid.setdefault(t.metrics["pid"], []).append(t.metrics)
     assert len(by_pid) <= 2 and max(len(ms) for ms in by_pid.values()) >= 2, sorted(by_pid)
+    # the trials ran in the workers Ray prestarted, not in new processes (_prestarted_workers)
+    assert len(prestarted) >= 2 and set(by_pid) <= prestarted, (sorted(by_pid), sorted(prestarted))
     for ms in by_pid.values():
         first, *later = sorted(ms, key=lambda m: m["started_at"])
         assert all(m["import_s"] < 0.1 < first["import_s"] for m in later), [m["import_s"] for m in ms]
