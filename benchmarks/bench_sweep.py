@@ -92,19 +92,20 @@ def _proc_cpu(pid: int) -> tuple[int, float, str] | None:
 
 
 def _boot_time() -> float:
-    """Epoch seconds of the boot (``btime`` of ``/proc/stat``); 0 where unknown."""
+    """Epoch seconds of the boot, now: the epoch clock minus ``/proc/uptime``; 0 where unknown.
+
+    Not ``btime`` of ``/proc/stat``: it is in whole seconds, and process start times read
+    against it were up to a second early (a worker "started" before the sweep it was born in).
+    """
     try:
-        with open("/proc/stat", encoding="utf-8") as fh:
-            return float(next(ln.split()[1] for ln in fh if ln.startswith("btime ")))
-    except (OSError, StopIteration):
+        with open("/proc/uptime", encoding="utf-8") as fh:
+            return time.time() - float(fh.read().split()[0])
+    except (OSError, ValueError, IndexError):
         return 0.0
 
 
 def _born(pid: int) -> float | None:
-    """Epoch seconds at which a live process started (``starttime`` of ``/proc/PID/stat``).
-
-    To within a second: ``btime`` of ``/proc/stat`` is in whole seconds.
-    """
+    """Epoch seconds at which a live process started (``starttime`` of ``/proc/PID/stat``), to a tick."""
     try:
         with open(f"/proc/{pid}/stat", encoding="utf-8") as fh:
             stat = fh.read()
@@ -310,22 +311,34 @@ def _pool(n_trials: int, trial: dict[str, Any], tmp: str) -> Timed:
 DRIVER_HEAVY = ("gym_nntrack", "cvxpy", "torch", "stable_baselines3", "control")
 
 
-def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
-    """A local Ray (its start-up timed apart), the sweep, and the CPU of every Ray process during it."""
+RAY_NAME = "Ray Tune sweep, num_cpus=2, 1 CPU per trial"
+
+
+def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int, prestarted: bool = True) -> Timed:
+    """A local Ray (its start-up timed apart), the sweep, and the CPU of every Ray process during it.
+
+    ``prestarted=False`` runs the sweep as before session 7, with Tune's default actor
+    ``runtime_env``, so that each trial actor gets a new worker process
+    (:func:`agents.sweep.runner._prestarted_workers` off): the control of that change.
+    """
+    import contextlib
+
+    from agents.sweep import runner
     from agents.sweep.config import parse_config
 
     t0 = time.perf_counter()
     import ray
     import ray.tune  # noqa: F401 - part of the start-up: Tune's import, once per driver
 
-    from agents.sweep.runner import connect, run
-
     t1 = time.perf_counter()
-    connect(num_cpus=2)  # the command's own ray.init (dashboard off, no log to the driver)
+    runner.connect(num_cpus=2)  # the command's own ray.init (dashboard off, no log to the driver)
     start, imports = time.perf_counter() - t0, t1 - t0
+    shared = runner._prestarted_workers
     try:
+        if not prestarted:
+            runner._prestarted_workers = contextlib.nullcontext  # type: ignore[assignment]
         spec = {
-            "name": f"compare{rep}",
+            "name": f"compare{rep}{'' if prestarted else 'n'}",
             "storage": tmp,
             "trial": trial,
             "space": {"seed": list(range(n_trials))},
@@ -334,18 +347,21 @@ def _ray(n_trials: int, trial: dict[str, Any], tmp: str, rep: int) -> Timed:
         sampler, cpu0 = _RaySampler(), time.process_time()
         sampler.start()
         t0, epoch0 = time.perf_counter(), time.time()
-        res = run(cfg, figure=False)
+        res = runner.run(cfg, figure=False)
         wall = time.perf_counter() - t0
         ray_cpu = sampler.stop()
         driver_cpu = time.process_time() - cpu0 - sampler.cpu
     finally:
+        runner._prestarted_workers = shared  # type: ignore[assignment]
         ray.shutdown()
     heavy = [name for name in DRIVER_HEAVY if name in sys.modules]
     extra = {"start": start, "imports": imports, "driver_cpu": driver_cpu, "ray_cpu": ray_cpu,
              "cmds": sampler.cmds, "sampler_cpu": sampler.cpu, "driver_heavy": heavy,
-             "born": sampler.born, "marks": res.marks}  # fmt: skip
+             "born": sampler.born, "marks": res.marks,
+             "cpu_at_start": {pid: cpu for pid, (cpu, _) in sampler.before.items()}}  # fmt: skip
     metrics = [t.metrics for t in res.trials if t.status == "ok"]
-    return Timed("Ray Tune sweep, num_cpus=2, 1 CPU per trial", wall, epoch0, metrics, extra)
+    name = RAY_NAME + ("" if prestarted else ", Tune's default actor env (a new process per worker)")
+    return Timed(name, wall, epoch0, metrics, extra)
 
 
 def _sum(metrics: list[dict[str, Any]], key: str) -> float:
@@ -393,9 +409,34 @@ def _timeline(run: Timed) -> list[str]:
         head, tail = ms[0]["started_at"] - run.t0, run.t0 + run.wall - ms[-1]["ended_at"]
         born = run.extra.get("born", {}).get(pid)
         started = "" if born is None else f"process started at {born - run.t0:+.1f} s, "
-        lines.append(f"  process {pid}: {len(ms)} trials, {started}first starts at +{head:.1f} s, "
+        before = ""
+        if "cpu_at_start" in run.extra:  # a Ray worker: what it spent in the sweep before its first trial
+            cpu = ms[0]["process_cpu_before_s"]
+            during = cpu - run.extra["cpu_at_start"].get(pid, 0.0)
+            before = f", CPU before its first trial {cpu:.2f} s ({during:.2f} s in the sweep)"
+        lines.append(f"  process {pid}: {len(ms)} trials, {started}first starts at +{head:.1f} s{before}, "
                      f"gaps between trials {sum(gaps):.1f} s (max {max(gaps, default=0.0):.1f}), "
                      f"idle after its last trial {tail:.1f} s")  # fmt: skip
+    return lines
+
+
+def _heads(run: Timed) -> list[float]:
+    """Seconds from the way's start until each process's first trial began (its start-up)."""
+    first: dict[int, float] = {}
+    for m in run.metrics:
+        pid = int(m["pid"])
+        first[pid] = min(first.get(pid, m["started_at"]), m["started_at"])
+    return sorted(t - run.t0 for t in first.values())
+
+
+def _phases(runs: list[Timed]) -> list[str]:
+    """Each way's wall as its start-up (until its first trial began) and its trials phase."""
+    lines = ["  phases: the way's start until its processes' first trials begin | the trials phase (from the "
+             "first trial's start to the end) | wall"]  # fmt: skip
+    for run in runs:
+        heads = _heads(run)
+        lines.append(f"    {run.name[:60]:60s} +{' / +'.join(f'{h:.1f}' for h in heads)} s | "
+                     f"{run.wall - heads[0]:.1f} s | {run.wall:.1f} s")  # fmt: skip
     return lines
 
 
@@ -420,28 +461,42 @@ def _cpu_table(run: Timed) -> list[str]:
 
 
 def _report(runs: list[Timed]) -> None:
-    seq, pool, ray = runs
+    seq, pool, *rays = runs
     for run in runs:
         print(f"{run.name}: {run.wall:.1f} s ({len(run.metrics)} trials ok)")
         print(_cpu_line(run))
         print("\n".join(_timeline(run) if run is not seq else _timeline(run)[:1]))
-    print("\n".join(_cpu_table(ray)))
+        if run in rays:
+            print("\n".join(_ray_lines(run)))
+    print("\n".join(_phases(runs)))
+    trials = seq.wall - _heads(seq)[0]
+    for ray in rays:
+        start, phase = ray.extra["start"], ray.wall - _heads(ray)[0]
+        print(f"speed-up sequential / sweep: {seq.wall / ray.wall:.2f}x (including the cluster start "
+              f"{seq.wall / (ray.wall + start):.2f}x; the trials phases {trials / phase:.2f}x); "
+              f"sequential / pool: {seq.wall / pool.wall:.2f}x; pool / sweep: {pool.wall / ray.wall:.2f}x "
+              f"[{ray.name[len(RAY_NAME):].strip(', ') or 'prestarted workers'}]; {_load()}")  # fmt: skip
+
+
+def _ray_lines(ray: Timed) -> list[str]:
+    """A Ray sweep's CPU table, the driver's split and the cluster start."""
+    lines = _cpu_table(ray)
     start, imports = ray.extra["start"], ray.extra["imports"]
     ideal = max(_sum(ray.metrics, "cpu_s") / 2, max((m["cpu_s"] for m in ray.metrics), default=0.0))
     mk = ray.extra["marks"]
     setup, fit, after = (mk[b] - mk[a] for a, b in (("started", "fit_started"), ("fit_started", "fit_ended"),
                                                     ("fit_ended", "ended")))  # fmt: skip
-    print(f"  driver: checks, connect and the Tuner {setup:.1f} s, Tune's fit {fit:.1f} s, "
-          f"records and files {after:.1f} s")
-    print(f"  heavy modules in the driver after the sweep: {', '.join(ray.extra['driver_heavy']) or 'none'}")
-    print(f"ray start-up: {start:.1f} s (import ray and ray.tune {imports:.1f} s, cold in the first repeat; "
-          f"ray.init {start - imports:.1f} s); the sweep's trial CPU / 2 cores: {ideal:.1f} s")  # fmt: skip
-    print(f"speed-up sequential / sweep: {seq.wall / ray.wall:.2f}x (including start-up "
-          f"{seq.wall / (ray.wall + start):.2f}x); sequential / pool: {seq.wall / pool.wall:.2f}x; "
-          f"pool / sweep: {pool.wall / ray.wall:.2f}x; {_load()}")  # fmt: skip
+    lines.append(f"  driver: checks, connect and the Tuner {setup:.1f} s, Tune's fit {fit:.1f} s, "
+                 f"records and files {after:.1f} s")
+    heavy = ", ".join(ray.extra["driver_heavy"]) or "none"
+    lines.append(f"  heavy modules in the driver after the sweep: {heavy}")
+    lines.append(f"  ray start-up, the cluster: {start:.1f} s (import ray and ray.tune {imports:.1f} s, cold "
+                 f"in the first Ray run; ray.init {start - imports:.1f} s); the sweep's trial CPU / 2 cores: "
+                 f"{ideal:.1f} s")  # fmt: skip
+    return lines
 
 
-def compare(n_trials: int, trial: dict[str, Any], repeat: int = 1) -> None:
+def compare(n_trials: int, trial: dict[str, Any], repeat: int = 1, control: bool = False) -> None:
     """Part 1: sequential in one process, a 2-process pool and Ray Tune on 2 CPUs, interleaved."""
     print(f"== {n_trials} BC trials: sequential (one process), a 2-process pool, Ray Tune (num_cpus=2)")
     print(_load())
@@ -451,7 +506,10 @@ def compare(n_trials: int, trial: dict[str, Any], repeat: int = 1) -> None:
             print(f"-- run {rep + 1}/{repeat}; {_load()}")
             order = [_sequential, _pool] if rep % 2 == 0 else [_pool, _sequential]
             done = {f.__name__: f(n_trials, trial, os.path.join(tmp, f"r{rep}")) for f in order}
-            runs = [done["_sequential"], done["_pool"], _ray(n_trials, trial, tmp, rep)]
+            rays = [_ray(n_trials, trial, tmp, rep)]
+            if control:  # the sweep with Tune's default actor env, alternately before and after
+                rays.insert(rep % 2, _ray(n_trials, trial, tmp, rep, prestarted=False))
+            runs = [done["_sequential"], done["_pool"], *rays]
             _report(runs)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -494,6 +552,8 @@ def main() -> None:
     ap.add_argument(
         "--figure", default=os.path.join(os.path.dirname(__file__), "..", "docs", "sweep_pareto.png")
     )
+    ap.add_argument("--tune-default-workers", action="store_true",
+                    help="part 1: also the sweep with Tune's default actor env (a new process per worker)")
     ap.add_argument("--skip-ceiling", action="store_true", help="skip part 0 (the machine's ceiling)")
     ap.add_argument("--skip-compare", action="store_true")
     ap.add_argument("--skip-largest", action="store_true")
@@ -503,7 +563,7 @@ def main() -> None:
     if not args.skip_ceiling:
         ceiling()
     if not args.skip_compare:
-        compare(args.trials, COMPARE_TRIALS[args.trial], args.repeat)
+        compare(args.trials, COMPARE_TRIALS[args.trial], args.repeat, args.tune_default_workers)
     if not args.skip_largest:
         largest(args.budget, os.path.abspath(args.figure))
 
