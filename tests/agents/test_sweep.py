@@ -205,12 +205,15 @@ def _idle_ray_workers() -> set[int]:
     return {pid for pid in idle if mine(pid)}
 
 
-def test_tune_actors_get_the_jobs_runtime_env() -> None:
+def test_tune_actors_get_the_jobs_runtime_env(monkeypatch: pytest.MonkeyPatch) -> None:
     """Inside :func:`_prestarted_workers` Tune registers its actor without its own runtime_env."""
     pytest.importorskip("ray")
-    from ray.tune.execution.class_cache import DEFAULT_ENV_VARS, _ActorClassCache
+    from ray.tune.execution.class_cache import DEFAULT_ENV_VARS, ENV_VARS_TO_PROPAGATE, _ActorClassCache
 
     from agents.sweep.runner import _prestarted_workers
+
+    for name in ENV_VARS_TO_PROPAGATE:  # set ones (AWS keys, ...) would reach the actor's env anyway
+        monkeypatch.delenv(name, raising=False)
 
     before = dict(DEFAULT_ENV_VARS)
     assert before == {"PL_DISABLE_FORK": "1"}  # what Tune 2.61 sets; this test follows a change
