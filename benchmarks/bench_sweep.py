@@ -506,9 +506,10 @@ def compare(n_trials: int, trial: dict[str, Any], repeat: int = 1, control: bool
             print(f"-- run {rep + 1}/{repeat}; {_load()}")
             order = [_sequential, _pool] if rep % 2 == 0 else [_pool, _sequential]
             done = {f.__name__: f(n_trials, trial, os.path.join(tmp, f"r{rep}")) for f in order}
-            rays = [_ray(n_trials, trial, tmp, rep)]
-            if control:  # the sweep with Tune's default actor env, alternately before and after
-                rays.insert(rep % 2, _ray(n_trials, trial, tmp, rep, prestarted=False))
+            # with the control (Tune's default actor env), the two sweeps in turn: the control first
+            # in even repeats; the report lists them in the order they ran
+            ways = [False, True] if control and rep % 2 == 0 else [True, False] if control else [True]
+            rays = [_ray(n_trials, trial, tmp, rep, prestarted=p) for p in ways]
             runs = [done["_sequential"], done["_pool"], *rays]
             _report(runs)
     finally:
