@@ -228,7 +228,7 @@ def _prestarted_workers() -> Iterator[None]:
     "1"}}`` (for PyTorch Lightning, which no trial uses). A worker with a ``runtime_env`` other than
     the job's is a new process, so the ``num_cpus`` workers Ray prestarts at ``ray.init``, which
     have already paid Python and ``import ray``, were left idle, and every trial actor waited for a
-    new process (0.5-1 s of CPU per worker, on the sweep's critical path). Inside this context
+    new process (0.5-1.3 s of CPU per worker, on the sweep's critical path). Inside this context
     Tune's default is empty, so the actor's ``runtime_env`` is the job's and Ray hands it a
     prestarted worker. The variable itself still reaches the workers of a local Ray started by
     :func:`connect`, through the environment they inherit. Tune's default is restored on exit.
