@@ -16,16 +16,6 @@ EPS = np.finfo(float).eps
 EXACT = ProjectionConfig(exact=True)
 
 
-@pytest.fixture(scope="module", params=["test", "shipped"])
-def cert(request):
-    return table_certificate(request.param)
-
-
-@pytest.fixture(scope="module")
-def gov(cert):
-    return ReferenceGovernor(cert)
-
-
 @pytest.fixture(scope="module")
 def exact(cert):
     return ReferenceGovernor(cert, projection=EXACT)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _governor_helpers import closeness, dense_closest, state_in_set, table_certificate
+from _governor_helpers import closeness, dense_closest, state_in_set
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -12,16 +12,6 @@ from gym_nntrack.governor import ReferenceGovernor
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 EPS = np.finfo(float).eps
-
-
-@pytest.fixture(scope="module", params=["test", "shipped"])
-def cert(request):
-    return table_certificate(request.param)
-
-
-@pytest.fixture(scope="module")
-def gov(cert):
-    return ReferenceGovernor(cert)
 
 
 def state(cert, seed: int, shrink: float = 0.98) -> np.ndarray:

@@ -4,19 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _governor_helpers import state_in_set, table_certificate
+from _governor_helpers import state_in_set
 
 from gym_nntrack.governor import ReferenceGovernor
-
-
-@pytest.fixture(scope="module", params=["test", "shipped"])
-def cert(request):
-    return table_certificate(request.param)
-
-
-@pytest.fixture(scope="module")
-def gov(cert):
-    return ReferenceGovernor(cert)
 
 
 def _xPx(gov, xt):
