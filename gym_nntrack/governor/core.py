@@ -303,11 +303,7 @@ class ReferenceGovernor:
 
     def _xPx(self, xt: FloatArray) -> float:
         """``xt' P xt`` in Python floats."""
-        return self._xPx_l(xt.tolist())
-
-    def _xPx_l(self, x: list[float]) -> float:
-        """``x' P x`` of a list of Python floats."""
-        return self._quad0.fn(x)
+        return self._quad0.fn(xt.tolist())
 
     def step_floats(self, x: list[float], r0: float) -> tuple[float, float] | None:
         """``(r_hat, level)`` for one state ``x`` (a list of ``n_xt`` Python floats) and a scalar
@@ -336,7 +332,7 @@ class ReferenceGovernor:
                 return r0, lev
             if not (lev > 1.0 + 1e-9 and math.isfinite(lev)):
                 return None
-        xPx = self._xPx_l(x)
+        xPx = self._quad0.fn(x)
         if not math.isfinite(xPx):
             return None
         return step.project(np.array(x), r0, xPx)
