@@ -146,9 +146,10 @@ def certify(
         tighter; several solves). Thm 2 chords about its own steady state are sound either way
         (labelled ``"sound"``).
     objective : {"trace", "logdet", "range"}
-        ``trace`` P (+ ``q_weight`` trace Q): the paper's; ``logdet``: maximum volume (always
-        on the cvxpy problem with Clarabel, whatever ``solver``: above :data:`AUTO_LOWRANK_ABOVE`
-        LMI rows that means dense PSD cones, minutes and GBs);
+        ``trace`` P (+ ``q_weight`` trace Q): the paper's; ``logdet``: maximum volume, by
+        majorisation-minimisation (weighted-trace SDPs) on the cvxpy problem, or on the factored
+        data when the backend is ``"lowrank"`` (which ``"auto"`` picks above
+        :data:`AUTO_LOWRANK_ABOVE` LMI rows);
         ``range`` (Thm 3): favour the reference range (docs/design.md section 5).
     plant : Plant, optional
         Default :func:`gym_nntrack.pendulum`.
@@ -172,10 +173,10 @@ def certify(
         Clarabel's reason).
         ``"clarabel"``: the conic form assembled directly and solved by Clarabel
         (:mod:`gym_nntrack.certify.backends.clarabel`, no cvxpy); ``"cvxpy"``: the cvxpy problem
-        (:mod:`gym_nntrack.certify.backends.cvxpy`) solved by Clarabel; ``"lowrank"``: the barrier
+        (:mod:`gym_nntrack.certify.backends.cvxpy`) solved by Clarabel; ``"lowrank"``: the primal-dual
         method on the factored data (:mod:`gym_nntrack.certify.backends.lowrank`). The ``logdet``
-        objective (majorisation-minimisation) always runs on the cvxpy problem
-        (``solver["routed"]`` says so). Every result goes through the same independent
+        objective runs on the cvxpy problem unless the backend is ``"cvxpy"`` or ``"lowrank"``
+        (the backend's label says so). Every result goes through the same independent
         verification; only an ``optimal`` (lowrank: converged) solve that verifies is certified.
     solver_options : dict, optional
         Clarabel settings (``"clarabel"``), ``cvxpy.Problem.solve`` keywords (``"cvxpy"``) or
