@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike
 
 from gym_nntrack import limits
 from gym_nntrack.sdp._threads import blas_limited
-from gym_nntrack.sdp.primal_dual import _PDData, _raise_margin
+from gym_nntrack.sdp.primal_dual import _MAX_MARGIN_UPDATES, _PDData, _raise_margin
 from gym_nntrack.sdp.problem import FloatArray, LMIProblem, SDPResult
 
 Blocks = list[FloatArray]
@@ -442,6 +442,10 @@ def _one_iteration(
         return run.raise_penalty(it) or ""
     margin_due = margin_rule is not None and not run.ph.with_r and relgap <= _MARGIN_RULE_GAP
     if margin_due and run.raise_margin(margin_rule, k_margin):  # type: ignore[arg-type]
+        if run.info["margin_updates"] > _MAX_MARGIN_UPDATES:
+            raises = run.info["margin_updates"]
+            run.info["error"] = f"iteration {it}: the margin grew with the multipliers {raises} times"
+            return "numerical_error"
         return ""
     if relgap <= tol:
         return "optimal"
