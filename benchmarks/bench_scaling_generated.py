@@ -31,6 +31,14 @@ Run (default ~10 min on the shared 2-core machine)::
     python benchmarks/bench_scaling_generated.py --widths 64,128,256 --fixed-d 0.02,0.05  # no edge search
     python benchmarks/bench_scaling_generated.py --quick  # the issue's sizes at d = 0.03 (~2-4 min idle)
 
+``--dual-scaling``: instead of the above, the first interior-point solve of ``certify(...,
+solver="lowrank")`` (Thm 2, each ``--fixed-d``, default 0.03) on each network is captured and
+solved again by the primal-dual method and by the experimental dual-scaling method
+(:mod:`gym_nntrack.sdp.dual_scaling`), alternating; per solve: status, iterations, time, ms per
+iteration, objective relative to the primal-dual one, smallest block eigenvalue::
+
+    python benchmarks/bench_scaling_generated.py --quick --dual-scaling  # 2x64-2x256, ~1-2 min idle
+
 ``--quick``: the target sizes of issue 12 (2x64, 2x128, 4x64, 2x256) of ``lqr-pendulum``,
 ``lqr-cart`` and ``random-tanh`` (seed 0) at the fixed ``d = 0.03``, Thm 2, plus the 2x5 case
 (``benchmarks/data/net_2x5.npz`` at its ``d = 0.345``, median of 20 calls after a warm-up); no
@@ -299,6 +307,58 @@ def _networks(args: argparse.Namespace) -> list[tuple[tuple[int, ...], str, int]
     ]
 
 
+def capture_first_solve(g: Generated, d: float):  # type: ignore[no-untyped-def]
+    """The :class:`~gym_nntrack.sdp.LMIProblem` and keywords of the first primal-dual solve inside
+    ``certify(..., solver="lowrank")`` (Thm 2 at ``d``)."""
+    import gym_nntrack.sdp.barrier as barrier
+
+    class _Captured(Exception):
+        pass
+
+    got: dict = {}
+    original = barrier.solve_primal_dual
+
+    def spy(problem, **kw):  # type: ignore[no-untyped-def]
+        got.update(problem=problem, kw=kw)
+        raise _Captured
+
+    barrier.solve_primal_dual = spy
+    try:
+        with contextlib.suppress(_Captured):
+            run_certify(g, d, solver="lowrank")
+    finally:
+        barrier.solve_primal_dual = original
+    return got["problem"], got["kw"]
+
+
+def compare_dual_scaling(args: argparse.Namespace) -> None:
+    """``--dual-scaling``: the primal-dual and the dual-scaling method on the same captured problems."""
+    from gym_nntrack.sdp.dual_scaling import solve_dual_scaling
+    from gym_nntrack.sdp.primal_dual import solve_primal_dual
+
+    keep = ("tol_gap_rel", "max_iter", "multiplier_penalty", "margin_rule")
+    print(
+        "| network | d | method | status | iterations | time s | ms / iteration | objective / PD | min eig |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for widths, family, seed in _networks(args):
+        g = generate(family, widths, seed)
+        for d in args.fixed_d or [QUICK_D]:
+            pb, kw = capture_first_solve(g, d)
+            pd = solve_primal_dual(pb, **kw)
+            ds = solve_dual_scaling(pb, **{k: v for k, v in kw.items() if k in keep})
+            for name, res in (("primal-dual", pd), ("dual-scaling", ds)):
+                ratio = res.objective / pd.objective if pd.objective else float("nan")
+                mine = float(np.min(pb.min_eigenvalues(res.y))) if res.y is not None else float("nan")
+                print(
+                    f"| {family} {'x'.join(map(str, widths))} | {d:g} | {name} | {res.status} | "
+                    f"{res.iterations} | "
+                    f"{res.solve_time:.3f} | {1e3 * res.solve_time / max(res.iterations, 1):.1f} | "
+                    f"{ratio:.6f} | {mine:.1e} |",
+                    flush=True,
+                )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--families", default=",".join(FAMILIES))
@@ -318,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--thm3", action="store_true", help="also time Thm 3 at d_in")
     ap.add_argument("--old-sectors", action="store_true", help="measure the edge with the earlier beta rule")
     ap.add_argument("--quick", action="store_true", help="issue 12's target sizes at d = 0.03, and 2x5")
+    ap.add_argument("--dual-scaling", action="store_true", help="primal-dual vs dual-scaling")
     args = ap.parse_args(argv)
     if args.quick:
         args.fixed_d = [QUICK_D]
@@ -328,6 +389,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"load average at start: {load0[0]:.2f} (1 min), {load0[1]:.2f} (5 min)", flush=True)
     print(f"gym_nntrack from {Path(sys.modules['gym_nntrack'].__file__).parent}", flush=True)
     t0 = time.perf_counter()
+    if args.dual_scaling:
+        compare_dual_scaling(args)
+        load = os.getloadavg()[0]
+        print(f"total {time.perf_counter() - t0:.0f} s; load average at the end: {load:.2f} (1 min)")
+        return 0
     if args.quick:
         status, med, low = time_2x5()
         print(
