@@ -34,7 +34,7 @@ Run (default ~10 min on the shared 2-core machine)::
 ``--dual-scaling``: instead of the above, the first interior-point solve of ``certify(...,
 solver="lowrank")`` (Thm 2, each ``--fixed-d``, default 0.03) on each network is captured and
 solved again by the primal-dual method and by the experimental dual-scaling method
-(:mod:`gym_nntrack.sdp.dual_scaling`), alternating; per solve: status, iterations, time, ms per
+(``benchmarks/experiments/dual_scaling.py``), alternating; per solve: status, iterations, time, ms per
 iteration, objective relative to the primal-dual one, smallest block eigenvalue::
 
     python benchmarks/bench_scaling_generated.py --quick --dual-scaling  # 2x64-2x256, ~1-2 min idle
@@ -333,7 +333,8 @@ def capture_first_solve(g: Generated, d: float):  # type: ignore[no-untyped-def]
 
 def compare_dual_scaling(args: argparse.Namespace) -> None:
     """``--dual-scaling``: the primal-dual and the dual-scaling method on the same captured problems."""
-    from gym_nntrack.sdp.dual_scaling import solve_dual_scaling
+    from experiments.dual_scaling import solve_dual_scaling
+
     from gym_nntrack.sdp.primal_dual import solve_primal_dual
 
     keep = ("tol_gap_rel", "max_iter", "multiplier_penalty", "margin_rule")

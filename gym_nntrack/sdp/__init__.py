@@ -54,9 +54,7 @@ certificates of infeasibility: the primal-dual method's ray (the claiming solve'
 caller passes it, else a feasibility solve's), projected, then, only if that
 point fails the caller's check, polished to the largest-margin dual point near it by one
 Clarabel solve, ``farkas.polish_dual``),
-``_threads`` (BLAS limits), ``dual_scaling`` (the dual-scaling method of DSDP, experimental: measured
-slower than the primal-dual method on the paper's LMIs, not used by certify; docs/design.md section 6):
-none imports the certification modules. The paper-specific
+``_threads`` (BLAS limits): none imports the certification modules. The paper-specific
 part, the LMIs of Thm 1/2/3 in this factored form and :class:`StructureSDP`, is certify's
 (``gym_nntrack.certify.backends.factored_lmi`` and ``.structure``).
 """

@@ -1,7 +1,8 @@
-"""The dual-scaling interior-point method (Benson, Ye and Zhang 2000; the method of DSDP) on the
-factored data: experimental, **not used by certify** (measured slower than
-:func:`~gym_nntrack.sdp.primal_dual.solve_primal_dual` on the paper's LMIs, docs/design.md
-section 6 and benchmarks/results_scaling.md, session 8).
+"""Experiment (issue 12, session 8): the dual-scaling interior-point method (Benson, Ye and Zhang
+2000; the method of DSDP) on the factored data of :mod:`gym_nntrack.sdp`. Not part of the package
+and not used by certify: measured slower than :func:`~gym_nntrack.sdp.primal_dual.solve_primal_dual`
+on the paper's LMIs (docs/design.md section 6, benchmarks/results_scaling.md session 8; run by
+``bench_scaling_generated.py --dual-scaling``). In the package with its tests at commit ab9d8d7.
 
 The problem ``min c'y`` s.t. ``S(y) = F(y) >= 0`` is solved from ``S`` alone: no primal iterate,
 no eigendecomposition of a primal matrix. Each iteration factors ``S`` (one Cholesky per block),
@@ -47,7 +48,7 @@ Blocks = list[FloatArray]
 #: the line search stops short of the cone boundary by this fraction
 _STEP = 0.95
 #: the step along ``dy`` is at most this multiple of the Newton step (measured on the seeded
-#: generated instances of tests/test_sdp_dual_scaling.py: exact line searches up to 2x the Newton
+#: generated instances of tests/test_sdp.py (commit ab9d8d7): exact line searches up to 2x the Newton
 #: step zig-zag and 2 of 8 runs stall; capped at 1, all 8 converge)
 _MAX_ALPHA = 1.0
 #: the barrier parameter shrinks by this factor while no bound is known and the iterate is centred
