@@ -22,6 +22,8 @@ FloatArray = NDArray[np.float64]
 _EPS = float(np.finfo(np.float64).eps)
 #: the first probes around a model root, in units of u = 2 eps s
 _NEAR = np.arange(-4.0, 5.0)
+#: the exponents of the Hermite polynomial's slope, ``k c_k t^(k-1)``
+_DEGREES = np.arange(1.0, 7.0)
 
 
 def _piece_test(
@@ -234,35 +236,45 @@ def _newton(
     target: float,
     good: NDArray[np.bool_],
 ) -> FloatArray:
-    """Root of the Hermite polynomial ``p(t) = target`` per bracket (vectorised, safeguarded)."""
+    """Root of the Hermite polynomial ``p(t) = target`` per bracket (vectorised, safeguarded).
+
+    The bracket ends ``(ta, tb)`` and their values ``(fa, fb)`` are kept as rows of ``(2, nb)``
+    arrays and updated together (masked copies); every element sees the same floating-point
+    operations, in the same order, as in the two-array form (``tests/test_governor_batch.py``).
+    """
     P = ft.table.P
-    d = xt - ft.Sf[i]
-    pa = np.einsum("bkn,bn->bk", ft.Pa[i], d)
-    c = ft.coef[i].copy()
+    d = xt - np.take(ft.Sf, i, axis=0)
+    pa = np.einsum("bkn,bn->bk", np.take(ft.Pa, i, axis=0), d)
+    c = np.take(ft.coef, i, axis=0)
     c[:, 0] += ((d @ P) * d).sum(1) - target
     c[:, 1:4] -= 2.0 * pa
+    nb = c.shape[0]
 
     # the value and the slope in one Horner pass over (2, nb): p and p' (its degree-5 coefficients
     # padded with a zero) evaluated together
-    H = np.empty((7, 2, c.shape[0]))
+    H = np.empty((7, 2, nb))
     H[:, 0] = c[:, ::-1].T  # c6 .. c0
     H[0, 1] = 0.0
-    H[1:, 1] = (c[:, 1:] * np.arange(1.0, 7.0)).T[::-1]  # 6 c6 .. c1
+    H[1:, 1] = (c[:, 1:] * _DEGREES).T[::-1]  # 6 c6 .. c1
+    Hv = H[:, 0]
 
-    def p(t: FloatArray) -> FloatArray:
-        v = H[0] * t
-        v += H[1]
+    def p(t: FloatArray, G: FloatArray = H) -> FloatArray:
+        v = G[0] * t
+        v += G[1]
         for k in range(2, 7):
             v *= t
-            v += H[k]
-        return v  # v[0] = p(t), v[1] = p'(t)
+            v += G[k]
+        return v  # with H: v[0] = p(t), v[1] = p'(t); with Hv and t (2, nb): p at both rows of t
 
-    h = ft.phi[i + 1] - ft.phi[i]
+    h = np.take(ft.phi, i + 1) - np.take(ft.phi, i)
     tol = 0.25 * _EPS * ft.table.scale / h  # a quarter ulp of rho on the reference's scale
-    ta = np.where(adm_left, 0.0, 1.0)
-    tb = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
-    fa, fb = p(ta)[0], p(tb)[0]
-    ok = good & (fa <= 0.0) & (fb > 0.0)
+    T = np.empty((2, nb))  # the bracket (ta, tb)
+    T[0] = np.where(adm_left, 0.0, 1.0)
+    T[1] = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
+    FB = p(T, Hv)  # (fa, fb)
+    ok = good & (FB[0] <= 0.0) & (FB[1] > 0.0)
+    ta, tb, fa, fb = T[0], T[1], FB[0], FB[1]  # views: they follow T and FB
+    M = np.empty((2, nb), bool)  # (adm, ~adm)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(ok, ta + (tb - ta) * fa / (fa - fb), 0.5)
         done = ~ok
@@ -273,9 +285,11 @@ def _newton(
         for _ in range(12):
             v, dv = p(t)
             done |= v == 0.0  # the root itself (in floating point)
-            adm = v <= 0.0
-            fa, fb = np.where(adm, v, 0.5 * fa), np.where(adm, 0.5 * fb, v)
-            ta, tb = np.where(adm, t, ta), np.where(adm, tb, t)
+            np.less_equal(v, 0.0, out=M[0])  # the admissible end moves to t
+            np.logical_not(M[0], out=M[1])
+            FB *= 0.5  # fa = v if adm else fa / 2; fb = fb / 2 if adm else v (Illinois)
+            np.copyto(FB, v, where=M)
+            np.copyto(T, t, where=M)  # ta = t if adm; tb = t if not
             lo_t, hi_t = np.minimum(ta, tb), np.maximum(ta, tb)
             tn = t - v / dv
             sec = ta + (tb - ta) * fa / (fa - fb)

@@ -164,13 +164,16 @@ class RowsLane:
         crossing cell and the level's slope across it (the fine points' levels, for the bound)."""
         phi, K = self.phi, self.K
         nb = r.size
+        sgn = direction[:, None]
         # window positions in the order seen from r: +1 brackets (r to the right) walk left
-        pos = np.where(direction[:, None] > 0, start[:, None] - self._window, start[:, None] + self._window)
+        pos = start[:, None] - sgn * self._window
         valid = (pos >= 0) & (pos < K)
         pos = np.minimum(np.maximum(pos, 0), K - 1)
-        at = phi[pos]
-        side = valid & np.where(direction[:, None] > 0, at < r[:, None], at > r[:, None])
-        Lw = self.C[pos] - np.einsum("pkn,pn->pk", self.G2[pos], xt)
+        at = np.take(phi, pos)
+        # r's side of each point: at < r for +1, -at < -r (at > r) for -1 (the negations are exact)
+        side = valid & (at * sgn < (r * direction)[:, None])
+        # row gathers by np.take (the same values as fancy indexing, several times faster)
+        Lw = np.take(self.C, pos) - np.einsum("pkn,pn->pk", np.take(self.G2, pos, axis=0), xt)
         adm = side & (Lw <= (self.target - xPx)[:, None])
         k = np.argmax(adm, axis=1)
         rows = np.arange(nb)
@@ -179,17 +182,21 @@ class RowsLane:
         # the predecessor towards r: an inadmissible fine point, or r itself (then r bounds the cell)
         kp = np.maximum(k - 1, 0)
         at_r = (k == 0) | ~side[rows, kp]
-        i = np.where(direction > 0, a_f, a_f - 1)
+        i = a_f - (direction < 0)  # the crossing fine cell: a_f (+1) or a_f - 1 (-1)
         ok &= (i >= 0) & (i < K - 1)
         i = np.minimum(np.maximum(i, 0), K - 2)
-        h = phi[i + 1] - phi[i]
-        inside = (phi[i] < r) & (r < phi[i + 1])
+        p0, p1 = np.take(phi, i), np.take(phi, i + 1)
+        h = p1 - p0
+        inside = (p0 < r) & (r < p1)
         ok &= ~at_r | inside  # r bounds the crossing only from inside that cell
-        t_r = np.where(at_r, (r - phi[i]) / h, np.nan)
+        t_r = np.where(at_r, (r - p0) / h, np.nan)
         t = _newton(self.fine, xt, i, direction > 0, t_r, self.target, ok)
         ok &= np.isfinite(t)
-        d_lev = (self.C[i + 1] - self.C[i]) - np.einsum("pn,pn->p", self.G2[i + 1] - self.G2[i], xt)
-        return phi[i] + np.where(ok, t, 0.0) * h, ok, i, d_lev / h
+        G2 = self.G2
+        d_lev = (np.take(self.C, i + 1) - np.take(self.C, i)) - np.einsum(
+            "pn,pn->p", np.take(G2, i + 1, axis=0) - np.take(G2, i, axis=0), xt
+        )
+        return p0 + np.where(ok, t, 0.0) * h, ok, i, d_lev / h
 
     def _decide_rows(
         self,
