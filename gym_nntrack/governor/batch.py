@@ -51,28 +51,48 @@ def _cleared(
 ) -> NDArray[np.bool_]:
     """Per row: are the coarse cells ``lo..hi-1`` cleared? (first test, piece test, then both
     tests on the cell's fine cells, as :meth:`FineTable._clearer`)"""
-    tab = ft.table
     t = np.arange(simple.shape[1])
     need = (t >= lo[:, None]) & (t < hi[:, None]) & ~simple
     rows, cells = np.nonzero(need)
     ok = np.ones(e.shape[0], bool)
-    if rows.size == 0:
-        return ok
-    good = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e[rows, cells], e[rows, cells + 1], cells)
-    rows, cells = rows[~good], cells[~good]
-    if rows.size == 0:
-        return ok
+    if rows.size:
+        ok[rows[~_cells_cleared(ft, xt, xPx, e, rows, cells)]] = False
+    return ok
+
+
+def _cells_cleared(
+    ft: Any,
+    xt: FloatArray,
+    xPx: FloatArray,
+    e: FloatArray,
+    rows: NDArray[np.int64],
+    cells: NDArray[np.int64],
+) -> NDArray[np.bool_]:
+    """Per pair (row, coarse cell) that the first test leaves: is the cell cleared for that row's
+    state? The piece test on the coarse cell, then the first and the piece test on each of its
+    fine cells (:meth:`FineTable._clearer`); ``e`` holds the rows' ``||xt - xt*||_P`` at the
+    coarse points (``e[rows, cells]`` and ``e[rows, cells + 1]`` are the cell's ends)."""
+    tab = ft.table
+    clear = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e[rows, cells], e[rows, cells + 1], cells)
+    rest = np.flatnonzero(~clear)
+    if rest.size == 0:
+        return clear
+    rr = rows[rest]
     F = ft.F
-    idx = cells[:, None] * F + np.arange(F + 1)  # fine points of each remaining coarse cell
-    Lf = ft.Cf[idx] - np.einsum("pkn,pn->pk", ft.G2f[idx], xt[rows]) + xPx[rows][:, None]
-    ef = np.sqrt(np.maximum(Lf - ft.qf[idx], 0.0))
+    idx = cells[rest, None] * F + np.arange(F + 1)  # fine points of each remaining coarse cell
+    Lf = np.take(ft.Cf, idx) - np.einsum("pkn,pn->pk", np.take(ft.G2f, idx, axis=0), xt[rr])
+    Lf += xPx[rr][:, None]
+    ef = np.sqrt(np.maximum(Lf - np.take(ft.qf, idx), 0.0))
     fc = idx[:, :-1]  # fine cells
-    bad = (ef[:, :-1] + ef[:, 1:] - ft.lipw_f[fc]) <= ft.thr2_f[fc]
+    bad = (ef[:, :-1] + ef[:, 1:] - np.take(ft.lipw_f, fc)) <= np.take(ft.thr2_f, fc)
     p, k = np.nonzero(bad)
     if p.size:
         fine_ok = _piece_test(ft.phi, ft.lip_f, tab.q, tab.rn, ef[p, k], ef[p, k + 1], fc[p, k])
-        ok[rows[p[~fine_ok]]] = False
-    return ok
+        clear[rest] = True
+        clear[rest[p[~fine_ok]]] = False
+    else:
+        clear[rest] = True
+    return clear
 
 
 def _cleared_rows(
@@ -342,6 +362,11 @@ def _keep_closest(
     """Settled brackets ``(row rr, answer aa, level ff)``: per row the closest to ``r`` is kept
     when it is closer than what the row already has."""
     dd = np.abs(aa - r[rr])
+    if rr.size < 2 or np.all(rr[1:] > rr[:-1]):  # one bracket per row, in row order: as sorted
+        better = ~found[rr] | (dd < np.abs(out[rr] - r[rr]))
+        rr, aa, ff = rr[better], aa[better], ff[better]
+        out[rr], level[rr], found[rr] = aa, ff, True
+        return
     order = np.lexsort((dd, rr))
     rr, aa, ff, dd = rr[order], aa[order], ff[order], dd[order]
     first = np.ones(rr.size, bool)

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gym_nntrack.governor.batch import _NEAR, _cleared, _keep_closest, _newton, _select
+from gym_nntrack.governor.batch import _NEAR, _cells_cleared, _keep_closest, _newton, _select
 from gym_nntrack.governor.hermite import _OFFSETS
 
 __all__ = ["RowsLane"]
@@ -28,27 +28,27 @@ def _cleared_sides(
     xPx: FloatArray,
     e: FloatArray,
     simple: NDArray[np.bool_],
-    bad: NDArray[np.int64],
     left: Side,
     right: Side,
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """:func:`~gym_nntrack.governor.batch._cleared_rows` of both sides' cells ``(lo, hi, use)`` in
-    one call of :func:`~gym_nntrack.governor.batch._cleared` (which treats each row on its own):
-    per row, are the coarse cells ``lo..hi-1`` of the left / right bracket cleared?"""
-    m, K = bad.shape
-    rows = np.arange(m)
-    need = []
-    for lo, hi, use in (left, right):
-        a = np.minimum(np.maximum(lo, 0), K - 1)
-        b = np.maximum(np.minimum(np.maximum(hi, 0), K - 1), a)
-        need.append(np.flatnonzero(use & (bad[rows, b] > bad[rows, a])))
+    """Per row, are the coarse cells ``lo..hi-1`` of the left / right bracket ``(lo, hi, use)``
+    cleared? The cells the first test leaves (``~simple``) are listed once, those inside a used
+    span go through :func:`~gym_nntrack.governor.batch._cells_cleared` (the other tests of
+    :func:`~gym_nntrack.governor.batch._cleared`), and a side fails if one of its cells does."""
+    m = e.shape[0]
     ok_l, ok_r = np.ones(m, bool), np.ones(m, bool)
-    both = np.concatenate(need)
-    if both.size:
-        lo = np.concatenate([left[0][need[0]], right[0][need[1]]])
-        hi = np.concatenate([left[1][need[0]], right[1][need[1]]])
-        res = _cleared(ft, xt[both], xPx[both], e[both], simple[both], lo, hi)
-        ok_l[need[0]], ok_r[need[1]] = res[: need[0].size], res[need[0].size :]
+    rows, cells = np.nonzero(~simple)
+    if rows.size == 0:
+        return ok_l, ok_r
+    (lo_l, hi_l, use_l), (lo_r, hi_r, use_r) = left, right
+    in_l = use_l[rows] & (cells >= lo_l[rows]) & (cells < hi_l[rows])
+    in_r = use_r[rows] & (cells >= lo_r[rows]) & (cells < hi_r[rows])
+    sel = np.flatnonzero(in_l | in_r)
+    if sel.size:
+        rows, in_l, in_r = rows[sel], in_l[sel], in_r[sel]
+        failed = ~_cells_cleared(ft, xt, xPx, e, rows, cells[sel])
+        ok_l[rows[failed & in_l]] = False
+        ok_r[rows[failed & in_r]] = False
     return ok_l, ok_r
 
 
@@ -79,6 +79,7 @@ class RowsLane:
     delta_max: float
     bound_rows: int
     _window: NDArray[np.int64]
+    _ranks: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.integer]]
 
     def project_rows(self, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
         """The lane for rows ``xt`` (m, n), requests ``r`` (m,) out of reach: ``(r_hat, found, level)``.
@@ -100,14 +101,13 @@ class RowsLane:
         feas = L <= self.target
         rc = np.minimum(np.maximum(r, self.lo), self.hi)
         nl = np.searchsorted(g, rc, side="left")  # coarse points < rc
-        cr = np.searchsorted(g, rc, side="right") - 1  # the last coarse point <= rc
-        idx = np.arange(K)
-        # the last admissible coarse point < rc (index < nl) and the first > rc (index > cr)
-        left = feas & (idx < nl[:, None])
-        il = np.where(left.any(1), K - 1 - np.argmax(left[:, ::-1], axis=1), -1)
-        right = feas & (idx > cr[:, None])
-        ir = np.where(right.any(1), np.argmax(right, axis=1), K)
         at = np.minimum(nl, K - 1)
+        cr = nl - 1 + (g[at] == rc)  # the last coarse point <= rc (g is strictly increasing)
+        # the last admissible coarse point < rc (index < nl) and the first > rc (index > cr), as
+        # the largest of (k + 1) and of (K - k) over the admissible k on each side (0: none)
+        cidx, up, down = self._coarse_ranks()
+        il = (feas * up * (cidx < nl[:, None])).max(1).astype(np.int64) - 1
+        ir = K - (feas * down * (cidx > cr[:, None])).max(1).astype(np.int64)
         fail = (il < 0) & (ir >= K)  # no admissible coarse point
         fail |= (g[at] == rc) & feas[rows, at]  # the range's end itself: the batched path
         d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
@@ -123,19 +123,16 @@ class RowsLane:
         s = e[:, :-1] + e[:, 1:]
         s -= self.lipwc
         simple = s > self.thr2c
-        bad = np.zeros((m, K), np.int64)  # bad[:, k]: cells < k the first test leaves
-        np.cumsum(~simple, axis=1, out=bad[:, 1:])
         fine = self.fine
         ok_l, ok_r = _cleared_sides(
-            fine, xt, xPx, e, simple, bad, (il + 2, nl, use_l), (np.maximum(cr, 0), ir - 2, use_r)
+            fine, xt, xPx, e, simple, (il + 2, nl, use_l), (np.maximum(cr, 0), ir - 2, use_r)
         )
         fail |= (use_l & ~ok_l) | (use_r & ~ok_r)
         use_l &= ~fail
         use_r &= ~fail
         br = np.concatenate([np.flatnonzero(use_l), np.flatnonzero(use_r)])
-        direction = np.concatenate(
-            [np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)]
-        )
+        direction = np.ones(br.size, np.int64)
+        direction[int(np.count_nonzero(use_l)) :] = -1
         # the fine window: the bracket's coarse cell and the one next to it, from r's side
         start = np.concatenate([(il[use_l] + 2) * F, (ir[use_r] - 2) * F])
         out, level, found = np.full(m, np.nan), np.full(m, np.nan), np.zeros(m, bool)
@@ -150,6 +147,15 @@ class RowsLane:
         self._check_rows(xt, r, br, rho_m, direction, out, level, found, fail)
         found &= ~fail
         return out, found, level
+
+    def _coarse_ranks(self) -> tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.integer]]:
+        """The coarse indices ``k``, ``k + 1`` and ``K - k`` (int16 when they fit: the products
+        with the admissibility mask are the scan's widest arrays), built on first use."""
+        got: Any = getattr(self, "_ranks", None)
+        if got is None:
+            k = np.arange(self.Kc, dtype=np.int16 if self.Kc < 2**15 - 1 else np.int64)
+            got = self._ranks = (k, k + 1, self.Kc - k)
+        return got
 
     def _window_roots(
         self,
