@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gym_nntrack.governor.hermite import _OFFSETS, _PIECES
+
 __all__ = ["project_batch"]
 
 FloatArray = NDArray[np.float64]
@@ -30,8 +32,6 @@ def _piece_test(
     grid: FloatArray, lip: FloatArray, q: float, rn: float, e_a: FloatArray, e_b: FloatArray, cells: Any
 ) -> NDArray[np.bool_]:
     """The piece test of :meth:`FineTable._clearer` for cells of ``grid`` (ends' ``e`` given)."""
-    from gym_nntrack.governor.hermite import _PIECES
-
     a, b = grid[cells][:, None], grid[cells + 1][:, None]
     c0, c1 = a + (b - a) * _PIECES[:-1], a + (b - a) * _PIECES[1:]
     Lc = lip[cells][:, None]
@@ -168,8 +168,6 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     fail[dropped] = True  # a bracket without a root: its side is undecided, so is the row
     # one level-function call: the exact end points and every bracket's first probes (the model
     # root -+ 4 u); the brackets these do not settle get the wide probe set in a second call
-    from gym_nntrack.governor.hermite import _OFFSETS
-
     u = 2.0 * _EPS * tab.scale
     pr = np.clip(rho_m[:, None] + b_dir[:, None] * u * _NEAR, tab.lo, tab.hi)
     n_ex = ex_rows.size
