@@ -52,6 +52,21 @@ def _cleared_sides(
     return ok_l, ok_r
 
 
+def _nearest_admissible(
+    feas: NDArray[np.bool_],
+    nl: NDArray[np.int64],
+    cr: NDArray[np.int64],
+    ranks: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.integer]],
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Per row of ``feas`` (m, K): the last admissible index ``< nl`` (-1 if none) and the first
+    ``> cr`` (K if none), as the largest of ``k + 1`` and of ``K - k`` over the admissible ``k`` on
+    each side (0: none); ``ranks`` = ``(k, k + 1, K - k)`` (:meth:`RowsLane._coarse_ranks`)."""
+    k, up, down = ranks
+    il = (feas * up * (k < nl[:, None])).max(1).astype(np.int64) - 1
+    ir = feas.shape[1] - (feas * down * (k > cr[:, None])).max(1).astype(np.int64)
+    return il, ir
+
+
 class RowsLane:
     """:meth:`project_rows`: the lane for many states (attributes set by ``StepProjector``)."""
 
@@ -103,11 +118,7 @@ class RowsLane:
         nl = np.searchsorted(g, rc, side="left")  # coarse points < rc
         at = np.minimum(nl, K - 1)
         cr = nl - 1 + (g[at] == rc)  # the last coarse point <= rc (g is strictly increasing)
-        # the last admissible coarse point < rc (index < nl) and the first > rc (index > cr), as
-        # the largest of (k + 1) and of (K - k) over the admissible k on each side (0: none)
-        cidx, up, down = self._coarse_ranks()
-        il = (feas * up * (cidx < nl[:, None])).max(1).astype(np.int64) - 1
-        ir = K - (feas * down * (cidx > cr[:, None])).max(1).astype(np.int64)
+        il, ir = _nearest_admissible(feas, nl, cr, self._coarse_ranks())
         fail = (il < 0) & (ir >= K)  # no admissible coarse point
         fail |= (g[at] == rc) & feas[rows, at]  # the range's end itself: the batched path
         d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
