@@ -1,9 +1,9 @@
 """The batched lane's pieces (gym_nntrack.governor.rows): each equals the form it replaced.
 
-The rewritten bracket search, the pairwise clearing and the stacked Newton bracket of
-``_newton`` (``test_governor_batch``) must decide exactly what the earlier forms decided (a
-reversed ``argmax`` scan, a cumulative count of the cells the first test leaves, two ``searchsorted``
-calls); the earlier forms are written out here as the oracles. A cleared span holds no admissible
+The rewritten bracket search, the clearing of the spans' (row, cell) pairs and the stacked Newton
+bracket of ``_newton`` (``test_governor_batch``) must decide exactly what the earlier forms decided
+(a reversed ``argmax`` scan, the first test on the whole table with a cumulative count of the cells
+it leaves, two ``searchsorted`` calls); the earlier forms are written out here as the oracles. A cleared span holds no admissible
 reference by the certificate's own level on a dense grid.
 """
 
@@ -77,7 +77,7 @@ def _rows(cert, gov, seed: int, m: int = 40):
     L = sp.Cc - np.dot(xt, sp.G2cT) + xPx[:, None]
     e = np.sqrt(np.maximum(L - sp.qc, 0.0))
     simple = (e[:, :-1] + e[:, 1:] - sp.lipwc) > sp.thr2c
-    return rng, xt, xPx, e, simple
+    return rng, xt, xPx, L, e, simple
 
 
 def _sides_oracle(ft, xt, xPx, e, simple, left, right):
@@ -111,9 +111,9 @@ def _spans(rng, m: int, K: int):
 @given(seed=st.integers(0, 2**32 - 1))
 def test_cleared_sides_equal_the_cumulative_count_form(cert, gov, seed):
     """Random spans (empty, reversed, past both ends, overlapping) on states in and out of the set."""
-    rng, xt, xPx, e, simple = _rows(cert, gov, seed)
+    rng, xt, xPx, L, e, simple = _rows(cert, gov, seed)
     left, right = _spans(rng, xt.shape[0], gov.step.Kc)
-    got = _cleared_sides(gov.table.fine, xt, xPx, e, simple, left, right)
+    got = _cleared_sides(gov.step, xt, xPx, L, left, right)
     want = _sides_oracle(gov.table.fine, xt, xPx, e, simple, left, right)
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
@@ -123,10 +123,10 @@ def test_cleared_sides_equal_the_cumulative_count_form(cert, gov, seed):
 def test_a_cleared_span_holds_no_admissible_reference(cert, gov, seed):
     """Where a side is cleared, the certificate's own level exceeds the accepted level at 65 points
     of every coarse cell of the span (ends included)."""
-    rng, xt, xPx, e, simple = _rows(cert, gov, seed, m=12)
+    rng, xt, xPx, L, _, _ = _rows(cert, gov, seed, m=12)
     sp = gov.step
     left, right = _spans(rng, xt.shape[0], sp.Kc)
-    oks = _cleared_sides(gov.table.fine, xt, xPx, e, simple, left, right)
+    oks = _cleared_sides(sp, xt, xPx, L, left, right)
     t = np.linspace(0.0, 1.0, 65)
     for (lo, hi, use), ok in zip((left, right), oks, strict=True):
         for i in np.flatnonzero(use & ok):

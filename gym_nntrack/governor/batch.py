@@ -56,7 +56,7 @@ def _cleared(
     rows, cells = np.nonzero(need)
     ok = np.ones(e.shape[0], bool)
     if rows.size:
-        ok[rows[~_cells_cleared(ft, xt, xPx, e, rows, cells)]] = False
+        ok[rows[~_cells_cleared(ft, xt, xPx, rows, cells, e[rows, cells], e[rows, cells + 1])]] = False
     return ok
 
 
@@ -64,16 +64,17 @@ def _cells_cleared(
     ft: Any,
     xt: FloatArray,
     xPx: FloatArray,
-    e: FloatArray,
     rows: NDArray[np.int64],
     cells: NDArray[np.int64],
+    e_a: FloatArray,
+    e_b: FloatArray,
 ) -> NDArray[np.bool_]:
     """Per pair (row, coarse cell) that the first test leaves: is the cell cleared for that row's
     state? The piece test on the coarse cell, then the first and the piece test on each of its
-    fine cells (:meth:`FineTable._clearer`); ``e`` holds the rows' ``||xt - xt*||_P`` at the
-    coarse points (``e[rows, cells]`` and ``e[rows, cells + 1]`` are the cell's ends)."""
+    fine cells (:meth:`FineTable._clearer`); ``e_a``, ``e_b``: ``||xt - xt*||_P`` of the row's
+    state at the cell's ends (as the lane computes them from the tabulated level)."""
     tab = ft.table
-    clear = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e[rows, cells], e[rows, cells + 1], cells)
+    clear = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e_a, e_b, cells)
     rest = np.flatnonzero(~clear)
     if rest.size == 0:
         return clear

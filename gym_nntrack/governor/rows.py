@@ -23,33 +23,44 @@ Side = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]
 
 
 def _cleared_sides(
-    ft: Any,
+    lane: Any,
     xt: FloatArray,
     xPx: FloatArray,
-    e: FloatArray,
-    simple: NDArray[np.bool_],
+    L: FloatArray,
     left: Side,
     right: Side,
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     """Per row, are the coarse cells ``lo..hi-1`` of the left / right bracket ``(lo, hi, use)``
-    cleared? The cells the first test leaves (``~simple``) are listed once, those inside a used
-    span go through :func:`~gym_nntrack.governor.batch._cells_cleared` (the other tests of
-    :func:`~gym_nntrack.governor.batch._cleared`), and a side fails if one of its cells does."""
-    m = e.shape[0]
-    ok_l, ok_r = np.ones(m, bool), np.ones(m, bool)
-    rows, cells = np.nonzero(~simple)
-    if rows.size == 0:
-        return ok_l, ok_r
-    (lo_l, hi_l, use_l), (lo_r, hi_r, use_r) = left, right
-    in_l = use_l[rows] & (cells >= lo_l[rows]) & (cells < hi_l[rows])
-    in_r = use_r[rows] & (cells >= lo_r[rows]) & (cells < hi_r[rows])
-    sel = np.flatnonzero(in_l | in_r)
-    if sel.size:
-        rows, in_l, in_r = rows[sel], in_l[sel], in_r[sel]
-        failed = ~_cells_cleared(ft, xt, xPx, e, rows, cells[sel])
-        ok_l[rows[failed & in_l]] = False
-        ok_r[rows[failed & in_r]] = False
-    return ok_l, ok_r
+    cleared? ``L`` (m, K): the rows' levels at the coarse points.
+
+    The cells of the used spans are listed as (row, cell) pairs; per pair the first test of
+    :func:`~gym_nntrack.governor.batch._cleared` (``e_a + e_b - L_c w > thr2_c`` with
+    ``e = sqrt(max(L - q, 0))`` at the cell's ends, the same operations per element as on the whole
+    table), and the pairs it leaves go through :func:`~gym_nntrack.governor.batch._cells_cleared`;
+    a side fails if one of its cells does. Only the spans' cells are computed, not the table's.
+    """
+    m = L.shape[0]
+    K = L.shape[1]
+    lo = np.maximum(np.concatenate([left[0], right[0]]), 0)
+    hi = np.minimum(np.concatenate([left[1], right[1]]), K - 1)
+    n = np.where(np.concatenate([left[2], right[2]]), np.maximum(hi - lo, 0), 0)
+    ok = np.ones(2 * m, bool)  # left sides, then right sides
+    total = int(n.sum())
+    if total:
+        side = np.repeat(np.arange(2 * m), n)  # the pair's (side, row): side // m, side % m
+        first = np.cumsum(n) - n
+        cells = np.arange(total) - np.repeat(first - lo, n)
+        rows = side - m * (side >= m)
+        qc = lane.qc
+        e_a = np.sqrt(np.maximum(L[rows, cells] - qc[cells], 0.0))
+        e_b = np.sqrt(np.maximum(L[rows, cells + 1] - qc[cells + 1], 0.0))
+        s = e_a + e_b
+        s -= lane.lipwc[cells]
+        p = np.flatnonzero(~(s > lane.thr2c[cells]))  # the pairs the first test leaves
+        if p.size:
+            clear = _cells_cleared(lane.fine, xt, xPx, rows[p], cells[p], e_a[p], e_b[p])
+            ok[side[p[~clear]]] = False
+    return ok[:m], ok[m:]
 
 
 def _nearest_admissible(
@@ -128,16 +139,7 @@ class RowsLane:
         use_l = ~fail & (il >= 0) & (r - b_l < d_r)
         use_r = ~fail & (ir < K) & (b_r - r < d_l)
         # the coarse cells between: il+2 .. nl-1 (left bracket), cr .. ir-3 (right bracket)
-        e = L - self.qc
-        np.maximum(e, 0.0, out=e)
-        np.sqrt(e, out=e)
-        s = e[:, :-1] + e[:, 1:]
-        s -= self.lipwc
-        simple = s > self.thr2c
-        fine = self.fine
-        ok_l, ok_r = _cleared_sides(
-            fine, xt, xPx, e, simple, (il + 2, nl, use_l), (np.maximum(cr, 0), ir - 2, use_r)
-        )
+        ok_l, ok_r = _cleared_sides(self, xt, xPx, L, (il + 2, nl, use_l), (np.maximum(cr, 0), ir - 2, use_r))
         fail |= (use_l & ~ok_l) | (use_r & ~ok_r)
         use_l &= ~fail
         use_r &= ~fail
