@@ -73,8 +73,12 @@ def _nearest_admissible(
     ``> cr`` (K if none), as the largest of ``k + 1`` and of ``K - k`` over the admissible ``k`` on
     each side (0: none); ``ranks`` = ``(k, k + 1, K - k)`` (:meth:`RowsLane._coarse_ranks`)."""
     k, up, down = ranks
-    il = (feas * up * (k < nl[:, None])).max(1).astype(np.int64) - 1
-    ir = feas.shape[1] - (feas * down * (k > cr[:, None])).max(1).astype(np.int64)
+    left = k < nl.astype(k.dtype)[:, None]  # (the indices fit k's type: nl, cr in -1 .. K)
+    left &= feas
+    right = k > cr.astype(k.dtype)[:, None]
+    right &= feas
+    il = (left * up).max(1).astype(np.int64) - 1
+    ir = feas.shape[1] - (right * down).max(1).astype(np.int64)
     return il, ir
 
 
