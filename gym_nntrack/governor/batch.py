@@ -361,7 +361,7 @@ def _keep_closest(
     """Settled brackets ``(row rr, answer aa, level ff)``: per row the closest to ``r`` is kept
     when it is closer than what the row already has."""
     dd = np.abs(aa - r[rr])
-    if rr.size < 2 or np.all(rr[1:] > rr[:-1]):  # one bracket per row, in row order: as sorted
+    if rr.size < 2 or np.bincount(rr).max() <= 1:  # one bracket per row: no choice to make
         better = ~found[rr] | (dd < np.abs(out[rr] - r[rr]))
         rr, aa, ff = rr[better], aa[better], ff[better]
         out[rr], level[rr], found[rr] = aa, ff, True

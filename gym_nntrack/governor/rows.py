@@ -239,8 +239,9 @@ class RowsLane:
         bound = self.bound
         assert bound is not None
         s = np.abs(slope)
-        with np.errstate(divide="ignore"):
-            d = np.where(s > 0.0, 4.0 * bound.mu / s + self.gap, np.inf)
+        d = np.full(s.shape, np.inf)  # 4 mu / |slope| + gap where the slope is not zero
+        np.divide(4.0 * bound.mu, s, out=d, where=s > 0.0)
+        d += self.gap
         r_a = rho_m - direction * d
         r_b = rho_m + direction * d
         rows = xt[br]
