@@ -110,6 +110,7 @@ class RowsLane:
     bound_rows: int
     _window: NDArray[np.int64]
     _ranks: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.integer]]
+    _gpad: FloatArray
 
     def project_rows(self, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
         """The lane for rows ``xt`` (m, n), requests ``r`` (m,) out of reach: ``(r_hat, found, level)``.
@@ -132,14 +133,17 @@ class RowsLane:
         rc = np.minimum(np.maximum(r, self.lo), self.hi)
         nl = np.searchsorted(g, rc, side="left")  # coarse points < rc
         at = np.minimum(nl, K - 1)
-        cr = nl - 1 + (g[at] == rc)  # the last coarse point <= rc (g is strictly increasing)
+        on = g[at] == rc  # rc is a coarse point
+        cr = nl - 1 + on  # the last coarse point <= rc (g is strictly increasing)
         il, ir = _nearest_admissible(feas, nl, cr, self._coarse_ranks())
         fail = (il < 0) & (ir >= K)  # no admissible coarse point
-        fail |= (g[at] == rc) & feas[rows, at]  # the range's end itself: the batched path
-        d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
-        d_r = np.where(ir < K, g[np.minimum(ir, K - 1)] - r, np.inf)
-        b_l = np.where(il >= 0, np.minimum(g[np.minimum(il + 1, K - 1)], rc), np.nan)
-        b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
+        fail |= on & feas[rows, at]  # the range's end itself: the batched path
+        gpad = self._coarse_padded()  # -inf, g, +inf: no bracket is infinitely far
+        d_l = r - gpad[il + 1]
+        d_r = gpad[ir + 1] - r
+        # the bracket's nearest possible point (its values where there is no bracket are unused)
+        b_l = np.minimum(g[np.minimum(il + 1, K - 1)], rc)
+        b_r = np.maximum(g[np.maximum(ir - 1, 0)], rc)
         use_l = ~fail & (il >= 0) & (r - b_l < d_r)
         use_r = ~fail & (ir < K) & (b_r - r < d_l)
         # the coarse cells between: il+2 .. nl-1 (left bracket), cr .. ir-3 (right bracket)
@@ -172,6 +176,13 @@ class RowsLane:
         if got is None:
             k = np.arange(self.Kc, dtype=np.int16 if self.Kc < 2**15 - 1 else np.int64)
             got = self._ranks = (k, k + 1, self.Kc - k)
+        return got
+
+    def _coarse_padded(self) -> FloatArray:
+        """The coarse grid between ``-inf`` and ``+inf`` (built on first use)."""
+        got: Any = getattr(self, "_gpad", None)
+        if got is None:
+            got = self._gpad = np.concatenate([[-np.inf], self.g, [np.inf]])
         return got
 
     def _window_roots(
