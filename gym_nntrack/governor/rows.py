@@ -51,12 +51,13 @@ def _cleared_sides(
         first = np.cumsum(n) - n
         cells = np.arange(total) - np.repeat(first - lo, n)
         rows = side - m * (side >= m)
+        at = rows * K + cells  # the cell's left end in L flattened (np.take reads C order)
         qc = lane.qc
-        e_a = np.sqrt(np.maximum(L[rows, cells] - qc[cells], 0.0))
-        e_b = np.sqrt(np.maximum(L[rows, cells + 1] - qc[cells + 1], 0.0))
+        e_a = np.sqrt(np.maximum(np.take(L, at) - np.take(qc, cells), 0.0))
+        e_b = np.sqrt(np.maximum(np.take(L, at + 1) - np.take(qc, cells + 1), 0.0))
         s = e_a + e_b
-        s -= lane.lipwc[cells]
-        p = np.flatnonzero(~(s > lane.thr2c[cells]))  # the pairs the first test leaves
+        s -= np.take(lane.lipwc, cells)
+        p = np.flatnonzero(~(s > np.take(lane.thr2c, cells)))  # the pairs the first test leaves
         if p.size:
             clear = _cells_cleared(lane.fine, xt, xPx, rows[p], cells[p], e_a[p], e_b[p])
             ok[side[p[~clear]]] = False
