@@ -1,10 +1,11 @@
 """The batched lane's pieces (gym_nntrack.governor.rows): each equals the form it replaced.
 
-The rewritten bracket search, the clearing of the spans' (row, cell) pairs and the stacked Newton
-bracket of ``_newton`` (``test_governor_batch``) must decide exactly what the earlier forms decided
-(a reversed ``argmax`` scan, the first test on the whole table with a cumulative count of the cells
-it leaves, two ``searchsorted`` calls); the earlier forms are written out here as the oracles. A cleared span holds no admissible
-reference by the certificate's own level on a dense grid.
+The rewritten bracket search, the clearing of the spans' (row, cell) pairs and the stacked
+Newton bracket of ``_newton`` (``test_governor_batch``) must decide exactly what the earlier
+forms decided (a reversed ``argmax`` scan, the first test on the whole table with a cumulative
+count of the cells it leaves, two ``searchsorted`` calls); the earlier forms are written out
+here as the oracles. A cleared span holds no admissible reference by the certificate's own
+level on a dense grid.
 """
 
 from __future__ import annotations
