@@ -112,6 +112,8 @@ class RowsLane:
     _window: NDArray[np.int64]
     _ranks: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.integer]]
     _gpad: FloatArray
+    _steps: tuple[FloatArray, FloatArray]
+    _padded: tuple[int, FloatArray, FloatArray, FloatArray]
 
     def project_rows(self, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
         """The lane for rows ``xt`` (m, n), requests ``r`` (m,) out of reach: ``(r_hat, found, level)``.
@@ -186,6 +188,30 @@ class RowsLane:
             got = self._gpad = np.concatenate([[-np.inf], self.g, [np.inf]])
         return got
 
+    def _fine_steps(self) -> tuple[FloatArray, FloatArray]:
+        """``C[i + 1] - C[i]`` and ``G2[i + 1] - G2[i]`` per fine cell (the same subtractions as
+        per bracket, tabulated on first use)."""
+        got: Any = getattr(self, "_steps", None)
+        if got is None:
+            got = self._steps = (self.C[1:] - self.C[:-1], self.G2[1:] - self.G2[:-1])
+        return got
+
+    def _fine_padded(self) -> tuple[int, FloatArray, FloatArray, FloatArray]:
+        """``(pad, phi, C, G2)`` with ``pad = 2 F + 1`` NaN entries before and after the fine grid
+        (a window starts at most ``2 F`` points off it), built on first use."""
+        got: Any = getattr(self, "_padded", None)
+        if got is None:
+            pad = 2 * self.F + 1
+            nan = np.full(pad, np.nan)
+            G2n = np.full((pad, self.G2.shape[1]), np.nan)
+            got = self._padded = (
+                pad,
+                np.concatenate([nan, self.phi, nan]),
+                np.concatenate([nan, self.C, nan]),
+                np.concatenate([G2n, self.G2, G2n]),
+            )
+        return got
+
     def _window_roots(
         self,
         xt: FloatArray,
@@ -200,20 +226,21 @@ class RowsLane:
         phi, K = self.phi, self.K
         nb = r.size
         sgn = direction[:, None]
-        # window positions in the order seen from r: +1 brackets (r to the right) walk left
-        pos = start[:, None] - sgn * self._window
-        valid = (pos >= 0) & (pos < K)
-        pos = np.minimum(np.maximum(pos, 0), K - 1)
-        at = np.take(phi, pos)
+        pad, phi_p, C_p, G2_p = self._fine_padded()
+        # window positions in the order seen from r (+1 brackets, r to the right, walk left), in
+        # the padded tables: a position off the grid reads NaN, so it is neither on r's side nor
+        # admissible (np.take raises for one off the padding, which the brackets never reach)
+        pos = (start + pad)[:, None] - sgn * self._window
+        at = np.take(phi_p, pos)
         # r's side of each point: at < r for +1, -at < -r (at > r) for -1 (the negations are exact)
-        side = valid & (at * sgn < (r * direction)[:, None])
+        side = at * sgn < (r * direction)[:, None]
         # row gathers by np.take (the same values as fancy indexing, several times faster)
-        Lw = np.take(self.C, pos) - np.einsum("pkn,pn->pk", np.take(self.G2, pos, axis=0), xt)
+        Lw = np.take(C_p, pos) - np.einsum("pkn,pn->pk", np.take(G2_p, pos, axis=0), xt)
         adm = side & (Lw <= (self.target - xPx)[:, None])
         k = np.argmax(adm, axis=1)
         rows = np.arange(nb)
         ok = adm[rows, k]
-        a_f = pos[rows, k]
+        a_f = pos[rows, k] - pad
         # the predecessor towards r: an inadmissible fine point, or r itself (then r bounds the cell)
         kp = np.maximum(k - 1, 0)
         at_r = (k == 0) | ~side[rows, kp]
@@ -227,10 +254,8 @@ class RowsLane:
         t_r = np.where(at_r, (r - p0) / h, np.nan)
         t = _newton(self.fine, xt, i, direction > 0, t_r, self.target, ok)
         ok &= np.isfinite(t)
-        G2 = self.G2
-        d_lev = (np.take(self.C, i + 1) - np.take(self.C, i)) - np.einsum(
-            "pn,pn->p", np.take(G2, i + 1, axis=0) - np.take(G2, i, axis=0), xt
-        )
+        dC, dG2 = self._fine_steps()
+        d_lev = np.take(dC, i) - np.einsum("pn,pn->p", np.take(dG2, i, axis=0), xt)
         return p0 + np.where(ok, t, 0.0) * h, ok, i, d_lev / h
 
     def _decide_rows(
