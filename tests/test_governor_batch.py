@@ -166,3 +166,59 @@ def test_newton_equals_the_four_array_form_bit_for_bit(monkeypatch):
     got = _newton(*args)
     assert np.array_equal(got, _newton_oracle(*args), equal_nan=True)
     assert np.isfinite(got).sum() > 100
+
+
+def _cells_oracle(ft, xt, xPx, rows, cells, e_a, e_b):
+    """The order of ``FineTable._clearer``: the coarse piece test, then the fine cells' first
+    test and the fine piece test on the coarse cells it leaves."""
+    from gym_nntrack.governor.batch import _piece_test
+
+    tab, F = ft.table, ft.F
+    clear = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e_a, e_b, cells)
+    for j in np.flatnonzero(~clear):
+        idx = cells[j] * F + np.arange(F + 1)
+        Lf = ft.Cf[idx] - np.einsum("kn,n->k", ft.G2f[idx], xt[rows[j]]) + xPx[rows[j]]
+        ef = np.sqrt(np.maximum(Lf - ft.qf[idx], 0.0))
+        fc = idx[:-1]
+        bad = np.flatnonzero((ef[:-1] + ef[1:] - ft.lipw_f[fc]) <= ft.thr2_f[fc])
+        ok = _piece_test(ft.phi, ft.lip_f, tab.q, tab.rn, ef[bad], ef[bad + 1], fc[bad])
+        clear[j] = bool(ok.all())
+    return clear
+
+
+def test_cells_cleared_equals_the_clearer_order():
+    """Fine first test before the coarse piece test: the same answer per (row, cell) pair as the
+    coarse piece test first, on every pair the first test leaves for states in and out of the
+    set (pairs cleared by each test alone, by both and by neither all occur)."""
+    from gym_nntrack.governor.batch import _cells_cleared, _piece_test
+
+    rng = np.random.default_rng(3)
+    pend = pendulum_certificate()
+    gov = ReferenceGovernor(pend)
+    sp, ft = gov.step, gov.table.fine
+    xt = pend.xt_star(rng.uniform(-0.3, 0.3, (300, 1)))
+    d = rng.standard_normal(xt.shape)
+    d /= np.sqrt(np.einsum("ij,jk,ik->i", d, pend.P, d))[:, None]
+    xt += rng.uniform(0.0, 1.6, (300, 1)) * d
+    xPx = (np.dot(xt, sp.P) * xt).sum(1)
+    e = np.sqrt(np.maximum(sp.Cc - np.dot(xt, sp.G2cT) + xPx[:, None] - sp.qc, 0.0))
+    rows, cells = np.nonzero((e[:, :-1] + e[:, 1:] - sp.lipwc) <= sp.thr2c)
+    e_a, e_b = e[rows, cells], e[rows, cells + 1]
+    got = _cells_cleared(ft, xt, xPx, rows, cells, e_a, e_b)
+    assert np.array_equal(got, _cells_oracle(ft, xt, xPx, rows, cells, e_a, e_b))
+    assert got.any() and (~got).any()
+    # the fine first test made weaker at random (a copy of the table): the coarse piece test and
+    # the fine piece test then decide pairs too, and the orders must still agree
+    hits = np.zeros(2, int)
+    for scale in (1.5, 3.0, 10.0):
+        weak = copy.copy(ft)
+        weak.thr2_f = ft.thr2_f * rng.uniform(1.0, scale, ft.thr2_f.size)
+        got = _cells_cleared(weak, xt, xPx, rows, cells, e_a, e_b)
+        assert np.array_equal(got, _cells_oracle(weak, xt, xPx, rows, cells, e_a, e_b))
+        piece = _piece_test(sp.g, ft.table.lip, ft.table.q, ft.table.rn, e_a, e_b, cells)
+        idx = cells[:, None] * ft.F + np.arange(ft.F + 1)
+        Lf = ft.Cf[idx] - np.einsum("pkn,pn->pk", ft.G2f[idx], xt[rows]) + xPx[rows][:, None]
+        ef = np.sqrt(np.maximum(Lf - ft.qf[idx], 0.0))
+        first = ((ef[:, :-1] + ef[:, 1:] - ft.lipw_f[idx[:, :-1]]) > weak.thr2_f[idx[:, :-1]]).all(1)
+        hits += [int((piece & ~first).sum()), int((got & ~piece & ~first).sum())]
+    assert hits.min() > 0, hits  # pairs cleared only by the coarse piece test / the fine one

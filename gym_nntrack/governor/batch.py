@@ -70,29 +70,37 @@ def _cells_cleared(
     e_b: FloatArray,
 ) -> NDArray[np.bool_]:
     """Per pair (row, coarse cell) that the first test leaves: is the cell cleared for that row's
-    state? The piece test on the coarse cell, then the first and the piece test on each of its
-    fine cells (:meth:`FineTable._clearer`); ``e_a``, ``e_b``: ``||xt - xt*||_P`` of the row's
-    state at the cell's ends (as the lane computes them from the tabulated level)."""
+    state? Cleared if the piece test clears the coarse cell or if each of its fine cells passes the
+    first or the piece test (:meth:`FineTable._clearer`); ``e_a``, ``e_b``: ``||xt - xt*||_P`` of
+    the row's state at the cell's ends (as the lane computes them from the tabulated level).
+
+    The fine cells' first test runs first (next to the admissible set it clears nearly every such
+    cell, where the coarse piece test mostly fails), the coarse piece test on the pairs it leaves,
+    and the fine piece test on the fine cells still left: the same disjunction, so the same
+    answer per pair as in the order of :meth:`FineTable._clearer`.
+    """
     tab = ft.table
-    clear = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e_a, e_b, cells)
-    rest = np.flatnonzero(~clear)
-    if rest.size == 0:
-        return clear
-    rr = rows[rest]
     F = ft.F
-    idx = cells[rest, None] * F + np.arange(F + 1)  # fine points of each remaining coarse cell
-    Lf = np.take(ft.Cf, idx) - np.einsum("pkn,pn->pk", np.take(ft.G2f, idx, axis=0), xt[rr])
-    Lf += xPx[rr][:, None]
+    idx = cells[:, None] * F + np.arange(F + 1)  # the coarse cells' fine points
+    Lf = np.take(ft.Cf, idx) - np.einsum("pkn,pn->pk", np.take(ft.G2f, idx, axis=0), xt[rows])
+    Lf += xPx[rows][:, None]
     ef = np.sqrt(np.maximum(Lf - np.take(ft.qf, idx), 0.0))
     fc = idx[:, :-1]  # fine cells
     bad = (ef[:, :-1] + ef[:, 1:] - np.take(ft.lipw_f, fc)) <= np.take(ft.thr2_f, fc)
-    p, k = np.nonzero(bad)
-    if p.size:
-        fine_ok = _piece_test(ft.phi, ft.lip_f, tab.q, tab.rn, ef[p, k], ef[p, k + 1], fc[p, k])
-        clear[rest] = True
-        clear[rest[p[~fine_ok]]] = False
-    else:
-        clear[rest] = True
+    clear = ~bad.any(1)
+    rest = np.flatnonzero(~clear)
+    if rest.size == 0:
+        return clear
+    piece = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e_a[rest], e_b[rest], cells[rest])
+    clear[rest[piece]] = True
+    still = rest[~piece]
+    if still.size:
+        p, k = np.nonzero(bad[still])
+        es, fs = ef[still], fc[still]
+        fine_ok = _piece_test(ft.phi, ft.lip_f, tab.q, tab.rn, es[p, k], es[p, k + 1], fs[p, k])
+        ok = np.ones(still.size, bool)
+        ok[p[~fine_ok]] = False
+        clear[still] = ok
     return clear
 
 
