@@ -4,13 +4,15 @@ The rewritten bracket search, the clearing of the spans' (row, cell) pairs and t
 Newton bracket of ``_newton`` (``test_governor_batch``) must decide exactly what the earlier
 forms decided (a reversed ``argmax`` scan, the first test on the whole table with a cumulative
 count of the cells it leaves, two ``searchsorted`` calls); the earlier forms are written out
-here as the oracles. A cleared span holds no admissible reference by the certificate's own
-level on a dense grid.
+here as the oracles, and the whole lane is compared with its frozen earlier version
+(``_governor_rows_reference.py``). A cleared span holds no admissible reference by the
+certificate's own level on a dense grid.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from _governor_helpers import state_in_set
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -137,3 +139,30 @@ def test_a_cleared_span_holds_no_admissible_reference(cert, gov, seed):
             rho = (sp.g[cells, None] + t * (sp.g[cells + 1] - sp.g[cells])[:, None]).ravel()
             lev = cert.level(np.broadcast_to(xt[i], (rho.size, xt.shape[1])), rho[:, None])
             assert np.all(lev > gov.accepted_level), (i, rho[np.argmin(lev)], lev.min())
+
+
+@pytest.fixture(scope="module")
+def frozen(gov):
+    """The lane as it was before the rewrite (``tests/_governor_rows_reference.py``)."""
+    from _governor_rows_reference import FrozenLane
+
+    return FrozenLane(gov.table.fine, gov.step.config)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_project_rows_equals_the_frozen_lane_bit_for_bit(cert, gov, frozen, seed):
+    """80 states in and out of the certified set, requests inside the range, at and beyond its
+    ends and far out: ``(r_hat, found, level)`` equal the frozen lane's, NaNs included."""
+    rng, xt, _, _, _, _ = _rows(cert, gov, seed, m=80)
+    lo, hi = gov.step.lo, gov.step.hi
+    r = np.select(
+        [rng.random(80) < 0.4, rng.random(80) < 0.5, rng.random(80) < 0.5],
+        [rng.uniform(lo, hi, 80), rng.choice([lo, hi, -1.0, 1.0], 80), rng.uniform(-2.0, 2.0, 80)],
+        rng.uniform(1.01 * lo, 1.01 * hi, 80),
+    )
+    out = cert.level(xt, r[:, None]) > gov.accepted_level
+    xt, r = xt[out], r[out]
+    got, want = gov.step.project_rows(xt, r), frozen.project_rows(xt, r)
+    for g, w in zip(got, want, strict=True):
+        assert np.array_equal(g, w, equal_nan=True)
