@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 from _governor_helpers import pendulum_certificate
+from _governor_rows_reference import _newton as frozen_newton
 
 from gym_nntrack import Network, input_maps
 from gym_nntrack.governor import ReferenceGovernor
@@ -49,54 +50,6 @@ def test_rows_find_the_closest_island_like_the_single_state_path():
         assert np.all(cert.level(np.stack([x] * n), res.applied) <= 1.0)
 
 
-def _newton_oracle(ft, xt, i, adm_left, t_r, target, good):
-    """The earlier form of ``_newton``: the bracket ends and their values as four arrays."""
-    P = ft.table.P
-    d = xt - ft.Sf[i]
-    pa = np.einsum("bkn,bn->bk", ft.Pa[i], d)
-    c = ft.coef[i].copy()
-    c[:, 0] += ((d @ P) * d).sum(1) - target
-    c[:, 1:4] -= 2.0 * pa
-    H = np.empty((7, 2, c.shape[0]))
-    H[:, 0] = c[:, ::-1].T
-    H[0, 1] = 0.0
-    H[1:, 1] = (c[:, 1:] * np.arange(1.0, 7.0)).T[::-1]
-
-    def p(t):
-        v = H[0] * t
-        v += H[1]
-        for k in range(2, 7):
-            v *= t
-            v += H[k]
-        return v
-
-    h = ft.phi[i + 1] - ft.phi[i]
-    tol = 0.25 * np.finfo(float).eps * ft.table.scale / h
-    ta = np.where(adm_left, 0.0, 1.0)
-    tb = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
-    fa, fb = p(ta)[0], p(tb)[0]
-    ok = good & (fa <= 0.0) & (fb > 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(ok, ta + (tb - ta) * fa / (fa - fb), 0.5)
-        done = ~ok
-        for _ in range(12):
-            v, dv = p(t)
-            done |= v == 0.0
-            adm = v <= 0.0
-            fa, fb = np.where(adm, v, 0.5 * fa), np.where(adm, 0.5 * fb, v)
-            ta, tb = np.where(adm, t, ta), np.where(adm, tb, t)
-            lo_t, hi_t = np.minimum(ta, tb), np.maximum(ta, tb)
-            tn = t - v / dv
-            sec = ta + (tb - ta) * fa / (fa - fb)
-            tn = np.where((tn > lo_t) & (tn < hi_t), tn, sec)
-            tn = np.where(done, t, np.where((tn > lo_t) & (tn < hi_t), tn, 0.5 * (ta + tb)))
-            done |= np.abs(tn - t) <= tol
-            t = tn
-            if done.all():
-                break
-    return np.where(ok, t, np.nan)
-
-
 def _brackets(gov, xt, r, monkeypatch):
     """The arguments of every ``_newton`` call the lane makes for rows ``xt``, requests ``r``."""
     import gym_nntrack.governor.rows as rows
@@ -130,7 +83,7 @@ def test_newton_equals_the_four_array_form_bit_for_bit(monkeypatch):
     n = 0
     for g, xt, req in cases:
         for args in _brackets(g, xt, req, monkeypatch):
-            got, want = _newton(*args), _newton_oracle(*args)
+            got, want = _newton(*args), frozen_newton(*args)
             assert np.array_equal(got, want, equal_nan=True)
             n += int(np.isfinite(got).sum())
     # random fine cells, each with a state on the level set target through a random point of it
@@ -145,7 +98,7 @@ def test_newton_equals_the_four_array_form_bit_for_bit(monkeypatch):
     t_r = np.where(rng.random(500) < 0.3, rng.random(500), np.nan)
     args = (ft, xt, i, adm_left, t_r, target, rng.random(500) < 0.9)
     got = _newton(*args)
-    assert np.array_equal(got, _newton_oracle(*args), equal_nan=True)
+    assert np.array_equal(got, frozen_newton(*args), equal_nan=True)
     assert n > 50 and np.isfinite(got).sum() > 100
     # strongly nonlinear random sextics (Newton leaves the bracket: the Illinois secant and the
     # bisection fallback run), with a state on the cell's node so that p is the table's polynomial
@@ -164,7 +117,7 @@ def test_newton_equals_the_four_array_form_bit_for_bit(monkeypatch):
     adm_left = coef[:, 0] <= 0.0
     args = (fake, np.zeros((K - 1, 3)), i, adm_left, np.full(K - 1, np.nan), 0.0, np.ones(K - 1, bool))
     got = _newton(*args)
-    assert np.array_equal(got, _newton_oracle(*args), equal_nan=True)
+    assert np.array_equal(got, frozen_newton(*args), equal_nan=True)
     assert np.isfinite(got).sum() > 100
 
 

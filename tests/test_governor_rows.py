@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from _governor_helpers import state_in_set
+from _governor_rows_reference import _cleared_sides as frozen_sides
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gym_nntrack.governor.batch import _cleared
 from gym_nntrack.governor.rows import _cleared_sides, _nearest_admissible
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -84,23 +84,12 @@ def _rows(cert, gov, seed: int, m: int = 40):
 
 
 def _sides_oracle(ft, xt, xPx, e, simple, left, right):
-    """The earlier form: a cumulative count of the cells the first test leaves, then ``_cleared``
-    on the rows with such a cell in a used span."""
+    """The frozen form: a cumulative count of the cells the first test leaves, then ``_cleared``
+    (coarse piece test first) on the rows with such a cell in a used span."""
     m, nc = simple.shape
-    K = nc + 1
-    bad = np.zeros((m, K), np.int64)
+    bad = np.zeros((m, nc + 1), np.int64)
     np.cumsum(~simple, axis=1, out=bad[:, 1:])
-    rows = np.arange(m)
-    out = []
-    for lo, hi, use in (left, right):
-        a = np.minimum(np.maximum(lo, 0), K - 1)
-        b = np.maximum(np.minimum(np.maximum(hi, 0), K - 1), a)
-        ok = np.ones(m, bool)
-        need = np.flatnonzero(use & (bad[rows, b] > bad[rows, a]))
-        if need.size:
-            ok[need] = _cleared(ft, xt[need], xPx[need], e[need], simple[need], lo[need], hi[need])
-        out.append(ok)
-    return tuple(out)
+    return frozen_sides(ft, xt, xPx, e, simple, bad, left, right)
 
 
 def _spans(rng, m: int, K: int):
