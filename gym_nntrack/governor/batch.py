@@ -16,20 +16,22 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from gym_nntrack.governor.hermite import _OFFSETS, _PIECES
+
 __all__ = ["project_batch"]
 
 FloatArray = NDArray[np.float64]
 _EPS = float(np.finfo(np.float64).eps)
 #: the first probes around a model root, in units of u = 2 eps s
 _NEAR = np.arange(-4.0, 5.0)
+#: the exponents of the Hermite polynomial's slope, ``k c_k t^(k-1)``
+_DEGREES = np.arange(1.0, 7.0)
 
 
 def _piece_test(
     grid: FloatArray, lip: FloatArray, q: float, rn: float, e_a: FloatArray, e_b: FloatArray, cells: Any
 ) -> NDArray[np.bool_]:
     """The piece test of :meth:`FineTable._clearer` for cells of ``grid`` (ends' ``e`` given)."""
-    from gym_nntrack.governor.hermite import _PIECES
-
     a, b = grid[cells][:, None], grid[cells + 1][:, None]
     c0, c1 = a + (b - a) * _PIECES[:-1], a + (b - a) * _PIECES[1:]
     Lc = lip[cells][:, None]
@@ -49,28 +51,57 @@ def _cleared(
 ) -> NDArray[np.bool_]:
     """Per row: are the coarse cells ``lo..hi-1`` cleared? (first test, piece test, then both
     tests on the cell's fine cells, as :meth:`FineTable._clearer`)"""
-    tab = ft.table
     t = np.arange(simple.shape[1])
     need = (t >= lo[:, None]) & (t < hi[:, None]) & ~simple
     rows, cells = np.nonzero(need)
     ok = np.ones(e.shape[0], bool)
-    if rows.size == 0:
-        return ok
-    good = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e[rows, cells], e[rows, cells + 1], cells)
-    rows, cells = rows[~good], cells[~good]
-    if rows.size == 0:
-        return ok
-    F = ft.F
-    idx = cells[:, None] * F + np.arange(F + 1)  # fine points of each remaining coarse cell
-    Lf = ft.Cf[idx] - np.einsum("pkn,pn->pk", ft.G2f[idx], xt[rows]) + xPx[rows][:, None]
-    ef = np.sqrt(np.maximum(Lf - ft.qf[idx], 0.0))
-    fc = idx[:, :-1]  # fine cells
-    bad = (ef[:, :-1] + ef[:, 1:] - ft.lipw_f[fc]) <= ft.thr2_f[fc]
-    p, k = np.nonzero(bad)
-    if p.size:
-        fine_ok = _piece_test(ft.phi, ft.lip_f, tab.q, tab.rn, ef[p, k], ef[p, k + 1], fc[p, k])
-        ok[rows[p[~fine_ok]]] = False
+    if rows.size:
+        ok[rows[~_cells_cleared(ft, xt, xPx, rows, cells, e[rows, cells], e[rows, cells + 1])]] = False
     return ok
+
+
+def _cells_cleared(
+    ft: Any,
+    xt: FloatArray,
+    xPx: FloatArray,
+    rows: NDArray[np.int64],
+    cells: NDArray[np.int64],
+    e_a: FloatArray,
+    e_b: FloatArray,
+) -> NDArray[np.bool_]:
+    """Per pair (row, coarse cell) that the first test leaves: is the cell cleared for that row's
+    state? Cleared if the piece test clears the coarse cell or if each of its fine cells passes the
+    first or the piece test (:meth:`FineTable._clearer`); ``e_a``, ``e_b``: ``||xt - xt*||_P`` of
+    the row's state at the cell's ends (as the lane computes them from the tabulated level).
+
+    The fine cells' first test runs first (next to the admissible set it clears nearly every such
+    cell, where the coarse piece test mostly fails), the coarse piece test on the pairs it leaves,
+    and the fine piece test on the fine cells still left: the same disjunction, so the same
+    answer per pair as in the order of :meth:`FineTable._clearer`.
+    """
+    tab = ft.table
+    F = ft.F
+    idx = cells[:, None] * F + np.arange(F + 1)  # the coarse cells' fine points
+    Lf = np.take(ft.Cf, idx) - np.einsum("pkn,pn->pk", np.take(ft.G2f, idx, axis=0), xt[rows])
+    Lf += xPx[rows][:, None]
+    ef = np.sqrt(np.maximum(Lf - np.take(ft.qf, idx), 0.0))
+    fc = idx[:, :-1]  # fine cells
+    bad = (ef[:, :-1] + ef[:, 1:] - np.take(ft.lipw_f, fc)) <= np.take(ft.thr2_f, fc)
+    clear = ~bad.any(1)
+    rest = np.flatnonzero(~clear)
+    if rest.size == 0:
+        return clear
+    piece = _piece_test(tab.rho, tab.lip, tab.q, tab.rn, e_a[rest], e_b[rest], cells[rest])
+    clear[rest[piece]] = True
+    still = rest[~piece]
+    if still.size:
+        p, k = np.nonzero(bad[still])
+        es, fs = ef[still], fc[still]
+        fine_ok = _piece_test(ft.phi, ft.lip_f, tab.q, tab.rn, es[p, k], es[p, k + 1], fs[p, k])
+        ok = np.ones(still.size, bool)
+        ok[p[~fine_ok]] = False
+        clear[still] = ok
+    return clear
 
 
 def _cleared_rows(
@@ -146,8 +177,6 @@ def project_batch(ft: Any, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, N
     fail[dropped] = True  # a bracket without a root: its side is undecided, so is the row
     # one level-function call: the exact end points and every bracket's first probes (the model
     # root -+ 4 u); the brackets these do not settle get the wide probe set in a second call
-    from gym_nntrack.governor.hermite import _OFFSETS
-
     u = 2.0 * _EPS * tab.scale
     pr = np.clip(rho_m[:, None] + b_dir[:, None] * u * _NEAR, tab.lo, tab.hi)
     n_ex = ex_rows.size
@@ -234,35 +263,45 @@ def _newton(
     target: float,
     good: NDArray[np.bool_],
 ) -> FloatArray:
-    """Root of the Hermite polynomial ``p(t) = target`` per bracket (vectorised, safeguarded)."""
+    """Root of the Hermite polynomial ``p(t) = target`` per bracket (vectorised, safeguarded).
+
+    The bracket ends ``(ta, tb)`` and their values ``(fa, fb)`` are kept as rows of ``(2, nb)``
+    arrays and updated together (masked copies); every element sees the same floating-point
+    operations, in the same order, as in the two-array form (``tests/test_governor_batch.py``).
+    """
     P = ft.table.P
-    d = xt - ft.Sf[i]
-    pa = np.einsum("bkn,bn->bk", ft.Pa[i], d)
-    c = ft.coef[i].copy()
+    d = xt - np.take(ft.Sf, i, axis=0)
+    pa = np.einsum("bkn,bn->bk", np.take(ft.Pa, i, axis=0), d)
+    c = np.take(ft.coef, i, axis=0)
     c[:, 0] += ((d @ P) * d).sum(1) - target
     c[:, 1:4] -= 2.0 * pa
+    nb = c.shape[0]
 
     # the value and the slope in one Horner pass over (2, nb): p and p' (its degree-5 coefficients
     # padded with a zero) evaluated together
-    H = np.empty((7, 2, c.shape[0]))
+    H = np.empty((7, 2, nb))
     H[:, 0] = c[:, ::-1].T  # c6 .. c0
     H[0, 1] = 0.0
-    H[1:, 1] = (c[:, 1:] * np.arange(1.0, 7.0)).T[::-1]  # 6 c6 .. c1
+    H[1:, 1] = (c[:, 1:] * _DEGREES).T[::-1]  # 6 c6 .. c1
+    Hv = H[:, 0]
 
-    def p(t: FloatArray) -> FloatArray:
-        v = H[0] * t
-        v += H[1]
+    def p(t: FloatArray, G: FloatArray = H) -> FloatArray:
+        v = G[0] * t
+        v += G[1]
         for k in range(2, 7):
             v *= t
-            v += H[k]
-        return v  # v[0] = p(t), v[1] = p'(t)
+            v += G[k]
+        return v  # with H: v[0] = p(t), v[1] = p'(t); with Hv and t (2, nb): p at both rows of t
 
-    h = ft.phi[i + 1] - ft.phi[i]
+    h = np.take(ft.phi, i + 1) - np.take(ft.phi, i)
     tol = 0.25 * _EPS * ft.table.scale / h  # a quarter ulp of rho on the reference's scale
-    ta = np.where(adm_left, 0.0, 1.0)
-    tb = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
-    fa, fb = p(ta)[0], p(tb)[0]
-    ok = good & (fa <= 0.0) & (fb > 0.0)
+    T = np.empty((2, nb))  # the bracket (ta, tb)
+    T[0] = np.where(adm_left, 0.0, 1.0)
+    T[1] = np.where(np.isfinite(t_r), t_r, np.where(adm_left, 1.0, 0.0))
+    FB = p(T, Hv)  # (fa, fb)
+    ok = good & (FB[0] <= 0.0) & (FB[1] > 0.0)
+    ta, tb, fa, fb = T[0], T[1], FB[0], FB[1]  # views: they follow T and FB
+    M = np.empty((2, nb), bool)  # (adm, ~adm)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(ok, ta + (tb - ta) * fa / (fa - fb), 0.5)
         done = ~ok
@@ -273,9 +312,11 @@ def _newton(
         for _ in range(12):
             v, dv = p(t)
             done |= v == 0.0  # the root itself (in floating point)
-            adm = v <= 0.0
-            fa, fb = np.where(adm, v, 0.5 * fa), np.where(adm, 0.5 * fb, v)
-            ta, tb = np.where(adm, t, ta), np.where(adm, tb, t)
+            np.less_equal(v, 0.0, out=M[0])  # the admissible end moves to t
+            np.logical_not(M[0], out=M[1])
+            FB *= 0.5  # fa = v if adm else fa / 2; fb = fb / 2 if adm else v (Illinois)
+            np.copyto(FB, v, where=M)
+            np.copyto(T, t, where=M)  # ta = t if adm; tb = t if not
             lo_t, hi_t = np.minimum(ta, tb), np.maximum(ta, tb)
             tn = t - v / dv
             sec = ta + (tb - ta) * fa / (fa - fb)
@@ -328,6 +369,11 @@ def _keep_closest(
     """Settled brackets ``(row rr, answer aa, level ff)``: per row the closest to ``r`` is kept
     when it is closer than what the row already has."""
     dd = np.abs(aa - r[rr])
+    if rr.size < 2 or np.bincount(rr).max() <= 1:  # one bracket per row: no choice to make
+        better = ~found[rr] | (dd < np.abs(out[rr] - r[rr]))
+        rr, aa, ff = rr[better], aa[better], ff[better]
+        out[rr], level[rr], found[rr] = aa, ff, True
+        return
     order = np.lexsort((dd, rr))
     rr, aa, ff, dd = rr[order], aa[order], ff[order], dd[order]
     first = np.ones(rr.size, bool)

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from gym_nntrack.governor.batch import _NEAR, _cleared, _keep_closest, _newton, _select
+from gym_nntrack.governor.batch import _NEAR, _cells_cleared, _keep_closest, _newton, _select
 from gym_nntrack.governor.hermite import _OFFSETS
 
 __all__ = ["RowsLane"]
@@ -23,33 +23,64 @@ Side = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]
 
 
 def _cleared_sides(
-    ft: Any,
+    lane: Any,
     xt: FloatArray,
     xPx: FloatArray,
-    e: FloatArray,
-    simple: NDArray[np.bool_],
-    bad: NDArray[np.int64],
+    L: FloatArray,
     left: Side,
     right: Side,
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """:func:`~gym_nntrack.governor.batch._cleared_rows` of both sides' cells ``(lo, hi, use)`` in
-    one call of :func:`~gym_nntrack.governor.batch._cleared` (which treats each row on its own):
-    per row, are the coarse cells ``lo..hi-1`` of the left / right bracket cleared?"""
-    m, K = bad.shape
-    rows = np.arange(m)
-    need = []
-    for lo, hi, use in (left, right):
-        a = np.minimum(np.maximum(lo, 0), K - 1)
-        b = np.maximum(np.minimum(np.maximum(hi, 0), K - 1), a)
-        need.append(np.flatnonzero(use & (bad[rows, b] > bad[rows, a])))
-    ok_l, ok_r = np.ones(m, bool), np.ones(m, bool)
-    both = np.concatenate(need)
-    if both.size:
-        lo = np.concatenate([left[0][need[0]], right[0][need[1]]])
-        hi = np.concatenate([left[1][need[0]], right[1][need[1]]])
-        res = _cleared(ft, xt[both], xPx[both], e[both], simple[both], lo, hi)
-        ok_l[need[0]], ok_r[need[1]] = res[: need[0].size], res[need[0].size :]
-    return ok_l, ok_r
+    """Per row, are the coarse cells ``lo..hi-1`` of the left / right bracket ``(lo, hi, use)``
+    cleared? ``L`` (m, K): the rows' levels at the coarse points.
+
+    The cells of the used spans are listed as (row, cell) pairs; per pair the first test of
+    :func:`~gym_nntrack.governor.batch._cleared` (``e_a + e_b - L_c w > thr2_c`` with
+    ``e = sqrt(max(L - q, 0))`` at the cell's ends, the same operations per element as on the whole
+    table), and the pairs it leaves go through :func:`~gym_nntrack.governor.batch._cells_cleared`;
+    a side fails if one of its cells does. Only the spans' cells are computed, not the table's.
+    """
+    m = L.shape[0]
+    K = L.shape[1]
+    lo = np.maximum(np.concatenate([left[0], right[0]]), 0)
+    hi = np.minimum(np.concatenate([left[1], right[1]]), K - 1)
+    n = np.where(np.concatenate([left[2], right[2]]), np.maximum(hi - lo, 0), 0)
+    ok = np.ones(2 * m, bool)  # left sides, then right sides
+    total = int(n.sum())
+    if total:
+        side = np.repeat(np.arange(2 * m), n)  # the pair's (side, row): side // m, side % m
+        first = np.cumsum(n) - n
+        cells = np.arange(total) - np.repeat(first - lo, n)
+        rows = side - m * (side >= m)
+        at = rows * K + cells  # the cell's left end in L flattened (np.take reads C order)
+        qc = lane.qc
+        e_a = np.sqrt(np.maximum(np.take(L, at) - np.take(qc, cells), 0.0))
+        e_b = np.sqrt(np.maximum(np.take(L, at + 1) - np.take(qc, cells + 1), 0.0))
+        s = e_a + e_b
+        s -= np.take(lane.lipwc, cells)
+        p = np.flatnonzero(~(s > np.take(lane.thr2c, cells)))  # the pairs the first test leaves
+        if p.size:
+            clear = _cells_cleared(lane.fine, xt, xPx, rows[p], cells[p], e_a[p], e_b[p])
+            ok[side[p[~clear]]] = False
+    return ok[:m], ok[m:]
+
+
+def _nearest_admissible(
+    feas: NDArray[np.bool_],
+    nl: NDArray[np.int64],
+    cr: NDArray[np.int64],
+    ranks: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.integer]],
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Per row of ``feas`` (m, K): the last admissible index ``< nl`` (-1 if none) and the first
+    ``> cr`` (K if none), as the largest of ``k + 1`` and of ``K - k`` over the admissible ``k`` on
+    each side (0: none); ``ranks`` = ``(k, k + 1, K - k)`` (:meth:`RowsLane._coarse_ranks`)."""
+    k, up, down = ranks
+    left = k < nl.astype(k.dtype)[:, None]  # (the indices fit k's type: nl, cr in -1 .. K)
+    left &= feas
+    right = k > cr.astype(k.dtype)[:, None]
+    right &= feas
+    il = (left * up).max(1).astype(np.int64) - 1
+    ir = feas.shape[1] - (right * down).max(1).astype(np.int64)
+    return il, ir
 
 
 class RowsLane:
@@ -79,6 +110,10 @@ class RowsLane:
     delta_max: float
     bound_rows: int
     _window: NDArray[np.int64]
+    _ranks: tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.integer]]
+    _gpad: FloatArray
+    _steps: tuple[FloatArray, FloatArray]
+    _padded: tuple[int, FloatArray, FloatArray, FloatArray]
 
     def project_rows(self, xt: FloatArray, r: FloatArray) -> tuple[FloatArray, NDArray[np.bool_], FloatArray]:
         """The lane for rows ``xt`` (m, n), requests ``r`` (m,) out of reach: ``(r_hat, found, level)``.
@@ -100,42 +135,28 @@ class RowsLane:
         feas = L <= self.target
         rc = np.minimum(np.maximum(r, self.lo), self.hi)
         nl = np.searchsorted(g, rc, side="left")  # coarse points < rc
-        cr = np.searchsorted(g, rc, side="right") - 1  # the last coarse point <= rc
-        idx = np.arange(K)
-        # the last admissible coarse point < rc (index < nl) and the first > rc (index > cr)
-        left = feas & (idx < nl[:, None])
-        il = np.where(left.any(1), K - 1 - np.argmax(left[:, ::-1], axis=1), -1)
-        right = feas & (idx > cr[:, None])
-        ir = np.where(right.any(1), np.argmax(right, axis=1), K)
         at = np.minimum(nl, K - 1)
+        on = g[at] == rc  # rc is a coarse point
+        cr = nl - 1 + on  # the last coarse point <= rc (g is strictly increasing)
+        il, ir = _nearest_admissible(feas, nl, cr, self._coarse_ranks())
         fail = (il < 0) & (ir >= K)  # no admissible coarse point
-        fail |= (g[at] == rc) & feas[rows, at]  # the range's end itself: the batched path
-        d_l = np.where(il >= 0, r - g[np.maximum(il, 0)], np.inf)
-        d_r = np.where(ir < K, g[np.minimum(ir, K - 1)] - r, np.inf)
-        b_l = np.where(il >= 0, np.minimum(g[np.minimum(il + 1, K - 1)], rc), np.nan)
-        b_r = np.where(ir < K, np.maximum(g[np.maximum(ir - 1, 0)], rc), np.nan)
+        fail |= on & feas[rows, at]  # the range's end itself: the batched path
+        gpad = self._coarse_padded()  # -inf, g, +inf: no bracket is infinitely far
+        d_l = r - gpad[il + 1]
+        d_r = gpad[ir + 1] - r
+        # the bracket's nearest possible point (its values where there is no bracket are unused)
+        b_l = np.minimum(g[np.minimum(il + 1, K - 1)], rc)
+        b_r = np.maximum(g[np.maximum(ir - 1, 0)], rc)
         use_l = ~fail & (il >= 0) & (r - b_l < d_r)
         use_r = ~fail & (ir < K) & (b_r - r < d_l)
         # the coarse cells between: il+2 .. nl-1 (left bracket), cr .. ir-3 (right bracket)
-        e = L - self.qc
-        np.maximum(e, 0.0, out=e)
-        np.sqrt(e, out=e)
-        s = e[:, :-1] + e[:, 1:]
-        s -= self.lipwc
-        simple = s > self.thr2c
-        bad = np.zeros((m, K), np.int64)  # bad[:, k]: cells < k the first test leaves
-        np.cumsum(~simple, axis=1, out=bad[:, 1:])
-        fine = self.fine
-        ok_l, ok_r = _cleared_sides(
-            fine, xt, xPx, e, simple, bad, (il + 2, nl, use_l), (np.maximum(cr, 0), ir - 2, use_r)
-        )
+        ok_l, ok_r = _cleared_sides(self, xt, xPx, L, (il + 2, nl, use_l), (np.maximum(cr, 0), ir - 2, use_r))
         fail |= (use_l & ~ok_l) | (use_r & ~ok_r)
         use_l &= ~fail
         use_r &= ~fail
         br = np.concatenate([np.flatnonzero(use_l), np.flatnonzero(use_r)])
-        direction = np.concatenate(
-            [np.ones(int(use_l.sum()), np.int64), -np.ones(int(use_r.sum()), np.int64)]
-        )
+        direction = np.ones(br.size, np.int64)
+        direction[int(np.count_nonzero(use_l)) :] = -1
         # the fine window: the bracket's coarse cell and the one next to it, from r's side
         start = np.concatenate([(il[use_l] + 2) * F, (ir[use_r] - 2) * F])
         out, level, found = np.full(m, np.nan), np.full(m, np.nan), np.zeros(m, bool)
@@ -151,6 +172,46 @@ class RowsLane:
         found &= ~fail
         return out, found, level
 
+    def _coarse_ranks(self) -> tuple[NDArray[np.integer], NDArray[np.integer], NDArray[np.integer]]:
+        """The coarse indices ``k``, ``k + 1`` and ``K - k`` (int16 when they fit: the products
+        with the admissibility mask are the scan's widest arrays), built on first use."""
+        got: Any = getattr(self, "_ranks", None)
+        if got is None:
+            k = np.arange(self.Kc, dtype=np.int16 if self.Kc < 2**15 - 1 else np.int64)
+            got = self._ranks = (k, k + 1, self.Kc - k)
+        return got
+
+    def _coarse_padded(self) -> FloatArray:
+        """The coarse grid between ``-inf`` and ``+inf`` (built on first use)."""
+        got: Any = getattr(self, "_gpad", None)
+        if got is None:
+            got = self._gpad = np.concatenate([[-np.inf], self.g, [np.inf]])
+        return got
+
+    def _fine_steps(self) -> tuple[FloatArray, FloatArray]:
+        """``C[i + 1] - C[i]`` and ``G2[i + 1] - G2[i]`` per fine cell (the same subtractions as
+        per bracket, tabulated on first use)."""
+        got: Any = getattr(self, "_steps", None)
+        if got is None:
+            got = self._steps = (self.C[1:] - self.C[:-1], self.G2[1:] - self.G2[:-1])
+        return got
+
+    def _fine_padded(self) -> tuple[int, FloatArray, FloatArray, FloatArray]:
+        """``(pad, phi, C, G2)`` with ``pad = 2 F + 1`` NaN entries before and after the fine grid
+        (a window starts at most ``2 F`` points off it), built on first use."""
+        got: Any = getattr(self, "_padded", None)
+        if got is None:
+            pad = 2 * self.F + 1
+            nan = np.full(pad, np.nan)
+            G2n = np.full((pad, self.G2.shape[1]), np.nan)
+            got = self._padded = (
+                pad,
+                np.concatenate([nan, self.phi, nan]),
+                np.concatenate([nan, self.C, nan]),
+                np.concatenate([G2n, self.G2, G2n]),
+            )
+        return got
+
     def _window_roots(
         self,
         xt: FloatArray,
@@ -164,32 +225,38 @@ class RowsLane:
         crossing cell and the level's slope across it (the fine points' levels, for the bound)."""
         phi, K = self.phi, self.K
         nb = r.size
-        # window positions in the order seen from r: +1 brackets (r to the right) walk left
-        pos = np.where(direction[:, None] > 0, start[:, None] - self._window, start[:, None] + self._window)
-        valid = (pos >= 0) & (pos < K)
-        pos = np.minimum(np.maximum(pos, 0), K - 1)
-        at = phi[pos]
-        side = valid & np.where(direction[:, None] > 0, at < r[:, None], at > r[:, None])
-        Lw = self.C[pos] - np.einsum("pkn,pn->pk", self.G2[pos], xt)
+        sgn = direction[:, None]
+        pad, phi_p, C_p, G2_p = self._fine_padded()
+        # window positions in the order seen from r (+1 brackets, r to the right, walk left), in
+        # the padded tables: a position off the grid reads NaN, so it is neither on r's side nor
+        # admissible (np.take raises for one off the padding, which the brackets never reach)
+        pos = (start + pad)[:, None] - sgn * self._window
+        at = np.take(phi_p, pos)
+        # r's side of each point: at < r for +1, -at < -r (at > r) for -1 (the negations are exact)
+        side = at * sgn < (r * direction)[:, None]
+        # row gathers by np.take (the same values as fancy indexing, several times faster)
+        Lw = np.take(C_p, pos) - np.einsum("pkn,pn->pk", np.take(G2_p, pos, axis=0), xt)
         adm = side & (Lw <= (self.target - xPx)[:, None])
         k = np.argmax(adm, axis=1)
         rows = np.arange(nb)
         ok = adm[rows, k]
-        a_f = pos[rows, k]
+        a_f = pos[rows, k] - pad
         # the predecessor towards r: an inadmissible fine point, or r itself (then r bounds the cell)
         kp = np.maximum(k - 1, 0)
         at_r = (k == 0) | ~side[rows, kp]
-        i = np.where(direction > 0, a_f, a_f - 1)
+        i = a_f - (direction < 0)  # the crossing fine cell: a_f (+1) or a_f - 1 (-1)
         ok &= (i >= 0) & (i < K - 1)
         i = np.minimum(np.maximum(i, 0), K - 2)
-        h = phi[i + 1] - phi[i]
-        inside = (phi[i] < r) & (r < phi[i + 1])
+        p0, p1 = np.take(phi, i), np.take(phi, i + 1)
+        h = p1 - p0
+        inside = (p0 < r) & (r < p1)
         ok &= ~at_r | inside  # r bounds the crossing only from inside that cell
-        t_r = np.where(at_r, (r - phi[i]) / h, np.nan)
+        t_r = np.where(at_r, (r - p0) / h, np.nan)
         t = _newton(self.fine, xt, i, direction > 0, t_r, self.target, ok)
         ok &= np.isfinite(t)
-        d_lev = (self.C[i + 1] - self.C[i]) - np.einsum("pn,pn->p", self.G2[i + 1] - self.G2[i], xt)
-        return phi[i] + np.where(ok, t, 0.0) * h, ok, i, d_lev / h
+        dC, dG2 = self._fine_steps()
+        d_lev = np.take(dC, i) - np.einsum("pn,pn->p", np.take(dG2, i, axis=0), xt)
+        return p0 + np.where(ok, t, 0.0) * h, ok, i, d_lev / h
 
     def _decide_rows(
         self,
@@ -209,8 +276,9 @@ class RowsLane:
         bound = self.bound
         assert bound is not None
         s = np.abs(slope)
-        with np.errstate(divide="ignore"):
-            d = np.where(s > 0.0, 4.0 * bound.mu / s + self.gap, np.inf)
+        d = np.full(s.shape, np.inf)  # 4 mu / |slope| + gap where the slope is not zero
+        np.divide(4.0 * bound.mu, s, out=d, where=s > 0.0)
+        d += self.gap
         r_a = rho_m - direction * d
         r_b = rho_m + direction * d
         rows = xt[br]
