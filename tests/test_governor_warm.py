@@ -47,23 +47,24 @@ def test_cells_the_prefix_covers_hold_no_admissible_reference(cert, gov, left, s
 @pytest.mark.parametrize("request_", [-1.0, 1.0])
 def test_warm_answers_are_those_of_the_full_scan(cert, gov, request_):
     """Along closed-loop trajectories of the certified network (the paper scenario), the warm
-    lane gives bit for bit the answer of the lane without a prefix (which scans the whole grid)."""
+    lane (prefix, and the check from the end after a bracket next to it) gives bit for bit the
+    answer of the lane without memory (which scans the whole grid)."""
     cold = ReferenceGovernor(cert)
     rng = np.random.default_rng(3)
-    warm_used = 0
+    warm_used = at_end = 0
     for _ in range(3):
         xt = state_in_set(cert, rng, 0.9)[0]
         r_hat = None
-        for _ in range(150):
+        for _ in range(400):  # long enough for the answer to settle next to the end
             got = gov.step.project(xt, request_, _xPx(gov, xt))
-            for p in cold.step._prefix.values():
-                p.clear()
+            cold.step.forget()  # no prefix, no last bracket: the full scan
             ref = cold.step.project(xt, request_, _xPx(cold, xt))
             assert got == ref
             warm_used += gov.step._prefix[request_ < 0].covered(xt.tolist()) > 0
+            at_end += gov.step._at_end[request_ < 0]
             if got is None:
                 break
             r_hat = got[0]
             u = cert.network.controller(xt[: cert.loop.n_x], np.array([r_hat]))
             xt = cert.loop.step(xt, u, np.array([r_hat]))
-    assert warm_used > 0
+    assert warm_used > 0 and at_end > 0

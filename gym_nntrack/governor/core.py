@@ -335,7 +335,7 @@ class ReferenceGovernor:
         xPx = self._quad0.fn(x)
         if not math.isfinite(xPx):
             return None
-        return step.project(np.array(x), r0, xPx)
+        return step.project_floats(x, r0, xPx)
 
     def _previous(self, previous: ArrayLike | None) -> FloatArray | None:
         """The validated previous reference (the governor's own last answer passes at once)."""

@@ -113,6 +113,8 @@ class StepProjector(RowsLane):
         self._pa = matvec(3, tab.P.shape[0])  # the model's a_k' P d
         absq = quadratic_form(np.abs(tab.P).tolist(), shifted=False)  # |e|' |P| |e|: the rounding term
         self._prefix = {True: ClearedPrefix(quad, absq), False: ClearedPrefix(quad, absq)}
+        #: per end: whether the last bracket there lay within ``_NEAR_POINTS`` fine points of it
+        self._at_end = {True: False, False: False}
         self._phi_l = fine.phi.tolist()
         self._C_l, self._G2_l = self.C.tolist(), self.G2.tolist()  # the table as floats (_side_near)
         #: per fine cell, on first use: (xt*_i, the rows a_k' P, the model's coefficients) as floats
@@ -136,29 +138,58 @@ class StepProjector(RowsLane):
         self._span = float(self.u * np.max(np.abs(_OFFSETS)))
 
     # ------------------------------------------------------------------ step
+    def forget(self) -> None:
+        """Drop what earlier steps left (the warm prefixes, the last brackets' places): the next
+        call then runs as on a fresh projector (the tests' cold reference)."""
+        for prefix in self._prefix.values():
+            prefix.clear()
+        self._at_end = {True: False, False: False}
+
     def project(self, xt: FloatArray, r: float, xPx: float) -> tuple[float, float] | None:
         """``(r_hat, level)`` for state ``xt`` (``xPx = xt' P xt``) and a request ``r`` out of reach.
 
         None when this path cannot settle the state (the caller's other paths then decide).
         """
         if r <= self.lo or r >= self.hi:
-            return self._side(xt, r, xPx, r <= self.lo)
+            return self._side(xt, xt.tolist(), r, xPx, r <= self.lo)
         L = self.C - self.G2 @ xt  # level - xPx at every fine point
         return self._inside(xt, r, xPx, L, L <= self.target - xPx)
 
-    def _side(self, xt: FloatArray, r: float, xPx: float, left: bool) -> tuple[float, float] | None:
-        """A request beyond an end of the range (``left``: ``r <= lo``): the bracket nearest that end.
+    def project_floats(self, x: list[float], r: float, xPx: float) -> tuple[float, float] | None:
+        """:meth:`project` of a state given as a list of Python floats (the wrappers' per-step
+        path, :meth:`ReferenceGovernor.step_floats`): the same answer, bit for bit."""
+        if r <= self.lo or r >= self.hi:
+            return self._side(np.array(x), x, r, xPx, r <= self.lo)
+        return self.project(np.array(x), r, xPx)
 
-        Warm start (:mod:`~gym_nntrack.governor.warm`): the leading cells still proven free since
-        the anchor state need no test; the fine points after them are scanned in a window of
-        ``4 F`` (from the end itself when no cell is proven free), the cells between that prefix
-        and the bracket's zone cleared directly. When the window holds no admissible point, the
-        whole fine grid is scanned and the prefix anchored at this state.
+    def _side(
+        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool
+    ) -> tuple[float, float] | None:
+        """A request beyond an end of the range (``left``: ``r <= lo``): the bracket nearest that end
+        (``x``: ``xt`` as Python floats).
+
+        When the last bracket on this side lay within the first ``_NEAR_POINTS`` fine points of
+        the end (the paper's scenario once the applied reference has settled), those points are
+        checked from the end itself first: an admissible one there is the full scan's bracket,
+        and no cell needs clearing (all lie within ``F`` cells of it). Otherwise, and when that
+        check fails, the warm start (:mod:`~gym_nntrack.governor.warm`): the leading cells still
+        proven free since the anchor state need no test; the fine points after them are scanned
+        in a window of ``4 F`` (from the end itself when no cell is proven free), the cells
+        between that prefix and the bracket's zone cleared directly. When the window holds no
+        admissible point, the whole fine grid is scanned and the prefix anchored at this state.
         """
         prefix = self._prefix[left]
-        x = xt.tolist()
-        n = prefix.covered(x)
-        done, got = self._side_near(xt, x, r, xPx, left, n)
+        if self._at_end[left]:
+            done, got = self._side_near(xt, x, r, xPx, left, 0)
+            if done:
+                return got
+            n = prefix.covered(x)
+            done = False
+            if n:
+                done, got = self._side_near(xt, x, r, xPx, left, n)
+        else:
+            n = prefix.covered(x)
+            done, got = self._side_near(xt, x, r, xPx, left, n)
         if done:
             return got
         done, got = self._side_window(xt, x, r, xPx, left, n)
@@ -172,6 +203,7 @@ class StepProjector(RowsLane):
             i = int(feas.argmax())
             if not feas[i]:
                 return None
+            self._at_end[left] = i < _NEAR_POINTS
             if i == 0:
                 return self._point(xt, self.lo)
             if i > 1 and not self._cleared(L, xPx, 0, i - 1, i - 1):
@@ -181,6 +213,7 @@ class StepProjector(RowsLane):
         i = K - 1 - int(feas[::-1].argmax())
         if not feas[i]:
             return None
+        self._at_end[left] = K - 1 - i < _NEAR_POINTS
         if i == K - 1:
             return self._point(xt, self.hi)
         if i < K - 2 and not self._cleared(L, xPx, i + 1, K - 1, i):
@@ -203,9 +236,10 @@ class StepProjector(RowsLane):
             if not 0 <= j < K:
                 return False, None
             if C[j] - sum(map(mul, G2[j], x)) <= thr:
+                self._at_end[left] = (j if left else K - 1 - j) < _NEAR_POINTS
                 if j == (0 if left else K - 1):
-                    return True, self._point(xt, self.lo if left else self.hi)
-                return True, self._solve(xt, j - 1, -1, r) if left else self._solve(xt, j, 1, r)
+                    return True, self._point(xt, self.lo if left else self.hi, x)
+                return True, self._solve(xt, j - 1, -1, r, x) if left else self._solve(xt, j, 1, r, x)
         return False, None
 
     def _side_window(
@@ -227,6 +261,7 @@ class StepProjector(RowsLane):
             if not feas[k]:
                 return False, None
             i = a + k  # fine point i - 1 is inadmissible (scanned, or in the prefix)
+            self._at_end[left] = i < _NEAR_POINTS
             if i == 0:
                 return True, self._point(xt, self.lo)
             lo_c, hi_c = n, i - 1 - F  # the cells left to clear directly
@@ -240,6 +275,7 @@ class StepProjector(RowsLane):
         if not feas[k]:
             return False, None
         i = a + k
+        self._at_end[left] = K - 1 - i < _NEAR_POINTS
         if i == K - 1:
             return True, self._point(xt, self.hi)
         lo_c, hi_c = i + F + 1, K - 1 - n
@@ -325,12 +361,19 @@ class StepProjector(RowsLane):
         return bool(good.all())
 
     # ---------------------------------------------------------------- root
-    def _solve(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
-        """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end."""
-        got = self._root(xt, i, direction, r)
-        return None if got is None else self._probe(xt, got[0], direction, i, got[1])
+    def _solve(
+        self, xt: FloatArray, i: int, direction: int, r: float, x: list[float] | None = None
+    ) -> tuple[float, float] | None:
+        """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end
+        (``x``: ``xt`` as Python floats, when the caller has them)."""
+        if x is None:
+            x = xt.tolist()
+        got = self._root(xt, i, direction, r, x)
+        return None if got is None else self._probe(xt, got[0], direction, i, got[1], x)
 
-    def _root(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
+    def _root(
+        self, xt: FloatArray, i: int, direction: int, r: float, x: list[float] | None = None
+    ) -> tuple[float, float] | None:
         """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton)
         and the model's slope ``dp/drho`` there.
 
@@ -344,7 +387,8 @@ class StepProjector(RowsLane):
         cell = self._cell_l.get(i)
         if cell is None:
             cell = self._cell_l[i] = (self.Sf[i].tolist(), self.Pa[i].tolist(), self.coef[i].tolist())
-        x = xt.tolist()  # Python floats: no small numpy calls
+        if x is None:
+            x = xt.tolist()  # Python floats: no small numpy calls
         pa = self._pa.fn(cell[1], list(map(sub, x, cell[0])))  # a_k' P d
         dPd = self._quad.fn(x, cell[0])
         c0, c1, c2, c3, c4, c5, c6 = cell[2]
@@ -391,12 +435,18 @@ class StepProjector(RowsLane):
 
     # --------------------------------------------------------------- check
     def _probe(
-        self, xt: FloatArray, rho_m: float, direction: int, i: int = -1, slope: float = 0.0
+        self,
+        xt: FloatArray,
+        rho_m: float,
+        direction: int,
+        i: int = -1,
+        slope: float = 0.0,
+        x: list[float] | None = None,
     ) -> tuple[float, float] | None:
         """The answer next to the model root ``rho_m`` of fine cell ``i``: the bound when it
         decides (:meth:`_decide`), else one call of the level function on ``rho_m -+ k u``."""
         if self.bound is not None and i >= 0:
-            got = self._decide(xt, rho_m, direction, i, slope)
+            got = self._decide(xt, rho_m, direction, i, slope, x)
             if got is not None:
                 self.bound_steps += 1
                 return got
@@ -409,7 +459,13 @@ class StepProjector(RowsLane):
         return self._select(probes[:, 0].tolist(), lev)
 
     def _decide(
-        self, xt: FloatArray, rho_m: float, direction: int, i: int, slope: float
+        self,
+        xt: FloatArray,
+        rho_m: float,
+        direction: int,
+        i: int,
+        slope: float,
+        x: list[float] | None = None,
     ) -> tuple[float, float] | None:
         """``(r_a, U(r_a))`` proven by :class:`LevelBound` (module notes of ``bound``, step 5).
 
@@ -423,7 +479,7 @@ class StepProjector(RowsLane):
         s = abs(slope)
         if not s > 0.0:
             return None
-        z0 = bound.offset(xt.tolist())
+        z0 = bound.offset(xt.tolist() if x is None else x)
         target = self.target
         d = 4.0 * bound.mu / s + self.gap
         while 2.0 * d <= self.delta_max:
@@ -478,12 +534,12 @@ class StepProjector(RowsLane):
             return None
         return a, lev[k]
 
-    def _point(self, xt: FloatArray, rho: float) -> tuple[float, float] | None:
+    def _point(self, xt: FloatArray, rho: float, x: list[float] | None = None) -> tuple[float, float] | None:
         """An end of the range admissible on the table: proven by the bound (a tabulated node:
         no interpolation error) or checked by the level function."""
         if self.bound is not None:
             i = 0 if rho == self.lo else self.K - 2
-            up = self.bound.enclose(self.bound.offset(xt.tolist()), rho, i)[1]
+            up = self.bound.enclose(self.bound.offset(xt.tolist() if x is None else x), rho, i)[1]
             if up <= self.target:
                 self.bound_steps += 1
                 return rho, up
