@@ -61,7 +61,7 @@ def test_warm_answers_are_those_of_the_full_scan(cert, gov, request_):
             ref = cold.step.project(xt, request_, _xPx(cold, xt))
             assert got == ref
             warm_used += gov.step._prefix[request_ < 0].covered(xt.tolist()) > 0
-            at_end += gov.step._at_end[request_ < 0]
+            at_end += 0 <= gov.step._last[request_ < 0] < 4 * gov.step.F
             if got is None:
                 break
             r_hat = got[0]

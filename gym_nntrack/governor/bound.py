@@ -340,9 +340,13 @@ class LevelBound:
         self._absH = self.absH.tolist()
         self._gpad = self.g_pad.tolist()
         self.n_xt = fn.n_xt
-        #: per fine cell, on first use (:meth:`_cell`): span, nodes, 1 / denominators, M4/24, w
-        self._cells: dict[int, tuple[float, ...]] = {}
+        #: per fine cell (one output unit): span, nodes, 1 / denominators, M4/24, w at the nodes
+        self._cells: list[list[float]] = []
         if self.m == 1:
+            q = self.W[:, 0][np.stack([c - 1, c, c + 1, c + 2], axis=1)]
+            self._cells = np.column_stack(
+                [self._s0_a, self._s1_a, nodes, self._inv_den_a, self._M4_a[:, 0], q]
+            ).tolist()
             self._le0, self._gp0 = self._lam_err[0], self._gpad[0]
             self._H0 = self._absH[0][0]
             #: ``z' M z`` and ``B' M z`` of ``z = r A + w B + z0``: the loops of the several-unit
@@ -358,15 +362,6 @@ class LevelBound:
             z0[k] -= xk
         return z0
 
-    def _cell(self, i: int) -> tuple[float, ...]:
-        """The per-cell floats of :meth:`enclose` (one output unit), built on first use."""
-        c = min(max(i, 1), self.K - 3)
-        q = self.W[c - 1 : c + 3, 0].tolist()
-        nodes = self.phi[c - 1 : c + 3].tolist()
-        cell = (self._s0_a[i], self._s1_a[i], *nodes, *self._inv_den_a[i].tolist(), self._M4_a[i, 0], *q)
-        self._cells[i] = cell = tuple(float(v) for v in cell)
-        return cell
-
     def enclose(self, z0: list[float], r: float, i: int) -> tuple[float, float]:
         """``(Lo, U)`` of the module notes (step 5) at ``r``; ``z0 = offset(x)`` of the state.
 
@@ -374,8 +369,7 @@ class LevelBound:
         a cell where the bound does not hold. When ``U <= 2``: ``Lo <= level_fl(xt, r) <= U``.
         """
         if self.m == 1:  # the common case (one output unit): one tuple per cell, no loops over w
-            cell = self._cells.get(i)
-            s0, s1, n0, n1, n2, n3, i0, i1, i2, i3, m4, q0, q1, q2, q3 = cell or self._cell(i)
+            s0, s1, n0, n1, n2, n3, i0, i1, i2, i3, m4, q0, q1, q2, q3 = self._cells[i]
             if not (s0 <= r <= s1):
                 return -math.inf, math.inf
             a0, a1, a2, a3 = r - n0, r - n1, r - n2, r - n3

@@ -113,12 +113,14 @@ class StepProjector(RowsLane):
         self._pa = matvec(3, tab.P.shape[0])  # the model's a_k' P d
         absq = quadratic_form(np.abs(tab.P).tolist(), shifted=False)  # |e|' |P| |e|: the rounding term
         self._prefix = {True: ClearedPrefix(quad, absq), False: ClearedPrefix(quad, absq)}
-        #: per end: whether the last bracket there lay within ``_NEAR_POINTS`` fine points of it
-        self._at_end = {True: False, False: False}
+        #: per end (``True``: ``lo``): where the last bracket lay, in fine points from that end
+        #: (-1: unknown), and whether the check of the points after the prefix missed it
+        self._last = {True: -1, False: -1}
+        self._missed = {True: False, False: False}
         self._phi_l = fine.phi.tolist()
         self._C_l, self._G2_l = self.C.tolist(), self.G2.tolist()  # the table as floats (_side_near)
-        #: per fine cell, on first use: (xt*_i, the rows a_k' P, the model's coefficients) as floats
-        self._cell_l: dict[int, tuple[list[float], list[list[float]], list[float]]] = {}
+        #: per fine cell: (xt*_i, the rows a_k' P, the model's coefficients) as Python floats
+        self._cell_l = list(zip(fine.Sf[:-1].tolist(), fine.Pa.tolist(), fine.coef.tolist(), strict=True))
         self._P_l = tab.P.tolist()
         self._qf_l, self._lipw_l, self._thr2_l = self.qf.tolist(), self.lipw.tolist(), self.thr2.tolist()
         self.F = int(fine.F)
@@ -143,7 +145,8 @@ class StepProjector(RowsLane):
         call then runs as on a fresh projector (the tests' cold reference)."""
         for prefix in self._prefix.values():
             prefix.clear()
-        self._at_end = {True: False, False: False}
+        self._last = {True: -1, False: -1}
+        self._missed = {True: False, False: False}
 
     def project(self, xt: FloatArray, r: float, xPx: float) -> tuple[float, float] | None:
         """``(r_hat, level)`` for state ``xt`` (``xPx = xt' P xt``) and a request ``r`` out of reach.
@@ -168,58 +171,76 @@ class StepProjector(RowsLane):
         """A request beyond an end of the range (``left``: ``r <= lo``): the bracket nearest that end
         (``x``: ``xt`` as Python floats).
 
-        When the last bracket on this side lay within the first ``_NEAR_POINTS`` fine points of
-        the end (the paper's scenario once the applied reference has settled), those points are
-        checked from the end itself first: an admissible one there is the full scan's bracket,
-        and no cell needs clearing (all lie within ``F`` cells of it). Otherwise, and when that
-        check fails, the warm start (:mod:`~gym_nntrack.governor.warm`): the leading cells still
-        proven free since the anchor state need no test; the fine points after them are scanned
-        in a window of ``4 F`` (from the end itself when no cell is proven free), the cells
-        between that prefix and the bracket's zone cleared directly. When the window holds no
-        admissible point, the whole fine grid is scanned and the prefix anchored at this state.
+        Every scan below returns the bracket of the full scan (the first admissible fine point
+        from the end, on the table) with the cells before its zone proven free; they differ in
+        what they skip. When the last bracket on this side lay within ``4 F`` fine points of the
+        end (the paper's scenario once the applied reference has settled), the points from the
+        end itself are scanned first (:meth:`_side_near` within ``_NEAR_POINTS``, else
+        :meth:`_side_window`). Then the warm start (:mod:`~gym_nntrack.governor.warm`): the
+        leading cells still proven free since the anchor state need no test; the few fine points
+        after them are checked (skipped when that check missed at the last step), then a window
+        of at least ``4 F`` points reaching past the last bracket, the cells between the prefix
+        and the bracket's zone cleared directly. When the window holds no admissible point, the
+        whole fine grid is scanned and the prefix anchored at this state (:meth:`_side_full`).
         """
-        prefix = self._prefix[left]
-        if self._at_end[left]:
-            done, got = self._side_near(xt, x, r, xPx, left, 0)
+        k = self._last[left]
+        done_from_end = 0  # scans run from the end itself: 1 the near points, 2 the window too
+        if 0 <= k < 4 * self.F:
+            done_from_end = 1 if k < _NEAR_POINTS else 2
+            scan = self._side_near if k < _NEAR_POINTS else self._side_window
+            done, got = scan(xt, x, r, xPx, left, 0)
             if done:
                 return got
-            n = prefix.covered(x)
-            done = False
-            if n:
-                done, got = self._side_near(xt, x, r, xPx, left, n)
-        else:
-            n = prefix.covered(x)
+        n = self._prefix[left].covered(x)
+        if not (n == 0 and done_from_end) and not self._missed[left]:
             done, got = self._side_near(xt, x, r, xPx, left, n)
-        if done:
-            return got
-        done, got = self._side_window(xt, x, r, xPx, left, n)
-        if done:
-            return got
+            self._missed[left] = not done
+            if done:
+                return got
+        if not (n == 0 and done_from_end == 2):
+            done, got = self._side_window(xt, x, r, xPx, left, n)
+            if done:
+                return got
+        return self._side_full(xt, x, r, xPx, left)
+
+    def _found(self, left: bool, i: int, n: int) -> None:
+        """Note where this step's bracket lies: fine point ``i``, after a prefix of ``n`` cells."""
+        k = i if left else self.K - 1 - i
+        self._last[left] = k
+        if k - n <= _NEAR_POINTS:  # the near check would have found it: try it again next step
+            self._missed[left] = False
+
+    def _side_full(
+        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool
+    ) -> tuple[float, float] | None:
+        """:meth:`_side` by the whole fine grid; the prefix is anchored at this state."""
         K = self.K
+        prefix = self._prefix[left]
         L = self.C - self.G2 @ xt  # level - xPx at every fine point
         feas = L <= self.target - xPx
         prefix.clear()
+        self._last[left] = -1
         if left:
             i = int(feas.argmax())
             if not feas[i]:
                 return None
-            self._at_end[left] = i < _NEAR_POINTS
+            self._found(left, i, 0)
             if i == 0:
-                return self._point(xt, self.lo)
+                return self._point(xt, self.lo, x)
             if i > 1 and not self._cleared(L, xPx, 0, i - 1, i - 1):
                 return None
             prefix.set(x, self._slack(L, xPx, 0, i - 1))
-            return self._solve(xt, i - 1, -1, r)
+            return self._solve(xt, i - 1, -1, r, x)
         i = K - 1 - int(feas[::-1].argmax())
         if not feas[i]:
             return None
-        self._at_end[left] = K - 1 - i < _NEAR_POINTS
+        self._found(left, i, 0)
         if i == K - 1:
-            return self._point(xt, self.hi)
+            return self._point(xt, self.hi, x)
         if i < K - 2 and not self._cleared(L, xPx, i + 1, K - 1, i):
             return None
         prefix.set(x, self._slack(L, xPx, i + 1, K - 1)[::-1])
-        return self._solve(xt, i, 1, r)
+        return self._solve(xt, i, 1, r, x)
 
     def _side_near(
         self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
@@ -236,7 +257,7 @@ class StepProjector(RowsLane):
             if not 0 <= j < K:
                 return False, None
             if C[j] - sum(map(mul, G2[j], x)) <= thr:
-                self._at_end[left] = (j if left else K - 1 - j) < _NEAR_POINTS
+                self._found(left, j, n)
                 if j == (0 if left else K - 1):
                     return True, self._point(xt, self.lo if left else self.hi, x)
                 return True, self._solve(xt, j - 1, -1, r, x) if left else self._solve(xt, j, 1, r, x)
@@ -246,10 +267,11 @@ class StepProjector(RowsLane):
         self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
     ) -> tuple[bool, tuple[float, float] | None]:
         """:meth:`_side` after a prefix of ``n`` cells proven free (``n = 0``: none): ``(True,
-        answer)`` when the window of ``4 F`` fine points after the prefix holds an admissible one
-        (the answer then is what the full scan gives), ``(False, None)`` for the full scan."""
+        answer)`` when the window of fine points after the prefix (``4 F`` of them, more to reach
+        ``F`` points past the last bracket) holds an admissible one (the answer then is what the
+        full scan gives), ``(False, None)`` for the full scan."""
         K, F = self.K, self.F
-        W = 4 * F
+        W = max(4 * F, self._last[left] + F + 1 - n)
         if left:  # cells 0 .. n-1 free: fine points 0 .. n inadmissible; scan n .. n+W-1
             a, b = n, min(n + W, K)
         else:  # cells K-1-n .. K-2 free: scan down to K-1-n
@@ -261,30 +283,30 @@ class StepProjector(RowsLane):
             if not feas[k]:
                 return False, None
             i = a + k  # fine point i - 1 is inadmissible (scanned, or in the prefix)
-            self._at_end[left] = i < _NEAR_POINTS
+            self._found(left, i, n)
             if i == 0:
-                return True, self._point(xt, self.lo)
+                return True, self._point(xt, self.lo, x)
             lo_c, hi_c = n, i - 1 - F  # the cells left to clear directly
             if lo_c < hi_c and not self._cleared(Lw, xPx, n, i - 1, i - 1, off=a):
                 return False, None
             if hi_c - lo_c > 2 * F:  # the prefix fell far behind: anchor it here
                 L = self.C[: i + 1] - self.G2[: i + 1] @ xt
                 self._prefix[left].set(x, self._slack(L, xPx, 0, i - 1))
-            return True, self._solve(xt, i - 1, -1, r)
+            return True, self._solve(xt, i - 1, -1, r, x)
         k = b - a - 1 - int(feas[::-1].argmax())
         if not feas[k]:
             return False, None
         i = a + k
-        self._at_end[left] = K - 1 - i < _NEAR_POINTS
+        self._found(left, i, n)
         if i == K - 1:
-            return True, self._point(xt, self.hi)
+            return True, self._point(xt, self.hi, x)
         lo_c, hi_c = i + F + 1, K - 1 - n
         if lo_c < hi_c and not self._cleared(Lw, xPx, i + 1, K - 1 - n, i, off=a):
             return False, None
         if hi_c - lo_c > 2 * F:
             L = self.C[i:] - self.G2[i:] @ xt
             self._prefix[left].set(x, self._slack(L, xPx, i + 1, K - 1, off=i)[::-1])
-        return True, self._solve(xt, i, 1, r)
+        return True, self._solve(xt, i, 1, r, x)
 
     def _slack(self, L: FloatArray, xPx: float, a: int, b: int, off: int = 0) -> FloatArray:
         """Per fine cell ``a .. b-1``: the slack of the first clearing test (see :meth:`_cleared`),
@@ -384,9 +406,7 @@ class StepProjector(RowsLane):
         a_i, b_i = self._phi_l[i], self._phi_l[i + 1]
         t_r = (r - a_i) / (b_i - a_i) if a_i < r < b_i else None
         adm_left = direction > 0
-        cell = self._cell_l.get(i)
-        if cell is None:
-            cell = self._cell_l[i] = (self.Sf[i].tolist(), self.Pa[i].tolist(), self.coef[i].tolist())
+        cell = self._cell_l[i]
         if x is None:
             x = xt.tolist()  # Python floats: no small numpy calls
         pa = self._pa.fn(cell[1], list(map(sub, x, cell[0])))  # a_k' P d
