@@ -379,6 +379,32 @@ def test_float_path_gives_what_the_array_path_gives(cert, request_):
             break
 
 
+def test_a_lane_that_does_not_settle_runs_once_per_step(cert):
+    """When ``step_floats`` returns None because the lane did not settle the state, the wrapper's
+    ``__call__`` decides by the other paths without running the lane a second time (review F6);
+    the answer is still admissible."""
+    env = gym_nntrack.ReferenceGovernorWrapper(gym.make(ENV_ID), cert)
+    lane = env.governor.step
+    calls = []
+
+    def unsettled(*args):
+        calls.append(args[1])
+        return None
+
+    lane._side = unsettled  # every request beyond an end: the lane gives up
+    xt0, _ = start_in_set(cert, 4)
+    obs, info = env.reset(seed=4, options={"x0": xt0[:2], "xi0": xt0[2:], "reference": np.array([-1.0])})
+    act = policy(cert)
+    for k in range(1, 6):
+        obs, _, _, _, info = env.step(act(obs))
+        assert len(calls) == k + 1  # the reset's step and one per step
+        assert info["governor"]["certified"] and info["governor"]["intervened"]
+        xt = env.unwrapped.xt
+        assert cert.level(xt, info["reference_applied"]) <= 1.0
+    direct = env.governor(xt, np.array([-1.0]), info["reference_applied"])  # no step_floats before
+    assert len(calls) == 7 and direct.certified
+
+
 def test_step_floats_checks_the_state_length(cert):
     gov = ReferenceGovernor(cert)
     with pytest.raises(ValueError, match="3 entries, got 4"):

@@ -193,6 +193,9 @@ class ReferenceGovernor:
         self.general_rows = 0
         self._cache: tuple[Any, FloatArray, float] | None = None  # (r key, xt*(r), Q term)
         self._batch_cache: tuple[FloatArray, FloatArray] | None = None  # (requests, xt*(requests))
+        #: the state and request the lane of :meth:`step_floats` just left unsettled: the wrapper's
+        #: :meth:`__call__` on them goes on to the other paths without running the lane again
+        self._lane_miss: tuple[list[float], float] | None = None
         if theorem == "reference-set":
             lo, hi = certificate.reference_range
             self._lo = np.asarray(lo, dtype=np.float64).reshape(self.n_r)
@@ -314,7 +317,8 @@ class ReferenceGovernor:
         ``Q (r - r_nom)^2 > 1 + 1e-6``) goes to :meth:`StepProjector.project`, whose answer is
         proven as there. None for everything else (non-finite values, the boundary layer, a
         state the lane does not settle): the caller then runs :meth:`__call__`, which validates
-        and decides with the certificate's level.
+        and decides with the certificate's level (after a lane that did not settle, on that same
+        state and request, without running the lane again).
 
         Raises
         ------
@@ -335,7 +339,10 @@ class ReferenceGovernor:
         xPx = self._quad0.fn(x)
         if not math.isfinite(xPx):
             return None
-        return step.project_floats(x, r0, xPx)
+        got = step.project_floats(x, r0, xPx)
+        if got is None:
+            self._lane_miss = (x, r0)
+        return got
 
     def _previous(self, previous: ArrayLike | None) -> FloatArray | None:
         """The validated previous reference (the governor's own last answer passes at once)."""
@@ -477,7 +484,11 @@ class ReferenceGovernor:
             if not (math.isfinite(lev) and lev > 1.0 + 1e-9 and self.step is not None):
                 return None, lev
             xPx = self._xPx(xt)
-        got = self.step.project(xt, r0, xPx)
+        miss, self._lane_miss = self._lane_miss, None
+        if miss is not None and miss[1] == r0 and miss[0] == xt.tolist():
+            got = None  # step_floats ran the lane on this very state and request
+        else:
+            got = self.step.project(xt, r0, xPx)
         if got is not None:
             a, lv = got
             return GovernorResult(r, np.array([a]), a != r0, lv, 1.0 - lv, True), lev

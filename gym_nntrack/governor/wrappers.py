@@ -142,16 +142,18 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             got = self.governor.step_floats(x, req[0])
             if got is not None:
                 a, lev = got
-                applied = np.array([a])
+                applied = self._prev
+                if applied is None or self._prev_l != [a]:  # else: the array kept since the last step
+                    applied = np.array([a])
+                    self._prev, self._prev_l = applied, [a]
                 if obs is None or app[0] != a:
                     obs = base.set_applied_reference(applied)
-                self._prev, self._prev_l = applied, [a]
                 self._last = (req, a, lev)
                 intervened = a != req[0]
                 self._n_int += intervened
-                info["reference_applied"] = np.array([a])
+                info["reference_applied"] = applied.copy()  # fresh arrays (copying is the cheaper way)
                 info["governor"] = {
-                    "requested": np.array(req),
+                    "requested": np.array(req) if intervened else applied.copy(),
                     "applied": applied.copy(),
                     "intervened": intervened,
                     "level": lev,
@@ -162,7 +164,7 @@ class ReferenceGovernorWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         res = self.governor(base.xt, base.reference_requested, self._prev)
         if obs is None or res.applied.tolist() != base.reference_applied.tolist():
             obs = base.set_applied_reference(res.applied)
-        self._prev, self._prev_l = res.applied, res.applied.tolist()
+        self._prev, self._prev_l = res.applied.copy(), res.applied.tolist()  # not shared with last_result
         self._last = res
         self._n_int += int(res.intervened)
         self._n_unc += int(not res.certified)
