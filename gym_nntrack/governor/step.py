@@ -72,6 +72,14 @@ _FEW = 24
 _NEAR_POINTS = 6
 
 
+def _floats(xt: FloatArray | None, x: list[float] | None) -> list[float]:
+    """The state as Python floats: ``x`` when the caller has it, else ``xt.tolist()``."""
+    if x is not None:
+        return x
+    assert xt is not None
+    return xt.tolist()
+
+
 class StepProjector(RowsLane):
     """The lean single-state scalar projection on the fine grid of a :class:`FineTable`.
 
@@ -162,14 +170,14 @@ class StepProjector(RowsLane):
         """:meth:`project` of a state given as a list of Python floats (the wrappers' per-step
         path, :meth:`ReferenceGovernor.step_floats`): the same answer, bit for bit."""
         if r <= self.lo or r >= self.hi:
-            return self._side(np.array(x), x, r, xPx, r <= self.lo)
+            return self._side(None, x, r, xPx, r <= self.lo)  # the array only where numpy needs it
         return self.project(np.array(x), r, xPx)
 
     def _side(
-        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool
+        self, xt: FloatArray | None, x: list[float], r: float, xPx: float, left: bool
     ) -> tuple[float, float] | None:
         """A request beyond an end of the range (``left``: ``r <= lo``): the bracket nearest that end
-        (``x``: ``xt`` as Python floats).
+        (``x``: the state as Python floats; ``xt``: as an array, or None to build it when needed).
 
         Every scan below returns the bracket of the full scan (the first admissible fine point
         from the end, on the table) with the cells before its zone proven free; they differ in
@@ -187,6 +195,8 @@ class StepProjector(RowsLane):
         done_from_end = 0  # scans run from the end itself: 1 the near points, 2 the window too
         if 0 <= k < 4 * self.F:
             done_from_end = 1 if k < _NEAR_POINTS else 2
+            if k >= _NEAR_POINTS and xt is None:
+                xt = np.array(x)
             scan = self._side_near if k < _NEAR_POINTS else self._side_window
             done, got = scan(xt, x, r, xPx, left, 0)
             if done:
@@ -197,6 +207,8 @@ class StepProjector(RowsLane):
             self._missed[left] = not done
             if done:
                 return got
+        if xt is None:
+            xt = np.array(x)
         if not (n == 0 and done_from_end == 2):
             done, got = self._side_window(xt, x, r, xPx, left, n)
             if done:
@@ -243,7 +255,7 @@ class StepProjector(RowsLane):
         return self._solve(xt, i, 1, r, x)
 
     def _side_near(
-        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
+        self, xt: FloatArray | None, x: list[float], r: float, xPx: float, left: bool, n: int
     ) -> tuple[bool, tuple[float, float] | None]:
         """:meth:`_side_window` for the few fine points right after the prefix of ``n`` cells
         (``n = 0``: from the end itself), in Python floats: ``(True, answer)`` when one of them is
@@ -384,17 +396,16 @@ class StepProjector(RowsLane):
 
     # ---------------------------------------------------------------- root
     def _solve(
-        self, xt: FloatArray, i: int, direction: int, r: float, x: list[float] | None = None
+        self, xt: FloatArray | None, i: int, direction: int, r: float, x: list[float] | None = None
     ) -> tuple[float, float] | None:
         """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end
-        (``x``: ``xt`` as Python floats, when the caller has them)."""
-        if x is None:
-            x = xt.tolist()
+        (``x``: ``xt`` as Python floats, when the caller has them; ``xt`` None: given by ``x``)."""
+        x = _floats(xt, x)
         got = self._root(xt, i, direction, r, x)
         return None if got is None else self._probe(xt, got[0], direction, i, got[1], x)
 
     def _root(
-        self, xt: FloatArray, i: int, direction: int, r: float, x: list[float] | None = None
+        self, xt: FloatArray | None, i: int, direction: int, r: float, x: list[float] | None = None
     ) -> tuple[float, float] | None:
         """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton)
         and the model's slope ``dp/drho`` there.
@@ -407,8 +418,7 @@ class StepProjector(RowsLane):
         t_r = (r - a_i) / (b_i - a_i) if a_i < r < b_i else None
         adm_left = direction > 0
         cell = self._cell_l[i]
-        if x is None:
-            x = xt.tolist()  # Python floats: no small numpy calls
+        x = _floats(xt, x)  # Python floats: no small numpy calls
         pa = self._pa.fn(cell[1], list(map(sub, x, cell[0])))  # a_k' P d
         dPd = self._quad.fn(x, cell[0])
         c0, c1, c2, c3, c4, c5, c6 = cell[2]
@@ -456,7 +466,7 @@ class StepProjector(RowsLane):
     # --------------------------------------------------------------- check
     def _probe(
         self,
-        xt: FloatArray,
+        xt: FloatArray | None,
         rho_m: float,
         direction: int,
         i: int = -1,
@@ -471,6 +481,8 @@ class StepProjector(RowsLane):
                 self.bound_steps += 1
                 return got
         self.exact_steps += 1
+        if xt is None:
+            xt = np.array(x)
         off = self._up if direction > 0 else self._down  # increasing towards r
         probes = rho_m + off
         if not (self.lo <= rho_m - self._span and rho_m + self._span <= self.hi):
@@ -480,7 +492,7 @@ class StepProjector(RowsLane):
 
     def _decide(
         self,
-        xt: FloatArray,
+        xt: FloatArray | None,
         rho_m: float,
         direction: int,
         i: int,
@@ -499,7 +511,7 @@ class StepProjector(RowsLane):
         s = abs(slope)
         if not s > 0.0:
             return None
-        z0 = bound.offset(xt.tolist() if x is None else x)
+        z0 = bound.offset(_floats(xt, x))
         target = self.target
         d = 4.0 * bound.mu / s + self.gap
         while 2.0 * d <= self.delta_max:
@@ -554,15 +566,20 @@ class StepProjector(RowsLane):
             return None
         return a, lev[k]
 
-    def _point(self, xt: FloatArray, rho: float, x: list[float] | None = None) -> tuple[float, float] | None:
+    def _point(
+        self, xt: FloatArray | None, rho: float, x: list[float] | None = None
+    ) -> tuple[float, float] | None:
         """An end of the range admissible on the table: proven by the bound (a tabulated node:
         no interpolation error) or checked by the level function."""
         if self.bound is not None:
             i = 0 if rho == self.lo else self.K - 2
-            up = self.bound.enclose(self.bound.offset(xt.tolist() if x is None else x), rho, i)[1]
+            z0 = self.bound.offset(_floats(xt, x))
+            up = self.bound.enclose(z0, rho, i)[1]
             if up <= self.target:
                 self.bound_steps += 1
                 return rho, up
         self.exact_steps += 1
+        if xt is None:
+            xt = np.array(x)
         lev = float(self.fn.level(xt[None], np.array([[rho]]))[0])
         return (rho, lev) if lev <= self.target else None
