@@ -38,14 +38,26 @@ def test_quadratic_form_is_bit_for_bit_the_loop(n):
         assert quadratic_form(P, shifted=False).fn(x) == _loop_quad(P, x, None)
 
 
-def test_level_form_is_bit_for_bit_the_loop():
+@pytest.mark.parametrize("sparse", [False, True])
+def test_level_form_is_bit_for_bit_the_loop(sparse):
+    """Equal to the loop; with exact zeros in ``A``, ``B`` and ``M`` (a block-diagonal ``M``, as
+    ``blkdiag(P, Q)``; zero and negative-zero entries, whose products the kernel leaves out) too,
+    also where ``r``, ``w`` or ``c`` are zero."""
     rng = np.random.default_rng(1)
     for n in (2, 4, 7):
         for _ in range(100):
-            A, B, c = (rng.standard_normal(n).tolist() for _ in range(3))
+            A, B, c = (rng.standard_normal(n) for _ in range(3))
             G = rng.standard_normal((n, n))
-            M = (G @ G.T).tolist()
+            M = G @ G.T
             r, w = float(rng.standard_normal()), float(rng.standard_normal())
+            if sparse:
+                A[rng.random(n) < 0.3] = 0.0
+                B[rng.random(n) < 0.5] = -0.0
+                k = int(rng.integers(1, n))
+                M[:k, k:] = M[k:, :k] = 0.0
+                c[rng.random(n) < 0.3] = 0.0
+                r, w = (0.0 if rng.random() < 0.2 else r), (0.0 if rng.random() < 0.2 else w)
+            A, B, c, M = A.tolist(), B.tolist(), c.tolist(), M.tolist()
             z = [r * a + w * b + q for a, b, q in zip(A, B, c, strict=True)]
             Mz = [_dot(row, z) for row in M]
             assert level_form(A, B, M).fn(r, w, c) == (_dot(z, Mz), _dot(B, Mz))

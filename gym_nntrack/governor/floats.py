@@ -36,6 +36,13 @@ def _sum(terms: Sequence[str]) -> str:
     return "(" + " + ".join(terms) + ")"
 
 
+def _nonzero(terms: Sequence[tuple[float, str]]) -> list[str]:
+    """The products ``literal * name`` of the nonzero literals: a product with an exact zero adds
+    a signed zero, which leaves every sum with a nonzero term unchanged (and a zero sum zero, up
+    to its sign), so dropping it changes no value the callers compare or bound."""
+    return [f"{_lit(v)} * {name}" for v, name in terms if v != 0.0]
+
+
 def _quadratic_form(P: Sequence[Sequence[float]], shifted: bool = True) -> Callable[..., float]:
     """``f(x, s) = (x - s)' P (x - s)`` (``shifted``) or ``f(x) = x' P x``, on lists of floats.
 
@@ -68,21 +75,23 @@ def _level_form(
 
     The operations of :meth:`LevelBound.enclose <gym_nntrack.governor.bound.LevelBound.enclose>`:
     ``z_k = r A_k + w B_k + z0_k``, ``(M z)_k = sum(M_kj z_j)``, ``sum(B_k (M z)_k)`` and
-    ``sum(z_k (M z)_k)``, in that order.
+    ``sum(z_k (M z)_k)``, in that order, without the products by an exact zero entry of ``A``,
+    ``B`` or ``M`` (see :func:`_nonzero`: the same values; the forward error bounds of
+    ``governor/bound.py`` count every term, so they hold for fewer).
     """
     n = len(M)
     if len(A) != n or len(B) != n or any(len(row) != n for row in M):
         raise ValueError("A, B and M must have matching sizes")
     lines = ["def f(r, w, c):"]
     for k in range(n):
-        lines.append(f"    z{k} = r * {_lit(A[k])} + w * {_lit(B[k])} + c[{k}]")
+        lines.append(f"    z{k} = " + " + ".join([*_nonzero([(A[k], "r"), (B[k], "w")]), f"c[{k}]"]))
     for k in range(n):
-        lines.append(f"    m{k} = " + _sum([f"{_lit(M[k][j])} * z{j}" for j in range(n)]))
+        lines.append(f"    m{k} = " + _sum(_nonzero([(M[k][j], f"z{j}") for j in range(n)]) or ["0.0"]))
     lines.append(
         "    return "
         + _sum([f"z{k} * m{k}" for k in range(n)])
         + ", "
-        + _sum([f"{_lit(B[k])} * m{k}" for k in range(n)])
+        + _sum(_nonzero([(B[k], f"m{k}") for k in range(n)]) or ["0.0"])
     )
     scope: dict[str, object] = {}
     exec(compile("\n".join(lines), "<gym_nntrack.governor.floats>", "exec"), scope)  # noqa: S102
