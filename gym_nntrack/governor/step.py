@@ -188,8 +188,11 @@ class StepProjector(RowsLane):
         leading cells still proven free since the anchor state need no test; the few fine points
         after them are checked (skipped when that check missed at the last step), then a window
         of at least ``4 F`` points reaching past the last bracket, the cells between the prefix
-        and the bracket's zone cleared directly. When the window holds no admissible point, the
-        whole fine grid is scanned and the prefix anchored at this state (:meth:`_side_full`).
+        and the bracket's zone cleared directly; when those were more than ``2 F`` and the
+        bracket moved by at most ``F`` points since the last step, the prefix is anchored at this
+        state (a bracket on the move, as in a transient, would leave the new anchor behind at the
+        next step as well). When the window holds no admissible point, the whole fine grid is
+        scanned and the prefix anchored at this state (:meth:`_side_full`).
         """
         k = self._last[left]
         done_from_end = 0  # scans run from the end itself: 1 the near points, 2 the window too
@@ -283,7 +286,8 @@ class StepProjector(RowsLane):
         ``F`` points past the last bracket) holds an admissible one (the answer then is what the
         full scan gives), ``(False, None)`` for the full scan."""
         K, F = self.K, self.F
-        W = max(4 * F, self._last[left] + F + 1 - n)
+        k_last = self._last[left]
+        W = max(4 * F, k_last + F + 1 - n)
         if left:  # cells 0 .. n-1 free: fine points 0 .. n inadmissible; scan n .. n+W-1
             a, b = n, min(n + W, K)
         else:  # cells K-1-n .. K-2 free: scan down to K-1-n
@@ -301,7 +305,7 @@ class StepProjector(RowsLane):
             lo_c, hi_c = n, i - 1 - F  # the cells left to clear directly
             if lo_c < hi_c and not self._cleared(Lw, xPx, n, i - 1, i - 1, off=a):
                 return False, None
-            if hi_c - lo_c > 2 * F:  # the prefix fell far behind: anchor it here
+            if hi_c - lo_c > 2 * F and abs(i - k_last) <= F:  # fell far behind a bracket at rest
                 L = self.C[: i + 1] - self.G2[: i + 1] @ xt
                 self._prefix[left].set(x, self._slack(L, xPx, 0, i - 1))
             return True, self._solve(xt, i - 1, -1, r, x)
@@ -315,7 +319,7 @@ class StepProjector(RowsLane):
         lo_c, hi_c = i + F + 1, K - 1 - n
         if lo_c < hi_c and not self._cleared(Lw, xPx, i + 1, K - 1 - n, i, off=a):
             return False, None
-        if hi_c - lo_c > 2 * F:
+        if hi_c - lo_c > 2 * F and abs(K - 1 - i - k_last) <= F:
             L = self.C[i:] - self.G2[i:] @ xt
             self._prefix[left].set(x, self._slack(L, xPx, i + 1, K - 1, off=i)[::-1])
         return True, self._solve(xt, i, 1, r, x)
