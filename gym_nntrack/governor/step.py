@@ -38,7 +38,8 @@ settle returns None and goes to the other paths.
 A request beyond an end of the range (the paper's ``r = -1``) is warm-started
 (:meth:`StepProjector._side`, :mod:`~gym_nntrack.governor.warm`): the cells proven free at an
 earlier state that are still free by their ``P``-norm slack are not tested again, the fine points
-after them are scanned in a window, and the bracket (hence the answer) is the full scan's.
+after them are scanned in a window (after a bracket within ``4 F`` points of the end, the points
+from the end itself first), and the bracket (hence the answer) is the full scan's.
 
 :meth:`StepProjector.project_rows` (:class:`~gym_nntrack.governor.rows.RowsLane`) is the same lane
 batched over states (the vector governor), with the brackets located on the coarse table and the
