@@ -93,6 +93,26 @@ def test_clipped_step_matches_loop(a: float, r: float) -> None:
     assert np.array_equal(env.xt, expected)
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    r=st.one_of(
+        st.sampled_from([0.0, -0.0, 5e-324, -5e-324, 1e-310, -3.0]),
+        st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False),
+    )
+)
+def test_applied_reference_term_is_the_matrix_products(r: float) -> None:
+    """The step's ``Br r`` term (one reference: products added to 0.0) is bit for bit
+    ``r @ Br.T``, signed zeros included, so the next state is ``loop.step``'s."""
+    env = LinearTrackingEnv()
+    env.reset(seed=1)
+    xt = env.xt
+    env.set_applied_reference(np.array([r]))
+    term = np.array([r]) @ env.loop.Br.T
+    assert env._rBr.view(np.int64).tolist() == term.view(np.int64).tolist()
+    env.step(np.zeros(1, dtype=np.float32))
+    assert np.array_equal(env.xt, env.loop.step(xt, np.zeros(1), np.array([r])))
+
+
 @pytest.mark.parametrize(
     "plant, r_values",
     [(pendulum(), [-0.2, 0.0, 0.15, 0.6]), (mimo_plant(), [[0.3, -0.2], [-0.5, 0.1], [0.0, 0.0]])],

@@ -196,6 +196,7 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
         self._u_lo = None if task.u_max is None else (-task.u_max).tolist()
         self._u_hi = None if task.u_max is None else task.u_max.tolist()
         self._bt_col = task.loop.Bt[:, 0].copy() if task.n_u == 1 else None
+        self._br_l = task.loop.Br[:, 0].tolist() if task.n_r == 1 else None
         self._AtT = task._AtT  # the view loop.step multiplies with
         self._q_y, self._q_x, self._rho, self._bound = task.q_y, task.q_x, task.rho, task.state_bound
         self._xi_bound = task.integrator_bound if task.integrator_bound < float("inf") else None
@@ -279,7 +280,14 @@ class LinearTrackingEnv(TaskAttributes, gym.Env[NDArray[np.float32], NDArray[np.
             self._xs_l = task.x_star(r_req).tolist()
             self._r_req_xs = r_req
         self._r_app_l = self._r_req_l if r_app is r_req else r_app.tolist()
-        self._rBr = r_app @ task._BrT  # the Br r term of loop.step, constant while r_app is
+        # the Br r term of loop.step, constant while r_app is; n_r = 1: the products r_0 Br[j, 0]
+        # added to 0.0, bit for bit what the matrix product's sums give (signed zeros included)
+        br = self._br_l
+        if br is None:
+            self._rBr = r_app @ task._BrT
+        else:
+            r0 = self._r_app_l[0]
+            self._rBr = np.array([0.0 + r0 * b for b in br])
 
     # ------------------------------------------------------------------ API
     def reset(
