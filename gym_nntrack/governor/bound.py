@@ -87,7 +87,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from operator import mul
+from operator import mul, sub
 from typing import Any
 
 import numpy as np
@@ -340,6 +340,7 @@ class LevelBound:
         self._absH = self.absH.tolist()
         self._gpad = self.g_pad.tolist()
         self.n_xt = fn.n_xt
+        self._c_x, self._c_r = self._c[: self.n_xt], self._c[self.n_xt :]
         #: per fine cell (one output unit): span, nodes, 1 / denominators, M4/24, w at the nodes
         self._cells: list[list[float]] = []
         if self.m == 1:
@@ -357,10 +358,7 @@ class LevelBound:
     # --------------------------------------------------------------- runtime
     def offset(self, x: list[float]) -> list[float]:
         """``c - [x; 0]``, the state's part of ``z`` (once per step, for :meth:`enclose`)."""
-        z0 = self._c.copy()
-        for k, xk in enumerate(x):
-            z0[k] -= xk
-        return z0
+        return [*map(sub, self._c_x, x), *self._c_r]  # c_k - x_k (x has n_xt entries)
 
     def enclose(self, z0: list[float], r: float, i: int) -> tuple[float, float]:
         """``(Lo, U)`` of the module notes (step 5) at ``r``; ``z0 = offset(x)`` of the state.
