@@ -8,7 +8,7 @@ from _governor_helpers import closeness, dense_closest, pendulum_certificate, st
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gym_nntrack.governor import ReferenceGovernor
+from gym_nntrack.governor import ProjectionConfig, ReferenceGovernor
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 EPS = np.finfo(float).eps
@@ -199,3 +199,21 @@ def test_fine_cell_lipschitz_bound_is_sound(gov, cell, u, v):
     s = gov.fn.xt_star(np.array([[a], [b]]))
     d = s[0] - s[1]
     assert np.sqrt(d @ gov.fn.P @ d) <= sp.lip[j] * abs(a - b) + 1e-12
+
+
+@pytest.mark.parametrize("request_", [-1.0, 1.0])
+def test_float_lane_with_exact_probes_matches_the_array_call(cert, request_):
+    """``step_floats`` (the state as floats; its array built only for the exact probes) gives the
+    answer of ``__call__`` under ``ProjectionConfig(exact=True)``, admissible by the certificate."""
+    gov_f = ReferenceGovernor(cert, projection=ProjectionConfig(exact=True))
+    gov_a = ReferenceGovernor(cert, projection=ProjectionConfig(exact=True))
+    loop, net = cert.loop, cert.network
+    xt, prev = state(cert, 5), None
+    for _ in range(60):
+        got = gov_f.step_floats(xt.tolist(), request_)
+        res = gov_a(xt, np.array([request_]), prev)
+        assert got is not None and got[0] == res.applied[0] and got[1] == res.level
+        assert cert.level(xt, np.array([got[0]])) <= 1.0
+        prev = res.applied
+        xt = loop.step(xt, net.controller(xt[: loop.n_x], prev), prev)
+    assert gov_f.step.exact_steps >= 60 and gov_f.step.bound_steps == 0
