@@ -9,7 +9,7 @@ from operator import add, mul, sub
 import numpy as np
 import pytest
 
-from gym_nntrack.governor.floats import level_form, matvec, quadratic_form
+from gym_nntrack.governor.floats import level_form, matvec, offset_rows, quadratic_form
 
 
 def _lsum(terms) -> float:
@@ -61,6 +61,20 @@ def test_level_form_is_bit_for_bit_the_loop(sparse):
             z = [r * a + w * b + q for a, b, q in zip(A, B, c, strict=True)]
             Mz = [_dot(row, z) for row in M]
             assert level_form(A, B, M).fn(r, w, c) == (_dot(z, Mz), _dot(B, Mz))
+
+
+def test_offset_rows_is_bit_for_bit_the_loop():
+    rng = np.random.default_rng(3)
+    for m, n in ((1, 1), (6, 3), (4, 7)):
+        for _ in range(100):
+            c = (rng.standard_normal(m) * 10.0 ** rng.uniform(-3, 3)).tolist()
+            G = rng.standard_normal((m, n)).tolist()
+            x = (rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 2)).tolist()
+            assert list(offset_rows(c, G).fn(x)) == [ci - _dot(g, x) for ci, g in zip(c, G, strict=True)]
+    with pytest.raises(ValueError, match="matching sizes"):
+        offset_rows([1.0, 2.0], [[1.0]])
+    k = offset_rows([1.0], [[2.0, 3.0]])
+    assert pickle.loads(pickle.dumps(k)).fn([1.0, 1.0]) == k.fn([1.0, 1.0]) == (1.0 - 5.0,)
 
 
 def test_matvec_is_bit_for_bit_the_loop():

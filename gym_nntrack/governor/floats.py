@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
-__all__ = ["Kernel", "level_form", "matvec", "quadratic_form"]
+__all__ = ["Kernel", "level_form", "matvec", "offset_rows", "quadratic_form"]
 
 
 def _lit(v: float) -> str:
@@ -98,6 +98,20 @@ def _level_form(
     return scope["f"]  # type: ignore[return-value]
 
 
+def _offset_rows(c: Sequence[float], G: Sequence[Sequence[float]]) -> Callable[..., tuple[float, ...]]:
+    """``f(x) = (c_0 - sum(G_0j x_j), ..., c_{m-1} - sum(G_{m-1,j} x_j))`` with the entries as
+    literals (the operations of ``c_i - sum(map(mul, G_i, x))``, in that order)."""
+    if len(c) != len(G) or not G or any(len(row) != len(G[0]) for row in G):
+        raise ValueError("c and the rows of G must have matching sizes")
+    n = len(G[0])
+    terms = [_sum([f"{_lit(g[j])} * x[{j}]" for j in range(n)]) for g in G]
+    rows = [f"{_lit(ci)} - {t}" for ci, t in zip(c, terms, strict=True)]
+    src = "def f(x):\n    return (" + ", ".join(rows) + ",)"
+    scope: dict[str, object] = {}
+    exec(compile(src, "<gym_nntrack.governor.floats>", "exec"), scope)  # noqa: S102
+    return scope["f"]  # type: ignore[return-value]
+
+
 def _matvec(m: int, n: int) -> Callable[..., tuple[float, ...]]:
     """``f(A, x) = (sum(A_0j x_j), ..., sum(A_{m-1}j x_j))`` for an ``m x n`` nested list ``A``
     given at the call (the operations of ``[sum(map(mul, row, x)) for row in A]``)."""
@@ -114,6 +128,7 @@ _BUILDERS: dict[str, Callable[..., Callable[..., Any]]] = {
     "quadratic_form": _quadratic_form,
     "level_form": _level_form,
     "matvec": _matvec,
+    "offset_rows": _offset_rows,
 }
 
 
@@ -152,3 +167,8 @@ def level_form(A: Sequence[float], B: Sequence[float], M: Sequence[Sequence[floa
 def matvec(m: int, n: int) -> Kernel:
     """The ``m x n`` product of a nested list given at the call (see :func:`_matvec`)."""
     return Kernel("matvec", int(m), int(n))
+
+
+def offset_rows(c: Sequence[float], G: Sequence[Sequence[float]]) -> Kernel:
+    """``c_i - G_i' x`` for every row ``i`` (see :func:`_offset_rows`)."""
+    return Kernel("offset_rows", list(map(float, c)), [list(map(float, row)) for row in G])

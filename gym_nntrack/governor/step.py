@@ -58,7 +58,7 @@ from numpy.typing import NDArray
 
 from gym_nntrack.governor.batch import _piece_test
 from gym_nntrack.governor.bound import LevelBound, ProjectionConfig
-from gym_nntrack.governor.floats import matvec, quadratic_form
+from gym_nntrack.governor.floats import matvec, offset_rows, quadratic_form
 from gym_nntrack.governor.hermite import _OFFSETS
 from gym_nntrack.governor.rows import RowsLane
 from gym_nntrack.governor.warm import ClearedPrefix
@@ -128,6 +128,12 @@ class StepProjector(RowsLane):
         self._missed = {True: False, False: False}
         self._phi_l = fine.phi.tolist()
         self._C_l, self._G2_l = self.C.tolist(), self.G2.tolist()  # the table as floats (_side_near)
+        #: the level minus xt' P xt at the first fine points from each end, as one kernel
+        m = min(_NEAR_POINTS, int(fine.F) + 1, self.K)
+        self._ends = {
+            True: offset_rows(self.C[:m].tolist(), self.G2[:m].tolist()),
+            False: offset_rows(self.C[::-1][:m].tolist(), self.G2[::-1][:m].tolist()),
+        }
         #: per fine cell: (xt*_i, the rows a_k' P, the model's coefficients) as Python floats
         self._cell_l = list(zip(fine.Sf[:-1].tolist(), fine.Pa.tolist(), fine.coef.tolist(), strict=True))
         self._P_l = tab.P.tolist()
@@ -266,18 +272,29 @@ class StepProjector(RowsLane):
         admissible on the table (every fine point before it is not, and every cell to clear lies
         in the prefix), else ``(False, None)``."""
         K, thr = self.K, self.target - xPx
+        if not n:  # from the end itself: the points' levels by one kernel (the same operations)
+            for k, v in enumerate(self._ends[left].fn(x)):
+                if v <= thr:
+                    return True, self._near_found(xt, x, r, left, k if left else K - 1 - k, n)
+            return False, None
         C, G2 = self._C_l, self._G2_l
-        j0 = (n + 1 if n else 0) if left else (K - 2 - n if n else K - 1)
+        j0 = n + 1 if left else K - 2 - n
         m = min(_NEAR_POINTS, self.F + 1)  # within F + 1 points every cell to clear is in the prefix
         for j in range(j0, j0 + m) if left else range(j0, j0 - m, -1):
             if not 0 <= j < K:
                 return False, None
             if C[j] - sum(map(mul, G2[j], x)) <= thr:
-                self._found(left, j, n)
-                if j == (0 if left else K - 1):
-                    return True, self._point(xt, self.lo if left else self.hi, x)
-                return True, self._solve(xt, j - 1, -1, r, x) if left else self._solve(xt, j, 1, r, x)
+                return True, self._near_found(xt, x, r, left, j, n)
         return False, None
+
+    def _near_found(
+        self, xt: FloatArray | None, x: list[float], r: float, left: bool, j: int, n: int
+    ) -> tuple[float, float] | None:
+        """:meth:`_side_near`'s answer: fine point ``j`` is the first admissible one from the end."""
+        self._found(left, j, n)
+        if j == (0 if left else self.K - 1):
+            return self._point(xt, self.lo if left else self.hi, x)
+        return self._solve(xt, j - 1, -1, r, x) if left else self._solve(xt, j, 1, r, x)
 
     def _side_window(
         self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
