@@ -117,6 +117,9 @@ def test_governor_pickles(cert, gov):
     xt, r0 = state_in_set(cert, rng)
     a, b = gov(xt, -1.0, previous=r0), copy(xt, -1.0, previous=r0)
     assert a.applied[0] == b.applied[0] and a.certified and b.certified
+    # the per-cell floats of the lane and of the bound are rebuilt on load, equal
+    assert copy.step._cell_l == gov.step._cell_l and copy.step.bound._cells == gov.step.bound._cells
+    assert gov.step.__getstate__()["_cell_l"] is None and gov.step.bound.__getstate__()["_cells"] is None
 
 
 def test_projection_is_tight_to_a_few_ulps(cert, gov):

@@ -342,18 +342,36 @@ class LevelBound:
         self.n_xt = fn.n_xt
         self._c_x, self._c_r = self._c[: self.n_xt], self._c[self.n_xt :]
         #: per fine cell (one output unit): span, nodes, 1 / denominators, M4/24, w at the nodes
-        self._cells: list[list[float]] = []
+        self._cells = self._cell_floats()
         if self.m == 1:
-            q = self.W[:, 0][np.stack([c - 1, c, c + 1, c + 2], axis=1)]
-            self._cells = np.column_stack(
-                [self._s0_a, self._s1_a, nodes, self._inv_den_a, self._M4_a[:, 0], q]
-            ).tolist()
             self._le0, self._gp0 = self._lam_err[0], self._gpad[0]
             self._H0 = self._absH[0][0]
             #: ``z' M z`` and ``B' M z`` of ``z = r A + w B + z0``: the loops of the several-unit
             #: branch of :meth:`enclose` as one straight-line kernel (the same operations)
             self._form = level_form(self._A, self._B[0], self._M)
         self._lam_err_a = np.asarray(self._lam_err)
+
+    def _cell_floats(self) -> list[list[float]]:
+        """The per-cell floats of :meth:`enclose` (one output unit; empty otherwise), one list
+        per fine cell: the span's ends, the four nodes, ``1 / prod (phi_k - phi_j)``, ``M4 / 24``
+        and ``w`` at the nodes (gathered from the arrays, no arithmetic)."""
+        if self.m != 1:
+            return []
+        K, phi = self.K, self.phi
+        c = np.clip(np.arange(K - 1), 1, K - 3)
+        idx = np.stack([c - 1, c, c + 1, c + 2], axis=1)
+        return np.column_stack(
+            [self._s0_a, self._s1_a, phi[idx], self._inv_den_a, self._M4_a[:, 0], self.W[:, 0][idx]]
+        ).tolist()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_cells"] = None  # rebuilt on load (a few ms; it would double the pickle)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._cells = self._cell_floats()
 
     # --------------------------------------------------------------- runtime
     def offset(self, x: list[float]) -> list[float]:

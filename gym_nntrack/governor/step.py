@@ -135,7 +135,7 @@ class StepProjector(RowsLane):
             False: offset_rows(self.C[::-1][:m].tolist(), self.G2[::-1][:m].tolist()),
         }
         #: per fine cell: (xt*_i, the rows a_k' P, the model's coefficients) as Python floats
-        self._cell_l = list(zip(fine.Sf[:-1].tolist(), fine.Pa.tolist(), fine.coef.tolist(), strict=True))
+        self._cell_l = self._cell_floats()
         self._P_l = tab.P.tolist()
         self._qf_l, self._lipw_l, self._thr2_l = self.qf.tolist(), self.lipw.tolist(), self.thr2.tolist()
         self.F = int(fine.F)
@@ -153,6 +153,21 @@ class StepProjector(RowsLane):
         self._up = (self.u * _OFFSETS)[:, None]  # probe offsets, as a column of references
         self._down = -self._up
         self._span = float(self.u * np.max(np.abs(_OFFSETS)))
+
+    def _cell_floats(self) -> list[tuple[list[float], list[list[float]], list[float]]]:
+        """Per fine cell, for :meth:`_root`: ``xt*`` at its left end, the rows ``a_k' P`` and the
+        model's coefficients, as Python floats."""
+        fine = self.fine
+        return list(zip(fine.Sf[:-1].tolist(), fine.Pa.tolist(), fine.coef.tolist(), strict=True))
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_cell_l"] = None  # rebuilt on load (a few ms; it would double the pickle)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._cell_l = self._cell_floats()
 
     # ------------------------------------------------------------------ step
     def forget(self) -> None:
