@@ -128,12 +128,13 @@ class StepProjector(RowsLane):
         self._missed = {True: False, False: False}
         self._phi_l = fine.phi.tolist()
         self._C_l, self._G2_l = self.C.tolist(), self.G2.tolist()  # the table as floats (_side_near)
-        #: the level minus xt' P xt at the first fine points from each end, as one kernel
-        m = min(_NEAR_POINTS, int(fine.F) + 1, self.K)
-        self._ends = {
-            True: offset_rows(self.C[:m].tolist(), self.G2[:m].tolist()),
-            False: offset_rows(self.C[::-1][:m].tolist(), self.G2[::-1][:m].tolist()),
-        }
+        #: the level minus xt' P xt at the first ``F + 1`` fine points from each end (within them
+        #: no cell needs clearing), as two kernels: the first ``_NEAR_POINTS``, then the rest
+        m0, m1 = min(_NEAR_POINTS, int(fine.F) + 1, self.K), min(int(fine.F) + 1, self.K)
+        self._ends: dict[bool, list[tuple[Any, int]]] = {}
+        for left, C, G2 in ((True, self.C, self.G2), (False, self.C[::-1], self.G2[::-1])):
+            parts = [(a, b) for a, b in ((0, m0), (m0, m1)) if a < b]
+            self._ends[left] = [(offset_rows(C[a:b].tolist(), G2[a:b].tolist()), a) for a, b in parts]
         #: per fine cell: (xt*_i, the rows a_k' P, the model's coefficients) as Python floats
         self._cell_l = self._cell_floats()
         self._P_l = tab.P.tolist()
@@ -205,7 +206,7 @@ class StepProjector(RowsLane):
         from the end, on the table) with the cells before its zone proven free; they differ in
         what they skip. When the last bracket on this side lay within ``4 F`` fine points of the
         end (the paper's scenario once the applied reference has settled), the points from the
-        end itself are scanned first (:meth:`_side_near` within ``_NEAR_POINTS``, else
+        end itself are scanned first (:meth:`_side_near` within ``F + 1`` points, else
         :meth:`_side_window`). Then the warm start (:mod:`~gym_nntrack.governor.warm`): the
         leading cells still proven free since the anchor state need no test; the few fine points
         after them are checked (skipped when that check missed at the last step), then a window
@@ -219,10 +220,11 @@ class StepProjector(RowsLane):
         k = self._last[left]
         done_from_end = 0  # scans run from the end itself: 1 the near points, 2 the window too
         if 0 <= k < 4 * self.F:
-            done_from_end = 1 if k < _NEAR_POINTS else 2
-            if k >= _NEAR_POINTS and xt is None:
+            near = k <= self.F
+            done_from_end = 1 if near else 2
+            if not near and xt is None:
                 xt = np.array(x)
-            scan = self._side_near if k < _NEAR_POINTS else self._side_window
+            scan = self._side_near if near else self._side_window
             done, got = scan(xt, x, r, xPx, left, 0)
             if done:
                 return got
@@ -283,14 +285,15 @@ class StepProjector(RowsLane):
         self, xt: FloatArray | None, x: list[float], r: float, xPx: float, left: bool, n: int
     ) -> tuple[bool, tuple[float, float] | None]:
         """:meth:`_side_window` for the few fine points right after the prefix of ``n`` cells
-        (``n = 0``: from the end itself), in Python floats: ``(True, answer)`` when one of them is
-        admissible on the table (every fine point before it is not, and every cell to clear lies
-        in the prefix), else ``(False, None)``."""
+        (``n = 0``: the first ``F + 1`` from the end itself), in Python floats: ``(True, answer)``
+        when one of them is admissible on the table (every fine point before it is not, and every
+        cell to clear lies in the prefix or in the bracket's zone), else ``(False, None)``."""
         K, thr = self.K, self.target - xPx
-        if not n:  # from the end itself: the points' levels by one kernel (the same operations)
-            for k, v in enumerate(self._ends[left].fn(x)):
-                if v <= thr:
-                    return True, self._near_found(xt, x, r, left, k if left else K - 1 - k, n)
+        if not n:  # from the end itself, F + 1 points by kernels (the operations of the loop below)
+            for kernel, k0 in self._ends[left]:
+                for k, v in enumerate(kernel.fn(x), k0):
+                    if v <= thr:
+                        return True, self._near_found(xt, x, r, left, k if left else K - 1 - k, n)
             return False, None
         C, G2 = self._C_l, self._G2_l
         j0 = n + 1 if left else K - 2 - n
