@@ -87,7 +87,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from operator import mul
+from operator import mul, sub
 from typing import Any
 
 import numpy as np
@@ -340,8 +340,9 @@ class LevelBound:
         self._absH = self.absH.tolist()
         self._gpad = self.g_pad.tolist()
         self.n_xt = fn.n_xt
-        #: per fine cell, on first use (:meth:`_cell`): span, nodes, 1 / denominators, M4/24, w
-        self._cells: dict[int, tuple[float, ...]] = {}
+        self._c_x, self._c_r = self._c[: self.n_xt], self._c[self.n_xt :]
+        #: per fine cell (one output unit): span, nodes, 1 / denominators, M4/24, w at the nodes
+        self._cells = self._cell_floats()
         if self.m == 1:
             self._le0, self._gp0 = self._lam_err[0], self._gpad[0]
             self._H0 = self._absH[0][0]
@@ -350,22 +351,32 @@ class LevelBound:
             self._form = level_form(self._A, self._B[0], self._M)
         self._lam_err_a = np.asarray(self._lam_err)
 
+    def _cell_floats(self) -> list[list[float]]:
+        """The per-cell floats of :meth:`enclose` (one output unit; empty otherwise), one list
+        per fine cell: the span's ends, the four nodes, ``1 / prod (phi_k - phi_j)``, ``M4 / 24``
+        and ``w`` at the nodes (gathered from the arrays, no arithmetic)."""
+        if self.m != 1:
+            return []
+        K, phi = self.K, self.phi
+        c = np.clip(np.arange(K - 1), 1, K - 3)
+        idx = np.stack([c - 1, c, c + 1, c + 2], axis=1)
+        return np.column_stack(
+            [self._s0_a, self._s1_a, phi[idx], self._inv_den_a, self._M4_a[:, 0], self.W[:, 0][idx]]
+        ).tolist()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_cells"] = None  # rebuilt on load (a few ms; it would double the pickle)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._cells = self._cell_floats()
+
     # --------------------------------------------------------------- runtime
     def offset(self, x: list[float]) -> list[float]:
         """``c - [x; 0]``, the state's part of ``z`` (once per step, for :meth:`enclose`)."""
-        z0 = self._c.copy()
-        for k, xk in enumerate(x):
-            z0[k] -= xk
-        return z0
-
-    def _cell(self, i: int) -> tuple[float, ...]:
-        """The per-cell floats of :meth:`enclose` (one output unit), built on first use."""
-        c = min(max(i, 1), self.K - 3)
-        q = self.W[c - 1 : c + 3, 0].tolist()
-        nodes = self.phi[c - 1 : c + 3].tolist()
-        cell = (self._s0_a[i], self._s1_a[i], *nodes, *self._inv_den_a[i].tolist(), self._M4_a[i, 0], *q)
-        self._cells[i] = cell = tuple(float(v) for v in cell)
-        return cell
+        return [*map(sub, self._c_x, x), *self._c_r]  # c_k - x_k (x has n_xt entries)
 
     def enclose(self, z0: list[float], r: float, i: int) -> tuple[float, float]:
         """``(Lo, U)`` of the module notes (step 5) at ``r``; ``z0 = offset(x)`` of the state.
@@ -374,8 +385,7 @@ class LevelBound:
         a cell where the bound does not hold. When ``U <= 2``: ``Lo <= level_fl(xt, r) <= U``.
         """
         if self.m == 1:  # the common case (one output unit): one tuple per cell, no loops over w
-            cell = self._cells.get(i)
-            s0, s1, n0, n1, n2, n3, i0, i1, i2, i3, m4, q0, q1, q2, q3 = cell or self._cell(i)
+            s0, s1, n0, n1, n2, n3, i0, i1, i2, i3, m4, q0, q1, q2, q3 = self._cells[i]
             if not (s0 <= r <= s1):
                 return -math.inf, math.inf
             a0, a1, a2, a3 = r - n0, r - n1, r - n2, r - n3

@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from typing import Any
 
-__all__ = ["Kernel", "level_form", "matvec", "quadratic_form"]
+__all__ = ["Kernel", "level_form", "matvec", "offset_rows", "quadratic_form"]
 
 
 def _lit(v: float) -> str:
@@ -34,6 +34,13 @@ def _lit(v: float) -> str:
 def _sum(terms: Sequence[str]) -> str:
     """``sum(terms)`` left to right, as ``sum`` adds them (from 0: the first term is exact)."""
     return "(" + " + ".join(terms) + ")"
+
+
+def _nonzero(terms: Sequence[tuple[float, str]]) -> list[str]:
+    """The products ``literal * name`` of the nonzero literals: a product with an exact zero adds
+    a signed zero, which leaves every sum with a nonzero term unchanged (and a zero sum zero, up
+    to its sign), so dropping it changes no value the callers compare or bound."""
+    return [f"{_lit(v)} * {name}" for v, name in terms if v != 0.0]
 
 
 def _quadratic_form(P: Sequence[Sequence[float]], shifted: bool = True) -> Callable[..., float]:
@@ -68,24 +75,40 @@ def _level_form(
 
     The operations of :meth:`LevelBound.enclose <gym_nntrack.governor.bound.LevelBound.enclose>`:
     ``z_k = r A_k + w B_k + z0_k``, ``(M z)_k = sum(M_kj z_j)``, ``sum(B_k (M z)_k)`` and
-    ``sum(z_k (M z)_k)``, in that order.
+    ``sum(z_k (M z)_k)``, in that order, without the products by an exact zero entry of ``A``,
+    ``B`` or ``M`` (see :func:`_nonzero`: the same values; the forward error bounds of
+    ``governor/bound.py`` count every term, so they hold for fewer).
     """
     n = len(M)
     if len(A) != n or len(B) != n or any(len(row) != n for row in M):
         raise ValueError("A, B and M must have matching sizes")
     lines = ["def f(r, w, c):"]
     for k in range(n):
-        lines.append(f"    z{k} = r * {_lit(A[k])} + w * {_lit(B[k])} + c[{k}]")
+        lines.append(f"    z{k} = " + " + ".join([*_nonzero([(A[k], "r"), (B[k], "w")]), f"c[{k}]"]))
     for k in range(n):
-        lines.append(f"    m{k} = " + _sum([f"{_lit(M[k][j])} * z{j}" for j in range(n)]))
+        lines.append(f"    m{k} = " + _sum(_nonzero([(M[k][j], f"z{j}") for j in range(n)]) or ["0.0"]))
     lines.append(
         "    return "
         + _sum([f"z{k} * m{k}" for k in range(n)])
         + ", "
-        + _sum([f"{_lit(B[k])} * m{k}" for k in range(n)])
+        + _sum(_nonzero([(B[k], f"m{k}") for k in range(n)]) or ["0.0"])
     )
     scope: dict[str, object] = {}
     exec(compile("\n".join(lines), "<gym_nntrack.governor.floats>", "exec"), scope)  # noqa: S102
+    return scope["f"]  # type: ignore[return-value]
+
+
+def _offset_rows(c: Sequence[float], G: Sequence[Sequence[float]]) -> Callable[..., tuple[float, ...]]:
+    """``f(x) = (c_0 - sum(G_0j x_j), ..., c_{m-1} - sum(G_{m-1,j} x_j))`` with the entries as
+    literals (the operations of ``c_i - sum(map(mul, G_i, x))``, in that order)."""
+    if len(c) != len(G) or not G or any(len(row) != len(G[0]) for row in G):
+        raise ValueError("c and the rows of G must have matching sizes")
+    n = len(G[0])
+    terms = [_sum([f"{_lit(g[j])} * x[{j}]" for j in range(n)]) for g in G]
+    rows = [f"{_lit(ci)} - {t}" for ci, t in zip(c, terms, strict=True)]
+    src = "def f(x):\n    return (" + ", ".join(rows) + ",)"
+    scope: dict[str, object] = {}
+    exec(compile(src, "<gym_nntrack.governor.floats>", "exec"), scope)  # noqa: S102
     return scope["f"]  # type: ignore[return-value]
 
 
@@ -105,6 +128,7 @@ _BUILDERS: dict[str, Callable[..., Callable[..., Any]]] = {
     "quadratic_form": _quadratic_form,
     "level_form": _level_form,
     "matvec": _matvec,
+    "offset_rows": _offset_rows,
 }
 
 
@@ -143,3 +167,8 @@ def level_form(A: Sequence[float], B: Sequence[float], M: Sequence[Sequence[floa
 def matvec(m: int, n: int) -> Kernel:
     """The ``m x n`` product of a nested list given at the call (see :func:`_matvec`)."""
     return Kernel("matvec", int(m), int(n))
+
+
+def offset_rows(c: Sequence[float], G: Sequence[Sequence[float]]) -> Kernel:
+    """``c_i - G_i' x`` for every row ``i`` (see :func:`_offset_rows`)."""
+    return Kernel("offset_rows", list(map(float, c)), [list(map(float, row)) for row in G])

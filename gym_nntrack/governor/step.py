@@ -38,7 +38,8 @@ settle returns None and goes to the other paths.
 A request beyond an end of the range (the paper's ``r = -1``) is warm-started
 (:meth:`StepProjector._side`, :mod:`~gym_nntrack.governor.warm`): the cells proven free at an
 earlier state that are still free by their ``P``-norm slack are not tested again, the fine points
-after them are scanned in a window, and the bracket (hence the answer) is the full scan's.
+after them are scanned in a window (after a bracket within ``4 F`` points of the end, the points
+from the end itself first), and the bracket (hence the answer) is the full scan's.
 
 :meth:`StepProjector.project_rows` (:class:`~gym_nntrack.governor.rows.RowsLane`) is the same lane
 batched over states (the vector governor), with the brackets located on the coarse table and the
@@ -57,7 +58,7 @@ from numpy.typing import NDArray
 
 from gym_nntrack.governor.batch import _piece_test
 from gym_nntrack.governor.bound import LevelBound, ProjectionConfig
-from gym_nntrack.governor.floats import matvec, quadratic_form
+from gym_nntrack.governor.floats import matvec, offset_rows, quadratic_form
 from gym_nntrack.governor.hermite import _OFFSETS
 from gym_nntrack.governor.rows import RowsLane
 from gym_nntrack.governor.warm import ClearedPrefix
@@ -70,6 +71,14 @@ _EPS = float(np.finfo(np.float64).eps)
 _FEW = 24
 #: fine points after the warm prefix checked in Python floats before the numpy window
 _NEAR_POINTS = 6
+
+
+def _floats(xt: FloatArray | None, x: list[float] | None) -> list[float]:
+    """The state as Python floats: ``x`` when the caller has it, else ``xt.tolist()``."""
+    if x is not None:
+        return x
+    assert xt is not None
+    return xt.tolist()
 
 
 class StepProjector(RowsLane):
@@ -113,10 +122,21 @@ class StepProjector(RowsLane):
         self._pa = matvec(3, tab.P.shape[0])  # the model's a_k' P d
         absq = quadratic_form(np.abs(tab.P).tolist(), shifted=False)  # |e|' |P| |e|: the rounding term
         self._prefix = {True: ClearedPrefix(quad, absq), False: ClearedPrefix(quad, absq)}
+        #: per end (``True``: ``lo``): where the last bracket lay, in fine points from that end
+        #: (-1: unknown), and whether the check of the points after the prefix missed it
+        self._last = {True: -1, False: -1}
+        self._missed = {True: False, False: False}
         self._phi_l = fine.phi.tolist()
         self._C_l, self._G2_l = self.C.tolist(), self.G2.tolist()  # the table as floats (_side_near)
-        #: per fine cell, on first use: (xt*_i, the rows a_k' P, the model's coefficients) as floats
-        self._cell_l: dict[int, tuple[list[float], list[list[float]], list[float]]] = {}
+        #: the level minus xt' P xt at the first ``F + 1`` fine points from each end (within them
+        #: no cell needs clearing), as two kernels: the first ``_NEAR_POINTS``, then the rest
+        m0, m1 = min(_NEAR_POINTS, int(fine.F) + 1, self.K), min(int(fine.F) + 1, self.K)
+        self._ends: dict[bool, list[tuple[Any, int]]] = {}
+        for left, C, G2 in ((True, self.C, self.G2), (False, self.C[::-1], self.G2[::-1])):
+            parts = [(a, b) for a, b in ((0, m0), (m0, m1)) if a < b]
+            self._ends[left] = [(offset_rows(C[a:b].tolist(), G2[a:b].tolist()), a) for a, b in parts]
+        #: per fine cell: (xt*_i, the rows a_k' P, the model's coefficients) as Python floats
+        self._cell_l = self._cell_floats()
         self._P_l = tab.P.tolist()
         self._qf_l, self._lipw_l, self._thr2_l = self.qf.tolist(), self.lipw.tolist(), self.thr2.tolist()
         self.F = int(fine.F)
@@ -135,87 +155,175 @@ class StepProjector(RowsLane):
         self._down = -self._up
         self._span = float(self.u * np.max(np.abs(_OFFSETS)))
 
+    def _cell_floats(self) -> list[tuple[list[float], list[list[float]], list[float]]]:
+        """Per fine cell, for :meth:`_root`: ``xt*`` at its left end, the rows ``a_k' P`` and the
+        model's coefficients, as Python floats."""
+        fine = self.fine
+        return list(zip(fine.Sf[:-1].tolist(), fine.Pa.tolist(), fine.coef.tolist(), strict=True))
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_cell_l"] = None  # rebuilt on load (a few ms; it would double the pickle)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._cell_l = self._cell_floats()
+
     # ------------------------------------------------------------------ step
+    def forget(self) -> None:
+        """Drop what earlier steps left (the warm prefixes, the last brackets' places): the next
+        call then runs as on a fresh projector (the tests' cold reference)."""
+        for prefix in self._prefix.values():
+            prefix.clear()
+        self._last = {True: -1, False: -1}
+        self._missed = {True: False, False: False}
+
     def project(self, xt: FloatArray, r: float, xPx: float) -> tuple[float, float] | None:
         """``(r_hat, level)`` for state ``xt`` (``xPx = xt' P xt``) and a request ``r`` out of reach.
 
         None when this path cannot settle the state (the caller's other paths then decide).
         """
         if r <= self.lo or r >= self.hi:
-            return self._side(xt, r, xPx, r <= self.lo)
+            return self._side(xt, xt.tolist(), r, xPx, r <= self.lo)
         L = self.C - self.G2 @ xt  # level - xPx at every fine point
         return self._inside(xt, r, xPx, L, L <= self.target - xPx)
 
-    def _side(self, xt: FloatArray, r: float, xPx: float, left: bool) -> tuple[float, float] | None:
-        """A request beyond an end of the range (``left``: ``r <= lo``): the bracket nearest that end.
+    def project_floats(self, x: list[float], r: float, xPx: float) -> tuple[float, float] | None:
+        """:meth:`project` of a state given as a list of Python floats (the wrappers' per-step
+        path, :meth:`ReferenceGovernor.step_floats`): the same answer, bit for bit."""
+        if r <= self.lo or r >= self.hi:
+            return self._side(None, x, r, xPx, r <= self.lo)  # the array only where numpy needs it
+        return self.project(np.array(x), r, xPx)
 
-        Warm start (:mod:`~gym_nntrack.governor.warm`): the leading cells still proven free since
-        the anchor state need no test; the fine points after them are scanned in a window of
-        ``4 F`` (from the end itself when no cell is proven free), the cells between that prefix
-        and the bracket's zone cleared directly. When the window holds no admissible point, the
-        whole fine grid is scanned and the prefix anchored at this state.
+    def _side(
+        self, xt: FloatArray | None, x: list[float], r: float, xPx: float, left: bool
+    ) -> tuple[float, float] | None:
+        """A request beyond an end of the range (``left``: ``r <= lo``): the bracket nearest that end
+        (``x``: the state as Python floats; ``xt``: as an array, or None to build it when needed).
+
+        Every scan below returns the bracket of the full scan (the first admissible fine point
+        from the end, on the table) with the cells before its zone proven free; they differ in
+        what they skip. When the last bracket on this side lay within ``4 F`` fine points of the
+        end (the paper's scenario once the applied reference has settled), the points from the
+        end itself are scanned first (:meth:`_side_near` within ``F + 1`` points, else
+        :meth:`_side_window`). Then the warm start (:mod:`~gym_nntrack.governor.warm`): the
+        leading cells still proven free since the anchor state need no test; the few fine points
+        after them are checked (skipped when that check missed at the last step), then a window
+        of at least ``4 F`` points reaching past the last bracket, the cells between the prefix
+        and the bracket's zone cleared directly; when those were more than ``2 F`` and the
+        bracket moved by at most ``F`` points since the last step, the prefix is anchored at this
+        state (a bracket on the move, as in a transient, would leave the new anchor behind at the
+        next step as well). When the window holds no admissible point, the whole fine grid is
+        scanned and the prefix anchored at this state (:meth:`_side_full`).
         """
-        prefix = self._prefix[left]
-        x = xt.tolist()
-        n = prefix.covered(x)
-        done, got = self._side_near(xt, x, r, xPx, left, n)
-        if done:
-            return got
-        done, got = self._side_window(xt, x, r, xPx, left, n)
-        if done:
-            return got
+        k = self._last[left]
+        done_from_end = 0  # scans run from the end itself: 1 the near points, 2 the window too
+        if 0 <= k < 4 * self.F:
+            near = k <= self.F
+            done_from_end = 1 if near else 2
+            if not near and xt is None:
+                xt = np.array(x)
+            scan = self._side_near if near else self._side_window
+            done, got = scan(xt, x, r, xPx, left, 0)
+            if done:
+                return got
+        n = self._prefix[left].covered(x)
+        if not (n == 0 and done_from_end) and not self._missed[left]:
+            done, got = self._side_near(xt, x, r, xPx, left, n)
+            self._missed[left] = not done
+            if done:
+                return got
+        if xt is None:
+            xt = np.array(x)
+        if not (n == 0 and done_from_end == 2):
+            done, got = self._side_window(xt, x, r, xPx, left, n)
+            if done:
+                return got
+        return self._side_full(xt, x, r, xPx, left)
+
+    def _found(self, left: bool, i: int, n: int) -> None:
+        """Note where this step's bracket lies: fine point ``i``, after a prefix of ``n`` cells."""
+        k = i if left else self.K - 1 - i
+        self._last[left] = k
+        if k - n <= _NEAR_POINTS:  # the near check would have found it: try it again next step
+            self._missed[left] = False
+
+    def _side_full(
+        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool
+    ) -> tuple[float, float] | None:
+        """:meth:`_side` by the whole fine grid; the prefix is anchored at this state."""
         K = self.K
+        prefix = self._prefix[left]
         L = self.C - self.G2 @ xt  # level - xPx at every fine point
         feas = L <= self.target - xPx
         prefix.clear()
+        self._last[left] = -1
         if left:
             i = int(feas.argmax())
             if not feas[i]:
                 return None
+            self._found(left, i, 0)
             if i == 0:
-                return self._point(xt, self.lo)
+                return self._point(xt, self.lo, x)
             if i > 1 and not self._cleared(L, xPx, 0, i - 1, i - 1):
                 return None
             prefix.set(x, self._slack(L, xPx, 0, i - 1))
-            return self._solve(xt, i - 1, -1, r)
+            return self._solve(xt, i - 1, -1, r, x)
         i = K - 1 - int(feas[::-1].argmax())
         if not feas[i]:
             return None
+        self._found(left, i, 0)
         if i == K - 1:
-            return self._point(xt, self.hi)
+            return self._point(xt, self.hi, x)
         if i < K - 2 and not self._cleared(L, xPx, i + 1, K - 1, i):
             return None
         prefix.set(x, self._slack(L, xPx, i + 1, K - 1)[::-1])
-        return self._solve(xt, i, 1, r)
+        return self._solve(xt, i, 1, r, x)
 
     def _side_near(
-        self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
+        self, xt: FloatArray | None, x: list[float], r: float, xPx: float, left: bool, n: int
     ) -> tuple[bool, tuple[float, float] | None]:
         """:meth:`_side_window` for the few fine points right after the prefix of ``n`` cells
-        (``n = 0``: from the end itself), in Python floats: ``(True, answer)`` when one of them is
-        admissible on the table (every fine point before it is not, and every cell to clear lies
-        in the prefix), else ``(False, None)``."""
+        (``n = 0``: the first ``F + 1`` from the end itself), in Python floats: ``(True, answer)``
+        when one of them is admissible on the table (every fine point before it is not, and every
+        cell to clear lies in the prefix or in the bracket's zone), else ``(False, None)``."""
         K, thr = self.K, self.target - xPx
+        if not n:  # from the end itself, F + 1 points by kernels (the operations of the loop below)
+            for kernel, k0 in self._ends[left]:
+                for k, v in enumerate(kernel.fn(x), k0):
+                    if v <= thr:
+                        return True, self._near_found(xt, x, r, left, k if left else K - 1 - k, n)
+            return False, None
         C, G2 = self._C_l, self._G2_l
-        j0 = (n + 1 if n else 0) if left else (K - 2 - n if n else K - 1)
+        j0 = n + 1 if left else K - 2 - n
         m = min(_NEAR_POINTS, self.F + 1)  # within F + 1 points every cell to clear is in the prefix
         for j in range(j0, j0 + m) if left else range(j0, j0 - m, -1):
             if not 0 <= j < K:
                 return False, None
             if C[j] - sum(map(mul, G2[j], x)) <= thr:
-                if j == (0 if left else K - 1):
-                    return True, self._point(xt, self.lo if left else self.hi)
-                return True, self._solve(xt, j - 1, -1, r) if left else self._solve(xt, j, 1, r)
+                return True, self._near_found(xt, x, r, left, j, n)
         return False, None
+
+    def _near_found(
+        self, xt: FloatArray | None, x: list[float], r: float, left: bool, j: int, n: int
+    ) -> tuple[float, float] | None:
+        """:meth:`_side_near`'s answer: fine point ``j`` is the first admissible one from the end."""
+        self._found(left, j, n)
+        if j == (0 if left else self.K - 1):
+            return self._point(xt, self.lo if left else self.hi, x)
+        return self._solve(xt, j - 1, -1, r, x) if left else self._solve(xt, j, 1, r, x)
 
     def _side_window(
         self, xt: FloatArray, x: list[float], r: float, xPx: float, left: bool, n: int
     ) -> tuple[bool, tuple[float, float] | None]:
         """:meth:`_side` after a prefix of ``n`` cells proven free (``n = 0``: none): ``(True,
-        answer)`` when the window of ``4 F`` fine points after the prefix holds an admissible one
-        (the answer then is what the full scan gives), ``(False, None)`` for the full scan."""
+        answer)`` when the window of fine points after the prefix (``4 F`` of them, more to reach
+        ``F`` points past the last bracket) holds an admissible one (the answer then is what the
+        full scan gives), ``(False, None)`` for the full scan."""
         K, F = self.K, self.F
-        W = 4 * F
+        k_last = self._last[left]
+        W = max(4 * F, k_last + F + 1 - n)
         if left:  # cells 0 .. n-1 free: fine points 0 .. n inadmissible; scan n .. n+W-1
             a, b = n, min(n + W, K)
         else:  # cells K-1-n .. K-2 free: scan down to K-1-n
@@ -227,28 +335,30 @@ class StepProjector(RowsLane):
             if not feas[k]:
                 return False, None
             i = a + k  # fine point i - 1 is inadmissible (scanned, or in the prefix)
+            self._found(left, i, n)
             if i == 0:
-                return True, self._point(xt, self.lo)
+                return True, self._point(xt, self.lo, x)
             lo_c, hi_c = n, i - 1 - F  # the cells left to clear directly
             if lo_c < hi_c and not self._cleared(Lw, xPx, n, i - 1, i - 1, off=a):
                 return False, None
-            if hi_c - lo_c > 2 * F:  # the prefix fell far behind: anchor it here
+            if hi_c - lo_c > 2 * F and abs(i - k_last) <= F:  # fell far behind a bracket at rest
                 L = self.C[: i + 1] - self.G2[: i + 1] @ xt
                 self._prefix[left].set(x, self._slack(L, xPx, 0, i - 1))
-            return True, self._solve(xt, i - 1, -1, r)
+            return True, self._solve(xt, i - 1, -1, r, x)
         k = b - a - 1 - int(feas[::-1].argmax())
         if not feas[k]:
             return False, None
         i = a + k
+        self._found(left, i, n)
         if i == K - 1:
-            return True, self._point(xt, self.hi)
+            return True, self._point(xt, self.hi, x)
         lo_c, hi_c = i + F + 1, K - 1 - n
         if lo_c < hi_c and not self._cleared(Lw, xPx, i + 1, K - 1 - n, i, off=a):
             return False, None
-        if hi_c - lo_c > 2 * F:
+        if hi_c - lo_c > 2 * F and abs(K - 1 - i - k_last) <= F:
             L = self.C[i:] - self.G2[i:] @ xt
             self._prefix[left].set(x, self._slack(L, xPx, i + 1, K - 1, off=i)[::-1])
-        return True, self._solve(xt, i, 1, r)
+        return True, self._solve(xt, i, 1, r, x)
 
     def _slack(self, L: FloatArray, xPx: float, a: int, b: int, off: int = 0) -> FloatArray:
         """Per fine cell ``a .. b-1``: the slack of the first clearing test (see :meth:`_cleared`),
@@ -325,12 +435,18 @@ class StepProjector(RowsLane):
         return bool(good.all())
 
     # ---------------------------------------------------------------- root
-    def _solve(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
-        """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end."""
-        got = self._root(xt, i, direction, r)
-        return None if got is None else self._probe(xt, got[0], direction, i, got[1])
+    def _solve(
+        self, xt: FloatArray | None, i: int, direction: int, r: float, x: list[float] | None = None
+    ) -> tuple[float, float] | None:
+        """Crossing in fine cell ``i``; ``direction`` +1: the request lies right of its admissible end
+        (``x``: ``xt`` as Python floats, when the caller has them; ``xt`` None: given by ``x``)."""
+        x = _floats(xt, x)
+        got = self._root(xt, i, direction, r, x)
+        return None if got is None else self._probe(xt, got[0], direction, i, got[1], x)
 
-    def _root(self, xt: FloatArray, i: int, direction: int, r: float) -> tuple[float, float] | None:
+    def _root(
+        self, xt: FloatArray | None, i: int, direction: int, r: float, x: list[float] | None = None
+    ) -> tuple[float, float] | None:
         """Root of the Hermite model ``p(t) = target`` on fine cell ``i`` (safeguarded Newton)
         and the model's slope ``dp/drho`` there.
 
@@ -341,10 +457,8 @@ class StepProjector(RowsLane):
         a_i, b_i = self._phi_l[i], self._phi_l[i + 1]
         t_r = (r - a_i) / (b_i - a_i) if a_i < r < b_i else None
         adm_left = direction > 0
-        cell = self._cell_l.get(i)
-        if cell is None:
-            cell = self._cell_l[i] = (self.Sf[i].tolist(), self.Pa[i].tolist(), self.coef[i].tolist())
-        x = xt.tolist()  # Python floats: no small numpy calls
+        cell = self._cell_l[i]
+        x = _floats(xt, x)  # Python floats: no small numpy calls
         pa = self._pa.fn(cell[1], list(map(sub, x, cell[0])))  # a_k' P d
         dPd = self._quad.fn(x, cell[0])
         c0, c1, c2, c3, c4, c5, c6 = cell[2]
@@ -391,16 +505,24 @@ class StepProjector(RowsLane):
 
     # --------------------------------------------------------------- check
     def _probe(
-        self, xt: FloatArray, rho_m: float, direction: int, i: int = -1, slope: float = 0.0
+        self,
+        xt: FloatArray | None,
+        rho_m: float,
+        direction: int,
+        i: int = -1,
+        slope: float = 0.0,
+        x: list[float] | None = None,
     ) -> tuple[float, float] | None:
         """The answer next to the model root ``rho_m`` of fine cell ``i``: the bound when it
         decides (:meth:`_decide`), else one call of the level function on ``rho_m -+ k u``."""
         if self.bound is not None and i >= 0:
-            got = self._decide(xt, rho_m, direction, i, slope)
+            got = self._decide(xt, rho_m, direction, i, slope, x)
             if got is not None:
                 self.bound_steps += 1
                 return got
         self.exact_steps += 1
+        if xt is None:
+            xt = np.array(x)
         off = self._up if direction > 0 else self._down  # increasing towards r
         probes = rho_m + off
         if not (self.lo <= rho_m - self._span and rho_m + self._span <= self.hi):
@@ -409,7 +531,13 @@ class StepProjector(RowsLane):
         return self._select(probes[:, 0].tolist(), lev)
 
     def _decide(
-        self, xt: FloatArray, rho_m: float, direction: int, i: int, slope: float
+        self,
+        xt: FloatArray | None,
+        rho_m: float,
+        direction: int,
+        i: int,
+        slope: float,
+        x: list[float] | None = None,
     ) -> tuple[float, float] | None:
         """``(r_a, U(r_a))`` proven by :class:`LevelBound` (module notes of ``bound``, step 5).
 
@@ -423,7 +551,7 @@ class StepProjector(RowsLane):
         s = abs(slope)
         if not s > 0.0:
             return None
-        z0 = bound.offset(xt.tolist())
+        z0 = bound.offset(_floats(xt, x))
         target = self.target
         d = 4.0 * bound.mu / s + self.gap
         while 2.0 * d <= self.delta_max:
@@ -478,15 +606,20 @@ class StepProjector(RowsLane):
             return None
         return a, lev[k]
 
-    def _point(self, xt: FloatArray, rho: float) -> tuple[float, float] | None:
+    def _point(
+        self, xt: FloatArray | None, rho: float, x: list[float] | None = None
+    ) -> tuple[float, float] | None:
         """An end of the range admissible on the table: proven by the bound (a tabulated node:
         no interpolation error) or checked by the level function."""
         if self.bound is not None:
             i = 0 if rho == self.lo else self.K - 2
-            up = self.bound.enclose(self.bound.offset(xt.tolist()), rho, i)[1]
+            z0 = self.bound.offset(_floats(xt, x))
+            up = self.bound.enclose(z0, rho, i)[1]
             if up <= self.target:
                 self.bound_steps += 1
                 return rho, up
         self.exact_steps += 1
+        if xt is None:
+            xt = np.array(x)
         lev = float(self.fn.level(xt[None], np.array([[rho]]))[0])
         return (rho, lev) if lev <= self.target else None
