@@ -101,14 +101,17 @@ def test_clipped_step_matches_loop(a: float, r: float) -> None:
     )
 )
 def test_applied_reference_term_is_the_matrix_products(r: float) -> None:
-    """The step's ``Br r`` term (one reference: products added to 0.0) is bit for bit
-    ``r @ Br.T``, signed zeros included, so the next state is ``loop.step``'s."""
+    """The step's ``Br r`` term (one reference: products added to 0.0) equals ``r @ Br.T``
+    (one product each, rounded once on any CPU), so the next state is ``loop.step``'s. A zero
+    term is ``+0.0`` (IEEE: ``0.0 + (-0.0) = +0.0``); the matrix product's sign of a zero is
+    the BLAS build's choice, so it is not compared."""
     env = LinearTrackingEnv()
     env.reset(seed=1)
     xt = env.xt
     env.set_applied_reference(np.array([r]))
     term = np.array([r]) @ env.loop.Br.T
-    assert env._rBr.view(np.int64).tolist() == term.view(np.int64).tolist()
+    assert np.array_equal(env._rBr, term)
+    assert not np.signbit(env._rBr[env._rBr == 0.0]).any()
     env.step(np.zeros(1, dtype=np.float32))
     assert np.array_equal(env.xt, env.loop.step(xt, np.zeros(1), np.array([r])))
 
