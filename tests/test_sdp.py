@@ -411,12 +411,15 @@ def test_polished_farkas_dual_passes_the_check_where_the_projected_ray_fails(mon
     assert ev["margins"]["farkas_value"] < 0 and ev["margins"]["farkas_lambda_max"] < 0
     assert ev["margins"]["farkas_C_P_max_eig"] < 0
     monkeypatch.setattr(farkas_module, "polish_dual", lambda *args: None)
+    assert isinstance(farkas_evidence(s, sec, d, 1e-6), dict)  # the largest-margin point passes too
+    monkeypatch.setattr(farkas_module, "margin_dual", lambda *args, **kw: None)
     assert "does not bound multiplier" in farkas_evidence(s, sec, d, 1e-6)
 
 
 def test_polish_runs_only_when_the_projected_ray_fails_its_check(monkeypatch) -> None:
     """The saturated network's Thm 1 infeasibility is proved by the projected ray itself: the
-    polish (one conic solve, seconds at 2x64 and above) is then not run at all."""
+    largest-margin solve and the polish (one conic solve, seconds at 2x64 and above) are then
+    not run at all."""
     from _certify_nets import saturated_net
 
     import gym_nntrack.sdp.farkas as farkas_module
@@ -429,6 +432,7 @@ def test_polish_runs_only_when_the_projected_ray_fails_its_check(monkeypatch) ->
         return None
 
     monkeypatch.setattr(farkas_module, "polish_dual", counted)
+    monkeypatch.setattr(farkas_module, "margin_dual", counted)  # nor the largest-margin solve
     _, kxi = lqr_gains()
     cert = certify(saturated_net(), theorem="global", k_xi=kxi)
     assert cert.status == "infeasible" and "dual certificate verified" in cert.reason
@@ -438,7 +442,8 @@ def test_polish_runs_only_when_the_projected_ray_fails_its_check(monkeypatch) ->
 def test_farkas_search_starts_from_the_claiming_solve_ray(monkeypatch) -> None:
     """Random tanh 8x8 seed 5 at d = 0.3, lowrank: the solve that claims infeasibility keeps its
     dual ray (``LMISolution.dual_ray``) and the Farkas search starts from it, without a second
-    primal-dual solve; the stored evidence re-verifies. A ray that does not fit the problem's
+    feasibility solve (the ray fails its check here: the largest-margin point proves it); the
+    stored evidence re-verifies. A ray that does not fit the problem's
     blocks is not used (the search solves as before)."""
     import gym_nntrack.sdp.farkas as farkas_module
     from gym_nntrack import certify
@@ -446,15 +451,16 @@ def test_farkas_search_starts_from_the_claiming_solve_ray(monkeypatch) -> None:
     solves: list[int] = []
     solve = farkas_module.solve_primal_dual
 
-    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
-        solves.append(1)
-        return solve(*args, **kwargs)
+    def counted(problem, *args, **kwargs):  # type: ignore[no-untyped-def]
+        if not np.any(problem.c):  # the feasibility solve (not the largest-margin one)
+            solves.append(1)
+        return solve(problem, *args, **kwargs)
 
     monkeypatch.setattr(farkas_module, "solve_primal_dual", counted)
     net, loop = random_tanh_net(5, (8, 8))
     cert = certify(net, theorem="local", d=0.3, k_xi=float(loop.k_xi[0, 0]), solver="lowrank")
     assert cert.status == "infeasible", cert.reason
-    assert cert.solver["farkas"]["warm_start"] is True and solves == []
+    assert solves == []
     assert cert.verify_infeasibility()["farkas_value"] < 0
     # a ray of the wrong shapes: the feasibility solve runs
     sec = chord_sectors(net, loop.steady_state(np.zeros(1), net).v, 0.3)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -62,6 +62,7 @@ def farkas_dual(
     proof_radius: float = 1e10,
     delta: float = 1e-11,
     ray: Ray | None = None,
+    homogeneous: LMIProblem | None = None,
 ) -> Iterator[tuple[list[FloatArray], dict[str, Any]]] | None:
     """Candidate Farkas certificates of infeasibility of ``problem``'s constraints.
 
@@ -78,7 +79,14 @@ def farkas_dual(
     meets the blocks); when its shapes fit ``problem``, it replaces the feasibility solve
     (``info["warm_start"]``). Measured (benchmarks/results_scaling.md, session 7): the same
     verified statuses on 10 of 10 claims from 2x16 to 4x64, without a solve of 0.1-5 s.
+
+    ``homogeneous``: ``problem`` without its region blocks (:func:`margin_problem`'s input).
+    When given, the candidate after the projected ray (and the only one when no ray was found)
+    is the largest-margin point of :func:`margin_dual` on it, with zero region duals (the LMIs
+    are homogeneous: a scaled-up solution meets every region block, so a Farkas point needs no
+    region part; docs/design.md section 3.7).
     """
+    margin = _margin_candidate(problem, homogeneous)
     if ray is not None and _fits(problem, ray):
         D = _PDData(problem)
         Xs = _order_blocks(D, list(ray[0]), np.asarray(ray[1]))
@@ -89,7 +97,8 @@ def farkas_dual(
             feas, max_iter=max_iter, multiplier_penalty=0.0, keep_dual=True, proof_radius=proof_radius
         )
         if res.status != "infeasible" or "dual" not in res.info:
-            return None
+            alone = None if margin is None else margin()
+            return None if alone is None else iter([alone])
         D = res.info.pop("pd_data")
         Xs = _order_blocks(D, res.info["dual"], res.info["dual_sign"])
         info = {k: v for k, v in res.info.items() if isinstance(v, (int, float, str, bool))}
@@ -104,7 +113,7 @@ def farkas_dual(
     target[jP] = np.where(a_idx == b_idx, -delta, 0.0)
     target[problem.nonneg] = -delta
     duals, _ = _dual_blocks(D, _project_ray(D, Xs, target))
-    return _candidates(problem, duals, info)
+    return _candidates(problem, duals, info, margin)
 
 
 def _fits(problem: LMIProblem, ray: Ray) -> bool:
@@ -119,11 +128,45 @@ def _fits(problem: LMIProblem, ray: Ray) -> bool:
     ) and bool(np.all(np.isfinite(sign)))
 
 
+Candidate = tuple[list[FloatArray], dict[str, Any]]
+
+
+def _margin_candidate(
+    problem: LMIProblem, homogeneous: LMIProblem | None
+) -> Callable[[], Candidate | None] | None:
+    """A deferred :func:`margin_dual` point as duals of ``problem``'s blocks (main block first,
+    zero duals elsewhere), or None without ``homogeneous``."""
+    if homogeneous is None:
+        return None
+
+    def compute() -> Candidate | None:
+        found = margin_dual(homogeneous)
+        if found is None:
+            return None
+        X, info = found
+        zeros = [np.zeros((b.size, b.size)) for b in problem.blocks[1:]]
+        return [X, *zeros], {**info, "margin_dual": True}
+
+    return compute
+
+
+def _later(margin: Callable[[], Candidate | None] | None) -> Iterator[Candidate]:
+    """The deferred margin candidate, computed when the caller asks for it."""
+    found = None if margin is None else margin()
+    if found is not None:
+        yield found
+
+
 def _candidates(
-    problem: LMIProblem, duals: list[FloatArray], info: dict[str, Any]
-) -> Iterator[tuple[list[FloatArray], dict[str, Any]]]:
-    """The projected ray, then (only when the caller asks for another) its polished point."""
+    problem: LMIProblem,
+    duals: list[FloatArray],
+    info: dict[str, Any],
+    margin: Callable[[], Candidate | None] | None = None,
+) -> Iterator[Candidate]:
+    """The projected ray, then (each only when the caller asks for another) the largest-margin
+    point and the ray's polished point."""
     yield duals, info
+    yield from _later(margin)
     polished = polish_dual(problem, duals)
     if polished is not None:
         yield polished[0], {**info, "polish_margin": polished[1]}
@@ -299,3 +342,68 @@ def _order_blocks(D: _PDData, per_block: list[FloatArray], sign: FloatArray) -> 
         Xs.append(np.stack([per_block[k] for k in gr.index]))
     Xs.append(sign)
     return Xs
+
+
+def margin_problem(problem: LMIProblem) -> LMIProblem:
+    """The largest-margin Farkas search of a homogeneous ``problem`` (its dual is that search).
+
+    ``problem``: block 0 the main LMI (``F_0 = -eps I``), the other blocks homogeneous up to
+    their ``F_0`` (``P >= p_min I``), sign constraints ``y_i >= 0``, no region blocks (e.g.
+    :func:`gym_nntrack.certify.backends.factored_lmi._factored_problem` without region rows).
+    Returned: variables ``(y, tau)``, minimise ``tau`` s.t. block 0 without ``F_0`` plus
+    ``tau I`` ``>= 0``, the other blocks without ``F_0`` (``P >= 0``), the same sign
+    constraints, and ``tr P + sum_{i in nonneg} y_i >= 1``. Its dual: ``X_0 >= 0`` with
+    ``tr X_0 = 1`` whose adjoint is ``<= -nu`` on ``P`` (``C_P <= -nu I``) and on every sign
+    variable (``c_lam <= -nu``), maximising ``nu``: a Farkas point with the largest margin that
+    the floating-point check (:func:`gym_nntrack.certify.lmi.farkas_check`) needs, which the
+    ray of a feasibility solve does not seek (its duals of ``P >= p_min I`` and of
+    ``lambda >= 0`` tend to zero: docs/design.md section 3.7). ``tau* > 0`` iff such a point
+    with ``nu > 0`` exists; a strictly feasible ``problem`` makes this one unbounded below.
+    """
+    n = problem.n_vars
+    tau = n
+    main = problem.blocks[0]
+    m, r = main.size, main.U.shape[1]
+    blocks = [
+        LMIBlock(
+            np.zeros((m, m)),
+            np.hstack([main.U, np.eye(m)]),
+            np.concatenate([main.var, np.full(m, tau)]),
+            np.concatenate([main.p, r + np.arange(m)]),
+            np.concatenate([main.q, r + np.arange(m)]),
+            np.concatenate([main.val, np.ones(m)]),
+            main.name,
+        )
+    ]
+    blocks += [dataclasses.replace(b, F0=np.zeros_like(b.F0)) for b in problem.blocks[1:]]
+    a_idx, b_idx = _sym_index(int(problem.meta["n_xt"]))
+    jP = np.arange(problem.slices["P"].start, problem.slices["P"].stop)[a_idx == b_idx]
+    jn = np.concatenate([jP, problem.nonneg])
+    blocks.append(
+        LMIBlock(-np.ones((1, 1)), np.ones((1, 1)), jn, 0 * jn, 0 * jn, np.ones(jn.size), "normalisation")
+    )
+    c = np.zeros(n + 1)
+    c[tau] = 1.0
+    return LMIProblem(c=c, blocks=blocks, nonneg=problem.nonneg, slices=problem.slices, meta=problem.meta)
+
+
+def margin_dual(
+    problem: LMIProblem, max_iter: int = 100, tol_feas: float = 1e-9, tol_gap_rel: float = 1e-6
+) -> tuple[FloatArray, dict[str, Any]] | None:
+    """The main block's dual of :func:`margin_problem` solved by :func:`solve_primal_dual`.
+
+    ``(X_0, info)`` when the solve ends ``"optimal"`` with ``tau > 0`` (``info["margin_tau"]``:
+    the optimal ``tau``, ``info["iterations"]``); ``None`` otherwise (a ``problem`` that is
+    feasible has no such point). A candidate only: the caller's check decides.
+    """
+    mp = margin_problem(problem)
+    # tol_feas: the dual residual |c - A(X)| must stay below the margin itself (tau ~ 1e-7 on the
+    # generated instances); at the default 1e-6 it did not on lqr-cart 2x256 (a multiplier
+    # coefficient of +9e-12 instead of <= -1e-7)
+    res = solve_primal_dual(
+        mp, tol_gap_rel, tol_feas, max_iter, multiplier_penalty=0.0, keep_dual=True
+    )
+    if res.status != "optimal" or res.y is None or "dual" not in res.info or not res.y[-1] > 0:
+        return None
+    info = {"margin_tau": float(res.y[-1]), "iterations": res.iterations, "solve_time_s": res.solve_time}
+    return np.asarray(res.info["dual"][0]), info

@@ -401,7 +401,8 @@ def solve_primal_dual(
 
     ``keep_dual``: on ``"infeasible"``, ``info["dual"]`` holds the dual iterate ``X / tr X`` per
     block of the problem (a list in block order; the sign constraints as ``info["dual_sign"]``),
-    the raw material of a Farkas certificate (:func:`farkas_dual`).
+    the raw material of a Farkas certificate (:func:`farkas_dual`); on ``"optimal"``, the dual
+    iterate ``X`` itself (the largest-margin Farkas point of :func:`farkas.margin_dual`).
     """
     if problem.logdet_blocks:
         raise ValueError("the primal-dual method does not handle log-det objectives")
@@ -515,9 +516,17 @@ def solve_primal_dual(
             info["error"] = f"iteration {it}: step lengths {ap:.1e}, {ad:.1e}"
             break
     info["penalty_term"] = weight * float(np.sum(y[free]))
+    _keep_optimal_dual(info, D, X, keep_dual and status == "optimal")
     return SDPResult(
         y, status, iters, time.perf_counter() - t_start, 0.0, problem.objective(y), "primal-dual", info
     )
+
+
+def _keep_optimal_dual(info: dict[str, Any], D: _PDData, X: list[FloatArray], keep: bool) -> None:
+    """``keep_dual`` on ``"optimal"``: the dual point itself per block (``info["dual"]``,
+    ``info["dual_sign"]``; the largest-margin Farkas point of :func:`farkas.margin_dual`)."""
+    if keep:
+        info["dual"], info["dual_sign"] = _dual_blocks(D, X)
 
 
 def _raise_margin(D: _PDData, k: int, margin: float, new: float, info: dict[str, Any]) -> float:

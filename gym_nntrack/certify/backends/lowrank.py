@@ -53,13 +53,15 @@ def farkas_dual_blocks(
     ray. Candidates only (:func:`gym_nntrack.certify.verify.farkas_evidence` checks each).
     ``ray``: the dual ray of the certifying solve of the same blocks
     (:attr:`~gym_nntrack.certify.backends.structure.StructureSDP.last_ray`), used instead of a
-    new feasibility solve when it fits (:func:`gym_nntrack.sdp.farkas_dual`).
+    new feasibility solve when it fits (:func:`gym_nntrack.sdp.farkas_dual`). The same blocks
+    without the region rows give the largest-margin candidate (:func:`gym_nntrack.sdp.farkas.margin_dual`).
     """
     from gym_nntrack.certify.backends.factored_lmi import _factored_problem
     from gym_nntrack.sdp import farkas_dual
 
     pb = _factored_problem(structure.G, structure.Rv, alpha, beta, rows, d, eps, p_min, 1.0, 1.0)
-    found = farkas_dual(pb, ray=ray)
+    hom = _factored_problem(structure.G, structure.Rv, alpha, beta, None, None, eps, p_min, 1.0, 1.0)
+    found = farkas_dual(pb, ray=ray, homogeneous=hom)
     if found is None:
         return None
     blocks = pb.meta.get("region_blocks", [])
