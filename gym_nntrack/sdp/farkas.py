@@ -84,7 +84,7 @@ def farkas_dual(
     When given, the candidate after the projected ray (and the only one when no ray was found)
     is the largest-margin point of :func:`margin_dual` on it, with zero region duals (the LMIs
     are homogeneous: a scaled-up solution meets every region block, so a Farkas point needs no
-    region part; docs/design.md section 3.7).
+    region part; docs/design.md section 3.8).
     """
     margin = _margin_candidate(problem, homogeneous)
     if ray is not None and _fits(problem, ray):
@@ -357,7 +357,7 @@ def margin_problem(problem: LMIProblem) -> LMIProblem:
     variable (``c_lam <= -nu``), maximising ``nu``: a Farkas point with the largest margin that
     the floating-point check (:func:`gym_nntrack.certify.lmi.farkas_check`) needs, which the
     ray of a feasibility solve does not seek (its duals of ``P >= p_min I`` and of
-    ``lambda >= 0`` tend to zero: docs/design.md section 3.7). ``tau* > 0`` iff such a point
+    ``lambda >= 0`` tend to zero: docs/design.md section 3.8). ``tau* > 0`` iff such a point
     with ``nu > 0`` exists; a strictly feasible ``problem`` makes this one unbounded below.
     """
     n = problem.n_vars
