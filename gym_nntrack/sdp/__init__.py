@@ -51,9 +51,10 @@ Modules
 ``conic`` (Clarabel), ``factored`` (evaluation helpers shared by the interior-point methods),
 ``primal_dual`` and ``barrier`` (the interior-point methods), ``farkas`` (candidate dual
 certificates of infeasibility: the primal-dual method's ray (the claiming solve's own when the
-caller passes it, else a feasibility solve's), projected, then, only if that
-point fails the caller's check, polished to the largest-margin dual point near it by one
-Clarabel solve, ``farkas.polish_dual``),
+caller passes it, else a feasibility solve's), projected, then, each only if the previous
+point fails the caller's check, the largest-margin dual point of the homogeneous problem (one
+primal-dual solve, ``farkas.margin_dual``) and the ray polished to the largest-margin dual
+point near it by one Clarabel solve, ``farkas.polish_dual``),
 ``_threads`` (BLAS limits): none imports the certification modules. The paper-specific
 part, the LMIs of Thm 1/2/3 in this factored form and :class:`StructureSDP`, is certify's
 (``gym_nntrack.certify.backends.factored_lmi`` and ``.structure``).
