@@ -64,3 +64,21 @@ def test_an_inaccurate_infeasibility_claim_runs_the_other_rungs(monkeypatch) -> 
     cert = certify(saturated_net(), theorem="local", d=0.4, k_xi=lqr_gains()[1], solver="lowrank")
     assert cert.status == "not_certified" and len(margins) == len(ladder(get_backend("lowrank")))
     assert "ladder stopped" not in cert.reason
+
+
+def test_the_reason_names_neurons_linear_on_their_boxes() -> None:
+    """A neuron with ``(beta - alpha)^2 < 16 gamma |alpha beta|`` (a relu on a positive box,
+    outward-rounded) is named in the reason of an unverified claim; a real sector and a dead
+    neuron (``alpha beta = 0``, the bound says nothing) are not."""
+    from types import SimpleNamespace
+
+    from gym_nntrack.certify.attempts import _linear_note
+
+    s = SimpleNamespace(n_xt=3, n=4)
+    sec = SimpleNamespace(
+        alpha=np.array([1.0 - 1e-16, 0.5, 0.0, 0.3]), beta=np.array([1.0, 0.9, 1e-300, 0.3 + 1e-3])
+    )
+    note = _linear_note(s, sec)  # type: ignore[arg-type]
+    assert note.startswith("; 1 of 4 neurons are linear on their boxes")
+    sec.alpha[0] = 0.9
+    assert _linear_note(s, sec) == ""  # type: ignore[arg-type]

@@ -25,7 +25,7 @@ from gym_nntrack.certify.certificate import (
     Certificate,
     CertificateError,
 )
-from gym_nntrack.certify.lmi import LMISolution, region_error_bound, region_slack
+from gym_nntrack.certify.lmi import LMISolution, LMIStructure, _gamma, region_error_bound, region_slack
 from gym_nntrack.certify.sectors import Sectors
 from gym_nntrack.certify.theorems import Theorem
 from gym_nntrack.certify.verify import check, farkas_evidence
@@ -251,11 +251,32 @@ def _infeasible(
                 margins=dict(evidence["margins"]),
                 **run.fields,
             )
-        how += f", no verified dual certificate ({evidence})"
+        how += f", no verified dual certificate ({evidence}{_linear_note(prob.structure, sec)})"
     run.fail(how, info, float(info["eps"]))
     if sol.status == "infeasible":
         run.stopped = STOP_AFTER_INFEASIBLE
     return None
+
+
+def _linear_note(structure: LMIStructure, sec: Sectors) -> str:
+    """Why no dual may pass on some multipliers: neurons nearly linear on their box.
+
+    With ``g = beta_j - alpha_j``, ``c_lam_j = 2 u_a' X u_b`` and ``u_b = u_a - g Rv_j'``, so for
+    ``X >= 0`` it is at least ``-g^2 (Rv X Rv')_jj / 2``, while the check's rounding bound is at
+    least ``8 gamma_(N+4) |alpha_j beta_j| (Rv X Rv')_jj`` (its ``alpha beta`` term alone): if
+    ``g^2 < 16 gamma_(N+4) |alpha_j beta_j|`` the bound exceeds the largest margin that
+    multiplier can have (docs/design.md section 3.8). Empty when no neuron is that close.
+    """
+    a, b = np.asarray(sec.alpha), np.asarray(sec.beta)
+    lin = (b - a) ** 2 < 16.0 * _gamma(structure.n_xt + structure.n + 4) * np.abs(a * b)
+    k = int(np.sum(lin))
+    if k == 0:
+        return ""
+    return (
+        f"; {k} of {a.size} neurons are linear on their boxes to rounding "
+        "((beta - alpha)^2 < 16 gamma |alpha beta|): the check's rounding bound exceeds any margin "
+        "their multipliers' dual coefficients can have"
+    )
 
 
 def repair(prob: Problem, sol: LMISolution, d: np.ndarray | None) -> tuple[Any, Any, Any]:
