@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import mpmath
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from gym_nntrack import Network, get_activation
@@ -244,6 +246,15 @@ def test_kinks_outside_the_box_do_not_loosen_it() -> None:
 
 
 # ------------------------------------------------ tight chord bound through v* (issue 12)
+def _kinks(act: Any) -> tuple[float, ...]:
+    """The points where the piecewise-linear activations of :data:`SPECS` change slope."""
+    if act.kind in ("relu", "leaky_relu"):
+        return (0.0,)
+    if act.kind == "hardtanh":
+        return tuple(float(p) for p in act.params[:2])
+    return ()
+
+
 def _dense_max_chord(spec: str, vs: float, lo: float, hi: float, k: int = 4001) -> float:
     """Largest chord through ``vs`` on a dense grid of the box (float arithmetic; a lower bound
     of the true maximum, used only for the tightness check)."""
@@ -253,6 +264,11 @@ def _dense_max_chord(spec: str, vs: float, lo: float, hi: float, k: int = 4001) 
     if v.size == 0:
         return -np.inf
     best = float(np.max((act(v) - act(np.float64(vs))) / (v - vs)))
+    # a piecewise-linear chord peaks at a kink: include the kinks in the box, however close
+    # to v* (e.g. v* = lo = -5e-324 and the kink 0 of leaky_relu(2.0): chord 2 exactly)
+    for k in _kinks(act):
+        if lo <= k <= hi and k != vs:
+            best = max(best, float(chord(spec, vs, k)))
     # the supremum includes the one-sided limits phi'(v*+-) of the non-empty sides
     for end, toward in ((hi, np.inf), (lo, -np.inf)):
         if end != vs:
@@ -280,6 +296,7 @@ def test_chord_sup_bounds_every_chord_through_vstar(
 
 @settings(max_examples=200, deadline=None)
 @given(st.sampled_from(SPECS), finite, st.floats(0.01, 6.0), st.floats(0, 1))
+@example("leaky_relu(2.0)", -5e-324, 1.0, 0.0)  # v* = lo next to the kink: the chord to 0 is 2
 def test_chord_sup_is_tight(spec: str, x: float, width: float, s: float) -> None:
     """The bound exceeds the largest chord through v* by no more than the grid can resolve."""
     lo, hi = x, x + width
