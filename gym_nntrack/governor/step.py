@@ -191,7 +191,8 @@ class StepProjector(RowsLane):
 
     def project_floats(self, x: list[float], r: float, xPx: float) -> tuple[float, float] | None:
         """:meth:`project` of a state given as a list of Python floats (the wrappers' per-step
-        path, :meth:`ReferenceGovernor.step_floats`): the same answer, bit for bit."""
+        path, :meth:`ReferenceGovernor.step_floats`): the same answer, bit for bit (the same
+        scans on the same values)."""
         if r <= self.lo or r >= self.hi:
             return self._side(None, x, r, xPx, r <= self.lo)  # the array only where numpy needs it
         return self.project(np.array(x), r, xPx)
@@ -204,7 +205,11 @@ class StepProjector(RowsLane):
 
         Every scan below returns the bracket of the full scan (the first admissible fine point
         from the end, on the table) with the cells before its zone proven free; they differ in
-        what they skip. When the last bracket on this side lay within ``4 F`` fine points of the
+        what they skip. One exception, in rounding only: a fine point whose table level lies
+        within a rounding of the target can be read differently by the Python kernels (left to
+        right) and by the BLAS product of the window and full scans (which may fuse); either
+        bracket is then proven as usual (answers 2.2e-13 of the range width apart in the cases found).
+        When the last bracket on this side lay within ``4 F`` fine points of the
         end (the paper's scenario once the applied reference has settled), the points from the
         end itself are scanned first (:meth:`_side_near` within ``F + 1`` points, else
         :meth:`_side_window`). Then the warm start (:mod:`~gym_nntrack.governor.warm`): the
