@@ -222,3 +222,53 @@ def test_enclosure_for_every_activation_kind(kind):
             checked += 1
             assert lo <= float(fn.level(xt[None], np.array([[r]]))[0]) <= up
     assert checked > 100
+
+
+def _per_term_enclose_rows(bound, xt, r, i):
+    """``LevelBound.enclose_rows`` as it was before its constants came from one table (``abf58ad``,
+    per-term gathers), verbatim: the oracle of the test below."""
+    K, ph = bound.K, bound.phi
+    c = np.clip(i, 1, K - 3)
+    a = r[:, None] - ph[c[:, None] + np.arange(-1, 3)]
+    iv = bound._inv_den_a[i]
+    l0 = a[:, 1] * a[:, 2] * a[:, 3] * iv[:, 0]
+    l1 = a[:, 0] * a[:, 2] * a[:, 3] * iv[:, 1]
+    l2 = a[:, 0] * a[:, 1] * a[:, 3] * iv[:, 2]
+    l3 = a[:, 0] * a[:, 1] * a[:, 2] * iv[:, 3]
+    om = np.abs(a[:, 0] * a[:, 1] * a[:, 2] * a[:, 3]) * (1.0 + 1e-9)
+    lam = (np.abs(l0) + np.abs(l1) + np.abs(l2) + np.abs(l3)) * (1.0 + 1e-9)
+    Wn = bound.W
+    w3 = l0[:, None] * Wn[c - 1] + l1[:, None] * Wn[c] + l2[:, None] * Wn[c + 1] + l3[:, None] * Wn[c + 2]
+    E = om[:, None] * bound._M4_a[i] + lam[:, None] * bound._lam_err_a
+    fn = bound.fn
+    z = r[:, None] * fn._A[0] + fn._c
+    z += w3 @ fn._B
+    z[:, : bound.n_xt] -= xt
+    Mz = z @ fn._PQ
+    V = (z * Mz).sum(1)
+    g = 2.0 * (Mz @ fn._B.T)
+    gE = ((np.abs(g) + bound.g_pad) * E).sum(1)
+    EHE = ((E @ bound.absH) * E).sum(1)
+    inside = (bound._s0_a[i] <= r) & (r <= bound._s1_a[i])
+    return np.where(inside, V - gE - bound.mu, -np.inf), np.where(inside, V + gE + EHE + bound.mu, np.inf)
+
+
+@pytest.mark.parametrize("kind", ["wide", "shipped"])
+def test_enclose_rows_is_bit_identical_to_the_per_term_form(kind):
+    """The one-table ``enclose_rows`` returns the floats of the per-term form, bit for bit, on
+    random cells, points inside and outside their spans (every cell, both ends), one and two
+    output units."""
+    cert = pendulum_certificate(a_max=None) if kind == "wide" else table_certificate("shipped")
+    bound = ReferenceGovernor(cert).step.bound
+    rng = np.random.default_rng(11)
+    n = 4 * (bound.K - 1)
+    xt = np.stack([state_in_set(cert, rng)[0] for _ in range(n)])
+    xt[::3] *= 1.5  # states outside the set too
+    i = np.concatenate([np.arange(bound.K - 1), rng.integers(0, bound.K - 1, n - (bound.K - 1))])
+    span = bound.phi[np.minimum(i + 2, bound.K - 1)] - bound.phi[np.maximum(i - 1, 0)]
+    r = bound.phi[i] + rng.uniform(-1.5, 2.5, n) * span
+    r[:4] = bound.phi[np.maximum(i[:4] - 1, 0)]  # span ends, exactly
+    new, old = bound.enclose_rows(xt, r, i), _per_term_enclose_rows(bound, xt, r, i)
+    for a, b in zip(new, old, strict=True):
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes()
+    assert np.isfinite(new[0]).sum() > n // 8 and np.isinf(new[0]).sum() > 0  # both cases seen

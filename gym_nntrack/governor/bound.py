@@ -439,20 +439,26 @@ class LevelBound:
 
         The same formula with the same roundings per term (Lemma 4 does not depend on the order
         of summation), so the same ``mu`` holds; ``(-inf, inf)`` where ``r`` is outside the span.
+        The cells' constants come from one gather of :meth:`_rows_table` (the values the per-term
+        gathers read, so the floats are those of the per-term form).
         """
-        K, ph = self.K, self.phi
-        c = np.clip(i, 1, K - 3)
-        a = r[:, None] - ph[c[:, None] + np.arange(-1, 3)]  # (p, 4): r - phi_{c-1..c+2}
-        iv = self._inv_den_a[i]
-        l0 = a[:, 1] * a[:, 2] * a[:, 3] * iv[:, 0]
-        l1 = a[:, 0] * a[:, 2] * a[:, 3] * iv[:, 1]
-        l2 = a[:, 0] * a[:, 1] * a[:, 3] * iv[:, 2]
-        l3 = a[:, 0] * a[:, 1] * a[:, 2] * iv[:, 3]
-        om = np.abs(a[:, 0] * a[:, 1] * a[:, 2] * a[:, 3]) * (1.0 + 1e-9)
+        m = self.m
+        t = np.take(self._rows_table(), i, axis=0)  # (p, 10 + 5 m)
+        a = r[:, None] - t[:, 2:6]  # (p, 4): r - phi_{c-1..c+2}
+        a0, a1, a2, a3 = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+        l0 = a1 * a2 * a3 * t[:, 6]
+        l1 = a0 * a2 * a3 * t[:, 7]
+        l2 = a0 * a1 * a3 * t[:, 8]
+        l3 = a0 * a1 * a2 * t[:, 9]
+        om = np.abs(a0 * a1 * a2 * a3) * (1.0 + 1e-9)
         lam = (np.abs(l0) + np.abs(l1) + np.abs(l2) + np.abs(l3)) * (1.0 + 1e-9)
-        Wn = self.W
-        w3 = l0[:, None] * Wn[c - 1] + l1[:, None] * Wn[c] + l2[:, None] * Wn[c + 1] + l3[:, None] * Wn[c + 2]
-        E = om[:, None] * self._M4_a[i] + lam[:, None] * self._lam_err_a  # (p, m)
+        w = 10 + m  # the nodes' w: columns w + k m .. w + (k + 1) m for node k
+        w3 = l0[:, None] * t[:, w : w + m]
+        w3 += l1[:, None] * t[:, w + m : w + 2 * m]
+        w3 += l2[:, None] * t[:, w + 2 * m : w + 3 * m]
+        w3 += l3[:, None] * t[:, w + 3 * m : w + 4 * m]
+        E = om[:, None] * t[:, 10:w]  # (p, m)
+        E += lam[:, None] * self._lam_err_a
         fn = self.fn
         z = r[:, None] * fn._A[0] + fn._c
         z += w3 @ fn._B
@@ -462,7 +468,27 @@ class LevelBound:
         g = 2.0 * (Mz @ fn._B.T)  # (p, m)
         gE = ((np.abs(g) + self.g_pad) * E).sum(1)
         EHE = ((E @ self.absH) * E).sum(1)
-        inside = (self._s0_a[i] <= r) & (r <= self._s1_a[i])
-        lo = np.where(inside, V - gE - self.mu, -np.inf)
-        up = np.where(inside, V + gE + EHE + self.mu, np.inf)
+        outside = ~((t[:, 0] <= r) & (r <= t[:, 1]))
+        lo = V - gE
+        lo -= self.mu
+        up = V + gE
+        up += EHE
+        up += self.mu
+        lo[outside] = -np.inf
+        up[outside] = np.inf
         return lo, up
+
+    def _rows_table(self) -> FloatArray:
+        """Per fine cell, the constants of :meth:`enclose_rows` in one row (built on first use):
+        the span's ends, the four nodes ``phi_{c-1..c+2}``, ``1 / prod (phi_k - phi_j)``,
+        ``M4 / 24`` (m columns) and ``w`` at the four nodes (4 m columns, node by node)."""
+        got: Any = getattr(self, "_rows_tab", None)
+        if got is None:
+            K, phi = self.K, self.phi
+            c = np.clip(np.arange(K - 1), 1, K - 3)
+            idx = np.stack([c - 1, c, c + 1, c + 2], axis=1)
+            Wn = self.W[idx].reshape(K - 1, 4 * self.m)  # (cell, node, unit) flattened
+            got = self._rows_tab = np.ascontiguousarray(
+                np.column_stack([self._s0_a, self._s1_a, phi[idx], self._inv_den_a, self._M4_a, Wn])
+            )
+        return got

@@ -284,7 +284,7 @@ class RowsLane:
         rows = xt[br]
         nb = br.size  # both points of every bracket in one call
         both = np.concatenate([r_a, r_b])
-        lo, up = bound.enclose_rows(np.concatenate([rows, rows]), both, np.tile(cell, 2))
+        lo, up = bound.enclose_rows(np.concatenate([rows, rows]), both, np.concatenate([cell, cell]))
         up_a, lo_b, up_b = up[:nb], lo[nb:], up[nb:]
         dec = (up_a <= self.target) & (lo_b > self.target) & (up_b <= 2.0) & (2.0 * d <= self.delta_max)
         if dec.any():
