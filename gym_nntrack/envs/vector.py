@@ -144,8 +144,10 @@ class LinearTrackingVectorEnv(
             raise ValueError(
                 f"reference must have shape ({self.num_envs}, {n_r}) or ({n_r},), got {arr.shape}"
             )
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             raise ValueError("reference contains NaN or inf")
+        if arr.ndim == 2:  # (num_envs, n_r): a copy, no broadcast
+            return arr.copy()
         return np.broadcast_to(arr, (self.num_envs, n_r)).copy()
 
     def set_applied_reference(self, r: ArrayLike) -> NDArray[np.float32]:

@@ -192,7 +192,8 @@ class ReferenceGovernor:
         #: rows the per-step fast path left to the general scalar projection (cumulative)
         self.general_rows = 0
         self._cache: tuple[Any, FloatArray, float] | None = None  # (r key, xt*(r), Q term)
-        self._batch_cache: tuple[FloatArray, FloatArray] | None = None  # (requests, xt*(requests))
+        #: (requests, xt*(requests), their Q terms) of the last batch
+        self._batch_cache: tuple[FloatArray, FloatArray, FloatArray] | None = None
         #: the state and request the lane of :meth:`step_floats` just left unsettled: the wrapper's
         #: :meth:`__call__` on them goes on to the other paths without running the lane again
         self._lane_miss: tuple[list[float], float] | None = None
@@ -264,17 +265,20 @@ class ReferenceGovernor:
             return self._levels(xt, r)
         c = self._batch_cache
         if c is None or c[0].shape != r.shape:
-            stars, key = self.fn.xt_star(r), r.copy()
+            stars, key, rq = self.fn.xt_star(r), r.copy(), self._q_terms(r)
         else:
-            key, stars = c[0], c[1]
-            new = np.flatnonzero(np.any(key != r, axis=1))
-            if new.size:
-                key, stars = key.copy(), stars.copy()
-                key[new], stars[new] = r[new], self.fn.xt_star(r[new])
-        self._batch_cache = (key, stars)
+            key, stars, rq = c
+            new = np.flatnonzero(key[:, 0] != r[:, 0] if self.n_r == 1 else np.any(key != r, axis=1))
+            if new.size:  # the cache's own arrays, updated in place (nothing else holds them)
+                rn = r[new]
+                s_new, q_new = self.fn.xt_star(rn), self._q_terms(rn)
+                key[new], stars[new], rq[new] = rn, s_new, q_new
+        self._batch_cache = (key, stars, rq)
+        if self.n_r != 1:
+            rq = self._q_terms(r)
         e = xt - stars
-        d = r - self._r_nom
-        lev = ((e @ self.fn.P) * e).sum(-1) + ((d @ self.fn.Q) * d).sum(-1)
+        lev = ((e @ self.fn.P) * e).sum(-1)
+        lev += rq
         # the boundary layer is decided by the level function itself; above 1 + 1e-9 the cached
         # form (within about S eps << 1e-9 of it, see _setup_headroom) already shows the request
         # is not admissible, and the projection computes its own levels
@@ -282,6 +286,13 @@ class ReferenceGovernor:
         if near.size:
             lev[near] = self._levels(xt[near], r[near])
         return lev
+
+    def _q_terms(self, r: FloatArray) -> FloatArray:
+        """``(r - r_nom)' Q (r - r_nom)`` per row of ``r`` (m, n_r), cached by :meth:`_batch_levels`
+        for ``n_r = 1`` (one product per factor: the same floats on any subset of the rows); for
+        ``n_r > 1`` recomputed on every call (a matrix product's rounding may depend on the batch)."""
+        d = r - self._r_nom
+        return ((d @ self.fn.Q) * d).sum(-1)
 
     def _request_level(self, xt: FloatArray, r: FloatArray) -> float:
         """Level of one request with ``xt*(r)`` and its Q term cached per request (Thm 3).

@@ -301,11 +301,14 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
         ended = np.asarray(terminated, bool) | np.asarray(truncated, bool)
         # the rows reset inside this step: NEXT_STEP those that ended before, SAME_STEP those ending now
         reset_rows = ended if self._same_step else self._done
-        self._prev[reset_rows] = np.nan
-        self._n_int[reset_rows] = 0
-        self._n_unc[reset_rows] = 0
-        self._n_steps[reset_rows] = 0
-        self._n_steps[~reset_rows] += 1
+        if reset_rows.any():
+            self._prev[reset_rows] = np.nan
+            self._n_int[reset_rows] = 0
+            self._n_unc[reset_rows] = 0
+            self._n_steps[reset_rows] = 0
+            self._n_steps[~reset_rows] += 1
+        else:
+            self._n_steps += 1
         obs = self._govern(info)
         self._done = ended & (not self._same_step)
         return obs, reward, terminated, truncated, info
@@ -348,7 +351,8 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
     def _restore(self) -> None:
         """Put back the ``r_hat`` of the last returned observation if the env applies another."""
         base = self.env.unwrapped
-        if not np.isnan(self._prev).any() and not np.array_equal(base.reference_applied, self._prev):
+        # (both (num_envs, n_r); without NaN in _prev, "any entry differs" is "not array_equal")
+        if not np.isnan(self._prev).any() and (base.reference_applied != self._prev).any():
             base.set_applied_reference(self._prev)
 
     def set_applied_reference(self, r: ArrayLike) -> Any:
