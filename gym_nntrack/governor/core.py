@@ -543,8 +543,11 @@ class ReferenceGovernor:
             applied[bad] = res.applied
             certified[bad] = res.certified
             level[bad] = res.level
-        intervened = np.any(applied != r, axis=1)
-        return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)
+        return GovernorResult(r, applied, self._changed(applied, r), level, 1.0 - level, certified)
+
+    def _changed(self, applied: FloatArray, r: FloatArray) -> NDArray[np.bool_]:
+        """``np.any(applied != r, axis=1)`` of (m, n_r) rows (one comparison when ``n_r = 1``)."""
+        return applied[:, 0] != r[:, 0] if self.n_r == 1 else np.any(applied != r, axis=1)
 
     # -------------------------------------------------------------- slow path
     def _project_scalar(
@@ -565,9 +568,11 @@ class ReferenceGovernor:
             c, found, level = self.step.project_rows(xt, r[:, 0])  # type: ignore[union-attr]
             cand[:, 0] = c
             more = np.flatnonzero(~found)
-            if more.size:  # the rows the lane leaves: the batched fast path of hermite/batch
-                c, f, lv = project_batch(fine, xt[more], r[more, 0])
-                cand[more, 0], found[more], level[more] = c, f, lv
+            if more.size == 0:  # the lane settled every row
+                return cand, found, level
+            # the rows the lane leaves: the batched fast path of hermite/batch
+            c, f, lv = project_batch(fine, xt[more], r[more, 0])
+            cand[more, 0], found[more], level[more] = c, f, lv
         rest = np.flatnonzero(~found)
         if rest.size:
             self.general_rows += rest.size
@@ -596,6 +601,8 @@ class ReferenceGovernor:
                 if c is not None:
                     cand[i], found[i] = c, True
             level = self._levels(xt, np.where(found[:, None], cand, r))
+        if found.all():  # every row projected: no previous reference to hold, none uncertified
+            return GovernorResult(r, cand, self._changed(cand, r), level, 1.0 - level, level <= 1.0)
         has_prev = ~np.isnan(prev).any(axis=1)
         applied = np.where(found[:, None], cand, np.where(has_prev[:, None], prev, r))
         fallback = np.flatnonzero(~found & has_prev)
@@ -611,5 +618,4 @@ class ReferenceGovernor:
         if none.any():  # nothing admissible and no previous reference: the request, uncertified
             level[none] = lev_r[none]
         certified = found & (level <= 1.0)
-        intervened = np.any(applied != r, axis=1)
-        return GovernorResult(r, applied, intervened, level, 1.0 - level, certified)
+        return GovernorResult(r, applied, self._changed(applied, r), level, 1.0 - level, certified)
