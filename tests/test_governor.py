@@ -381,3 +381,30 @@ def test_screen_respects_the_headroom_with_an_ill_conditioned_P(cert, monkeypatc
         if res.certified:
             worst = max(worst, float(bad.level(xt, res.applied)))
     assert worst <= gov.accepted_level
+
+
+def test_batch_levels_cache_is_bit_identical_to_an_uncached_evaluation(cert):
+    """``_batch_levels`` keeps ``xt*(r)`` and the Q terms of the last batch and updates the rows
+    whose request changed in place: over a sequence of batches (a few requests changed each time,
+    ``r_nom`` and signed zeros among them) its levels are, bit for bit, those of the form without
+    a cache, ``((e @ P) * e).sum(-1) + ((d @ Q) * d).sum(-1)`` on the whole batch (the boundary
+    layer aside, which the level function decides)."""
+    gov = ReferenceGovernor(cert)
+    fn, rng = gov.fn, np.random.default_rng(5)
+    lo, hi = float(cert.reference_range[0][0]), float(cert.reference_range[1][0])
+    n = 300
+    r = rng.uniform(1.2 * lo, 1.2 * hi, (n, 1))
+    r[::9], r[1::9] = gov._r_nom, -0.0
+    for k in range(6):
+        if k:
+            idx = rng.choice(n, 1 + 20 * (k % 3), replace=False)
+            r = r.copy()
+            r[idx] = rng.uniform(1.2 * lo, 1.2 * hi, (idx.size, 1))
+        xt = np.stack([state_in_set(cert, rng, 1.0)[0] for _ in range(n)])
+        xt[::4] *= 1.3
+        lev = gov._batch_levels(xt, r)
+        e, d = xt - fn.xt_star(r), r - gov._r_nom
+        want = ((e @ fn.P) * e).sum(-1) + ((d @ fn.Q) * d).sum(-1)
+        near = (want > gov._screen_level) & ~(want > 1.0 + 1e-9)
+        assert not near.any() or np.all(lev[near] == gov._levels(xt[near], r[near]))
+        assert lev[~near].tobytes() == want[~near].tobytes()
