@@ -120,6 +120,11 @@ def test_governor_pickles(cert, gov):
     # the per-cell floats of the lane and of the bound are rebuilt on load, equal
     assert copy.step._cell_l == gov.step._cell_l and copy.step.bound._cells == gov.step.bound._cells
     assert gov.step.__getstate__()["_cell_l"] is None and gov.step.bound.__getstate__()["_cells"] is None
+    # the vector lane's per-cell table is built on first use and not pickled (it adds ~25 %)
+    rows = np.stack([xt, xt]), np.array([[-1.0], [0.5]])
+    first = gov.batch(*rows)
+    assert "_rows_tab" in gov.step.bound.__dict__ and "_rows_tab" not in gov.step.bound.__getstate__()
+    assert np.array_equal(pickle.loads(pickle.dumps(gov)).batch(*rows).applied, first.applied)
 
 
 def test_projection_is_tight_to_a_few_ulps(cert, gov):

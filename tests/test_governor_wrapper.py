@@ -455,3 +455,43 @@ def test_the_wrapper_governs_the_state_a_subclass_sets(cert):
     assert n_certified > 100
     shifted = gym_nntrack.ReferenceGovernorWrapper(_Shifted(reference_range=(-1.0, 1.0)), cert)
     assert not shifted._fast
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+def test_vector_wrapper_holds_a_diverged_row(cert, mode: str):
+    """A sub-env whose state overflows ends (terminated) and, in NEXT_STEP mode, keeps its
+    non-finite state until the next step: that row is held (not certified, level inf, its
+    previous reference), the other rows are governed as without it, and the run goes on."""
+    env = LinearTrackingVectorEnv(num_envs=4, reference_range=(-1.0, 1.0), x0_range=0.01, autoreset_mode=mode)
+    transition, calls = env.task.transition, [0]
+
+    def overflowing(*args, **kwargs):
+        out = transition(*args, **kwargs)
+        calls[0] += 1
+        if calls[0] == 3:
+            out[0][1, 0] = np.inf  # sub-env 1 diverges on the third step
+        return out
+
+    env.task.transition = overflowing
+    venv = VectorReferenceGovernorWrapper(env, cert, network=cert.network)
+    obs, _ = venv.reset(seed=0)
+    held = False
+    for _ in range(6):
+        prev = venv._prev.copy()
+        action = cert.network.forward(np.asarray(obs, np.float64)).astype(np.float32)
+        obs, _, terminated, _, info = venv.step(action)
+        xt = env.xt
+        bad = ~np.isfinite(xt).all(axis=1)
+        gi = info["governor"]
+        if bad.any():
+            held = True
+            assert terminated[bad].all()
+            assert not gi["certified"][bad].any() and np.isinf(gi["level"][bad]).all()
+            assert np.array_equal(info["reference_applied"][bad], prev[bad])
+            ref = venv.governor.batch(xt[~bad], env.reference_requested[~bad], prev[~bad])
+            assert np.array_equal(info["reference_applied"][~bad], ref.applied)
+            assert np.array_equal(gi["certified"][~bad], ref.certified)
+        ok = gi["certified"]
+        lv = [cert.level(x, r) for x, r in zip(xt[ok], info["reference_applied"][ok], strict=True)]
+        assert all(v <= 1.0 for v in lv)
+    assert held == (mode == "NextStep")

@@ -367,6 +367,7 @@ class LevelBound:
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_cells"] = None  # rebuilt on load (a few ms; it would double the pickle)
+        state.pop("_rows_tab", None)  # rebuilt on first use (:meth:`_rows_table`)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:

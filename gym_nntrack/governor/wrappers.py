@@ -267,7 +267,7 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
 
     def _govern(self, info: dict[str, Any]) -> Any:
         base = self.env.unwrapped
-        res = self.governor.batch(base.xt, base.reference_requested, self._prev)
+        res = self._batch(base.xt, base.reference_requested)
         obs = base.set_applied_reference(res.applied)
         self._prev = res.applied.copy()
         self.last_result = res
@@ -283,6 +283,23 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
         info["reference_applied"], info["_reference_applied"] = res.applied.copy(), mask
         info["governor"], info["_governor"] = gi, mask.copy()
         return obs
+
+    def _batch(self, xt: FloatArray, req: FloatArray) -> GovernorResult:
+        """:meth:`ReferenceGovernor.batch` of the sub-envs' states; a row whose state is not
+        finite (a sub-env that diverged: terminated now, reset at the next step in NEXT_STEP
+        mode) is held, not governed: ``certified`` False, ``level`` inf, ``applied`` its
+        previous applied reference (the request when there is none)."""
+        ok = np.isfinite(xt).all(axis=1)
+        if ok.all():
+            return self.governor.batch(xt, req, self._prev)
+        applied = np.where(np.isnan(self._prev).any(axis=1, keepdims=True), req, self._prev)
+        level = np.full(len(ok), np.inf)
+        certified = np.zeros(len(ok), bool)
+        if ok.any():
+            sub = self.governor.batch(xt[ok], req[ok], self._prev[ok])
+            applied[ok], level[ok], certified[ok] = sub.applied, sub.level, sub.certified
+        intervened = (applied != req).any(axis=1)
+        return GovernorResult(req.copy(), applied, intervened, level, 1.0 - level, certified)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None) -> Any:
         """Reset all sub-envs, then govern their initial references."""
