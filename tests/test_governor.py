@@ -117,8 +117,10 @@ def test_governor_pickles(cert, gov):
     xt, r0 = state_in_set(cert, rng)
     a, b = gov(xt, -1.0, previous=r0), copy(xt, -1.0, previous=r0)
     assert a.applied[0] == b.applied[0] and a.certified and b.certified
-    # the per-cell floats of the lane and of the bound are rebuilt on load, equal
-    assert copy.step._cell_l == gov.step._cell_l and copy.step.bound._cells == gov.step.bound._cells
+    # the per-cell floats of the bound are rebuilt on load, the lane's refilled on use, equal
+    used = [i for i, c in enumerate(copy.step._cell_l) if c is not None]
+    assert used and all(copy.step._cell_l[i] == gov.step._cell_at(i) for i in used)
+    assert copy.step.bound._cells == gov.step.bound._cells
     assert gov.step.__getstate__()["_cell_l"] is None and gov.step.bound.__getstate__()["_cells"] is None
     # the vector lane's per-cell table is built on first use and not pickled (it adds ~25 %)
     rows = np.stack([xt, xt]), np.array([[-1.0], [0.5]])
@@ -413,3 +415,12 @@ def test_batch_levels_cache_is_bit_identical_to_an_uncached_evaluation(cert):
         near = (want > gov._screen_level) & ~(want > 1.0 + 1e-9)
         assert not near.any() or np.all(lev[near] == gov._levels(xt[near], r[near]))
         assert lev[~near].tobytes() == want[~near].tobytes()
+
+
+def test_lane_cell_floats_are_the_tables_values(gov):
+    """The lane's per-cell floats, built at a cell's first use, are the table's rows as
+    ``tolist`` gives them (the values the eager form held)."""
+    fine = gov.step.fine
+    eager = list(zip(fine.Sf[:-1].tolist(), fine.Pa.tolist(), fine.coef.tolist(), strict=True))
+    assert len(gov.step._cell_l) == len(eager)
+    assert all(gov.step._cell_at(i) == eager[i] for i in range(len(eager)))

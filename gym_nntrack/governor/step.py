@@ -135,7 +135,8 @@ class StepProjector(RowsLane):
         for left, C, G2 in ((True, self.C, self.G2), (False, self.C[::-1], self.G2[::-1])):
             parts = [(a, b) for a, b in ((0, m0), (m0, m1)) if a < b]
             self._ends[left] = [(offset_rows(C[a:b].tolist(), G2[a:b].tolist()), a) for a, b in parts]
-        #: per fine cell: (xt*_i, the rows a_k' P, the model's coefficients) as Python floats
+        #: per fine cell: (xt*_i, the rows a_k' P, the model's coefficients) as Python floats,
+        #: built at a cell's first use (:meth:`_cell_at`)
         self._cell_l = self._cell_floats()
         self._P_l = tab.P.tolist()
         self._qf_l, self._lipw_l, self._thr2_l = self.qf.tolist(), self.lipw.tolist(), self.thr2.tolist()
@@ -155,15 +156,22 @@ class StepProjector(RowsLane):
         self._down = -self._up
         self._span = float(self.u * np.max(np.abs(_OFFSETS)))
 
-    def _cell_floats(self) -> list[tuple[list[float], list[list[float]], list[float]]]:
-        """Per fine cell, for :meth:`_root`: ``xt*`` at its left end, the rows ``a_k' P`` and the
-        model's coefficients, as Python floats."""
+    def _cell_floats(self) -> list[tuple[list[float], list[list[float]], list[float]] | None]:
+        """Per fine cell, for :meth:`_root`, None until :meth:`_cell_at` fills it. Built for
+        every cell at once, the ~14,000 lists made the collections the garbage collector runs
+        during construction frequent (a full one costs ~70 ms in a process with scipy loaded)."""
+        return [None] * (len(self.fine.Sf) - 1)
+
+    def _cell_at(self, i: int) -> tuple[list[float], list[list[float]], list[float]]:
+        """Fine cell ``i``'s ``xt*`` at its left end, rows ``a_k' P`` and model coefficients, as
+        Python floats (the values ``tolist`` gives, kept for the next visit)."""
         fine = self.fine
-        return list(zip(fine.Sf[:-1].tolist(), fine.Pa.tolist(), fine.coef.tolist(), strict=True))
+        cell = self._cell_l[i] = (fine.Sf[i].tolist(), fine.Pa[i].tolist(), fine.coef[i].tolist())
+        return cell
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_cell_l"] = None  # rebuilt on load (a few ms; it would double the pickle)
+        state["_cell_l"] = None  # refilled on use after loading (it would double the pickle)
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -462,7 +470,7 @@ class StepProjector(RowsLane):
         a_i, b_i = self._phi_l[i], self._phi_l[i + 1]
         t_r = (r - a_i) / (b_i - a_i) if a_i < r < b_i else None
         adm_left = direction > 0
-        cell = self._cell_l[i]
+        cell = self._cell_l[i] or self._cell_at(i)
         x = _floats(xt, x)  # Python floats: no small numpy calls
         pa = self._pa.fn(cell[1], list(map(sub, x, cell[0])))  # a_k' P d
         dPd = self._quad.fn(x, cell[0])
