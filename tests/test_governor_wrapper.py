@@ -495,3 +495,37 @@ def test_vector_wrapper_holds_a_diverged_row(cert, mode: str):
         lv = [cert.level(x, r) for x, r in zip(xt[ok], info["reference_applied"][ok], strict=True)]
         assert all(v <= 1.0 for v in lv)
     assert held == (mode == "NextStep")
+
+
+def test_complex_references_are_refused(cert):
+    """A complex reference is refused with a one-line error at every entry point (numpy's
+    float conversion would drop the imaginary part with only a warning); nothing changes."""
+    z = np.array([0.1 + 0.5j])
+    env = LinearTrackingEnv(reference_range=(-1.0, 1.0))
+    env.reset(seed=0)
+    wrapped = gym_nntrack.ReferenceGovernorWrapper(LinearTrackingEnv(reference_range=(-1.0, 1.0)), cert)
+    wrapped.reset(seed=0)
+    venv = LinearTrackingVectorEnv(num_envs=3, reference_range=(-1.0, 1.0))
+    venv.reset(seed=0)
+    vwrapped = VectorReferenceGovernorWrapper(
+        LinearTrackingVectorEnv(num_envs=3, reference_range=(-1.0, 1.0)), cert
+    )
+    vwrapped.reset(seed=0)
+    gov = ReferenceGovernor(cert)
+    xt = np.zeros(cert.loop.n_xt)
+    calls = [
+        lambda: env.set_requested_reference(z),
+        lambda: env.set_applied_reference(z),
+        lambda: wrapped.set_requested_reference(z),
+        lambda: venv.set_requested_reference(z),
+        lambda: venv.set_applied_reference(z),
+        lambda: vwrapped.set_requested_reference(z),
+        lambda: gov(xt, z),
+        lambda: gov.batch(np.stack([xt, xt]), np.stack([z, z])),
+    ]
+    before = env.reference_requested.copy(), venv.reference_requested.copy()
+    for call in calls:
+        with pytest.raises(ValueError, match="must be real"):
+            call()
+    assert np.array_equal(env.reference_requested, before[0])
+    assert np.array_equal(venv.reference_requested, before[1])

@@ -26,6 +26,7 @@ from gym_nntrack.envs.task import (
     TrackingTask,
     X0Center,
 )
+from gym_nntrack.model.loop import real_array
 from gym_nntrack.model.plant import Plant
 
 __all__ = ["LinearTrackingVectorEnv"]
@@ -136,7 +137,7 @@ class LinearTrackingVectorEnv(
     # ------------------------------------------------------------ attributes
     # ------------------------------------------------------------ references
     def _batch_reference(self, r: ArrayLike) -> FloatArray:
-        arr = np.asarray(r, dtype=np.float64)
+        arr = real_array(r, "reference")
         n_r = self.task.n_r
         if arr.ndim == 0 and n_r == 1:
             arr = arr.reshape(1)

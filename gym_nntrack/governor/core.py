@@ -34,6 +34,7 @@ from gym_nntrack.governor.level import LevelFunction
 from gym_nntrack.governor.scalar import ScalarTable
 from gym_nntrack.governor.step import StepProjector
 from gym_nntrack.governor.vector import project_vector
+from gym_nntrack.model.loop import real_array
 
 __all__ = ["GovernorResult", "ReferenceGovernor"]
 
@@ -381,7 +382,7 @@ class ReferenceGovernor:
         return arr
 
     def _check_r(self, r: ArrayLike, name: str, batch: bool, n: int = 0) -> FloatArray:
-        arr = np.asarray(r, dtype=np.float64)
+        arr = real_array(r, name)
         if not batch and arr.ndim == 0 and self.n_r == 1:
             arr = arr.reshape(1)
         if batch and arr.ndim == 1 and self.n_r == 1 and arr.shape[0] == n:

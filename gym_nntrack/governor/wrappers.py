@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 from gym_nntrack.governor.bound import ProjectionConfig
 from gym_nntrack.governor.core import GovernorResult, ReferenceGovernor
 from gym_nntrack.governor.matching import _check_chain, check_certificate
+from gym_nntrack.model.loop import real_array
 
 __all__ = ["ReferenceGovernorWrapper", "VectorReferenceGovernorWrapper"]
 
@@ -348,7 +349,7 @@ class VectorReferenceGovernorWrapper(gym.vector.VectorWrapper):
         """
         base = self.env.unwrapped
         n, n_r = self.num_envs, self.governor.n_r
-        arr = np.asarray(r, dtype=np.float64)
+        arr = real_array(r, "reference")
         if arr.ndim == 0 and n_r == 1:
             arr = arr.reshape(1)
         if indices is None:

@@ -112,6 +112,14 @@ def integral_lqr(plant: Plant, Q: ArrayLike, R: ArrayLike) -> tuple[FloatArray, 
     return K[:, :n_x].copy(), -K[:, n_x:].copy()
 
 
+def real_array(x: ArrayLike, name: str) -> FloatArray:
+    """``x`` as a float64 array; complex values are refused (numpy's conversion would drop the
+    imaginary part with only a warning)."""
+    if np.iscomplexobj(x):
+        raise ValueError(f"{name} must be real, got complex values")
+    return np.asarray(x, dtype=np.float64)
+
+
 class TrackingLoop:
     """Linear plant, integrator with gain ``k_xi`` and the NN input (paper eq. G_tilde).
 
@@ -197,7 +205,7 @@ class TrackingLoop:
     # --------------------------------------------------------------- dynamics
     def reference(self, r: ArrayLike) -> FloatArray:
         """Validate a reference: ``(n_r,)`` or a batch ``(..., n_r)`` (a scalar if ``n_r = 1``), finite."""
-        arr = np.asarray(r, dtype=np.float64)
+        arr = real_array(r, "reference")
         if arr.ndim == 0 and self.n_r == 1:
             arr = arr.reshape(1)
         if arr.shape[-1:] != (self.n_r,):
