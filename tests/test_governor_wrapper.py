@@ -522,6 +522,8 @@ def test_complex_references_are_refused(cert):
         lambda: vwrapped.set_requested_reference(z),
         lambda: gov(xt, z),
         lambda: gov.batch(np.stack([xt, xt]), np.stack([z, z])),
+        lambda: gov.batch(np.stack([xt, xt]), np.zeros((2, 1)), previous=np.stack([z, z])),
+        lambda: gov(xt, 0.0, previous=z),
     ]
     before = env.reference_requested.copy(), venv.reference_requested.copy()
     for call in calls:

@@ -516,7 +516,7 @@ class ReferenceGovernor:
         r_a = self._check_r(r, "reference r", batch=True, n=n)
         prev = None
         if previous is not None:
-            prev = np.asarray(previous, dtype=np.float64)
+            prev = real_array(previous, "previous reference")
             if prev.ndim == 1 and self.n_r == 1:
                 prev = prev.reshape(-1, 1)
             if prev.shape != (n, self.n_r):
